@@ -1,0 +1,3 @@
+from parts_cli.cli.app import main
+
+main()

@@ -1,0 +1,1 @@
+"""Backends: the robot (sim or real) behind one small protocol."""

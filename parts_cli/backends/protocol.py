@@ -1,0 +1,108 @@
+"""The backend protocol: what the runtime needs from a robot, simulated or real.
+
+A real robot implements this class in Python (in-process with
+`--backend module:Class`, or behind `parts robot serve`). Contract it must honour:
+
+- Timing: `step` blocks for one control period (1 / `spec.control_hz` s of robot time)
+  and returns the observation at its end. `robot_time()` is monotonic seconds of robot
+  time since `reset`; in sim it is simulated time.
+- Units: actions are in `spec.actions` order and units (m, rad, gripper openness in
+  [0, 1]); signals in the units their catalogue entry declares.
+- Evidence: every signal carries the capture time of the data it was computed from
+  (`Observation.signal_times`); a slow signal (an image-derived one) keeps its older
+  capture time until it is recomputed.
+- Primitives: `primitive()` runs a named motion primitive to completion or until its
+  step budget ends, and reports failure instead of raising.
+- Safety: the backend never receives NaN (the runtime's guard holds the last command).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from parts_cli.catalogue import TaskSpec
+
+
+@dataclass
+class Observation:
+    """One observation of the robot and scene."""
+
+    time: float  # robot time (s) at which proprioception was read
+    proprio: np.ndarray  # (P,) float32: per arm ee x, y, z, yaw, gripper command, finger gap
+    signals: dict[str, float]  # named signals from the task's catalogue (bools as 0.0 / 1.0)
+    signal_times: dict[str, float]  # capture time (s) of each signal's evidence
+    images: dict[str, np.ndarray] = field(default_factory=dict)  # camera -> (H, W, 3) uint8
+    policy_input: np.ndarray | None = None  # (O,) float32 state input of the sim's base policy
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class MotionResult:
+    """What a motion primitive reports."""
+
+    ok: bool
+    steps: int
+    message: str = ""
+
+
+@dataclass
+class TaskReport:
+    """Ground-truth measures of one full-task episode (from the simulator or a human)."""
+
+    progress: float  # task progress score in [0, 1]
+    success: bool  # full-task success
+    completion_s: float | None  # when the task was completed, None if not
+    stages: dict[str, tuple[int, int]]  # stage -> (successes, trials), each conditional on the one before
+    details: dict[str, Any] = field(default_factory=dict)
+
+
+@runtime_checkable
+class Human(Protocol):
+    """Where a contract asks for a person: labels and resets the robot cannot do."""
+
+    def label(self, subtask: str, evidence: dict[str, Any]) -> bool:
+        """Return whether the attempt succeeded."""
+        ...
+
+    def restore_scene(self, subtask: str, reason: str) -> bool:
+        """Restore the scene so that the subtask can be practised again; False if not done."""
+        ...
+
+
+@runtime_checkable
+class Backend(Protocol):
+    spec: TaskSpec
+    human: Human
+
+    def reset(self, seed: int) -> Observation:
+        """Reset to the task's initial state, seeded."""
+        ...
+
+    def observe(self) -> Observation: ...
+
+    def step(self, action: np.ndarray) -> Observation:
+        """Execute one control period with `action` (A,) in `spec.actions` order."""
+        ...
+
+    def primitive(self, name: str, arm: str, max_steps: int, **params: float) -> MotionResult:
+        """Run a named motion primitive (see `spec.primitives`)."""
+        ...
+
+    def restage(self, subtask: str, seed: int) -> Observation:
+        """Bring the scene to an entry state of `subtask` for local practice."""
+        ...
+
+    def robot_time(self) -> float: ...
+
+    def ground_truth(self, subtask: str, arm: str) -> bool | None:
+        """Whether `subtask` is achieved right now by ground truth; None where unknown."""
+        ...
+
+    def task_report(self) -> TaskReport:
+        """Ground-truth measures of the episode so far."""
+        ...
+
+    def close(self) -> None: ...

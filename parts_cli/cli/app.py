@@ -1,0 +1,47 @@
+"""The `parts` command: every subcommand is registered here from its own module."""
+
+from __future__ import annotations
+
+import os
+
+# Offscreen rendering without a GPU: must be set before anything imports mujoco.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import typer  # noqa: E402
+
+from parts_cli import __version__  # noqa: E402
+
+app = typer.Typer(
+    name="parts",
+    help="PARTS: adapt a pretrained robot policy with RL on its bottleneck subtasks.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"parts {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Show the version."),
+) -> None:
+    """PARTS: adapt a pretrained robot policy with RL on its bottleneck subtasks."""
+
+
+def _register() -> None:
+    from parts_cli.cli import base, bench, contract, evaluate, robot, scaffold, train
+
+    for module in (contract, scaffold, train, evaluate, base, bench, robot):
+        module.register(app)
+
+
+_register()
+
+
+def main() -> None:
+    app()

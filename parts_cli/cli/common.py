@@ -1,0 +1,51 @@
+"""Shared CLI pieces: the error boundary, consoles and option aliases."""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import typer
+from rich.console import Console
+
+from parts_cli.errors import PartsError
+
+console = Console()
+err_console = Console(stderr=True)
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def render_error(error: PartsError, *, as_json: bool = False) -> None:
+    """Print an error: one line per problem, where first, then what and the hint."""
+    if as_json:
+        payload = {
+            "ok": False,
+            "error": error.message,
+            "problems": [problem.to_json() for problem in error.problems],
+        }
+        sys.stdout.write(json.dumps(payload, indent=2) + "\n")
+        return
+    err_console.print(f"[bold red]error:[/] {error.message}", highlight=False)
+    for problem in error.problems:
+        err_console.print(f"  {problem.render()}", highlight=False, markup=False)
+
+
+def handle_errors(func: F) -> F:
+    """Turn `PartsError` into a clean message and its exit code (2 bad input, 1 runtime)."""
+
+    @functools.wraps(func)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return func(*args, **kwargs)
+        except PartsError as error:
+            render_error(error, as_json=bool(kwargs.get("json_output")))
+            raise typer.Exit(error.exit_code) from None
+        except KeyboardInterrupt:
+            err_console.print("[yellow]interrupted[/]")
+            raise typer.Exit(130) from None
+
+    return wrapper  # type: ignore[return-value]

@@ -1,0 +1,200 @@
+"""Pydantic models of a contract. The JSON Schema for editors is generated from these.
+
+Expressions (`when`, `postcondition`, ...) are strings in the predicate language of
+`parts_cli.contract.predicate`; they are parsed and checked, never evaluated as Python.
+"""
+
+from __future__ import annotations
+
+import enum
+
+from pydantic import BaseModel, ConfigDict, Field
+
+Expression = str  # a predicate-language expression, see parts_cli.contract.predicate
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True)
+
+
+class Entry(_Strict):
+    """Where an attempt may start: the entry set E_k."""
+
+    when: Expression
+    """Entry predicate over the task's signals, e.g. `gripper.opening > 0.8 and wrist.brick_centered`."""
+    frames: int = 3
+    """Consecutive qualifying observations required before the bottleneck activates."""
+
+
+class Action(_Strict):
+    """What the residual may change: mask M_k, bounds B_k, command constraints C."""
+
+    mask: list[str]
+    """Correctable action coordinates by name (e.g. `right.gripper`); all others follow the base."""
+    bounds: dict[str, float]
+    """Per masked coordinate, the residual bound B_k in the coordinate's own unit (m, rad, or normalised)."""
+    clip: dict[str, tuple[float, float]] = Field(default_factory=dict)
+    """Command clip range [low, high] per coordinate, applied after the residual is added."""
+    smoothing: float = 0.0
+    """Temporal smoothing of residual rows, exponential: u_t = s * u_{t-1} + (1 - s) * u_raw (0 = none)."""
+
+
+class Evidence(_Strict):
+    """Freshness rules for slow evidence (image-derived signals)."""
+
+    signals: list[str] = Field(default_factory=list)
+    """Signals whose capture timestamps decide persistence (e.g. `wrist.brick_held`)."""
+    max_age_s: float = 0.25
+    """Evidence older than this (robot time minus capture time) is stale and ignored."""
+
+
+class Success(_Strict):
+    """The outcome criterion phi_k and how it is judged."""
+
+    postcondition: Expression
+    """Must hold (and persist `hold_s`) for success, e.g. `ee.z - at_entry(ee.z) >= 5 cm and wrist.brick_held`."""
+    gates: list[Expression] = Field(default_factory=list)
+    """Event gates: each must have been true at some step of the attempt before the postcondition is tested."""
+    hold_s: float = 0.0
+    """Persistence: the postcondition must hold for this long, measured on evidence capture times."""
+    evidence: Evidence = Field(default_factory=Evidence)
+    """Freshness of the evidence behind the postcondition."""
+    failure: Expression | None = None
+    """Optional early failure predicate (e.g. the object fell); ends the attempt with failure."""
+    uncertain: Expression | None = None
+    """When this holds at the attempt's end, the verdict is uncertain and a human label is requested."""
+
+
+class Budget(_Strict):
+    """Motion budget of one attempt; the attempt ends with failure when it runs out."""
+
+    max_s: float | None = None
+    """Seconds of robot time per attempt."""
+    max_steps: int | None = None
+    """Control steps per attempt (used when `max_s` is not given)."""
+
+
+class ResetStep(_Strict):
+    """One call of a backend motion primitive."""
+
+    primitive: str
+    """Primitive name from the backend's catalogue (`move_ee_to`, `open`, `close`, `hold`, `lower_until_contact`)."""
+    args: dict[str, Expression | float] = Field(default_factory=dict)
+    """Arguments; expressions may use signals and `at_entry(...)`, e.g. `z: at_entry(ee.z)`."""
+    max_steps: int = 120
+    """Step budget of this primitive; exceeding it is a reported reset failure."""
+
+
+class Fallback(str, enum.Enum):
+    human = "human"
+    """Ask a person to restore the scene (the simulated human in sim)."""
+    restage = "restage"
+    """Ask the backend to restage the subtask's entry state."""
+    stop = "stop"
+    """Stop the run, everything saved."""
+
+
+class Reset(_Strict):
+    """How the next attempt is prepared."""
+
+    after_success: list[ResetStep] = Field(default_factory=list)
+    """Training only: steps that undo a success (e.g. lower to the grasp height, open)."""
+    after_failure: list[ResetStep] = Field(default_factory=list)
+    """Steps after a failure before retrying in place (e.g. open)."""
+    retry_in_place: bool = True
+    """After a failure, retry without restaging while the entry conditions still hold."""
+    max_retries: int = 3
+    """Consecutive in-place retries before restaging."""
+    budget_steps: int = 600
+    """Total step budget of one reset; exceeding it is a reset failure."""
+    fallback: Fallback = Fallback.restage
+    """What to do when the reset program fails or the entry no longer holds."""
+
+
+class Evaluation(_Strict):
+    """Full-task evaluation behaviour."""
+
+    handoff: str = "base"
+    """After a verified success control returns to the base policy (`base`); no training reset runs."""
+    on_failure: str = "base"
+    """After a failed attempt in evaluation the base policy continues (it may re-enter)."""
+
+
+class LabelsMode(str, enum.Enum):
+    auto = "auto"
+    """The verifier's labels are used as they are."""
+    review = "review"
+    """A human reviews every verifier label (and may override it)."""
+
+
+class Learner(_Strict):
+    """TD3+BC learner settings for this bottleneck. Defaults follow the paper."""
+
+    lambda_q: float = 1.0
+    """lambda_Q: weight of the critic value in the actor loss."""
+    lambda_plus: float = 2.5
+    """lambda_+: BC weight towards executed residuals of successful attempts."""
+    lambda_minus: float = 0.1
+    """lambda_-: penalty weight on residuals of failed attempts."""
+    reference_dropout: float = 0.3
+    """Fraction of each batch whose nominal chunk is zeroed."""
+    exploration_noise: float = 0.3
+    """Std of Gaussian noise added to the normalised residual before clipping."""
+    target_noise: float = 0.2
+    """Std of target policy smoothing noise."""
+    target_noise_clip: float = 0.5
+    """Clip of the target policy noise."""
+    gamma: float = 0.99
+    """Per-step discount; chunks bootstrap with gamma^C."""
+    tau: float = 0.005
+    """Polyak rate of the target networks."""
+    policy_delay: int = 2
+    """Critic updates per actor update."""
+    batch_size: int = 256
+    """Minibatch size."""
+    learning_rate: float = 3e-4
+    """Adam learning rate of actor and critics."""
+    hidden: int = 256
+    """Width of the hidden layers."""
+    updates_per_attempt: int = 32
+    """Gradient updates after each recorded attempt."""
+    warmup_attempts: int = 8
+    """Attempts collected before the first update."""
+
+
+class Compose(_Strict):
+    """How this contract composes with the task's other contracts."""
+
+    requires: list[str] = Field(default_factory=list)
+    """Contracts (by name) that must have succeeded, in order, before this one may start."""
+    alternatives: str | None = None
+    """Group name: of contracts in one group whose entries hold, the highest `priority` is chosen."""
+    priority: int = 0
+    """Priority within an alternatives group (higher wins)."""
+    recurs: bool = False
+    """The bottleneck activates again at every new entry (one grasp per brick)."""
+
+
+class Contract(_Strict):
+    """One bottleneck subtask: where it starts, what RL may change, what success is, how to reset."""
+
+    name: str = Field(pattern=r"^[a-z][a-z0-9_]*$")
+    """Contract name (lower snake case); the residual, replay and checkpoints are keyed by it."""
+    task: str
+    """Task this bottleneck belongs to (e.g. `lego_sort`)."""
+    subtask: str
+    """The task's subtask this bottleneck targets (the backend restages and judges it)."""
+    arm: str
+    """Arm whose signals bare names refer to (`gripper.opening` means `<arm>.gripper.opening`)."""
+    description: str = ""
+    """Free text for people."""
+    entry: Entry
+    action: Action
+    success: Success
+    budget: Budget
+    reset: Reset = Field(default_factory=Reset)
+    evaluation: Evaluation = Field(default_factory=Evaluation)
+    labels: LabelsMode = LabelsMode.auto
+    """`auto`, or `review`: a human reviews the verifier's labels."""
+    learner: Learner = Field(default_factory=Learner)
+    compose: Compose = Field(default_factory=Compose)

@@ -1,0 +1,1 @@
+"""Policies: the frozen base policy and the residual actor-critic."""
