@@ -6,7 +6,9 @@ Contracts are checked against a `TaskSpec`; the runtime lays out actions in
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+from pathlib import Path
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 # Units a signal or coordinate may carry. Literals in predicates are converted to
 # the SI unit of their dimension ("5 cm" -> 0.05 m) and checked against the signal's unit.
@@ -166,3 +168,39 @@ STANDARD_PRIMITIVES: tuple[Primitive, ...] = (
         params=(PrimitiveParam(name="z", unit="m"),),
     ),
 )
+
+
+def load_task_spec(path: Path) -> TaskSpec:
+    """A task catalogue from a JSON file (a `TaskSpec` as JSON, e.g. a real robot's).
+
+    Bad files are an `InputError` naming the file and, for a bad entry, its field path.
+    """
+    from parts_cli.errors import InputError, Problem
+
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as error:
+        problem = Problem(what=f"cannot read the catalogue ({error})", where=str(path))
+        raise InputError(f"{path}: cannot read the catalogue", [problem]) from None
+    try:
+        spec = TaskSpec.model_validate_json(text)
+    except ValidationError as error:
+        problems = [
+            Problem(
+                what=item["msg"],
+                where=str(path),
+                field=".".join(str(part) for part in item["loc"]),
+            )
+            for item in error.errors()
+        ]
+        raise InputError(f"{path}: not a valid task catalogue", problems) from None
+    unknown = [s.name for s in spec.signals if s.unit not in UNITS]
+    unknown += [c.name for c in spec.actions if c.unit not in UNITS or not c.low < c.high]
+    if unknown:
+        problem = Problem(
+            what=f"entries with an unknown unit or an empty range: {', '.join(unknown)}",
+            where=str(path),
+            hint=f"units: {', '.join(UNITS)}",
+        )
+        raise InputError(f"{path}: not a valid task catalogue", [problem])
+    return spec

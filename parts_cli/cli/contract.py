@@ -1,9 +1,139 @@
-"""CLI commands of this area (filled in by its owner)."""
+"""`parts contract ...`: validate contracts, write their JSON Schema and field reference."""
 
 from __future__ import annotations
 
+import json
+import sys
+from pathlib import Path
+from typing import Annotated, Any
+
 import typer
+from rich.table import Table
+from rich.text import Text
+
+from parts_cli.cli.common import console, handle_errors
+from parts_cli.contract.load import FileCheck, ValidationReport, check_contract_files
+from parts_cli.contract.reference import (
+    REFERENCE_PATH,
+    SCHEMA_PATH,
+    contract_reference,
+    contract_schema,
+    write_atomically,
+)
+from parts_cli.errors import PartsRuntimeError
+
+contract_app = typer.Typer(help="Check contracts; generate their schema and reference.", no_args_is_help=True)
+
+CatalogueOption = Annotated[
+    Path | None,
+    typer.Option("--catalogue", help="Check against this task catalogue (a TaskSpec as JSON) instead of the registry."),
+]
+
+
+@contract_app.command("validate")
+@handle_errors
+def validate_command(
+    paths: Annotated[list[Path], typer.Argument(help="Contract files (YAML).", show_default=False)],
+    json_output: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+    catalogue: CatalogueOption = None,
+) -> None:
+    """Check contracts: exit 0 when all are valid, 2 with one line per problem otherwise."""
+    spec = None
+    if catalogue is not None:
+        from parts_cli.catalogue import load_task_spec
+
+        spec = load_task_spec(catalogue)
+    report = check_contract_files(list(paths), spec)
+    if json_output:
+        sys.stdout.write(json.dumps(report.to_json(), indent=2) + "\n")
+    else:
+        render_report(report)
+    if not report.ok:
+        raise typer.Exit(2)
+
+
+def render_report(report: ValidationReport) -> None:
+    """A summary table per valid contract; one `file:line:col: field: what (hint)` line per problem."""
+    for check in report.files:
+        if check.ok:
+            console.print(_summary_table(check))
+    for problem in report.problems:
+        typer.echo(problem.render(), err=True)
+    valid = sum(check.ok for check in report.files)
+    invalid = len(report.files) - valid
+    if invalid:
+        count = len(report.problems)
+        typer.echo(f"{invalid} of {len(report.files)} contract file(s) invalid, {count} problem(s)", err=True)
+    else:
+        console.print(f"[green]{valid} contract(s) valid[/]")
+
+
+def _summary_table(check: FileCheck) -> Table:
+    summary: dict[str, Any] = check.summary or {}
+    title = Text.assemble(
+        ("ok ", "bold green"),
+        f"{check.path}: {summary['name']} ({summary['task']}/{summary['subtask']}, arm {summary['arm']})",
+    )
+    table = Table(title=title, title_justify="left", show_header=False, box=None, padding=(0, 2))
+    table.add_column(style="bold cyan", no_wrap=True)
+    table.add_column()
+    correctable = "; ".join(
+        f"{item['coordinate']} +/- {item['bound']:g} {_unit(item['unit'])}".rstrip()
+        + (f", clip [{item['clip'][0]:g}, {item['clip'][1]:g}]" if item["clip"] else "")
+        for item in summary["action"]
+    )
+    if summary["smoothing"]:
+        correctable += f"; smoothing {summary['smoothing']:g}"
+    rows = [
+        ("entry", summary["entry"]),
+        ("correctable", correctable),
+        ("success", summary["success"]),
+        ("budget", summary["budget"]),
+        ("reset", summary["reset"]),
+        ("evaluation", summary["evaluation"]),
+        ("labels", summary["labels"]),
+        ("compose", summary["compose"]),
+    ]
+    for name, value in rows:
+        table.add_row(name, Text(value))
+    return table
+
+
+def _unit(unit: str) -> str:
+    return "(normalised)" if unit == "1" else unit
+
+
+def _write_or_check(path: Path, text: str, check: bool, what: str) -> None:
+    if check:
+        current = path.read_text(encoding="utf-8") if path.is_file() else None
+        if current != text:
+            raise PartsRuntimeError(f"{path} is out of date; run `parts contract {what}`")
+        console.print(f"[green]{path} is up to date[/]")
+        return
+    write_atomically(path, text)
+    console.print(f"[green]wrote[/] {path}")
+
+
+@contract_app.command("schema")
+@handle_errors
+def schema_command(
+    out: Annotated[Path, typer.Option("--out", help="Where to write the JSON Schema.")] = SCHEMA_PATH,
+    check: Annotated[bool, typer.Option("--check", help="Only check the file is up to date.")] = False,
+) -> None:
+    """Write the contract JSON Schema generated from the pydantic models (for YAML editors)."""
+    _write_or_check(out, contract_schema(), check, "schema")
+
+
+@contract_app.command("docs")
+@handle_errors
+def docs_command(
+    out: Annotated[Path, typer.Option("--out", help="Where to write the field reference.")] = REFERENCE_PATH,
+    check: Annotated[bool, typer.Option("--check", help="Only check the file is up to date.")] = False,
+) -> None:
+    """Write the contract field reference (Markdown) generated from the model docstrings."""
+    _write_or_check(out, contract_reference(), check, "docs")
 
 
 def register(app: typer.Typer) -> None:
-    """Add this module's commands to the `parts` app."""
+    """Add `parts contract ...` to the `parts` app."""
+    app.add_typer(contract_app, name="contract")

@@ -1,9 +1,77 @@
-"""CLI commands of this area (filled in by its owner)."""
+"""`parts scaffold CONTRACT`: write the selector, verifier and reset programs of a contract."""
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Annotated
+
 import typer
+
+from parts_cli.cli.common import console, err_console, handle_errors
+from parts_cli.programs.agent import AGENT_ENV, agent_command
+from parts_cli.programs.scaffold import ScaffoldResult, scaffold
 
 
 def register(app: typer.Typer) -> None:
-    """Add this module's commands to the `parts` app."""
+    """Add `parts scaffold` to the `parts` app."""
+    app.command("scaffold")(scaffold_command)
+
+
+@handle_errors
+def scaffold_command(
+    contract: Annotated[Path, typer.Argument(help="The contract YAML file.")],
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            "--out", help="Folder for the programs (default: beside the contract, named after it)."
+        ),
+    ] = None,
+    force: Annotated[
+        bool, typer.Option("--force", help="Overwrite files edited since they were generated.")
+    ] = False,
+    agent: Annotated[
+        str | None,
+        typer.Option(
+            "--agent",
+            help=f"Coding-agent command, run as `CMD <prompt_file> <output_dir>` in a fresh folder (or ${AGENT_ENV}).",
+        ),
+    ] = None,
+    agent_timeout: Annotated[
+        float, typer.Option("--agent-timeout", help="Seconds before the agent is killed.")
+    ] = 600.0,
+    episodes: Annotated[
+        list[Path] | None,
+        typer.Option("--episodes", help="Recorded episodes to show the agent (repeatable)."),
+    ] = None,
+) -> None:
+    """Write selector.py, verifier.py and reset.py for CONTRACT, with a manifest of their hashes."""
+    command = agent_command(agent)
+    result = scaffold(
+        contract,
+        out=out,
+        force=force,
+        agent=command,
+        agent_timeout_s=agent_timeout,
+        episodes=episodes or [],
+    )
+    _render(result)
+
+
+def _render(result: ScaffoldResult) -> None:
+    console.print(f"[bold]programs in[/] {result.folder}", highlight=False)
+    for name, origin in result.origins.items():
+        state = "written" if name in result.written else "unchanged"
+        console.print(f"  {name:<12} {state:<10} {origin}", highlight=False, markup=False)
+    outcome = result.agent
+    if outcome is None:
+        return
+    if outcome.accepted:
+        console.print(f"[green]agent accepted:[/] {', '.join(outcome.accepted)}", highlight=False)
+        return
+    err_console.print("[yellow]agent's programs rejected; the generated programs are kept:[/]")
+    for problem in outcome.problems:
+        err_console.print(f"  {problem}", highlight=False, markup=False)
+    if outcome.log_tail:
+        err_console.print("  agent output (last lines):", highlight=False)
+        for line in outcome.log_tail.splitlines()[-8:]:
+            err_console.print(f"    {line}", highlight=False, markup=False)

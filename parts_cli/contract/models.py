@@ -7,6 +7,7 @@ Expressions (`when`, `postcondition`, ...) are strings in the predicate language
 from __future__ import annotations
 
 import enum
+from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -22,7 +23,7 @@ class Entry(_Strict):
 
     when: Expression
     """Entry predicate over the task's signals, e.g. `gripper.opening > 0.8 and wrist.brick_centered`."""
-    frames: int = 3
+    frames: int = Field(default=3, ge=1)
     """Consecutive qualifying observations required before the bottleneck activates."""
 
 
@@ -35,7 +36,7 @@ class Action(_Strict):
     """Per masked coordinate, the residual bound B_k in the coordinate's own unit (m, rad, or normalised)."""
     clip: dict[str, tuple[float, float]] = Field(default_factory=dict)
     """Command clip range [low, high] per coordinate, applied after the residual is added."""
-    smoothing: float = 0.0
+    smoothing: float = Field(default=0.0, ge=0.0, lt=1.0)
     """Temporal smoothing of residual rows, exponential: u_t = s * u_{t-1} + (1 - s) * u_raw (0 = none)."""
 
 
@@ -44,7 +45,7 @@ class Evidence(_Strict):
 
     signals: list[str] = Field(default_factory=list)
     """Signals whose capture timestamps decide persistence (e.g. `wrist.brick_held`)."""
-    max_age_s: float = 0.25
+    max_age_s: float = Field(default=0.25, gt=0.0)
     """Evidence older than this (robot time minus capture time) is stale and ignored."""
 
 
@@ -55,7 +56,7 @@ class Success(_Strict):
     """Must hold (and persist `hold_s`) for success, e.g. `ee.z - at_entry(ee.z) >= 5 cm and wrist.brick_held`."""
     gates: list[Expression] = Field(default_factory=list)
     """Event gates: each must have been true at some step of the attempt before the postcondition is tested."""
-    hold_s: float = 0.0
+    hold_s: float = Field(default=0.0, ge=0.0)
     """Persistence: the postcondition must hold for this long, measured on evidence capture times."""
     evidence: Evidence = Field(default_factory=Evidence)
     """Freshness of the evidence behind the postcondition."""
@@ -68,9 +69,9 @@ class Success(_Strict):
 class Budget(_Strict):
     """Motion budget of one attempt; the attempt ends with failure when it runs out."""
 
-    max_s: float | None = None
+    max_s: float | None = Field(default=None, gt=0.0)
     """Seconds of robot time per attempt."""
-    max_steps: int | None = None
+    max_steps: int | None = Field(default=None, gt=0)
     """Control steps per attempt (used when `max_s` is not given)."""
 
 
@@ -81,7 +82,7 @@ class ResetStep(_Strict):
     """Primitive name from the backend's catalogue (`move_ee_to`, `open`, `close`, `hold`, `lower_until_contact`)."""
     args: dict[str, Expression | float] = Field(default_factory=dict)
     """Arguments; expressions may use signals and `at_entry(...)`, e.g. `z: at_entry(ee.z)`."""
-    max_steps: int = 120
+    max_steps: int = Field(default=120, gt=0)
     """Step budget of this primitive; exceeding it is a reported reset failure."""
 
 
@@ -103,9 +104,9 @@ class Reset(_Strict):
     """Steps after a failure before retrying in place (e.g. open)."""
     retry_in_place: bool = True
     """After a failure, retry without restaging while the entry conditions still hold."""
-    max_retries: int = 3
+    max_retries: int = Field(default=3, ge=0)
     """Consecutive in-place retries before restaging."""
-    budget_steps: int = 600
+    budget_steps: int = Field(default=600, gt=0)
     """Total step budget of one reset; exceeding it is a reset failure."""
     fallback: Fallback = Fallback.restage
     """What to do when the reset program fails or the entry no longer holds."""
@@ -114,10 +115,10 @@ class Reset(_Strict):
 class Evaluation(_Strict):
     """Full-task evaluation behaviour."""
 
-    handoff: str = "base"
-    """After a verified success control returns to the base policy (`base`); no training reset runs."""
-    on_failure: str = "base"
-    """After a failed attempt in evaluation the base policy continues (it may re-enter)."""
+    handoff: Literal["base", "stop"] = "base"
+    """After a verified success control returns to the base policy (`base`; no training reset runs), or the episode ends (`stop`)."""
+    on_failure: Literal["base", "stop"] = "base"
+    """After a failed attempt in evaluation the base policy continues (`base`; it may re-enter), or the episode ends (`stop`)."""
 
 
 class LabelsMode(str, enum.Enum):
@@ -130,35 +131,35 @@ class LabelsMode(str, enum.Enum):
 class Learner(_Strict):
     """TD3+BC learner settings for this bottleneck. Defaults follow the paper."""
 
-    lambda_q: float = 1.0
+    lambda_q: float = Field(default=1.0, ge=0.0)
     """lambda_Q: weight of the critic value in the actor loss."""
-    lambda_plus: float = 2.5
+    lambda_plus: float = Field(default=2.5, ge=0.0)
     """lambda_+: BC weight towards executed residuals of successful attempts."""
-    lambda_minus: float = 0.1
+    lambda_minus: float = Field(default=0.1, ge=0.0)
     """lambda_-: penalty weight on residuals of failed attempts."""
-    reference_dropout: float = 0.3
+    reference_dropout: float = Field(default=0.3, ge=0.0, le=1.0)
     """Fraction of each batch whose nominal chunk is zeroed."""
-    exploration_noise: float = 0.3
+    exploration_noise: float = Field(default=0.3, ge=0.0)
     """Std of Gaussian noise added to the normalised residual before clipping."""
-    target_noise: float = 0.2
+    target_noise: float = Field(default=0.2, ge=0.0)
     """Std of target policy smoothing noise."""
-    target_noise_clip: float = 0.5
+    target_noise_clip: float = Field(default=0.5, ge=0.0)
     """Clip of the target policy noise."""
-    gamma: float = 0.99
+    gamma: float = Field(default=0.99, gt=0.0, le=1.0)
     """Per-step discount; chunks bootstrap with gamma^C."""
-    tau: float = 0.005
+    tau: float = Field(default=0.005, gt=0.0, le=1.0)
     """Polyak rate of the target networks."""
-    policy_delay: int = 2
+    policy_delay: int = Field(default=2, ge=1)
     """Critic updates per actor update."""
-    batch_size: int = 256
+    batch_size: int = Field(default=256, ge=1)
     """Minibatch size."""
-    learning_rate: float = 3e-4
+    learning_rate: float = Field(default=3e-4, gt=0.0)
     """Adam learning rate of actor and critics."""
-    hidden: int = 256
+    hidden: int = Field(default=256, ge=1)
     """Width of the hidden layers."""
-    updates_per_attempt: int = 32
+    updates_per_attempt: int = Field(default=32, ge=0)
     """Gradient updates after each recorded attempt."""
-    warmup_attempts: int = 8
+    warmup_attempts: int = Field(default=8, ge=0)
     """Attempts collected before the first update."""
 
 
@@ -167,7 +168,7 @@ class Compose(_Strict):
 
     requires: list[str] = Field(default_factory=list)
     """Contracts (by name) that must have succeeded, in order, before this one may start."""
-    alternatives: str | None = None
+    alternatives: str | None = Field(default=None, pattern=r"^[a-z][a-z0-9_]*$")
     """Group name: of contracts in one group whose entries hold, the highest `priority` is chosen."""
     priority: int = 0
     """Priority within an alternatives group (higher wins)."""
@@ -189,12 +190,20 @@ class Contract(_Strict):
     description: str = ""
     """Free text for people."""
     entry: Entry
+    """Where an attempt may start (entry set E_k)."""
     action: Action
+    """What the residual may change (mask M_k, bounds B_k, clip ranges, smoothing)."""
     success: Success
+    """What counts as success (postcondition phi_k, gates, persistence, evidence)."""
     budget: Budget
+    """Motion budget of one attempt."""
     reset: Reset = Field(default_factory=Reset)
+    """How the next attempt is prepared after a verdict (training only)."""
     evaluation: Evaluation = Field(default_factory=Evaluation)
+    """What happens after the attempt in full-task evaluation."""
     labels: LabelsMode = LabelsMode.auto
     """`auto`, or `review`: a human reviews the verifier's labels."""
     learner: Learner = Field(default_factory=Learner)
+    """Optional TD3+BC overrides; every default follows the paper."""
     compose: Compose = Field(default_factory=Compose)
+    """How this contract composes with the task's other contracts (chains, alternatives, recurrence)."""

@@ -3,6 +3,20 @@
 Each program is constructed as `Program(contract, spec)` (contract: `Contract`,
 spec: `TaskSpec`); they run beside the control loop and never command motors,
 except the reset program through the backend's motion primitives.
+
+How the runtime calls them (one attempt of bottleneck k):
+
+    selector.select(obs) every step while none is active -> "k" (latched from then on)
+    verifier.start(obs); reset_program.start(obs)          at the attempt's first step
+    verifier.verify(obs, steps) every step                 until a verdict is not PENDING
+    selector.attempt_ended("k", success)
+    training: reset_program.reset(backend, obs, success, retries, entry_holds)
+              then, when the result is ok, selector.rearm("k")
+    evaluation: a success hands control back to the base policy (no reset program)
+
+Files in `contracts/<name>/`: `selector.py` defines `ContractSelector` (the entry
+selector of that one contract; the task-level selector composes them),
+`verifier.py` defines `ContractVerifier`, `reset.py` defines `ContractReset`.
 """
 
 from __future__ import annotations
@@ -52,6 +66,12 @@ class Selector(Protocol):
         """The attempt of bottleneck `name` ended; the selector re-arms and advances chains."""
         ...
 
+    def rearm(self, name: str) -> None:
+        """Training: a reset put the scene back at `name`'s entry (retry in place, restage,
+        human). The entry may activate again after its frames although it never went
+        false, and whatever `name` requires counts as done."""
+        ...
+
 
 @runtime_checkable
 class Verifier(Protocol):
@@ -69,6 +89,10 @@ class Verifier(Protocol):
 @runtime_checkable
 class ResetProgram(Protocol):
     """Prepares the next attempt after a verdict, with the backend's motion primitives."""
+
+    def start(self, obs: Observation) -> None:
+        """An attempt begins: record the `at_entry(...)` values its reset steps use."""
+        ...
 
     def reset(
         self, backend: Backend, obs: Observation, success: bool, retries: int, entry_holds: bool

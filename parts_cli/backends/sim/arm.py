@@ -1,0 +1,111 @@
+"""End-effector control of the mocap-driven grippers, and their proprioception.
+
+Each control step the mocap target of every arm moves toward the commanded pose
+(x, y, z, yaw) by at most `max_speed / control_hz` (and `max_yaw_rate / control_hz`),
+so a far command takes physical time; the hand follows the target through a soft
+weld. Gripper openness g maps to each finger's position target g * max_gap / 2.
+
+Action layout per arm (5): x, y, z, yaw, gripper. Proprio layout per arm (6):
+ee x, y, z, yaw, gripper command, finger gap.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from parts_cli.backends.sim.config import CONTROL_HZ, SimConfig
+from parts_cli.backends.sim.scene import ARM_HOME, Scene
+
+ACTION_PER_ARM = 5
+PROPRIO_PER_ARM = 6
+ACTION_LOW = np.array([-0.6, -0.6, 0.0, -np.pi, 0.0])
+ACTION_HIGH = np.array([0.6, 0.6, 0.6, np.pi, 1.0])
+
+
+def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
+    """Wrap to [-pi, pi)."""
+    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
+
+
+class ArmController:
+    """Holds every arm's command and drives mocap targets and finger actuators."""
+
+    def __init__(self, scene: Scene, config: SimConfig) -> None:
+        self.scene = scene
+        self.config = config
+        self.names = tuple(scene.arms)
+        handles = [scene.arms[name] for name in self.names]
+        self.mocap = np.array([h.mocap for h in handles])
+        self.actuators = np.stack([h.actuators for h in handles])  # (n_arms, 2)
+        self.finger_qpos = np.stack([h.finger_qpos for h in handles])  # (n_arms, 2)
+        self.ee_sites = np.array([h.ee_site for h in handles])
+        self.hand_bodies = np.array([h.hand_body for h in handles])
+        self.command = np.zeros((len(handles), ACTION_PER_ARM))  # last clipped command
+        self.target = np.zeros((len(handles), 4))  # current mocap pose x, y, z, yaw
+        gripper = config.gripper
+        self.step_limit = np.array([gripper.max_speed] * 3 + [gripper.max_yaw_rate]) / CONTROL_HZ
+        self.max_gap = gripper.max_gap
+
+    def home(self, data: mujoco.MjData, openness: float = 1.0) -> None:
+        """Put every arm at its home pose, gripper at `openness`, hand on its target."""
+        for k, name in enumerate(self.names):
+            pose = (*ARM_HOME.get(name, (0.0, -0.06, 0.14)), 0.0)
+            self.place(data, k, np.array(pose), openness)
+
+    def place(self, data: mujoco.MjData, arm: int, pose: np.ndarray, openness: float) -> None:
+        """Teleport arm `arm` (target, hand and fingers) to `pose` (x, y, z, yaw) at rest."""
+        handles = self.scene.arms[self.names[arm]]
+        quat = np.array([np.cos(pose[3] / 2), 0.0, 0.0, np.sin(pose[3] / 2)])
+        data.mocap_pos[handles.mocap] = pose[:3]
+        data.mocap_quat[handles.mocap] = quat
+        data.qpos[handles.hand_qpos : handles.hand_qpos + 3] = pose[:3]
+        data.qpos[handles.hand_qpos + 3 : handles.hand_qpos + 7] = quat
+        data.qvel[handles.hand_qvel : handles.hand_qvel + 6] = 0.0
+        data.qpos[handles.finger_qpos] = openness * self.max_gap / 2
+        data.qvel[handles.finger_qvel] = 0.0
+        self.target[arm] = pose
+        self.command[arm] = [*pose, openness]
+        data.ctrl[handles.actuators] = openness * self.max_gap / 2
+
+    def apply(self, data: mujoco.MjData, action: np.ndarray) -> None:
+        """Clip `action` (n_arms * 5,), advance the targets one control step, set finger targets."""
+        command = np.clip(action.reshape(-1, ACTION_PER_ARM), ACTION_LOW, ACTION_HIGH)
+        self.command[:] = command
+        delta = command[:, :4] - self.target
+        delta[:, 3] = wrap_angle(delta[:, 3])
+        self.target += np.clip(delta, -self.step_limit, self.step_limit)
+        self.target[:, 3] = wrap_angle(self.target[:, 3])
+        half_yaw = self.target[:, 3] / 2
+        data.mocap_pos[self.mocap] = self.target[:, :3]
+        quat = np.zeros((len(self.names), 4))
+        quat[:, 0] = np.cos(half_yaw)
+        quat[:, 3] = np.sin(half_yaw)
+        data.mocap_quat[self.mocap] = quat
+        data.ctrl[self.actuators] = (command[:, 4:5] * self.max_gap / 2).repeat(2, axis=1)
+
+    def ee_pos(self, data: mujoco.MjData) -> np.ndarray:
+        """(n_arms, 3) fingertip-centre positions."""
+        return data.site_xpos[self.ee_sites]
+
+    def ee_yaw(self, data: mujoco.MjData) -> np.ndarray:
+        """(n_arms,) hand yaw from the body rotation matrices."""
+        mats = data.xmat[self.hand_bodies]  # (n_arms, 9) row-major
+        return np.arctan2(mats[:, 3], mats[:, 0])
+
+    def gap(self, data: mujoco.MjData) -> np.ndarray:
+        """(n_arms,) distance between the finger pads (m)."""
+        return data.qpos[self.finger_qpos].sum(axis=1)
+
+    def grip_force(self, data: mujoco.MjData) -> np.ndarray:
+        """(n_arms,) mean absolute finger actuator force (N)."""
+        return np.abs(data.actuator_force[self.actuators]).mean(axis=1)
+
+    def proprio(self, data: mujoco.MjData) -> np.ndarray:
+        """(n_arms * 6,) float32: per arm ee x, y, z, yaw, gripper command, finger gap."""
+        out = np.empty((len(self.names), PROPRIO_PER_ARM), dtype=np.float32)
+        out[:, :3] = self.ee_pos(data)
+        out[:, 3] = self.ee_yaw(data)
+        out[:, 4] = self.command[:, 4]
+        out[:, 5] = self.gap(data)
+        return out.reshape(-1)

@@ -1,0 +1,223 @@
+"""`SimBackend`: the MuJoCo implementation of the backend protocol for `lego_sort`.
+
+One control step (1/30 s) = one `mj_step(model, data, nstep=16)` at a 1/480 s timestep.
+Every step publishes the whole signal catalogue of the task (per-arm signals as
+`<arm>.<name>`), the base policy's state (`policy_input`, see `policy_input.py`) and,
+every `evidence_every` steps when `evidence=True`, recomputes the wrist-camera signals.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from parts_cli.backends.protocol import MotionResult, Observation, TaskReport
+from parts_cli.backends.sim import policy_input
+from parts_cli.backends.sim.arm import ACTION_PER_ARM, ArmController
+from parts_cli.backends.sim.bricks import (
+    HELD_LIFT,
+    BrickState,
+    Layout,
+    apply_layout,
+    brick_state,
+    held_by,
+    sample_layout,
+)
+from parts_cli.backends.sim.config import APPROACH_GAP, CONTROL_HZ, SUBSTEPS, SimConfig
+from parts_cli.backends.sim.evidence import WristCamera
+from parts_cli.backends.sim.human import SimulatedHuman
+from parts_cli.backends.sim.scene import Scene, build_scene
+from parts_cli.backends.sim.signals import publish_signals
+from parts_cli.backends.sim.tracker import LegoTracker
+from parts_cli.catalogue import TaskSpec
+from parts_cli.errors import InputError
+from parts_cli.tasks import get_task_spec
+
+SIM_TASKS = ("lego_sort",)
+MAX_SEED = 2**31 - 1
+
+
+def check_seed(seed: object, where: str = "seed") -> int:
+    """A seed must be an integer in [0, 2**31); anything else is an input error."""
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or not 0 <= int(seed) <= MAX_SEED:
+        raise InputError(f"{where}: impossible seed {seed!r} (an integer in 0..{MAX_SEED})")
+    return int(seed)
+
+
+class SimBackend:
+    """The sim robot and scene of one task (see the module docstring)."""
+
+    def __init__(
+        self,
+        task: str = "lego_sort",
+        config: SimConfig | None = None,
+        *,
+        human_error_rate: float = 0.0,
+        human_seed: int = 0,
+    ) -> None:
+        self.spec: TaskSpec = get_task_spec(task)
+        if task not in SIM_TASKS:
+            raise InputError(f"task {task!r} has no sim scene yet (sim tasks: {', '.join(SIM_TASKS)})")
+        self.config = (config or SimConfig()).model_copy(update={"arms": self.spec.arms})
+        self.scene: Scene = build_scene(self.config)
+        self.model = self.scene.model
+        self.data = mujoco.MjData(self.model)
+        self.arms = ArmController(self.scene, self.config)
+        self.action_dim = len(self.spec.actions)
+        self.camera: WristCamera | None = None
+        if self.config.evidence:
+            cameras = {arm: h.camera for arm, h in self.scene.arms.items()}
+            self.camera = WristCamera(self.model, cameras, self.config.wrist_size)
+        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        self._base_inertia = self.model.body_inertia[self.scene.brick_bodies].copy()
+        self._clock0 = 0.0
+        self._steps = 0
+        self.seed = 0
+        self.layout: Layout = sample_layout(0, self.config, self.scene.brick_widths)
+        self.tracker = LegoTracker(colour=self.layout.colour, deadline_s=self.config.deadline_s)
+        self.state: BrickState = brick_state(self.scene, self.data, self.config.bricks.height, 2)
+        self.human = SimulatedHuman(self, error_rate=human_error_rate, seed=human_seed)
+
+    # -- protocol ---------------------------------------------------------------------------
+    def reset(self, seed: int) -> Observation:
+        """The task's initial state for `seed`: bricks scattered, gripper open at home."""
+        self.seed = check_seed(seed)
+        self._clock0 = 0.0
+        self._start_episode(self.seed)
+        return self.observe()
+
+    def _start_episode(self, seed: int) -> None:
+        mujoco.mj_resetData(self.model, self.data)
+        self.layout = sample_layout(seed, self.config, self.scene.brick_widths)
+        apply_layout(self.scene, self.data, self.layout, self.config.bricks.height, self._base_inertia)
+        self.arms.home(self.data)
+        mujoco.mj_forward(self.model, self.data)
+        self.tracker = LegoTracker(colour=self.layout.colour, deadline_s=self.config.deadline_s)
+        self._steps = 0
+        if self.camera is not None:
+            self.camera.clear()
+        self.refresh_state()
+
+    def step(self, action: np.ndarray) -> Observation:
+        """One control period with `action` (A,) in the task's action order."""
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (self.action_dim,):
+            raise InputError(f"action has shape {action.shape}, the task expects ({self.action_dim},)")
+        if not np.all(np.isfinite(action)):
+            action = self.arms.command.reshape(-1).copy()  # hold the last command
+        self.arms.apply(self.data, action)
+        mujoco.mj_step(self.model, self.data, nstep=SUBSTEPS)
+        self._steps += 1
+        self.refresh_state()
+        return self.observe()
+
+    def refresh_state(self) -> None:
+        """Recompute ground truth, task bookkeeping and (every few steps) wrist evidence."""
+        self.state = brick_state(self.scene, self.data, self.config.bricks.height, 2 * len(self.arms.names))
+        ee = self.arms.ee_pos(self.data)[0]
+        opening = float(self.arms.gap(self.data)[0]) / self.arms.max_gap
+        self.tracker.update(self.data.time, self.state, ee, opening, float(self.arms.command[0, 4]))
+        if self.camera is not None and self._steps % self.config.evidence_every == 0:
+            self.camera.capture(self.data, self.robot_time())
+
+    def observe(self) -> Observation:
+        now = self.robot_time()
+        signals, times = publish_signals(self, now)
+        return Observation(
+            time=now,
+            proprio=self.arms.proprio(self.data),
+            signals=signals,
+            signal_times=times,
+            policy_input=self.policy_input(),
+            info={"seed": self.seed, "target": self.tracker.target, "episode_time": self.data.time},
+        )
+
+    def policy_input(self) -> np.ndarray:
+        """(17 * n_arms,) float32, laid out as `policy_input.layout(arms)`."""
+        out = np.zeros((len(self.arms.names), len(policy_input.FIELDS)), dtype=np.float32)
+        ee_all, yaw_all = self.arms.ee_pos(self.data), self.arms.ee_yaw(self.data)
+        gaps = self.arms.gap(self.data) / self.arms.max_gap
+        left = max(0.0, 1.0 - self.data.time / self.config.deadline_s)
+        for k in range(len(self.arms.names)):
+            policy_input.fill_arm(
+                out[k], ee_all[k], float(yaw_all[k]), float(self.arms.command[k, 4]), float(gaps[k]),
+                self.tracker.target, self.state, held_by(self.state, k),
+                self.layout.perceived_width, self.layout.colour, left,
+            )  # fmt: skip
+        return out.reshape(-1)
+
+    def primitive(self, name: str, arm: str, max_steps: int, **params: float) -> MotionResult:
+        from parts_cli.backends.sim.primitives import run_primitive
+
+        return run_primitive(self, name, arm, max_steps, params)
+
+    def restage(self, subtask: str, seed: int) -> Observation:
+        """Entry state of `subtask`: for `grasp`, the gripper open a few cm above a random loose brick."""
+        self._check_subtask(subtask)
+        seed = check_seed(seed)
+        self._clock0 = self.robot_time()  # robot time stays monotonic across restaging
+        self.seed = seed
+        self._start_episode(seed)
+        rng = np.random.default_rng(seed + 7919)
+        brick = int(rng.integers(len(self.layout.colour)))
+        xy = self.layout.xy[brick] + rng.normal(0.0, 0.002, 2)
+        yaw = float(self.layout.yaw[brick] + rng.normal(0.0, 0.03))
+        height = float(rng.uniform(0.02, 0.04))
+        openness = APPROACH_GAP / self.arms.max_gap
+        self.arms.place(self.data, 0, np.array([xy[0], xy[1], height, yaw]), openness)
+        self.tracker.target = brick
+        mujoco.mj_forward(self.model, self.data)
+        self.refresh_state()
+        return self.observe()
+
+    def robot_time(self) -> float:
+        return self._clock0 + float(self.data.time)
+
+    def ground_truth(self, subtask: str, arm: str) -> bool | None:
+        """`grasp`: a brick is held by both pads of `arm` and lifted >= 3 cm above the table."""
+        self._check_subtask(subtask)
+        k = self.arm_index(arm)
+        return bool(np.any(held_by(self.state, k) & (self.state.lift >= HELD_LIFT)))
+
+    def task_report(self) -> TaskReport:
+        return self.tracker.report()
+
+    def close(self) -> None:
+        if self.camera is not None:
+            self.camera.close()
+            self.camera = None
+        for renderer in self._renderers.values():
+            renderer.close()
+        self._renderers.clear()
+
+    # -- helpers ----------------------------------------------------------------------------
+    def arm_index(self, arm: str) -> int:
+        if arm not in self.arms.names:
+            raise InputError(f"unknown arm {arm!r} (arms of {self.spec.name}: {', '.join(self.arms.names)})")
+        return self.arms.names.index(arm)
+
+    def _check_subtask(self, subtask: str) -> None:
+        if subtask not in self.spec.subtasks:
+            known = ", ".join(self.spec.subtasks)
+            raise InputError(f"unknown subtask {subtask!r} for {self.spec.name} (known: {known})")
+
+    def render(self, camera: str = "head", width: int = 320, height: int = 240) -> np.ndarray:
+        """(height, width, 3) uint8 image of a named camera (`head` or `<arm>_wrist`)."""
+        cam = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        if cam < 0:
+            raise InputError(f"unknown camera {camera!r}")
+        key = (width, height)
+        if key not in self._renderers:
+            self._renderers[key] = mujoco.Renderer(self.model, height, width)
+        renderer = self._renderers[key]
+        renderer.update_scene(self.data, camera=cam)
+        return renderer.render()
+
+    def hold_command(self) -> np.ndarray:
+        """(A,) the last command of every arm (what `step` repeats to hold still)."""
+        return self.arms.command.reshape(-1).copy()
+
+    def info(self) -> dict[str, Any]:
+        return {"control_hz": CONTROL_HZ, "substeps": SUBSTEPS, "action_per_arm": ACTION_PER_ARM}

@@ -1,0 +1,79 @@
+"""Configuration of the MuJoCo sim: timing, gripper, bricks, randomisation.
+
+Timing: the control period is 1/30 s and the physics timestep 1/480 s, so each
+control step runs exactly `SUBSTEPS` = 16 physics steps (one `mj_step(..., nstep=16)`).
+
+Gripper openness g in [0, 1] maps linearly to the commanded gap between the finger
+pads, g * `max_gap`. Each finger is a slide joint driven by a position actuator with
+stiffness `finger_kp` whose force is capped at `finger_force_max`: closing on a brick
+of width w with a commanded gap c < w squeezes with about kp * (w - c) / 2 per finger
+(capped), so a command close to the brick's width holds it only weakly and it can slip.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+CONTROL_HZ = 30.0
+TIMESTEP = 1.0 / 480.0
+SUBSTEPS = 16  # whole physics steps per control period: 16 * (1/480 s) = 1/30 s
+
+# Brick widths (m) along the gripper's closing axis.
+DEMO_BRICK_WIDTHS: tuple[float, ...] = (0.032,)
+TEST_BRICK_WIDTHS: tuple[float, ...] = (0.026, 0.022)
+
+# The demonstrator's fixed approach gap (m): only moderately wider than a demo brick.
+APPROACH_GAP = 0.044
+
+BrickSize = Literal["demo", "test"]
+
+
+class GripperConfig(BaseModel):
+    """A force-limited parallel-jaw gripper driven by a mocap target."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    max_gap: float = Field(0.05, description="Pad gap (m) at openness 1.")
+    finger_kp: float = Field(60.0, description="Finger position-actuator stiffness (N/m).")
+    finger_kv: float = Field(1.0, description="Finger joint damping (N s/m).")
+    finger_force_max: float = Field(1.2, description="Force cap of each finger actuator (N).")
+    pad_friction: float = Field(0.1, description="Pad friction; MuJoCo uses the max of the pair.")
+    max_speed: float = Field(0.25, description="Velocity limit of the EE target (m/s).")
+    max_yaw_rate: float = Field(2.0, description="Yaw-rate limit of the EE target (rad/s).")
+
+
+class BrickConfig(BaseModel):
+    """The bricks of `lego_sort` and the randomisation of their physics."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    count: int = Field(10, description="Bricks on the table.")
+    height: float = Field(0.018, description="Brick height (m).")
+    length_ratio: float = Field(1.0, description="Length / width of the footprint.")
+    mass_range: tuple[float, float] = Field((0.008, 0.02), description="Mass (kg), uniform per brick.")
+    friction_range: tuple[float, float] = Field(
+        (0.35, 0.8), description="Sliding friction, uniform per brick."
+    )
+    width_noise: float = Field(0.001, description="Std (m) of the perceived-width estimate.")
+
+
+class SimConfig(BaseModel):
+    """Everything that fixes one sim scene."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    arms: tuple[str, ...] = Field(("right",), description="Arms; each gets one gripper.")
+    brick_size: BrickSize = Field("test", description="`demo` (large) or `test` (small) bricks.")
+    gripper: GripperConfig = Field(default_factory=GripperConfig)
+    bricks: BrickConfig = Field(default_factory=BrickConfig)
+    deadline_s: float = Field(150.0, description="Episode deadline (s of simulated time).")
+    evidence: bool = Field(True, description="Render the wrist camera for image-derived signals.")
+    wrist_size: int = Field(64, description="Wrist-camera image side (px).")
+    evidence_every: int = Field(3, description="Render the wrist camera every N control steps.")
+
+    def brick_widths(self) -> tuple[float, ...]:
+        """Width of each brick, cycling through the size set."""
+        sizes = DEMO_BRICK_WIDTHS if self.brick_size == "demo" else TEST_BRICK_WIDTHS
+        return tuple(sizes[i % len(sizes)] for i in range(self.bricks.count))

@@ -1,0 +1,179 @@
+"""A scripted demonstrator that solves `lego_sort`, with recoveries.
+
+It reads the simulator's state (the same quantities `policy_input` exposes) and runs
+one phase machine per brick:
+
+    hover -> descend -> close -> lift --held?--> carry -> lower -> release -> rise -> (next)
+               ^                   |  no                 | dropped
+               +-------------------+---------------------+   (re-approach the same brick)
+
+Approach openness is fixed (`APPROACH_GAP`, only moderately wider than a demo brick);
+the closing command is `(width - squeeze) / max_gap`, where `width` is the target's
+perceived width (`closure="perceived"`) or the demonstration brick width whatever the
+brick (`closure="demo"`: how a policy fitted to large bricks behaves on small ones).
+`closing_offset` is added to the openness during the closing phase only (what a
+grasp residual would learn). `imperfect_rate` misaligns some approaches on purpose,
+so that the demonstrations contain missed grasps and their recoveries.
+"""
+
+from __future__ import annotations
+
+import enum
+from typing import TYPE_CHECKING, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from parts_cli.backends.sim.bricks import held_by
+from parts_cli.backends.sim.config import APPROACH_GAP, DEMO_BRICK_WIDTHS
+from parts_cli.backends.sim.policy_input import symmetric_yaw
+from parts_cli.backends.sim.scene import ARM_HOME, BIN_CENTRES
+
+if TYPE_CHECKING:
+    from parts_cli.backends.sim.backend import SimBackend
+
+
+class Phase(str, enum.Enum):
+    HOVER = "hover"
+    DESCEND = "descend"
+    CLOSE = "close"
+    LIFT = "lift"
+    CARRY = "carry"
+    LOWER = "lower"
+    RELEASE = "release"
+    RISE = "rise"
+
+
+class DemoConfig(BaseModel):
+    """How the scripted demonstrator moves."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    closure: Literal["perceived", "demo"] = Field("perceived", description="Width used for the closing command.")
+    squeeze: float = Field(0.014, description="Closing command = width - squeeze (m of gap).")
+    approach_gap: float = Field(APPROACH_GAP, description="Pad gap while approaching (m).")
+    closing_offset: float = Field(0.0, description="Openness added while closing (a residual's job).")
+    hover_z: float = Field(0.05, description="Fingertip height above the target before descending (m).")
+    grasp_z: float = Field(0.006, description="Fingertip height at which the gripper closes (m).")
+    carry_z: float = Field(0.11, description="Transport height (m).")
+    release_z: float = Field(0.07, description="Fingertip height at which a brick is released (m).")
+    close_s: float = Field(0.7, description="Time given to the fingers to close (s).")
+    release_s: float = Field(0.5, description="Time given to the fingers to open (s).")
+    align_tol: float = Field(0.003, description="Planar alignment needed before descending (m).")
+    imperfect_rate: float = Field(0.0, description="Fraction of approaches misaligned on purpose.")
+    imperfect_offset: float = Field(0.7, description="Misalignment, in brick widths, along the pads.")
+
+
+class Demonstrator:
+    """Produces one action per control step for arm 0 of a `SimBackend`."""
+
+    def __init__(self, backend: SimBackend, config: DemoConfig | None = None, seed: int = 0) -> None:
+        self.backend = backend
+        self.config = config or DemoConfig()
+        self.rng = np.random.default_rng(seed)
+        self.reset()
+
+    def reset(self) -> None:
+        self.phase = Phase.HOVER
+        self.phase_steps = 0
+        self.offset = np.zeros(2)
+        self.brick = -1
+        self.yaw = 0.0
+        self.new_attempt = True
+
+    def _set(self, phase: Phase) -> None:
+        self.phase = phase
+        self.phase_steps = 0
+        if phase == Phase.HOVER:
+            self.new_attempt = True
+
+    def closure(self) -> float:
+        """Closing openness for the current target brick."""
+        backend, config = self.backend, self.config
+        if config.closure == "demo":
+            width = DEMO_BRICK_WIDTHS[0]
+        else:
+            width = float(backend.layout.perceived_width[max(self.brick, 0)])
+        return float(np.clip((width - config.squeeze) / backend.arms.max_gap, 0.0, 1.0))
+
+    def act(self) -> np.ndarray:
+        """(A,) the next action."""
+        backend, config = self.backend, self.config
+        self.phase_steps += 1
+        target = backend.tracker.target
+        ee = backend.arms.ee_pos(backend.data)[0]
+        max_gap = backend.arms.max_gap
+        approach = config.approach_gap / max_gap
+        if target < 0:
+            home = ARM_HOME[backend.arms.names[0]]
+            return self._action(np.array(home), self.yaw, 1.0)
+        if target != self.brick:
+            self.brick = target
+            self._set(Phase.HOVER)
+        if self.new_attempt:
+            self._start_attempt(ee)
+        brick = backend.state.pos[target]
+        held = bool(held_by(backend.state, 0)[target])
+        grip = self.closure()
+        return self._phase_action(ee, brick, held, approach, grip)
+
+    def _start_attempt(self, ee: np.ndarray) -> None:
+        backend, config = self.backend, self.config
+        self.new_attempt = False
+        brick_yaw = float(backend.state.yaw[self.brick])
+        ee_yaw = float(backend.arms.ee_yaw(backend.data)[0])
+        self.yaw = ee_yaw + float(symmetric_yaw(brick_yaw - ee_yaw))
+        self.offset = np.zeros(2)
+        if config.imperfect_rate and self.rng.random() < config.imperfect_rate:
+            width = float(backend.scene.brick_widths[self.brick])
+            side = self.rng.choice([-1.0, 1.0])
+            # along the hand's x axis (across the pads): the pads catch only an edge
+            self.offset = side * config.imperfect_offset * width * np.array([np.cos(self.yaw), np.sin(self.yaw)])
+
+    def _phase_action(self, ee: np.ndarray, brick: np.ndarray, held: bool, approach: float, grip: float) -> np.ndarray:
+        config, phase, steps = self.config, self.phase, self.phase_steps
+        hz = self.backend.spec.control_hz
+        aim = brick[:2] + self.offset
+        bin_xy = BIN_CENTRES[self.backend.layout.colour[self.brick]]
+        if phase == Phase.HOVER:
+            reached = np.linalg.norm(ee[:2] - aim) <= config.align_tol and abs(ee[2] - config.hover_z) < 0.006
+            if reached or steps > 6 * hz:
+                self._set(Phase.DESCEND)
+            return self._action(np.array([*aim, config.hover_z]), self.yaw, approach)
+        if phase == Phase.DESCEND:
+            if ee[2] <= config.grasp_z + 0.002 or steps > 2 * hz:
+                self._set(Phase.CLOSE)
+            return self._action(np.array([*aim, config.grasp_z]), self.yaw, approach)
+        if phase == Phase.CLOSE:
+            if steps >= config.close_s * hz:
+                self._set(Phase.LIFT)
+            return self._action(np.array([*aim, config.grasp_z]), self.yaw, grip + config.closing_offset)
+        if phase == Phase.LIFT:
+            if ee[2] >= config.carry_z - 0.005:
+                lifted = held and self.backend.state.lift[self.brick] >= 0.03
+                self._set(Phase.CARRY if lifted else Phase.HOVER)
+            return self._action(np.array([ee[0], ee[1], config.carry_z]), self.yaw, grip)
+        if phase == Phase.CARRY:
+            if not held and steps > 3:
+                self._set(Phase.HOVER)
+            elif np.linalg.norm(ee[:2] - bin_xy) <= 0.006:
+                self._set(Phase.LOWER)
+            return self._action(np.array([*bin_xy, config.carry_z]), self.yaw, grip)
+        if phase == Phase.LOWER:
+            if ee[2] <= config.release_z + 0.004:
+                self._set(Phase.RELEASE)
+            return self._action(np.array([*bin_xy, config.release_z]), self.yaw, grip)
+        if phase == Phase.RELEASE:
+            if steps >= config.release_s * hz:
+                self._set(Phase.RISE)
+            return self._action(np.array([*bin_xy, config.release_z]), self.yaw, 1.0)
+        if ee[2] >= config.carry_z - 0.01:
+            self.brick = -1  # the tracker picks the next target
+        return self._action(np.array([*bin_xy, config.carry_z]), self.yaw, 1.0)
+
+    def _action(self, position: np.ndarray, yaw: float, openness: float) -> np.ndarray:
+        action = self.backend.hold_command()
+        action[:3] = position
+        action[3] = yaw
+        action[4] = float(np.clip(openness, 0.0, 1.0))
+        return action

@@ -1,0 +1,176 @@
+"""Ground-truth bookkeeping of one `lego_sort` episode: targets, stages, progress.
+
+The task rule targets one brick at a time: it keeps the current target while that brick
+is loose (on the table or held), else picks the loose brick nearest the gripper.
+Per-brick stages, each conditional on the one before (from simulator truth only):
+
+    approach   entry state reached          / bricks targeted
+    grasp      lifted >= 3 cm, held 1 s      / grasp attempts (closings after entry)
+    transport  held above the right bin      / successful grasps
+    place      resting in the right bin      / transports
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from parts_cli.backends.protocol import TaskReport
+from parts_cli.backends.sim.bricks import HELD_LIFT, BrickState, held_by
+
+ENTRY_OPENING = 0.8  # measured openness at entry
+ENTRY_HEIGHT = (0.004, 0.06)  # fingertip height band above the table (m)
+ENTRY_DISTANCE = 0.02  # planar distance from the fingertips to the target (m)
+CLOSE_BELOW = 0.6  # a gripper command below this after entry starts a grasp attempt
+REOPEN_ABOVE = 0.75  # a command above this ends the attempt
+GRASP_HOLD_S = 1.0  # held and lifted for this long = grasp success
+ATTEMPT_TIMEOUT_S = 10.0
+DROP_STEPS = 4  # contact lost this many control steps in a row = dropped
+
+
+@dataclass
+class Attempt:
+    brick: int
+    start: float
+    held_since: float | None = None
+
+
+@dataclass
+class LegoTracker:
+    """Stage counters and progress of the episode, updated every control step."""
+
+    colour: np.ndarray  # (N,) bin index per brick
+    deadline_s: float
+    target: int = -1
+    targeted: set[int] = field(default_factory=set)
+    approached: set[int] = field(default_factory=set)
+    armed: bool = False
+    attempt: Attempt | None = None
+    attempts: list[dict[str, float | int | bool]] = field(default_factory=list)
+    grasps_ok: int = 0
+    carrying: int = -1
+    lost_steps: int = 0
+    transports_ok: int = 0
+    pending_place: set[int] = field(default_factory=set)
+    places_ok: int = 0
+    sorted_now: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    completion_s: float | None = None
+    progress_at_deadline: float | None = None
+    time: float = 0.0
+
+    def eligible(self, state: BrickState, held: np.ndarray) -> np.ndarray:
+        """(N,) bricks the rule may target: not sorted, on the table (outside bins) or held."""
+        return ~self.sorted_now & ~state.off_table & ((state.bin < 0) | held)
+
+    def choose_target(self, state: BrickState, ee: np.ndarray, held: np.ndarray) -> int:
+        eligible = self.eligible(state, held)
+        if self.target >= 0 and eligible[self.target]:
+            return self.target
+        if not eligible.any():
+            return -1
+        distance = np.linalg.norm(state.pos[:, :2] - ee[None, :2], axis=1)
+        return int(np.where(eligible, distance, np.inf).argmin())
+
+    def update(self, t: float, state: BrickState, ee: np.ndarray, opening: float, command: float) -> None:
+        """Advance the bookkeeping with the state at time `t` (arm 0's gripper)."""
+        self.time = t
+        held = held_by(state, 0)
+        self.sorted_now = (state.bin == self.colour) & ~state.touch.any(axis=1)
+        self._progress(t)
+        self.target = self.choose_target(state, ee, held)
+        if self.target >= 0:
+            self.targeted.add(self.target)
+            self._entry(state, ee, opening)
+        self._grasp(t, state, held, command)
+        self._transport(state, held)
+        self._place(state, held)
+
+    def _progress(self, t: float) -> None:
+        count = len(self.colour)
+        if self.completion_s is None and self.sorted_now.all() and t <= self.deadline_s:
+            self.completion_s = t
+        if self.progress_at_deadline is None and t >= self.deadline_s:
+            self.progress_at_deadline = float(self.sorted_now.sum()) / count
+
+    def _entry(self, state: BrickState, ee: np.ndarray, opening: float) -> None:
+        b = self.target
+        height_ok = ENTRY_HEIGHT[0] <= ee[2] <= ENTRY_HEIGHT[1]
+        near = float(np.linalg.norm(state.pos[b, :2] - ee[:2])) <= ENTRY_DISTANCE
+        if opening >= ENTRY_OPENING and height_ok and near and state.bin[b] < 0:
+            self.approached.add(b)
+            self.armed = True
+
+    def _grasp(self, t: float, state: BrickState, held: np.ndarray, command: float) -> None:
+        if self.attempt is None:
+            if self.armed and command < CLOSE_BELOW and self.carrying < 0:
+                self.attempt = Attempt(brick=self.target, start=t)
+                self.armed = False
+            return
+        attempt = self.attempt
+        lifted = held & (state.lift >= HELD_LIFT)
+        if lifted.any():
+            attempt.brick = int(lifted.argmax())
+            attempt.held_since = t if attempt.held_since is None else attempt.held_since
+            if t - attempt.held_since >= GRASP_HOLD_S - 1e-9:
+                self._end_attempt(t, True)
+                self.grasps_ok += 1
+                self.carrying = attempt.brick
+                self.lost_steps = 0
+            return
+        attempt.held_since = None
+        if command > REOPEN_ABOVE or t - attempt.start > ATTEMPT_TIMEOUT_S:
+            self._end_attempt(t, False)
+
+    def _end_attempt(self, t: float, success: bool) -> None:
+        assert self.attempt is not None
+        self.attempts.append(
+            {"brick": self.attempt.brick, "start": self.attempt.start, "end": t, "success": success}
+        )
+        self.attempt = None
+
+    def _transport(self, state: BrickState, held: np.ndarray) -> None:
+        b = self.carrying
+        if b < 0:
+            return
+        if held[b] and state.above_bin[b] == self.colour[b]:
+            self.transports_ok += 1
+            self.pending_place.add(b)
+            self.carrying = -1
+            return
+        self.lost_steps = 0 if held[b] else self.lost_steps + 1
+        if self.lost_steps >= DROP_STEPS:
+            self.carrying = -1
+
+    def _place(self, state: BrickState, held: np.ndarray) -> None:
+        for b in list(self.pending_place):
+            if self.sorted_now[b]:
+                self.places_ok += 1
+                self.pending_place.discard(b)
+            elif not held[b] and (state.on_table[b] or state.off_table[b] or state.bin[b] >= 0):
+                self.pending_place.discard(b)
+
+    def progress(self) -> float:
+        if self.progress_at_deadline is not None:
+            return self.progress_at_deadline
+        return float(self.sorted_now.sum()) / max(len(self.colour), 1)
+
+    def report(self) -> TaskReport:
+        success = self.completion_s is not None
+        return TaskReport(
+            progress=self.progress(),
+            success=success,
+            completion_s=self.completion_s,
+            stages={
+                "approach": (len(self.approached), len(self.targeted)),
+                "grasp": (self.grasps_ok, len(self.attempts)),
+                "transport": (self.transports_ok, self.grasps_ok),
+                "place": (self.places_ok, self.transports_ok),
+            },
+            details={
+                "time_s": self.time,
+                "sorted": int(self.sorted_now.sum()),
+                "attempts": list(self.attempts),
+                "deadline_reached": self.progress_at_deadline is not None,
+            },
+        )

@@ -1,0 +1,118 @@
+"""Checkpoints: state dicts (safetensors) plus JSON config, never pickled objects.
+
+    checkpoints/ckpt_000040/<contract>/actor.safetensors      the residual actor (eval needs only this)
+                                        critic.safetensors     twin critics
+                                        actor_target.safetensors, critic_target.safetensors
+                                        optim.pt               Adam states (torch.load weights_only=True)
+                                        config.json            ResidualDims, learner config, counters
+    checkpoints/current                 text: the name of the latest complete checkpoint
+
+A checkpoint is built in a temporary folder and renamed into place, then `current` is
+swapped atomically, so a kill -9 at any moment leaves the previous checkpoint current.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from parts_cli.contract.models import Learner as LearnerConfig
+from parts_cli.errors import InputError
+from parts_cli.learner.networks import make_networks
+from parts_cli.learner.td3bc import Networks
+from parts_cli.policy.residual import ResidualActor, ResidualDims
+from parts_cli.runs import fault_pause, write_atomic, write_json
+
+_MODULES = ("actor", "critic", "actor_target", "critic_target")
+
+
+def save_checkpoint(
+    run_dir: Path,
+    label: str,
+    networks: dict[str, Networks],
+    dims: dict[str, ResidualDims],
+    info: dict[str, Any],
+) -> Path:
+    """Write every bottleneck's networks under checkpoints/<label>/ and make it current."""
+    root = run_dir / "checkpoints"
+    final = root / label
+    temp = root / f".tmp-{label}-{os.getpid()}"
+    shutil.rmtree(temp, ignore_errors=True)
+    for name, nets in networks.items():
+        folder = temp / name
+        folder.mkdir(parents=True)
+        for module in _MODULES:
+            state = {key: value.contiguous() for key, value in getattr(nets, module).state_dict().items()}
+            save_file(state, str(folder / f"{module}.safetensors"))
+        optim = {"actor": nets.actor_optim.state_dict(), "critic": nets.critic_optim.state_dict()}
+        torch.save(optim, folder / "optim.pt")
+        config = {"contract": name, "dims": dims[name].to_json(), "updates": nets.updates, **info}
+        write_json(folder / "config.json", config)
+        fault_pause("checkpoint")
+        _fsync_tree(folder)
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(temp, final)
+    write_atomic(root / "current", (label + "\n").encode())
+    return final
+
+
+def _fsync_tree(folder: Path) -> None:
+    for path in folder.iterdir():
+        with open(path, "rb") as handle:
+            os.fsync(handle.fileno())
+
+
+def current_checkpoint(run_dir: Path) -> Path | None:
+    """The folder `checkpoints/current` names, or None before the first checkpoint."""
+    pointer = run_dir / "checkpoints" / "current"
+    if not pointer.exists():
+        return None
+    folder = run_dir / "checkpoints" / pointer.read_text().strip()
+    return folder if folder.is_dir() else None
+
+
+def read_config(folder: Path) -> dict[str, Any]:
+    config: dict[str, Any] = json.loads((folder / "config.json").read_text())
+    return config
+
+
+def load_actor(run_dir: Path, contract: str, checkpoint: Path | None = None) -> ResidualActor:
+    """The residual actor of `contract` from a run's current (or given) checkpoint, in eval mode."""
+    folder = _contract_folder(run_dir, contract, checkpoint)
+    dims = ResidualDims(**read_config(folder)["dims"])
+    actor = ResidualActor(dims)
+    actor.load_state_dict(load_file(str(folder / "actor.safetensors")))
+    return actor.eval()
+
+
+def load_networks(
+    run_dir: Path, contract: str, config: LearnerConfig, checkpoint: Path | None = None
+) -> tuple[Networks, ResidualDims]:
+    """Every network and optimiser state of `contract`, to continue training (resume)."""
+    folder = _contract_folder(run_dir, contract, checkpoint)
+    saved = read_config(folder)
+    dims = ResidualDims(**saved["dims"])
+    nets = make_networks(dims, config)
+    for module in _MODULES:
+        getattr(nets, module).load_state_dict(load_file(str(folder / f"{module}.safetensors")))
+    optim = torch.load(folder / "optim.pt", weights_only=True)
+    nets.actor_optim.load_state_dict(optim["actor"])
+    nets.critic_optim.load_state_dict(optim["critic"])
+    nets.updates = int(saved["updates"])
+    return nets, dims
+
+
+def _contract_folder(run_dir: Path, contract: str, checkpoint: Path | None) -> Path:
+    folder = checkpoint or current_checkpoint(run_dir)
+    if folder is None:
+        raise InputError(f"{run_dir}: no checkpoint yet (checkpoints/current is missing)")
+    if not (folder / contract / "actor.safetensors").exists():
+        raise InputError(f"{folder}: no checkpoint of contract {contract!r}")
+    return folder / contract

@@ -1,0 +1,134 @@
+"""Reading a contract file as YAML while keeping the line and column of every node.
+
+`yaml.compose` gives a node tree with marks; we construct the plain data from it
+and record, per field path, where its value (and its key) starts, so that every
+later error can say `file:line:col`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from parts_cli.errors import InputError, Problem
+
+Loc = tuple[str | int, ...]
+
+
+def format_path(loc: Loc) -> str:
+    """`("action", "bounds", "right.gripper")` -> `action.bounds.right.gripper`; indices as `[0]`."""
+    text = ""
+    for part in loc:
+        if isinstance(part, int):
+            text += f"[{part}]"
+        else:
+            text += f".{part}" if text else str(part)
+    return text
+
+
+@dataclass
+class Located:
+    """A YAML mapping with the 1-based (line, column) of each value and key."""
+
+    path: Path
+    data: dict[str, Any]
+    values: dict[Loc, tuple[int, int]] = field(default_factory=dict)
+    keys: dict[Loc, tuple[int, int]] = field(default_factory=dict)
+    problems: list[Problem] = field(default_factory=list)  # found while reading (duplicate keys)
+
+    def where(self, loc: Loc, *, key: bool = False) -> str:
+        """`file:line:col` of the longest prefix of `loc` that exists (the key's mark if asked)."""
+        for end in range(len(loc), -1, -1):
+            prefix = loc[:end]
+            if key and end == len(loc) and prefix in self.keys:
+                line, col = self.keys[prefix]
+                return f"{self.path}:{line}:{col}"
+            if prefix in self.values:
+                line, col = self.values[prefix]
+                return f"{self.path}:{line}:{col}"
+        return str(self.path)
+
+    def has(self, loc: Loc) -> bool:
+        return loc in self.values
+
+    def problem(self, loc: Loc, what: str, hint: str = "", *, key: bool = False) -> Problem:
+        return Problem(what=what, where=self.where(loc, key=key), field=format_path(loc), hint=hint)
+
+
+def read_contract_yaml(path: Path) -> Located:
+    """Read one file; anything that is not a single YAML mapping is an `InputError`."""
+    text = _read_text(path)
+    loader = yaml.SafeLoader(text)
+    try:
+        node = loader.get_single_node()
+        if node is None:
+            raise _file_error(path, "the file is empty", "a contract is a YAML mapping")
+        data = loader.construct_document(node)
+    except yaml.MarkedYAMLError as error:
+        mark = error.problem_mark or error.context_mark
+        where = f"{path}:{mark.line + 1}:{mark.column + 1}" if mark else str(path)
+        what = f"not valid YAML: {error.problem or error.context}"
+        raise InputError(f"{path}: not valid YAML", [Problem(what=what, where=where)]) from None
+    except yaml.YAMLError as error:
+        raise _file_error(path, f"not valid YAML: {error}") from None
+    finally:
+        loader.dispose()
+    if not isinstance(data, dict):
+        kind = "a list" if isinstance(data, list) else f"a {type(data).__name__}"
+        raise _file_error(path, f"the document is {kind}, not a mapping", "write `name: ...`, `task: ...`")
+    located = Located(path=path, data=data)
+    _record(node, (), located)
+    return located
+
+
+def _read_text(path: Path) -> str:
+    if path.is_dir():
+        raise _file_error(path, "is a directory", f"give the contract files, e.g. {path}/*.yaml")
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise _file_error(path, "no such file") from None
+    except UnicodeDecodeError as error:
+        raise _file_error(path, f"not UTF-8 text (byte {error.start})") from None
+    except OSError as error:
+        raise _file_error(path, f"cannot be read ({error.strerror or error})") from None
+
+
+def _file_error(path: Path, what: str, hint: str = "") -> InputError:
+    return InputError(f"{path}: {what}", [Problem(what=what, where=str(path), hint=hint)])
+
+
+_MAX_NODES = 20_000  # aliases can multiply a small file into a huge tree
+
+
+def _record(node: yaml.Node, loc: Loc, located: Located, above: frozenset[int] = frozenset()) -> None:
+    if id(node) in above:
+        raise _file_error(located.path, "a YAML alias refers to a node that contains it")
+    if len(located.values) > _MAX_NODES or len(loc) > 64:
+        raise _file_error(located.path, "the document is too large or too deeply nested")
+    above = above | {id(node)}
+    located.values[loc] = (node.start_mark.line + 1, node.start_mark.column + 1)
+    if isinstance(node, yaml.MappingNode):
+        seen: set[str] = set()
+        for key_node, value_node in node.value:
+            key = str(key_node.value) if isinstance(key_node, yaml.ScalarNode) else "?"
+            child = (*loc, key)
+            if key in seen:
+                line, col = key_node.start_mark.line + 1, key_node.start_mark.column + 1
+                located.problems.append(
+                    Problem(
+                        what=f"duplicate key `{key}`",
+                        where=f"{located.path}:{line}:{col}",
+                        field=format_path(child),
+                        hint="YAML keeps only the last one; remove the other",
+                    )
+                )
+            seen.add(key)
+            located.keys[child] = (key_node.start_mark.line + 1, key_node.start_mark.column + 1)
+            _record(value_node, child, located, above)
+    elif isinstance(node, yaml.SequenceNode):
+        for index, item in enumerate(node.value):
+            _record(item, (*loc, index), located, above)

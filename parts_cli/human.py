@@ -1,0 +1,173 @@
+"""The human at the terminal: labels, scene restores, and operator keys.
+
+`TerminalHuman` implements the `Human` protocol for a real robot. Where a contract asks
+for a label it prints the verifier's evidence and asks; where the evidence carries the
+verifier's own `verdict` (review mode) Enter keeps it and `o` overrides it. Where a reset
+needs a person it asks the operator to restore the scene and confirm. At any prompt `p`
+pauses (until Enter) and `s` stops the run (`OperatorStop`, a clean exit; everything
+recorded so far is saved by the caller). Every answer is recorded with its source, and
+the seconds spent waiting (`waited_s`) are not robot rollout time.
+
+`OperatorKeys` reads keys typed while the robot runs (`p` pause/resume, `s` stop,
+`e` e-stop, `r` release the e-stop), one per line, from a background thread.
+"""
+
+from __future__ import annotations
+
+import queue
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, TextIO
+
+from rich.console import Console
+from rich.table import Table
+
+from parts_cli.errors import PartsRuntimeError
+
+
+class OperatorStop(PartsRuntimeError):
+    """The operator stopped the run from the terminal."""
+
+
+@dataclass
+class HumanRecord:
+    """One thing the operator decided."""
+
+    kind: str  # "label", "restore", "pause"
+    subtask: str
+    value: bool | None  # the label, or whether the scene was restored
+    source: str  # "human" (asked), "verifier" (kept the verifier's verdict), "override"
+    waited_s: float  # seconds spent waiting for the answer
+    at: float  # wall-clock time of the answer (time.time())
+
+
+def _evidence_table(subtask: str, evidence: dict[str, Any]) -> Table:
+    table = Table(title=f"attempt at {subtask}: evidence", show_header=True)
+    table.add_column("signal")
+    table.add_column("value", justify="right")
+    for name, value in evidence.items():
+        shown = f"{value:.4g}" if isinstance(value, float) else str(value)
+        table.add_row(str(name), shown)
+    return table
+
+
+class TerminalHuman:
+    """A person at the terminal answering for the robot (see the module docstring)."""
+
+    def __init__(
+        self,
+        *,
+        ask: Callable[[str], str] = input,
+        console: Console | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.ask = ask  # one line of the operator's input (tests pass a scripted reader)
+        self.console = console or Console(stderr=True)
+        self.clock = clock
+        self.records: list[HumanRecord] = []
+        self.waited_s = 0.0  # total time with the operator: not charged to the rollout budget
+
+    def _answer(self, prompt: str, allowed: set[str]) -> str:
+        """Ask until the answer is one of `allowed`; `p` pauses, `s` stops, EOF stops."""
+        while True:
+            try:
+                answer = self.ask(prompt).strip().lower()
+            except EOFError:
+                raise OperatorStop("the operator's input ended; stopping the run") from None
+            if answer == "s":
+                raise OperatorStop("stopped by the operator")
+            if answer == "p":
+                self._pause()
+                continue
+            if answer in allowed:
+                return answer
+            self.console.print(f"please answer one of: {', '.join(sorted(a or 'Enter' for a in allowed))}, p, s")
+
+    def _pause(self) -> None:
+        started = self.clock()
+        self.console.print("[yellow]paused[/]: press Enter to resume, s to stop")
+        try:
+            if self.ask("paused> ").strip().lower() == "s":
+                raise OperatorStop("stopped by the operator")
+        except EOFError:
+            raise OperatorStop("the operator's input ended; stopping the run") from None
+        self.records.append(HumanRecord("pause", "", None, "human", self.clock() - started, time.time()))
+
+    def _record(self, kind: str, subtask: str, value: bool, source: str, started: float) -> None:
+        waited = self.clock() - started
+        self.waited_s += waited
+        self.records.append(HumanRecord(kind, subtask, value, source, waited, time.time()))
+
+    def label(self, subtask: str, evidence: dict[str, Any]) -> bool:
+        """Show the evidence; the operator's label (or the verifier's, kept or overridden)."""
+        started = self.clock()
+        self.console.print(_evidence_table(subtask, evidence))
+        verdict = evidence.get("verdict")
+        if verdict in ("success", "failure"):
+            answer = self._answer(f"verifier says {verdict}. Enter keeps it, o overrides: ", {"", "o"})
+            kept = verdict == "success"
+            success = kept if answer == "" else not kept
+            self._record("label", subtask, success, "verifier" if answer == "" else "override", started)
+            return success
+        answer = self._answer(f"did the {subtask} attempt succeed? [y/n] ", {"y", "n", "yes", "no"})
+        success = answer.startswith("y")
+        self._record("label", subtask, success, "human", started)
+        return success
+
+    def restore_scene(self, subtask: str, reason: str) -> bool:
+        """Ask the operator to restore the scene for `subtask`; False if they cannot."""
+        started = self.clock()
+        self.console.print(f"[bold]reset needed[/] for {subtask}: {reason}")
+        answer = self._answer("restore the scene, then Enter (n if it cannot be done): ", {"", "y", "n"})
+        restored = answer != "n"
+        self._record("restore", subtask, restored, "human", started)
+        return restored
+
+
+class OperatorKeys:
+    """Keys typed while the robot runs, read line by line from a background thread."""
+
+    KEYS = {"p": "pause", "s": "stop", "e": "estop", "r": "release"}
+
+    def __init__(self, stream: TextIO | None = None) -> None:
+        self.stream = stream or sys.stdin
+        self.paused = False
+        self.stop_requested = False
+        self.estop_engaged = False
+        self._commands: queue.Queue[str] = queue.Queue()
+        self._thread = threading.Thread(target=self._read, daemon=True, name="operator-keys")
+
+    def start(self) -> OperatorKeys:
+        self._thread.start()
+        return self
+
+    def _read(self) -> None:
+        for line in self.stream:
+            command = self.KEYS.get(line.strip().lower()[:1])
+            if command:
+                self._commands.put(command)
+
+    def poll(self) -> list[str]:
+        """Commands typed since the last poll, applied to `paused`/`stop_requested`/`estop_engaged`."""
+        commands = []
+        while not self._commands.empty():
+            command = self._commands.get_nowait()
+            commands.append(command)
+            if command == "pause":
+                self.paused = not self.paused
+            elif command == "stop":
+                self.stop_requested = True
+            elif command in ("estop", "release"):
+                self.estop_engaged = command == "estop"
+        return commands
+
+    def wait(self, timeout_s: float) -> list[str]:
+        """Block up to `timeout_s` for the next command (e.g. while paused)."""
+        try:
+            self._commands.put(self._commands.get(timeout=timeout_s))
+        except queue.Empty:
+            return []
+        return self.poll()

@@ -1,0 +1,99 @@
+"""Training metrics: one JSON line per attempt, TensorBoard scalars, the learning-curve PNG."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from parts_cli.replay import AttemptRecord
+from parts_cli.rollout.loop import AttemptSummary
+
+
+class MetricsLog:
+    """metrics.jsonl (appended, flushed per line) and TensorBoard event files under tb/."""
+
+    def __init__(self, run_dir: Path) -> None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.path = run_dir / "metrics.jsonl"
+        self.handle = open(self.path, "a", encoding="utf-8")  # noqa: SIM115 - open for the run
+        self.writer = SummaryWriter(log_dir=str(run_dir / "tb"))
+
+    def attempt(
+        self, record: AttemptRecord, summary: AttemptSummary, updates: int, losses: dict[str, float]
+    ) -> None:
+        row: dict[str, Any] = {
+            "attempt": record.attempt_id,
+            "contract": record.contract,
+            "success": record.success,
+            "source": record.source,
+            "ground_truth": summary.ground_truth,
+            "steps": summary.steps,
+            "budget_spent_s": record.meta.get("budget_spent_s"),
+            "updates": updates,
+            **losses,
+        }
+        self.handle.write(json.dumps(row) + "\n")
+        self.handle.flush()
+        step = int(record.meta.get("budget_spent_s", 0.0))  # x axis: budget seconds
+        self.writer.add_scalar(f"{record.contract}/success", float(record.success), step)
+        for key, value in losses.items():
+            self.writer.add_scalar(f"{record.contract}/{key}", value, step)
+
+    def close(self) -> None:
+        self.handle.close()
+        self.writer.close()
+
+
+def read_metrics(run_dir: Path) -> list[dict[str, Any]]:
+    """Every complete line of metrics.jsonl (a line cut by a kill is skipped)."""
+    path = run_dir / "metrics.jsonl"
+    rows = []
+    for line in path.read_text().splitlines() if path.exists() else []:
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return rows
+
+
+def rolling_success(records: list[AttemptRecord], window: int = 20) -> tuple[np.ndarray, np.ndarray]:
+    """(budget minutes, success rate over the last `window` attempts) per attempt."""
+    spent = np.array([float(r.meta.get("budget_spent_s", 0.0)) / 60.0 for r in records])
+    success = np.array([float(r.success) for r in records])
+    cumulative = np.concatenate([[0.0], np.cumsum(success)])
+    index = np.arange(1, len(records) + 1)
+    start = np.maximum(index - window, 0)
+    return spent, (cumulative[index] - cumulative[start]) / (index - start)
+
+
+def plot_learning_curve(run_dir: Path, records: list[AttemptRecord], held_out: dict[str, Any] | None = None) -> Path:
+    """learning_curve.png: local success (rolling, training attempts) against budget spent."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axis = plt.subplots(figsize=(7, 4))
+    for contract in sorted({record.contract for record in records}):
+        mine = [record for record in records if record.contract == contract]
+        spent, rate = rolling_success(mine)
+        axis.plot(spent, rate, label=f"{contract} (training attempts, last 20)")
+    for name, point in (held_out or {}).items():
+        axis.scatter([point["budget_min"]], [point["success_rate"]], marker="o", label=name, zorder=3)
+    axis.set_xlabel("rollout budget spent (min of robot time)")
+    axis.set_ylabel("local success rate")
+    axis.set_ylim(-0.02, 1.02)
+    axis.grid(alpha=0.3)
+    axis.legend(loc="lower right", fontsize=8)
+    figure.tight_layout()
+    path = run_dir / "learning_curve.png"
+    temp = run_dir / f".tmp-learning_curve-{os.getpid()}.png"
+    figure.savefig(temp, dpi=110)
+    plt.close(figure)
+    os.replace(temp, path)
+    return path

@@ -1,0 +1,196 @@
+"""Online PARTS training: rollouts with residuals switched in, a replay per bottleneck, TD3+BC.
+
+    while budget left and no stop:   run an episode (base + residuals, restaging practice)
+      after every attempt:           replay file written (durable) -> learner updates
+                                     -> metrics -> checkpoint every `checkpoint_every` attempts
+    at the end:                      checkpoint, history phase, learning-curve PNG
+
+Updates run between attempts; their wall-clock time is not robot time, so it is not
+charged. A resumed run reloads every recorded attempt and the current checkpoint.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+
+from parts_cli.checkpoints import current_checkpoint, load_networks, save_checkpoint
+from parts_cli.learner.metrics import MetricsLog, plot_learning_curve
+from parts_cli.learner.networks import make_networks
+from parts_cli.learner.td3bc import Networks, td3bc_update
+from parts_cli.policy.residual import ResidualDims
+from parts_cli.replay import AttemptRecord, ReplayBuffer, ReplayStore
+from parts_cli.rollout.loop import AttemptSummary, RolloutHooks, RolloutMode, Runtime
+from parts_cli.rollout.session import Session
+from parts_cli.runs import BudgetLedger, append_history, read_json
+
+
+class TrainConfig(BaseModel):
+    """A training run's settings (saved as the run folder's config.json)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    contracts: list[str] = Field(description="Contract files, one per bottleneck of the task.")
+    backend: str = Field(default="sim", description="`sim`, or `module:Class` for an in-process robot.")
+    base_policy: str | None = Field(default=None, description="Base-policy checkpoint; None: the shipped one.")
+    seed: int = Field(default=0, ge=0, description="Seeds episodes, exploration and the networks.")
+    budget_s: float = Field(default=1200.0, gt=0, description="Total rollout budget (robot seconds).")
+    checkpoint_every: int = Field(default=25, ge=1, description="Checkpoint after this many attempts.")
+    torch_threads: int = Field(default=1, ge=1, description="CPU threads for the learner.")
+
+
+EPISODE_SEED_BASE = 100_000  # training episodes: 100000 + 10000 * seed + episode
+
+
+@dataclass
+class TrainStatus:
+    """What the live display shows, updated after every attempt."""
+
+    run_dir: Path
+    budget_total_s: float
+    budget_spent_s: float
+    attempts: int = 0
+    successes: int = 0
+    recent: list[bool] = field(default_factory=list)  # the last 20 outcomes
+    updates: int = 0
+    losses: dict[str, float] = field(default_factory=dict)
+    wall_s: float = 0.0
+    phase_spent_s: float = 0.0  # budget spent in this phase (ETA is measured on it)
+    end_reason: str = ""
+
+    @property
+    def success_rate(self) -> float:
+        return self.successes / self.attempts if self.attempts else 0.0
+
+    @property
+    def recent_rate(self) -> float:
+        return sum(self.recent) / len(self.recent) if self.recent else 0.0
+
+    @property
+    def eta_s(self) -> float | None:
+        if self.phase_spent_s <= 0:
+            return None
+        return self.wall_s / self.phase_spent_s * max(self.budget_total_s - self.budget_spent_s, 0.0)
+
+
+class OnlineTrainer:
+    """One online phase of a run folder (new or resumed)."""
+
+    def __init__(self, run_dir: Path, config: TrainConfig, session: Session, ledger: BudgetLedger) -> None:
+        torch.set_num_threads(config.torch_threads)
+        self.run_dir, self.config, self.session, self.ledger = run_dir, config, session, ledger
+        self.contracts = {contract.name: contract for contract in session.contracts}
+        self.stores = {name: ReplayStore(run_dir / "replay" / name) for name in self.contracts}
+        self.buffers = {name: ReplayBuffer() for name in self.contracts}
+        for name, store in self.stores.items():
+            for record in store.load():
+                self.buffers[name].add(record)
+        self.networks, self.dims = self._networks()
+        history = read_json(run_dir / "history.json") if (run_dir / "history.json").exists() else []
+        self.phase_id = len(history) + 1
+        self.generator = torch.Generator().manual_seed(config.seed * 7919 + self.phase_id)
+        self.metrics = MetricsLog(run_dir)
+        attempts = sum(len(buffer.attempts) for buffer in self.buffers.values())
+        successes = sum(buffer.successes() for buffer in self.buffers.values())
+        self.status = TrainStatus(run_dir, ledger.total_s, ledger.spent_s, attempts, successes)
+        self.status.updates = sum(nets.updates for nets in self.networks.values())
+        self.stop_requested: Callable[[], bool] = lambda: False
+        self.on_progress: Callable[[TrainStatus], None] = lambda status: None
+
+    def _networks(self) -> tuple[dict[str, Networks], dict[str, ResidualDims]]:
+        networks, dims = {}, {}
+        checkpoint = current_checkpoint(self.run_dir)
+        for name, contract in self.contracts.items():
+            if checkpoint is not None and (checkpoint / name).is_dir():
+                networks[name], dims[name] = load_networks(self.run_dir, name, contract.learner, checkpoint)
+            else:
+                dims[name] = self.session.residual_dims(contract)
+                networks[name] = make_networks(dims[name], contract.learner, seed=self.config.seed)
+        return networks, dims
+
+    def run(self) -> TrainStatus:
+        """Roll out and learn until the budget is spent or a stop is requested."""
+        start_wall, start_spent = time.perf_counter(), self.ledger.spent_s
+        actors = {name: nets.actor for name, nets in self.networks.items()}
+        hooks = RolloutHooks(
+            on_attempt=self._on_attempt, should_stop=self.stop_requested, budget=self.ledger, record=True
+        )
+        rng = np.random.default_rng([self.config.seed, self.phase_id])
+        runtime = Runtime(
+            self.session.backend,
+            self.session.base_policy,
+            self.session.selector,
+            self.session.bottlenecks(actors, exploration=True),
+            RolloutMode.train,
+            hooks,
+            rng,
+        )
+        phase = {"id": self.phase_id, "kind": "online", "budget_start_s": start_spent, "started": time.time()}
+        reason = "budget"
+        self._wall = lambda: time.perf_counter() - start_wall
+        self._start_spent = start_spent
+        while not self.ledger.exhausted:
+            seed = EPISODE_SEED_BASE + 10_000 * self.config.seed + self.ledger.episodes
+            self.ledger.episodes += 1
+            result = runtime.run_episode(seed)
+            if result.end_reason in ("stopped", "reset_failed"):
+                reason = result.end_reason
+                break
+        self.ledger.save()
+        self.checkpoint()
+        phase.update(budget_end_s=self.ledger.spent_s, ended=time.time(), end_reason=reason)
+        phase.update(attempts=self.status.attempts, updates=self.status.updates, wall_s=self._wall())
+        append_history(self.run_dir, phase)
+        plot_learning_curve(self.run_dir, self.all_records())
+        self.metrics.close()
+        self.status.end_reason = reason
+        return self.status
+
+    def _on_attempt(self, summary: AttemptSummary, record: AttemptRecord | None) -> None:
+        assert record is not None
+        name = summary.contract
+        record.meta.update(budget_spent_s=self.ledger.spent_s, phase=self.phase_id)
+        self.stores[name].write(record)  # durable before anything else happens
+        self.buffers[name].add(record)
+        self.ledger.save()
+        losses = self._learn(name)
+        status = self.status
+        status.attempts += 1
+        status.successes += int(summary.success)
+        status.recent = (status.recent + [summary.success])[-20:]
+        status.updates = sum(nets.updates for nets in self.networks.values())
+        status.losses = losses or status.losses
+        status.budget_spent_s = self.ledger.spent_s
+        status.wall_s = self._wall()
+        status.phase_spent_s = self.ledger.spent_s - self._start_spent
+        self.metrics.attempt(record, summary, status.updates, losses)
+        if status.attempts % self.config.checkpoint_every == 0:
+            self.checkpoint()
+        self.on_progress(status)
+
+    def _learn(self, name: str) -> dict[str, float]:
+        """`updates_per_attempt` TD3+BC updates once `warmup_attempts` attempts are recorded."""
+        learner, buffer = self.contracts[name].learner, self.buffers[name]
+        if len(buffer.attempts) < max(learner.warmup_attempts, 1):
+            return {}
+        info: dict[str, float] = {}
+        for _ in range(learner.updates_per_attempt):
+            info = td3bc_update(self.networks[name], buffer.sample(learner.batch_size, self.generator), learner, self.generator)
+        return info
+
+    def checkpoint(self) -> None:
+        label = f"ckpt_{self.status.attempts:06d}"
+        info = {"attempts": self.status.attempts, "budget_spent_s": self.ledger.spent_s, "phase": self.phase_id}
+        save_checkpoint(self.run_dir, label, self.networks, self.dims, info)
+
+    def all_records(self) -> list[AttemptRecord]:
+        return sorted(
+            (record for buffer in self.buffers.values() for record in buffer.attempts),
+            key=lambda record: float(record.meta.get("budget_spent_s", 0.0)),
+        )

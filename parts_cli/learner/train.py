@@ -1,0 +1,92 @@
+"""Starting and resuming a training run folder (what `parts train` calls).
+
+    new run:  runs/NAME/ with config.json, contracts/ (YAML + resolved JSON), programs/,
+              state.json (budget ledger), then an online phase
+    --resume: the same folder; its own copies of the contracts and programs; every recorded
+              attempt and the current checkpoint reloaded; the budget total kept, or set anew
+              (never below what is spent)
+"""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from parts_cli.errors import InputError, Problem
+from parts_cli.learner.online import OnlineTrainer, TrainConfig
+from parts_cli.replay import ReplayStore
+from parts_cli.rollout.session import Session, open_session
+from parts_cli.runs import BudgetLedger, create_run, read_json, resolve_run, write_json
+
+SessionFactory = Callable[..., Session]
+
+
+def start_run(
+    config: TrainConfig, runs_root: Path, name: str | None, session_factory: SessionFactory = open_session
+) -> OnlineTrainer:
+    """A new run folder and its trainer (nothing is written before the inputs are checked)."""
+    session = session_factory([Path(p) for p in config.contracts], config.backend, config.base_policy, config.seed)
+    run_dir = create_run(runs_root, name)
+    write_json(run_dir / "config.json", config.model_dump(mode="json"))
+    for path, contract in zip(config.contracts, session.contracts, strict=True):
+        (run_dir / "contracts").mkdir(exist_ok=True)
+        shutil.copyfile(path, run_dir / "contracts" / f"{contract.name}.yaml")
+        write_json(run_dir / "contracts" / f"{contract.name}.json", contract.model_dump(mode="json"))
+    write_json(run_dir / "contracts" / "order.json", [contract.name for contract in session.contracts])
+    copy_to = getattr(session.programs, "copy_to", None)
+    if copy_to is not None:
+        copy_to(run_dir)
+    ledger = BudgetLedger(run_dir / "state.json", config.budget_s)
+    ledger.save()
+    return OnlineTrainer(run_dir, config, session, ledger)
+
+
+def resume_run(
+    runs_root: Path,
+    run: str | None,
+    budget_s: float | None,
+    session_factory: SessionFactory = open_session,
+) -> OnlineTrainer:
+    """The trainer of an existing run, continuing where it stopped (or was killed)."""
+    run_dir = resolve_run(runs_root, run)
+    config = TrainConfig.model_validate(read_json(run_dir / "config.json"))
+    names = [str(name) for name in read_json(run_dir / "contracts" / "order.json")]
+    contract_files = [run_dir / "contracts" / f"{name}.yaml" for name in names]
+    session = session_factory(
+        contract_files,
+        config.backend,
+        config.base_policy,
+        config.seed,
+        program_paths=[run_dir / "programs" / f"{name}.yaml" for name in names],
+    )
+    ledger = BudgetLedger.load(run_dir / "state.json")
+    ledger.spent_s = max(ledger.spent_s, _spent_in_replay(run_dir, names))
+    if budget_s is not None:
+        if budget_s < ledger.spent_s:
+            problem = Problem(
+                what=f"{budget_s:g} s is less than the {ledger.spent_s:.1f} s already spent",
+                where="--budget",
+                hint=f"give at least {ledger.spent_s / 60:.1f}m",
+            )
+            raise InputError("the new budget is below what the run has spent", [problem])
+        ledger.total_s = budget_s
+        config = config.model_copy(update={"budget_s": budget_s})
+        write_json(run_dir / "config.json", config.model_dump(mode="json"))
+    ledger.save()
+    _remove_partial_checkpoints(run_dir)
+    return OnlineTrainer(run_dir, config, session, ledger)
+
+
+def _spent_in_replay(run_dir: Path, names: Sequence[str]) -> float:
+    """The budget recorded with the last attempt (the ledger may lag it after a kill -9)."""
+    spent = 0.0
+    for name in names:
+        for record in ReplayStore(run_dir / "replay" / name).load():
+            spent = max(spent, float(record.meta.get("budget_spent_s", 0.0)))
+    return spent
+
+
+def _remove_partial_checkpoints(run_dir: Path) -> None:
+    for temp in (run_dir / "checkpoints").glob(".tmp-*") if (run_dir / "checkpoints").exists() else []:
+        shutil.rmtree(temp, ignore_errors=True) if temp.is_dir() else temp.unlink(missing_ok=True)

@@ -1,0 +1,230 @@
+"""The learned base policy pi_0: a chunked flow-matching policy, and its checkpoint.
+
+    query at t: o_t --> z, chunk A-bar_t (C actions) = denormalise(flow(noise | z)) + pose_t
+    the runtime executes the first E of them, then queries again at t + E
+
+A checkpoint is a folder with `config.json` (task, action names, C, E, control rate,
+observation layout, normalisation statistics, network sizes, how it was trained) and
+`weights.safetensors`; loading never unpickles anything. `load_base_policy()` with no
+path loads the checkpoint shipped in `parts_cli/assets/base_policy/`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from safetensors.torch import load_file, save_file
+
+from parts_cli.backends.protocol import Observation
+from parts_cli.catalogue import TaskSpec
+from parts_cli.errors import InputError, Problem
+from parts_cli.policy.base_data import action_offset, observation_vector
+from parts_cli.policy.base_model import FlowPolicyConfig, FlowPolicyNet
+from parts_cli.policy.protocol import BaseChunk
+
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parent.parent / "assets" / "base_policy"
+CONFIG_FILE = "config.json"
+WEIGHTS_FILE = "weights.safetensors"
+FORMAT = "parts.base_policy.v1"
+
+
+class BasePolicyConfig(BaseModel):
+    """Everything needed to run a base-policy checkpoint, besides its weights."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    format: str = Field(default=FORMAT, description="Checkpoint format tag.")
+    task: str = Field(description="Task the policy was trained for, e.g. `lego_sort`.")
+    action_names: list[str] = Field(description="Action coordinates, in `TaskSpec.actions` order.")
+    action_low: list[float] = Field(
+        description="Lowest commandable value per coordinate (chunks are clipped)."
+    )
+    action_high: list[float] = Field(description="Highest commandable value per coordinate.")
+    control_hz: float = Field(description="Control rate the demonstrations were recorded at.")
+    execute_steps: int = Field(
+        ge=1, description="E: actions executed from each chunk before re-querying."
+    )
+    policy_input_dim: int = Field(description="O: length of `Observation.policy_input`.")
+    proprio_dim: int = Field(description="P: length of `Observation.proprio`.")
+    use_proprio: bool = Field(
+        description="Whether proprio is appended to `policy_input` as network input."
+    )
+    relative_axes: list[tuple[int, int]] = Field(
+        description="(action index, proprio index) pairs whose chunk is relative to the current pose."
+    )
+    observation_layout: Any = Field(
+        default=None, description="The demonstrations' `policy_input` layout."
+    )
+    observation_mean: list[float] = Field(description="Per-coordinate mean of the network input.")
+    observation_std: list[float] = Field(description="Per-coordinate std of the network input.")
+    action_mean: list[float] = Field(
+        description="Per-coordinate mean of the (relative) chunk actions."
+    )
+    action_std: list[float] = Field(
+        description="Per-coordinate std of the (relative) chunk actions."
+    )
+    network: FlowPolicyConfig = Field(description="Network sizes, C and the Euler steps K.")
+    training: dict[str, Any] = Field(
+        default_factory=dict, description="How the checkpoint was made."
+    )
+
+
+class FlowBasePolicy:
+    """A `BasePolicy`: chunks from a flow-matching head, features from its encoder."""
+
+    def __init__(self, config: BasePolicyConfig, net: FlowPolicyNet, seed: int = 0) -> None:
+        if config.execute_steps > config.network.chunk_size:
+            raise InputError(
+                f"execute_steps E={config.execute_steps} exceeds chunk_size C={config.network.chunk_size}"
+            )
+        self.config = config
+        self.net = net.eval()
+        self.chunk_size = config.network.chunk_size  # C
+        self.execute_steps = config.execute_steps  # E
+        self.feature_dim = config.network.feature_dim  # Z
+        self.action_dim = config.network.action_dim  # A
+        self._obs_mean = torch.tensor(config.observation_mean)
+        self._obs_std = torch.tensor(config.observation_std)
+        self._act_mean = np.asarray(config.action_mean, dtype=np.float32)
+        self._act_std = np.asarray(config.action_std, dtype=np.float32)
+        self._low = np.asarray(config.action_low, dtype=np.float32)
+        self._high = np.asarray(config.action_high, dtype=np.float32)
+        self._seed = seed
+        self._rng = np.random.default_rng(seed)
+
+    def reset(self) -> None:
+        """Start of an episode: the policy is memoryless, nothing to clear."""
+
+    def reseed(self, seed: int) -> None:
+        """Reseed the initial noise drawn when `infer` gets no `noise`."""
+        self._seed = seed
+        self._rng = np.random.default_rng(seed)
+
+    def infer(self, obs: Observation, noise: np.ndarray | None = None) -> BaseChunk:
+        """The nominal chunk (C, A) and features z (Z,) for `obs`; `noise` (C, A) is x_0."""
+        start = time.perf_counter()
+        if obs.policy_input is None:
+            raise InputError("the observation carries no `policy_input` for the base policy")
+        shape = (self.chunk_size, self.action_dim)
+        if noise is None:
+            noise = self._rng.standard_normal(shape).astype(np.float32)
+        elif noise.shape != shape:
+            raise InputError(f"noise has shape {noise.shape}, the policy expects {shape}")
+        if obs.policy_input.shape != (self.config.policy_input_dim,) or obs.proprio.shape != (
+            self.config.proprio_dim,
+        ):
+            raise InputError(
+                f"observation sizes policy_input {obs.policy_input.shape}, proprio {obs.proprio.shape} do not match "
+                f"the base policy's ({self.config.policy_input_dim},), ({self.config.proprio_dim},)"
+            )
+        raw = observation_vector(obs.policy_input, obs.proprio, self.config.use_proprio)
+        with torch.inference_mode():
+            observation = (
+                torch.as_tensor(raw, dtype=torch.float32)[None] - self._obs_mean
+            ) / self._obs_std
+            chunk, features = self.net.sample(
+                observation, torch.as_tensor(noise, dtype=torch.float32)[None]
+            )
+        actions = chunk[0].numpy() * self._act_std + self._act_mean
+        actions = (
+            actions
+            + action_offset(obs.proprio, self.config.relative_axes, self.action_dim)[None, :]
+        )
+        actions = np.clip(actions, self._low, self._high).astype(np.float32)
+        elapsed_ms = (time.perf_counter() - start) * 1000.0
+        return BaseChunk(
+            actions=actions, features=features[0].numpy().astype(np.float32), infer_ms=elapsed_ms
+        )
+
+
+def save_checkpoint(config: BasePolicyConfig, net: FlowPolicyNet, out: Path) -> Path:
+    """Write `out/` (config.json + weights.safetensors) atomically: all of it or nothing."""
+    out = out.resolve()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        tensors = {
+            name: tensor.detach().contiguous().cpu() for name, tensor in net.state_dict().items()
+        }
+        save_file(tensors, str(staging / WEIGHTS_FILE), metadata={"format": FORMAT})
+        (staging / CONFIG_FILE).write_text(config.model_dump_json(indent=2) + "\n")
+        if out.exists():
+            retired = Path(tempfile.mkdtemp(prefix=f".{out.name}.old.", dir=out.parent))
+            os.replace(out, retired / out.name)
+            os.replace(staging, out)
+            shutil.rmtree(retired, ignore_errors=True)
+        else:
+            os.replace(staging, out)
+    finally:
+        if staging.exists():
+            shutil.rmtree(staging, ignore_errors=True)
+    return out
+
+
+def read_config(path: Path) -> BasePolicyConfig:
+    """The checkpoint's config; a missing or malformed one is an `InputError`."""
+    config_path = path / CONFIG_FILE
+    if not config_path.is_file() or not (path / WEIGHTS_FILE).is_file():
+        raise InputError(
+            f"{path}: not a base-policy checkpoint",
+            [
+                Problem(
+                    what=f"expected {CONFIG_FILE} and {WEIGHTS_FILE}",
+                    where=str(path),
+                    hint="train one with `parts base train --demos DIR --out PATH`",
+                )
+            ],
+        )
+    try:
+        return BasePolicyConfig.model_validate(json.loads(config_path.read_text()))
+    except (json.JSONDecodeError, ValidationError) as error:
+        raise InputError(
+            f"{config_path}: malformed checkpoint config",
+            [Problem(what=str(error), where=str(config_path))],
+        ) from None
+
+
+def check_action_space(config: BasePolicyConfig, spec: TaskSpec, where: str) -> None:
+    """A checkpoint whose action coordinates differ from the task's is bad input."""
+    expected = spec.action_names()
+    if config.action_names != expected:
+        raise InputError(
+            f"base policy {where} does not match task {spec.name!r}'s action space",
+            [
+                Problem(
+                    what=f"policy actions {config.action_names}",
+                    where=where,
+                    field="action_names",
+                    hint=f"task {spec.name!r} has {expected}",
+                )
+            ],
+        )
+
+
+def load_base_policy(
+    path: Path | None = None, spec: TaskSpec | None = None, seed: int = 0
+) -> FlowBasePolicy:
+    """Load a checkpoint folder (default: the shipped one), checked against `spec` if given."""
+    path = Path(path) if path is not None else SHIPPED_CHECKPOINT
+    config = read_config(path)
+    if spec is not None:
+        check_action_space(config, spec, str(path))
+    net = FlowPolicyNet(config.network)
+    try:
+        state = load_file(str(path / WEIGHTS_FILE))
+        net.load_state_dict(state)
+    except (RuntimeError, OSError) as error:
+        raise InputError(
+            f"{path}: weights do not fit the config",
+            [Problem(what=str(error)[:300], where=str(path))],
+        ) from None
+    return FlowBasePolicy(config, net, seed=seed)

@@ -1,0 +1,209 @@
+"""Demonstrations -> (observation, action chunk) training pairs for the base policy.
+
+A demonstration folder (written by `parts base demos`, see `parts_cli.demos`) holds
+`meta.json` and one `.npz` per episode with `policy_input` (T, O), `actions` (T, A),
+`proprio` (T, P) and `time` (T,). Each step t gives one training pair:
+
+    o_t = [policy_input_t (, proprio_t)]            the observation at the query
+    chunk_t = actions[t : t + C] - offset(o_t)      C actions, the last one repeated past the end
+
+where `offset` subtracts the current end-effector pose from the position coordinates
+(`relative_axes`), so that chunks are expressed relative to where the arm is.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from parts_cli.errors import InputError, Problem
+
+EPISODE_KEYS = ("policy_input", "actions", "proprio")
+
+
+@dataclass
+class DemoEpisode:
+    """One recorded episode."""
+
+    name: str
+    policy_input: np.ndarray  # (T, O)
+    actions: np.ndarray  # (T, A)
+    proprio: np.ndarray  # (T, P)
+
+
+@dataclass
+class DemoSet:
+    """A folder of demonstrations and its metadata."""
+
+    folder: Path
+    meta: dict[str, Any]
+    episodes: list[DemoEpisode] = field(default_factory=list)
+
+    @property
+    def action_names(self) -> list[str]:
+        return [str(name) for name in self.meta.get("action_names", [])]
+
+    @property
+    def steps(self) -> int:
+        return sum(len(episode.actions) for episode in self.episodes)
+
+
+def _read_meta(folder: Path) -> dict[str, Any]:
+    meta_path = folder / "meta.json"
+    if not meta_path.is_file():
+        raise InputError(
+            f"{folder}: not a demonstration folder",
+            [
+                Problem(
+                    what="meta.json is missing",
+                    where=str(meta_path),
+                    hint="record one with `parts base demos`",
+                )
+            ],
+        )
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise InputError(
+            f"{meta_path}: unreadable metadata", [Problem(what=str(error), where=str(meta_path))]
+        ) from None
+    if not isinstance(meta, dict) or not meta.get("action_names"):
+        raise InputError(
+            f"{meta_path}: metadata lacks `action_names`",
+            [
+                Problem(
+                    what="expected a JSON object with `action_names`",
+                    where=str(meta_path),
+                    field="action_names",
+                )
+            ],
+        )
+    return meta
+
+
+def _read_episode(path: Path, action_dim: int) -> DemoEpisode:
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {
+                key: np.asarray(data[key], dtype=np.float32) for key in EPISODE_KEYS if key in data
+            }
+    except (OSError, ValueError) as error:
+        raise InputError(
+            f"{path}: not a readable .npz episode", [Problem(what=str(error), where=str(path))]
+        ) from None
+    missing = [key for key in EPISODE_KEYS if key not in arrays]
+    if missing:
+        raise InputError(
+            f"{path}: episode lacks {', '.join(missing)}",
+            [Problem(what=f"missing array {key!r}", where=str(path), field=key) for key in missing],
+        )
+    length = len(arrays["actions"])
+    problems = [
+        Problem(
+            what=f"expected (T, ...) with T = {length}, got {arrays[key].shape}",
+            where=str(path),
+            field=key,
+        )
+        for key in EPISODE_KEYS
+        if arrays[key].ndim != 2 or len(arrays[key]) != length
+    ]
+    if arrays["actions"].ndim == 2 and arrays["actions"].shape[1] != action_dim:
+        problems.append(
+            Problem(
+                what=f"{arrays['actions'].shape[1]} action columns",
+                where=str(path),
+                field="actions",
+                hint=f"meta.json names {action_dim} actions",
+            )
+        )
+    if not problems and not all(np.isfinite(array).all() for array in arrays.values()):
+        problems.append(Problem(what="contains NaN or inf", where=str(path)))
+    if problems or length == 0:
+        raise InputError(
+            f"{path}: malformed episode",
+            problems or [Problem(what="empty episode", where=str(path))],
+        )
+    return DemoEpisode(path.stem, arrays["policy_input"], arrays["actions"], arrays["proprio"])
+
+
+def load_demos(folder: Path) -> DemoSet:
+    """Read and check a demonstration folder; any problem is an `InputError` (exit 2)."""
+    if not folder.is_dir():
+        raise InputError(
+            f"demonstration folder {folder} does not exist",
+            [
+                Problem(
+                    what="no such directory",
+                    where="--demos",
+                    hint="record one with `parts base demos --out DIR`",
+                )
+            ],
+        )
+    meta = _read_meta(folder)
+    paths = sorted(folder.glob("*.npz"))
+    if not paths:
+        raise InputError(
+            f"{folder}: no episodes", [Problem(what="no .npz episode files", where=str(folder))]
+        )
+    action_dim = len(meta["action_names"])
+    episodes = [_read_episode(path, action_dim) for path in paths]
+    widths = {(ep.policy_input.shape[1], ep.proprio.shape[1]) for ep in episodes}
+    if len(widths) > 1:
+        raise InputError(
+            f"{folder}: episodes disagree on observation sizes {sorted(widths)}",
+            [
+                Problem(
+                    what="policy_input / proprio widths differ between episodes", where=str(folder)
+                )
+            ],
+        )
+    return DemoSet(folder=folder, meta=meta, episodes=episodes)
+
+
+def observation_vector(
+    policy_input: np.ndarray, proprio: np.ndarray, use_proprio: bool
+) -> np.ndarray:
+    """The network's raw input: (..., O) or (..., O + P)."""
+    if not use_proprio:
+        return policy_input
+    return np.concatenate([policy_input, proprio], axis=-1)
+
+
+def action_offset(
+    proprio: np.ndarray, relative_axes: list[tuple[int, int]], action_dim: int
+) -> np.ndarray:
+    """What is subtracted from absolute actions: (..., P) -> (..., A), zero where absolute."""
+    offset = np.zeros((*proprio.shape[:-1], action_dim), dtype=np.float32)
+    for action_index, proprio_index in relative_axes:
+        offset[..., action_index] = proprio[..., proprio_index]
+    return offset
+
+
+def chunk_pairs(
+    demos: DemoSet, chunk_size: int, use_proprio: bool, relative_axes: list[tuple[int, int]]
+) -> tuple[np.ndarray, np.ndarray]:
+    """All training pairs: observations (N, O') and relative chunks (N, C, A)."""
+    observations, chunks = [], []
+    steps = np.arange(chunk_size)
+    for episode in demos.episodes:
+        length, action_dim = episode.actions.shape
+        index = np.minimum(np.arange(length)[:, None] + steps[None, :], length - 1)  # (T, C)
+        chunk = episode.actions[index]  # (T, C, A)
+        chunk = chunk - action_offset(episode.proprio, relative_axes, action_dim)[:, None, :]
+        observations.append(observation_vector(episode.policy_input, episode.proprio, use_proprio))
+        chunks.append(chunk)
+    return np.concatenate(observations).astype(np.float32), np.concatenate(chunks).astype(
+        np.float32
+    )
+
+
+def normalisation(values: np.ndarray, min_std: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """Per-coordinate mean and std over all but the last axis."""
+    flat = values.reshape(-1, values.shape[-1]).astype(np.float64)
+    return flat.mean(axis=0).astype(np.float32), np.maximum(flat.std(axis=0), min_std).astype(
+        np.float32
+    )

@@ -1,0 +1,215 @@
+"""Supervised fine-tuning of the base policy on demonstrations (flow matching).
+
+`train_base_policy(demos, config)` returns the trained network and the checkpoint
+config; `parts base train` wraps it and writes the checkpoint atomically.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+
+from parts_cli.catalogue import TaskSpec
+from parts_cli.errors import InputError, Problem
+from parts_cli.policy.base import BasePolicyConfig
+from parts_cli.policy.base_data import DemoSet, chunk_pairs, normalisation
+from parts_cli.policy.base_model import FlowPolicyConfig, FlowPolicyNet
+
+
+class BaseTrainConfig(BaseModel):
+    """How `parts base train` fits the base policy."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    chunk_size: int = Field(default=16, ge=1, description="C: actions per chunk.")
+    execute_steps: int = Field(
+        default=8, ge=1, description="E: actions executed per query (E <= C)."
+    )
+    feature_dim: int = Field(default=128, ge=1, description="Z: size of the feature vector z.")
+    encoder_hidden: int = Field(default=256, ge=8, description="Encoder width.")
+    head_hidden: int = Field(default=384, ge=8, description="Velocity network width.")
+    flow_steps: int = Field(default=8, ge=1, description="K: Euler steps at inference.")
+    epochs: float = Field(
+        default=20.0, gt=0, description="Passes over all (observation, chunk) pairs."
+    )
+    batch_size: int = Field(default=256, ge=1, description="Pairs per gradient step.")
+    learning_rate: float = Field(
+        default=1e-3, gt=0, description="Peak Adam learning rate (cosine decay)."
+    )
+    weight_decay: float = Field(default=1e-5, ge=0, description="AdamW weight decay.")
+    use_proprio: bool = Field(
+        default=True, description="Append proprio to policy_input as network input."
+    )
+    relative_position: bool = Field(
+        default=True,
+        description="Express x, y, z, yaw chunks relative to the current end-effector pose.",
+    )
+    seed: int = Field(default=0, description="Seed of initialisation, batching and flow noise.")
+    threads: int = Field(default=2, ge=1, description="torch CPU threads while training.")
+    max_minutes: float | None = Field(
+        default=None, gt=0, description="Stop early after this wall time."
+    )
+
+
+@dataclass
+class TrainProgress:
+    """What the progress callback sees after each logged step."""
+
+    step: int
+    total_steps: int
+    loss: float
+    elapsed_s: float
+
+
+def relative_axes_for(spec: TaskSpec, relative_position: bool) -> list[tuple[int, int]]:
+    """Pair each arm's x, y, z, yaw action with its proprio slot (ee x, y, z, yaw per arm, 6 each)."""
+    if not relative_position:
+        return []
+    pairs = []
+    for arm_index, arm in enumerate(spec.arms):
+        for axis_index, axis in enumerate(("x", "y", "z", "yaw")):
+            name = f"{arm}.{axis}"
+            if name in spec.action_names():
+                pairs.append((spec.action_index(name), arm_index * 6 + axis_index))
+    return pairs
+
+
+def _check_demos(demos: DemoSet, spec: TaskSpec) -> None:
+    if demos.action_names != spec.action_names():
+        raise InputError(
+            f"{demos.folder}: demonstrations do not match task {spec.name!r}'s action space",
+            [
+                Problem(
+                    what=f"demonstrated actions {demos.action_names}",
+                    where=str(demos.folder / "meta.json"),
+                    field="action_names",
+                    hint=f"task has {spec.action_names()}",
+                )
+            ],
+        )
+
+
+def _schedule(
+    optimizer: torch.optim.Optimizer, total_steps: int
+) -> torch.optim.lr_scheduler.LambdaLR:
+    warmup = max(1, total_steps // 50)
+
+    def factor(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / warmup
+        progress = (step - warmup) / max(1, total_steps - warmup)
+        return 0.05 + 0.95 * 0.5 * (1.0 + np.cos(np.pi * min(1.0, progress)))
+
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+
+
+def train_base_policy(
+    demos: DemoSet,
+    spec: TaskSpec,
+    config: BaseTrainConfig,
+    on_progress: Callable[[TrainProgress], None] | None = None,
+) -> tuple[FlowPolicyNet, BasePolicyConfig]:
+    """Fit the flow-matching policy to the demonstrations; returns the network and its config."""
+    _check_demos(demos, spec)
+    if config.execute_steps > config.chunk_size:
+        raise InputError(
+            f"--execute-steps {config.execute_steps} exceeds --chunk-size {config.chunk_size}"
+        )
+    torch.set_num_threads(config.threads)
+    torch.manual_seed(config.seed)
+    relative_axes = relative_axes_for(spec, config.relative_position)
+    observations, chunks = chunk_pairs(demos, config.chunk_size, config.use_proprio, relative_axes)
+    obs_mean, obs_std = normalisation(observations)
+    act_mean, act_std = normalisation(chunks)
+    obs_tensor = torch.from_numpy((observations - obs_mean) / obs_std)  # (N, O)
+    chunk_tensor = torch.from_numpy((chunks - act_mean) / act_std)  # (N, C, A)
+    network = FlowPolicyConfig(
+        observation_dim=obs_tensor.shape[1],
+        action_dim=chunk_tensor.shape[2],
+        chunk_size=config.chunk_size,
+        feature_dim=config.feature_dim,
+        encoder_hidden=config.encoder_hidden,
+        head_hidden=config.head_hidden,
+        flow_steps=config.flow_steps,
+    )
+    net = FlowPolicyNet(network)
+    final_loss, steps_done, elapsed = _fit(net, obs_tensor, chunk_tensor, config, on_progress)
+    policy_config = BasePolicyConfig(
+        task=spec.name,
+        action_names=spec.action_names(),
+        action_low=[c.low for c in spec.actions],
+        action_high=[c.high for c in spec.actions],
+        control_hz=float(demos.meta.get("control_hz", spec.control_hz)),
+        execute_steps=config.execute_steps,
+        policy_input_dim=demos.episodes[0].policy_input.shape[1],
+        proprio_dim=demos.episodes[0].proprio.shape[1],
+        use_proprio=config.use_proprio,
+        relative_axes=relative_axes,
+        observation_layout=demos.meta.get("policy_input_layout", demos.meta.get("layout")),
+        observation_mean=obs_mean.tolist(),
+        observation_std=obs_std.tolist(),
+        action_mean=act_mean.tolist(),
+        action_std=act_std.tolist(),
+        network=network,
+        training={
+            "recipe": config.model_dump(),
+            "demos": str(demos.folder),
+            "demo_episodes": len(demos.episodes),
+            "demo_steps": demos.steps,
+            "demo_seeds": demos.meta.get("seeds"),
+            "demo_brick_sizes": demos.meta.get("brick_sizes", demos.meta.get("brick_size")),
+            "steps": steps_done,
+            "final_flow_loss": final_loss,
+            "train_seconds": round(elapsed, 1),
+        },
+    )
+    return net, policy_config
+
+
+def _fit(
+    net: FlowPolicyNet,
+    observations: torch.Tensor,
+    chunks: torch.Tensor,
+    config: BaseTrainConfig,
+    on_progress: Callable[[TrainProgress], None] | None,
+) -> tuple[float, int, float]:
+    """Minibatch AdamW on the flow loss; returns (mean loss of the last window, steps, seconds)."""
+    count = observations.shape[0]
+    total_steps = max(1, int(config.epochs * count / config.batch_size))
+    optimizer = torch.optim.AdamW(
+        net.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
+    )
+    scheduler = _schedule(optimizer, total_steps)
+    generator = torch.Generator().manual_seed(config.seed)
+    net.train()
+    window: list[float] = []
+    start, recent, step = time.perf_counter(), float("nan"), 0
+    order = torch.randperm(count, generator=generator)
+    cursor = 0
+    for step in range(1, total_steps + 1):
+        if cursor + config.batch_size > count:
+            order, cursor = torch.randperm(count, generator=generator), 0
+        batch = order[cursor : cursor + config.batch_size]
+        cursor += config.batch_size
+        loss, _ = net.flow_loss(observations[batch], chunks[batch], generator=generator)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
+        optimizer.step()
+        scheduler.step()
+        window.append(float(loss.detach()))
+        elapsed = time.perf_counter() - start
+        if step % 50 == 0 or step == total_steps:
+            recent, window = float(np.mean(window)), []
+            if on_progress is not None:
+                on_progress(TrainProgress(step, total_steps, recent, elapsed))
+        if config.max_minutes is not None and elapsed > 60.0 * config.max_minutes:
+            break
+    net.eval()
+    recent = float(np.mean(window)) if window else recent
+    return recent, step, time.perf_counter() - start

@@ -1,0 +1,93 @@
+"""The residual actor f_theta(z, p, A-bar) -> U in [-1, 1]^(C x d_k) and twin critics Q_j(s, U).
+
+The RL state is s = (z, p): the base policy's features z and proprioception p. The actor
+also sees the nominal chunk A-bar (C, A), flattened. Its last layer starts at zero and its
+output goes through tanh, so an untrained actor outputs exactly zero (tanh(0) = 0): the
+base policy is what runs until the learner has moved it. A LayerNorm after the first layer
+makes the networks indifferent to the scale of z, which differs between base policies.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+
+@dataclass(frozen=True)
+class ResidualDims:
+    """Sizes of one bottleneck's networks (recorded with every checkpoint)."""
+
+    feature_dim: int  # Z: base-policy features z
+    proprio_dim: int  # P: proprioception p
+    chunk_size: int  # C
+    action_dim: int  # A: the robot's action coordinates (nominal chunk rows)
+    residual_dim: int  # d_k: masked coordinates
+    hidden: int = 256
+
+    @property
+    def state_dim(self) -> int:
+        return self.feature_dim + self.proprio_dim
+
+    def to_json(self) -> dict[str, int]:
+        return asdict(self)
+
+
+def _trunk(in_dim: int, hidden: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Linear(in_dim, hidden),
+        nn.LayerNorm(hidden),
+        nn.ReLU(),
+        nn.Linear(hidden, hidden),
+        nn.ReLU(),
+    )
+
+
+class ResidualActor(nn.Module):
+    """f_theta(z, p, A-bar): a normalised residual chunk for the masked coordinates."""
+
+    def __init__(self, dims: ResidualDims) -> None:
+        super().__init__()
+        self.dims = dims
+        in_dim = dims.state_dim + dims.chunk_size * dims.action_dim
+        self.trunk = _trunk(in_dim, dims.hidden)
+        self.head = nn.Linear(dims.hidden, dims.chunk_size * dims.residual_dim)
+        nn.init.zeros_(self.head.weight)  # untrained actor: exactly zero residual
+        nn.init.zeros_(self.head.bias)
+
+    def forward(self, state: torch.Tensor, nominal: torch.Tensor) -> torch.Tensor:
+        """state (B, S), nominal (B, C, A) -> U (B, C, d_k) in [-1, 1]."""
+        flat = torch.cat([state, nominal.flatten(1)], dim=-1)  # (B, S + C*A)
+        out = torch.tanh(self.head(self.trunk(flat)))  # (B, C*d_k)
+        return out.view(-1, self.dims.chunk_size, self.dims.residual_dim)
+
+
+class Critic(nn.Module):
+    """Q_psi(s, U): the value of executing residual chunk U in state s."""
+
+    def __init__(self, dims: ResidualDims) -> None:
+        super().__init__()
+        in_dim = dims.state_dim + dims.chunk_size * dims.residual_dim
+        self.net = nn.Sequential(_trunk(in_dim, dims.hidden), nn.Linear(dims.hidden, 1))
+
+    def forward(self, state: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:
+        """state (B, S), residual (B, C, d_k) -> Q (B,)."""
+        return self.net(torch.cat([state, residual.flatten(1)], dim=-1)).squeeze(-1)
+
+
+class TwinCritic(nn.Module):
+    """Q_1 and Q_2 (TD3's clipped double-Q)."""
+
+    def __init__(self, dims: ResidualDims) -> None:
+        super().__init__()
+        self.q1 = Critic(dims)
+        self.q2 = Critic(dims)
+
+    def forward(self, state: torch.Tensor, residual: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.q1(state, residual), self.q2(state, residual)
+
+
+def rl_state(features: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+    """s = (z, p): (B, Z), (B, P) -> (B, Z + P)."""
+    return torch.cat([features, proprio], dim=-1)

@@ -1,0 +1,125 @@
+"""Running a coding agent that writes a contract's programs (`parts scaffold --agent CMD`).
+
+Calling convention (also in the prompt the agent receives):
+
+    CMD <prompt_file> <output_dir>
+
+- CMD is split like a shell would split it (no shell runs); a relative path in it
+  that exists is taken relative to where `parts scaffold` was started.
+- It runs with its working directory set to a fresh folder holding `PROMPT.md`
+  (the prompt file), `contract.yaml`, `interfaces.py`, `catalogue.json` and
+  `generated/{selector,verifier,reset}.py` (working programs to start from).
+- It must write any of `selector.py`, `verifier.py`, `reset.py` into
+  <output_dir> and exit 0 within the timeout (else it is killed).
+- What it writes is accepted only if every file parses, imports in a subprocess,
+  implements its interface and passes the smoke test; otherwise the generated
+  programs are kept and the reasons are reported. Files it does not write stay
+  as generated.
+"""
+
+from __future__ import annotations
+
+import inspect
+import os
+import shlex
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from parts_cli.catalogue import TaskSpec
+from parts_cli.contract.models import Contract
+from parts_cli.programs import interfaces
+from parts_cli.programs.check import check_program_files, run_with_timeout
+from parts_cli.programs.generate import PROGRAM_FILES
+from parts_cli.programs.manifest import write_atomic
+from parts_cli.programs.prompt import agent_prompt
+
+AGENT_ENV = "PARTS_AGENT"
+
+
+@dataclass
+class AgentOutcome:
+    """What became of an agent's programs."""
+
+    command: str
+    accepted: dict[str, str] = field(default_factory=dict)  # file name -> text
+    problems: list[str] = field(default_factory=list)  # why nothing was accepted
+    log_tail: str = ""  # the end of the agent's stdout and stderr
+
+
+def agent_command(option: str | None) -> str | None:
+    """`--agent CMD`, else the `PARTS_AGENT` environment variable, else None (no agent)."""
+    value = option if option else os.environ.get(AGENT_ENV, "")
+    return value.strip() or None
+
+
+def command_argv(command: str, base: Path) -> list[str]:
+    """Split CMD; relative paths in it that exist under `base` become absolute."""
+    argv = shlex.split(command)
+    return [
+        str((base / part).absolute())
+        if not os.path.isabs(part) and (base / part).exists() and os.sep in part
+        else part
+        for part in argv
+    ]
+
+
+def run_agent(
+    command: str,
+    contract: Contract,
+    contract_text: str,
+    spec: TaskSpec,
+    generated: dict[str, str],
+    *,
+    timeout_s: float = 600.0,
+    episodes: Sequence[Path] = (),
+) -> AgentOutcome:
+    """Run the agent in a fresh folder; accept its files only if they pass every check."""
+    outcome = AgentOutcome(command)
+    with tempfile.TemporaryDirectory(prefix="parts-agent-") as scratch:
+        work, output = Path(scratch) / "work", Path(scratch) / "out"
+        output.mkdir(parents=True)
+        prompt = _prepare_workdir(work, contract, contract_text, spec, generated, episodes)
+        try:
+            argv = command_argv(command, Path.cwd()) + [str(prompt), str(output)]
+            finished = run_with_timeout(argv, work, timeout_s)
+        except (OSError, ValueError) as error:
+            outcome.problems.append(f"agent command could not be started: {error}")
+            return outcome
+        outcome.log_tail = "\n".join((finished.stdout + finished.stderr).strip().splitlines()[-20:])
+        if finished.returncode is None:
+            outcome.problems.append(f"agent did not finish within {timeout_s:g} s (killed)")
+        elif finished.returncode != 0:
+            outcome.problems.append(f"agent exited with status {finished.returncode}")
+        written = [name for name in PROGRAM_FILES if (output / name).is_file()]
+        if not outcome.problems and not written:
+            outcome.problems.append(
+                f"agent wrote none of {', '.join(PROGRAM_FILES)} into the output folder"
+            )
+        if not outcome.problems:
+            outcome.problems = check_program_files(output, written, contract, spec)
+        if not outcome.problems:
+            outcome.accepted = {
+                name: (output / name).read_text(encoding="utf-8") for name in written
+            }
+    return outcome
+
+
+def _prepare_workdir(
+    work: Path,
+    contract: Contract,
+    contract_text: str,
+    spec: TaskSpec,
+    generated: dict[str, str],
+    episodes: Sequence[Path],
+) -> Path:
+    """Write the agent's working folder; returns the prompt file."""
+    write_atomic(work / "contract.yaml", contract_text)
+    write_atomic(work / "interfaces.py", inspect.getsource(interfaces))
+    write_atomic(work / "catalogue.json", spec.model_dump_json(indent=2) + "\n")
+    for name, text in generated.items():
+        write_atomic(work / "generated" / name, text)
+    prompt = work / "PROMPT.md"
+    write_atomic(prompt, agent_prompt(contract, contract_text, spec, episodes))
+    return prompt

@@ -1,0 +1,76 @@
+"""`manifest.json` beside scaffolded programs: what was generated, with hashes."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from parts_cli.errors import InputError
+
+MANIFEST = "manifest.json"
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write `text` to `path` via a temporary file and `os.replace` (never half-written)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(handle, "w", encoding="utf-8") as stream:
+            stream.write(text)
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.replace(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+
+
+@dataclass
+class Manifest:
+    """Hashes of the program files as `parts scaffold` wrote them."""
+
+    contract: str  # contract name
+    contract_path: str
+    contract_sha256: str  # content hash, see generate.contract_hash
+    files: dict[str, dict[str, str]] = field(default_factory=dict)  # name -> {sha256, origin}
+    parts_version: str = ""
+
+    def recorded_hash(self, filename: str) -> str | None:
+        entry = self.files.get(filename)
+        return entry.get("sha256") if entry else None
+
+    def to_json(self) -> str:
+        payload: dict[str, Any] = {
+            "contract": self.contract,
+            "contract_path": self.contract_path,
+            "contract_sha256": self.contract_sha256,
+            "parts_version": self.parts_version,
+            "files": self.files,
+        }
+        return json.dumps(payload, indent=2, sort_keys=True) + "\n"
+
+
+def read_manifest(folder: Path) -> Manifest | None:
+    """The folder's manifest, None when there is none; a corrupt one is an input error."""
+    path = folder / MANIFEST
+    if not path.exists():
+        return None
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        return Manifest(
+            contract=str(data["contract"]),
+            contract_path=str(data.get("contract_path", "")),
+            contract_sha256=str(data["contract_sha256"]),
+            files={
+                str(k): {str(a): str(b) for a, b in v.items()} for k, v in data["files"].items()
+            },
+            parts_version=str(data.get("parts_version", "")),
+        )
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as error:
+        raise InputError(
+            f"{path}: unreadable manifest ({type(error).__name__}: {error})",
+        ) from None

@@ -1,0 +1,118 @@
+"""`parts scaffold`: write a contract's three programs and their manifest.
+
+Files go to `<contract folder>/<contract name>/` (or `--out`): `selector.py`,
+`verifier.py`, `reset.py` and `manifest.json` (the sha256 of each file as written
+and the contract's content hash). A file edited since it was generated (its hash
+differs from the manifest), or one the manifest does not know, is never
+overwritten unless `force`; nothing is written at all then.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from parts_cli import __version__
+from parts_cli.catalogue import TaskSpec
+from parts_cli.contract.load import load_contract
+from parts_cli.errors import InputError, Problem
+from parts_cli.programs.agent import AgentOutcome, run_agent
+from parts_cli.programs.generate import PROGRAM_FILES, contract_hash, program_texts, sha256_text
+from parts_cli.programs.manifest import MANIFEST, Manifest, read_manifest, write_atomic
+from parts_cli.tasks import get_task_spec
+
+
+@dataclass
+class ScaffoldResult:
+    """What `scaffold` did."""
+
+    folder: Path
+    written: list[str] = field(default_factory=list)  # files (re)written
+    unchanged: list[str] = field(default_factory=list)  # already identical
+    origins: dict[str, str] = field(default_factory=dict)  # file -> "generated" / "agent: CMD"
+    agent: AgentOutcome | None = None
+
+
+def scaffold(
+    contract_path: Path,
+    *,
+    out: Path | None = None,
+    force: bool = False,
+    agent: str | None = None,
+    agent_timeout_s: float = 600.0,
+    episodes: Sequence[Path] = (),
+    spec: TaskSpec | None = None,
+) -> ScaffoldResult:
+    """Write the programs of the contract at `contract_path`; bad input raises `InputError`."""
+    contract = load_contract(contract_path, spec)
+    spec = spec or get_task_spec(contract.task)
+    folder = out if out is not None else contract_path.parent / contract.name
+    if folder.exists() and not folder.is_dir():
+        raise InputError(
+            f"{folder} is not a folder",
+            [Problem(what="exists and is a file", where=str(folder), hint="choose another --out")],
+        )
+    texts = program_texts(contract, contract_path)
+    if not force:
+        refuse_edited(folder, texts)
+    result = ScaffoldResult(folder, origins=dict.fromkeys(texts, "generated"))
+    if agent:
+        contract_text = contract_path.read_text(encoding="utf-8")
+        result.agent = run_agent(
+            agent,
+            contract,
+            contract_text,
+            spec,
+            texts,
+            timeout_s=agent_timeout_s,
+            episodes=episodes,
+        )
+        texts.update(result.agent.accepted)
+        result.origins.update(dict.fromkeys(result.agent.accepted, f"agent: {agent}"))
+    for name, text in texts.items():
+        path = folder / name
+        if path.is_file() and path.read_text(encoding="utf-8") == text:
+            result.unchanged.append(name)
+        else:
+            write_atomic(path, text)
+            result.written.append(name)
+    manifest = Manifest(
+        contract=contract.name,
+        contract_path=str(contract_path),
+        contract_sha256=contract_hash(contract),
+        files={
+            name: {"sha256": sha256_text(text), "origin": result.origins[name]}
+            for name, text in texts.items()
+        },
+        parts_version=__version__,
+    )
+    write_atomic(folder / MANIFEST, manifest.to_json())
+    return result
+
+
+def refuse_edited(folder: Path, texts: dict[str, str]) -> None:
+    """Raise `InputError` naming every file that overwriting would lose edits of."""
+    manifest = read_manifest(folder) if folder.is_dir() else None
+    problems = []
+    for name in PROGRAM_FILES:
+        path = folder / name
+        if not path.is_file():
+            continue
+        current = path.read_text(encoding="utf-8")
+        recorded = manifest.recorded_hash(name) if manifest else None
+        if recorded is not None and sha256_text(current) != recorded:
+            what = f"edited since it was generated (its sha256 differs from {MANIFEST})"
+        elif recorded is None and current != texts[name]:
+            what = f"exists but {MANIFEST} has no record of it"
+        else:
+            continue
+        problems.append(
+            Problem(
+                what=what,
+                where=str(path),
+                hint="use --force to overwrite it, or move your edits away first",
+            )
+        )
+    if problems:
+        raise InputError(f"refusing to overwrite {len(problems)} file(s) in {folder}", problems)

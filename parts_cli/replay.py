@@ -1,0 +1,165 @@
+"""Per-bottleneck replay D_k, structured by attempt, stored in the run folder.
+
+    runs/NAME/replay/<contract>/attempt_000000.npz   one file per recorded attempt
+
+Each file holds one attempt's chunk transitions (one per base query inside the attempt)
+and its outcome with the label's source. A file is written under a temporary name,
+fsync-ed and renamed (`os.replace`) into place, so an attempt is either there whole or
+not at all: a kill -9 during the write leaves only a `.tmp-*` file, which loading
+discards. Loading never unpickles (`allow_pickle=False`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from parts_cli.learner.td3bc import ChunkBatch
+
+LABEL_SOURCES = ("verifier", "human", "override", "budget", "guard")
+
+
+@dataclass
+class AttemptRecord:
+    """One attempt of one bottleneck: n chunk transitions and the attempt's outcome."""
+
+    contract: str
+    states: np.ndarray  # (n, S) float32: s = (z, p) at each query
+    nominal: np.ndarray  # (n, C, A) float32: A-bar at each query
+    residual: np.ndarray  # (n, C, d) float32: executed normalised residual chunk U
+    rewards: np.ndarray  # (n, C) float32: per-step rewards, summing to the local reward
+    steps: np.ndarray  # (n,) int32: control steps each chunk ran
+    done: np.ndarray  # (n,) float32: terminal flag (1 on the last chunk)
+    next_states: np.ndarray  # (n, S) float32: s' (the last row repeats s: it is terminal)
+    next_nominal: np.ndarray  # (n, C, A) float32
+    success: bool
+    source: str  # one of LABEL_SOURCES
+    meta: dict[str, Any] = field(default_factory=dict)  # seed, episode, reason, budget ...
+    attempt_id: int = -1  # assigned when written
+
+    @property
+    def transitions(self) -> int:
+        return int(self.states.shape[0])
+
+    @property
+    def local_reward(self) -> float:
+        return float(self.rewards.sum())
+
+
+_ARRAYS = ("states", "nominal", "residual", "rewards", "steps", "done", "next_states", "next_nominal")
+
+
+class ReplayStore:
+    """The attempt files of one bottleneck in a run folder."""
+
+    def __init__(self, directory: Path) -> None:
+        self.directory = directory
+        directory.mkdir(parents=True, exist_ok=True)
+        self._next_id = 1 + max((_attempt_id(path) for path in self._files()), default=-1)
+
+    def _files(self) -> list[Path]:
+        return sorted(self.directory.glob("attempt_*.npz"))
+
+    def write(self, record: AttemptRecord) -> int:
+        """Durably add one attempt; returns its id."""
+        attempt_id = self._next_id
+        payload = {name: getattr(record, name) for name in _ARRAYS}
+        meta = {"contract": record.contract, "success": record.success, "source": record.source}
+        meta.update(record.meta)
+        payload["meta"] = np.array(json.dumps(meta))
+        final = self.directory / f"attempt_{attempt_id:06d}.npz"
+        temp = self.directory / f".tmp-{attempt_id:06d}-{os.getpid()}.npz"
+        with open(temp, "wb") as handle:
+            np.savez(handle, **payload)  # type: ignore[arg-type]
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(temp, final)
+        _fsync_directory(self.directory)
+        self._next_id = attempt_id + 1
+        record.attempt_id = attempt_id
+        return attempt_id
+
+    def load(self) -> list[AttemptRecord]:
+        """Every complete attempt, in order; leftover temporary files are removed."""
+        for temp in self.directory.glob(".tmp-*"):
+            temp.unlink(missing_ok=True)
+        return [read_attempt(path) for path in self._files()]
+
+    def __len__(self) -> int:
+        return len(self._files())
+
+
+def read_attempt(path: Path) -> AttemptRecord:
+    with np.load(path, allow_pickle=False) as data:
+        arrays = {name: np.array(data[name]) for name in _ARRAYS}
+        meta = json.loads(str(data["meta"]))
+    contract = meta.pop("contract")
+    success = bool(meta.pop("success"))
+    source = str(meta.pop("source"))
+    return AttemptRecord(
+        contract=contract, success=success, source=source, meta=meta, attempt_id=_attempt_id(path), **arrays
+    )
+
+
+def _attempt_id(path: Path) -> int:
+    return int(path.stem.split("_")[1])
+
+
+def _fsync_directory(directory: Path) -> None:
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+class ReplayBuffer:
+    """The transitions of a bottleneck's attempts, sampled uniformly for the learner."""
+
+    def __init__(self) -> None:
+        self.attempts: list[AttemptRecord] = []
+        self._cache: dict[str, torch.Tensor] | None = None
+
+    def add(self, record: AttemptRecord) -> None:
+        self.attempts.append(record)
+        self._cache = None
+
+    @property
+    def transitions(self) -> int:
+        return sum(record.transitions for record in self.attempts)
+
+    def successes(self) -> int:
+        return sum(record.success for record in self.attempts)
+
+    def _tensors(self) -> dict[str, torch.Tensor]:
+        if self._cache is None:
+            columns = {name: np.concatenate([getattr(r, name) for r in self.attempts]) for name in _ARRAYS}
+            success = np.concatenate(
+                [np.full(r.transitions, float(r.success), dtype=np.float32) for r in self.attempts]
+            )
+            cache = {name: torch.as_tensor(value) for name, value in columns.items()}
+            cache["success"] = torch.as_tensor(success)
+            self._cache = cache
+        return self._cache
+
+    def sample(self, batch_size: int, generator: torch.Generator | None = None) -> ChunkBatch:
+        """A uniform minibatch (with replacement) of chunk transitions."""
+        data = self._tensors()
+        rows = torch.randint(0, data["states"].shape[0], (batch_size,), generator=generator)
+        return ChunkBatch(
+            state=data["states"][rows].float(),
+            nominal=data["nominal"][rows].float(),
+            residual=data["residual"][rows].float(),
+            rewards=data["rewards"][rows].float(),
+            steps=data["steps"][rows],
+            done=data["done"][rows].float(),
+            next_state=data["next_states"][rows].float(),
+            next_nominal=data["next_nominal"][rows].float(),
+            success=data["success"][rows],
+        )

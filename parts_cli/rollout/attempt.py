@@ -1,0 +1,151 @@
+"""One attempt of one bottleneck: residual chunks, the executed commands, the chunk transitions.
+
+    entry (selector fires) -> re-query the base -> residual chunk U at this query
+    |<-- E executed rows of A-bar + B*M*u -->| query -> next U | ... verdict or motion budget
+
+An attempt always begins at a base query (the runtime re-queries when the selector fires),
+so every chunk transition starts at a query with state s = (z, p) of that query.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from parts_cli.backends.protocol import Observation
+from parts_cli.contract.models import Contract
+from parts_cli.policy.protocol import BaseChunk
+from parts_cli.policy.residual import ResidualActor
+from parts_cli.programs.interfaces import ResetProgram, Verifier
+from parts_cli.replay import AttemptRecord
+from parts_cli.rollout.composition import ActionLayout, ResidualSmoother, compose_command, is_finite
+
+
+@dataclass
+class Bottleneck:
+    """What the runtime needs of one contract: layout, programs and (maybe) a residual actor."""
+
+    contract: Contract
+    layout: ActionLayout
+    verifier: Verifier
+    reset: ResetProgram
+    entry_holds: Callable[[Observation], bool]  # the entry predicate now (for retry-in-place)
+    actor: ResidualActor | None = None  # None: a zero residual (base-only, dry-run)
+    exploration_std: float = 0.0  # Gaussian noise on U before clipping (training only)
+    restage_seed: int = 0  # next seed the runtime passes to backend.restage
+
+    def seed_restages(self, seed: int) -> None:
+        """Restages of this episode use seeds seed, seed + 1, ... (the reset program's too)."""
+        self.restage_seed = seed
+        if hasattr(self.reset, "seed"):  # the generated reset program restages itself
+            self.reset.seed = seed + 100  # type: ignore[attr-defined]
+            self.reset.restages = 0  # type: ignore[attr-defined]
+
+    def next_restage_seed(self) -> int:
+        self.restage_seed += 1
+        return self.restage_seed - 1
+
+    @property
+    def name(self) -> str:
+        return self.contract.name
+
+    def max_steps(self, control_hz: float) -> int:
+        """The attempt's motion budget in control steps."""
+        budget = self.contract.budget
+        if budget.max_s is not None:
+            return max(1, round(budget.max_s * control_hz))
+        return budget.max_steps if budget.max_steps is not None else round(10.0 * control_hz)
+
+
+def residual_chunk(
+    bottleneck: Bottleneck, chunk: BaseChunk, proprio: np.ndarray, rng: np.random.Generator
+) -> np.ndarray:
+    """U (C, d_k) for one query: actor output, plus exploration noise, clipped to [-1, 1]."""
+    chunk_size, dim = chunk.actions.shape[0], bottleneck.layout.residual_dim
+    if bottleneck.actor is None:
+        residual = np.zeros((chunk_size, dim), dtype=np.float32)
+    else:
+        with torch.no_grad():
+            state = torch.as_tensor(np.concatenate([chunk.features, proprio]), dtype=torch.float32)[None]
+            nominal = torch.as_tensor(chunk.actions, dtype=torch.float32)[None]
+            residual = bottleneck.actor(state, nominal)[0].numpy()  # (C, d_k)
+    if bottleneck.exploration_std > 0.0:
+        residual = residual + rng.normal(0.0, bottleneck.exploration_std, residual.shape)
+    # NaN passes np.clip unchanged, so the guard downstream still sees it.
+    return np.clip(residual, -1.0, 1.0).astype(np.float32)
+
+
+@dataclass
+class _Transition:
+    state: np.ndarray  # (S,)
+    nominal: np.ndarray  # (C, A)
+    residual: np.ndarray  # (C, d)
+    rewards: np.ndarray  # (C,)
+    steps: int = 0
+
+
+@dataclass
+class Attempt:
+    """The live attempt: chunk transitions so far and the step counters."""
+
+    bottleneck: Bottleneck
+    start_time: float
+    max_steps: int
+    rng: np.random.Generator
+    steps: int = 0
+    transitions: list[_Transition] = field(default_factory=list)
+    failed_by_guard: bool = False
+
+    def __post_init__(self) -> None:
+        layout = self.bottleneck.layout
+        self.smoother = ResidualSmoother(layout.smoothing, layout.residual_dim)
+
+    def new_chunk(self, chunk: BaseChunk, obs: Observation) -> None:
+        """A base query inside the attempt: compute its residual chunk, open a transition."""
+        state = np.concatenate([chunk.features, obs.proprio]).astype(np.float32)
+        residual = residual_chunk(self.bottleneck, chunk, obs.proprio, self.rng)
+        rewards = np.zeros(chunk.actions.shape[0], dtype=np.float32)
+        self.transitions.append(_Transition(state, chunk.actions.astype(np.float32), residual, rewards))
+
+    def command(self, base_action: np.ndarray, row: int) -> np.ndarray | None:
+        """The command for row `row` of the current chunk; None when it is not finite."""
+        residual_row = self.smoother(self.transitions[-1].residual[row])
+        command = compose_command(base_action, residual_row, self.bottleneck.layout)
+        return command if is_finite(command) else None
+
+    def executed(self) -> None:
+        """One control step of the attempt ran."""
+        self.steps += 1
+        self.transitions[-1].steps += 1
+
+    @property
+    def out_of_budget(self) -> bool:
+        return self.steps >= self.max_steps
+
+    def record(self, success: bool, source: str, meta: dict[str, Any]) -> AttemptRecord:
+        """The attempt as replay: reward 1 on the last executed step of a success, else all zero."""
+        last = self.transitions[-1]
+        if success:
+            last.rewards[max(last.steps - 1, 0)] = 1.0
+        states = np.stack([t.state for t in self.transitions])
+        nominal = np.stack([t.nominal for t in self.transitions])
+        done = np.zeros(len(self.transitions), dtype=np.float32)
+        done[-1] = 1.0
+        return AttemptRecord(
+            contract=self.bottleneck.name,
+            states=states,
+            nominal=nominal,
+            residual=np.stack([t.residual for t in self.transitions]),
+            rewards=np.stack([t.rewards for t in self.transitions]),
+            steps=np.asarray([t.steps for t in self.transitions], dtype=np.int32),
+            done=done,
+            next_states=np.concatenate([states[1:], states[-1:]]),  # terminal row: unused
+            next_nominal=np.concatenate([nominal[1:], nominal[-1:]]),
+            success=success,
+            source=source,
+            meta=meta,
+        )

@@ -1,0 +1,125 @@
+"""Everything a rollout needs, built once from contract files: backend, base policy, programs.
+
+`open_session` is what `parts train`, `parts dry-run` and `parts eval` call; tests build a
+`Session` from a fake backend and base policy directly.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from parts_cli.backends.protocol import Backend
+from parts_cli.catalogue import TaskSpec
+from parts_cli.contract.models import Contract
+from parts_cli.contract.predicate import compile_expression
+from parts_cli.errors import InputError
+from parts_cli.policy.protocol import BasePolicy
+from parts_cli.policy.residual import ResidualActor, ResidualDims
+from parts_cli.programs.interfaces import ResetProgram, Selector, Verifier
+from parts_cli.rollout.attempt import Bottleneck
+from parts_cli.rollout.composition import action_layout
+
+
+@dataclass
+class Session:
+    spec: TaskSpec
+    backend: Backend
+    base_policy: BasePolicy
+    contracts: list[Contract]
+    selector: Selector
+    verifiers: dict[str, Verifier]
+    resets: dict[str, ResetProgram]
+    programs: object | None = None  # the ProgramSet (copy_to(run_dir)), when loaded from files
+
+    def bottlenecks(
+        self, actors: dict[str, ResidualActor] | None = None, exploration: bool = False
+    ) -> dict[str, Bottleneck]:
+        """One runtime bottleneck per contract, with its actor (or a zero residual)."""
+        actors = actors or {}
+        result = {}
+        for contract in self.contracts:
+            entry = compile_expression(
+                contract.entry.when, self.spec, contract.arm, contract=contract.name, field="entry.when"
+            )
+            result[contract.name] = Bottleneck(
+                contract=contract,
+                layout=action_layout(contract, self.spec),
+                verifier=self.verifiers[contract.name],
+                reset=self.resets[contract.name],
+                entry_holds=lambda obs, entry=entry: entry.truth(obs.signals),
+                actor=actors.get(contract.name),
+                exploration_std=contract.learner.exploration_noise if exploration else 0.0,
+            )
+        return result
+
+    def residual_dims(self, contract: Contract) -> ResidualDims:
+        """The network sizes of `contract`'s residual for this base policy and backend."""
+        proprio = np.asarray(self.backend.observe().proprio)
+        return ResidualDims(
+            feature_dim=self.base_policy.feature_dim,
+            proprio_dim=int(proprio.shape[0]),
+            chunk_size=self.base_policy.chunk_size,
+            action_dim=self.base_policy.action_dim,
+            residual_dim=len(contract.action.mask),
+            hidden=contract.learner.hidden,
+        )
+
+
+def open_backend(name: str, task: str) -> Backend:
+    """`sim` (MuJoCo, the default) or `module:Class` (a Backend constructed as Class(task=...))."""
+    if name == "sim":
+        from parts_cli.backends.sim.backend import SimBackend
+
+        return SimBackend(task=task)
+    if ":" in name and not name.startswith(("remote://", "ws://")):
+        module_name, _, class_name = name.partition(":")
+        try:
+            cls = getattr(importlib.import_module(module_name), class_name)
+        except (ImportError, AttributeError) as error:
+            raise InputError(f"--backend {name}: cannot import it ({error})") from None
+        backend: Backend = cls(task=task)
+        return backend
+    raise InputError(f"--backend {name!r}: unknown backend (use `sim` or `module:Class`)")
+
+
+def open_session(
+    contract_paths: Sequence[Path],
+    backend: str = "sim",
+    base_policy: str | None = None,
+    seed: int = 0,
+    program_paths: Sequence[Path] | None = None,
+) -> Session:
+    """Load and check the contracts, open the backend and base policy, build the programs.
+
+    Programs are looked up beside each contract (`contracts/<name>/`), or beside
+    `program_paths[i]` instead (a resumed run uses the copies in its own folder).
+    """
+    from parts_cli.contract.load import load_contracts
+    from parts_cli.policy.base import load_base_policy
+    from parts_cli.programs.loader import load_programs
+    from parts_cli.tasks import get_task_spec
+
+    paths = [Path(path) for path in contract_paths]
+    contracts = load_contracts(paths)
+    tasks = sorted({contract.task for contract in contracts})
+    if len(tasks) != 1:
+        raise InputError(f"--contract: the contracts belong to several tasks ({', '.join(tasks)}); give one task's")
+    spec = get_task_spec(tasks[0])
+    robot = open_backend(backend, spec.name)
+    policy = load_base_policy(Path(base_policy) if base_policy else None, spec=robot.spec, seed=seed)
+    programs = load_programs(contracts, robot.spec, list(program_paths) if program_paths else paths)
+    return Session(
+        spec=robot.spec,
+        backend=robot,
+        base_policy=policy,
+        contracts=contracts,
+        selector=programs.selector,
+        verifiers=programs.verifiers,
+        resets=programs.resets,
+        programs=programs,
+    )

@@ -1,0 +1,159 @@
+"""Run folders: one self-describing folder per run, its budget ledger and its history.
+
+    runs/NAME/
+      config.json          the run's TrainConfig (resolved), contracts/ (YAML + resolved JSON)
+      programs/            the selector/verifier/reset programs used, with hashes
+      replay/<contract>/   one file per attempt (see parts_cli.replay)
+      checkpoints/         safetensors state dicts + JSON config; `current` names the latest
+      state.json           budget ledger: total and spent rollout seconds, episodes
+      history.json         the run's phases (online, retrain, ...)
+      metrics.jsonl, tb/   per-attempt metrics; TensorBoard event files
+      learning_curve.png   local success against rollout budget spent
+    runs/latest -> NAME    (a symlink; a `latest.txt` pointer where links are not possible)
+
+Every file is written atomically (temporary name, fsync, `os.replace`).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import re
+import time
+from pathlib import Path
+from typing import Any
+
+from parts_cli.errors import InputError, Problem
+
+_DURATION = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*(h|m|min|s|sec)?\s*$")
+_FACTORS = {"h": 3600.0, "m": 60.0, "min": 60.0, "s": 1.0, "sec": 1.0, None: 1.0}
+
+
+def parse_duration(text: str, flag: str = "--budget") -> float:
+    """'20m' -> 1200.0, '90s' -> 90.0, '1.5h' -> 5400.0, '45' -> 45.0 seconds."""
+    match = _DURATION.match(text)
+    if match is None or float(match.group(1)) <= 0:
+        raise InputError(f"{flag}: {text!r} is not a positive duration (write e.g. 20m, 90s, 1h)")
+    return float(match.group(1)) * _FACTORS[match.group(2)]
+
+
+def fault_pause(point: str) -> None:
+    """Test hook: PARTS_FAULT_PAUSE=seconds pauses inside atomic writes (kill -9 tests aim there)."""
+    pause = os.environ.get("PARTS_FAULT_PAUSE")
+    if pause:
+        time.sleep(float(pause))
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write `data` to `path` so that a reader sees the old file or the new one, never a part."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temp = path.parent / f".tmp-{path.name}-{os.getpid()}"
+    with open(temp, "wb") as handle:
+        handle.write(data)
+        handle.flush()
+        fault_pause("write")
+        os.fsync(handle.fileno())
+    os.replace(temp, path)
+
+
+def write_json(path: Path, payload: Any) -> None:
+    write_atomic(path, (json.dumps(payload, indent=2, default=str) + "\n").encode())
+
+
+def read_json(path: Path) -> Any:
+    return json.loads(path.read_text())
+
+
+def new_run_name() -> str:
+    return dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+
+
+def create_run(root: Path, name: str | None) -> Path:
+    """A fresh run folder; `runs/latest` points at it. An existing name is an input error."""
+    name = name or new_run_name()
+    if "/" in name or name in ("", ".", "..", "latest"):
+        raise InputError(f"--run: {name!r} is not a usable run name")
+    path = root / name
+    if path.exists():
+        problem = Problem(what="the run folder is already there", where="--run", hint=f"resume it with `parts train --resume {name}`")
+        raise InputError(f"run {path} exists", [problem])
+    path.mkdir(parents=True)
+    point_latest(root, name)
+    return path
+
+
+def point_latest(root: Path, name: str) -> None:
+    """Make `runs/latest` name this run (symlink swapped atomically, else a pointer file)."""
+    link = root / "latest"
+    temp = root / f".latest-{os.getpid()}"
+    try:
+        temp.unlink(missing_ok=True)
+        os.symlink(name, temp)
+        os.replace(temp, link)
+    except OSError:
+        write_atomic(root / "latest.txt", name.encode())
+
+
+def resolve_run(root: Path, name: str | None) -> Path:
+    """The run folder named `name` (a name under `root` or a path), or the latest run."""
+    if name:
+        candidate = Path(name)
+        path = candidate if candidate.is_dir() and (candidate / "config.json").exists() else root / name
+    elif (root / "latest").exists():
+        path = (root / "latest").resolve()
+    elif (root / "latest.txt").exists():
+        path = root / (root / "latest.txt").read_text().strip()
+    else:
+        raise InputError(f"no run to resume: {root}/latest does not exist (start one with `parts train`)")
+    if not (path / "config.json").exists():
+        raise InputError(f"{path} is not a run folder (no config.json)")
+    return path
+
+
+class BudgetLedger:
+    """Total and spent rollout budget (seconds of robot time), persisted in state.json.
+
+    Spent time is saved after every attempt and at least every `save_every_s` of charged
+    time, so a kill -9 loses at most that much of the accounting.
+    """
+
+    def __init__(self, path: Path, total_s: float, spent_s: float = 0.0, save_every_s: float = 1.0) -> None:
+        self.path = path
+        self.total_s = total_s
+        self.spent_s = spent_s
+        self.episodes = 0
+        self.save_every_s = save_every_s
+        self._saved_at = spent_s
+
+    @classmethod
+    def load(cls, path: Path) -> BudgetLedger:
+        state = read_json(path)
+        ledger = cls(path, float(state["total_s"]), float(state["spent_s"]))
+        ledger.episodes = int(state.get("episodes", 0))
+        return ledger
+
+    @property
+    def left_s(self) -> float:
+        return max(self.total_s - self.spent_s, 0.0)
+
+    @property
+    def exhausted(self) -> bool:
+        return self.spent_s >= self.total_s - 1e-9
+
+    def charge(self, seconds: float) -> None:
+        self.spent_s += seconds
+        if self.spent_s - self._saved_at >= self.save_every_s:
+            self.save()
+
+    def save(self) -> None:
+        write_json(self.path, {"total_s": self.total_s, "spent_s": self.spent_s, "episodes": self.episodes})
+        self._saved_at = self.spent_s
+
+
+def append_history(run_dir: Path, phase: dict[str, Any]) -> None:
+    """Add or replace (same `id`) one phase in history.json."""
+    path = run_dir / "history.json"
+    phases: list[dict[str, Any]] = read_json(path) if path.exists() else []
+    phases = [p for p in phases if p.get("id") != phase.get("id")] + [phase]
+    write_json(path, phases)

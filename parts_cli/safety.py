@@ -1,0 +1,197 @@
+"""The last guard on every command sent to a robot, from the robot's configuration.
+
+Whatever the base policy and the residuals say, each coordinate of the final command is
+checked in this order (in the spirit of HIL-SERL's safety box):
+
+1. NaN, infinite, or outside the coordinate's commandable range (the catalogue's
+   `low`/`high`): the coordinate holds its previous command;
+2. outside the workspace box of the robot configuration: clipped to the box;
+3. a change from the previous command larger than `max_step_change`: limited to it.
+
+An e-stop holds everything until released. With no previous command to hold (the first
+step) an invalid value holds the whole command: `GuardedCommand.action` is None and the
+caller sends nothing; otherwise a hold re-sends the previous command. Every change is reported (`GuardedCommand.corrections`).
+"""
+
+from __future__ import annotations
+
+import difflib
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from parts_cli.catalogue import TaskSpec
+from parts_cli.errors import InputError, PartsRuntimeError, Problem, ProblemList
+
+
+_REPORT_TOLERANCE = 1e-6  # changes smaller than float32 rounding are applied, not reported
+
+
+class SafetyConfig(BaseModel):
+    """Limits on the final command."""
+
+    model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True)
+
+    workspace: dict[str, tuple[float, float]] = Field(default_factory=dict)
+    """Per coordinate (e.g. `right.z`), the box [low, high] commands are clipped to."""
+    max_step_change: dict[str, float] = Field(default_factory=dict)
+    """Per coordinate, the largest change of the command from one control step to the next."""
+    max_consecutive_reset_failures: int = Field(3, ge=1)
+    """The run stops itself, everything saved, after this many reset failures in a row."""
+
+
+class RobotConfig(BaseModel):
+    """A robot's configuration as `parts robot serve --robot-config FILE` reads it."""
+
+    model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True)
+
+    name: str = "robot"
+    """A name for logs and reports."""
+    safety: SafetyConfig = Field(default_factory=SafetyConfig)
+    """The command guard's limits."""
+
+
+def load_robot_config(path: Path, spec: TaskSpec) -> RobotConfig:
+    """Read and check a robot configuration against the task's action coordinates."""
+    try:
+        raw = yaml.safe_load(path.read_text()) or {}
+        config = RobotConfig.model_validate(raw)
+    except (OSError, yaml.YAMLError) as error:
+        raise InputError(f"cannot read the robot configuration {path}: {error}") from None
+    except ValidationError as error:
+        problems = [
+            Problem(what=item["msg"], where=str(path), field=".".join(str(p) for p in item["loc"]))
+            for item in error.errors()
+        ]
+        raise InputError(f"invalid robot configuration {path}", problems) from None
+    check_safety(config.safety, spec, where=str(path))
+    return config
+
+
+def check_safety(safety: SafetyConfig, spec: TaskSpec, where: str = "") -> None:
+    """Every named coordinate exists; every box is ordered; every step limit is positive."""
+    problems = ProblemList()
+    names = spec.action_names()
+    for section, entries in (("workspace", safety.workspace), ("max_step_change", safety.max_step_change)):
+        for name in entries:
+            if name not in names:
+                close = difflib.get_close_matches(name, names, n=1)
+                hint = f"did you mean {close[0]}?" if close else f"coordinates: {', '.join(names)}"
+                problems.add(f"unknown action coordinate {name!r}", where=where, field=f"safety.{section}.{name}", hint=hint)
+    for name, (low, high) in safety.workspace.items():
+        if not low <= high:
+            problems.add(f"box low {low} exceeds high {high}", where=where, field=f"safety.workspace.{name}")
+    for name, limit in safety.max_step_change.items():
+        if not limit > 0:
+            problems.add("must be positive", where=where, field=f"safety.max_step_change.{name}")
+    problems.raise_if_any("the robot's safety limits do not fit the task's action coordinates")
+
+
+@dataclass
+class Correction:
+    """One coordinate the guard changed, and why."""
+
+    coordinate: str
+    reason: str  # "not_finite", "out_of_range", "workspace", "step_limit", "estop"
+    requested: float
+    sent: float
+
+
+@dataclass
+class GuardedCommand:
+    action: np.ndarray | None  # (A,) float32 to send; None: nothing to hold yet, send nothing
+    corrections: list[Correction] = field(default_factory=list)
+    held: bool = False  # the whole command was replaced by a hold (e-stop, or nothing valid)
+
+
+class CommandGuard:
+    """Checks each final command (A,) against the catalogue and the robot's safety limits."""
+
+    def __init__(self, spec: TaskSpec, safety: SafetyConfig | None = None) -> None:
+        safety = safety or SafetyConfig()
+        check_safety(safety, spec)
+        self.names = spec.action_names()
+        self.low = np.array([c.low for c in spec.actions], dtype=np.float64)
+        self.high = np.array([c.high for c in spec.actions], dtype=np.float64)
+        inf = np.full(len(self.names), np.inf)
+        self.box_low, self.box_high = -inf.copy(), inf.copy()
+        for name, (low, high) in safety.workspace.items():
+            index = self.names.index(name)
+            self.box_low[index], self.box_high[index] = low, high
+        self.max_change = inf.copy()
+        for name, limit in safety.max_step_change.items():
+            self.max_change[self.names.index(name)] = limit
+        self.previous: np.ndarray | None = None
+        self.stopped = False
+        self.counts: Counter[str] = Counter()  # corrections by reason, over the guard's life
+
+    def reset(self, current: np.ndarray | None = None) -> None:
+        """A new episode: `current` (A,) is the command the robot holds now, if known."""
+        self.previous = None if current is None else np.asarray(current, dtype=np.float64).copy()
+
+    def estop(self) -> None:
+        """Hold every command until `release()`."""
+        self.stopped = True
+
+    def release(self) -> None:
+        self.stopped = False
+
+    def check(self, action: np.ndarray) -> GuardedCommand:
+        requested = np.asarray(action, dtype=np.float64)
+        if requested.shape != (len(self.names),):
+            raise PartsRuntimeError(f"command has shape {requested.shape}, the robot takes ({len(self.names)},)")
+        if self.stopped:
+            return self._hold_all(requested, "estop")
+        invalid = ~np.isfinite(requested)
+        out_of_range = ~invalid & ((requested < self.low) | (requested > self.high))
+        if (invalid | out_of_range).any() and self.previous is None:
+            return self._hold_all(requested, "not_finite" if invalid.any() else "out_of_range")
+        sent = requested.copy()
+        reasons: dict[int, str] = {}
+        for mask, reason in ((invalid, "not_finite"), (out_of_range, "out_of_range")):
+            for index in np.flatnonzero(mask):
+                sent[index] = self.previous[index]  # type: ignore[index]
+                reasons[index] = reason
+        boxed = np.clip(sent, self.box_low, self.box_high)
+        for index in np.flatnonzero(np.abs(boxed - sent) > _REPORT_TOLERANCE):
+            reasons.setdefault(int(index), "workspace")
+        sent = boxed
+        if self.previous is not None:
+            limited = np.clip(sent, self.previous - self.max_change, self.previous + self.max_change)
+            for index in np.flatnonzero(np.abs(limited - sent) > _REPORT_TOLERANCE):
+                reasons.setdefault(int(index), "step_limit")
+            sent = limited
+        corrections = [
+            Correction(self.names[i], reason, float(requested[i]), float(sent[i])) for i, reason in sorted(reasons.items())
+        ]
+        self.counts.update(c.reason for c in corrections)
+        self.previous = sent
+        return GuardedCommand(sent.astype(np.float32), corrections)
+
+    def _hold_all(self, requested: np.ndarray, reason: str) -> GuardedCommand:
+        self.counts[reason] += 1
+        held = self.previous if self.previous is not None else np.full(len(self.names), np.nan)
+        corrections = [
+            Correction(name, reason, float(requested[i]), float(held[i])) for i, name in enumerate(self.names)
+        ]
+        action = None if self.previous is None else self.previous.astype(np.float32)
+        return GuardedCommand(action, corrections, held=True)
+
+
+class ResetFailureLimit:
+    """Counts reset failures in a row; the limit reached stops the run (a `PartsRuntimeError`)."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        self.in_a_row = 0
+
+    def record(self, ok: bool) -> None:
+        self.in_a_row = 0 if ok else self.in_a_row + 1
+        if self.in_a_row >= self.limit:
+            raise PartsRuntimeError(
+                f"stopping: {self.in_a_row} reset failures in a row (limit {self.limit}); everything so far is saved"
+            )

@@ -1,0 +1,104 @@
+"""The network edges: a robot behind `parts robot serve`, a base policy behind openpi.
+
+The runtime names its backend and base policy with one string each and calls:
+
+- `resolve_backend("sim" | "remote://HOST:PORT" | "module:Class", task)`
+- `resolve_base_policy(None | "bundled" | "ws://HOST:PORT" | CHECKPOINT, task_spec)`
+
+Link failures raise `parts_cli.serve.errors.LinkError` (a `PartsRuntimeError`): the
+runtime marks the attempt in progress as failed, never as a success.
+"""
+
+from __future__ import annotations
+
+import difflib
+import importlib
+import os
+from pathlib import Path
+from typing import Any
+
+from parts_cli.backends.protocol import Backend
+from parts_cli.catalogue import TaskSpec
+from parts_cli.errors import InputError, Problem
+from parts_cli.policy.protocol import BasePolicy
+from parts_cli.safety import CommandGuard
+
+TOKEN_ENV = "PARTS_ROBOT_TOKEN"
+BACKEND_FORMS = "sim, remote://HOST:PORT, or module:Class"
+
+__all__ = ["CommandGuard", "resolve_backend", "resolve_base_policy", "fetch_catalogue", "TOKEN_ENV"]
+
+
+def _import_backend_class(spec_str: str) -> type:
+    module_name, _, class_name = spec_str.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as error:
+        raise InputError(f"--backend {spec_str}: cannot import module {module_name!r} ({error})") from None
+    backend_class = getattr(module, class_name, None)
+    if not isinstance(backend_class, type):
+        names = [name for name in dir(module) if not name.startswith("_")]
+        close = difflib.get_close_matches(class_name, names, n=1)
+        hint = f"did you mean {close[0]}?" if close else "name a class that implements the backend protocol"
+        raise InputError(f"--backend {spec_str}: module {module_name} has no class {class_name!r} ({hint})")
+    return backend_class
+
+
+def resolve_backend(spec_str: str, task: str, *, token: str | None = None, **kw: Any) -> Backend:
+    """The backend named by `--backend`, running `task`.
+
+    `sim`: the MuJoCo sim (`kw` go to `SimBackend`). `remote://HOST:PORT`: a robot server,
+    authenticated with `token` (default: $PARTS_ROBOT_TOKEN); it must serve `task`.
+    `module:Class`: a class implementing the backend protocol, built as `Class(task=task, **kw)`.
+    """
+    if spec_str == "sim":
+        from parts_cli.backends.sim import SimBackend
+
+        return SimBackend(task, **kw)
+    if spec_str.startswith("remote://"):
+        from parts_cli.serve.remote_backend import connect_remote
+
+        backend = connect_remote(spec_str, token or os.environ.get(TOKEN_ENV), **kw)
+        if task and backend.spec.name != task:
+            backend.close()
+            raise InputError(f"--backend {spec_str} serves task {backend.spec.name!r}, not {task!r}")
+        return backend
+    if ":" in spec_str and "://" not in spec_str:
+        backend = _import_backend_class(spec_str)(task=task, **kw)
+        if not isinstance(backend, Backend):
+            raise InputError(f"--backend {spec_str}: the object does not implement the backend protocol")
+        return backend
+    raise InputError(
+        f"unknown backend {spec_str!r}", [Problem(what=f"expected {BACKEND_FORMS}", where="--backend")]
+    )
+
+
+def resolve_base_policy(spec_str: str | None, task_spec: TaskSpec, *, config: Path | None = None) -> BasePolicy:
+    """The base policy named by `--base-policy`.
+
+    None / `bundled`: the checkpoint shipped with the package. `ws://HOST:PORT`: a policy
+    served by openpi (or `parts base serve`), observations mapped by the YAML `config`
+    (see `parts_cli.serve.openpi_mapping`). Anything else: a checkpoint folder.
+    """
+    if spec_str is None or spec_str == "bundled":
+        from parts_cli.policy.base import load_base_policy
+
+        return load_base_policy(spec=task_spec)
+    if spec_str.startswith(("ws://", "wss://")):
+        from parts_cli.serve.openpi_client import connect_openpi_policy
+        from parts_cli.serve.openpi_mapping import load_mapping
+
+        return connect_openpi_policy(spec_str, task_spec, load_mapping(config))
+    from parts_cli.policy.base import load_base_policy
+
+    return load_base_policy(path=Path(spec_str), spec=task_spec)
+
+
+def fetch_catalogue(url: str, token: str | None = None) -> TaskSpec:
+    """The TaskSpec a robot server publishes (for `parts contract validate --backend remote://...`)."""
+    from parts_cli.serve.remote_backend import fetch_catalogue as fetch
+
+    token = token or os.environ.get(TOKEN_ENV)
+    if not token:
+        raise InputError(f"reading the catalogue of {url} needs the robot server's token (--token or ${TOKEN_ENV})")
+    return fetch(url, token)

@@ -1,0 +1,80 @@
+"""Running a websocket server in a background thread (tests, benchmarks) or in the foreground.
+
+Each connection gets its own thread (websockets' sync server); a handler that fails
+only ends its own connection. `GET /healthz` answers 200 without a websocket.
+"""
+
+from __future__ import annotations
+
+import http
+import threading
+from collections.abc import Callable
+
+from websockets.http11 import Request, Response
+from websockets.sync.server import Server, ServerConnection, serve
+
+from parts_cli.errors import PartsRuntimeError
+
+Handler = Callable[[ServerConnection], None]
+
+
+def _health(connection: ServerConnection, request: Request) -> Response | None:
+    if request.path == "/healthz":
+        return connection.respond(http.HTTPStatus.OK, "OK\n")
+    return None
+
+
+class HostedServer:
+    """A bound websocket server; `start()` serves in a daemon thread, `serve_forever()` here."""
+
+    def __init__(
+        self,
+        handler: Handler,
+        host: str,
+        port: int,
+        *,
+        max_frame_bytes: int | None,
+        ping_interval_s: float | None = 1.0,
+        ping_timeout_s: float | None = 3.0,
+    ) -> None:
+        try:
+            self._server: Server = serve(
+                handler,
+                host,
+                port,
+                compression=None,
+                max_size=max_frame_bytes,
+                ping_interval=ping_interval_s,
+                ping_timeout=ping_timeout_s,
+                close_timeout=1.0,
+                process_request=_health,
+                server_header=None,
+            )
+        except OSError as error:
+            raise PartsRuntimeError(f"cannot listen on {host}:{port}: {error.strerror or error}") from None
+        self.host = host
+        self.port = int(self._server.socket.getsockname()[1])
+        self._thread: threading.Thread | None = None
+
+    @property
+    def url(self) -> str:
+        return f"ws://{self.host}:{self.port}"
+
+    def start(self) -> HostedServer:
+        self._thread = threading.Thread(target=self._server.serve_forever, daemon=True, name="parts-server")
+        self._thread.start()
+        return self
+
+    def serve_forever(self) -> None:
+        self._server.serve_forever()
+
+    def stop(self) -> None:
+        self._server.shutdown()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+
+    def __enter__(self) -> HostedServer:
+        return self.start()
+
+    def __exit__(self, *_: object) -> None:
+        self.stop()

@@ -1,0 +1,103 @@
+"""The client side of one websocket link: connect, one binary frame out, one back.
+
+Every failure becomes a `LinkError` subclass naming the server and what went wrong:
+connection refused, no answer in time, the server closed the link, a text frame (the
+server's error message), or a frame that does not decode.
+"""
+
+from __future__ import annotations
+
+import inspect
+import socket
+from typing import Any
+
+import websockets
+from websockets.sync.client import ClientConnection, connect
+
+from parts_cli.errors import InputError, Problem
+from parts_cli.serve.errors import LinkError
+from parts_cli.serve.wire import WireError, pack, unpack_map
+
+# websockets >= 16 warns unless a direct (non-`with`) connection is asked for explicitly.
+_DIRECT = {"legacy": True} if "legacy" in inspect.signature(connect).parameters else {}
+
+
+def parse_ws_url(url: str, scheme_alias: str = "ws") -> str:
+    """`ws://host:port[/path]` (or `<alias>://host:port`) -> a ws:// URL; bad text is an input error."""
+    rest = url.split("://", 1)[1] if "://" in url else url
+    host, _, port = rest.partition("/")[0].rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise InputError(
+            f"not a server address: {url!r}", [Problem(what="expected HOST:PORT", hint=f"e.g. {scheme_alias}://127.0.0.1:8000")]
+        )
+    return f"ws://{rest}"
+
+
+def open_link(
+    url: str,
+    *,
+    error: type[LinkError],
+    what: str,
+    open_timeout_s: float = 10.0,
+    ping_interval_s: float | None = 1.0,
+    ping_timeout_s: float | None = 3.0,
+    max_frame_bytes: int | None = None,
+) -> ClientConnection:
+    """Connect to `url`; `what` names the server in messages ("the openpi policy server")."""
+    try:
+        return connect(
+            url,
+            compression=None,
+            max_size=max_frame_bytes,
+            open_timeout=open_timeout_s,
+            ping_interval=ping_interval_s,
+            ping_timeout=ping_timeout_s,
+            close_timeout=1.0,
+            proxy=None,
+            **_DIRECT,
+        )
+    except ConnectionRefusedError:
+        raise error(f"cannot reach {what} at {url}: connection refused (is it running?)") from None
+    except TimeoutError:
+        raise error(f"cannot reach {what} at {url}: no answer within {open_timeout_s:g} s") from None
+    except (OSError, socket.gaierror) as failure:
+        raise error(f"cannot reach {what} at {url}: {failure}") from None
+    except websockets.InvalidURI as failure:
+        raise InputError(f"not a websocket address: {url!r} ({failure})") from None
+    except websockets.InvalidHandshake as failure:
+        raise error(f"{what} at {url} refused the websocket handshake: {failure}") from None
+
+
+def receive(conn: ClientConnection, *, timeout_s: float | None, error: type[LinkError], what: str) -> dict[str, Any]:
+    """The next frame as a map; a text frame is the server's error."""
+    try:
+        frame = conn.recv(timeout=timeout_s)
+    except TimeoutError:
+        conn.close()
+        raise error(f"{what} did not answer within {timeout_s:g} s (link closed)") from None
+    except websockets.ConnectionClosed as closed:
+        raise error(f"{what} closed the link: {closed}") from None
+    if isinstance(frame, str):
+        last = frame.strip().splitlines()[-1] if frame.strip() else "(empty)"
+        raise error(f"{what} reported an error: {last}", [Problem(what=frame.strip(), where=what)])
+    try:
+        return unpack_map(frame)
+    except WireError as failure:
+        raise error(f"{what} sent a malformed frame: {failure}") from None
+
+
+def send(conn: ClientConnection, message: Any, *, error: type[LinkError], what: str) -> None:
+    try:
+        conn.send(pack(message))
+    except websockets.ConnectionClosed as closed:
+        raise error(f"{what} closed the link: {closed}") from None
+    except WireError as failure:
+        raise error(f"cannot encode a request for {what}: {failure}") from None
+
+
+def exchange(
+    conn: ClientConnection, message: Any, *, timeout_s: float | None, error: type[LinkError], what: str
+) -> dict[str, Any]:
+    """One request, one reply."""
+    send(conn, message, error=error, what=what)
+    return receive(conn, timeout_s=timeout_s, error=error, what=what)

@@ -1,0 +1,179 @@
+"""`--backend remote://HOST:PORT`: the backend protocol spoken to a `parts robot serve`.
+
+Each method is one request and one reply (see `robot_protocol`). A lost link, a silent
+server (heartbeat or reply timeout) or a backend failure on the robot is a
+`RobotLinkError`, so the runtime marks the attempt in progress failed; the next call
+reconnects (the robot server frees the robot as soon as the old link is gone).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from websockets.sync.client import ClientConnection
+
+from parts_cli.backends.protocol import Human, MotionResult, Observation, TaskReport
+from parts_cli.catalogue import TaskSpec
+from parts_cli.errors import InputError
+from parts_cli.safety import Correction
+from parts_cli.serve import robot_protocol as rp
+from parts_cli.serve.codec import motion_from_wire, observation_from_wire, plain, report_from_wire
+from parts_cli.serve.errors import RobotLinkError
+from parts_cli.serve.link import exchange, open_link, parse_ws_url
+from parts_cli.serve.wire import WireError
+
+WHAT = "the robot server"
+
+
+def _hello_spec(hello: dict[str, Any], url: str) -> TaskSpec:
+    if hello.get("protocol") != rp.PROTOCOL:
+        raise RobotLinkError(f"{WHAT} at {url} speaks protocol {hello.get('protocol')!r}, we speak {rp.PROTOCOL}")
+    try:
+        return TaskSpec.model_validate(hello.get("task"))
+    except ValueError as error:
+        raise RobotLinkError(f"{WHAT} at {url} sent a malformed catalogue: {error}") from None
+
+
+def _authenticated(url: str, token: str, role: str) -> tuple[ClientConnection, dict[str, Any]]:
+    conn = open_link(
+        url,
+        error=RobotLinkError,
+        what=WHAT,
+        ping_interval_s=rp.PING_INTERVAL_S,
+        ping_timeout_s=rp.PING_TIMEOUT_S,
+        max_frame_bytes=rp.MAX_REPLY_BYTES,
+    )
+    try:
+        hello = exchange(
+            conn, {"auth": token, "role": role, "protocol": rp.PROTOCOL}, timeout_s=rp.AUTH_TIMEOUT_S + 5,
+            error=RobotLinkError, what=WHAT,
+        )
+    except RobotLinkError:
+        conn.close()
+        raise
+    return conn, hello
+
+
+def fetch_catalogue(url: str, token: str) -> TaskSpec:
+    """The task catalogue (signals, action coordinates, primitives) a robot server publishes."""
+    address = parse_ws_url(url, "remote")
+    conn, hello = _authenticated(address, token, "catalogue")
+    conn.close()
+    return _hello_spec(hello, address)
+
+
+class RemoteHuman:
+    """The human at the robot (the server's backend's human: simulated in sim, else the operator)."""
+
+    def __init__(self, backend: RemoteBackend) -> None:
+        self._backend = backend
+        self.waited_s = 0.0  # time spent waiting for the human: not charged to the rollout budget
+
+    def label(self, subtask: str, evidence: dict[str, Any]) -> bool:
+        reply = self._backend.call("human_label", None, subtask=subtask, evidence=plain(evidence))
+        self.waited_s += float(reply.get("waited_s", 0.0))
+        return bool(reply["value"])
+
+    def restore_scene(self, subtask: str, reason: str) -> bool:
+        reply = self._backend.call("human_restore", None, subtask=subtask, reason=reason)
+        self.waited_s += float(reply.get("waited_s", 0.0))
+        return bool(reply["value"])
+
+
+class RemoteBackend:
+    """A `Backend` whose robot is behind `parts robot serve`."""
+
+    def __init__(self, url: str, token: str, *, timeout_s: float = 10.0, human: Human | None = None) -> None:
+        self.url = parse_ws_url(url, "remote")
+        self.timeout_s = timeout_s  # per reply, besides primitives (their budget) and humans (none)
+        self._token = token
+        self._conn: ClientConnection | None = None
+        self.hello: dict[str, Any] = {}
+        self.spec: TaskSpec = self._connect()
+        self.human: Human = human or RemoteHuman(self)
+        self.last_corrections: list[Correction] = []  # what the robot's guard changed last step
+        self.held = False
+
+    def _connect(self) -> TaskSpec:
+        self._conn, self.hello = _authenticated(self.url, self._token, "control")
+        return _hello_spec(self.hello, self.url)
+
+    def call(self, method: str, timeout_s: float | None, **args: Any) -> dict[str, Any]:
+        """One request; reconnects first when the previous link was lost."""
+        if self._conn is None:
+            spec = self._connect()
+            if spec != self.spec:
+                raise RobotLinkError(f"{WHAT} at {self.url} now serves another task ({spec.name})")
+        assert self._conn is not None
+        try:
+            reply = exchange(self._conn, {"call": method, "args": args}, timeout_s=timeout_s, error=RobotLinkError, what=WHAT)
+        except RobotLinkError as error:
+            if "closed the link" in error.message or "did not answer" in error.message:
+                self.close()
+            raise
+        if "value" not in reply:
+            raise RobotLinkError(f"{WHAT} sent a reply without a value to {method}")
+        return reply
+
+    def _value(self, method: str, timeout_s: float | None = None, **args: Any) -> Any:
+        return self.call(method, self.timeout_s if timeout_s is None else timeout_s, **args)["value"]
+
+    def _observation(self, raw: Any) -> Observation:
+        try:
+            return observation_from_wire(raw if isinstance(raw, dict) else {})
+        except WireError as error:
+            raise RobotLinkError(f"{WHAT} sent a malformed observation: {error}") from None
+
+    def reset(self, seed: int) -> Observation:
+        return self._observation(self._value("reset", 60.0, seed=int(seed)))
+
+    def observe(self) -> Observation:
+        return self._observation(self._value("observe"))
+
+    def step(self, action: np.ndarray) -> Observation:
+        value = self._value("step", action=np.asarray(action, dtype=np.float32))
+        self.held = bool(value.get("held", False))
+        self.last_corrections = [Correction(**c) for c in value.get("corrections", [])]
+        return self._observation(value.get("obs"))
+
+    def primitive(self, name: str, arm: str, max_steps: int, **params: float) -> MotionResult:
+        budget_s = max_steps / self.spec.control_hz * 3.0 + self.timeout_s
+        raw = self._value("primitive", budget_s, name=name, arm=arm, max_steps=int(max_steps), params=params)
+        try:
+            return motion_from_wire(raw)
+        except WireError as error:
+            raise RobotLinkError(f"{WHAT} sent a malformed motion result: {error}") from None
+
+    def restage(self, subtask: str, seed: int) -> Observation:
+        return self._observation(self._value("restage", 60.0, subtask=subtask, seed=int(seed)))
+
+    def robot_time(self) -> float:
+        return float(self._value("robot_time"))
+
+    def ground_truth(self, subtask: str, arm: str) -> bool | None:
+        value = self._value("ground_truth", subtask=subtask, arm=arm)
+        return None if value is None else bool(value)
+
+    def task_report(self) -> TaskReport:
+        try:
+            return report_from_wire(self._value("task_report"))
+        except WireError as error:
+            raise RobotLinkError(f"{WHAT} sent a malformed task report: {error}") from None
+
+    def estop(self, engaged: bool = True) -> None:
+        """Engage (or release) the robot server's e-stop: every command becomes a hold."""
+        self._value("estop", engaged=engaged)
+
+    def close(self) -> None:
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None
+
+
+def connect_remote(url: str, token: str | None, **kw: Any) -> RemoteBackend:
+    if not token:
+        raise InputError(
+            f"connecting to {url} needs the robot server's token (--token or PARTS_ROBOT_TOKEN)"
+        )
+    return RemoteBackend(url, token, **kw)

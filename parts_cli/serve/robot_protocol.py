@@ -1,0 +1,39 @@
+"""The robot server's protocol: the backend protocol as request/reply frames.
+
+    client                                   robot server
+      | -- {"auth": TOKEN, "role": "control"} --> |   first frame, within AUTH_TIMEOUT_S
+      | <-- hello: {"protocol", "task", "robot", "safety"} |   the TaskSpec catalogue + coordinates
+      | -- {"call": "step", "args": {"action": (A,)}} --> |
+      | <-- {"value": {...}} ---------------------------- |   one reply per request
+      | <-- text frame "bad_request: ..." --------------- |   an error; the link stays open
+      ...                                                |   (auth, busy: the server then closes)
+
+Frames are binary msgpack-numpy (`parts_cli.serve.wire`); a text frame is always an error,
+its first word the kind (`auth`, `busy`, `bad_request`, `backend`). Both sides send
+websocket pings every PING_INTERVAL_S and drop a peer that misses PING_TIMEOUT_S, so a
+dead peer is noticed within about 3 s; the robot then holds still.
+"""
+
+from __future__ import annotations
+
+PROTOCOL = 1
+PING_INTERVAL_S = 1.0
+PING_TIMEOUT_S = 2.0
+AUTH_TIMEOUT_S = 5.0
+MAX_REQUEST_BYTES = 1 << 20  # requests are small: an action, a primitive's parameters, evidence
+MAX_REPLY_BYTES = 64 << 20  # replies may carry camera images
+
+# method -> (argument names and the Python types they must have)
+METHODS: dict[str, dict[str, type | tuple[type, ...]]] = {
+    "reset": {"seed": int},
+    "observe": {},
+    "step": {},  # "action": an (A,) array, checked by the server
+    "primitive": {"name": str, "arm": str, "max_steps": int, "params": dict},
+    "restage": {"subtask": str, "seed": int},
+    "robot_time": {},
+    "ground_truth": {"subtask": str, "arm": str},
+    "task_report": {},
+    "human_label": {"subtask": str, "evidence": dict},
+    "human_restore": {"subtask": str, "reason": str},
+    "estop": {"engaged": bool},
+}

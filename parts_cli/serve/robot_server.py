@@ -1,0 +1,259 @@
+"""`parts robot serve`: one backend (a robot, or the sim) exposed over the network.
+
+See `robot_protocol` for the frames. One client controls the robot at a time; others
+may fetch the catalogue (`role: catalogue`). Every command passes the `CommandGuard` of
+the robot's configuration before the backend sees it. When the controlling client goes
+away (closed, killed, or silent past the heartbeat timeout) no further command is sent
+and the backend's optional `hold()` is called: the robot holds its last pose. A bad frame
+is answered with an error frame and never ends the server.
+"""
+
+from __future__ import annotations
+
+import hmac
+import logging
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+import numpy as np
+import websockets
+from websockets.sync.server import ServerConnection
+
+from parts_cli.backends.protocol import Backend
+from parts_cli.errors import InputError
+from parts_cli.safety import CommandGuard, RobotConfig
+from parts_cli.serve import robot_protocol as rp
+from parts_cli.serve.codec import motion_to_wire, observation_to_wire, plain, report_to_wire
+from parts_cli.serve.hosting import HostedServer
+from parts_cli.serve.wire import WireError, pack, unpack_map
+
+log = logging.getLogger("parts.robot_server")
+
+
+class BadRequest(Exception):
+    """A request the server refuses; answered with `bad_request: ...`."""
+
+
+def _arguments(method: str, raw: Any) -> dict[str, Any]:
+    if method not in rp.METHODS:
+        raise BadRequest(f"unknown method {method!r} (known: {', '.join(rp.METHODS)})")
+    if not isinstance(raw, dict):
+        raise BadRequest("'args' must be a map")
+    for name, kind in rp.METHODS[method].items():
+        value = raw.get(name)
+        bool_for_number = isinstance(value, bool) and kind is not bool
+        if not isinstance(value, kind) or bool_for_number:
+            raise BadRequest(f"{method}: argument {name!r} is missing or has the wrong type")
+    return raw
+
+
+class RobotService:
+    """The server's state: the backend, its guard, who controls it, what happened."""
+
+    def __init__(self, make_backend: Callable[[], Backend], token: str, config: RobotConfig | None = None) -> None:
+        if not token:
+            raise InputError("the robot server needs a token (--token or PARTS_ROBOT_TOKEN)")
+        # Every backend call runs on one thread, the one that built it: drivers and GL
+        # contexts (the sim's cameras) belong to the thread that made them.
+        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="robot")
+        self.backend: Backend = self._worker.submit(make_backend).result()
+        self.config = config or RobotConfig()
+        self.guard = CommandGuard(self.backend.spec, self.config.safety)
+        self.events: list[str] = []  # connections, refusals, holds: for the operator's log
+        self._token = token.encode()
+        self._control_lock = threading.Lock()  # who controls the robot
+        self._controller: ServerConnection | None = None
+        self._handlers: dict[str, Callable[[dict[str, Any]], Any]] = {
+            "reset": lambda a: self._reset(a["seed"]),
+            "observe": lambda a: observation_to_wire(self.backend.observe()),
+            "step": self._step,
+            "primitive": self._primitive,
+            "restage": lambda a: self._restage(a["subtask"], a["seed"]),
+            "robot_time": lambda a: float(self.backend.robot_time()),
+            "ground_truth": lambda a: self.backend.ground_truth(a["subtask"], a["arm"]),
+            "task_report": lambda a: report_to_wire(self.backend.task_report()),
+            "human_label": lambda a: bool(self.backend.human.label(a["subtask"], a["evidence"])),
+            "human_restore": lambda a: bool(self.backend.human.restore_scene(a["subtask"], a["reason"])),
+            "estop": self._estop,
+        }
+
+    @property
+    def controlled(self) -> bool:
+        return self._controller is not None
+
+    def hello(self) -> dict[str, Any]:
+        return {
+            "protocol": rp.PROTOCOL,
+            "task": self.backend.spec.model_dump(mode="json"),
+            "robot": self.config.name,
+            "safety": self.config.safety.model_dump(mode="json"),
+        }
+
+    def _note(self, event: str) -> None:
+        log.info(event)
+        self.events.append(event)
+
+    def _prime_guard(self) -> None:
+        """After a reset the guard's "previous command" is what the robot holds now, if it says."""
+        hold_command = getattr(self.backend, "hold_command", None)
+        self.guard.reset(hold_command() if callable(hold_command) else None)
+
+    def _reset(self, seed: int) -> dict[str, Any]:
+        obs = self.backend.reset(seed)
+        self._prime_guard()
+        return observation_to_wire(obs)
+
+    def _restage(self, subtask: str, seed: int) -> dict[str, Any]:
+        obs = self.backend.restage(subtask, seed)
+        self._prime_guard()
+        return observation_to_wire(obs)
+
+    def _primitive(self, args: dict[str, Any]) -> dict[str, Any]:
+        params = _floats(args["params"])
+        result = self.backend.primitive(args["name"], args["arm"], args["max_steps"], **params)
+        self._prime_guard()  # the primitive moved the robot: limit steps from where it is now
+        return motion_to_wire(result)
+
+    def _step(self, args: dict[str, Any]) -> dict[str, Any]:
+        action = args.get("action")
+        if not isinstance(action, np.ndarray) or action.shape != (len(self.backend.spec.actions),):
+            raise BadRequest(f"step: 'action' must be an array of shape ({len(self.backend.spec.actions)},)")
+        guarded = self.guard.check(action)
+        obs = self.backend.observe() if guarded.action is None else self.backend.step(guarded.action)
+        corrections = [plain(vars(c)) for c in guarded.corrections]
+        return {"obs": observation_to_wire(obs), "corrections": corrections, "held": guarded.held}
+
+    def _estop(self, args: dict[str, Any]) -> bool:
+        if args["engaged"]:
+            self.guard.estop()
+            self._note("e-stop engaged by the client")
+        else:
+            self.guard.release()
+        return self.guard.stopped
+
+    def call(self, request: dict[str, Any]) -> dict[str, Any]:
+        """Run one request; the reply map. Raises BadRequest, or what the backend raised."""
+        method = request.get("call")
+        if not isinstance(method, str):
+            raise BadRequest("a request is a map with 'call' (the method) and 'args'")
+        args = _arguments(method, request.get("args", {}))
+        started = time.perf_counter()
+        value = self._worker.submit(self._handlers[method], args).result()
+        elapsed = time.perf_counter() - started
+        reply: dict[str, Any] = {"value": value}
+        if method.startswith("human_"):
+            reply["waited_s"] = elapsed  # time with the operator, not robot rollout time
+        return reply
+
+    def authenticate(self, conn: ServerConnection) -> str | None:
+        """The client's role after a valid auth frame; None (and the link closed) otherwise."""
+        try:
+            frame = conn.recv(timeout=rp.AUTH_TIMEOUT_S)
+            request = unpack_map(frame) if isinstance(frame, bytes) else {}
+        except (TimeoutError, WireError):
+            request = {}
+        token = request.get("auth")
+        role = request.get("role", "control")
+        if not isinstance(token, str) or not hmac.compare_digest(token.encode(), self._token):
+            self._note(f"refused {conn.remote_address}: missing or wrong token")
+            _refuse(conn, "auth: missing or wrong token", 1008)
+            return None
+        if role not in ("control", "catalogue"):
+            _refuse(conn, f"bad_request: unknown role {role!r}", 1008)
+            return None
+        with self._control_lock:
+            if role == "control" and self._controller is not None:
+                _refuse(conn, "busy: another client controls this robot", 1013)
+                return None
+            if role == "control":
+                self._controller = conn
+        conn.send(pack(self.hello()))
+        return str(role)
+
+    def handle(self, conn: ServerConnection) -> None:
+        """One client, from auth to goodbye; nothing it sends can end the server."""
+        try:
+            role = self.authenticate(conn)
+        except websockets.ConnectionClosed:
+            return
+        if role is None:
+            return
+        if role == "catalogue":
+            conn.close()
+            return
+        address = conn.remote_address
+        self._note(f"client {address} controls the robot")
+        try:
+            self._serve(conn)
+        except websockets.ConnectionClosed:
+            pass  # killed, or silent past the heartbeat timeout
+        finally:
+            self._let_go(conn, address)
+
+    def _serve(self, conn: ServerConnection) -> None:
+        for frame in conn:  # ends when the link closes or the heartbeat times out
+            try:
+                if isinstance(frame, str):
+                    raise BadRequest("expected a binary frame")
+                reply = self.call(unpack_map(frame))
+                conn.send(pack(reply))
+            except (BadRequest, WireError) as error:
+                conn.send(f"bad_request: {error}")
+            except Exception as error:  # a backend failure is the client's to handle
+                log.exception("backend call failed")
+                conn.send(f"backend: {type(error).__name__}: {error}")
+
+    def _let_go(self, conn: ServerConnection, address: Any) -> None:
+        with self._control_lock:
+            if self._controller is not conn:
+                return
+            self._controller = None
+        hold = getattr(self.backend, "hold", None)
+        if callable(hold):
+            self._worker.submit(hold).result()
+        self._note(f"client {address} left: holding still, no further commands")
+
+    def close(self) -> None:
+        """Close the backend (on its own thread) and stop the worker."""
+        self._worker.submit(self.backend.close).result()
+        self._worker.shutdown()
+
+
+def _floats(params: dict[str, Any]) -> dict[str, float]:
+    try:
+        return {str(name): float(value) for name, value in params.items()}
+    except (TypeError, ValueError) as error:
+        raise BadRequest("primitive: 'params' must map names to numbers") from error
+
+
+def _refuse(conn: ServerConnection, message: str, code: int) -> None:
+    try:
+        conn.send(message)
+        conn.close(code=code, reason=message.split(":")[0])
+    except websockets.ConnectionClosed:
+        pass
+
+
+def host_robot(
+    make_backend: Callable[[], Backend],
+    token: str,
+    *,
+    host: str = "127.0.0.1",
+    port: int = 0,
+    config: RobotConfig | None = None,
+    max_frame_bytes: int = rp.MAX_REQUEST_BYTES,
+) -> tuple[HostedServer, RobotService]:
+    """A bound (not yet started) robot server and its service state."""
+    service = RobotService(make_backend, token, config)
+    server = HostedServer(
+        service.handle,
+        host,
+        port,
+        max_frame_bytes=max_frame_bytes,
+        ping_interval_s=rp.PING_INTERVAL_S,
+        ping_timeout_s=rp.PING_TIMEOUT_S,
+    )
+    return server, service

@@ -1,0 +1,211 @@
+"""The flow-matching base policy: learning, sampling, noise steering, checkpoints, CLI errors."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+from typer.testing import CliRunner
+
+from parts_cli.backends.protocol import Observation
+from parts_cli.catalogue import arm_actions
+from parts_cli.cli.app import app
+from parts_cli.errors import InputError
+from parts_cli.policy.base import FlowBasePolicy, load_base_policy, save_checkpoint
+from parts_cli.policy.base_data import load_demos
+from parts_cli.policy.base_model import FlowPolicyConfig, FlowPolicyNet
+from parts_cli.policy.base_train import BaseTrainConfig, train_base_policy
+from parts_cli.policy.protocol import BasePolicy
+from parts_cli.tasks import get_task_spec
+
+SPEC = get_task_spec("lego_sort")
+TINY = BaseTrainConfig(
+    chunk_size=4,
+    execute_steps=2,
+    feature_dim=16,
+    encoder_hidden=32,
+    head_hidden=64,
+    flow_steps=4,
+    epochs=40,
+    batch_size=64,
+    learning_rate=3e-3,
+    threads=1,
+)
+
+
+def write_synthetic_demos(folder: Path, episodes: int = 3, steps: int = 120) -> Path:
+    """Demonstrations in the recorder's format: actions follow the observation."""
+    rng = np.random.default_rng(0)
+    folder.mkdir(parents=True)
+    for index in range(episodes):
+        policy_input = rng.normal(size=(steps, 8)).astype(np.float32)
+        proprio = rng.normal(scale=0.05, size=(steps, 6)).astype(np.float32)
+        actions = np.zeros((steps, 5), dtype=np.float32)
+        actions[:, :3] = proprio[:, :3] + 0.02 * policy_input[:, :3]
+        actions[:, 4] = (policy_input[:, 3] > 0).astype(np.float32)  # gripper: open or closed
+        np.savez(
+            folder / f"episode_{index:03d}.npz",
+            policy_input=policy_input,
+            actions=actions,
+            proprio=proprio,
+            time=np.arange(steps) / 30.0,
+        )
+    meta = {
+        "task": "lego_sort",
+        "action_names": SPEC.action_names(),
+        "control_hz": 30.0,
+        "seeds": [0, 1, 2],
+    }
+    (folder / "meta.json").write_text(json.dumps(meta))
+    return folder
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[FlowBasePolicy, Path, list[float]]:
+    root = tmp_path_factory.mktemp("base")
+    demos = load_demos(write_synthetic_demos(root / "demos"))
+    losses: list[float] = []
+    net, config = train_base_policy(
+        demos, SPEC, TINY, on_progress=lambda state: losses.append(state.loss)
+    )
+    checkpoint = save_checkpoint(config, net, root / "checkpoint")
+    return FlowBasePolicy(config, net), checkpoint, losses
+
+
+def observation(policy: FlowBasePolicy, seed: int = 0) -> Observation:
+    rng = np.random.default_rng(seed)
+    return Observation(
+        time=0.0,
+        proprio=rng.normal(scale=0.05, size=6).astype(np.float32),
+        signals={},
+        signal_times={},
+        policy_input=rng.normal(size=8).astype(np.float32),
+    )
+
+
+def test_flow_matching_loss_falls() -> None:
+    torch.manual_seed(0)
+    net = FlowPolicyNet(
+        FlowPolicyConfig(
+            observation_dim=3,
+            action_dim=2,
+            chunk_size=4,
+            feature_dim=8,
+            encoder_hidden=32,
+            head_hidden=64,
+        )
+    )
+    observations = torch.randn(512, 3)
+    chunks = observations[:, None, :2].repeat(1, 4, 1) * 0.5  # (B, C, A), a function of o
+    generator = torch.Generator().manual_seed(1)
+
+    def held_out_loss() -> float:
+        with torch.no_grad():
+            return float(net.flow_loss(observations, chunks, torch.Generator().manual_seed(7))[0])
+
+    before = held_out_loss()
+    optimizer = torch.optim.Adam(net.parameters(), lr=3e-3)
+    for _ in range(300):
+        loss, info = net.flow_loss(observations[:128], chunks[:128], generator)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    assert info["flow_loss"] > 0
+    assert held_out_loss() < 0.5 * before
+
+
+def test_training_on_demonstrations_reduces_loss(
+    trained: tuple[FlowBasePolicy, Path, list[float]],
+) -> None:
+    _, _, losses = trained
+    assert losses[-1] < 0.8 * losses[0]
+
+
+def test_infer_shapes_and_finite(trained: tuple[FlowBasePolicy, Path, list[float]]) -> None:
+    policy, _, _ = trained
+    assert isinstance(policy, BasePolicy)
+    chunk = policy.infer(observation(policy))
+    assert chunk.actions.shape == (policy.chunk_size, policy.action_dim) == (4, 5)
+    assert chunk.features.shape == (policy.feature_dim,) == (16,)
+    assert np.isfinite(chunk.actions).all() and np.isfinite(chunk.features).all()
+    assert chunk.actions.dtype == np.float32 and chunk.infer_ms > 0
+    low = np.array([c.low for c in SPEC.actions])
+    high = np.array([c.high for c in SPEC.actions])
+    assert (chunk.actions >= low).all() and (chunk.actions <= high).all()
+
+
+def test_noise_steers_the_chunk(trained: tuple[FlowBasePolicy, Path, list[float]]) -> None:
+    policy, _, _ = trained
+    obs = observation(policy)
+    noise = np.random.default_rng(3).standard_normal((4, 5)).astype(np.float32)
+    first, again = policy.infer(obs, noise), policy.infer(obs, noise.copy())
+    other = policy.infer(obs, -noise)
+    np.testing.assert_array_equal(first.actions, again.actions)
+    np.testing.assert_array_equal(first.features, other.features)  # z depends on o only
+    assert np.abs(first.actions - other.actions).max() > 1e-4
+    with pytest.raises(InputError):
+        policy.infer(obs, np.zeros((3, 5), dtype=np.float32))
+
+
+def test_checkpoint_round_trip_without_pickle(
+    trained: tuple[FlowBasePolicy, Path, list[float]],
+) -> None:
+    policy, checkpoint, _ = trained
+    assert sorted(p.name for p in checkpoint.iterdir()) == ["config.json", "weights.safetensors"]
+    assert load_file(str(checkpoint / "weights.safetensors"))  # plain tensors, no pickle
+    config = json.loads((checkpoint / "config.json").read_text())
+    assert (
+        config["network"]["chunk_size"] == 4
+        and config["execute_steps"] == 2
+        and config["control_hz"] == 30.0
+    )
+    loaded = load_base_policy(checkpoint, SPEC)
+    obs, noise = observation(policy, 5), np.ones((4, 5), dtype=np.float32)
+    np.testing.assert_allclose(
+        loaded.infer(obs, noise).actions, policy.infer(obs, noise).actions, atol=1e-6
+    )
+
+
+def test_mismatched_action_space_is_rejected(
+    trained: tuple[FlowBasePolicy, Path, list[float]], tmp_path: Path
+) -> None:
+    _, checkpoint, _ = trained
+    bimanual = SPEC.model_copy(
+        update={"arms": ("left", "right"), "actions": arm_actions("left") + arm_actions("right")}
+    )
+    with pytest.raises(InputError, match="action space"):
+        load_base_policy(checkpoint, bimanual)
+    renamed = tmp_path / "renamed"
+    shutil.copytree(checkpoint, renamed)
+    config = json.loads((renamed / "config.json").read_text())
+    config["action_names"][-1] = "right.grip"
+    (renamed / "config.json").write_text(json.dumps(config))
+    result = CliRunner().invoke(app, ["base", "info", str(renamed), "--task", "lego_sort"])
+    assert result.exit_code == 2
+    assert "action space" in result.output and "Traceback" not in result.output
+
+
+def test_train_rejects_missing_or_malformed_demos(tmp_path: Path) -> None:
+    runner = CliRunner()
+    out = tmp_path / "ckpt"
+    missing = runner.invoke(
+        app, ["base", "train", "--demos", str(tmp_path / "nope"), "--out", str(out)]
+    )
+    assert missing.exit_code == 2 and "does not exist" in missing.output
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (empty / "meta.json").write_text(json.dumps({"action_names": SPEC.action_names()}))
+    assert (
+        runner.invoke(app, ["base", "train", "--demos", str(empty), "--out", str(out)]).exit_code
+        == 2
+    )
+    bad = write_synthetic_demos(tmp_path / "bad", episodes=1)
+    np.savez(bad / "episode_000.npz", actions=np.zeros((5, 5)))  # no policy_input / proprio
+    result = runner.invoke(app, ["base", "train", "--demos", str(bad), "--out", str(out)])
+    assert result.exit_code == 2 and "policy_input" in result.output
+    assert not out.exists() and list(tmp_path.glob(".ckpt*")) == []

@@ -1,0 +1,217 @@
+"""The openpi protocol over loopback: wire format, our server, our client, failures."""
+
+from __future__ import annotations
+
+import socket
+import threading
+
+import msgpack
+import numpy as np
+import pytest
+from websockets.sync.server import ServerConnection
+
+from parts_cli.backends.protocol import Observation
+from parts_cli.errors import InputError
+from parts_cli.policy.protocol import BaseChunk
+from parts_cli.serve.errors import PolicyServerError
+from parts_cli.serve.hosting import HostedServer
+from parts_cli.serve.openpi_client import OpenPIClient, connect_openpi_policy
+from parts_cli.serve.openpi_mapping import (
+    OpenPIMapping,
+    StateField,
+    build_request,
+    load_mapping,
+    resize_with_pad,
+)
+from parts_cli.serve.policy_server import host_policy
+from parts_cli.serve.wire import WireError, pack, unpack
+from parts_cli.tasks import get_task_spec
+
+SPEC = get_task_spec("lego_sort")
+
+
+class EchoPolicy:
+    """A tiny deterministic BasePolicy: the chunk repeats the proprio's first 5 entries."""
+
+    chunk_size = 4
+    execute_steps = 2
+    feature_dim = 3
+    action_dim = 5
+
+    def reset(self) -> None:
+        pass
+
+    def infer(self, obs: Observation, noise: np.ndarray | None = None) -> BaseChunk:
+        if obs.info.get("explode"):
+            raise RuntimeError("policy exploded on purpose")
+        actions = np.tile(obs.proprio[:5], (self.chunk_size, 1)).astype(np.float32)
+        if noise is not None:
+            actions = actions + noise
+        features = np.array([obs.time, obs.signals.get("ee.z", 0.0), len(obs.images)], dtype=np.float32)
+        return BaseChunk(actions=actions, features=features, infer_ms=0.1)
+
+
+def observation(images: int = 0, **info: object) -> Observation:
+    rng = np.random.default_rng(0)
+    return Observation(
+        time=1.25,
+        proprio=rng.standard_normal(6).astype(np.float32),
+        signals={"ee.z": 0.125, "wrist.brick_held": 1.0},
+        signal_times={"ee.z": 1.25, "wrist.brick_held": 1.2},
+        images={f"cam{i}": rng.integers(0, 255, (96, 128, 3), dtype=np.uint8) for i in range(images)},
+        policy_input=rng.standard_normal(9).astype(np.float32),
+        info=dict(info),
+    )
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def test_wire_matches_openpi_encoding_and_is_bit_exact() -> None:
+    array = np.arange(12, dtype="<f4").reshape(3, 4) / 7
+    frame = pack({"a": array, "s": np.int64(-3)})
+    raw = msgpack.unpackb(frame, raw=False, strict_map_key=False)  # no object hook: the bare layout
+    assert raw["a"] == {b"__ndarray__": True, b"data": array.tobytes(), b"dtype": "<f4", b"shape": [3, 4]}
+    assert raw["s"] == {b"__npgeneric__": True, b"data": -3, b"dtype": "<i8"}
+    back = unpack(frame)
+    assert back["a"].dtype == array.dtype and back["a"].tobytes() == array.tobytes()
+    assert back["s"] == np.int64(-3) and isinstance(back["s"], np.int64)
+
+
+@pytest.mark.parametrize(
+    "forged",
+    [
+        {b"__ndarray__": True, b"data": b"\x00" * 7, b"dtype": "<f4", b"shape": [2]},
+        {b"__ndarray__": True, b"data": b"", b"dtype": "|O", b"shape": [0]},
+        {b"__ndarray__": True, b"data": b"", b"dtype": "nonsense", b"shape": [0]},
+        {b"__ndarray__": True, b"data": b"", b"dtype": "<f4", b"shape": [-1]},
+    ],
+)
+def test_wire_refuses_forged_arrays(forged: dict) -> None:
+    with pytest.raises(WireError):
+        unpack(msgpack.packb({"x": forged}, use_bin_type=True))
+    with pytest.raises(WireError):
+        unpack(b"\xc1\xff garbage")
+
+
+def test_round_trip_through_loopback_server_is_bit_exact() -> None:
+    policy = EchoPolicy()
+    obs = observation(images=2)
+    with host_policy(policy, task="lego_sort") as server:
+        remote = connect_openpi_policy(server.url, SPEC, load_mapping(None))
+        assert (remote.chunk_size, remote.execute_steps, remote.feature_dim) == (4, 2, 3)
+        noise = np.random.default_rng(1).standard_normal((4, 5)).astype(np.float32)
+        got = remote.infer(obs, noise)
+        want = policy.infer(obs, noise)
+        assert got.actions.tobytes() == want.actions.tobytes()
+        assert got.features.tobytes() == want.features.tobytes()
+        assert got.infer_ms > 0.0  # the server's reported inference time
+        remote.close()
+
+
+def test_policy_exception_arrives_as_text_frame_error() -> None:
+    with host_policy(EchoPolicy()) as server:
+        remote = connect_openpi_policy(server.url, SPEC, load_mapping(None))
+        with pytest.raises(PolicyServerError, match="policy exploded on purpose"):
+            remote.infer(observation(explode=True))
+        # the link reopens on the next query, and the server still serves
+        assert remote.infer(observation()).actions.shape == (4, 5)
+
+
+def test_refused_connection_is_a_clear_error() -> None:
+    port = free_port()
+    with pytest.raises(PolicyServerError, match=rf"127.0.0.1:{port}: connection refused"):
+        OpenPIClient(f"ws://127.0.0.1:{port}")
+
+
+def openpi_style_server(reply_actions: np.ndarray, *, silent: bool = False) -> HostedServer:
+    """A server that answers like openpi's (empty metadata, no embedding) with fixed actions."""
+    requests: list[dict] = []
+    release = threading.Event()
+
+    def handler(conn: ServerConnection) -> None:
+        conn.send(pack({}))
+        for frame in conn:
+            requests.append(unpack(frame))
+            if silent and len(requests) > 1:
+                release.wait(5.0)
+            conn.send(pack({"actions": reply_actions, "server_timing": {"infer_ms": 12.5}}))
+
+    server = HostedServer(handler, "127.0.0.1", 0, max_frame_bytes=None)
+    server.requests = requests  # type: ignore[attr-defined]
+    server.release = release  # type: ignore[attr-defined]
+    return server
+
+
+def droid_like_mapping(**changes: object) -> OpenPIMapping:
+    base = OpenPIMapping(
+        preset="custom",
+        state=[StateField(key="observation/state", size=8)],
+        images={"observation/image": "cam0", "nested.wrist": "cam1"},
+        prompt="sort the bricks",
+    )
+    return base.model_copy(update=changes)
+
+
+def test_openpi_style_server_chunk_read_not_assumed_and_fallback_features() -> None:
+    actions = np.linspace(0, 1, 7 * 5, dtype=np.float32).reshape(7, 5)
+    with openpi_style_server(actions) as server:
+        remote = connect_openpi_policy(server.url, SPEC, droid_like_mapping())
+        assert remote.chunk_size == 7 and remote.execute_steps == 7  # read from the probe reply
+        chunk = remote.infer(observation(images=2))
+        assert chunk.actions.tobytes() == actions.tobytes() and chunk.infer_ms == 12.5
+        assert chunk.features.shape == (remote.feature_dim,) == (8 + 2 * 5 + 2 * 48,)
+        request = server.requests[-1]  # type: ignore[attr-defined]
+        assert request["observation/image"].shape == (224, 224, 3)
+        assert request["observation/image"].dtype == np.uint8
+        assert request["nested"]["wrist"].shape == (224, 224, 3)
+        assert request["prompt"] == "sort the bricks"
+        assert request["observation/state"].shape == (8,)
+
+
+def test_wrong_action_dimension_and_timeout_are_clear_errors() -> None:
+    with openpi_style_server(np.zeros((5, 8), dtype=np.float32)) as server, pytest.raises(
+        PolicyServerError, match=r"wrong action dimension: actions have shape \(5, 8\)"
+    ):
+        connect_openpi_policy(server.url, SPEC, droid_like_mapping())
+    with openpi_style_server(np.zeros((5, 8), dtype=np.float32)) as server:
+        remote = connect_openpi_policy(server.url, SPEC, droid_like_mapping(action_columns=[0, 1, 2, 3, 7]))
+        assert remote.infer(observation(images=2)).actions.shape == (5, 5)
+    with openpi_style_server(np.zeros((5, 5), dtype=np.float32), silent=True) as server:
+        remote = connect_openpi_policy(server.url, SPEC, droid_like_mapping(timeout_s=0.3))
+        with pytest.raises(PolicyServerError, match="did not answer within 0.3 s"):
+            remote.infer(observation(images=2))
+        server.release.set()  # type: ignore[attr-defined]
+
+
+def test_dead_server_mid_run_is_a_clear_error() -> None:
+    server = host_policy(EchoPolicy()).start()
+    remote = connect_openpi_policy(server.url, SPEC, load_mapping(None))
+    server.stop()
+    with pytest.raises(PolicyServerError):
+        for _ in range(3):  # the listening socket closes at once; the open link on the next query
+            remote.infer(observation())
+            remote.client.close()
+
+
+def test_resize_with_pad_keeps_aspect_and_mapping_file_errors(tmp_path) -> None:
+    image = np.full((100, 200, 3), 255, dtype=np.uint8)
+    padded = resize_with_pad(image, 224)
+    assert padded.shape == (224, 224, 3)
+    assert padded[0, 0].tolist() == [0, 0, 0] and padded[112, 112].tolist() == [255, 255, 255]
+    assert padded[56:168, :].min() == 255 and padded[:55].max() == 0
+    config = tmp_path / "map.yaml"
+    config.write_text("preset: droid\nimage_size: -3\n")
+    with pytest.raises(InputError) as error:
+        load_mapping(config)
+    assert error.value.problems[0].field == "image_size"
+    config.write_text("preset: aloha\nprompt: fold\n")
+    mapping = load_mapping(config)
+    assert mapping.channels_first and mapping.prompt == "fold"
+    obs = observation()
+    obs.images = {name: np.zeros((48, 64, 3), np.uint8) for name in ("cam_high", "cam_left_wrist", "cam_right_wrist")}
+    request = build_request(obs, mapping)
+    assert request["images"]["cam_high"].shape == (3, 224, 224) and request["state"].shape == (14,)

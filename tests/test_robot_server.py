@@ -1,0 +1,159 @@
+"""The robot server over loopback with the real MuJoCo sim behind it."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco
+
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+from websockets.sync.client import connect
+
+from parts_cli.backends.protocol import Backend
+from parts_cli.backends.sim import SimBackend
+from parts_cli.safety import RobotConfig, SafetyConfig
+from parts_cli.serve import fetch_catalogue, resolve_backend
+from parts_cli.serve.errors import RobotLinkError
+from parts_cli.serve.remote_backend import RemoteBackend
+from parts_cli.serve.robot_server import RobotService, host_robot
+from parts_cli.serve.wire import pack, unpack
+
+TOKEN = "s3cret-token"
+
+
+@pytest.fixture
+def served() -> Iterator[tuple[str, RobotService, SimBackend]]:
+    config = RobotConfig(safety=SafetyConfig(workspace={"right.z": (0.02, 0.5)}, max_step_change={"right.x": 0.01}))
+    server, service = host_robot(lambda: SimBackend("lego_sort"), TOKEN, config=config)
+    with server:
+        yield f"remote://127.0.0.1:{server.port}", service, service.backend  # type: ignore[misc]
+    service.close()
+
+
+def raw_client(url: str):
+    return connect(url.replace("remote://", "ws://"), compression=None, proxy=None, max_size=None)
+
+
+def wait_until(condition, timeout_s: float) -> float:
+    started = time.monotonic()
+    while not condition():
+        if time.monotonic() - started > timeout_s:
+            raise AssertionError(f"not within {timeout_s} s")
+        time.sleep(0.02)
+    return time.monotonic() - started
+
+
+def test_remote_backend_round_trip_matches_the_sim(served) -> None:
+    url, service, sim = served
+    robot = resolve_backend(url, "lego_sort", token=TOKEN)
+    assert isinstance(robot, Backend)
+    assert robot.spec == sim.spec and fetch_catalogue(url, TOKEN) == sim.spec
+    obs = robot.reset(3)
+    assert obs.proprio.tobytes() == sim.observe().proprio.tobytes()
+    assert obs.policy_input is not None and obs.policy_input.shape == (17,)
+    command = sim.hold_command()
+    command[2] = 0.0  # below the workspace box: clipped to 0.02
+    command[0] += 0.2  # a jump: limited to 0.01 per step
+    after = robot.step(command)
+    reasons = {c.coordinate: c.reason for c in robot.last_corrections}
+    assert reasons == {"right.z": "workspace", "right.x": "step_limit"}
+    assert sim.hold_command()[2] == pytest.approx(0.02) and after.time == pytest.approx(1 / 30)
+    assert robot.primitive("open", "right", 30).ok in (True, False)
+    assert robot.robot_time() == pytest.approx(sim.robot_time())
+    assert robot.task_report().stages == sim.task_report().stages
+    assert robot.ground_truth("grasp", "right") == sim.ground_truth("grasp", "right")
+    nan = np.full(5, np.nan, dtype=np.float32)
+    robot.step(nan)
+    assert robot.held is False and {c.reason for c in robot.last_corrections} == {"not_finite"}
+    robot.close()
+
+
+def test_wrong_or_missing_token_is_refused(served) -> None:
+    url, service, _ = served
+    with pytest.raises(RobotLinkError, match="auth: missing or wrong token"):
+        RemoteBackend(url, "wrong")
+    with raw_client(url) as conn:
+        conn.send(pack({"call": "observe", "args": {}}))  # no auth frame first
+        assert conn.recv(timeout=2).startswith("auth:")
+    assert not service.controlled and sum("refused" in e for e in service.events) == 2
+
+
+def test_garbage_and_oversize_frames_refused_while_good_client_works(served) -> None:
+    url, service, sim = served
+    good = RemoteBackend(url, TOKEN)
+    good.reset(0)
+    with raw_client(url) as stranger:  # unauthenticated garbage
+        stranger.send(b"\xc1\xc1\xc1 not msgpack")
+        assert stranger.recv(timeout=2).startswith("auth:")
+    with raw_client(url) as huge:  # 2 MiB first frame: over the 1 MiB request limit
+        huge.send(b"\x00" * (2 << 20))
+        with pytest.raises(Exception):
+            huge.recv(timeout=2)
+        assert huge.close_code == 1009
+    with raw_client(url) as second:  # authenticated, but the robot is taken
+        second.send(pack({"auth": TOKEN}))
+        assert second.recv(timeout=2).startswith("busy:")
+    for _ in range(5):
+        good.step(sim.hold_command())
+    assert good.robot_time() == pytest.approx(5 / 30)
+    good.close()
+    wait_until(lambda: not service.controlled, 2.0)
+    with raw_client(url) as controller:  # malformed requests from the controller: error frames, link open
+        controller.send(pack({"auth": TOKEN}))
+        assert unpack(controller.recv(timeout=2))["task"]["name"] == "lego_sort"
+        for bad in (b"\x93\x01", pack({"call": "fly", "args": {}}), pack({"call": "step", "args": {"action": 3}})):
+            controller.send(bad)
+            assert controller.recv(timeout=2).startswith("bad_request:")
+        controller.send(pack({"call": "robot_time", "args": {}}))
+        assert unpack(controller.recv(timeout=2))["value"] == pytest.approx(5 / 30)
+
+
+CLIENT = textwrap.dedent(
+    """
+    import sys
+    from parts_cli.serve.remote_backend import RemoteBackend
+    robot = RemoteBackend(sys.argv[1], sys.argv[2])
+    robot.reset(1)
+    while True:
+        robot.step(robot.observe().proprio[:5])
+        print("stepping", flush=True)
+    """
+)
+
+
+def client_process(url: str) -> subprocess.Popen:
+    process = subprocess.Popen(
+        [sys.executable, "-c", CLIENT, url, TOKEN], stdout=subprocess.PIPE, text=True, env=dict(os.environ)
+    )
+    assert process.stdout is not None and process.stdout.readline().strip() == "stepping"
+    return process
+
+
+@pytest.mark.parametrize("how", ["kill", "freeze"])
+def test_client_gone_mid_attempt_leaves_server_serving_and_robot_still(served, how: str) -> None:
+    url, service, sim = served
+    process = client_process(url)
+    assert service.controlled
+    process.send_signal(signal.SIGKILL if how == "kill" else signal.SIGSTOP)
+    try:
+        noticed = wait_until(lambda: not service.controlled, 5.0)  # heartbeat: within a few seconds
+        assert noticed < (1.0 if how == "kill" else 4.5)
+        frozen_at = sim.robot_time()
+        time.sleep(0.2)
+        assert sim.robot_time() == frozen_at  # no command reaches the robot any more
+        assert any("holding still" in event for event in service.events)
+        robot = RemoteBackend(url, TOKEN)  # the run resumes from a new client
+        robot.step(sim.hold_command())
+        assert robot.robot_time() == pytest.approx(frozen_at + 1 / 30)
+        robot.close()
+    finally:
+        process.kill()
+        process.wait()

@@ -1,0 +1,155 @@
+"""`parts scaffold`: files, manifest, refusing to overwrite edits; the loader's use of the files."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from parts_cli.cli.app import app
+from parts_cli.contract.load import load_contract
+from parts_cli.errors import InputError
+from parts_cli.programs.generate import PROGRAM_FILES, contract_hash, program_body
+from parts_cli.programs.loader import load_programs
+from parts_cli.programs.reset import ContractReset
+from parts_cli.programs.selector import ContractSelector
+from parts_cli.programs.verifier import ContractVerifier
+from parts_cli.tasks import get_task_spec
+
+ROOT = Path(__file__).resolve().parents[1]
+runner = CliRunner()
+
+
+@pytest.fixture
+def contract_file(tmp_path: Path) -> Path:
+    path = tmp_path / "lego_grasp.yaml"
+    shutil.copy(ROOT / "contracts" / "lego_grasp.yaml", path)
+    return path
+
+
+def scaffold(*args: str):  # type: ignore[no-untyped-def]
+    return runner.invoke(app, ["scaffold", *args])
+
+
+def said(result, *needles: str) -> bool:  # type: ignore[no-untyped-def]
+    """Whether the command's output holds every needle (rich may wrap lines anywhere)."""
+    flat = "".join(result.output.split())
+    return all("".join(needle.split()) in flat for needle in needles)
+
+
+def sha(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_writes_programs_and_manifest(contract_file: Path) -> None:
+    result = scaffold(str(contract_file))
+    assert result.exit_code == 0, result.output
+    folder = contract_file.parent / "lego_grasp"
+    manifest = json.loads((folder / "manifest.json").read_text())
+    contract = load_contract(contract_file)
+    assert manifest["contract"] == "lego_grasp"
+    assert manifest["contract_sha256"] == contract_hash(contract)
+    for name in PROGRAM_FILES:
+        text = (folder / name).read_text()
+        assert manifest["files"][name]["sha256"] == sha(folder / name)
+        assert "lego_grasp" in text.split('"""')[1]  # the header names the contract
+        assert text.endswith(program_body(name))  # plain Python: the library's program
+        compile(text, name, "exec")
+    selector_header = (folder / "selector.py").read_text().split('"""')[1]
+    assert "wrist.brick_centered" in selector_header and "3 consecutive" in selector_header
+
+
+def test_out_option_and_rerun_is_idempotent(contract_file: Path, tmp_path: Path) -> None:
+    out = tmp_path / "elsewhere"
+    assert scaffold(str(contract_file), "--out", str(out)).exit_code == 0
+    before = {name: sha(out / name) for name in PROGRAM_FILES}
+    again = scaffold(str(contract_file), "--out", str(out))
+    assert again.exit_code == 0 and said(again, "unchanged")
+    assert {name: sha(out / name) for name in PROGRAM_FILES} == before
+
+
+def test_refuses_to_overwrite_an_edited_file_without_force(contract_file: Path) -> None:
+    assert scaffold(str(contract_file)).exit_code == 0
+    verifier = contract_file.parent / "lego_grasp" / "verifier.py"
+    edited = verifier.read_text() + "\n# my tuning\n"
+    verifier.write_text(edited)
+    refused = scaffold(str(contract_file))
+    assert refused.exit_code == 2
+    assert said(refused, "lego_grasp/verifier.py: edited since it was generated", "--force")
+    assert not said(refused, "selector.py")
+    assert verifier.read_text() == edited
+    forced = scaffold(str(contract_file), "--force")
+    assert forced.exit_code == 0 and "# my tuning" not in verifier.read_text()
+
+
+def test_refuses_a_file_the_manifest_does_not_know(contract_file: Path) -> None:
+    folder = contract_file.parent / "lego_grasp"
+    folder.mkdir()
+    (folder / "reset.py").write_text("# written by hand\n")
+    refused = scaffold(str(contract_file))
+    assert refused.exit_code == 2 and said(refused, "reset.py: exists but manifest.json has no record")
+    assert not (folder / "manifest.json").exists() and not (folder / "selector.py").exists()
+
+
+def test_bad_contract_is_exit_2_with_the_field(contract_file: Path) -> None:
+    text = contract_file.read_text().replace("frames: 3", "frames: 0")
+    contract_file.write_text(text)
+    result = scaffold(str(contract_file))
+    assert result.exit_code == 2 and said(result, "entry.frames")
+    assert not (contract_file.parent / "lego_grasp").exists()
+    assert "Traceback" not in result.output
+
+
+def test_loader_uses_unedited_files_as_library_programs(contract_file: Path, tmp_path: Path) -> None:
+    assert scaffold(str(contract_file)).exit_code == 0
+    contract = load_contract(contract_file)
+    programs = load_programs([contract], get_task_spec(contract.task), [contract_file])
+    assert type(programs.verifiers["lego_grasp"]) is ContractVerifier
+    assert type(programs.resets["lego_grasp"]) is ContractReset
+    assert programs.notes == []
+    assert programs.origins["lego_grasp/selector.py"].startswith("scaffolded file")
+    folder = programs.copy_to(tmp_path / "run")
+    index = json.loads((folder / "programs.json").read_text())
+    for key, entry in index["programs"].items():
+        assert entry["sha256"] == sha(folder / key)
+    assert sha(folder / "lego_grasp" / "verifier.py") == sha(contract_file.parent / "lego_grasp" / "verifier.py")
+
+
+def test_loader_generates_in_memory_without_files(contract_file: Path) -> None:
+    contract = load_contract(contract_file)
+    programs = load_programs([contract], get_task_spec(contract.task), [contract_file])
+    assert programs.origins["lego_grasp/reset.py"] == "generated in memory"
+    assert isinstance(programs.selector.members[0].selector, ContractSelector)
+    assert programs.sources["lego_grasp/reset.py"].text.endswith(program_body("reset.py"))
+
+
+def test_loader_uses_an_edited_file_after_checking_it(contract_file: Path) -> None:
+    assert scaffold(str(contract_file)).exit_code == 0
+    verifier = contract_file.parent / "lego_grasp" / "verifier.py"
+    verifier.write_text(verifier.read_text().replace("class ContractVerifier:", "class ContractVerifier:  # tuned"))
+    contract = load_contract(contract_file)
+    programs = load_programs([contract], get_task_spec(contract.task), [contract_file])
+    used = programs.verifiers["lego_grasp"]
+    assert type(used) is not ContractVerifier and type(used).__name__ == "ContractVerifier"
+    assert any("verifier.py: edited since it was generated" in note for note in programs.notes)
+    assert "(edited, checked)" in programs.origins["lego_grasp/verifier.py"]
+
+
+def test_loader_rejects_a_broken_edit_without_importing_it(contract_file: Path, tmp_path: Path) -> None:
+    assert scaffold(str(contract_file)).exit_code == 0
+    marker = tmp_path / "imported"
+    reset = contract_file.parent / "lego_grasp" / "reset.py"
+    reset.write_text(f"open({str(marker)!r}, 'w').close()\nraise RuntimeError('boom')\n")
+    contract = load_contract(contract_file)
+    with pytest.raises(InputError) as caught:
+        load_programs([contract], get_task_spec(contract.task), [contract_file])
+    assert any("reset.py: import failed: RuntimeError: boom" in p.what for p in caught.value.problems)
+    assert marker.exists()  # imported by the subprocess check ...
+    marker.unlink()
+    with pytest.raises(InputError):
+        load_programs([contract], get_task_spec(contract.task), [contract_file])
+    assert marker.exists()  # ... and only there (each check re-runs it in a child)

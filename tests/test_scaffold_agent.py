@@ -1,0 +1,142 @@
+"""`parts scaffold --agent`: accepted only when the agent's files pass every check."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from parts_cli.cli.app import app
+from parts_cli.contract.load import load_contract
+from parts_cli.programs.generate import PROGRAM_FILES, program_texts
+
+ROOT = Path(__file__).resolve().parents[1]
+TEMPLATE_AGENT = ROOT / "examples" / "agents" / "template_agent.py"
+runner = CliRunner()
+
+
+@pytest.fixture
+def contract_file(tmp_path: Path) -> Path:
+    path = tmp_path / "lego_grasp.yaml"
+    shutil.copy(ROOT / "contracts" / "lego_grasp.yaml", path)
+    return path
+
+
+def said(result, *needles: str) -> bool:  # type: ignore[no-untyped-def]
+    flat = "".join(result.output.split())
+    return all("".join(needle.split()) in flat for needle in needles)
+
+
+def agent_script(tmp_path: Path, body: str) -> str:
+    """An agent command: a Python script given `prompt_file output_dir`."""
+    script = tmp_path / "agent.py"
+    script.write_text("import sys, pathlib, shutil, time\nprompt, out = map(pathlib.Path, sys.argv[1:3])\n" + textwrap.dedent(body))
+    return f"{sys.executable} {script}"
+
+
+def scaffold(contract_file: Path, agent: str, *extra: str):  # type: ignore[no-untyped-def]
+    return runner.invoke(app, ["scaffold", str(contract_file), "--agent", agent, *extra])
+
+
+def generated_kept(contract_file: Path) -> bool:
+    texts = program_texts(load_contract(contract_file), contract_file)
+    folder = contract_file.parent / "lego_grasp"
+    return all((folder / name).read_text() == texts[name] for name in PROGRAM_FILES)
+
+
+def test_template_agent_is_accepted(contract_file: Path) -> None:
+    result = scaffold(contract_file, f"{sys.executable} {TEMPLATE_AGENT}")
+    assert result.exit_code == 0, result.output
+    assert said(result, "agent accepted: selector.py, verifier.py, reset.py")
+    folder = contract_file.parent / "lego_grasp"
+    assert "Reviewed by examples/agents/template_agent.py" in (folder / "verifier.py").read_text()
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert manifest["files"]["reset.py"]["origin"].startswith("agent: ")
+
+
+def test_agent_gets_prompt_and_working_folder(contract_file: Path, tmp_path: Path) -> None:
+    seen = tmp_path / "seen.json"
+    body = f"""
+    import json, os
+    text = prompt.read_text()
+    json.dump({{"cwd": os.getcwd(), "files": sorted(os.listdir(".")), "prompt": text}}, open({str(seen)!r}, "w"))
+    """
+    assert scaffold(contract_file, agent_script(tmp_path, body)).exit_code == 0
+    info = json.loads(seen.read_text())
+    assert info["files"] == ["PROMPT.md", "catalogue.json", "contract.yaml", "generated", "interfaces.py"]
+    prompt = info["prompt"]
+    for needle in ("ee.z - at_entry(ee.z) >= 5 cm", "class Verifier(Protocol)", "wrist.brick_held",
+                   "lower_until_contact(z [m])", "CMD <prompt_file> <output_dir>", "None recorded yet"):
+        assert needle in prompt
+
+
+def test_agent_writing_nothing_keeps_generated(contract_file: Path, tmp_path: Path) -> None:
+    result = scaffold(contract_file, agent_script(tmp_path, "pass\n"))
+    assert result.exit_code == 0 and said(result, "agent wrote none of") and generated_kept(contract_file)
+
+
+def test_syntax_error_is_rejected(contract_file: Path, tmp_path: Path) -> None:
+    body = """
+    for name in ("selector.py", "verifier.py", "reset.py"):
+        shutil.copy(pathlib.Path("generated") / name, out / name)
+    (out / "selector.py").write_text("def broken(:\\n")
+    """
+    result = scaffold(contract_file, agent_script(tmp_path, body))
+    assert result.exit_code == 0
+    assert said(result, "rejected", "selector.py:1: does not parse") and generated_kept(contract_file)
+
+
+def test_raising_on_import_is_rejected(contract_file: Path, tmp_path: Path) -> None:
+    marker = tmp_path / "imported-here"
+    body = f"""
+    (out / "verifier.py").write_text("import pathlib\\npathlib.Path({str(marker)!r}).touch()\\nraise RuntimeError('agent bug')\\n")
+    """
+    result = scaffold(contract_file, agent_script(tmp_path, body))
+    assert said(result, "verifier.py: import failed: RuntimeError: agent bug") and generated_kept(contract_file)
+    assert marker.exists()  # it ran, in the checking subprocess: this process never imported it
+    assert "imported-here" not in " ".join(sys.modules)
+
+
+def test_wrong_interface_is_rejected(contract_file: Path, tmp_path: Path) -> None:
+    body = """
+    text = (pathlib.Path("generated") / "reset.py").read_text()
+    (out / "reset.py").write_text(text.replace("def start(self, obs: Observation)", "def begin(self, obs: Observation)"))
+    """
+    result = scaffold(contract_file, agent_script(tmp_path, body))
+    assert said(result, "reset.py: ContractReset.start is missing") and generated_kept(contract_file)
+
+
+def test_failing_smoke_test_is_rejected(contract_file: Path, tmp_path: Path) -> None:
+    body = """
+    text = (pathlib.Path("generated") / "selector.py").read_text()
+    (out / "selector.py").write_text(text.replace("return self.name\\n", "return 'someone_else'\\n"))
+    """
+    result = scaffold(contract_file, agent_script(tmp_path, body))
+    assert said(result, "select() returned 'someone_else'") and generated_kept(contract_file)
+
+
+def test_timeout_kills_the_agent(contract_file: Path, tmp_path: Path) -> None:
+    result = scaffold(contract_file, agent_script(tmp_path, "time.sleep(60)\n"), "--agent-timeout", "1")
+    assert result.exit_code == 0
+    assert said(result, "agent did not finish within 1 s (killed)") and generated_kept(contract_file)
+
+
+def test_failing_exit_status_is_rejected(contract_file: Path, tmp_path: Path) -> None:
+    result = scaffold(contract_file, agent_script(tmp_path, "print('no quota'); sys.exit(3)\n"))
+    assert said(result, "agent exited with status 3", "no quota") and generated_kept(contract_file)
+
+
+def test_parts_agent_environment_variable(contract_file: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    ran = tmp_path / "ran"
+    command = agent_script(tmp_path, f"pathlib.Path({str(ran)!r}).touch()\n")
+    monkeypatch.delenv("PARTS_AGENT", raising=False)
+    assert runner.invoke(app, ["scaffold", str(contract_file)]).exit_code == 0
+    assert not ran.exists()  # no agent unless asked
+    monkeypatch.setenv("PARTS_AGENT", command)
+    assert runner.invoke(app, ["scaffold", str(contract_file)]).exit_code == 0
+    assert ran.exists()
