@@ -34,7 +34,9 @@ class Signal(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     name: str = Field(description="Dotted name, e.g. `ee.z` or `wrist.brick_held`.")
-    unit: str = Field(description="SI unit (`m`, `s`, `rad`, `N`, `px`), `1` for normalised, `bool`.")
+    unit: str = Field(
+        description="SI unit (`m`, `s`, `rad`, `N`, `px`), `1` for normalised, `bool`."
+    )
     description: str = Field(description="What the signal means, in one line.")
     rate_hz: float | None = Field(
         default=None, description="Update rate when slower than control (image-derived evidence)."

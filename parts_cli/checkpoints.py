@@ -48,7 +48,9 @@ def save_checkpoint(
         folder = temp / name
         folder.mkdir(parents=True)
         for module in _MODULES:
-            state = {key: value.contiguous() for key, value in getattr(nets, module).state_dict().items()}
+            state = {
+                key: value.contiguous() for key, value in getattr(nets, module).state_dict().items()
+            }
             save_file(state, str(folder / f"{module}.safetensors"))
         optim = {"actor": nets.actor_optim.state_dict(), "critic": nets.critic_optim.state_dict()}
         torch.save(optim, folder / "optim.pt")

@@ -84,7 +84,9 @@ class TerminalHuman:
                 continue
             if answer in allowed:
                 return answer
-            self.console.print(f"please answer one of: {', '.join(sorted(a or 'Enter' for a in allowed))}, p, s")
+            self.console.print(
+                f"please answer one of: {', '.join(sorted(a or 'Enter' for a in allowed))}, p, s"
+            )
 
     def _pause(self) -> None:
         started = self.clock()
@@ -94,7 +96,9 @@ class TerminalHuman:
                 raise OperatorStop("stopped by the operator")
         except EOFError:
             raise OperatorStop("the operator's input ended; stopping the run") from None
-        self.records.append(HumanRecord("pause", "", None, "human", self.clock() - started, time.time()))
+        self.records.append(
+            HumanRecord("pause", "", None, "human", self.clock() - started, time.time())
+        )
 
     def _record(self, kind: str, subtask: str, value: bool, source: str, started: float) -> None:
         waited = self.clock() - started
@@ -107,10 +111,14 @@ class TerminalHuman:
         self.console.print(_evidence_table(subtask, evidence))
         verdict = evidence.get("verdict")
         if verdict in ("success", "failure"):
-            answer = self._answer(f"verifier says {verdict}. Enter keeps it, o overrides: ", {"", "o"})
+            answer = self._answer(
+                f"verifier says {verdict}. Enter keeps it, o overrides: ", {"", "o"}
+            )
             kept = verdict == "success"
             success = kept if answer == "" else not kept
-            self._record("label", subtask, success, "verifier" if answer == "" else "override", started)
+            self._record(
+                "label", subtask, success, "verifier" if answer == "" else "override", started
+            )
             return success
         answer = self._answer(f"did the {subtask} attempt succeed? [y/n] ", {"y", "n", "yes", "no"})
         success = answer.startswith("y")
@@ -121,7 +129,9 @@ class TerminalHuman:
         """Ask the operator to restore the scene for `subtask`; False if they cannot."""
         started = self.clock()
         self.console.print(f"[bold]reset needed[/] for {subtask}: {reason}")
-        answer = self._answer("restore the scene, then Enter (n if it cannot be done): ", {"", "y", "n"})
+        answer = self._answer(
+            "restore the scene, then Enter (n if it cannot be done): ", {"", "y", "n"}
+        )
         restored = answer != "n"
         self._record("restore", subtask, restored, "human", started)
         return restored

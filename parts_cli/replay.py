@@ -52,7 +52,16 @@ class AttemptRecord:
         return float(self.rewards.sum())
 
 
-_ARRAYS = ("states", "nominal", "residual", "rewards", "steps", "done", "next_states", "next_nominal")
+_ARRAYS = (
+    "states",
+    "nominal",
+    "residual",
+    "rewards",
+    "steps",
+    "done",
+    "next_states",
+    "next_nominal",
+)
 
 
 class ReplayStore:
@@ -103,7 +112,12 @@ def read_attempt(path: Path) -> AttemptRecord:
     success = bool(meta.pop("success"))
     source = str(meta.pop("source"))
     return AttemptRecord(
-        contract=contract, success=success, source=source, meta=meta, attempt_id=_attempt_id(path), **arrays
+        contract=contract,
+        success=success,
+        source=source,
+        meta=meta,
+        attempt_id=_attempt_id(path),
+        **arrays,
     )
 
 
@@ -139,7 +153,9 @@ class ReplayBuffer:
 
     def _tensors(self) -> dict[str, torch.Tensor]:
         if self._cache is None:
-            columns = {name: np.concatenate([getattr(r, name) for r in self.attempts]) for name in _ARRAYS}
+            columns = {
+                name: np.concatenate([getattr(r, name) for r in self.attempts]) for name in _ARRAYS
+            }
             success = np.concatenate(
                 [np.full(r.transitions, float(r.success), dtype=np.float32) for r in self.attempts]
             )

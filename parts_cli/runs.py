@@ -76,7 +76,11 @@ def create_run(root: Path, name: str | None) -> Path:
         raise InputError(f"--run: {name!r} is not a usable run name")
     path = root / name
     if path.exists():
-        problem = Problem(what="the run folder is already there", where="--run", hint=f"resume it with `parts train --resume {name}`")
+        problem = Problem(
+            what="the run folder is already there",
+            where="--run",
+            hint=f"resume it with `parts train --resume {name}`",
+        )
         raise InputError(f"run {path} exists", [problem])
     path.mkdir(parents=True)
     point_latest(root, name)
@@ -99,13 +103,19 @@ def resolve_run(root: Path, name: str | None) -> Path:
     """The run folder named `name` (a name under `root` or a path), or the latest run."""
     if name:
         candidate = Path(name)
-        path = candidate if candidate.is_dir() and (candidate / "config.json").exists() else root / name
+        path = (
+            candidate
+            if candidate.is_dir() and (candidate / "config.json").exists()
+            else root / name
+        )
     elif (root / "latest").exists():
         path = (root / "latest").resolve()
     elif (root / "latest.txt").exists():
         path = root / (root / "latest.txt").read_text().strip()
     else:
-        raise InputError(f"no run to resume: {root}/latest does not exist (start one with `parts train`)")
+        raise InputError(
+            f"no run to resume: {root}/latest does not exist (start one with `parts train`)"
+        )
     if not (path / "config.json").exists():
         raise InputError(f"{path} is not a run folder (no config.json)")
     return path
@@ -118,7 +128,9 @@ class BudgetLedger:
     time, so a kill -9 loses at most that much of the accounting.
     """
 
-    def __init__(self, path: Path, total_s: float, spent_s: float = 0.0, save_every_s: float = 1.0) -> None:
+    def __init__(
+        self, path: Path, total_s: float, spent_s: float = 0.0, save_every_s: float = 1.0
+    ) -> None:
         self.path = path
         self.total_s = total_s
         self.spent_s = spent_s
@@ -147,7 +159,9 @@ class BudgetLedger:
             self.save()
 
     def save(self) -> None:
-        write_json(self.path, {"total_s": self.total_s, "spent_s": self.spent_s, "episodes": self.episodes})
+        write_json(
+            self.path, {"total_s": self.total_s, "spent_s": self.spent_s, "episodes": self.episodes}
+        )
         self._saved_at = self.spent_s
 
 

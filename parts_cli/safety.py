@@ -27,7 +27,6 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from parts_cli.catalogue import TaskSpec
 from parts_cli.errors import InputError, PartsRuntimeError, Problem, ProblemList
 
-
 _REPORT_TOLERANCE = 1e-6  # changes smaller than float32 rounding are applied, not reported
 
 
@@ -40,7 +39,7 @@ class SafetyConfig(BaseModel):
     """Per coordinate (e.g. `right.z`), the box [low, high] commands are clipped to."""
     max_step_change: dict[str, float] = Field(default_factory=dict)
     """Per coordinate, the largest change of the command from one control step to the next."""
-    max_consecutive_reset_failures: int = Field(3, ge=1)
+    max_consecutive_reset_failures: int = Field(default=3, ge=1)
     """The run stops itself, everything saved, after this many reset failures in a row."""
 
 
@@ -76,15 +75,25 @@ def check_safety(safety: SafetyConfig, spec: TaskSpec, where: str = "") -> None:
     """Every named coordinate exists; every box is ordered; every step limit is positive."""
     problems = ProblemList()
     names = spec.action_names()
-    for section, entries in (("workspace", safety.workspace), ("max_step_change", safety.max_step_change)):
+    for section, entries in (
+        ("workspace", safety.workspace),
+        ("max_step_change", safety.max_step_change),
+    ):
         for name in entries:
             if name not in names:
                 close = difflib.get_close_matches(name, names, n=1)
                 hint = f"did you mean {close[0]}?" if close else f"coordinates: {', '.join(names)}"
-                problems.add(f"unknown action coordinate {name!r}", where=where, field=f"safety.{section}.{name}", hint=hint)
+                problems.add(
+                    f"unknown action coordinate {name!r}",
+                    where=where,
+                    field=f"safety.{section}.{name}",
+                    hint=hint,
+                )
     for name, (low, high) in safety.workspace.items():
         if not low <= high:
-            problems.add(f"box low {low} exceeds high {high}", where=where, field=f"safety.workspace.{name}")
+            problems.add(
+                f"box low {low} exceeds high {high}", where=where, field=f"safety.workspace.{name}"
+            )
     for name, limit in safety.max_step_change.items():
         if not limit > 0:
             problems.add("must be positive", where=where, field=f"safety.max_step_change.{name}")
@@ -143,7 +152,9 @@ class CommandGuard:
     def check(self, action: np.ndarray) -> GuardedCommand:
         requested = np.asarray(action, dtype=np.float64)
         if requested.shape != (len(self.names),):
-            raise PartsRuntimeError(f"command has shape {requested.shape}, the robot takes ({len(self.names)},)")
+            raise PartsRuntimeError(
+                f"command has shape {requested.shape}, the robot takes ({len(self.names)},)"
+            )
         if self.stopped:
             return self._hold_all(requested, "estop")
         invalid = ~np.isfinite(requested)
@@ -155,18 +166,21 @@ class CommandGuard:
         for mask, reason in ((invalid, "not_finite"), (out_of_range, "out_of_range")):
             for index in np.flatnonzero(mask):
                 sent[index] = self.previous[index]  # type: ignore[index]
-                reasons[index] = reason
+                reasons[int(index)] = reason
         boxed = np.clip(sent, self.box_low, self.box_high)
         for index in np.flatnonzero(np.abs(boxed - sent) > _REPORT_TOLERANCE):
             reasons.setdefault(int(index), "workspace")
         sent = boxed
         if self.previous is not None:
-            limited = np.clip(sent, self.previous - self.max_change, self.previous + self.max_change)
+            limited = np.clip(
+                sent, self.previous - self.max_change, self.previous + self.max_change
+            )
             for index in np.flatnonzero(np.abs(limited - sent) > _REPORT_TOLERANCE):
                 reasons.setdefault(int(index), "step_limit")
             sent = limited
         corrections = [
-            Correction(self.names[i], reason, float(requested[i]), float(sent[i])) for i, reason in sorted(reasons.items())
+            Correction(self.names[i], reason, float(requested[i]), float(sent[i]))
+            for i, reason in sorted(reasons.items())
         ]
         self.counts.update(c.reason for c in corrections)
         self.previous = sent
@@ -176,7 +190,8 @@ class CommandGuard:
         self.counts[reason] += 1
         held = self.previous if self.previous is not None else np.full(len(self.names), np.nan)
         corrections = [
-            Correction(name, reason, float(requested[i]), float(held[i])) for i, name in enumerate(self.names)
+            Correction(name, reason, float(requested[i]), float(held[i]))
+            for i, name in enumerate(self.names)
         ]
         action = None if self.previous is None else self.previous.astype(np.float32)
         return GuardedCommand(action, corrections, held=True)

@@ -78,7 +78,9 @@ DEFAULTS = {
 }
 
 
-def observation(time: float, times: dict[str, float] | None = None, **signals: float) -> Observation:
+def observation(
+    time: float, times: dict[str, float] | None = None, **signals: float
+) -> Observation:
     """An observation at `time`; signals by published name with dots as `__` (right__ee__z)."""
     values = dict(DEFAULTS)
     values.update({name.replace("__", "."): float(value) for name, value in signals.items()})

@@ -2,8 +2,8 @@
 
 Not a test module. The fake is simple but keeps what matters to PARTS: the base policy
 lowers the gripper onto a brick and closes to a fixed openness of 0.45; the brick is held
-only while the measured opening is within 0.1 of a width-dependent target (0.45 for wide
-bricks, 0.2 for narrow ones), so the base grasps about half the bricks and the right
+only while the measured opening lies in a width-dependent band (0.25..0.53 for wide
+bricks, 0..0.28 for narrow ones), so the base grasps about half the bricks and the right
 correction depends on what the policy observes (the width is in its features z).
 """
 
@@ -27,8 +27,7 @@ from parts_cli.rollout.session import Session
 
 HZ = 30.0
 GRIPPER = 4  # index of right.gripper in the action vector
-TARGETS = {0: 0.45, 1: 0.2}  # brick kind -> opening that holds it
-TOLERANCE = 0.1
+HOLD_BANDS = {0: (0.25, 0.53), 1: (0.0, 0.28)}  # brick kind -> openings that hold it
 
 SPEC = TaskSpec(
     name="toy_grasp",
@@ -53,7 +52,11 @@ CONTRACT: dict[str, Any] = {
     "subtask": "grasp",
     "arm": "right",
     "entry": {"when": "gripper.opening >= 0.8 and ee.z <= 2.5 cm", "frames": 1},
-    "action": {"mask": ["right.gripper"], "bounds": {"right.gripper": 0.5}, "clip": {"right.gripper": [0.0, 1.0]}},
+    "action": {
+        "mask": ["right.gripper"],
+        "bounds": {"right.gripper": 0.5},
+        "clip": {"right.gripper": [0.0, 1.0]},
+    },
     "success": {
         "gates": ["gripper.opening <= 0.6"],
         "postcondition": "brick.held and ee.z - at_entry(ee.z) >= 2 cm",
@@ -73,7 +76,7 @@ CONTRACT: dict[str, Any] = {
         "hidden": 64,
         "updates_per_attempt": 8,
         "warmup_attempts": 2,
-        "exploration_noise": 0.4,
+        "exploration_noise": 0.25,
     },
 }
 
@@ -141,7 +144,8 @@ class FakeBackend:
 
     @property
     def held(self) -> bool:
-        return self.opening < 0.6 and abs(self.opening - TARGETS[self.kind]) < TOLERANCE
+        low, high = HOLD_BANDS[self.kind]
+        return low <= self.opening <= high
 
     def observe(self) -> Observation:
         time = self.steps / HZ
@@ -152,7 +156,9 @@ class FakeBackend:
             "task.time": time,
         }
         proprio = np.array([0.0, 0.0, self.z, 0.0, self.command, self.opening], dtype=np.float32)
-        return Observation(time, proprio, signals, dict.fromkeys(signals, time), info={"kind": self.kind})
+        return Observation(
+            time, proprio, signals, dict.fromkeys(signals, time), info={"kind": self.kind}
+        )
 
     def step(self, action: np.ndarray) -> Observation:
         action = np.asarray(action, dtype=np.float64)
@@ -210,7 +216,9 @@ class FakeBase:
                 z, gripper = min(z + 0.01, 0.08), 0.45
             rows.append([0.1, -0.1, z, 0.0, gripper])
         kind = float(obs.info.get("kind", 0))
-        features = np.array([kind, 1.0 - kind, float(obs.proprio[5]), float(obs.proprio[2]) * 10], dtype=np.float32)
+        features = np.array(
+            [kind, 1.0 - kind, float(obs.proprio[5]), float(obs.proprio[2]) * 10], dtype=np.float32
+        )
         return BaseChunk(actions=np.array(rows, dtype=np.float32), features=features)
 
 
@@ -230,7 +238,9 @@ def fake_session(contract: Contract | None = None, backend: FakeBackend | None =
     )
 
 
-def fake_session_factory(paths: list[Path], backend: str, base_policy: str | None, seed: int, program_paths: Any = None) -> Session:
+def fake_session_factory(
+    paths: list[Path], backend: str, base_policy: str | None, seed: int, program_paths: Any = None
+) -> Session:
     """Stands in for `open_session` in train/resume tests: the contract file, the fake task."""
     data = yaml.safe_load(Path(paths[0]).read_text())
     return fake_session(Contract.model_validate(data))

@@ -87,9 +87,15 @@ def test_validate_json(tmp_path: Path) -> None:
     assert payload["ok"] is False
     good, bad = payload["files"]
     assert good["ok"] and good["summary"]["action"][0] == {
-        "coordinate": "right.gripper", "bound": 0.5, "unit": "1", "clip": [0.0, 1.0]
+        "coordinate": "right.gripper",
+        "bound": 0.5,
+        "unit": "1",
+        "clip": [0.0, 1.0],
     }
-    assert [p["field"] for p in bad["problems"]][:2] == ["entry.when", "action.bounds.right.gripper"]
+    assert [p["field"] for p in bad["problems"]][:2] == [
+        "entry.when",
+        "action.bounds.right.gripper",
+    ]
     assert bad["problems"][1]["where"] == f"{path}:9:27"
     ok = json.loads(invoke("validate", "--json", str(LEGO)).stdout)
     assert ok["ok"] is True
@@ -106,9 +112,12 @@ def test_validate_json(tmp_path: Path) -> None:
         ("a: !!python/object:os.system x\n", "not valid YAML"),
         ("\tname: x\n", "not valid YAML"),
         ("x: &a [*a, *a]\n", "a YAML alias refers to a node that contains it"),
-        ("a: &a [1, 2, 3, 4, 5, 6, 7, 8, 9]\nb: &b [*a, *a, *a, *a, *a, *a, *a, *a, *a]\n"
-         "c: &c [*b, *b, *b, *b, *b, *b, *b, *b, *b]\nd: &d [*c, *c, *c, *c, *c, *c, *c, *c, *c]\n"
-         "e: [*d, *d, *d, *d, *d, *d, *d, *d, *d]\n", "too large"),
+        (
+            "a: &a [1, 2, 3, 4, 5, 6, 7, 8, 9]\nb: &b [*a, *a, *a, *a, *a, *a, *a, *a, *a]\n"
+            "c: &c [*b, *b, *b, *b, *b, *b, *b, *b, *b]\nd: &d [*c, *c, *c, *c, *c, *c, *c, *c, *c]\n"
+            "e: [*d, *d, *d, *d, *d, *d, *d, *d, *d]\n",
+            "too large",
+        ),
     ],
 )
 def test_bad_files_exit_2_without_traceback(tmp_path: Path, content: str, fragment: str) -> None:

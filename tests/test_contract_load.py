@@ -58,7 +58,10 @@ def test_lego_grasp_is_the_papers_contract() -> None:
     assert "wrist.brick_held" in contract.success.postcondition
     assert contract.success.hold_s == 1.0
     assert contract.success.evidence.signals == ["wrist.brick_held"]
-    assert [step.primitive for step in contract.reset.after_success][:2] == ["lower_until_contact", "open"]
+    assert [step.primitive for step in contract.reset.after_success][:2] == [
+        "lower_until_contact",
+        "open",
+    ]
     assert [step.primitive for step in contract.reset.after_failure] == ["open"]
     assert contract.reset.retry_in_place
     assert contract.evaluation.handoff == "base"
@@ -94,38 +97,122 @@ def test_cable_insert_uses_a_translation_mask() -> None:
         (lambda d: d["entry"].update(when="ee.z"), "entry.when", "not a condition"),
         (lambda d: d["entry"].update(frames=0), "entry.frames", "greater than or equal to 1"),
         (lambda d: d["entry"].update(extra=1), "entry.extra", "unknown field"),
-        (lambda d: d["action"].update(mask=["right.grip"]), "action.mask[0]", "not an action coordinate"),
+        (
+            lambda d: d["action"].update(mask=["right.grip"]),
+            "action.mask[0]",
+            "not an action coordinate",
+        ),
         (lambda d: d["action"].update(mask=[]), "action.mask", "empty"),
-        (lambda d: d["action"]["bounds"].update({"right.gripper": 0.0}), "action.bounds.right.gripper", "not positive"),
-        (lambda d: d["action"]["bounds"].update({"right.gripper": 1.5}), "action.bounds.right.gripper", "exceeds"),
-        (lambda d: d["action"]["bounds"].update({"right.x": 0.01}), "action.bounds.right.x", "not in the mask"),
+        (
+            lambda d: d["action"]["bounds"].update({"right.gripper": 0.0}),
+            "action.bounds.right.gripper",
+            "not positive",
+        ),
+        (
+            lambda d: d["action"]["bounds"].update({"right.gripper": 1.5}),
+            "action.bounds.right.gripper",
+            "exceeds",
+        ),
+        (
+            lambda d: d["action"]["bounds"].update({"right.x": 0.01}),
+            "action.bounds.right.x",
+            "not in the mask",
+        ),
         (lambda d: d["action"].update(bounds={}), "action.bounds.right.gripper", "has no bound"),
-        (lambda d: d["action"]["clip"].update({"right.gripper": [1.0, 0.0]}), "action.clip.right.gripper", "out of order"),
-        (lambda d: d["action"]["clip"].update({"right.gripper": [-0.5, 1.0]}), "action.clip.right.gripper", "leaves"),
+        (
+            lambda d: d["action"]["clip"].update({"right.gripper": [1.0, 0.0]}),
+            "action.clip.right.gripper",
+            "out of order",
+        ),
+        (
+            lambda d: d["action"]["clip"].update({"right.gripper": [-0.5, 1.0]}),
+            "action.clip.right.gripper",
+            "leaves",
+        ),
         (lambda d: d["action"].update(smoothing=1.0), "action.smoothing", "less than 1"),
         (lambda d: d["success"].update(hold_s=0), "success.hold_s", "not positive"),
         (lambda d: d["success"].update(hold_s=-1), "success.hold_s", "greater than or equal to 0"),
-        (lambda d: d["success"].update(gates=["gripper.opening <"]), "success.gates[0]", "does not parse"),
-        (lambda d: d["success"]["evidence"].update(max_age_s=0), "success.evidence.max_age_s", "greater than 0"),
-        (lambda d: d["success"]["evidence"].update(signals=["wrist.brick_hold"]), "success.evidence.signals[0]", "unknown signal"),
+        (
+            lambda d: d["success"].update(gates=["gripper.opening <"]),
+            "success.gates[0]",
+            "does not parse",
+        ),
+        (
+            lambda d: d["success"]["evidence"].update(max_age_s=0),
+            "success.evidence.max_age_s",
+            "greater than 0",
+        ),
+        (
+            lambda d: d["success"]["evidence"].update(signals=["wrist.brick_hold"]),
+            "success.evidence.signals[0]",
+            "unknown signal",
+        ),
         (lambda d: d.update(budget={}), "budget", "no motion budget"),
         (lambda d: d.update(budget={"max_s": -1}), "budget.max_s", "greater than 0"),
         (lambda d: d.update(budget={"max_steps": 0}), "budget.max_steps", "greater than 0"),
-        (lambda d: d["reset"]["after_failure"][0].update(primitive="opne"), "reset.after_failure[0].primitive", "unknown primitive"),
-        (lambda d: d["reset"]["after_success"][0].update(args={}), "reset.after_success[0].args.z", "needs argument `z`"),
-        (lambda d: d["reset"]["after_success"][0]["args"].update(w=1), "reset.after_success[0].args.w", "no argument `w`"),
-        (lambda d: d["reset"]["after_success"][0]["args"].update(z="1 s"), "reset.after_success[0].args.z", "unit mismatch"),
-        (lambda d: d["reset"]["after_success"][0]["args"].update(z="at_entry(ee.zz)"), "reset.after_success[0].args.z", "unknown signal"),
-        (lambda d: d["reset"].update(max_retries=-1), "reset.max_retries", "greater than or equal to 0"),
+        (
+            lambda d: d["reset"]["after_failure"][0].update(primitive="opne"),
+            "reset.after_failure[0].primitive",
+            "unknown primitive",
+        ),
+        (
+            lambda d: d["reset"]["after_success"][0].update(args={}),
+            "reset.after_success[0].args.z",
+            "needs argument `z`",
+        ),
+        (
+            lambda d: d["reset"]["after_success"][0]["args"].update(w=1),
+            "reset.after_success[0].args.w",
+            "no argument `w`",
+        ),
+        (
+            lambda d: d["reset"]["after_success"][0]["args"].update(z="1 s"),
+            "reset.after_success[0].args.z",
+            "unit mismatch",
+        ),
+        (
+            lambda d: d["reset"]["after_success"][0]["args"].update(z="at_entry(ee.zz)"),
+            "reset.after_success[0].args.z",
+            "unknown signal",
+        ),
+        (
+            lambda d: d["reset"].update(max_retries=-1),
+            "reset.max_retries",
+            "greater than or equal to 0",
+        ),
         (lambda d: d["reset"].update(budget_steps=0), "reset.budget_steps", "greater than 0"),
-        (lambda d: d["reset"].update(fallback="pray"), "reset.fallback", "'human', 'restage' or 'stop'"),
-        (lambda d: d["evaluation"].update(handoff="residual"), "evaluation.handoff", "'base' or 'stop'"),
+        (
+            lambda d: d["reset"].update(fallback="pray"),
+            "reset.fallback",
+            "'human', 'restage' or 'stop'",
+        ),
+        (
+            lambda d: d["evaluation"].update(handoff="residual"),
+            "evaluation.handoff",
+            "'base' or 'stop'",
+        ),
         (lambda d: d.update(labels="maybe"), "labels", "'auto' or 'review'"),
-        (lambda d: d.update(learner={"reference_dropout": 1.5}), "learner.reference_dropout", "less than or equal to 1"),
+        (
+            lambda d: d.update(learner={"reference_dropout": 1.5}),
+            "learner.reference_dropout",
+            "less than or equal to 1",
+        ),
         (lambda d: d.update(learner={"gamma": 0}), "learner.gamma", "greater than 0"),
-        (lambda d: d.update(learner={"policy_delay": 0}), "learner.policy_delay", "greater than or equal to 1"),
-        (lambda d: d["compose"].update(requires=["lego_place"]), "compose.requires[0]", "not among the contracts"),
-        (lambda d: d["compose"].update(requires=["lego_grasp"]), "compose.requires[0]", "cannot require itself"),
+        (
+            lambda d: d.update(learner={"policy_delay": 0}),
+            "learner.policy_delay",
+            "greater than or equal to 1",
+        ),
+        (
+            lambda d: d["compose"].update(requires=["lego_place"]),
+            "compose.requires[0]",
+            "not among the contracts",
+        ),
+        (
+            lambda d: d["compose"].update(requires=["lego_grasp"]),
+            "compose.requires[0]",
+            "cannot require itself",
+        ),
         (lambda d: d.pop("budget"), "budget", "required field is missing"),
         (lambda d: d.update(name="Lego Grasp"), "name", "pattern"),
     ],
@@ -146,12 +233,21 @@ def test_all_problems_of_a_file_are_collected(tmp_path: Path) -> None:
     data["reset"]["max_retries"] = -1
     data["reset"]["after_failure"][0]["primitive"] = "opne"
     found = problems(tmp_path, data)
-    assert {"entry.frames", "entry.when", "action.bounds.right.gripper", "reset.max_retries",
-            "reset.after_failure[0].primitive"} <= set(found)
+    assert {
+        "entry.frames",
+        "entry.when",
+        "action.bounds.right.gripper",
+        "reset.max_retries",
+        "reset.after_failure[0].primitive",
+    } <= set(found)
 
 
 def test_positions_are_line_and_column_of_the_value(tmp_path: Path) -> None:
-    text = (CONTRACTS / "lego_grasp.yaml").read_text().replace("{right.gripper: 0.5}", "{right.gripper: 5.0}")
+    text = (
+        (CONTRACTS / "lego_grasp.yaml")
+        .read_text()
+        .replace("{right.gripper: 0.5}", "{right.gripper: 5.0}")
+    )
     path = tmp_path / "lego.yaml"
     path.write_text(text)
     (problem,) = check_contract_files([path]).problems
@@ -222,3 +318,19 @@ def test_a_bad_catalogue_file_is_an_input_error(tmp_path: Path) -> None:
     assert "arms" in {p.field for p in caught.value.problems}
     with pytest.raises(InputError):
         load_task_spec(tmp_path / "missing.json")
+
+
+def test_requires_cycles_and_equal_priorities_are_errors(tmp_path: Path) -> None:
+    first, second = lego(), lego()
+    first["compose"] = {"requires": ["lego_lift"], "alternatives": "grasps", "priority": 1}
+    second["name"] = "lego_lift"
+    second["compose"] = {"requires": ["lego_grasp"], "alternatives": "grasps", "priority": 1}
+    report = check_contract_files(
+        [write(tmp_path, first, "a.yaml"), write(tmp_path, second, "b.yaml")]
+    )
+    fields = [(Path(p.where).name.split(":")[0], p.field) for p in report.problems]
+    assert ("a.yaml", "compose.requires") in fields and ("b.yaml", "compose.requires") in fields
+    assert ("b.yaml", "compose.priority") in fields
+    cycle = next(p for p in report.problems if p.field == "compose.requires")
+    assert "lego_grasp -> lego_lift -> lego_grasp" in cycle.what
+    assert cycle.where.split(":")[-2].isdigit()  # file:line:col

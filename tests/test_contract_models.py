@@ -67,7 +67,16 @@ def test_committed_schema_is_generated_from_the_models() -> None:
     assert committed == contract_schema(), "run `parts contract schema`"
     schema = json.loads(committed)
     assert schema["additionalProperties"] is False
-    assert set(schema["required"]) == {"name", "task", "subtask", "arm", "entry", "action", "success", "budget"}
+    assert set(schema["required"]) == {
+        "name",
+        "task",
+        "subtask",
+        "arm",
+        "entry",
+        "action",
+        "success",
+        "budget",
+    }
     hold = schema["$defs"]["Success"]["properties"]["hold_s"]
     assert hold["minimum"] == 0.0 and "Persistence" in hold["description"]
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import copy
 import json
+import os
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -19,7 +20,12 @@ from parts_cli.cli.app import app
 from parts_cli.contract.source import Loc, format_path
 
 CONTRACTS = Path(__file__).resolve().parents[1] / "contracts"
-EXAMPLES = {path.name: yaml.safe_load(path.read_text()) for path in sorted(CONTRACTS.glob("*.yaml"))}
+EXAMPLES = {
+    path.name: yaml.safe_load(path.read_text()) for path in sorted(CONTRACTS.glob("*.yaml"))
+}
+EXAMPLES_TO_TRY = int(
+    os.environ.get("PARTS_HYPOTHESIS_EXAMPLES", "100")
+)  # raise it to explore more
 RETYPED: list[Any] = [None, [], {}, "text", 3, -1.5, True, {"x": 1}, ["a", 2]]
 runner = CliRunner()
 
@@ -54,9 +60,24 @@ def mutate(data: dict[str, Any], loc: Loc, how: str, draw: Any) -> list[str]:
         touched.append(format_path((*loc[:-1], new)))
     elif how == "break" and isinstance(parent[last], str):
         text = parent[last]
-        parent[last] = draw(st.sampled_from([f"{text} and", f"({text}", f"{text} >", "ee.nothing > 1 cm",
-                                             f"{text} + 5 s", f"__import__('os') or {text}", ""]))
-    elif how == "number" and isinstance(parent[last], (int, float)) and not isinstance(parent[last], bool):
+        parent[last] = draw(
+            st.sampled_from(
+                [
+                    f"{text} and",
+                    f"({text}",
+                    f"{text} >",
+                    "ee.nothing > 1 cm",
+                    f"{text} + 5 s",
+                    f"__import__('os') or {text}",
+                    "",
+                ]
+            )
+        )
+    elif (
+        how == "number"
+        and isinstance(parent[last], (int, float))
+        and not isinstance(parent[last], bool)
+    ):
         value = parent[last]
         parent[last] = draw(st.sampled_from([-value, 0, -1, value * 1000, 1e9, -1e-9]))
     else:  # retype
@@ -66,7 +87,11 @@ def mutate(data: dict[str, Any], loc: Loc, how: str, draw: Any) -> list[str]:
 
 def related(problem_field: str, touched: list[str]) -> bool:
     for field in touched:
-        if problem_field == field or field.startswith("action.") and problem_field.startswith("action"):
+        if (
+            problem_field == field
+            or field.startswith("action.")
+            and problem_field.startswith("action")
+        ):
             return True
         for a, b in ((problem_field, field), (field, problem_field)):
             if a.startswith(b + ".") or a.startswith(b + "["):
@@ -74,13 +99,20 @@ def related(problem_field: str, touched: list[str]) -> bool:
     return False
 
 
-@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(
+    max_examples=EXAMPLES_TO_TRY,
+    deadline=None,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow],
+)
 @given(st.data())
 def test_mutated_contracts_are_valid_or_clean_errors_naming_the_field(data: st.DataObject) -> None:
     name = data.draw(st.sampled_from(sorted(EXAMPLES)), label="contract")
     contract = copy.deepcopy(EXAMPLES[name])
     loc = data.draw(st.sampled_from(paths(contract)), label="path")
-    how = data.draw(st.sampled_from(["delete", "rename", "retype", "break", "number"]), label="mutation")
+    how = data.draw(
+        st.sampled_from(["delete", "rename", "retype", "break", "number"]), label="mutation"
+    )
     touched = mutate(contract, loc, how, data.draw)
     with tempfile.TemporaryDirectory() as folder:
         path = Path(folder) / name
@@ -100,5 +132,7 @@ def test_mutated_contracts_are_valid_or_clean_errors_naming_the_field(data: st.D
 
 def test_unmutated_examples_validate() -> None:
     assert len(EXAMPLES) >= 2
-    result = runner.invoke(app, ["contract", "validate", *[str(CONTRACTS / name) for name in EXAMPLES]])
+    result = runner.invoke(
+        app, ["contract", "validate", *[str(CONTRACTS / name) for name in EXAMPLES]]
+    )
     assert result.exit_code == 0, result.output

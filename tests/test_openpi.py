@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import socket
 import threading
 
@@ -47,7 +48,9 @@ class EchoPolicy:
         actions = np.tile(obs.proprio[:5], (self.chunk_size, 1)).astype(np.float32)
         if noise is not None:
             actions = actions + noise
-        features = np.array([obs.time, obs.signals.get("ee.z", 0.0), len(obs.images)], dtype=np.float32)
+        features = np.array(
+            [obs.time, obs.signals.get("ee.z", 0.0), len(obs.images)], dtype=np.float32
+        )
         return BaseChunk(actions=actions, features=features, infer_ms=0.1)
 
 
@@ -58,7 +61,9 @@ def observation(images: int = 0, **info: object) -> Observation:
         proprio=rng.standard_normal(6).astype(np.float32),
         signals={"ee.z": 0.125, "wrist.brick_held": 1.0},
         signal_times={"ee.z": 1.25, "wrist.brick_held": 1.2},
-        images={f"cam{i}": rng.integers(0, 255, (96, 128, 3), dtype=np.uint8) for i in range(images)},
+        images={
+            f"cam{i}": rng.integers(0, 255, (96, 128, 3), dtype=np.uint8) for i in range(images)
+        },
         policy_input=rng.standard_normal(9).astype(np.float32),
         info=dict(info),
     )
@@ -74,7 +79,12 @@ def test_wire_matches_openpi_encoding_and_is_bit_exact() -> None:
     array = np.arange(12, dtype="<f4").reshape(3, 4) / 7
     frame = pack({"a": array, "s": np.int64(-3)})
     raw = msgpack.unpackb(frame, raw=False, strict_map_key=False)  # no object hook: the bare layout
-    assert raw["a"] == {b"__ndarray__": True, b"data": array.tobytes(), b"dtype": "<f4", b"shape": [3, 4]}
+    assert raw["a"] == {
+        b"__ndarray__": True,
+        b"data": array.tobytes(),
+        b"dtype": "<f4",
+        b"shape": [3, 4],
+    }
     assert raw["s"] == {b"__npgeneric__": True, b"data": -3, b"dtype": "<i8"}
     back = unpack(frame)
     assert back["a"].dtype == array.dtype and back["a"].tobytes() == array.tobytes()
@@ -173,12 +183,17 @@ def test_openpi_style_server_chunk_read_not_assumed_and_fallback_features() -> N
 
 
 def test_wrong_action_dimension_and_timeout_are_clear_errors() -> None:
-    with openpi_style_server(np.zeros((5, 8), dtype=np.float32)) as server, pytest.raises(
-        PolicyServerError, match=r"wrong action dimension: actions have shape \(5, 8\)"
+    with (
+        openpi_style_server(np.zeros((5, 8), dtype=np.float32)) as server,
+        pytest.raises(
+            PolicyServerError, match=r"wrong action dimension: actions have shape \(5, 8\)"
+        ),
     ):
         connect_openpi_policy(server.url, SPEC, droid_like_mapping())
     with openpi_style_server(np.zeros((5, 8), dtype=np.float32)) as server:
-        remote = connect_openpi_policy(server.url, SPEC, droid_like_mapping(action_columns=[0, 1, 2, 3, 7]))
+        remote = connect_openpi_policy(
+            server.url, SPEC, droid_like_mapping(action_columns=[0, 1, 2, 3, 7])
+        )
         assert remote.infer(observation(images=2)).actions.shape == (5, 5)
     with openpi_style_server(np.zeros((5, 5), dtype=np.float32), silent=True) as server:
         remote = connect_openpi_policy(server.url, SPEC, droid_like_mapping(timeout_s=0.3))
@@ -212,6 +227,50 @@ def test_resize_with_pad_keeps_aspect_and_mapping_file_errors(tmp_path) -> None:
     mapping = load_mapping(config)
     assert mapping.channels_first and mapping.prompt == "fold"
     obs = observation()
-    obs.images = {name: np.zeros((48, 64, 3), np.uint8) for name in ("cam_high", "cam_left_wrist", "cam_right_wrist")}
+    obs.images = {
+        name: np.zeros((48, 64, 3), np.uint8)
+        for name in ("cam_high", "cam_left_wrist", "cam_right_wrist")
+    }
     request = build_request(obs, mapping)
     assert request["images"]["cam_high"].shape == (3, 224, 224) and request["state"].shape == (14,)
+
+
+def test_health_check_answers_plain_http() -> None:
+    import http.client  # no proxies, unlike urllib
+
+    with host_policy(EchoPolicy()) as server:
+        connection = http.client.HTTPConnection("127.0.0.1", server.port, timeout=2)
+        connection.request("GET", "/healthz")
+        response = connection.getresponse()
+        assert response.status == 200 and response.read() == b"OK\n"
+        connection.close()
+
+
+def test_shipped_base_policy_served_over_openpi_matches_local() -> None:
+    """The bundled checkpoint behind `parts base serve`'s server gives the local chunk, bit for bit."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from parts_cli.backends.sim import SimBackend
+    from parts_cli.policy.base import SHIPPED_CHECKPOINT, load_base_policy
+    from parts_cli.serve import resolve_base_policy
+
+    if not (SHIPPED_CHECKPOINT / "config.json").is_file():
+        pytest.skip("the shipped base-policy checkpoint is not in parts_cli/assets yet")
+    sim = SimBackend("lego_sort")
+    obs = sim.reset(4)
+    local = load_base_policy(spec=sim.spec)
+    noise = (
+        np.random.default_rng(2)
+        .standard_normal((local.chunk_size, local.action_dim))
+        .astype(np.float32)
+    )
+    with host_policy(local, task="lego_sort") as server:
+        remote = resolve_base_policy(server.url, sim.spec)
+        assert (remote.chunk_size, remote.execute_steps, remote.feature_dim) == (
+            local.chunk_size,
+            local.execute_steps,
+            local.feature_dim,
+        )
+        got, want = remote.infer(obs, noise), local.infer(obs, noise)
+        assert got.actions.tobytes() == want.actions.tobytes()
+        assert got.features.tobytes() == want.features.tobytes()
+    sim.close()

@@ -24,7 +24,9 @@ SIGNALS = {
 
 
 def compile_lego(text: str):
-    return compile_expression(text, LEGO, "right", contract="lego_grasp", field="success.postcondition")
+    return compile_expression(
+        text, LEGO, "right", contract="lego_grasp", field="success.postcondition"
+    )
 
 
 def problem_of(text: str):
@@ -85,7 +87,9 @@ def test_bare_per_arm_names_resolve_with_the_contracts_arm() -> None:
 def test_at_entry_snapshots() -> None:
     compiled = compile_lego("ee.z - at_entry(ee.z) >= 5 cm and wrist.brick_held")
     assert compiled.snapshots == frozenset({"right.ee.z"})
-    assert compiled.signals == frozenset({"right.ee.z", "wrist.brick_held"})  # at_entry reads are not here
+    assert compiled.signals == frozenset(
+        {"right.ee.z", "wrist.brick_held"}
+    )  # at_entry reads are not here
     snapshot = compiled.snapshot({"right.ee.z": 0.04})
     assert snapshot == {"right.ee.z": pytest.approx(0.04)}
     assert compiled.truth(SIGNALS, snapshot)

@@ -15,7 +15,11 @@ AFTER_FAILURE = [{"primitive": "open", "max_steps": 30}]
 AFTER_SUCCESS = [
     {"primitive": "lower_until_contact", "args": {"z": "at_entry(ee.z)"}, "max_steps": 90},
     {"primitive": "open", "max_steps": 30},
-    {"primitive": "move_ee_to", "args": {"x": "ee.x", "y": 0.05, "z": "at_entry(ee.z) + 1 cm"}, "max_steps": 60},
+    {
+        "primitive": "move_ee_to",
+        "args": {"x": "ee.x", "y": 0.05, "z": "at_entry(ee.z) + 1 cm"},
+        "max_steps": 60,
+    },
 ]
 
 
@@ -57,7 +61,9 @@ def test_failure_restages_when_entry_is_gone_or_retries_are_used_up() -> None:
 def test_no_retry_in_place_and_fallbacks() -> None:
     fake = backend(ready=True)
     result = program(retry_in_place=False, fallback="human").reset(fake, fake.obs, False, 0, True)
-    assert result.ok and result.action == "human" and fake.human.calls == [("restore_scene", "grasp")]
+    assert (
+        result.ok and result.action == "human" and fake.human.calls == [("restore_scene", "grasp")]
+    )
     result = program(retry_in_place=False, fallback="stop").reset(fake, fake.obs, False, 0, True)
     assert not result.ok and "stop" in result.message
 
@@ -67,7 +73,12 @@ def test_after_success_arguments_use_at_entry_snapshot_and_current_signals() -> 
     result = program().reset(fake, fake.obs, success=True, retries=0, entry_holds=False)
     assert result.ok and result.action == "retry" and result.steps == 9
     lower, opened, move = fake.calls
-    assert lower == ("lower_until_contact", "right", 90, {"z": 0.02})  # entry height, not the current 0.09
+    assert lower == (
+        "lower_until_contact",
+        "right",
+        90,
+        {"z": 0.02},
+    )  # entry height, not the current 0.09
     assert opened[0] == "open"
     assert move[0] == "move_ee_to" and move[3]["x"] == 0.2 and move[3]["y"] == 0.05
     assert abs(move[3]["z"] - 0.03) < 1e-9

@@ -79,7 +79,9 @@ def test_requires_chain_waits_for_the_required_success() -> None:
     first = make_contract(name="first")
     second = make_contract(name="second", entry={"when": "other"}, compose={"requires": ["first"]})
     selector, stream = _task(first, second), Stream()
-    assert run(selector, stream, "FFFFF", other=1) == [None] * 5  # second's entry holds, first not done
+    assert (
+        run(selector, stream, "FFFFF", other=1) == [None] * 5
+    )  # second's entry holds, first not done
     assert run(selector, stream, "TTT", other=1)[-1] == "first"
     selector.attempt_ended("first", success=False)
     assert run(selector, stream, "FFFF", other=1) == [None] * 4  # a failure does not advance

@@ -115,11 +115,15 @@ def test_at_entry_snapshot_is_taken_at_start() -> None:
 
 def test_gates_must_latch_before_the_postcondition_counts() -> None:
     # the gripper closes (gate) only at 2.0 s; the lift and holding evidence hold from the start
-    verdict, when = finished_at(attempt(make_contract(), 5.0, gripper=lambda t: 0.5 if t >= 2.0 else 1.0))
+    verdict, when = finished_at(
+        attempt(make_contract(), 5.0, gripper=lambda t: 0.5 if t >= 2.0 else 1.0)
+    )
     assert verdict is Verdict.SUCCESS
     assert when >= 3.0 - 1e-6
     # the gate stays latched when the gripper reopens later
-    verdict, _ = finished_at(attempt(make_contract(), 5.0, gripper=lambda t: 0.5 if 0.5 <= t < 0.6 else 1.0))
+    verdict, _ = finished_at(
+        attempt(make_contract(), 5.0, gripper=lambda t: 0.5 if 0.5 <= t < 0.6 else 1.0)
+    )
     assert verdict is Verdict.SUCCESS
 
 
@@ -135,8 +139,14 @@ def test_budget_ends_with_failure_or_uncertain() -> None:
     verdict, when = finished_at(attempt(never, 5.0, held=lambda c: False))
     assert verdict is Verdict.FAILURE and abs(when - 2.0) < 1e-6
     unsure = make_contract(budget={"max_s": 2.0}, success={"uncertain": "unsure"})
-    assert finished_at(attempt(unsure, 5.0, held=lambda c: False, unsure=lambda t: 1.0))[0] is Verdict.UNCERTAIN
-    assert finished_at(attempt(unsure, 5.0, held=lambda c: False, unsure=lambda t: 0.0))[0] is Verdict.FAILURE
+    assert (
+        finished_at(attempt(unsure, 5.0, held=lambda c: False, unsure=lambda t: 1.0))[0]
+        is Verdict.UNCERTAIN
+    )
+    assert (
+        finished_at(attempt(unsure, 5.0, held=lambda c: False, unsure=lambda t: 0.0))[0]
+        is Verdict.FAILURE
+    )
 
 
 def test_step_budget_used_without_max_s() -> None:
@@ -146,7 +156,9 @@ def test_step_budget_used_without_max_s() -> None:
 
 
 def test_without_evidence_signals_hold_is_on_observation_time() -> None:
-    contract = make_contract(success={"postcondition": "ee.z - at_entry(ee.z) >= 5 cm", "evidence": {"signals": []}})
+    contract = make_contract(
+        success={"postcondition": "ee.z - at_entry(ee.z) >= 5 cm", "evidence": {"signals": []}}
+    )
     verdict, when = finished_at(attempt(contract, 3.0))
     assert verdict is Verdict.SUCCESS and abs(when - (1.0 + 1 / HZ)) < 1e-6
 
@@ -157,3 +169,16 @@ def test_verdict_is_final_and_evidence_reports_what_was_seen() -> None:
     assert evidence["gates"] == {"gripper.opening <= 0.6": 1 / HZ}
     assert evidence["evidence_held_s"] >= 1.0 and evidence["physical_held_s"] >= 1.0
     assert evidence["rejected"]["before_hold"] == 1  # the 0.0 s frame predates the lift
+
+
+def test_postcondition_is_split_at_top_level_and_only() -> None:
+    from parts_cli.programs.expressions import split_conjuncts
+
+    text = "ee.z - at_entry(ee.z) >= 5 cm and (held or fallen) and not unsure"
+    assert split_conjuncts(text) == [
+        "ee.z - at_entry(ee.z) >= 5 cm",
+        "(held or fallen)",
+        "not unsure",
+    ]
+    assert split_conjuncts("ready or held and other") == ["ready or held and other"]
+    assert split_conjuncts("brick.in_band and android") == ["brick.in_band", "android"]

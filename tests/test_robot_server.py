@@ -15,6 +15,7 @@ from collections.abc import Iterator
 
 import numpy as np
 import pytest
+import websockets
 from websockets.sync.client import connect
 
 from parts_cli.backends.protocol import Backend
@@ -31,7 +32,9 @@ TOKEN = "s3cret-token"
 
 @pytest.fixture
 def served() -> Iterator[tuple[str, RobotService, SimBackend]]:
-    config = RobotConfig(safety=SafetyConfig(workspace={"right.z": (0.02, 0.5)}, max_step_change={"right.x": 0.01}))
+    config = RobotConfig(
+        safety=SafetyConfig(workspace={"right.z": (0.02, 0.5)}, max_step_change={"right.x": 0.01})
+    )
     server, service = host_robot(lambda: SimBackend("lego_sort"), TOKEN, config=config)
     with server:
         yield f"remote://127.0.0.1:{server.port}", service, service.backend  # type: ignore[misc]
@@ -95,7 +98,7 @@ def test_garbage_and_oversize_frames_refused_while_good_client_works(served) -> 
         assert stranger.recv(timeout=2).startswith("auth:")
     with raw_client(url) as huge:  # 2 MiB first frame: over the 1 MiB request limit
         huge.send(b"\x00" * (2 << 20))
-        with pytest.raises(Exception):
+        with pytest.raises(websockets.ConnectionClosed):
             huge.recv(timeout=2)
         assert huge.close_code == 1009
     with raw_client(url) as second:  # authenticated, but the robot is taken
@@ -106,10 +109,16 @@ def test_garbage_and_oversize_frames_refused_while_good_client_works(served) -> 
     assert good.robot_time() == pytest.approx(5 / 30)
     good.close()
     wait_until(lambda: not service.controlled, 2.0)
-    with raw_client(url) as controller:  # malformed requests from the controller: error frames, link open
+    with raw_client(
+        url
+    ) as controller:  # malformed requests from the controller: error frames, link open
         controller.send(pack({"auth": TOKEN}))
         assert unpack(controller.recv(timeout=2))["task"]["name"] == "lego_sort"
-        for bad in (b"\x93\x01", pack({"call": "fly", "args": {}}), pack({"call": "step", "args": {"action": 3}})):
+        for bad in (
+            b"\x93\x01",
+            pack({"call": "fly", "args": {}}),
+            pack({"call": "step", "args": {"action": 3}}),
+        ):
             controller.send(bad)
             assert controller.recv(timeout=2).startswith("bad_request:")
         controller.send(pack({"call": "robot_time", "args": {}}))
@@ -131,7 +140,10 @@ CLIENT = textwrap.dedent(
 
 def client_process(url: str) -> subprocess.Popen:
     process = subprocess.Popen(
-        [sys.executable, "-c", CLIENT, url, TOKEN], stdout=subprocess.PIPE, text=True, env=dict(os.environ)
+        [sys.executable, "-c", CLIENT, url, TOKEN],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=dict(os.environ),
     )
     assert process.stdout is not None and process.stdout.readline().strip() == "stepping"
     return process
@@ -157,3 +169,47 @@ def test_client_gone_mid_attempt_leaves_server_serving_and_robot_still(served, h
     finally:
         process.kill()
         process.wait()
+
+
+def test_frozen_server_noticed_by_the_client_within_seconds() -> None:
+    """The robot waits at its terminal for an answer; the server freezes; the client finds out."""
+    env = {**os.environ, "MUJOCO_GL": "egl", "PARTS_ROBOT_TOKEN": TOKEN}
+    command = [sys.executable, "-m", "parts_cli", "robot", "serve", "--port", "0", "--human", "terminal"]
+    server = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        assert server.stdout is not None
+        url = server.stdout.readline().split(" on ")[1].split(";")[0]
+        robot = RemoteBackend(url, TOKEN)
+        robot.reset(0)
+        server.send_signal(signal.SIGSTOP)
+        started = time.monotonic()
+        with pytest.raises(RobotLinkError, match="closed the link"):
+            robot.human.label("grasp", {})  # no reply timeout for a human: the heartbeat decides
+        assert time.monotonic() - started < 5.0
+    finally:
+        server.kill()
+        server.wait(timeout=10)
+
+
+def test_resolve_backend_forms() -> None:
+    from parts_cli.errors import InputError
+
+    robot = resolve_backend("parts_cli.backends.sim:SimBackend", "lego_sort")
+    assert robot.spec.name == "lego_sort"
+    robot.close()
+    with pytest.raises(InputError, match="no class 'SimBackendd'.*did you mean SimBackend"):
+        resolve_backend("parts_cli.backends.sim:SimBackendd", "lego_sort")
+    with pytest.raises(InputError) as error:
+        resolve_backend("ros", "lego_sort")
+    assert "remote://HOST:PORT" in error.value.problems[0].render()
+    with pytest.raises(InputError, match="needs the robot server's token"):
+        resolve_backend("remote://127.0.0.1:9", "lego_sort", token="")
+
+
+def test_served_task_must_match(served, monkeypatch) -> None:
+    from parts_cli.errors import InputError
+
+    url, _, _ = served
+    monkeypatch.setenv("PARTS_ROBOT_TOKEN", TOKEN)
+    with pytest.raises(InputError, match="serves task 'lego_sort', not 'cable_insert'"):
+        resolve_backend(url, "cable_insert")

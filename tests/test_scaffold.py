@@ -91,7 +91,9 @@ def test_refuses_a_file_the_manifest_does_not_know(contract_file: Path) -> None:
     folder.mkdir()
     (folder / "reset.py").write_text("# written by hand\n")
     refused = scaffold(str(contract_file))
-    assert refused.exit_code == 2 and said(refused, "reset.py: exists but manifest.json has no record")
+    assert refused.exit_code == 2 and said(
+        refused, "reset.py: exists but manifest.json has no record"
+    )
     assert not (folder / "manifest.json").exists() and not (folder / "selector.py").exists()
 
 
@@ -104,7 +106,9 @@ def test_bad_contract_is_exit_2_with_the_field(contract_file: Path) -> None:
     assert "Traceback" not in result.output
 
 
-def test_loader_uses_unedited_files_as_library_programs(contract_file: Path, tmp_path: Path) -> None:
+def test_loader_uses_unedited_files_as_library_programs(
+    contract_file: Path, tmp_path: Path
+) -> None:
     assert scaffold(str(contract_file)).exit_code == 0
     contract = load_contract(contract_file)
     programs = load_programs([contract], get_task_spec(contract.task), [contract_file])
@@ -116,7 +120,9 @@ def test_loader_uses_unedited_files_as_library_programs(contract_file: Path, tmp
     index = json.loads((folder / "programs.json").read_text())
     for key, entry in index["programs"].items():
         assert entry["sha256"] == sha(folder / key)
-    assert sha(folder / "lego_grasp" / "verifier.py") == sha(contract_file.parent / "lego_grasp" / "verifier.py")
+    assert sha(folder / "lego_grasp" / "verifier.py") == sha(
+        contract_file.parent / "lego_grasp" / "verifier.py"
+    )
 
 
 def test_loader_generates_in_memory_without_files(contract_file: Path) -> None:
@@ -130,7 +136,9 @@ def test_loader_generates_in_memory_without_files(contract_file: Path) -> None:
 def test_loader_uses_an_edited_file_after_checking_it(contract_file: Path) -> None:
     assert scaffold(str(contract_file)).exit_code == 0
     verifier = contract_file.parent / "lego_grasp" / "verifier.py"
-    verifier.write_text(verifier.read_text().replace("class ContractVerifier:", "class ContractVerifier:  # tuned"))
+    verifier.write_text(
+        verifier.read_text().replace("class ContractVerifier:", "class ContractVerifier:  # tuned")
+    )
     contract = load_contract(contract_file)
     programs = load_programs([contract], get_task_spec(contract.task), [contract_file])
     used = programs.verifiers["lego_grasp"]
@@ -139,7 +147,9 @@ def test_loader_uses_an_edited_file_after_checking_it(contract_file: Path) -> No
     assert "(edited, checked)" in programs.origins["lego_grasp/verifier.py"]
 
 
-def test_loader_rejects_a_broken_edit_without_importing_it(contract_file: Path, tmp_path: Path) -> None:
+def test_loader_rejects_a_broken_edit_without_importing_it(
+    contract_file: Path, tmp_path: Path
+) -> None:
     assert scaffold(str(contract_file)).exit_code == 0
     marker = tmp_path / "imported"
     reset = contract_file.parent / "lego_grasp" / "reset.py"
@@ -147,7 +157,9 @@ def test_loader_rejects_a_broken_edit_without_importing_it(contract_file: Path, 
     contract = load_contract(contract_file)
     with pytest.raises(InputError) as caught:
         load_programs([contract], get_task_spec(contract.task), [contract_file])
-    assert any("reset.py: import failed: RuntimeError: boom" in p.what for p in caught.value.problems)
+    assert any(
+        "reset.py: import failed: RuntimeError: boom" in p.what for p in caught.value.problems
+    )
     assert marker.exists()  # imported by the subprocess check ...
     marker.unlink()
     with pytest.raises(InputError):

@@ -35,7 +35,10 @@ def said(result, *needles: str) -> bool:  # type: ignore[no-untyped-def]
 def agent_script(tmp_path: Path, body: str) -> str:
     """An agent command: a Python script given `prompt_file output_dir`."""
     script = tmp_path / "agent.py"
-    script.write_text("import sys, pathlib, shutil, time\nprompt, out = map(pathlib.Path, sys.argv[1:3])\n" + textwrap.dedent(body))
+    script.write_text(
+        "import sys, pathlib, shutil, time\nprompt, out = map(pathlib.Path, sys.argv[1:3])\n"
+        + textwrap.dedent(body)
+    )
     return f"{sys.executable} {script}"
 
 
@@ -68,16 +71,32 @@ def test_agent_gets_prompt_and_working_folder(contract_file: Path, tmp_path: Pat
     """
     assert scaffold(contract_file, agent_script(tmp_path, body)).exit_code == 0
     info = json.loads(seen.read_text())
-    assert info["files"] == ["PROMPT.md", "catalogue.json", "contract.yaml", "generated", "interfaces.py"]
+    assert info["files"] == [
+        "PROMPT.md",
+        "catalogue.json",
+        "contract.yaml",
+        "generated",
+        "interfaces.py",
+    ]
     prompt = info["prompt"]
-    for needle in ("ee.z - at_entry(ee.z) >= 5 cm", "class Verifier(Protocol)", "wrist.brick_held",
-                   "lower_until_contact(z [m])", "CMD <prompt_file> <output_dir>", "None recorded yet"):
+    for needle in (
+        "ee.z - at_entry(ee.z) >= 5 cm",
+        "class Verifier(Protocol)",
+        "wrist.brick_held",
+        "lower_until_contact(z [m])",
+        "CMD <prompt_file> <output_dir>",
+        "None recorded yet",
+    ):
         assert needle in prompt
 
 
 def test_agent_writing_nothing_keeps_generated(contract_file: Path, tmp_path: Path) -> None:
     result = scaffold(contract_file, agent_script(tmp_path, "pass\n"))
-    assert result.exit_code == 0 and said(result, "agent wrote none of") and generated_kept(contract_file)
+    assert (
+        result.exit_code == 0
+        and said(result, "agent wrote none of")
+        and generated_kept(contract_file)
+    )
 
 
 def test_syntax_error_is_rejected(contract_file: Path, tmp_path: Path) -> None:
@@ -88,7 +107,9 @@ def test_syntax_error_is_rejected(contract_file: Path, tmp_path: Path) -> None:
     """
     result = scaffold(contract_file, agent_script(tmp_path, body))
     assert result.exit_code == 0
-    assert said(result, "rejected", "selector.py:1: does not parse") and generated_kept(contract_file)
+    assert said(result, "rejected", "selector.py:1: does not parse") and generated_kept(
+        contract_file
+    )
 
 
 def test_raising_on_import_is_rejected(contract_file: Path, tmp_path: Path) -> None:
@@ -97,7 +118,9 @@ def test_raising_on_import_is_rejected(contract_file: Path, tmp_path: Path) -> N
     (out / "verifier.py").write_text("import pathlib\\npathlib.Path({str(marker)!r}).touch()\\nraise RuntimeError('agent bug')\\n")
     """
     result = scaffold(contract_file, agent_script(tmp_path, body))
-    assert said(result, "verifier.py: import failed: RuntimeError: agent bug") and generated_kept(contract_file)
+    assert said(result, "verifier.py: import failed: RuntimeError: agent bug") and generated_kept(
+        contract_file
+    )
     assert marker.exists()  # it ran, in the checking subprocess: this process never imported it
     assert "imported-here" not in " ".join(sys.modules)
 
@@ -108,7 +131,9 @@ def test_wrong_interface_is_rejected(contract_file: Path, tmp_path: Path) -> Non
     (out / "reset.py").write_text(text.replace("def start(self, obs: Observation)", "def begin(self, obs: Observation)"))
     """
     result = scaffold(contract_file, agent_script(tmp_path, body))
-    assert said(result, "reset.py: ContractReset.start is missing") and generated_kept(contract_file)
+    assert said(result, "reset.py: ContractReset.start is missing") and generated_kept(
+        contract_file
+    )
 
 
 def test_failing_smoke_test_is_rejected(contract_file: Path, tmp_path: Path) -> None:
@@ -121,9 +146,13 @@ def test_failing_smoke_test_is_rejected(contract_file: Path, tmp_path: Path) -> 
 
 
 def test_timeout_kills_the_agent(contract_file: Path, tmp_path: Path) -> None:
-    result = scaffold(contract_file, agent_script(tmp_path, "time.sleep(60)\n"), "--agent-timeout", "1")
+    result = scaffold(
+        contract_file, agent_script(tmp_path, "time.sleep(60)\n"), "--agent-timeout", "1"
+    )
     assert result.exit_code == 0
-    assert said(result, "agent did not finish within 1 s (killed)") and generated_kept(contract_file)
+    assert said(result, "agent did not finish within 1 s (killed)") and generated_kept(
+        contract_file
+    )
 
 
 def test_failing_exit_status_is_rejected(contract_file: Path, tmp_path: Path) -> None:
@@ -131,7 +160,9 @@ def test_failing_exit_status_is_rejected(contract_file: Path, tmp_path: Path) ->
     assert said(result, "agent exited with status 3", "no quota") and generated_kept(contract_file)
 
 
-def test_parts_agent_environment_variable(contract_file: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_parts_agent_environment_variable(
+    contract_file: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     ran = tmp_path / "ran"
     command = agent_script(tmp_path, f"pathlib.Path({str(ran)!r}).touch()\n")
     monkeypatch.delenv("PARTS_AGENT", raising=False)

@@ -21,7 +21,9 @@ import sys
 from pathlib import Path
 
 PROGRAMS = ("selector.py", "verifier.py", "reset.py")
-MARK = "# Reviewed by examples/agents/template_agent.py: logic unchanged from the generated program.\n"
+MARK = (
+    "# Reviewed by examples/agents/template_agent.py: logic unchanged from the generated program.\n"
+)
 
 
 def main(argv: list[str]) -> int:

@@ -14,7 +14,7 @@ from rich.console import Console
 from parts_cli.errors import PartsError
 
 console = Console()
-err_console = Console(stderr=True)
+err_console = Console(stderr=True, soft_wrap=True)
 
 F = TypeVar("F", bound=Callable[..., Any])
 

@@ -22,11 +22,16 @@ from parts_cli.contract.reference import (
 )
 from parts_cli.errors import PartsRuntimeError
 
-contract_app = typer.Typer(help="Check contracts; generate their schema and reference.", no_args_is_help=True)
+contract_app = typer.Typer(
+    help="Check contracts; generate their schema and reference.", no_args_is_help=True
+)
 
 CatalogueOption = Annotated[
     Path | None,
-    typer.Option("--catalogue", help="Check against this task catalogue (a TaskSpec as JSON) instead of the registry."),
+    typer.Option(
+        "--catalogue",
+        help="Check against this task catalogue (a TaskSpec as JSON) instead of the registry.",
+    ),
 ]
 
 
@@ -63,7 +68,10 @@ def render_report(report: ValidationReport) -> None:
     invalid = len(report.files) - valid
     if invalid:
         count = len(report.problems)
-        typer.echo(f"{invalid} of {len(report.files)} contract file(s) invalid, {count} problem(s)", err=True)
+        typer.echo(
+            f"{invalid} of {len(report.files)} contract file(s) invalid, {count} problem(s)",
+            err=True,
+        )
     else:
         console.print(f"[green]{valid} contract(s) valid[/]")
 
@@ -117,8 +125,12 @@ def _write_or_check(path: Path, text: str, check: bool, what: str) -> None:
 @contract_app.command("schema")
 @handle_errors
 def schema_command(
-    out: Annotated[Path, typer.Option("--out", help="Where to write the JSON Schema.")] = SCHEMA_PATH,
-    check: Annotated[bool, typer.Option("--check", help="Only check the file is up to date.")] = False,
+    out: Annotated[
+        Path, typer.Option("--out", help="Where to write the JSON Schema.")
+    ] = SCHEMA_PATH,
+    check: Annotated[
+        bool, typer.Option("--check", help="Only check the file is up to date.")
+    ] = False,
 ) -> None:
     """Write the contract JSON Schema generated from the pydantic models (for YAML editors)."""
     _write_or_check(out, contract_schema(), check, "schema")
@@ -127,8 +139,12 @@ def schema_command(
 @contract_app.command("docs")
 @handle_errors
 def docs_command(
-    out: Annotated[Path, typer.Option("--out", help="Where to write the field reference.")] = REFERENCE_PATH,
-    check: Annotated[bool, typer.Option("--check", help="Only check the file is up to date.")] = False,
+    out: Annotated[
+        Path, typer.Option("--out", help="Where to write the field reference.")
+    ] = REFERENCE_PATH,
+    check: Annotated[
+        bool, typer.Option("--check", help="Only check the file is up to date.")
+    ] = False,
 ) -> None:
     """Write the contract field reference (Markdown) generated from the model docstrings."""
     _write_or_check(out, contract_reference(), check, "docs")

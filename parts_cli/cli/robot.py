@@ -14,13 +14,19 @@ from rich.table import Table
 from parts_cli.cli.common import console, err_console, handle_errors
 from parts_cli.errors import InputError
 
-robot_app = typer.Typer(help="A robot behind a network boundary: serve it, read its catalogue, time the link.", no_args_is_help=True)
+robot_app = typer.Typer(
+    help="A robot behind a network boundary: serve it, read its catalogue, time the link.",
+    no_args_is_help=True,
+)
 
 TOKEN_ENV = "PARTS_ROBOT_TOKEN"
 TokenOption = Annotated[
-    str | None, typer.Option("--token", envvar=TOKEN_ENV, help="Shared secret every client must present.")
+    str | None,
+    typer.Option("--token", envvar=TOKEN_ENV, help="Shared secret every client must present."),
 ]
-HostOption = Annotated[str, typer.Option("--host", help="Address to bind; loopback unless you say otherwise.")]
+HostOption = Annotated[
+    str, typer.Option("--host", help="Address to bind; loopback unless you say otherwise.")
+]
 TaskOption = Annotated[str, typer.Option("--task", help="Task the backend runs.")]
 
 
@@ -37,15 +43,23 @@ def _warn_if_exposed(host: str) -> None:
 @handle_errors
 def serve_command(
     token: TokenOption = None,
-    backend: Annotated[str, typer.Option("--backend", help="`sim` or `module:Class` (the robot's driver).")] = "sim",
+    backend: Annotated[
+        str, typer.Option("--backend", help="`sim` or `module:Class` (the robot's driver).")
+    ] = "sim",
     task: TaskOption = "lego_sort",
     host: HostOption = "127.0.0.1",
-    port: Annotated[int, typer.Option("--port", min=0, max=65535, help="TCP port (0: any free one).")] = 8765,
+    port: Annotated[
+        int, typer.Option("--port", min=0, max=65535, help="TCP port (0: any free one).")
+    ] = 8765,
     robot_config: Annotated[
-        Path | None, typer.Option("--robot-config", help="YAML robot configuration (safety limits).")
+        Path | None,
+        typer.Option("--robot-config", help="YAML robot configuration (safety limits)."),
     ] = None,
     human: Annotated[
-        str, typer.Option("--human", help="Who answers labels and resets: `backend` (its own) or `terminal`.")
+        str,
+        typer.Option(
+            "--human", help="Who answers labels and resets: `backend` (its own) or `terminal`."
+        ),
     ] = "backend",
 ) -> None:
     """Expose a backend over the network for `--backend remote://HOST:PORT`."""
@@ -58,7 +72,9 @@ def serve_command(
     if not token:
         raise InputError(f"--token: the robot server needs a token (or set ${TOKEN_ENV})")
     if backend.startswith("remote://"):
-        raise InputError("--backend: a robot server serves a local backend (sim or module:Class), not remote://")
+        raise InputError(
+            "--backend: a robot server serves a local backend (sim or module:Class), not remote://"
+        )
     if human not in ("backend", "terminal"):
         raise InputError(f"--human: expected `backend` or `terminal`, got {human!r}")
     config = load_robot_config(robot_config, get_task_spec(task)) if robot_config else None
@@ -71,7 +87,10 @@ def serve_command(
 
     server, service = host_robot(make_backend, token, host=host, port=port, config=config)
     _warn_if_exposed(host)
-    console.print(f"robot server for [bold]{task}[/] ({backend}) on remote://{host}:{server.port}; Ctrl-C stops")
+    console.print(
+        f"robot server for [bold]{task}[/] ({backend}) on remote://{host}:{server.port}; Ctrl-C stops",
+        soft_wrap=True,
+    )
     try:
         server.serve_forever()
     except KeyboardInterrupt:
@@ -85,7 +104,9 @@ def serve_command(
 def catalogue_command(
     url: Annotated[str, typer.Argument(help="remote://HOST:PORT of a robot server.")],
     token: TokenOption = None,
-    json_output: Annotated[bool, typer.Option("--json", help="Print the TaskSpec as JSON.")] = False,
+    json_output: Annotated[
+        bool, typer.Option("--json", help="Print the TaskSpec as JSON.")
+    ] = False,
 ) -> None:
     """Print the signals, action coordinates and primitives a robot server publishes."""
     from parts_cli.serve import fetch_catalogue
@@ -94,13 +115,17 @@ def catalogue_command(
     if json_output:
         typer.echo(spec.model_dump_json(indent=2))
         return
-    table = Table(title=f"{spec.name}: {len(spec.signals)} signals, {len(spec.actions)} action coordinates")
+    table = Table(
+        title=f"{spec.name}: {len(spec.signals)} signals, {len(spec.actions)} action coordinates"
+    )
     for column in ("kind", "name", "unit", "description"):
         table.add_column(column)
     for signal in spec.signals:
         table.add_row("signal", signal.name, signal.unit, signal.description)
     for coordinate in spec.actions:
-        table.add_row("action", coordinate.name, coordinate.unit, f"[{coordinate.low}, {coordinate.high}]")
+        table.add_row(
+            "action", coordinate.name, coordinate.unit, f"[{coordinate.low}, {coordinate.high}]"
+        )
     for primitive in spec.primitives:
         table.add_row("primitive", primitive.name, "", primitive.description)
     console.print(table)
@@ -116,14 +141,19 @@ def _bench_observation():
     obs = sim.reset(0)
     sim.close()
     rng = np.random.default_rng(0)
-    obs.images = {name: rng.integers(0, 256, (224, 224, 3), dtype=np.uint8) for name in ("high", "left", "right")}
+    obs.images = {
+        name: rng.integers(0, 256, (224, 224, 3), dtype=np.uint8)
+        for name in ("high", "left", "right")
+    }
     return obs, sim.spec
 
 
 @robot_app.command("bench")
 @handle_errors
 def bench_command(
-    steps: Annotated[int, typer.Option("--steps", min=10, help="Timed round trips per row.")] = 2000,
+    steps: Annotated[
+        int, typer.Option("--steps", min=10, help="Timed round trips per row.")
+    ] = 2000,
     queries: Annotated[int, typer.Option("--queries", min=10, help="Timed openpi queries.")] = 300,
     json_output: Annotated[bool, typer.Option("--json", help="Print the rows as JSON.")] = False,
 ) -> None:
@@ -149,7 +179,15 @@ def bench_command(
     for row in rows:
         met = "" if row.met is None else ("[green]yes[/]" if row.met else "[red]no[/]")
         goal = "" if row.goal_p99_ms is None else f"{row.goal_p99_ms:g}"
-        table.add_row(row.name, str(row.samples), f"{row.p50_ms:.3f}", f"{row.p99_ms:.3f}", f"{row.mean_ms:.3f}", goal, met)
+        table.add_row(
+            row.name,
+            str(row.samples),
+            f"{row.p50_ms:.3f}",
+            f"{row.p99_ms:.3f}",
+            f"{row.mean_ms:.3f}",
+            goal,
+            met,
+        )
     console.print(table)
     for note in {row.note for row in rows if row.note}:
         console.print(f"note: {note}")
@@ -157,11 +195,14 @@ def bench_command(
 
 def base_serve_command(
     checkpoint: Annotated[
-        Path | None, typer.Option("--checkpoint", help="Base-policy checkpoint (default: the bundled one).")
+        Path | None,
+        typer.Option("--checkpoint", help="Base-policy checkpoint (default: the bundled one)."),
     ] = None,
     task: TaskOption = "lego_sort",
     host: HostOption = "127.0.0.1",
-    port: Annotated[int, typer.Option("--port", min=0, max=65535, help="TCP port (0: any free one).")] = 8000,
+    port: Annotated[
+        int, typer.Option("--port", min=0, max=65535, help="TCP port (0: any free one).")
+    ] = 8000,
 ) -> None:
     """Serve a base policy over openpi's websocket protocol (for `--base-policy ws://...`)."""
     from parts_cli.serve import resolve_base_policy
@@ -172,7 +213,10 @@ def base_serve_command(
     policy = resolve_base_policy(str(checkpoint) if checkpoint else None, spec)
     server = host_policy(policy, host=host, port=port, task=task)
     _warn_if_exposed(host)
-    console.print(f"base policy for [bold]{task}[/] on ws://{host}:{server.port} (openpi protocol); Ctrl-C stops")
+    console.print(
+        f"base policy for [bold]{task}[/] on ws://{host}:{server.port} (openpi protocol); Ctrl-C stops",
+        soft_wrap=True,
+    )
     try:
         server.serve_forever()
     except KeyboardInterrupt:
@@ -182,7 +226,9 @@ def base_serve_command(
 def register(app: typer.Typer) -> None:
     """Add `parts robot ...`, and `serve` to the `parts base` group (made if it is missing)."""
     app.add_typer(robot_app, name="robot")
-    base_group = next((group.typer_instance for group in app.registered_groups if group.name == "base"), None)
+    base_group = next(
+        (group.typer_instance for group in app.registered_groups if group.name == "base"), None
+    )
     if base_group is None:
         base_group = typer.Typer(help="The base policy pi_0.", no_args_is_help=True)
         app.add_typer(base_group, name="base")

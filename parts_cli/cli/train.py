@@ -1,9 +1,263 @@
-"""CLI commands of this area (filled in by its owner)."""
+"""`parts train` (online residual RL in the bottlenecks) and `parts dry-run` (program review)."""
 
 from __future__ import annotations
 
+import json
+import signal
+from pathlib import Path
+from types import FrameType
+from typing import Annotated, Any
+
 import typer
+from rich.live import Live
+from rich.table import Table
+
+from parts_cli.cli.common import console, handle_errors
+from parts_cli.errors import InputError
+from parts_cli.learner.online import OnlineTrainer, TrainConfig, TrainStatus
+from parts_cli.rollout.dry_run import DryRunReport
+from parts_cli.runs import parse_duration, write_json
+
+ContractOption = Annotated[
+    list[Path] | None,
+    typer.Option("--contract", "-c", help="Contract file; repeat for several bottlenecks."),
+]
+BackendOption = Annotated[str, typer.Option("--backend", help="`sim` (default) or `module:Class`.")]
+BasePolicyOption = Annotated[
+    str | None,
+    typer.Option("--base-policy", help="Base-policy checkpoint folder (default: the shipped one)."),
+]
+
+
+class StopFlag:
+    """First Ctrl-C: stop after the current attempt, everything saved. Second: stop now."""
+
+    def __init__(self) -> None:
+        self.requested = False
+
+    def __call__(self) -> bool:
+        return self.requested
+
+    def handle(self, signum: int, frame: FrameType | None) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        console.print("[yellow]stopping after the current attempt (Ctrl-C again to stop now)[/]")
+
+
+def _minutes(seconds: float | None) -> str:
+    if seconds is None:
+        return "-"
+    return f"{int(seconds // 60)}:{int(seconds % 60):02d}"
+
+
+def status_table(status: TrainStatus) -> Table:
+    """The live display: budget, attempts, local success, updates, losses, ETA."""
+    table = Table(title=f"parts train  {status.run_dir}", show_header=False, expand=False)
+    table.add_column(style="bold")
+    table.add_column()
+    spent, total = status.budget_spent_s, status.budget_total_s
+    table.add_row(
+        "budget", f"{_minutes(spent)} used / {_minutes(total)}  ({_minutes(total - spent)} left)"
+    )
+    table.add_row("attempts", f"{status.attempts} ({status.successes} successes)")
+    table.add_row(
+        "local success",
+        f"recent {status.recent_rate:.0%} (last {len(status.recent)}), overall {status.success_rate:.0%}",
+    )
+    table.add_row("learner updates", str(status.updates))
+    losses = ", ".join(
+        f"{k} {v:.3g}" for k, v in status.losses.items() if k in ("critic_loss", "actor_loss", "q1")
+    )
+    table.add_row("last losses", losses or "-")
+    table.add_row("wall / ETA", f"{_minutes(status.wall_s)} / {_minutes(status.eta_s)}")
+    return table
+
+
+def run_trainer(trainer: OnlineTrainer, quiet: bool) -> TrainStatus:
+    """Run with the live display and the Ctrl-C handler installed."""
+    stop = StopFlag()
+    trainer.stop_requested = stop
+    previous = signal.signal(signal.SIGINT, stop.handle)
+    try:
+        if quiet:
+            return trainer.run()
+        with Live(status_table(trainer.status), console=console, refresh_per_second=4) as live:
+            trainer.on_progress = lambda status: live.update(status_table(status))
+            status = trainer.run()
+            live.update(status_table(status))
+            return status
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def held_out_report(trainer: OnlineTrainer, attempts: int) -> dict[str, Any]:
+    """Local success of the base (zero residual) and the trained residual on held-out seeds."""
+    from parts_cli.learner.metrics import plot_learning_curve
+    from parts_cli.rollout.local_eval import evaluate_local
+
+    actors = {name: nets.actor.eval() for name, nets in trainer.networks.items()}
+    base = evaluate_local(trainer.session, None, attempts)
+    trained = evaluate_local(trainer.session, actors, attempts)
+    spent_min = trainer.ledger.spent_s / 60.0
+    report = {
+        name: {
+            "base": base[name].to_json(),
+            "trained": trained[name].to_json(),
+            "budget_spent_s": trainer.ledger.spent_s,
+        }
+        for name in base
+    }
+    write_json(trainer.run_dir / "local_eval.json", report)
+    points = {}
+    for name in base:
+        points[f"{name} base (held-out)"] = {
+            "budget_min": 0.0,
+            "success_rate": base[name].success_rate,
+        }
+        points[f"{name} trained (held-out)"] = {
+            "budget_min": spent_min,
+            "success_rate": trained[name].success_rate,
+        }
+    plot_learning_curve(trainer.run_dir, trainer.all_records(), points)
+    return report
+
+
+def render_dry_run(report: DryRunReport) -> None:
+    """Per-episode timelines, the confusion matrix per contract, and the flags."""
+    for episode in report.episodes:
+        table = Table(
+            title=f"episode seed {episode.seed}: {episode.end_reason}, progress {episode.report.progress:.2f}"
+        )
+        for column in ("t (s)", "event", "contract", "detail"):
+            table.add_column(column)
+        for event in episode.events:
+            table.add_row(f"{event.time:.1f}", event.kind, event.contract, event.detail)
+        console.print(table)
+    for name, matrix in report.confusion.items():
+        table = Table(title=f"{name}: verifier label vs ground truth at the verdict")
+        table.add_column("")
+        table.add_column("truth: success")
+        table.add_column("truth: failure")
+        table.add_row("label: success", str(matrix.true_positive), str(matrix.false_positive))
+        table.add_row("label: failure", str(matrix.false_negative), str(matrix.true_negative))
+        console.print(table)
+        agreement = matrix.agreement
+        extra = f", {matrix.unknown} without ground truth" if matrix.unknown else ""
+        console.print(f"agreement: {'-' if agreement is None else f'{agreement:.0%}'}{extra}")
+    for flag in report.flags:
+        console.print(f"[bold yellow]flag:[/] {flag}")
+    if not report.flags:
+        console.print(
+            "[green]no flags: every entry fired and the verifier agreed with ground truth[/]"
+        )
 
 
 def register(app: typer.Typer) -> None:
-    """Add this module's commands to the `parts` app."""
+    """Add `train` and `dry-run` to the `parts` app."""
+
+    @app.command("train")
+    @handle_errors
+    def train(
+        contract: ContractOption = None,
+        resume_run: Annotated[
+            str | None, typer.Argument(help="With --resume: the run (default: runs/latest).")
+        ] = None,
+        budget: Annotated[
+            str | None, typer.Option("--budget", help="Total rollout budget: 20m, 90s, 1h.")
+        ] = None,
+        backend: BackendOption = "sim",
+        base_policy: BasePolicyOption = None,
+        seed: Annotated[
+            int, typer.Option("--seed", min=0, help="Seed of episodes, noise and networks.")
+        ] = 0,
+        run: Annotated[
+            str | None, typer.Option("--run", help="Run folder name (default: a timestamp).")
+        ] = None,
+        resume: Annotated[
+            bool, typer.Option("--resume", help="Continue a stopped or killed run.")
+        ] = False,
+        runs_dir: Annotated[
+            Path, typer.Option("--runs-dir", help="Where run folders live.")
+        ] = Path("runs"),
+        checkpoint_every: Annotated[
+            int, typer.Option("--checkpoint-every", min=1, help="Attempts between checkpoints.")
+        ] = 25,
+        eval_attempts: Annotated[
+            int,
+            typer.Option(
+                "--eval-attempts",
+                min=0,
+                help="Held-out local attempts at the end (base and trained).",
+            ),
+        ] = 0,
+        quiet: Annotated[bool, typer.Option("--quiet", help="No live display.")] = False,
+    ) -> None:
+        """Train a residual per bottleneck with TD3+BC until the rollout budget is spent."""
+        from parts_cli.learner.train import resume_run as resume_training
+        from parts_cli.learner.train import start_run
+
+        budget_s = parse_duration(budget) if budget is not None else None
+        if resume:
+            if contract:
+                raise InputError("--resume continues a run with its own contracts; drop --contract")
+            trainer = resume_training(runs_dir, resume_run, budget_s)
+        else:
+            if not contract:
+                raise InputError("--contract: give at least one contract file (or --resume a run)")
+            if resume_run is not None:
+                raise InputError(
+                    f"unexpected argument {resume_run!r} (a run name goes with --resume or --run)"
+                )
+            config = TrainConfig(
+                contracts=[str(path) for path in contract],
+                backend=backend,
+                base_policy=base_policy,
+                seed=seed,
+                budget_s=budget_s if budget_s is not None else 1200.0,
+                checkpoint_every=checkpoint_every,
+            )
+            trainer = start_run(config, runs_dir, run)
+        status = run_trainer(trainer, quiet)
+        console.print(
+            f"[bold]{status.end_reason}[/]: {status.attempts} attempts, local success {status.success_rate:.0%} "
+            f"(recent {status.recent_rate:.0%}), {status.updates} updates, run folder {trainer.run_dir}"
+        )
+        if eval_attempts:
+            report = held_out_report(trainer, eval_attempts)
+            for name, row in report.items():
+                console.print(
+                    f"held-out local success of {name}: base {row['base']['success_rate']:.0%} -> "
+                    f"trained {row['trained']['success_rate']:.0%} ({row['trained']['attempts']} attempts)"
+                )
+
+    @app.command("dry-run")
+    @handle_errors
+    def dry_run_command(
+        contract: ContractOption = None,
+        episodes: Annotated[
+            int, typer.Option("--episodes", min=1, help="Base-policy episodes.")
+        ] = 5,
+        backend: BackendOption = "sim",
+        base_policy: BasePolicyOption = None,
+        json_path: Annotated[
+            Path | None, typer.Option("--json", help="Also write the report as JSON.")
+        ] = None,
+        episode_seconds: Annotated[
+            float | None,
+            typer.Option(
+                "--episode-seconds", min=1.0, help="Shorter episodes than the task's deadline."
+            ),
+        ] = None,
+    ) -> None:
+        """Review the programs: base policy + programs + zero residual, verifier vs ground truth."""
+        from parts_cli.rollout.dry_run import dry_run
+        from parts_cli.rollout.session import open_session
+
+        if not contract:
+            raise InputError("--contract: give at least one contract file")
+        session = open_session(contract, backend, base_policy)
+        report = dry_run(session, episodes, max_episode_s=episode_seconds)
+        render_dry_run(report)
+        if json_path is not None:
+            json_path.write_text(json.dumps(report.to_json(), indent=2, default=str) + "\n")

@@ -39,18 +39,25 @@ class Checker:
         if self.spec is None or self.arm is None:
             return None
         try:
-            compiled = compile_expression(text, self.spec, self.arm, contract=self.name, field=format_path(loc))
+            compiled = compile_expression(
+                text, self.spec, self.arm, contract=self.name, field=format_path(loc)
+            )
         except InputError as error:
             for problem in error.problems:
                 self.add(loc, problem.what, problem.hint)
             return None
         if want == "bool" and compiled.unit != "bool":
-            self.add(loc, f"`{compiled.source}` is a number ({compiled.unit}), not a condition",
-                     "compare it, e.g. `... > 0`")
+            self.add(
+                loc,
+                f"`{compiled.source}` is a number ({compiled.unit}), not a condition",
+                "compare it, e.g. `... > 0`",
+            )
         elif want is not None and want != "bool" and compiled.unit == "bool":
             self.add(loc, f"`{compiled.source}` is a condition, a number is needed here")
         elif want not in (None, "bool") and compiled.unit not in (want, "any"):
-            self.add(loc, f"unit mismatch: `{compiled.source}` is {compiled.unit}, {want} is needed")
+            self.add(
+                loc, f"unit mismatch: `{compiled.source}` is {compiled.unit}, {want} is needed"
+            )
         return compiled
 
 
@@ -93,8 +100,11 @@ def _task_spec(checker: Checker, task: str | None, override: TaskSpec | None) ->
         return None
     if override is not None:
         if task != override.name:
-            checker.add(("task",), f"the contract is for task `{task}` but the catalogue describes `{override.name}`",
-                        "use the catalogue of the contract's task")
+            checker.add(
+                ("task",),
+                f"the contract is for task `{task}` but the catalogue describes `{override.name}`",
+                "use the catalogue of the contract's task",
+            )
         return override
     if task not in TASKS:
         checker.add(("task",), f"unknown task `{task}`", nearest(task, list(TASKS), "known tasks"))
@@ -106,16 +116,22 @@ def _arm(checker: Checker, arm: str | None) -> str | None:
     if arm is None or checker.spec is None:
         return None
     if arm not in checker.spec.arms:
-        checker.add(("arm",), f"task {checker.spec.name} has no arm `{arm}`",
-                    nearest(arm, list(checker.spec.arms), "arms"))
+        checker.add(
+            ("arm",),
+            f"task {checker.spec.name} has no arm `{arm}`",
+            nearest(arm, list(checker.spec.arms), "arms"),
+        )
         return None
     return arm
 
 
 def _check_subtask(checker: Checker, spec: TaskSpec, subtask: str) -> None:
     if spec.subtasks and subtask not in spec.subtasks:
-        checker.add(("subtask",), f"task {spec.name} has no subtask `{subtask}`",
-                    nearest(subtask, list(spec.subtasks), "subtasks"))
+        checker.add(
+            ("subtask",),
+            f"task {spec.name} has no subtask `{subtask}`",
+            nearest(subtask, list(spec.subtasks), "subtasks"),
+        )
 
 
 def check_action(checker: Checker, spec: TaskSpec, action: Action) -> None:
@@ -124,39 +140,67 @@ def check_action(checker: Checker, spec: TaskSpec, action: Action) -> None:
     mask: list[str] | None = getattr(action, "mask", None)
     bounds: dict[str, float] = getattr(action, "bounds", {})
     if mask == []:
-        checker.add(("action", "mask"), "the mask is empty", "name at least one coordinate, e.g. `right.gripper`")
+        checker.add(
+            ("action", "mask"),
+            "the mask is empty",
+            "name at least one coordinate, e.g. `right.gripper`",
+        )
     for index, coordinate in enumerate(mask or []):
         if coordinate not in names:
-            checker.add(("action", "mask", index), f"`{coordinate}` is not an action coordinate of {spec.name}",
-                        nearest(coordinate, names, "coordinates"))
+            checker.add(
+                ("action", "mask", index),
+                f"`{coordinate}` is not an action coordinate of {spec.name}",
+                nearest(coordinate, names, "coordinates"),
+            )
         elif mask.index(coordinate) != index:  # type: ignore[union-attr]
             checker.add(("action", "mask", index), f"`{coordinate}` is listed twice")
     for coordinate, bound in bounds.items():
         _check_bound(checker, spec, mask, coordinate, bound)
     for coordinate in mask or []:
-        if coordinate in names and hasattr(action, "bounds") and coordinate not in bounds:
-            checker.add(("action", "bounds", coordinate), f"masked coordinate `{coordinate}` has no bound",
-                        f"add `{coordinate}: <bound in {_unit_word(spec.coordinate(coordinate).unit)}>`")  # type: ignore[union-attr]
+        info = spec.coordinate(coordinate)
+        if info is not None and hasattr(action, "bounds") and coordinate not in bounds:
+            checker.add(
+                ("action", "bounds", coordinate),
+                f"masked coordinate `{coordinate}` has no bound",
+                f"add `{coordinate}: <bound in {_unit_word(info.unit)}>`",
+            )
     for coordinate, (low, high) in getattr(action, "clip", {}).items():
         _check_clip(checker, spec, mask, coordinate, low, high)
 
 
-def _check_bound(checker: Checker, spec: TaskSpec, mask: list[str] | None, coordinate: str, bound: float) -> None:
+def _check_bound(
+    checker: Checker, spec: TaskSpec, mask: list[str] | None, coordinate: str, bound: float
+) -> None:
     loc: Loc = ("action", "bounds", coordinate)
     info = spec.coordinate(coordinate)
     if info is None:
-        checker.add(loc, f"`{coordinate}` is not an action coordinate of {spec.name}",
-                    nearest(coordinate, spec.action_names(), "coordinates"), key=True)
+        checker.add(
+            loc,
+            f"`{coordinate}` is not an action coordinate of {spec.name}",
+            nearest(coordinate, spec.action_names(), "coordinates"),
+            key=True,
+        )
         return
     if mask is not None and coordinate not in mask:
-        checker.add(loc, f"bound on `{coordinate}`, which is not in the mask",
-                    "add it to `action.mask` or remove the bound", key=True)
+        checker.add(
+            loc,
+            f"bound on `{coordinate}`, which is not in the mask",
+            "add it to `action.mask` or remove the bound",
+            key=True,
+        )
     span, unit = info.high - info.low, _unit_word(info.unit)
     if not bound > 0:
-        checker.add(loc, f"bound {bound:g} is not positive", f"a positive amount in {unit}, at most {span:g}")
+        checker.add(
+            loc,
+            f"bound {bound:g} is not positive",
+            f"a positive amount in {unit}, at most {span:g}",
+        )
     elif bound > span:
-        checker.add(loc, f"bound {bound:g} exceeds the coordinate's range [{info.low:g}, {info.high:g}] {unit}",
-                    f"at most high - low = {span:g}")
+        checker.add(
+            loc,
+            f"bound {bound:g} exceeds the coordinate's range [{info.low:g}, {info.high:g}] {unit}",
+            f"at most high - low = {span:g}",
+        )
 
 
 def _unit_word(unit: str) -> str:
@@ -164,22 +208,42 @@ def _unit_word(unit: str) -> str:
 
 
 def _check_clip(
-    checker: Checker, spec: TaskSpec, mask: list[str] | None, coordinate: str, low: float, high: float
+    checker: Checker,
+    spec: TaskSpec,
+    mask: list[str] | None,
+    coordinate: str,
+    low: float,
+    high: float,
 ) -> None:
     loc: Loc = ("action", "clip", coordinate)
     info = spec.coordinate(coordinate)
     if info is None:
-        checker.add(loc, f"`{coordinate}` is not an action coordinate of {spec.name}",
-                    nearest(coordinate, spec.action_names(), "coordinates"), key=True)
+        checker.add(
+            loc,
+            f"`{coordinate}` is not an action coordinate of {spec.name}",
+            nearest(coordinate, spec.action_names(), "coordinates"),
+            key=True,
+        )
         return
     if mask is not None and coordinate not in mask:
-        checker.add(loc, f"clip range on `{coordinate}`, which is not in the mask",
-                    "only masked coordinates are changed by the residual", key=True)
+        checker.add(
+            loc,
+            f"clip range on `{coordinate}`, which is not in the mask",
+            "only masked coordinates are changed by the residual",
+            key=True,
+        )
     if not low < high:
-        checker.add(loc, f"clip range [{low:g}, {high:g}] is out of order or empty", "write [low, high], low < high")
+        checker.add(
+            loc,
+            f"clip range [{low:g}, {high:g}] is out of order or empty",
+            "write [low, high], low < high",
+        )
     if low < info.low or high > info.high:
-        checker.add(loc, f"clip range [{low:g}, {high:g}] leaves the coordinate's range",
-                    f"stay within [{info.low:g}, {info.high:g}] {_unit_word(info.unit)}")
+        checker.add(
+            loc,
+            f"clip range [{low:g}, {high:g}] leaves the coordinate's range",
+            f"stay within [{info.low:g}, {info.high:g}] {_unit_word(info.unit)}",
+        )
 
 
 def check_success(checker: Checker, success: Success) -> None:
@@ -196,17 +260,28 @@ def check_success(checker: Checker, success: Success) -> None:
     for index, signal in enumerate(getattr(evidence, "signals", [])):
         compiled = checker.expression(("success", "evidence", "signals", index), signal, None)
         if compiled is not None and len(compiled.signals) != 1:
-            checker.add(("success", "evidence", "signals", index), f"`{signal}` is not one signal name",
-                        "name the slow signals, e.g. `wrist.brick_held`")
+            checker.add(
+                ("success", "evidence", "signals", index),
+                f"`{signal}` is not one signal name",
+                "name the slow signals, e.g. `wrist.brick_held`",
+            )
     hold = checker.located.data.get("success", {}).get("hold_s")
     if isinstance(hold, (int, float)) and hold == 0:
-        checker.add(("success", "hold_s"), "hold_s is not positive", "omit it to judge a single observation")
+        checker.add(
+            ("success", "hold_s"), "hold_s is not positive", "omit it to judge a single observation"
+        )
 
 
 def check_budget(checker: Checker, budget: Budget) -> None:
     written = checker.located.data.get("budget")  # raw: a broken value still counts as given
-    if isinstance(written, dict) and written.get("max_s") is None and written.get("max_steps") is None:
-        checker.add(("budget",), "no motion budget", "give `max_s` (seconds) or `max_steps` (control steps)")
+    if (
+        isinstance(written, dict)
+        and written.get("max_s") is None
+        and written.get("max_steps") is None
+    ):
+        checker.add(
+            ("budget",), "no motion budget", "give `max_s` (seconds) or `max_steps` (control steps)"
+        )
 
 
 def check_reset(checker: Checker, spec: TaskSpec, reset: Reset) -> None:
@@ -216,29 +291,50 @@ def check_reset(checker: Checker, spec: TaskSpec, reset: Reset) -> None:
             loc: Loc = ("reset", phase, index)
             primitive = spec.primitive(step.primitive)
             if primitive is None:
-                checker.add((*loc, "primitive"), f"unknown primitive `{step.primitive}`",
-                            nearest(step.primitive, names, "primitives"))
+                checker.add(
+                    (*loc, "primitive"),
+                    f"unknown primitive `{step.primitive}`",
+                    nearest(step.primitive, names, "primitives"),
+                )
                 continue
             params = {param.name: param for param in primitive.params}
             for arg, value in step.args.items():
                 if arg not in params:
-                    hint = nearest(arg, list(params), "arguments") if params else "it takes no arguments"
-                    checker.add((*loc, "args", arg), f"`{step.primitive}` has no argument `{arg}`", hint, key=True)
+                    hint = (
+                        nearest(arg, list(params), "arguments")
+                        if params
+                        else "it takes no arguments"
+                    )
+                    checker.add(
+                        (*loc, "args", arg),
+                        f"`{step.primitive}` has no argument `{arg}`",
+                        hint,
+                        key=True,
+                    )
                 elif isinstance(value, str):
                     checker.expression((*loc, "args", arg), value, params[arg].unit)
             for param in primitive.params:
                 if param.required and param.name not in step.args:
-                    checker.add((*loc, "args", param.name), f"`{step.primitive}` needs argument `{param.name}`",
-                                f"{param.name}: a value in {param.unit}")
+                    checker.add(
+                        (*loc, "args", param.name),
+                        f"`{step.primitive}` needs argument `{param.name}`",
+                        f"{param.name}: a value in {param.unit}",
+                    )
 
 
-def check_compose(checker: Checker, compose: Compose, task: str | None, known: Mapping[str, str]) -> None:
+def check_compose(
+    checker: Checker, compose: Compose, task: str | None, known: Mapping[str, str]
+) -> None:
     for index, required in enumerate(getattr(compose, "requires", [])):
         loc: Loc = ("compose", "requires", index)
         if required == checker.name:
             checker.add(loc, "a contract cannot require itself")
         elif required not in known:
-            hint = nearest(required, sorted(known), "contracts given") if known else "no other contract was given"
+            hint = (
+                nearest(required, sorted(known), "contracts given")
+                if known
+                else "no other contract was given"
+            )
             checker.add(loc, f"requires `{required}`, which is not among the contracts", hint)
         elif task is not None and known[required] != task:
             checker.add(loc, f"`{required}` belongs to task `{known[required]}`, not `{task}`")

@@ -96,11 +96,11 @@ class Compiler:
     def visit_Constant(self, node: ast.Constant) -> Compiled:
         value = node.value
         if isinstance(value, bool):
-            return Compiled(lambda s, p, v=value: v, BOOL, "true" if value else "false")
+            return Compiled(_constant(float(value)), BOOL, "true" if value else "false")
         if isinstance(value, (int, float)) and not isinstance(value, complex):
             number = float(value)
             kind = ANY if number == 0 else DIMENSIONLESS
-            return Compiled(lambda s, p, v=number: v, kind, repr(number))
+            return Compiled(_constant(number), kind, repr(number))
         raise ExpressionError(f"literal {value!r} is not allowed", "only numbers and true/false")
 
     def visit_Name(self, node: ast.Name) -> Compiled:
@@ -138,7 +138,9 @@ class Compiler:
 
     def _suggest(self, written: str) -> str:
         spellings = [s.name for s in self.spec.signals]
-        spellings += [f"{arm}.{s.name}" for s in self.spec.signals if s.per_arm for arm in self.spec.arms]
+        spellings += [
+            f"{arm}.{s.name}" for s in self.spec.signals if s.per_arm for arm in self.spec.arms
+        ]
         close = difflib.get_close_matches(written, spellings, n=3, cutoff=0.5)
         if close:
             return "did you mean " + ", ".join(f"`{c}`" for c in close) + "?"
@@ -178,7 +180,9 @@ class Compiler:
         right = self._number(node.right, symbol)
         kind = self._arithmetic_kind(symbol, left, right)
         a, b = left.evaluate, right.evaluate
-        return Compiled(lambda s, p: fn(a(s, p), b(s, p)), kind, f"({left.text} {symbol} {right.text})")
+        return Compiled(
+            lambda s, p: fn(a(s, p), b(s, p)), kind, f"({left.text} {symbol} {right.text})"
+        )
 
     def _arithmetic_kind(self, symbol: str, left: Compiled, right: Compiled) -> Kind:
         if symbol in "+-":
@@ -222,7 +226,9 @@ class Compiler:
     def _check_comparable(self, symbol: str, left: Compiled, right: Compiled) -> None:
         if left.kind.boolean and right.kind.boolean:
             if symbol not in ("==", "!="):
-                raise ExpressionError(f"`{symbol}` between truth values", "use == or !=, or and/or/not")
+                raise ExpressionError(
+                    f"`{symbol}` between truth values", "use == or !=, or and/or/not"
+                )
             return
         if not left.kind.same_quantity(right.kind):
             raise _unit_mismatch(symbol, left, right)
@@ -251,7 +257,7 @@ class Compiler:
         assert isinstance(arg, ast.Constant) and isinstance(arg.value, (int, float))
         value = float(arg.value) * UNITS[unit][1]
         kind = kind_of_unit(unit)
-        return Compiled(lambda s, p, v=value: v, kind, f"{value!r} {kind.render()}")
+        return Compiled(_constant(value), kind, f"{value!r} {kind.render()}")
 
     def _function(self, name: str, args: list[Compiled]) -> Compiled:
         arity = {"abs": (1, 1), "clip": (3, 3)}.get(name, (2, 64))
@@ -303,7 +309,8 @@ class Compiler:
         result = self.visit(node)
         if result.kind.boolean:
             raise ExpressionError(
-                f"truth value `{result.text}` used as a number in {where}", "compare numbers instead"
+                f"truth value `{result.text}` used as a number in {where}",
+                "compare numbers instead",
             )
         return result
 
@@ -315,6 +322,13 @@ class Compiler:
                 f"compare it, e.g. `{result.text} > 0`",
             )
         return result
+
+
+def _constant(value: float) -> Evaluate:
+    def constant(signals: Mapping[str, float], snapshot: Mapping[str, float] | None) -> float:
+        return value
+
+    return constant
 
 
 def _dotted(node: ast.AST) -> str:
@@ -350,6 +364,11 @@ def _missing_snapshot(key: str, contract: str) -> Exception:
 
     return PartsRuntimeError(
         f"contract {contract}: at_entry({key}) has no snapshot",
-        [Problem(what=f"at_entry({key}) evaluated without a snapshot", field=contract,
-                 hint="take `snapshot(signals)` when the attempt begins and pass it")],
+        [
+            Problem(
+                what=f"at_entry({key}) evaluated without a snapshot",
+                field=contract,
+                hint="take `snapshot(signals)` when the attempt begins and pass it",
+            )
+        ],
     )

@@ -1,8 +1,8 @@
 """Loading and checking contract files: YAML with positions -> pydantic -> catalogue checks.
 
-    load_contract(path)          one contract, or InputError with every problem of the file
-    load_contracts(paths)        several; `compose.requires` is checked across them
-    check_contract_files(paths)  a ValidationReport per file; never raises for a bad contract
+load_contract(path)          one contract, or InputError with every problem of the file
+load_contracts(paths)        several; `compose.requires` is checked across them
+check_contract_files(paths)  a ValidationReport per file; never raises for a bad contract
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import yaml
 from parts_cli.catalogue import TaskSpec
 from parts_cli.contract.checks import check_sections
 from parts_cli.contract.models import Contract
-from parts_cli.contract.source import read_contract_yaml
+from parts_cli.contract.source import Loader, Loc, Located, read_contract_yaml
 from parts_cli.contract.structure import validate_structure
 from parts_cli.contract.summary import summarize
 from parts_cli.errors import InputError, Problem
@@ -31,6 +31,7 @@ class FileCheck:
     problems: list[Problem] = field(default_factory=list)
     contract: Contract | None = None
     summary: dict[str, Any] | None = None
+    located: Located | None = field(default=None, repr=False)  # positions, for cross-file checks
 
     @property
     def ok(self) -> bool:
@@ -75,13 +76,17 @@ def load_contracts(paths: list[Path], spec_override: TaskSpec | None = None) -> 
     return [check.contract for check in report.files if check.contract is not None]
 
 
-def check_contract_files(paths: list[Path], spec_override: TaskSpec | None = None) -> ValidationReport:
+def check_contract_files(
+    paths: list[Path], spec_override: TaskSpec | None = None
+) -> ValidationReport:
     """Check every file; bad contracts become problems in the report, never exceptions."""
     if not paths:
-        return ValidationReport([FileCheck(path="", problems=[Problem(what="no contract files given")])])
+        return ValidationReport(
+            [FileCheck(path="", problems=[Problem(what="no contract files given")])]
+        )
     known = _contract_names(paths)
     checks = [_check_file(path, spec_override, known) for path in paths]
-    _check_duplicate_names(checks)
+    _check_across(checks)
     return ValidationReport(checks)
 
 
@@ -92,10 +97,13 @@ def _check_file(path: Path, spec_override: TaskSpec | None, known: dict[str, str
     except InputError as error:
         check.problems = error.problems
         return check
+    check.located = located
     contract, sections, problems = validate_structure(located)
     if contract is not None:
         sections = {name: getattr(contract, name) for name in Contract.model_fields}
-    check.problems = located.problems + problems + check_sections(located, sections, spec_override, known)
+    check.problems = (
+        located.problems + problems + check_sections(located, sections, spec_override, known)
+    )
     check.problems.sort(key=_position)
     if contract is not None and not check.problems:
         check.contract = contract
@@ -118,7 +126,7 @@ def _contract_names(paths: list[Path]) -> dict[str, str]:
     names: dict[str, str] = {}
     for candidate in dict.fromkeys(candidates):
         try:
-            data = yaml.safe_load(candidate.read_text(encoding="utf-8"))
+            data = yaml.load(candidate.read_text(encoding="utf-8"), Loader=Loader)
         except (OSError, UnicodeDecodeError, yaml.YAMLError):
             continue
         if isinstance(data, dict) and isinstance(data.get("name"), str):
@@ -126,17 +134,67 @@ def _contract_names(paths: list[Path]) -> dict[str, str]:
     return names
 
 
-def _check_duplicate_names(checks: list[FileCheck]) -> None:
-    seen: dict[str, str] = {}
-    for check in checks:
-        if check.contract is None:
-            continue
-        name = check.contract.name
-        if name in seen and seen[name] != check.path:
-            where = f"{check.path}"
-            check.problems.append(
-                Problem(what=f"contract name `{name}` is also used by {seen[name]}", where=where,
-                        field="name", hint="contract names key replay and checkpoints; make them unique")
+def _check_across(checks: list[FileCheck]) -> None:
+    """Problems between the valid contracts given: duplicate names, `requires` cycles,
+    alternatives of one group with equal priority."""
+    valid = [check for check in checks if check.contract is not None]
+    by_name: dict[str, FileCheck] = {}
+    requires = {c.contract.name: c.contract.compose.requires for c in valid if c.contract}
+    groups: dict[tuple[str, int], str] = {}
+    for check in valid:
+        contract = check.contract
+        assert contract is not None
+        if contract.name in by_name and by_name[contract.name].path != check.path:
+            _fail(
+                check,
+                ("name",),
+                f"contract name `{contract.name}` is also used by {by_name[contract.name].path}",
+                "contract names key replay and checkpoints; make them unique",
             )
-            check.contract, check.summary = None, None
-        seen.setdefault(name, check.path)
+            continue
+        by_name.setdefault(contract.name, check)
+        cycle = _cycle(contract.name, requires)
+        if cycle:
+            _fail(
+                check,
+                ("compose", "requires"),
+                "`requires` forms a cycle: " + " -> ".join(cycle),
+                "a chain must have a first contract that requires nothing",
+            )
+        group = contract.compose.alternatives
+        if group is not None:
+            key = (group, contract.compose.priority)
+            if key in groups and groups[key] != contract.name:
+                _fail(
+                    check,
+                    ("compose", "priority"),
+                    f"`{groups[key]}` has the same priority {key[1]} in group `{group}`",
+                    "give alternatives of one group different priorities",
+                )
+            groups.setdefault(key, contract.name)
+
+
+def _cycle(start: str, requires: dict[str, list[str]]) -> list[str] | None:
+    """The path start -> ... -> start through `requires`, if there is one."""
+    stack: list[tuple[str, list[str]]] = [(start, [start])]
+    seen: set[str] = set()
+    while stack:
+        name, path = stack.pop()
+        for required in requires.get(name, []):
+            if required == start:
+                return [*path, start]
+            if required not in seen:
+                seen.add(required)
+                stack.append((required, [*path, required]))
+    return None
+
+
+def _fail(check: FileCheck, loc: Loc, what: str, hint: str) -> None:
+    located = check.located
+    problem = (
+        located.problem(loc, what, hint)
+        if located
+        else Problem(what=what, where=check.path, hint=hint)
+    )
+    check.problems.append(problem)
+    check.contract, check.summary = None, None

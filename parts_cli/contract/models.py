@@ -15,7 +15,7 @@ Expression = str  # a predicate-language expression, see parts_cli.contract.pred
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True)
+    model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True, allow_inf_nan=False)
 
 
 class Entry(_Strict):
@@ -141,6 +141,8 @@ class Learner(_Strict):
     """Fraction of each batch whose nominal chunk is zeroed."""
     exploration_noise: float = Field(default=0.3, ge=0.0)
     """Std of Gaussian noise added to the normalised residual before clipping."""
+    exploration_correlation: float = Field(default=0.9, ge=0.0, lt=1.0)
+    """rho: exploration noise is drawn once per residual chunk and is AR(1) across an attempt's chunks (0 = independent chunks)."""
     target_noise: float = Field(default=0.2, ge=0.0)
     """Std of target policy smoothing noise."""
     target_noise_clip: float = Field(default=0.5, ge=0.0)

@@ -9,6 +9,13 @@ Grammar (a strict subset of Python expression syntax):
   began), dotted signal names, numbers with an optional unit (`5 cm`, `10 deg`,
   `0.5 s`), `true` / `false`.
 
+Names: a per-arm signal may be written bare (`ee.z` means `<arm>.ee.z`, the
+contract's arm) or in full (`right.ee.z`). Units: adding, subtracting or
+comparing needs the same dimension; a bare number is dimensionless (compare
+metres with `5 cm`, not `0.05`), except `0`, which fits any unit; `*` and `/`
+combine units (`ee.z / task.time` is m/s). Truth-valued signals (`bool`) may be
+used directly with `and`/`or`/`not` and compared with `==`/`!=`.
+
 Nothing is ever handed to `eval`/`exec`: the text is parsed with `ast` in
 "eval" mode, every node is checked against the whitelist and the tree is turned
 into nested plain Python closures. Units are checked at compile time; literals
@@ -69,7 +76,9 @@ class CompiledExpression:
     ) -> float:
         return float(self._evaluate(signals, snapshot))
 
-    def truth(self, signals: Mapping[str, float], snapshot: Mapping[str, float] | None = None) -> bool:
+    def truth(
+        self, signals: Mapping[str, float], snapshot: Mapping[str, float] | None = None
+    ) -> bool:
         return bool(self._evaluate(signals, snapshot))
 
     def __repr__(self) -> str:
@@ -111,7 +120,9 @@ def compile_expression(
 def parse(source: str) -> ast.Expression:
     """Rewrite unit literals, then parse in eval mode (whitelisting happens in the compiler)."""
     if not source:
-        raise ExpressionError("empty expression", "write a predicate such as `gripper.opening > 0.8`")
+        raise ExpressionError(
+            "empty expression", "write a predicate such as `gripper.opening > 0.8`"
+        )
     rewritten = _rewrite_unit_literals(source)
     try:
         return ast.parse(rewritten, mode="eval")

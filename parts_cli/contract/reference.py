@@ -31,7 +31,10 @@ REFERENCE_PATH = Path("docs/contract-reference.md")
 
 def contract_schema() -> str:
     """The JSON Schema of a contract file, as text."""
-    schema = {"$schema": "https://json-schema.org/draft/2020-12/schema", **Contract.model_json_schema()}
+    schema = {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        **Contract.model_json_schema(),
+    }
     return json.dumps(schema, indent=2) + "\n"
 
 
@@ -61,7 +64,14 @@ def contract_reference() -> str:
     ]
     for model in _models(Contract):
         lines += _model_section(model)
-    lines += ["## Expressions", "", "```text", textwrap.dedent(predicate.__doc__ or "").strip(), "```", ""]
+    lines += [
+        "## Expressions",
+        "",
+        "```text",
+        textwrap.dedent(predicate.__doc__ or "").strip(),
+        "```",
+        "",
+    ]
     return "\n".join(lines)
 
 
@@ -96,8 +106,17 @@ def _model_section(model: type[BaseModel]) -> list[str]:
     for name, info in model.model_fields.items():
         meaning = " ".join((info.description or "").split()).replace("|", "\\|")
         for enum_type in _enums(info.annotation):
-            meaning += " " + "; ".join(f"`{v}`: {d.rstrip('.')}" for v, d in _enum_docs(enum_type).items()) + "."
-        row = [f"`{name}`", _type_text(info.annotation) + _constraints(info), _default(info), meaning]
+            meaning += (
+                " "
+                + "; ".join(f"`{v}`: {d.rstrip('.')}" for v, d in _enum_docs(enum_type).items())
+                + "."
+            )
+        row = [
+            f"`{name}`",
+            _type_text(info.annotation) + _constraints(info),
+            _default(info),
+            meaning,
+        ]
         lines.append("| " + " | ".join(row) + " |")
     return [*lines, ""]
 
@@ -117,7 +136,9 @@ def _type_text(annotation: Any) -> str:
         return " or ".join(f"`{member.value}`" for member in annotation)
     if isinstance(annotation, type) and issubclass(annotation, BaseModel):
         return f"[`{annotation.__name__}`](#{annotation.__name__.lower()})"
-    return {str: "text", float: "number", int: "integer", bool: "true/false"}.get(annotation, str(annotation))
+    return {str: "text", float: "number", int: "integer", bool: "true/false"}.get(
+        annotation, str(annotation)
+    )
 
 
 def _constraints(info: FieldInfo) -> str:

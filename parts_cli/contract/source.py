@@ -16,6 +16,9 @@ import yaml
 from parts_cli.errors import InputError, Problem
 
 Loc = tuple[str | int, ...]
+Loader = getattr(
+    yaml, "CSafeLoader", yaml.SafeLoader
+)  # libyaml when present: same nodes, 10x faster
 
 
 def format_path(loc: Loc) -> str:
@@ -61,7 +64,7 @@ class Located:
 def read_contract_yaml(path: Path) -> Located:
     """Read one file; anything that is not a single YAML mapping is an `InputError`."""
     text = _read_text(path)
-    loader = yaml.SafeLoader(text)
+    loader = Loader(text)
     try:
         node = loader.get_single_node()
         if node is None:
@@ -78,7 +81,9 @@ def read_contract_yaml(path: Path) -> Located:
         loader.dispose()
     if not isinstance(data, dict):
         kind = "a list" if isinstance(data, list) else f"a {type(data).__name__}"
-        raise _file_error(path, f"the document is {kind}, not a mapping", "write `name: ...`, `task: ...`")
+        raise _file_error(
+            path, f"the document is {kind}, not a mapping", "write `name: ...`, `task: ...`"
+        )
     located = Located(path=path, data=data)
     _record(node, (), located)
     return located
@@ -104,7 +109,9 @@ def _file_error(path: Path, what: str, hint: str = "") -> InputError:
 _MAX_NODES = 20_000  # aliases can multiply a small file into a huge tree
 
 
-def _record(node: yaml.Node, loc: Loc, located: Located, above: frozenset[int] = frozenset()) -> None:
+def _record(
+    node: yaml.Node, loc: Loc, located: Located, above: frozenset[int] = frozenset()
+) -> None:
     if id(node) in above:
         raise _file_error(located.path, "a YAML alias refers to a node that contains it")
     if len(located.values) > _MAX_NODES or len(loc) > 64:

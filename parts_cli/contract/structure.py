@@ -47,7 +47,11 @@ def _good_sections(data: dict[str, Any], broken: list[Loc]) -> dict[str, Any]:
             value = _valid(info.annotation, data[name])
             if value is not _INVALID:
                 sections[name] = value
-        elif isinstance(data[name], dict) and isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        elif (
+            isinstance(data[name], dict)
+            and isinstance(annotation, type)
+            and issubclass(annotation, BaseModel)
+        ):
             sections[name] = _partial(annotation, data[name], {str(part) for part in inside})
     return sections
 
@@ -118,7 +122,7 @@ def _explain(loc: Loc, item: Any) -> tuple[str, str]:
             return "required field is missing", f"add `{loc[-1]}:`" + (f" ({doc})" if doc else "")
         return "required value is missing", "a clip range is [low, high]"
     if kind == "too_long" and len(loc) >= 2 and loc[-2] == "clip":
-        return message, "a clip range is [low, high]"
+        return message[0].lower() + message[1:], "a clip range is [low, high]"
     return message[0].lower() + message[1:], ""
 
 

@@ -61,7 +61,9 @@ def read_metrics(run_dir: Path) -> list[dict[str, Any]]:
     return rows
 
 
-def rolling_success(records: list[AttemptRecord], window: int = 20) -> tuple[np.ndarray, np.ndarray]:
+def rolling_success(
+    records: list[AttemptRecord], window: int = 20
+) -> tuple[np.ndarray, np.ndarray]:
     """(budget minutes, success rate over the last `window` attempts) per attempt."""
     spent = np.array([float(r.meta.get("budget_spent_s", 0.0)) / 60.0 for r in records])
     success = np.array([float(r.success) for r in records])
@@ -71,7 +73,9 @@ def rolling_success(records: list[AttemptRecord], window: int = 20) -> tuple[np.
     return spent, (cumulative[index] - cumulative[start]) / (index - start)
 
 
-def plot_learning_curve(run_dir: Path, records: list[AttemptRecord], held_out: dict[str, Any] | None = None) -> Path:
+def plot_learning_curve(
+    run_dir: Path, records: list[AttemptRecord], held_out: dict[str, Any] | None = None
+) -> Path:
     """learning_curve.png: local success (rolling, training attempts) against budget spent."""
     import matplotlib
 
@@ -84,7 +88,9 @@ def plot_learning_curve(run_dir: Path, records: list[AttemptRecord], held_out: d
         spent, rate = rolling_success(mine)
         axis.plot(spent, rate, label=f"{contract} (training attempts, last 20)")
     for name, point in (held_out or {}).items():
-        axis.scatter([point["budget_min"]], [point["success_rate"]], marker="o", label=name, zorder=3)
+        axis.scatter(
+            [point["budget_min"]], [point["success_rate"]], marker="o", label=name, zorder=3
+        )
     axis.set_xlabel("rollout budget spent (min of robot time)")
     axis.set_ylabel("local success rate")
     axis.set_ylim(-0.02, 1.02)

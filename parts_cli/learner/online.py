@@ -37,11 +37,19 @@ class TrainConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     contracts: list[str] = Field(description="Contract files, one per bottleneck of the task.")
-    backend: str = Field(default="sim", description="`sim`, or `module:Class` for an in-process robot.")
-    base_policy: str | None = Field(default=None, description="Base-policy checkpoint; None: the shipped one.")
+    backend: str = Field(
+        default="sim", description="`sim`, or `module:Class` for an in-process robot."
+    )
+    base_policy: str | None = Field(
+        default=None, description="Base-policy checkpoint; None: the shipped one."
+    )
     seed: int = Field(default=0, ge=0, description="Seeds episodes, exploration and the networks.")
-    budget_s: float = Field(default=1200.0, gt=0, description="Total rollout budget (robot seconds).")
-    checkpoint_every: int = Field(default=25, ge=1, description="Checkpoint after this many attempts.")
+    budget_s: float = Field(
+        default=1200.0, gt=0, description="Total rollout budget (robot seconds)."
+    )
+    checkpoint_every: int = Field(
+        default=25, ge=1, description="Checkpoint after this many attempts."
+    )
     torch_threads: int = Field(default=1, ge=1, description="CPU threads for the learner.")
 
 
@@ -76,13 +84,17 @@ class TrainStatus:
     def eta_s(self) -> float | None:
         if self.phase_spent_s <= 0:
             return None
-        return self.wall_s / self.phase_spent_s * max(self.budget_total_s - self.budget_spent_s, 0.0)
+        return (
+            self.wall_s / self.phase_spent_s * max(self.budget_total_s - self.budget_spent_s, 0.0)
+        )
 
 
 class OnlineTrainer:
     """One online phase of a run folder (new or resumed)."""
 
-    def __init__(self, run_dir: Path, config: TrainConfig, session: Session, ledger: BudgetLedger) -> None:
+    def __init__(
+        self, run_dir: Path, config: TrainConfig, session: Session, ledger: BudgetLedger
+    ) -> None:
         torch.set_num_threads(config.torch_threads)
         self.run_dir, self.config, self.session, self.ledger = run_dir, config, session, ledger
         self.contracts = {contract.name: contract for contract in session.contracts}
@@ -108,7 +120,9 @@ class OnlineTrainer:
         checkpoint = current_checkpoint(self.run_dir)
         for name, contract in self.contracts.items():
             if checkpoint is not None and (checkpoint / name).is_dir():
-                networks[name], dims[name] = load_networks(self.run_dir, name, contract.learner, checkpoint)
+                networks[name], dims[name] = load_networks(
+                    self.run_dir, name, contract.learner, checkpoint
+                )
             else:
                 dims[name] = self.session.residual_dims(contract)
                 networks[name] = make_networks(dims[name], contract.learner, seed=self.config.seed)
@@ -119,7 +133,10 @@ class OnlineTrainer:
         start_wall, start_spent = time.perf_counter(), self.ledger.spent_s
         actors = {name: nets.actor for name, nets in self.networks.items()}
         hooks = RolloutHooks(
-            on_attempt=self._on_attempt, should_stop=self.stop_requested, budget=self.ledger, record=True
+            on_attempt=self._on_attempt,
+            should_stop=self.stop_requested,
+            budget=self.ledger,
+            record=True,
         )
         rng = np.random.default_rng([self.config.seed, self.phase_id])
         runtime = Runtime(
@@ -131,7 +148,12 @@ class OnlineTrainer:
             hooks,
             rng,
         )
-        phase = {"id": self.phase_id, "kind": "online", "budget_start_s": start_spent, "started": time.time()}
+        phase = {
+            "id": self.phase_id,
+            "kind": "online",
+            "budget_start_s": start_spent,
+            "started": time.time(),
+        }
         reason = "budget"
         self._wall = lambda: time.perf_counter() - start_wall
         self._start_spent = start_spent
@@ -145,7 +167,9 @@ class OnlineTrainer:
         self.ledger.save()
         self.checkpoint()
         phase.update(budget_end_s=self.ledger.spent_s, ended=time.time(), end_reason=reason)
-        phase.update(attempts=self.status.attempts, updates=self.status.updates, wall_s=self._wall())
+        phase.update(
+            attempts=self.status.attempts, updates=self.status.updates, wall_s=self._wall()
+        )
         append_history(self.run_dir, phase)
         plot_learning_curve(self.run_dir, self.all_records())
         self.metrics.close()
@@ -181,12 +205,21 @@ class OnlineTrainer:
             return {}
         info: dict[str, float] = {}
         for _ in range(learner.updates_per_attempt):
-            info = td3bc_update(self.networks[name], buffer.sample(learner.batch_size, self.generator), learner, self.generator)
+            info = td3bc_update(
+                self.networks[name],
+                buffer.sample(learner.batch_size, self.generator),
+                learner,
+                self.generator,
+            )
         return info
 
     def checkpoint(self) -> None:
         label = f"ckpt_{self.status.attempts:06d}"
-        info = {"attempts": self.status.attempts, "budget_spent_s": self.ledger.spent_s, "phase": self.phase_id}
+        info = {
+            "attempts": self.status.attempts,
+            "budget_spent_s": self.ledger.spent_s,
+            "phase": self.phase_id,
+        }
         save_checkpoint(self.run_dir, label, self.networks, self.dims, info)
 
     def all_records(self) -> list[AttemptRecord]:

@@ -63,7 +63,9 @@ def td_target(
 ) -> torch.Tensor:
     """y (B,): the chunk's discounted reward plus the bootstrapped twin-min target value."""
     with torch.no_grad():
-        next_residual = (actor_target(batch.next_state, batch.next_nominal) + target_noise).clamp(-1, 1)
+        next_residual = (actor_target(batch.next_state, batch.next_nominal) + target_noise).clamp(
+            -1, 1
+        )
         q1, q2 = critic_target(batch.next_state, next_residual)  # (B,), (B,)
         chunk_len = batch.rewards.shape[1]  # C
         discounts = gamma ** torch.arange(chunk_len, dtype=batch.rewards.dtype)  # (C,)
@@ -78,7 +80,11 @@ def critic_loss(
     """L_Q = sum_j mean (Q_j(s, U) - y)^2."""
     q1, q2 = critic(batch.state, batch.residual)  # (B,), (B,)
     loss = ((q1 - target) ** 2).mean() + ((q2 - target) ** 2).mean()
-    return loss, {"critic_loss": loss.item(), "q1": q1.mean().item(), "td_target": target.mean().item()}
+    return loss, {
+        "critic_loss": loss.item(),
+        "q1": q1.mean().item(),
+        "td_target": target.mean().item(),
+    }
 
 
 def actor_loss(
@@ -134,7 +140,10 @@ def polyak(target: torch.nn.Module, source: torch.nn.Module, tau: float) -> None
 
 
 def td3bc_update(
-    nets: Networks, batch: ChunkBatch, config: LearnerConfig, generator: torch.Generator | None = None
+    nets: Networks,
+    batch: ChunkBatch,
+    config: LearnerConfig,
+    generator: torch.Generator | None = None,
 ) -> dict[str, float]:
     """One critic step; every `policy_delay` critic steps, one actor step and Polyak targets."""
     # Target policy smoothing: eps ~ clip(N(0, sigma), -c, c), shape (B, C, d).

@@ -1,10 +1,10 @@
 """Starting and resuming a training run folder (what `parts train` calls).
 
-    new run:  runs/NAME/ with config.json, contracts/ (YAML + resolved JSON), programs/,
-              state.json (budget ledger), then an online phase
-    --resume: the same folder; its own copies of the contracts and programs; every recorded
-              attempt and the current checkpoint reloaded; the budget total kept, or set anew
-              (never below what is spent)
+new run:  runs/NAME/ with config.json, contracts/ (YAML + resolved JSON), programs/,
+          state.json (budget ledger), then an online phase
+--resume: the same folder; its own copies of the contracts and programs; every recorded
+          attempt and the current checkpoint reloaded; the budget total kept, or set anew
+          (never below what is spent)
 """
 
 from __future__ import annotations
@@ -23,17 +23,26 @@ SessionFactory = Callable[..., Session]
 
 
 def start_run(
-    config: TrainConfig, runs_root: Path, name: str | None, session_factory: SessionFactory = open_session
+    config: TrainConfig,
+    runs_root: Path,
+    name: str | None,
+    session_factory: SessionFactory = open_session,
 ) -> OnlineTrainer:
     """A new run folder and its trainer (nothing is written before the inputs are checked)."""
-    session = session_factory([Path(p) for p in config.contracts], config.backend, config.base_policy, config.seed)
+    session = session_factory(
+        [Path(p) for p in config.contracts], config.backend, config.base_policy, config.seed
+    )
     run_dir = create_run(runs_root, name)
     write_json(run_dir / "config.json", config.model_dump(mode="json"))
     for path, contract in zip(config.contracts, session.contracts, strict=True):
         (run_dir / "contracts").mkdir(exist_ok=True)
         shutil.copyfile(path, run_dir / "contracts" / f"{contract.name}.yaml")
-        write_json(run_dir / "contracts" / f"{contract.name}.json", contract.model_dump(mode="json"))
-    write_json(run_dir / "contracts" / "order.json", [contract.name for contract in session.contracts])
+        write_json(
+            run_dir / "contracts" / f"{contract.name}.json", contract.model_dump(mode="json")
+        )
+    write_json(
+        run_dir / "contracts" / "order.json", [contract.name for contract in session.contracts]
+    )
     copy_to = getattr(session.programs, "copy_to", None)
     if copy_to is not None:
         copy_to(run_dir)
@@ -53,13 +62,6 @@ def resume_run(
     config = TrainConfig.model_validate(read_json(run_dir / "config.json"))
     names = [str(name) for name in read_json(run_dir / "contracts" / "order.json")]
     contract_files = [run_dir / "contracts" / f"{name}.yaml" for name in names]
-    session = session_factory(
-        contract_files,
-        config.backend,
-        config.base_policy,
-        config.seed,
-        program_paths=[run_dir / "programs" / f"{name}.yaml" for name in names],
-    )
     ledger = BudgetLedger.load(run_dir / "state.json")
     ledger.spent_s = max(ledger.spent_s, _spent_in_replay(run_dir, names))
     if budget_s is not None:
@@ -72,6 +74,14 @@ def resume_run(
             raise InputError("the new budget is below what the run has spent", [problem])
         ledger.total_s = budget_s
         config = config.model_copy(update={"budget_s": budget_s})
+    session = session_factory(
+        contract_files,
+        config.backend,
+        config.base_policy,
+        config.seed,
+        program_paths=[run_dir / "programs" / f"{name}.yaml" for name in names],
+    )
+    if budget_s is not None:
         write_json(run_dir / "config.json", config.model_dump(mode="json"))
     ledger.save()
     _remove_partial_checkpoints(run_dir)
@@ -88,5 +98,7 @@ def _spent_in_replay(run_dir: Path, names: Sequence[str]) -> float:
 
 
 def _remove_partial_checkpoints(run_dir: Path) -> None:
-    for temp in (run_dir / "checkpoints").glob(".tmp-*") if (run_dir / "checkpoints").exists() else []:
+    for temp in (
+        (run_dir / "checkpoints").glob(".tmp-*") if (run_dir / "checkpoints").exists() else []
+    ):
         shutil.rmtree(temp, ignore_errors=True) if temp.is_dir() else temp.unlink(missing_ok=True)

@@ -84,7 +84,9 @@ class TwinCritic(nn.Module):
         self.q1 = Critic(dims)
         self.q2 = Critic(dims)
 
-    def forward(self, state: torch.Tensor, residual: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, state: torch.Tensor, residual: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         return self.q1(state, residual), self.q2(state, residual)
 
 

@@ -5,7 +5,7 @@ Calling convention (also in the prompt the agent receives):
     CMD <prompt_file> <output_dir>
 
 - CMD is split like a shell would split it (no shell runs); a relative path in it
-  that exists is taken relative to where `parts scaffold` was started.
+  (with a `/`) that exists is taken relative to where `parts scaffold` was started.
 - It runs with its working directory set to a fresh folder holding `PROMPT.md`
   (the prompt file), `contract.yaml`, `interfaces.py`, `catalogue.json` and
   `generated/{selector,verifier,reset}.py` (working programs to start from).

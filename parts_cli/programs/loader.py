@@ -21,6 +21,7 @@ from typing import Any, NamedTuple
 from parts_cli.backends.protocol import Observation
 from parts_cli.catalogue import TaskSpec
 from parts_cli.contract.models import Contract
+from parts_cli.contract.predicate import CompiledExpression, compile_expression
 from parts_cli.errors import InputError, Problem
 from parts_cli.programs import compose
 from parts_cli.programs.check import check_program_files
@@ -62,6 +63,11 @@ class ProgramSet:
     sources: dict[str, ProgramSource]  # "lego_grasp/verifier.py" -> (kind, sha256, text)
     origins: dict[str, str] = field(default_factory=dict)  # same keys -> where it came from
     notes: list[str] = field(default_factory=list)  # what a person should know (edits, drift)
+    entries: dict[str, CompiledExpression] = field(default_factory=dict)  # name -> entry.when
+
+    def entry_holds(self, name: str, obs: Observation) -> bool:
+        """Whether `name`'s entry predicate holds on `obs` (for the reset program's rule)."""
+        return self.entries[name].truth(obs.signals)
 
     def start_attempt(self, name: str, obs: Observation) -> None:
         """An attempt of `name` begins: both its verifier and reset program snapshot `at_entry`."""
@@ -94,6 +100,9 @@ def load_programs(
         selectors[contract.name] = built["selector.py"]
         programs.verifiers[contract.name] = built["verifier.py"]
         programs.resets[contract.name] = built["reset.py"]
+        programs.entries[contract.name] = compile_expression(
+            contract.entry.when, spec, contract.arm, contract=contract.name, field="entry.when"
+        )
     programs.selector = TaskSelector(contracts, selectors)
     compose_text = inspect.getsource(compose)
     programs.sources["task/compose.py"] = ProgramSource(

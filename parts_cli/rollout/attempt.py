@@ -62,21 +62,47 @@ class Bottleneck:
 
 
 def residual_chunk(
-    bottleneck: Bottleneck, chunk: BaseChunk, proprio: np.ndarray, rng: np.random.Generator
+    bottleneck: Bottleneck, chunk: BaseChunk, proprio: np.ndarray, noise: np.ndarray | None = None
 ) -> np.ndarray:
-    """U (C, d_k) for one query: actor output, plus exploration noise, clipped to [-1, 1]."""
+    """U (C, d_k) for one query: the actor's output plus exploration noise, clipped to [-1, 1]."""
     chunk_size, dim = chunk.actions.shape[0], bottleneck.layout.residual_dim
     if bottleneck.actor is None:
         residual = np.zeros((chunk_size, dim), dtype=np.float32)
     else:
         with torch.no_grad():
-            state = torch.as_tensor(np.concatenate([chunk.features, proprio]), dtype=torch.float32)[None]
+            state = torch.as_tensor(np.concatenate([chunk.features, proprio]), dtype=torch.float32)[
+                None
+            ]
             nominal = torch.as_tensor(chunk.actions, dtype=torch.float32)[None]
             residual = bottleneck.actor(state, nominal)[0].numpy()  # (C, d_k)
-    if bottleneck.exploration_std > 0.0:
-        residual = residual + rng.normal(0.0, bottleneck.exploration_std, residual.shape)
+    if noise is not None:
+        residual = residual + noise  # (C, d_k) + (d_k,): the same offset on every row
     # NaN passes np.clip unchanged, so the guard downstream still sees it.
     return np.clip(residual, -1.0, 1.0).astype(np.float32)
+
+
+class ExplorationNoise:
+    """Gaussian exploration noise eps ~ N(0, sigma) on U, one draw per chunk, AR(1) across chunks.
+
+        eps_0 ~ N(0, sigma);   eps_j = rho * eps_{j-1} + sqrt(1 - rho^2) * N(0, sigma)
+
+    Each draw is added to every row of the chunk (a chunk is one action of the chunk-level
+    MDP; white noise per row would average out in a lagging gripper). rho (the contract's
+    `learner.exploration_correlation`) keeps the offset similar over an attempt's chunks.
+    """
+
+    def __init__(self, sigma: float, rho: float, dim: int, rng: np.random.Generator) -> None:
+        self.sigma, self.rho, self.dim, self.rng = sigma, rho, dim, rng
+        self.previous: np.ndarray | None = None
+
+    def __call__(self) -> np.ndarray | None:
+        if self.sigma <= 0.0:
+            return None
+        fresh = self.rng.normal(0.0, self.sigma, self.dim)
+        if self.previous is not None:
+            fresh = self.rho * self.previous + np.sqrt(1.0 - self.rho**2) * fresh
+        self.previous = fresh
+        return fresh
 
 
 @dataclass
@@ -103,13 +129,19 @@ class Attempt:
     def __post_init__(self) -> None:
         layout = self.bottleneck.layout
         self.smoother = ResidualSmoother(layout.smoothing, layout.residual_dim)
+        rho = self.bottleneck.contract.learner.exploration_correlation
+        self.noise = ExplorationNoise(
+            self.bottleneck.exploration_std, rho, layout.residual_dim, self.rng
+        )
 
     def new_chunk(self, chunk: BaseChunk, obs: Observation) -> None:
         """A base query inside the attempt: compute its residual chunk, open a transition."""
         state = np.concatenate([chunk.features, obs.proprio]).astype(np.float32)
-        residual = residual_chunk(self.bottleneck, chunk, obs.proprio, self.rng)
+        residual = residual_chunk(self.bottleneck, chunk, obs.proprio, self.noise())
         rewards = np.zeros(chunk.actions.shape[0], dtype=np.float32)
-        self.transitions.append(_Transition(state, chunk.actions.astype(np.float32), residual, rewards))
+        self.transitions.append(
+            _Transition(state, chunk.actions.astype(np.float32), residual, rewards)
+        )
 
     def command(self, base_action: np.ndarray, row: int) -> np.ndarray | None:
         """The command for row `row` of the current chunk; None when it is not finite."""

@@ -60,7 +60,9 @@ def action_layout(contract: Contract, spec: TaskSpec) -> ActionLayout:
     )
 
 
-def compose_command(base_action: np.ndarray, residual_row: np.ndarray, layout: ActionLayout) -> np.ndarray:
+def compose_command(
+    base_action: np.ndarray, residual_row: np.ndarray, layout: ActionLayout
+) -> np.ndarray:
     """a_t = clip(a-bar_t + B_k * M_k * u_t) on the masked coordinates; the rest is a-bar_t.
 
     `base_action` (A,), `residual_row` (d_k,) in [-1, 1]. Returns a new (A,) array with
@@ -68,7 +70,9 @@ def compose_command(base_action: np.ndarray, residual_row: np.ndarray, layout: A
     """
     command = np.array(base_action, copy=True)
     idx = layout.mask_index
-    corrected = base_action[idx].astype(np.float64) + layout.bounds * residual_row.astype(np.float64)
+    corrected = base_action[idx].astype(np.float64) + layout.bounds * residual_row.astype(
+        np.float64
+    )
     command[idx] = np.clip(corrected, layout.clip_low, layout.clip_high)
     return command
 

@@ -76,7 +76,10 @@ class DryRunReport:
 
 
 def dry_run(
-    session: Session, episodes: int = 5, seed_start: int = DRY_RUN_SEED_BASE, max_episode_s: float | None = None
+    session: Session,
+    episodes: int = 5,
+    seed_start: int = DRY_RUN_SEED_BASE,
+    max_episode_s: float | None = None,
 ) -> DryRunReport:
     """Run `episodes` base-policy episodes with the programs and a zero residual."""
     report = DryRunReport(confusion={contract.name: Confusion() for contract in session.contracts})

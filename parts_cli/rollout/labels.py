@@ -18,7 +18,9 @@ from parts_cli.programs.interfaces import Judgement, Verdict
 class Label:
     success: bool
     source: str
-    verdict: str  # the verifier's own verdict ("success", "failure", "uncertain", "budget", "guard")
+    verdict: (
+        str  # the verifier's own verdict ("success", "failure", "uncertain", "budget", "guard")
+    )
     reason: str = ""
 
 

@@ -207,7 +207,9 @@ class Runtime:
             if episode.attempt is not None:
                 episode.attempt.failed_by_guard = True
             if episode.last_command is None:
-                raise PartsRuntimeError("the base policy's first action is not finite; nothing to hold")
+                raise PartsRuntimeError(
+                    "the base policy's first action is not finite; nothing to hold"
+                )
             command = episode.last_command  # hold: NaN never reaches the backend
         before = self.backend.robot_time()
         episode.obs = self.backend.step(command)
@@ -263,12 +265,20 @@ class Runtime:
         episode.attempt = None
         episode.chunk = None  # the base continues from a fresh query
         episode.result_attempts.append(summary)
-        episode.event("verdict", bottleneck.name, f"{label.verdict} -> {label.success} ({label.source})")
+        episode.event(
+            "verdict", bottleneck.name, f"{label.verdict} -> {label.success} ({label.source})"
+        )
         if self.hooks.on_attempt is not None:
             self.hooks.on_attempt(summary, record)
         if self.mode == RolloutMode.train:
             outcome = training_reset(
-                self.backend, self.base, self.selector, bottleneck, episode.obs, label.success, episode.retries
+                self.backend,
+                self.base,
+                self.selector,
+                bottleneck,
+                episode.obs,
+                label.success,
+                episode.retries,
             )
             episode.obs = outcome.obs
             for kind, detail in outcome.events:

@@ -10,19 +10,30 @@ import importlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 
-from parts_cli.backends.protocol import Backend
+from parts_cli.backends.protocol import Backend, Observation
 from parts_cli.catalogue import TaskSpec
 from parts_cli.contract.models import Contract
-from parts_cli.contract.predicate import compile_expression
+from parts_cli.contract.predicate import CompiledExpression, compile_expression
 from parts_cli.errors import InputError
 from parts_cli.policy.protocol import BasePolicy
 from parts_cli.policy.residual import ResidualActor, ResidualDims
 from parts_cli.programs.interfaces import ResetProgram, Selector, Verifier
 from parts_cli.rollout.attempt import Bottleneck
 from parts_cli.rollout.composition import action_layout
+
+
+@dataclass(frozen=True)
+class EntryPredicate:
+    """The contract's entry predicate on one observation (no frame counting)."""
+
+    expression: CompiledExpression
+
+    def __call__(self, obs: Observation) -> bool:
+        return self.expression.truth(obs.signals)
 
 
 @dataclass
@@ -44,14 +55,18 @@ class Session:
         result = {}
         for contract in self.contracts:
             entry = compile_expression(
-                contract.entry.when, self.spec, contract.arm, contract=contract.name, field="entry.when"
+                contract.entry.when,
+                self.spec,
+                contract.arm,
+                contract=contract.name,
+                field="entry.when",
             )
             result[contract.name] = Bottleneck(
                 contract=contract,
                 layout=action_layout(contract, self.spec),
                 verifier=self.verifiers[contract.name],
                 reset=self.resets[contract.name],
-                entry_holds=lambda obs, entry=entry: entry.truth(obs.signals),
+                entry_holds=EntryPredicate(entry),
                 actor=actors.get(contract.name),
                 exploration_std=contract.learner.exploration_noise if exploration else 0.0,
             )
@@ -75,7 +90,7 @@ def open_backend(name: str, task: str) -> Backend:
     if name == "sim":
         from parts_cli.backends.sim.backend import SimBackend
 
-        return SimBackend(task=task)
+        return cast(Backend, SimBackend(task=task))
     if ":" in name and not name.startswith(("remote://", "ws://")):
         module_name, _, class_name = name.partition(":")
         try:
@@ -108,10 +123,14 @@ def open_session(
     contracts = load_contracts(paths)
     tasks = sorted({contract.task for contract in contracts})
     if len(tasks) != 1:
-        raise InputError(f"--contract: the contracts belong to several tasks ({', '.join(tasks)}); give one task's")
+        raise InputError(
+            f"--contract: the contracts belong to several tasks ({', '.join(tasks)}); give one task's"
+        )
     spec = get_task_spec(tasks[0])
     robot = open_backend(backend, spec.name)
-    policy = load_base_policy(Path(base_policy) if base_policy else None, spec=robot.spec, seed=seed)
+    policy = load_base_policy(
+        Path(base_policy) if base_policy else None, spec=robot.spec, seed=seed
+    )
     programs = load_programs(contracts, robot.spec, list(program_paths) if program_paths else paths)
     return Session(
         spec=robot.spec,

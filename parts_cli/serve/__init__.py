@@ -15,7 +15,7 @@ import difflib
 import importlib
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from parts_cli.backends.protocol import Backend
 from parts_cli.catalogue import TaskSpec
@@ -34,13 +34,21 @@ def _import_backend_class(spec_str: str) -> type:
     try:
         module = importlib.import_module(module_name)
     except ImportError as error:
-        raise InputError(f"--backend {spec_str}: cannot import module {module_name!r} ({error})") from None
+        raise InputError(
+            f"--backend {spec_str}: cannot import module {module_name!r} ({error})"
+        ) from None
     backend_class = getattr(module, class_name, None)
     if not isinstance(backend_class, type):
         names = [name for name in dir(module) if not name.startswith("_")]
         close = difflib.get_close_matches(class_name, names, n=1)
-        hint = f"did you mean {close[0]}?" if close else "name a class that implements the backend protocol"
-        raise InputError(f"--backend {spec_str}: module {module_name} has no class {class_name!r} ({hint})")
+        hint = (
+            f"did you mean {close[0]}?"
+            if close
+            else "name a class that implements the backend protocol"
+        )
+        raise InputError(
+            f"--backend {spec_str}: module {module_name} has no class {class_name!r} ({hint})"
+        )
     return backend_class
 
 
@@ -54,36 +62,44 @@ def resolve_backend(spec_str: str, task: str, *, token: str | None = None, **kw:
     if spec_str == "sim":
         from parts_cli.backends.sim import SimBackend
 
-        return SimBackend(task, **kw)
+        return cast(Backend, SimBackend(task, **kw))
     if spec_str.startswith("remote://"):
         from parts_cli.serve.remote_backend import connect_remote
 
         backend = connect_remote(spec_str, token or os.environ.get(TOKEN_ENV), **kw)
         if task and backend.spec.name != task:
             backend.close()
-            raise InputError(f"--backend {spec_str} serves task {backend.spec.name!r}, not {task!r}")
+            raise InputError(
+                f"--backend {spec_str} serves task {backend.spec.name!r}, not {task!r}"
+            )
         return backend
     if ":" in spec_str and "://" not in spec_str:
         backend = _import_backend_class(spec_str)(task=task, **kw)
         if not isinstance(backend, Backend):
-            raise InputError(f"--backend {spec_str}: the object does not implement the backend protocol")
+            raise InputError(
+                f"--backend {spec_str}: the object does not implement the backend protocol"
+            )
         return backend
     raise InputError(
-        f"unknown backend {spec_str!r}", [Problem(what=f"expected {BACKEND_FORMS}", where="--backend")]
+        f"unknown backend {spec_str!r}",
+        [Problem(what=f"expected {BACKEND_FORMS}", where="--backend")],
     )
 
 
-def resolve_base_policy(spec_str: str | None, task_spec: TaskSpec, *, config: Path | None = None) -> BasePolicy:
+def resolve_base_policy(
+    spec_str: str | None, task_spec: TaskSpec, *, config: Path | None = None
+) -> BasePolicy:
     """The base policy named by `--base-policy`.
 
     None / `bundled`: the checkpoint shipped with the package. `ws://HOST:PORT`: a policy
     served by openpi (or `parts base serve`), observations mapped by the YAML `config`
-    (see `parts_cli.serve.openpi_mapping`). Anything else: a checkpoint folder.
+    (see `parts_cli.serve.openpi_mapping`). Anything else: a checkpoint folder. `seed`
+    seeds a local policy's initial noise (a served policy draws its own).
     """
     if spec_str is None or spec_str == "bundled":
         from parts_cli.policy.base import load_base_policy
 
-        return load_base_policy(spec=task_spec)
+        return load_base_policy(spec=task_spec, seed=seed)
     if spec_str.startswith(("ws://", "wss://")):
         from parts_cli.serve.openpi_client import connect_openpi_policy
         from parts_cli.serve.openpi_mapping import load_mapping
@@ -91,7 +107,7 @@ def resolve_base_policy(spec_str: str | None, task_spec: TaskSpec, *, config: Pa
         return connect_openpi_policy(spec_str, task_spec, load_mapping(config))
     from parts_cli.policy.base import load_base_policy
 
-    return load_base_policy(path=Path(spec_str), spec=task_spec)
+    return load_base_policy(path=Path(spec_str), spec=task_spec, seed=seed)
 
 
 def fetch_catalogue(url: str, token: str | None = None) -> TaskSpec:
@@ -100,5 +116,7 @@ def fetch_catalogue(url: str, token: str | None = None) -> TaskSpec:
 
     token = token or os.environ.get(TOKEN_ENV)
     if not token:
-        raise InputError(f"reading the catalogue of {url} needs the robot server's token (--token or ${TOKEN_ENV})")
+        raise InputError(
+            f"reading the catalogue of {url} needs the robot server's token (--token or ${TOKEN_ENV})"
+        )
     return fetch(url, token)

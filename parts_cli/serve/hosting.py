@@ -14,6 +14,7 @@ from websockets.http11 import Request, Response
 from websockets.sync.server import Server, ServerConnection, serve
 
 from parts_cli.errors import PartsRuntimeError
+from parts_cli.serve.link import low_latency_threads
 
 Handler = Callable[[ServerConnection], None]
 
@@ -37,6 +38,7 @@ class HostedServer:
         ping_interval_s: float | None = 1.0,
         ping_timeout_s: float | None = 3.0,
     ) -> None:
+        low_latency_threads()
         try:
             self._server: Server = serve(
                 handler,
@@ -51,7 +53,9 @@ class HostedServer:
                 server_header=None,
             )
         except OSError as error:
-            raise PartsRuntimeError(f"cannot listen on {host}:{port}: {error.strerror or error}") from None
+            raise PartsRuntimeError(
+                f"cannot listen on {host}:{port}: {error.strerror or error}"
+            ) from None
         self.host = host
         self.port = int(self._server.socket.getsockname()[1])
         self._thread: threading.Thread | None = None
@@ -61,7 +65,9 @@ class HostedServer:
         return f"ws://{self.host}:{self.port}"
 
     def start(self) -> HostedServer:
-        self._thread = threading.Thread(target=self._server.serve_forever, daemon=True, name="parts-server")
+        self._thread = threading.Thread(
+            target=self._server.serve_forever, daemon=True, name="parts-server"
+        )
         self._thread.start()
         return self
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import inspect
 import socket
+import sys
 from typing import Any
 
 import websockets
@@ -22,13 +23,28 @@ from parts_cli.serve.wire import WireError, pack, unpack_map
 _DIRECT = {"legacy": True} if "legacy" in inspect.signature(connect).parameters else {}
 
 
+LOW_LATENCY_SWITCH_S = 0.0005
+
+
+def low_latency_threads() -> None:
+    """Let a thread woken by the socket take the GIL within 0.5 ms, not CPython's default 5 ms.
+
+    A request/reply crosses several threads (websockets' reader, the handler, the robot
+    thread); with the default switch interval each hop may wait up to 5 ms for the GIL,
+    which is the whole p99 budget of a control step.
+    """
+    if sys.getswitchinterval() > LOW_LATENCY_SWITCH_S:
+        sys.setswitchinterval(LOW_LATENCY_SWITCH_S)
+
+
 def parse_ws_url(url: str, scheme_alias: str = "ws") -> str:
     """`ws://host:port[/path]` (or `<alias>://host:port`) -> a ws:// URL; bad text is an input error."""
     rest = url.split("://", 1)[1] if "://" in url else url
     host, _, port = rest.partition("/")[0].rpartition(":")
     if not host or not port.isdigit() or not 0 < int(port) < 65536:
         raise InputError(
-            f"not a server address: {url!r}", [Problem(what="expected HOST:PORT", hint=f"e.g. {scheme_alias}://127.0.0.1:8000")]
+            f"not a server address: {url!r}",
+            [Problem(what="expected HOST:PORT", hint=f"e.g. {scheme_alias}://127.0.0.1:8000")],
         )
     return f"ws://{rest}"
 
@@ -44,8 +60,9 @@ def open_link(
     max_frame_bytes: int | None = None,
 ) -> ClientConnection:
     """Connect to `url`; `what` names the server in messages ("the openpi policy server")."""
+    low_latency_threads()
     try:
-        return connect(
+        return connect(  # type: ignore[call-overload]
             url,
             compression=None,
             max_size=max_frame_bytes,
@@ -59,7 +76,9 @@ def open_link(
     except ConnectionRefusedError:
         raise error(f"cannot reach {what} at {url}: connection refused (is it running?)") from None
     except TimeoutError:
-        raise error(f"cannot reach {what} at {url}: no answer within {open_timeout_s:g} s") from None
+        raise error(
+            f"cannot reach {what} at {url}: no answer within {open_timeout_s:g} s"
+        ) from None
     except (OSError, socket.gaierror) as failure:
         raise error(f"cannot reach {what} at {url}: {failure}") from None
     except websockets.InvalidURI as failure:
@@ -68,7 +87,9 @@ def open_link(
         raise error(f"{what} at {url} refused the websocket handshake: {failure}") from None
 
 
-def receive(conn: ClientConnection, *, timeout_s: float | None, error: type[LinkError], what: str) -> dict[str, Any]:
+def receive(
+    conn: ClientConnection, *, timeout_s: float | None, error: type[LinkError], what: str
+) -> dict[str, Any]:
     """The next frame as a map; a text frame is the server's error."""
     try:
         frame = conn.recv(timeout=timeout_s)
@@ -96,7 +117,12 @@ def send(conn: ClientConnection, message: Any, *, error: type[LinkError], what: 
 
 
 def exchange(
-    conn: ClientConnection, message: Any, *, timeout_s: float | None, error: type[LinkError], what: str
+    conn: ClientConnection,
+    message: Any,
+    *,
+    timeout_s: float | None,
+    error: type[LinkError],
+    what: str,
 ) -> dict[str, Any]:
     """One request, one reply."""
     send(conn, message, error=error, what=what)

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from parts_cli.backends.protocol import MotionResult, Observation, TaskReport
+from parts_cli.backends.protocol import Human, MotionResult, Observation, TaskReport
 from parts_cli.catalogue import ActionCoordinate, TaskSpec
 from parts_cli.policy.protocol import BaseChunk, BasePolicy
 from parts_cli.serve.openpi_client import connect_openpi_policy
@@ -35,13 +35,20 @@ CAMERAS = ("cam_high", "cam_left_wrist", "cam_right_wrist")
 def bench_spec() -> TaskSpec:
     """A bimanual robot with 7 commanded coordinates per arm (14-D, as ALOHA)."""
     actions = tuple(
-        ActionCoordinate(name=f"{arm}.{axis}", unit="rad" if axis != "gripper" else "1", low=-3.2, high=3.2)
+        ActionCoordinate(
+            name=f"{arm}.{axis}", unit="rad" if axis != "gripper" else "1", low=-3.2, high=3.2
+        )
         for arm in ("left", "right")
         for axis in ("j0", "j1", "j2", "j3", "j4", "j5", "gripper")
     )
     return TaskSpec(
-        name="loopback_bench", description="A free robot for timing the link.", arms=("left", "right"),
-        signals=(), actions=actions, primitives=(), control_hz=50.0,
+        name="loopback_bench",
+        description="A free robot for timing the link.",
+        arms=("left", "right"),
+        signals=(),
+        actions=actions,
+        primitives=(),
+        control_hz=50.0,
     )
 
 
@@ -50,12 +57,18 @@ class FixedBackend:
 
     def __init__(self, images: int) -> None:
         self.spec = bench_spec()
-        self.human = _NoHuman()
+        self.human: Human = _NoHuman()
         rng = np.random.default_rng(0)
-        frames = {name: rng.integers(0, 256, (224, 224, 3), dtype=np.uint8) for name in CAMERAS[:images]}
+        frames = {
+            name: rng.integers(0, 256, (224, 224, 3), dtype=np.uint8) for name in CAMERAS[:images]
+        }
         self._obs = Observation(
-            time=0.0, proprio=np.zeros(14, np.float32), signals={"ee.z": 0.1}, signal_times={"ee.z": 0.0},
-            images=frames, policy_input=np.zeros(17, np.float32),
+            time=0.0,
+            proprio=np.zeros(14, np.float32),
+            signals={"ee.z": 0.1},
+            signal_times={"ee.z": 0.0},
+            images=frames,
+            policy_input=np.zeros(17, np.float32),
         )
         self._steps = 0
 
@@ -115,7 +128,15 @@ class BenchRow:
 
 def _row(name: str, samples_ms: list[float], goal: float | None = None, note: str = "") -> BenchRow:
     data = np.asarray(samples_ms)
-    return BenchRow(name, data.size, float(np.percentile(data, 50)), float(np.percentile(data, 99)), float(data.mean()), goal, note)
+    return BenchRow(
+        name,
+        data.size,
+        float(np.percentile(data, 50)),
+        float(np.percentile(data, 99)),
+        float(data.mean()),
+        goal,
+        note,
+    )
 
 
 def _timed(call: Callable[[], object], steps: int, warmup: int) -> list[float]:
@@ -155,13 +176,17 @@ class _FreePolicy:
         return BaseChunk(np.zeros((16, 5), np.float32), np.zeros(64, np.float32))
 
 
-def openpi_rows(policy: BasePolicy | None, spec: TaskSpec, obs: Observation, steps: int) -> list[BenchRow]:
+def openpi_rows(
+    policy: BasePolicy | None, spec: TaskSpec, obs: Observation, steps: int
+) -> list[BenchRow]:
     """The openpi client's overhead per query beside the server's reported inference time."""
     note = "" if policy is not None else "bundled checkpoint missing: an instant stand-in policy"
     served = policy or _FreePolicy()
     overhead, inference = [], []
     with host_policy(served) as server:
-        remote = connect_openpi_policy(server.url, spec, OpenPIMapping(embedding_key="embedding", noise_key="noise"))
+        remote = connect_openpi_policy(
+            server.url, spec, OpenPIMapping(embedding_key="embedding", noise_key="noise")
+        )
 
         def query() -> None:
             chunk = remote.infer(obs)

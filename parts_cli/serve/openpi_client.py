@@ -29,7 +29,12 @@ from parts_cli.catalogue import TaskSpec
 from parts_cli.policy.protocol import BaseChunk
 from parts_cli.serve.errors import PolicyServerError
 from parts_cli.serve.link import open_link, receive, send
-from parts_cli.serve.openpi_mapping import OpenPIMapping, blank_observation, build_request, fallback_features
+from parts_cli.serve.openpi_mapping import (
+    OpenPIMapping,
+    blank_observation,
+    build_request,
+    fallback_features,
+)
 
 WHAT = "the openpi policy server"
 
@@ -37,10 +42,14 @@ WHAT = "the openpi policy server"
 class OpenPIClient:
     """One link to an openpi-compatible server: metadata, then request/reply pairs."""
 
-    def __init__(self, url: str, *, open_timeout_s: float = 10.0, ping_timeout_s: float = 60.0) -> None:
+    def __init__(
+        self, url: str, *, open_timeout_s: float = 10.0, ping_timeout_s: float = 60.0
+    ) -> None:
         self.url = url
         self.open_timeout_s = open_timeout_s
-        self.ping_timeout_s = ping_timeout_s  # generous: openpi's server blocks pings while it infers
+        self.ping_timeout_s = (
+            ping_timeout_s  # generous: openpi's server blocks pings while it infers
+        )
         self.metadata: dict[str, Any] = {}
         self.last_round_trip_ms = 0.0
         self._conn: ClientConnection | None = None
@@ -56,7 +65,9 @@ class OpenPIClient:
             ping_interval_s=5.0,
             ping_timeout_s=self.ping_timeout_s,
         )
-        self.metadata = receive(conn, timeout_s=self.open_timeout_s, error=PolicyServerError, what=WHAT)
+        self.metadata = receive(
+            conn, timeout_s=self.open_timeout_s, error=PolicyServerError, what=WHAT
+        )
         self._conn = conn
 
     def infer(self, request: dict[str, Any], timeout_s: float) -> dict[str, Any]:
@@ -105,7 +116,9 @@ class OpenPIBasePolicy:
         else:
             self._probe()
         announced_e = meta.get("execute_steps")
-        steps = mapping.execute_steps or (announced_e if isinstance(announced_e, int) else self.chunk_size)
+        steps = mapping.execute_steps or (
+            announced_e if isinstance(announced_e, int) else self.chunk_size
+        )
         self.execute_steps = min(int(steps), self.chunk_size)  # E <= C
 
     def _probe(self) -> None:
@@ -120,7 +133,9 @@ class OpenPIBasePolicy:
         self._first_query = False
         raw = np.asarray(reply.get(self.mapping.actions_key))
         if raw.ndim != 2:
-            raise PolicyServerError(f"{WHAT}: reply key {self.mapping.actions_key!r} is not a (C, A) array")
+            raise PolicyServerError(
+                f"{WHAT}: reply key {self.mapping.actions_key!r} is not a (C, A) array"
+            )
         self.chunk_size = int(raw.shape[0])
         self.feature_dim = int(self._features(obs, reply, self._task_actions(reply)).size)
 
@@ -168,7 +183,9 @@ class OpenPIBasePolicy:
             )
         features = self._features(obs, reply, actions)
         if features.size != self.feature_dim:
-            raise PolicyServerError(f"{WHAT}: feature size changed from {self.feature_dim} to {features.size}")
+            raise PolicyServerError(
+                f"{WHAT}: feature size changed from {self.feature_dim} to {features.size}"
+            )
         infer_ms = server_infer_ms(reply)
         self.last_client_overhead_ms = (time.perf_counter() - started) * 1000.0 - infer_ms
         return BaseChunk(actions=actions, features=features, infer_ms=infer_ms)

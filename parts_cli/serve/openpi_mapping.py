@@ -61,7 +61,7 @@ class OpenPIMapping(BaseModel):
     """State vectors of the request."""
     images: dict[str, str] = Field(default_factory=dict)
     """Policy key -> backend camera name."""
-    image_size: int = Field(224, gt=0)
+    image_size: int = Field(default=224, gt=0)
     """Square side images are resized (with padding) to."""
     channels_first: bool = False
     """Send images as (3, H, W) instead of (H, W, 3)."""
@@ -77,11 +77,11 @@ class OpenPIMapping(BaseModel):
     """Reply key of the policy's embedding; when present it is z."""
     noise_key: str | None = None
     """Request key for the flow head's initial noise, if the server accepts it."""
-    execute_steps: int | None = Field(None, gt=0)
+    execute_steps: int | None = Field(default=None, gt=0)
     """E: actions executed per query (default: the server's metadata, else all C)."""
-    timeout_s: float = Field(30.0, gt=0)
+    timeout_s: float = Field(default=30.0, gt=0)
     """Seconds to wait for one reply."""
-    first_timeout_s: float = Field(180.0, gt=0)
+    first_timeout_s: float = Field(default=180.0, gt=0)
     """Seconds to wait for the first reply (servers compile on their first query)."""
 
 
@@ -91,21 +91,33 @@ def droid_preset(exterior: str = "front", wrist: str = "wrist", prompt: str = ""
         preset="droid",
         state=[
             StateField(key="observation/joint_position", size=7),
-            StateField(key="observation/gripper_position", signals=["right.gripper.opening"], size=1),
+            StateField(
+                key="observation/gripper_position", signals=["right.gripper.opening"], size=1
+            ),
         ],
-        images={"observation/exterior_image_1_left": exterior, "observation/wrist_image_left": wrist},
+        images={
+            "observation/exterior_image_1_left": exterior,
+            "observation/wrist_image_left": wrist,
+        },
         prompt=prompt,
     )
 
 
 def aloha_preset(
-    high: str = "cam_high", left: str = "cam_left_wrist", right: str = "cam_right_wrist", prompt: str = ""
+    high: str = "cam_high",
+    left: str = "cam_left_wrist",
+    right: str = "cam_right_wrist",
+    prompt: str = "",
 ) -> OpenPIMapping:
     """ALOHA-style keys: a 14-D state and three CHW cameras nested under `images`."""
     return OpenPIMapping(
         preset="aloha",
         state=[StateField(key="state", size=14)],
-        images={"images.cam_high": high, "images.cam_left_wrist": left, "images.cam_right_wrist": right},
+        images={
+            "images.cam_high": high,
+            "images.cam_left_wrist": left,
+            "images.cam_right_wrist": right,
+        },
         channels_first=True,
         prompt=prompt,
     )
@@ -165,13 +177,17 @@ def state_vector(obs: Observation, state: StateField) -> np.ndarray:
     if state.signals:
         missing = [name for name in state.signals if name not in obs.signals]
         if missing:
-            raise InputError(f"observation mapping: {state.key} needs signals the backend lacks: {missing}")
+            raise InputError(
+                f"observation mapping: {state.key} needs signals the backend lacks: {missing}"
+            )
         values = np.array([obs.signals[name] for name in state.signals], dtype=np.float32)
     else:
         proprio = np.asarray(obs.proprio, dtype=np.float32)
         values = proprio if state.indices is None else proprio[state.indices]
     if values.size > state.size:
-        raise InputError(f"observation mapping: {state.key} has {values.size} values, size is {state.size}")
+        raise InputError(
+            f"observation mapping: {state.key} has {values.size} values, size is {state.size}"
+        )
     return np.pad(values.ravel(), (0, state.size - values.size))
 
 
@@ -180,12 +196,16 @@ def mapped_images(obs: Observation, mapping: OpenPIMapping) -> dict[str, np.ndar
     images = {}
     for key, camera in mapping.images.items():
         if camera not in obs.images:
-            raise InputError(f"observation mapping: {key} reads camera {camera!r}, the backend has {sorted(obs.images)}")
+            raise InputError(
+                f"observation mapping: {key} reads camera {camera!r}, the backend has {sorted(obs.images)}"
+            )
         images[key] = resize_with_pad(obs.images[camera], mapping.image_size)
     return images
 
 
-def build_request(obs: Observation, mapping: OpenPIMapping, noise: np.ndarray | None = None) -> dict[str, Any]:
+def build_request(
+    obs: Observation, mapping: OpenPIMapping, noise: np.ndarray | None = None
+) -> dict[str, Any]:
     """The openpi request for one query."""
     request: dict[str, Any] = {}
     if mapping.preset == "parts":
@@ -193,7 +213,9 @@ def build_request(obs: Observation, mapping: OpenPIMapping, noise: np.ndarray | 
     for state in mapping.state:
         _nest(request, state.key, state_vector(obs, state))
     for key, image in mapped_images(obs, mapping).items():
-        _nest(request, key, np.transpose(image, (2, 0, 1)).copy() if mapping.channels_first else image)
+        _nest(
+            request, key, np.transpose(image, (2, 0, 1)).copy() if mapping.channels_first else image
+        )
     _nest(request, mapping.prompt_key, mapping.prompt)
     if noise is not None and mapping.noise_key:
         _nest(request, mapping.noise_key, np.asarray(noise, dtype=np.float32))
@@ -220,7 +242,9 @@ def blank_observation(mapping: OpenPIMapping, proprio_dim: int) -> Observation:
     """A neutral observation that fills every mapped key, for the probe query."""
     signals = {name: 0.0 for state in mapping.state for name in state.signals}
     size = mapping.image_size
-    images = {camera: np.full((size, size, 3), 127, dtype=np.uint8) for camera in mapping.images.values()}
+    images = {
+        camera: np.full((size, size, 3), 127, dtype=np.uint8) for camera in mapping.images.values()
+    }
     return Observation(
         time=0.0,
         proprio=np.zeros(proprio_dim, dtype=np.float32),

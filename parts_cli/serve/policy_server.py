@@ -102,5 +102,10 @@ def host_policy(
     """A bound (not yet started) openpi-compatible server for `policy`."""
     service = PolicyService(policy, task)
     return HostedServer(
-        service.handle, host, port, max_frame_bytes=MAX_REQUEST_BYTES, ping_interval_s=5.0, ping_timeout_s=30.0
+        service.handle,
+        host,
+        port,
+        max_frame_bytes=MAX_REQUEST_BYTES,
+        ping_interval_s=5.0,
+        ping_timeout_s=30.0,
     )

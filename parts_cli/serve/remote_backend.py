@@ -28,7 +28,9 @@ WHAT = "the robot server"
 
 def _hello_spec(hello: dict[str, Any], url: str) -> TaskSpec:
     if hello.get("protocol") != rp.PROTOCOL:
-        raise RobotLinkError(f"{WHAT} at {url} speaks protocol {hello.get('protocol')!r}, we speak {rp.PROTOCOL}")
+        raise RobotLinkError(
+            f"{WHAT} at {url} speaks protocol {hello.get('protocol')!r}, we speak {rp.PROTOCOL}"
+        )
     try:
         return TaskSpec.model_validate(hello.get("task"))
     except ValueError as error:
@@ -46,8 +48,11 @@ def _authenticated(url: str, token: str, role: str) -> tuple[ClientConnection, d
     )
     try:
         hello = exchange(
-            conn, {"auth": token, "role": role, "protocol": rp.PROTOCOL}, timeout_s=rp.AUTH_TIMEOUT_S + 5,
-            error=RobotLinkError, what=WHAT,
+            conn,
+            {"auth": token, "role": role, "protocol": rp.PROTOCOL},
+            timeout_s=rp.AUTH_TIMEOUT_S + 5,
+            error=RobotLinkError,
+            what=WHAT,
         )
     except RobotLinkError:
         conn.close()
@@ -84,7 +89,9 @@ class RemoteHuman:
 class RemoteBackend:
     """A `Backend` whose robot is behind `parts robot serve`."""
 
-    def __init__(self, url: str, token: str, *, timeout_s: float = 10.0, human: Human | None = None) -> None:
+    def __init__(
+        self, url: str, token: str, *, timeout_s: float = 10.0, human: Human | None = None
+    ) -> None:
         self.url = parse_ws_url(url, "remote")
         self.timeout_s = timeout_s  # per reply, besides primitives (their budget) and humans (none)
         self._token = token
@@ -107,7 +114,13 @@ class RemoteBackend:
                 raise RobotLinkError(f"{WHAT} at {self.url} now serves another task ({spec.name})")
         assert self._conn is not None
         try:
-            reply = exchange(self._conn, {"call": method, "args": args}, timeout_s=timeout_s, error=RobotLinkError, what=WHAT)
+            reply = exchange(
+                self._conn,
+                {"call": method, "args": args},
+                timeout_s=timeout_s,
+                error=RobotLinkError,
+                what=WHAT,
+            )
         except RobotLinkError as error:
             if "closed the link" in error.message or "did not answer" in error.message:
                 self.close()
@@ -117,7 +130,9 @@ class RemoteBackend:
         return reply
 
     def _value(self, method: str, timeout_s: float | None = None, **args: Any) -> Any:
-        return self.call(method, self.timeout_s if timeout_s is None else timeout_s, **args)["value"]
+        return self.call(method, self.timeout_s if timeout_s is None else timeout_s, **args)[
+            "value"
+        ]
 
     def _observation(self, raw: Any) -> Observation:
         try:
@@ -139,7 +154,9 @@ class RemoteBackend:
 
     def primitive(self, name: str, arm: str, max_steps: int, **params: float) -> MotionResult:
         budget_s = max_steps / self.spec.control_hz * 3.0 + self.timeout_s
-        raw = self._value("primitive", budget_s, name=name, arm=arm, max_steps=int(max_steps), params=params)
+        raw = self._value(
+            "primitive", budget_s, name=name, arm=arm, max_steps=int(max_steps), params=params
+        )
         try:
             return motion_from_wire(raw)
         except WireError as error:

@@ -14,6 +14,7 @@ import hmac
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
@@ -53,7 +54,9 @@ def _arguments(method: str, raw: Any) -> dict[str, Any]:
 class RobotService:
     """The server's state: the backend, its guard, who controls it, what happened."""
 
-    def __init__(self, make_backend: Callable[[], Backend], token: str, config: RobotConfig | None = None) -> None:
+    def __init__(
+        self, make_backend: Callable[[], Backend], token: str, config: RobotConfig | None = None
+    ) -> None:
         if not token:
             raise InputError("the robot server needs a token (--token or PARTS_ROBOT_TOKEN)")
         # Every backend call runs on one thread, the one that built it: drivers and GL
@@ -62,7 +65,7 @@ class RobotService:
         self.backend: Backend = self._worker.submit(make_backend).result()
         self.config = config or RobotConfig()
         self.guard = CommandGuard(self.backend.spec, self.config.safety)
-        self.events: list[str] = []  # connections, refusals, holds: for the operator's log
+        self.events: deque[str] = deque(maxlen=1000)  # connections, refusals, holds: the recent log
         self._token = token.encode()
         self._control_lock = threading.Lock()  # who controls the robot
         self._controller: ServerConnection | None = None
@@ -76,7 +79,9 @@ class RobotService:
             "ground_truth": lambda a: self.backend.ground_truth(a["subtask"], a["arm"]),
             "task_report": lambda a: report_to_wire(self.backend.task_report()),
             "human_label": lambda a: bool(self.backend.human.label(a["subtask"], a["evidence"])),
-            "human_restore": lambda a: bool(self.backend.human.restore_scene(a["subtask"], a["reason"])),
+            "human_restore": lambda a: bool(
+                self.backend.human.restore_scene(a["subtask"], a["reason"])
+            ),
             "estop": self._estop,
         }
 
@@ -120,9 +125,13 @@ class RobotService:
     def _step(self, args: dict[str, Any]) -> dict[str, Any]:
         action = args.get("action")
         if not isinstance(action, np.ndarray) or action.shape != (len(self.backend.spec.actions),):
-            raise BadRequest(f"step: 'action' must be an array of shape ({len(self.backend.spec.actions)},)")
+            raise BadRequest(
+                f"step: 'action' must be an array of shape ({len(self.backend.spec.actions)},)"
+            )
         guarded = self.guard.check(action)
-        obs = self.backend.observe() if guarded.action is None else self.backend.step(guarded.action)
+        obs = (
+            self.backend.observe() if guarded.action is None else self.backend.step(guarded.action)
+        )
         corrections = [plain(vars(c)) for c in guarded.corrections]
         return {"obs": observation_to_wire(obs), "corrections": corrections, "held": guarded.held}
 
@@ -202,6 +211,8 @@ class RobotService:
                 conn.send(pack(reply))
             except (BadRequest, WireError) as error:
                 conn.send(f"bad_request: {error}")
+            except websockets.ConnectionClosed:
+                raise
             except Exception as error:  # a backend failure is the client's to handle
                 log.exception("backend call failed")
                 conn.send(f"backend: {type(error).__name__}: {error}")
@@ -213,7 +224,10 @@ class RobotService:
             self._controller = None
         hold = getattr(self.backend, "hold", None)
         if callable(hold):
-            self._worker.submit(hold).result()
+            try:
+                self._worker.submit(hold).result()
+            except Exception:
+                log.exception("the backend's hold() failed")
         self._note(f"client {address} left: holding still, no further commands")
 
     def close(self) -> None:

@@ -71,7 +71,9 @@ def _decoded_array(entry: dict[Any, Any]) -> np.ndarray:
         raise WireError("array data must be raw bytes")
     expected = math.prod(shape) * dtype.itemsize
     if len(data) != expected:
-        raise WireError(f"array of shape {list(shape)} and dtype {dtype.str} needs {expected} bytes, got {len(data)}")
+        raise WireError(
+            f"array of shape {list(shape)} and dtype {dtype.str} needs {expected} bytes, got {len(data)}"
+        )
     # A private, writable copy: the frame's buffer is not kept alive by the array.
     return np.frombuffer(data, dtype=dtype).reshape(shape).copy()
 
@@ -104,7 +106,13 @@ def unpack(frame: bytes) -> Any:
         return msgpack.unpackb(frame, object_hook=_decode_numpy, raw=False, strict_map_key=False)
     except WireError:
         raise
-    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError, TypeError) as error:
+    except (
+        msgpack.ExtraData,
+        msgpack.FormatError,
+        msgpack.StackError,
+        ValueError,
+        TypeError,
+    ) as error:
         raise WireError(f"not a msgpack frame: {error}") from error
     except Exception as error:  # msgpack raises a few undocumented types on garbage
         raise WireError(f"not a msgpack frame: {type(error).__name__}: {error}") from error

@@ -1,0 +1,147 @@
+"""Full-task evaluation episodes on top of the one runtime loop (`RolloutMode.eval`).
+
+    for each policy (base once, then each run), for each seed:
+        backend.reset(seed) -> base chunks; a selector's entry switches the policy's residual
+        in; a verified success hands control back to the base (no training reset); the
+        episode ends at the task's deadline or when the task is complete
+        -> backend.task_report() (ground truth) + the attempts' labels and ground truth
+
+The base runs with the same contracts passively (a zero residual), so its bottleneck
+attempts are counted the same way; every policy sees the same seeds, and the runtime
+reseeds the base policy's noise per seed, so the comparison is paired.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import cast
+
+import numpy as np
+
+from parts_cli.backends.protocol import Backend
+from parts_cli.errors import InputError, Problem
+from parts_cli.evaluation.summary import EpisodeOutcome, PolicySummary
+from parts_cli.evaluation.video import FrameRecorder
+from parts_cli.policy.residual import ResidualActor
+from parts_cli.rollout.loop import RolloutHooks, RolloutMode, Runtime
+from parts_cli.rollout.session import Session
+
+# Evaluation seeds are held out from demonstrations (sim), training episodes (100000 +),
+# dry runs (800000 +) and local evaluation (900000 +).
+DEFAULT_EVAL_SEEDS = range(1000, 100_000)
+DEFAULT_FIRST_SEED = 1000
+
+POLICY_NAMES = ("base", "parts", "parts_no_retrain", "full_task_rl", "full_task_rl_masked")
+
+
+def evaluation_seed_range(task: str) -> range:
+    """The seeds evaluation may use: the sim's published range where it has one."""
+    try:
+        from parts_cli.backends.sim import seeds as sim_seeds  # type: ignore[attr-defined]
+    except ImportError:
+        return DEFAULT_EVAL_SEEDS
+    published = getattr(sim_seeds, "EVAL_SEEDS", None)
+    return published if isinstance(published, range) else DEFAULT_EVAL_SEEDS
+
+
+def parse_seeds(text: str | None, episodes: int, task: str) -> list[int]:
+    """`--seeds 1000-1019` or `1000,1003,1007`; without it, `episodes` seeds from the first."""
+    allowed = evaluation_seed_range(task)
+    if text is None or not text.strip():
+        seeds = list(range(allowed.start, allowed.start + episodes))
+    else:
+        seeds = []
+        for part in text.split(","):
+            part = part.strip()
+            low, dash, high = part.partition("-")
+            try:
+                if dash:
+                    if int(high) < int(low):
+                        raise ValueError
+                    seeds.extend(range(int(low), int(high) + 1))
+                else:
+                    seeds.append(int(part))
+            except ValueError:
+                raise InputError(
+                    "--seeds: not a list or range of seeds",
+                    [Problem(what=f"{part!r} is not a seed or a range LOW-HIGH", where="--seeds")],
+                ) from None
+    outside = [seed for seed in seeds if seed not in allowed]
+    if outside:
+        problem = Problem(
+            what=f"{outside[:5]} outside the evaluation range {allowed.start}..{allowed.stop - 1}",
+            where="--seeds",
+            hint="evaluation seeds are held out from demonstration and training seeds",
+        )
+        raise InputError("--seeds: seeds outside the task's evaluation range", [problem])
+    if len(set(seeds)) != len(seeds):
+        raise InputError("--seeds: a seed is given twice", [Problem(what="duplicate seeds", where="--seeds")])
+    return seeds
+
+
+@dataclass
+class EvalTarget:
+    """One policy to evaluate: a session (contracts, programs, backend) and its residual actors."""
+
+    name: str  # base, parts, parts_no_retrain, full_task_rl, full_task_rl_masked (+ suffix)
+    session: Session
+    actors: dict[str, ResidualActor] | None  # None: zero residuals (the base)
+    run_dir: Path | None = None
+    checkpoint: str | None = None  # the checkpoint evaluated (its folder name)
+    notes: list[str] = field(default_factory=list)
+
+
+@dataclass
+class VideoPlan:
+    """Which episodes get an MP4 (the first `episodes` of every policy) and where."""
+
+    folder: Path
+    episodes: int = 1
+    written: list[Path] = field(default_factory=list)
+
+
+EpisodeCallback = Callable[[str, int, EpisodeOutcome], None]
+
+
+def run_target(
+    target: EvalTarget,
+    seeds: Sequence[int],
+    on_episode: EpisodeCallback | None = None,
+    video: VideoPlan | None = None,
+    max_episode_s: float | None = None,
+) -> PolicySummary:
+    """Every seed's full-task episode of one policy, in evaluation mode."""
+    session = target.session
+    recorder = FrameRecorder(session.backend) if video is not None else None
+    backend = cast(Backend, recorder) if recorder is not None else session.backend
+    runtime = Runtime(
+        backend,
+        session.base_policy,
+        session.selector,
+        session.bottlenecks(target.actors, exploration=False),
+        RolloutMode.eval,
+        RolloutHooks(),
+        np.random.default_rng(0),  # no exploration in evaluation: the rng is never drawn
+        max_episode_s=max_episode_s,
+    )
+    outcomes = []
+    for index, seed in enumerate(seeds):
+        filming = recorder is not None and video is not None and index < video.episodes and recorder.can_render
+        if filming:
+            assert recorder is not None and video is not None
+            recorder.start(video.folder / f"{target.name}_seed{seed}.mp4")
+        start = time.perf_counter()
+        result = runtime.run_episode(seed)
+        outcome = EpisodeOutcome.from_result(result, wall_s=time.perf_counter() - start)
+        if filming:
+            assert recorder is not None and video is not None
+            path = recorder.finish()
+            if path is not None:
+                video.written.append(path)
+        outcomes.append(outcome)
+        if on_episode is not None:
+            on_episode(target.name, seed, outcome)
+    return PolicySummary(episodes=outcomes, contracts=[contract.name for contract in session.contracts])

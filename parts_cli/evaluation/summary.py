@@ -1,0 +1,175 @@
+"""From full-task episodes to the evaluation figures of one policy, with 95% intervals.
+
+    episodes (one per seed) -> full-task success  k/n        Wilson
+                               progress           mean       bootstrap of the mean
+                               per stage          sum s/t    Wilson (stages are per brick)
+                               mean completion s  successful episodes only (None if none)
+                               per bottleneck     attempts, success rate  Wilson
+
+Stage counts come from the backend's ground truth (`TaskReport.stages`), never from a
+verifier. A bottleneck attempt counts as a success by ground truth where the backend
+knows it, else by the run's label (verifier or human).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from parts_cli.evaluation.stats import bootstrap_mean_interval, wilson_interval
+from parts_cli.rollout.loop import EpisodeResult
+
+
+@dataclass
+class EpisodeOutcome:
+    """What evaluation keeps of one full-task episode (JSON-friendly)."""
+
+    seed: int
+    progress: float
+    success: bool
+    completion_s: float | None
+    stages: dict[str, tuple[int, int]]  # stage -> (successes, trials)
+    attempts: list[tuple[str, bool, bool | None]]  # (contract, label, ground truth) per attempt
+    end_reason: str = ""
+    wall_s: float = 0.0
+
+    @classmethod
+    def from_result(cls, result: EpisodeResult, wall_s: float = 0.0) -> EpisodeOutcome:
+        report = result.report
+        return cls(
+            seed=result.seed,
+            progress=float(report.progress),
+            success=bool(report.success),
+            completion_s=None if report.completion_s is None else float(report.completion_s),
+            stages={name: (int(s), int(t)) for name, (s, t) in report.stages.items()},
+            attempts=[(a.contract, bool(a.success), a.ground_truth) for a in result.attempts],
+            end_reason=result.end_reason,
+            wall_s=wall_s,
+        )
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "seed": self.seed,
+            "progress": self.progress,
+            "success": self.success,
+            "completion_s": self.completion_s,
+            "stages": {name: list(counts) for name, counts in self.stages.items()},
+            "attempts": [list(attempt) for attempt in self.attempts],
+            "end_reason": self.end_reason,
+            "wall_s": round(self.wall_s, 2),
+        }
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> EpisodeOutcome:
+        return cls(
+            seed=int(data["seed"]),
+            progress=float(data["progress"]),
+            success=bool(data["success"]),
+            completion_s=data["completion_s"],
+            stages={name: (int(c[0]), int(c[1])) for name, c in data["stages"].items()},
+            attempts=[(str(a[0]), bool(a[1]), a[2]) for a in data["attempts"]],
+            end_reason=str(data.get("end_reason", "")),
+            wall_s=float(data.get("wall_s", 0.0)),
+        )
+
+
+@dataclass
+class Rate:
+    """successes / trials with its Wilson interval; `value` is None when there were no trials."""
+
+    successes: int
+    trials: int
+
+    @property
+    def value(self) -> float | None:
+        return self.successes / self.trials if self.trials else None
+
+    @property
+    def ci95(self) -> list[float]:
+        return list(wilson_interval(self.successes, self.trials))
+
+
+@dataclass
+class PolicySummary:
+    """The evaluation figures of one policy over the same seeds as the others."""
+
+    episodes: list[EpisodeOutcome]
+    contracts: list[str]
+    stage_order: list[str] = field(default_factory=list)
+
+    @property
+    def full_task_success(self) -> Rate:
+        return Rate(sum(e.success for e in self.episodes), len(self.episodes))
+
+    @property
+    def progress(self) -> float:
+        return float(np.mean([e.progress for e in self.episodes])) if self.episodes else 0.0
+
+    @property
+    def progress_ci95(self) -> list[float]:
+        if not self.episodes:
+            return [0.0, 1.0]
+        return list(bootstrap_mean_interval([e.progress for e in self.episodes]))
+
+    def stages(self) -> dict[str, Rate]:
+        names = list(self.stage_order)
+        for episode in self.episodes:  # the backend's own order (approach, grasp, ...)
+            names += [name for name in episode.stages if name not in names]
+        return {
+            name: Rate(
+                sum(e.stages.get(name, (0, 0))[0] for e in self.episodes),
+                sum(e.stages.get(name, (0, 0))[1] for e in self.episodes),
+            )
+            for name in names
+        }
+
+    def bottlenecks(self) -> dict[str, Rate]:
+        result = {}
+        for name in self.contracts:
+            outcomes = [
+                truth if truth is not None else label
+                for e in self.episodes
+                for contract, label, truth in e.attempts
+                if contract == name
+            ]
+            result[name] = Rate(sum(bool(o) for o in outcomes), len(outcomes))
+        return result
+
+    def verifier_agreement(self) -> dict[str, Rate]:
+        """Per bottleneck: attempts whose label matched ground truth / attempts with ground truth."""
+        result = {}
+        for name in self.contracts:
+            known = [(label, truth) for e in self.episodes for c, label, truth in e.attempts if c == name and truth is not None]
+            result[name] = Rate(sum(label == truth for label, truth in known), len(known))
+        return result
+
+    @property
+    def mean_completion_s(self) -> float | None:
+        times = [e.completion_s for e in self.episodes if e.success and e.completion_s is not None]
+        return float(np.mean(times)) if times else None
+
+    def to_json(self) -> dict[str, Any]:
+        """The policy's entry in the evaluation JSON (field names fixed by the sim issue)."""
+        success = self.full_task_success
+        return {
+            "full_task_success": success.value,
+            "full_task_success_ci95": success.ci95,
+            "progress": self.progress,
+            "progress_ci95": self.progress_ci95,
+            "per_stage": _rates_json(self.stages()),
+            "mean_completion_s": self.mean_completion_s,
+            "bottlenecks": {
+                name: {"attempts": rate.trials, "success_rate": rate.value, "success_rate_ci95": rate.ci95}
+                for name, rate in self.bottlenecks().items()
+            },
+        }
+
+
+def _rates_json(rates: dict[str, Rate]) -> dict[str, float | None | list[float]]:
+    out: dict[str, float | None | list[float]] = {}
+    for name, rate in rates.items():
+        out[name] = rate.value
+        out[f"{name}_ci95"] = rate.ci95
+    return out

@@ -1,0 +1,116 @@
+"""The final-command guard: box, per-step limits, NaN/out-of-range holds, e-stop."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from parts_cli.errors import InputError, PartsRuntimeError
+from parts_cli.safety import CommandGuard, ResetFailureLimit, SafetyConfig, load_robot_config
+from parts_cli.tasks import get_task_spec
+
+SPEC = get_task_spec("lego_sort")  # right.x, right.y, right.z, right.yaw, right.gripper
+HOME = np.array([0.0, 0.1, 0.2, 0.0, 1.0], dtype=np.float32)
+
+
+def guard(**safety: object) -> CommandGuard:
+    made = CommandGuard(SPEC, SafetyConfig(**safety))  # type: ignore[arg-type]
+    made.reset(HOME)
+    return made
+
+
+def test_box_and_step_limits_reported() -> None:
+    g = guard(
+        workspace={"right.z": (0.05, 0.4)}, max_step_change={"right.x": 0.01, "right.gripper": 0.25}
+    )
+    out = g.check(np.array([0.3, 0.1, 0.01, 0.0, 0.0]))
+    assert out.action is not None and not out.held
+    assert out.action.tolist() == pytest.approx([0.01, 0.1, 0.05, 0.0, 0.75])
+    assert [(c.coordinate, c.reason) for c in out.corrections] == [
+        ("right.x", "step_limit"),
+        ("right.z", "workspace"),
+        ("right.gripper", "step_limit"),
+    ]
+    assert g.check(out.action).corrections == []  # a command inside every limit passes untouched
+
+
+def test_nan_and_out_of_range_hold_the_previous_value() -> None:
+    g = guard()
+    out = g.check(np.array([np.nan, 0.1, 9.0, np.inf, 0.5]))
+    assert out.action is not None
+    assert out.action.tolist() == pytest.approx([0.0, 0.1, 0.2, 0.0, 0.5])
+    assert {c.coordinate: c.reason for c in out.corrections} == {
+        "right.x": "not_finite",
+        "right.z": "out_of_range",
+        "right.yaw": "not_finite",
+    }
+
+
+def test_nothing_to_hold_on_the_first_step_sends_nothing() -> None:
+    g = CommandGuard(SPEC)
+    out = g.check(np.array([np.nan, 0.1, 0.2, 0.0, 0.5]))
+    assert out.action is None and out.held
+    assert g.check(HOME).action is not None
+
+
+def test_estop_holds_everything_until_released() -> None:
+    g = guard()
+    g.check(HOME)
+    g.estop()
+    out = g.check(HOME + 0.05)
+    assert (
+        out.held and out.action is not None and out.action.tolist() == pytest.approx(HOME.tolist())
+    )
+    assert {c.reason for c in out.corrections} == {"estop"}
+    g.release()
+    assert not g.check(HOME + 0.01).held
+    assert g.counts["estop"] == 1
+
+
+def test_wrong_shape_is_a_runtime_error() -> None:
+    with pytest.raises(PartsRuntimeError, match=r"shape \(3,\)"):
+        guard().check(np.zeros(3))
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(allow_nan=True, allow_infinity=True, width=32), min_size=5, max_size=5))
+def test_any_command_leaves_the_guard_inside_every_limit(values: list[float]) -> None:
+    g = guard(
+        workspace={"right.z": (0.05, 0.4)},
+        max_step_change={name: 0.02 for name in SPEC.action_names()},
+    )
+    out = g.check(np.array(values))
+    assert out.action is not None and np.all(np.isfinite(out.action))
+    assert np.all(np.abs(out.action - HOME) <= 0.02 + 1e-6)
+    assert 0.05 - 1e-6 <= out.action[2] <= 0.4 + 1e-6
+
+
+def test_robot_config_file_checked_against_the_task(tmp_path) -> None:
+    path = tmp_path / "robot.yaml"
+    path.write_text(
+        "name: franka\nsafety:\n  workspace:\n    right.zz: [0.0, 0.3]\n    right.x: [0.2, 0.1]\n"
+    )
+    with pytest.raises(InputError) as error:
+        load_robot_config(path, SPEC)
+    rendered = [p.render() for p in error.value.problems]
+    assert any("safety.workspace.right.zz" in r and "did you mean right.z?" in r for r in rendered)
+    assert any("safety.workspace.right.x" in r and "exceeds" in r for r in rendered)
+    path.write_text(
+        "safety:\n  max_step_change: {right.x: 0.01}\n  max_consecutive_reset_failures: 2\n"
+    )
+    assert load_robot_config(path, SPEC).safety.max_step_change == {"right.x": 0.01}
+    path.write_text("safety:\n  nonsense: 1\n")
+    with pytest.raises(InputError) as error:
+        load_robot_config(path, SPEC)
+    assert error.value.problems[0].field == "safety.nonsense"
+
+
+def test_consecutive_reset_failures_stop_the_run() -> None:
+    limit = ResetFailureLimit(2)
+    limit.record(False)
+    limit.record(True)
+    limit.record(False)
+    with pytest.raises(PartsRuntimeError, match="2 reset failures in a row"):
+        limit.record(False)
