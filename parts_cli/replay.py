@@ -21,8 +21,9 @@ import numpy as np
 import torch
 
 from parts_cli.learner.td3bc import ChunkBatch
+from parts_cli.runs import fault_pause
 
-LABEL_SOURCES = ("verifier", "human", "override", "budget", "guard")
+LABEL_SOURCES = ("verifier", "human", "override", "budget", "guard", "deadline")
 
 
 @dataclass
@@ -87,6 +88,7 @@ class ReplayStore:
         with open(temp, "wb") as handle:
             np.savez(handle, **payload)  # type: ignore[arg-type]
             handle.flush()
+            fault_pause("replay")
             os.fsync(handle.fileno())
         os.replace(temp, final)
         _fsync_directory(self.directory)

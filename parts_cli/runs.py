@@ -69,19 +69,25 @@ def new_run_name() -> str:
     return dt.datetime.now().strftime("%Y%m%d-%H%M%S")
 
 
-def create_run(root: Path, name: str | None) -> Path:
-    """A fresh run folder; `runs/latest` points at it. An existing name is an input error."""
+def check_new_run(root: Path, name: str | None) -> str:
+    """The name a new run will get; a bad or taken name is an input error."""
     name = name or new_run_name()
-    if "/" in name or name in ("", ".", "..", "latest"):
+    if "/" in name or name.startswith(".") or name in ("", "latest", "latest.txt"):
         raise InputError(f"--run: {name!r} is not a usable run name")
-    path = root / name
-    if path.exists():
+    if (root / name).exists():
         problem = Problem(
             what="the run folder is already there",
             where="--run",
-            hint=f"resume it with `parts train --resume {name}`",
+            hint=f"resume it with `parts train --resume {name}`, or pick another name",
         )
-        raise InputError(f"run {path} exists", [problem])
+        raise InputError(f"run {root / name} exists", [problem])
+    return name
+
+
+def create_run(root: Path, name: str | None) -> Path:
+    """A fresh run folder; `runs/latest` points at it. An existing name is an input error."""
+    name = check_new_run(root, name)
+    path = root / name
     path.mkdir(parents=True)
     point_latest(root, name)
     return path

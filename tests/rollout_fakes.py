@@ -10,12 +10,12 @@ correction depends on what the policy observes (the width is in its features z).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import yaml
 
-from parts_cli.backends.protocol import MotionResult, Observation, TaskReport
+from parts_cli.backends.protocol import Backend, MotionResult, Observation, TaskReport
 from parts_cli.catalogue import STANDARD_PRIMITIVES, Signal, TaskSpec, arm_actions
 from parts_cli.contract.models import Contract
 from parts_cli.policy.protocol import BaseChunk
@@ -229,7 +229,7 @@ def fake_session(contract: Contract | None = None, backend: FakeBackend | None =
     selector = TaskSelector([contract], {contract.name: ContractSelector(contract, SPEC)})
     return Session(
         spec=SPEC,
-        backend=backend,
+        backend=cast(Backend, backend),
         base_policy=FakeBase(),
         contracts=[contract],
         selector=selector,

@@ -21,6 +21,8 @@ from parts_cli.learner.td3bc import (
 )
 from parts_cli.policy.residual import ResidualActor, ResidualDims
 
+torch.set_num_threads(1)  # tiny networks: one thread is several times faster on a shared CPU
+
 
 class ConstantActor(nn.Module):
     """Outputs a fixed (B, C, d) tensor whatever the input (a parameter, so it has gradients)."""
@@ -30,7 +32,11 @@ class ConstantActor(nn.Module):
         self.value = nn.Parameter(value.clone())
 
     def forward(self, state: torch.Tensor, nominal: torch.Tensor) -> torch.Tensor:
-        return self.value.expand(state.shape[0], *self.value.shape[1:]) if self.value.shape[0] == 1 else self.value
+        return (
+            self.value.expand(state.shape[0], *self.value.shape[1:])
+            if self.value.shape[0] == 1
+            else self.value
+        )
 
 
 class SumCritic(nn.Module):
@@ -49,7 +55,9 @@ class Twin(nn.Module):
         super().__init__()
         self.q1, self.q2 = SumCritic(1.0), SumCritic(0.5)
 
-    def forward(self, state: torch.Tensor, residual: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, state: torch.Tensor, residual: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         return self.q1(state, residual), self.q2(state, residual)
 
 
@@ -101,7 +109,9 @@ def test_actor_loss_matches_hand_computation() -> None:
     assert loss.item() == pytest.approx(-1.0 + 2.5 * 0.05 + 0.1 * 0.10)
     loss.backward()
     # d/dU_hat of -Q/|Q|.detach()/B is -1/(1.4*2) everywhere; BC and anchor add 2*lambda*(...).
-    expected = torch.tensor([[[2.5 * 2 * 0.1], [2.5 * 2 * 0.2]], [[0.1 * 2 * -0.1], [0.1 * 2 * 0.3]]])
+    expected = torch.tensor(
+        [[[2.5 * 2 * 0.1], [2.5 * 2 * 0.2]], [[0.1 * 2 * -0.1], [0.1 * 2 * 0.3]]]
+    )
     expected -= 1.0 / (1.4 * 2)
     assert actor.value.grad is not None
     assert torch.allclose(actor.value.grad, expected, atol=1e-6)
@@ -118,7 +128,9 @@ def test_reference_dropout_zeroes_exactly_the_chosen_rows() -> None:
 
 
 def test_untrained_actor_outputs_exactly_zero() -> None:
-    dims = ResidualDims(feature_dim=8, proprio_dim=6, chunk_size=4, action_dim=5, residual_dim=2, hidden=16)
+    dims = ResidualDims(
+        feature_dim=8, proprio_dim=6, chunk_size=4, action_dim=5, residual_dim=2, hidden=16
+    )
     actor = ResidualActor(dims)
     out = actor(torch.randn(7, 14) * 100, torch.randn(7, 4, 5))
     assert out.shape == (7, 4, 2)
@@ -134,7 +146,9 @@ def test_polyak_moves_targets_by_tau() -> None:
 
 
 def test_update_delays_the_actor_and_learns_a_reward() -> None:
-    dims = ResidualDims(feature_dim=2, proprio_dim=1, chunk_size=2, action_dim=1, residual_dim=1, hidden=32)
+    dims = ResidualDims(
+        feature_dim=2, proprio_dim=1, chunk_size=2, action_dim=1, residual_dim=1, hidden=32
+    )
     config = Learner(policy_delay=2, batch_size=32, learning_rate=3e-3)
     nets = make_networks(dims, config, seed=0)
     generator = torch.Generator().manual_seed(0)

@@ -274,3 +274,10 @@ def test_shipped_base_policy_served_over_openpi_matches_local() -> None:
         assert got.actions.tobytes() == want.actions.tobytes()
         assert got.features.tobytes() == want.features.tobytes()
     sim.close()
+
+
+def test_parts_mapping_against_a_plain_openpi_server_says_what_to_do() -> None:
+    with openpi_style_server(np.zeros((5, 5), dtype=np.float32)) as server:
+        with pytest.raises(PolicyServerError) as error:
+            connect_openpi_policy(server.url, SPEC, load_mapping(None))
+        assert "preset droid, aloha or custom" in error.value.problems[0].render()

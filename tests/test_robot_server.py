@@ -174,8 +174,20 @@ def test_client_gone_mid_attempt_leaves_server_serving_and_robot_still(served, h
 def test_frozen_server_noticed_by_the_client_within_seconds() -> None:
     """The robot waits at its terminal for an answer; the server freezes; the client finds out."""
     env = {**os.environ, "MUJOCO_GL": "egl", "PARTS_ROBOT_TOKEN": TOKEN}
-    command = [sys.executable, "-m", "parts_cli", "robot", "serve", "--port", "0", "--human", "terminal"]
-    server = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
+    command = [
+        sys.executable,
+        "-m",
+        "parts_cli",
+        "robot",
+        "serve",
+        "--port",
+        "0",
+        "--human",
+        "terminal",
+    ]
+    server = subprocess.Popen(
+        command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env
+    )
     try:
         assert server.stdout is not None
         url = server.stdout.readline().split(" on ")[1].split(";")[0]

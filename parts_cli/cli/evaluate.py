@@ -1,9 +1,228 @@
-"""CLI commands of this area (filled in by its owner)."""
+"""`parts eval` (full-task evaluation against the base) and `parts retrain` (curate, retrain, pick)."""
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Annotated
+
 import typer
+from rich.table import Table
+
+from parts_cli.cli.common import console, handle_errors
+
+RUNS_ROOT = Path("runs")
+
+RunsOption = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--run",
+        help="Run folder (name under runs/ or a path); repeat to compare. Default: runs/latest.",
+    ),
+]
+
+
+@handle_errors
+def eval_command(
+    run: RunsOption = None,
+    episodes: Annotated[
+        int,
+        typer.Option(
+            "--episodes", min=1, help="Episodes per policy (seeds from the first evaluation seed)."
+        ),
+    ] = 20,
+    seeds: Annotated[
+        str | None,
+        typer.Option(
+            "--seeds", help="Seeds: a range 1000-1019 or a list 1000,1002; overrides --episodes."
+        ),
+    ] = None,
+    json_path: Annotated[
+        Path | None, typer.Option("--json", help="Also write the evaluation JSON here.")
+    ] = None,
+    video: Annotated[
+        bool, typer.Option("--video", help="MP4s (head + wrist cameras) of the first episodes.")
+    ] = False,
+    video_episodes: Annotated[
+        int,
+        typer.Option("--video-episodes", min=1, help="Episodes per policy filmed with --video."),
+    ] = 1,
+    base_only: Annotated[
+        bool,
+        typer.Option("--base-only", help="Evaluate the base policy alone (contracts passive)."),
+    ] = False,
+    task: Annotated[
+        str | None, typer.Option("--task", help="Task of --base-only (e.g. lego_sort).")
+    ] = None,
+    contract: Annotated[
+        list[Path] | None,
+        typer.Option(
+            "--contract",
+            help="--base-only: the task's contracts (default: contracts/*.yaml of the task).",
+        ),
+    ] = None,
+    backend: Annotated[
+        str, typer.Option("--backend", help="--base-only: `sim` or module:Class.")
+    ] = "sim",
+    base_policy: Annotated[
+        str | None,
+        typer.Option(
+            "--base-policy", help="--base-only: base-policy checkpoint (default: the shipped one)."
+        ),
+    ] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            "--out", help="Folder for report.md, the chart and JSON (default: <run>/eval)."
+        ),
+    ] = None,
+) -> None:
+    """Full-task episodes of the base policy and of each run's residuals, on the same seeds."""
+    from parts_cli.evaluation.evaluate import evaluate_targets
+    from parts_cli.evaluation.plan import plan_evaluation
+
+    plan = plan_evaluation(
+        RUNS_ROOT,
+        run or [],
+        episodes,
+        seeds,
+        base_only,
+        task,
+        contract or [],
+        backend,
+        base_policy,
+        out,
+    )
+    total = len(plan.targets) * len(plan.seeds)
+    console.print(
+        f"evaluating {', '.join(t.name for t in plan.targets)} on {len(plan.seeds)} seeds ({total} episodes)"
+    )
+    with console.status("") as status:
+
+        def on_episode(name: str, seed: int, outcome: object) -> None:
+            status.update(f"{name}: seed {seed} progress {getattr(outcome, 'progress', 0):.2f}")
+
+        evaluation, paths = evaluate_targets(
+            plan.targets,
+            plan.seeds,
+            plan.folder,
+            json_path,
+            video_episodes if video else 0,
+            on_episode,
+        )
+    console.print(evaluation_table(evaluation))
+    for key in ("report", "chart", "json"):
+        console.print(f"{key}: {paths[key]}")
+    if json_path is not None:
+        console.print(f"json: {json_path}")
+
+
+def evaluation_table(evaluation: object) -> Table:
+    from parts_cli.evaluation.report import Evaluation, summary_rows
+
+    assert isinstance(evaluation, Evaluation)
+    header, rows = summary_rows(evaluation)
+    table = Table(title=f"{evaluation.task}: {len(evaluation.seeds)} episodes per policy (95% CI)")
+    for column in header:
+        table.add_column(column, overflow="fold")
+    for row in rows:
+        table.add_row(*row)
+    return table
+
+
+@handle_errors
+def retrain_command(
+    rho: Annotated[
+        float,
+        typer.Option(
+            "--rho", help="Fraction of failed attempts kept in the curated set, in [0, 1]."
+        ),
+    ],
+    run: Annotated[
+        str | None, typer.Option("--run", help="Run folder (default: runs/latest).")
+    ] = None,
+    select: Annotated[
+        str,
+        typer.Option("--select", help="`prompt` (ask the operator) or `best` (the stated rule)."),
+    ] = "prompt",
+    candidates: Annotated[
+        int, typer.Option("--candidates", min=1, help="Candidate checkpoints to save and score.")
+    ] = 4,
+    updates: Annotated[
+        int, typer.Option("--updates", min=1, help="Offline TD3+BC updates of the fresh networks.")
+    ] = 2000,
+    local_eval: Annotated[
+        int,
+        typer.Option(
+            "--local-eval",
+            min=0,
+            help="Attempts per bottleneck of local evaluation per candidate (robot time is charged).",
+        ),
+    ] = 0,
+    seed: Annotated[
+        int | None, typer.Option("--seed", help="Seed of curation and the fresh networks.")
+    ] = None,
+) -> None:
+    """Success-reweighted retraining: curate D~ = successes + rho of failures, retrain fresh networks, pick."""
+    from parts_cli.errors import InputError
+    from parts_cli.evaluation.local import run_local_scorer
+    from parts_cli.learner.curation import check_rho
+    from parts_cli.learner.retrain import SELECTION_RULE, RetrainConfig, retrain, select_candidate
+    from parts_cli.runs import resolve_run
+
+    check_rho(rho)
+    if select not in ("prompt", "best"):
+        raise InputError(f"--select: {select!r} is neither `prompt` nor `best`")
+    run_dir = resolve_run(RUNS_ROOT, run)
+    config = RetrainConfig(
+        rho=rho, candidates=candidates, updates=updates, local_eval=local_eval, seed=seed
+    )
+    scorer = run_local_scorer(run_dir) if local_eval > 0 else None
+    with console.status("curating the replay") as status:
+        result = retrain(run_dir, config, scorer, on_stage=lambda text: status.update(text))
+    for name, curated in result.curated.items():
+        c = curated.composition()
+        console.print(
+            f"{name}: D~ = {c['successes']} successes + {c['failures_kept']}/{c['failures_total']} failures (rho {rho}, seed {c['seed']})"
+        )
+    console.print(candidate_table(result))
+    console.print(f"rule: {SELECTION_RULE}")
+    best = result.best()
+    choice = (
+        best if select == "best" else typer.prompt("candidate to redeploy", default=best, type=int)
+    )
+    path = select_candidate(result, choice)
+    console.print(
+        f"[green]selected candidate {choice}[/] -> {path} (current); `parts train --resume` redeploys it"
+    )
+
+
+def candidate_table(result: object) -> Table:
+    from parts_cli.learner.retrain import RetrainResult
+
+    assert isinstance(result, RetrainResult)
+    table = Table(title=f"retrain r{result.retrain_id}: candidates (best = {result.best()})")
+    for column in (
+        "candidate",
+        "updates",
+        "bottleneck",
+        "held-out critic loss",
+        "BC error (successes)",
+        "mean Q",
+        "local success",
+    ):
+        table.add_column(column)
+    for candidate in result.candidates:
+        for name, score in candidate.scores.items():
+            successes, attempts = candidate.local.get(name, (0, 0))
+            local = f"{successes}/{attempts}" if attempts else "-"
+            table.add_row(
+                str(candidate.index), str(candidate.updates), name, f"{score['heldout_critic_loss']:.4f}",
+                f"{score['bc_success']:.4f}", f"{score['q_mean']:.3f}", local,
+            )  # fmt: skip
+    return table
 
 
 def register(app: typer.Typer) -> None:
-    """Add this module's commands to the `parts` app."""
+    """Add `parts eval` and `parts retrain` to the `parts` app."""
+    app.command("eval")(eval_command)
+    app.command("retrain")(retrain_command)

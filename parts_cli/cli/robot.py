@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import ipaddress
 import json
+import os
+import sys
+import threading
 from dataclasses import asdict
 from pathlib import Path
 from typing import Annotated
@@ -91,12 +94,18 @@ def serve_command(
         f"robot server for [bold]{task}[/] ({backend}) on remote://{host}:{server.port}; Ctrl-C stops",
         soft_wrap=True,
     )
+    server.start()
     try:
-        server.serve_forever()
+        threading.Event().wait()
     except KeyboardInterrupt:
-        console.print("stopped")
+        console.print("stopping: the robot holds still")
     finally:
+        stopped = server.stop()
         service.close()
+    if not stopped:  # a handler still waits on the robot (an operator prompt): do not hang on exit
+        console.print("a request was still waiting on the robot; exiting anyway")
+        sys.stdout.flush()
+        os._exit(0)
 
 
 @robot_app.command("catalogue")

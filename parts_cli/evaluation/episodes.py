@@ -29,22 +29,20 @@ from parts_cli.policy.residual import ResidualActor
 from parts_cli.rollout.loop import RolloutHooks, RolloutMode, Runtime
 from parts_cli.rollout.session import Session
 
-# Evaluation seeds are held out from demonstrations (sim), training episodes (100000 +),
-# dry runs (800000 +) and local evaluation (900000 +).
-DEFAULT_EVAL_SEEDS = range(1000, 100_000)
-DEFAULT_FIRST_SEED = 1000
+# Evaluation seeds are held out from demonstrations and training: the sim publishes the
+# ranges (parts_cli.backends.sim.seeds); a task without them uses DEFAULT_EVAL_SEEDS.
+DEFAULT_EVAL_SEEDS = range(1000, 2000)
 
 POLICY_NAMES = ("base", "parts", "parts_no_retrain", "full_task_rl", "full_task_rl_masked")
 
 
 def evaluation_seed_range(task: str) -> range:
-    """The seeds evaluation may use: the sim's published range where it has one."""
+    """The seeds evaluation may use: the sim's published evaluation range."""
     try:
-        from parts_cli.backends.sim import seeds as sim_seeds  # type: ignore[attr-defined]
+        from parts_cli.backends.sim.seeds import SEED_RANGES
     except ImportError:
         return DEFAULT_EVAL_SEEDS
-    published = getattr(sim_seeds, "EVAL_SEEDS", None)
-    return published if isinstance(published, range) else DEFAULT_EVAL_SEEDS
+    return SEED_RANGES.get("evaluation", DEFAULT_EVAL_SEEDS)
 
 
 def parse_seeds(text: str | None, episodes: int, task: str) -> list[int]:
@@ -78,7 +76,9 @@ def parse_seeds(text: str | None, episodes: int, task: str) -> list[int]:
         )
         raise InputError("--seeds: seeds outside the task's evaluation range", [problem])
     if len(set(seeds)) != len(seeds):
-        raise InputError("--seeds: a seed is given twice", [Problem(what="duplicate seeds", where="--seeds")])
+        raise InputError(
+            "--seeds: a seed is given twice", [Problem(what="duplicate seeds", where="--seeds")]
+        )
     return seeds
 
 
@@ -129,7 +129,12 @@ def run_target(
     )
     outcomes = []
     for index, seed in enumerate(seeds):
-        filming = recorder is not None and video is not None and index < video.episodes and recorder.can_render
+        filming = (
+            recorder is not None
+            and video is not None
+            and index < video.episodes
+            and recorder.can_render
+        )
         if filming:
             assert recorder is not None and video is not None
             recorder.start(video.folder / f"{target.name}_seed{seed}.mp4")
@@ -144,4 +149,6 @@ def run_target(
         outcomes.append(outcome)
         if on_episode is not None:
             on_episode(target.name, seed, outcome)
-    return PolicySummary(episodes=outcomes, contracts=[contract.name for contract in session.contracts])
+    return PolicySummary(
+        episodes=outcomes, contracts=[contract.name for contract in session.contracts]
+    )

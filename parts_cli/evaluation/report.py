@@ -28,7 +28,9 @@ class Evaluation:
     task: str
     seeds: list[int]
     policies: dict[str, PolicySummary]
-    sources: dict[str, dict[str, Any]] = field(default_factory=dict)  # name -> run, checkpoint, notes
+    sources: dict[str, dict[str, Any]] = field(
+        default_factory=dict
+    )  # name -> run, checkpoint, notes
     wall_s: float = 0.0
 
     def to_json(self) -> dict[str, Any]:
@@ -46,11 +48,15 @@ class Evaluation:
             "seeds": list(self.seeds),
             "sources": self.sources,
             "wall_s": round(self.wall_s, 1),
-            "policies": {name: [e.to_json() for e in s.episodes] for name, s in self.policies.items()},
+            "policies": {
+                name: [e.to_json() for e in s.episodes] for name, s in self.policies.items()
+            },
         }
 
 
-def write_outputs(folder: Path, evaluation: Evaluation, videos: list[Path] | None = None) -> dict[str, Path]:
+def write_outputs(
+    folder: Path, evaluation: Evaluation, videos: list[Path] | None = None
+) -> dict[str, Path]:
     """evaluation.json, episodes.json, results.png and report.md under `folder`."""
     folder.mkdir(parents=True, exist_ok=True)
     paths = {
@@ -62,7 +68,9 @@ def write_outputs(folder: Path, evaluation: Evaluation, videos: list[Path] | Non
     write_json(paths["json"], evaluation.to_json())
     write_json(paths["episodes"], evaluation.episodes_json())
     plot_results(paths["chart"], evaluation)
-    write_atomic(paths["report"], render_report(evaluation, paths["chart"].name, videos or []).encode())
+    write_atomic(
+        paths["report"], render_report(evaluation, paths["chart"].name, videos or []).encode()
+    )
     return paths
 
 
@@ -84,12 +92,18 @@ def summary_rows(evaluation: Evaluation) -> tuple[list[str], list[list[str]]]:
     stages = list(first.stages())
     contracts = list(first.contracts)
     header = ["policy", "progress [95% CI]", "full-task success", "mean completion (s)"]
-    header += [f"stage: {stage}" for stage in stages] + [f"bottleneck: {name}" for name in contracts]
+    header += [f"stage: {stage}" for stage in stages] + [
+        f"bottleneck: {name}" for name in contracts
+    ]
     rows = []
     for name, summary in evaluation.policies.items():
         low, high = summary.progress_ci95
         completion = summary.mean_completion_s
-        row = [name, f"{summary.progress:.3f} [{low:.3f}, {high:.3f}]", fmt_counted(summary.full_task_success)]
+        row = [
+            name,
+            f"{summary.progress:.3f} [{low:.3f}, {high:.3f}]",
+            fmt_counted(summary.full_task_success),
+        ]
         row.append("n/a" if completion is None else f"{completion:.1f}")
         stage_rates = summary.stages()
         row += [fmt_counted(stage_rates.get(stage, Rate(0, 0))) for stage in stages]
@@ -123,7 +137,12 @@ def render_report(evaluation: Evaluation, chart_name: str, videos: list[Path]) -
         lines += [f"  - {note}" for note in source.get("notes", [])]
     agreement = _agreement_lines(evaluation)
     if agreement:
-        lines += ["", "## Verifier agreement with ground truth (evaluation attempts)", "", *agreement]
+        lines += [
+            "",
+            "## Verifier agreement with ground truth (evaluation attempts)",
+            "",
+            *agreement,
+        ]
     if videos:
         lines += ["", "## Videos (head and wrist cameras)", ""]
         lines += [f"- [{path.name}](videos/{path.name})" for path in videos]
@@ -162,7 +181,15 @@ def plot_results(path: Path, evaluation: Evaluation) -> Path:
     success = [s.full_task_success.value or 0.0 for s in summaries]
     success_err = _errors(success, [s.full_task_success.ci95 for s in summaries])
     top.bar(x - 0.2, progress, 0.4, yerr=progress_err, color="#9ecae1", capsize=3, label="progress")
-    top.bar(x + 0.2, success, 0.4, yerr=success_err, color="#08519c", capsize=3, label="full-task success")
+    top.bar(
+        x + 0.2,
+        success,
+        0.4,
+        yerr=success_err,
+        color="#08519c",
+        capsize=3,
+        label="full-task success",
+    )
     for index, value in enumerate(progress):
         top.text(index - 0.2, value + 0.02, f"{value:.2f}", ha="center", fontsize=8)
     top.set_xticks(x, names)
@@ -192,7 +219,14 @@ def _stage_panel(axis: Any, names: list[str], summaries: list[PolicySummary]) ->
     for index, name in enumerate(names):
         values = [rates[index].value or 0.0 for _, rates in measures]
         errors = _errors(values, [rates[index].ci95 for _, rates in measures])
-        axis.bar(x + (index - (len(names) - 1) / 2) * width, values, width, yerr=errors, capsize=2, label=name)
+        axis.bar(
+            x + (index - (len(names) - 1) / 2) * width,
+            values,
+            width,
+            yerr=errors,
+            capsize=2,
+            label=name,
+        )
     axis.set_xticks(x, [label for label, _ in measures], fontsize=8)
     axis.set_ylim(0, 1.1)
     axis.set_ylabel("success rate")

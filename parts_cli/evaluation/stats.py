@@ -21,7 +21,9 @@ BOOTSTRAP_RESAMPLES = 10_000
 def wilson_interval(successes: int, trials: int, z: float = Z_95) -> tuple[float, float]:
     """95% Wilson score interval of a binomial rate; (0, 1) when there are no trials."""
     if trials < 0 or successes < 0 or successes > trials:
-        raise ValueError(f"wilson_interval: need 0 <= successes <= trials, got {successes}/{trials}")
+        raise ValueError(
+            f"wilson_interval: need 0 <= successes <= trials, got {successes}/{trials}"
+        )
     if trials == 0:
         return (0.0, 1.0)
     rate = successes / trials
@@ -39,7 +41,10 @@ def wilson_interval(successes: int, trials: int, z: float = Z_95) -> tuple[float
 
 
 def bootstrap_mean_interval(
-    values: Sequence[float], seed: int = 0, resamples: int = BOOTSTRAP_RESAMPLES, level: float = 0.95
+    values: Sequence[float],
+    seed: int = 0,
+    resamples: int = BOOTSTRAP_RESAMPLES,
+    level: float = 0.95,
 ) -> tuple[float, float]:
     """Percentile-bootstrap interval of the mean of `values` (seeded; a point when all equal)."""
     data = np.asarray(values, dtype=np.float64)

@@ -141,7 +141,12 @@ class PolicySummary:
         """Per bottleneck: attempts whose label matched ground truth / attempts with ground truth."""
         result = {}
         for name in self.contracts:
-            known = [(label, truth) for e in self.episodes for c, label, truth in e.attempts if c == name and truth is not None]
+            known = [
+                (label, truth)
+                for e in self.episodes
+                for c, label, truth in e.attempts
+                if c == name and truth is not None
+            ]
             result[name] = Rate(sum(label == truth for label, truth in known), len(known))
         return result
 
@@ -161,7 +166,11 @@ class PolicySummary:
             "per_stage": _rates_json(self.stages()),
             "mean_completion_s": self.mean_completion_s,
             "bottlenecks": {
-                name: {"attempts": rate.trials, "success_rate": rate.value, "success_rate_ci95": rate.ci95}
+                name: {
+                    "attempts": rate.trials,
+                    "success_rate": rate.value,
+                    "success_rate_ci95": rate.ci95,
+                }
                 for name, rate in self.bottlenecks().items()
             },
         }

@@ -30,7 +30,9 @@ class VideoWriter:
         self.temp = path.parent / f".tmp-{path.stem}-{os.getpid()}.mp4"
         path.parent.mkdir(parents=True, exist_ok=True)
         self.size = (width, height)
-        self.writer = cv2.VideoWriter(str(self.temp), cv2.VideoWriter.fourcc(*"mp4v"), fps, self.size)
+        self.writer = cv2.VideoWriter(
+            str(self.temp), cv2.VideoWriter.fourcc(*"mp4v"), fps, self.size
+        )
         if not self.writer.isOpened():
             raise PartsRuntimeError(f"{path}: OpenCV cannot open an MP4 writer (codec mp4v)")
         self.frames = 0

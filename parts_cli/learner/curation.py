@@ -54,7 +54,13 @@ def check_rho(rho: float) -> float:
     if not 0.0 <= rho <= 1.0 or rho != rho:
         raise InputError(
             "--rho must lie in [0, 1]",
-            [Problem(what=f"{rho!r} is outside [0, 1]", where="--rho", hint="the paper uses values such as 0.2")],
+            [
+                Problem(
+                    what=f"{rho!r} is outside [0, 1]",
+                    where="--rho",
+                    hint="the paper uses values such as 0.2",
+                )
+            ],
         )
     return float(rho)
 

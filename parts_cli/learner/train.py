@@ -17,7 +17,14 @@ from parts_cli.errors import InputError, Problem
 from parts_cli.learner.online import OnlineTrainer, TrainConfig
 from parts_cli.replay import ReplayStore
 from parts_cli.rollout.session import Session, open_session
-from parts_cli.runs import BudgetLedger, create_run, read_json, resolve_run, write_json
+from parts_cli.runs import (
+    BudgetLedger,
+    check_new_run,
+    create_run,
+    read_json,
+    resolve_run,
+    write_json,
+)
 
 SessionFactory = Callable[..., Session]
 
@@ -29,6 +36,7 @@ def start_run(
     session_factory: SessionFactory = open_session,
 ) -> OnlineTrainer:
     """A new run folder and its trainer (nothing is written before the inputs are checked)."""
+    name = check_new_run(runs_root, name)
     session = session_factory(
         [Path(p) for p in config.contracts], config.backend, config.base_policy, config.seed
     )

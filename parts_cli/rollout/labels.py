@@ -2,7 +2,8 @@
 
 Sources: `verifier` (its verdict stands), `human` (an uncertain verdict, labelled by a
 person), `override` (labels mode `review`: the person disagreed with the verifier),
-`budget` (the motion budget ran out: failure), `guard` (a non-finite command: failure).
+`budget` (the motion budget ran out: failure), `guard` (a non-finite command: failure),
+`deadline` (evaluation only: the task's deadline cut the attempt short: failure).
 """
 
 from __future__ import annotations
@@ -46,3 +47,6 @@ def budget_label(contract: Contract, human: Human, evidence: dict[str, object]) 
 
 
 GUARD_LABEL = Label(False, "guard", "guard", "non-finite command held; attempt failed")
+DEADLINE_LABEL = Label(
+    False, "deadline", "deadline", "the task's deadline ended the attempt (evaluation)"
+)

@@ -27,7 +27,7 @@ from parts_cli.programs.interfaces import Selector, Verdict
 from parts_cli.replay import AttemptRecord
 from parts_cli.rollout.attempt import Attempt, Bottleneck
 from parts_cli.rollout.composition import is_finite
-from parts_cli.rollout.labels import GUARD_LABEL, Label, budget_label, resolve_label
+from parts_cli.rollout.labels import DEADLINE_LABEL, GUARD_LABEL, Label, budget_label, resolve_label
 from parts_cli.rollout.resets import training_reset
 
 
@@ -171,7 +171,12 @@ class Runtime:
         if budget is not None and budget.exhausted:
             return "budget"  # an attempt still running is abandoned, never recorded
         if episode.elapsed >= self.max_episode_s - 1e-9:
-            return "deadline"
+            if episode.attempt is None:
+                return "deadline"
+            if self.mode == RolloutMode.eval:  # the task's deadline cuts the attempt: a failure
+                self._finish_attempt(episode, DEADLINE_LABEL)
+                return "deadline"
+            # training: the attempt runs to its verdict or motion budget first
         if episode.attempt is None:
             if self.hooks.should_stop is not None and self.hooks.should_stop():
                 return "stopped"

@@ -87,7 +87,7 @@ def resolve_backend(spec_str: str, task: str, *, token: str | None = None, **kw:
 
 
 def resolve_base_policy(
-    spec_str: str | None, task_spec: TaskSpec, *, config: Path | None = None
+    spec_str: str | None, task_spec: TaskSpec, *, config: Path | None = None, seed: int = 0
 ) -> BasePolicy:
     """The base policy named by `--base-policy`.
 

@@ -74,10 +74,16 @@ class HostedServer:
     def serve_forever(self) -> None:
         self._server.serve_forever()
 
-    def stop(self) -> None:
-        self._server.shutdown()
+    def stop(self, timeout_s: float = 5.0) -> bool:
+        """Close every connection and stop; False if a handler was still busy after `timeout_s`."""
+        closing = threading.Thread(
+            target=self._server.shutdown, daemon=True, name="parts-server-stop"
+        )
+        closing.start()
+        closing.join(timeout_s)
         if self._thread is not None:
-            self._thread.join(timeout=5.0)
+            self._thread.join(timeout=timeout_s)
+        return not closing.is_alive()
 
     def __enter__(self) -> HostedServer:
         return self.start()

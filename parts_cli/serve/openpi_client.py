@@ -26,6 +26,7 @@ from websockets.sync.client import ClientConnection
 
 from parts_cli.backends.protocol import Observation
 from parts_cli.catalogue import TaskSpec
+from parts_cli.errors import Problem
 from parts_cli.policy.protocol import BaseChunk
 from parts_cli.serve.errors import PolicyServerError
 from parts_cli.serve.link import open_link, receive, send
@@ -125,8 +126,14 @@ class OpenPIBasePolicy:
         """Query once with a neutral observation to read C (and z's size) from the reply."""
         if self.mapping.preset == "parts":
             raise PolicyServerError(
-                f"{WHAT} at {self.client.url} announced no chunk_size/feature_dim in its metadata",
-                [],
+                f"{WHAT} at {self.client.url} is not `parts base serve` (its metadata has no chunk_size)",
+                [
+                    Problem(
+                        what="the `parts` request format needs our own server",
+                        where="--base-policy",
+                        hint="for an openpi server give an observation mapping with preset droid, aloha or custom",
+                    )
+                ],
             )
         obs = blank_observation(self.mapping, proprio_dim=6 * len(self.spec.arms))
         reply = self.client.infer(build_request(obs, self.mapping), self.mapping.first_timeout_s)

@@ -12,11 +12,12 @@ from __future__ import annotations
 
 import hmac
 import logging
+import queue
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future
 from typing import Any
 
 import numpy as np
@@ -32,6 +33,37 @@ from parts_cli.serve.hosting import HostedServer
 from parts_cli.serve.wire import WireError, pack, unpack_map
 
 log = logging.getLogger("parts.robot_server")
+
+
+class RobotThread:
+    """The one thread every backend call runs on: drivers and GL contexts (the sim's cameras)
+    belong to the thread that made them. A daemon, so a prompt left waiting never blocks exit."""
+
+    def __init__(self) -> None:
+        self._jobs: queue.Queue[tuple[Callable[..., Any], tuple[Any, ...], Future[Any]] | None] = (
+            queue.Queue()
+        )
+        self._thread = threading.Thread(target=self._loop, daemon=True, name="robot")
+        self._thread.start()
+
+    def _loop(self) -> None:
+        while (job := self._jobs.get()) is not None:
+            function, args, future = job
+            try:
+                future.set_result(function(*args))
+            except BaseException as error:  # handed to the caller, who re-raises it
+                future.set_exception(error)
+
+    def run(self, function: Callable[..., Any], *args: Any, timeout_s: float | None = None) -> Any:
+        """`function(*args)` on the robot thread (inline when already on it)."""
+        if threading.current_thread() is self._thread:
+            return function(*args)
+        future: Future[Any] = Future()
+        self._jobs.put((function, args, future))
+        return future.result(timeout=timeout_s)
+
+    def stop(self) -> None:
+        self._jobs.put(None)
 
 
 class BadRequest(Exception):
@@ -61,8 +93,8 @@ class RobotService:
             raise InputError("the robot server needs a token (--token or PARTS_ROBOT_TOKEN)")
         # Every backend call runs on one thread, the one that built it: drivers and GL
         # contexts (the sim's cameras) belong to the thread that made them.
-        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="robot")
-        self.backend: Backend = self._worker.submit(make_backend).result()
+        self._worker = RobotThread()
+        self.backend: Backend = self._on_robot_thread(make_backend)
         self.config = config or RobotConfig()
         self.guard = CommandGuard(self.backend.spec, self.config.safety)
         self.events: deque[str] = deque(maxlen=1000)  # connections, refusals, holds: the recent log
@@ -84,6 +116,9 @@ class RobotService:
             ),
             "estop": self._estop,
         }
+
+    def _on_robot_thread(self, function: Callable[..., Any], *args: Any) -> Any:
+        return self._worker.run(function, *args)
 
     @property
     def controlled(self) -> bool:
@@ -150,7 +185,7 @@ class RobotService:
             raise BadRequest("a request is a map with 'call' (the method) and 'args'")
         args = _arguments(method, request.get("args", {}))
         started = time.perf_counter()
-        value = self._worker.submit(self._handlers[method], args).result()
+        value = self._on_robot_thread(self._handlers[method], args)
         elapsed = time.perf_counter() - started
         reply: dict[str, Any] = {"value": value}
         if method.startswith("human_"):
@@ -196,7 +231,9 @@ class RobotService:
         address = conn.remote_address
         self._note(f"client {address} controls the robot")
         try:
-            self._serve(conn)
+            # The controller's requests are read and answered on the robot thread itself:
+            # one thread hop fewer per control step than handing each call over.
+            self._on_robot_thread(self._serve, conn)
         except websockets.ConnectionClosed:
             pass  # killed, or silent past the heartbeat timeout
         finally:
@@ -225,15 +262,18 @@ class RobotService:
         hold = getattr(self.backend, "hold", None)
         if callable(hold):
             try:
-                self._worker.submit(hold).result()
+                self._on_robot_thread(hold)
             except Exception:
                 log.exception("the backend's hold() failed")
         self._note(f"client {address} left: holding still, no further commands")
 
-    def close(self) -> None:
-        """Close the backend (on its own thread) and stop the worker."""
-        self._worker.submit(self.backend.close).result()
-        self._worker.shutdown()
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Close the backend on its own thread (given up after `timeout_s`: the thread is a daemon)."""
+        try:
+            self._worker.run(self.backend.close, timeout_s=timeout_s)
+        except TimeoutError:
+            log.warning("the backend did not close within %.0f s", timeout_s)
+        self._worker.stop()
 
 
 def _floats(params: dict[str, Any]) -> dict[str, float]:

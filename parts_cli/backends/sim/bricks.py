@@ -24,7 +24,8 @@ from parts_cli.backends.sim.scene import (
 )
 
 MIN_SPACING = 0.055  # between initial brick centres (m)
-HELD_LIFT = 0.03  # a brick this far above the table, touched by both pads, is held and lifted
+HELD_LIFT = 0.03
+BIN_STACK_HEIGHT = 0.1  # a brick inside a bin's walls below this height lies in the bin  # a brick this far above the table, touched by both pads, is held and lifted
 
 
 @dataclass
@@ -99,6 +100,7 @@ class BrickState:
     lift: np.ndarray  # (N,) bottom height above the table (m)
     bin: np.ndarray  # (N,) index of the bin the brick lies in, -1 if none
     above_bin: np.ndarray  # (N,) index of the bin the brick is above (any height), -1 if none
+    near_bin: np.ndarray  # (N,) bool, over a bin's footprint including its walls
     touch: np.ndarray  # (N, n_pads) brick touches pad
     off_table: np.ndarray  # (N,) bool, fell off the table
     on_table: np.ndarray  # (N,) bool, resting on the table top outside any bin
@@ -119,7 +121,8 @@ def brick_state(scene: Scene, data: mujoco.MjData, height: float, n_pads: int) -
     yaw = 2 * np.arctan2(quat[:, 3], quat[:, 0])
     lift = pos[:, 2] - height / 2
     above = bin_index(pos[:, :2], 0.0)
-    in_bin = np.where(pos[:, 2] < BIN_WALL[1], above, -1)
+    in_bin = np.where(pos[:, 2] < BIN_STACK_HEIGHT, above, -1)
+    near_bin = bin_index(pos[:, :2], -(2 * BIN_WALL[0] + 0.015)) >= 0
     touch = np.zeros((len(pos), n_pads), dtype=bool)
     ncon = data.ncon
     if ncon:
@@ -131,7 +134,7 @@ def brick_state(scene: Scene, data: mujoco.MjData, height: float, n_pads: int) -
             touch[brick[hit, a], pad[hit, b]] = True
     off = (pos[:, 2] < -0.03) | (np.abs(pos[:, 0]) > TABLE_HALF[0]) | (np.abs(pos[:, 1]) > TABLE_HALF[1])
     on_table = (in_bin < 0) & ~off & (lift < 0.004)
-    return BrickState(pos, yaw, lift, in_bin, above, touch, off, on_table)
+    return BrickState(pos, yaw, lift, in_bin, above, near_bin, touch, off, on_table)
 
 
 def held_by(state: BrickState, arm: int) -> np.ndarray:

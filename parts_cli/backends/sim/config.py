@@ -40,7 +40,7 @@ class GripperConfig(BaseModel):
     finger_kv: float = Field(1.0, description="Finger joint damping (N s/m).")
     finger_force_max: float = Field(1.2, description="Force cap of each finger actuator (N).")
     pad_friction: float = Field(0.1, description="Pad friction; MuJoCo uses the max of the pair.")
-    max_speed: float = Field(0.25, description="Velocity limit of the EE target (m/s).")
+    max_speed: float = Field(0.05, description="Velocity limit of the EE target (m/s).")
     max_yaw_rate: float = Field(2.0, description="Yaw-rate limit of the EE target (rad/s).")
 
 

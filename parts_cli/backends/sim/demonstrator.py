@@ -42,6 +42,10 @@ class Phase(str, enum.Enum):
     LOWER = "lower"
     RELEASE = "release"
     RISE = "rise"
+    RECOVER = "recover"
+
+
+PLACING = (Phase.CARRY, Phase.LOWER, Phase.RELEASE, Phase.RISE)
 
 
 class DemoConfig(BaseModel):
@@ -56,12 +60,18 @@ class DemoConfig(BaseModel):
     hover_z: float = Field(0.05, description="Fingertip height above the target before descending (m).")
     grasp_z: float = Field(0.006, description="Fingertip height at which the gripper closes (m).")
     carry_z: float = Field(0.11, description="Transport height (m).")
-    release_z: float = Field(0.07, description="Fingertip height at which a brick is released (m).")
+    release_z: float = Field(0.06, description="Fingertip height at which a brick is released (m).")
+    transit_radius: float = Field(0.03, description="Farther than this from the target, travel at carry height (m).")
+    descend_speed: float = Field(0.02, description="Speed of the final descent (m/s).")
+    recover_s: float = Field(1.0, description="Pause with the gripper reopened after a failed lift (s).")
+    drop_jitter: float = Field(0.02, description="Uniform jitter of the release point in the bin (m).")
     close_s: float = Field(0.7, description="Time given to the fingers to close (s).")
     release_s: float = Field(0.5, description="Time given to the fingers to open (s).")
     align_tol: float = Field(0.003, description="Planar alignment needed before descending (m).")
+    closure_noise: float = Field(0.03, description="Std of the per-attempt closing openness (a policy's spread).")
+    approach_noise: float = Field(0.0015, description="Std of the per-attempt planar aim (m).")
     imperfect_rate: float = Field(0.0, description="Fraction of approaches misaligned on purpose.")
-    imperfect_offset: float = Field(0.7, description="Misalignment, in brick widths, along the pads.")
+    imperfect_offset: float = Field(0.9, description="Misalignment, in brick widths, across the pads.")
 
 
 class Demonstrator:
@@ -80,6 +90,9 @@ class Demonstrator:
         self.brick = -1
         self.yaw = 0.0
         self.new_attempt = True
+        self.descend_z = 0.0
+        self.grip_jitter = 0.0
+        self.drop_jitter = np.zeros(2)
 
     def _set(self, phase: Phase) -> None:
         self.phase = phase
@@ -94,7 +107,8 @@ class Demonstrator:
             width = DEMO_BRICK_WIDTHS[0]
         else:
             width = float(backend.layout.perceived_width[max(self.brick, 0)])
-        return float(np.clip((width - config.squeeze) / backend.arms.max_gap, 0.0, 1.0))
+        openness = (width - config.squeeze) / backend.arms.max_gap + self.grip_jitter
+        return float(np.clip(openness, 0.0, 1.0))
 
     def act(self) -> np.ndarray:
         """(A,) the next action."""
@@ -107,9 +121,10 @@ class Demonstrator:
         if target < 0:
             home = ARM_HOME[backend.arms.names[0]]
             return self._action(np.array(home), self.yaw, 1.0)
-        if target != self.brick:
+        if target != self.brick and self.phase not in PLACING:
             self.brick = target
             self._set(Phase.HOVER)
+            self.drop_jitter = self.rng.uniform(-config.drop_jitter, config.drop_jitter, 2)
         if self.new_attempt:
             self._start_attempt(ee)
         brick = backend.state.pos[target]
@@ -123,27 +138,31 @@ class Demonstrator:
         brick_yaw = float(backend.state.yaw[self.brick])
         ee_yaw = float(backend.arms.ee_yaw(backend.data)[0])
         self.yaw = ee_yaw + float(symmetric_yaw(brick_yaw - ee_yaw))
-        self.offset = np.zeros(2)
+        self.offset = self.rng.normal(0.0, config.approach_noise, 2)
+        self.grip_jitter = float(self.rng.normal(0.0, config.closure_noise))
         if config.imperfect_rate and self.rng.random() < config.imperfect_rate:
             width = float(backend.scene.brick_widths[self.brick])
             side = self.rng.choice([-1.0, 1.0])
             # along the hand's x axis (across the pads): the pads catch only an edge
-            self.offset = side * config.imperfect_offset * width * np.array([np.cos(self.yaw), np.sin(self.yaw)])
+            self.offset += side * config.imperfect_offset * width * np.array([np.cos(self.yaw), np.sin(self.yaw)])
 
     def _phase_action(self, ee: np.ndarray, brick: np.ndarray, held: bool, approach: float, grip: float) -> np.ndarray:
         config, phase, steps = self.config, self.phase, self.phase_steps
         hz = self.backend.spec.control_hz
         aim = brick[:2] + self.offset
-        bin_xy = BIN_CENTRES[self.backend.layout.colour[self.brick]]
         if phase == Phase.HOVER:
-            reached = np.linalg.norm(ee[:2] - aim) <= config.align_tol and abs(ee[2] - config.hover_z) < 0.006
-            if reached or steps > 6 * hz:
+            near = np.linalg.norm(ee[:2] - aim) <= config.transit_radius
+            reached = np.linalg.norm(ee[:2] - aim) <= config.align_tol and abs(ee[2] - config.hover_z) < 0.004
+            if reached or steps > 12 * hz:
                 self._set(Phase.DESCEND)
-            return self._action(np.array([*aim, config.hover_z]), self.yaw, approach)
+                self.descend_z = float(ee[2])
+            height = config.hover_z if near else config.carry_z
+            return self._action(np.array([*aim, height]), self.yaw, approach)
         if phase == Phase.DESCEND:
-            if ee[2] <= config.grasp_z + 0.002 or steps > 2 * hz:
+            self.descend_z = max(config.grasp_z, self.descend_z - config.descend_speed / hz)
+            if ee[2] <= config.grasp_z + 0.002 or steps > 5 * hz:
                 self._set(Phase.CLOSE)
-            return self._action(np.array([*aim, config.grasp_z]), self.yaw, approach)
+            return self._action(np.array([*aim, self.descend_z]), self.yaw, approach)
         if phase == Phase.CLOSE:
             if steps >= config.close_s * hz:
                 self._set(Phase.LIFT)
@@ -151,25 +170,36 @@ class Demonstrator:
         if phase == Phase.LIFT:
             if ee[2] >= config.carry_z - 0.005:
                 lifted = held and self.backend.state.lift[self.brick] >= 0.03
-                self._set(Phase.CARRY if lifted else Phase.HOVER)
+                self._set(Phase.CARRY if lifted else Phase.RECOVER)
             return self._action(np.array([ee[0], ee[1], config.carry_z]), self.yaw, grip)
+        if phase == Phase.RECOVER:
+            if steps >= config.recover_s * hz:
+                self._set(Phase.HOVER)
+            return self._action(np.array([ee[0], ee[1], config.carry_z]), self.yaw, approach)
+        return self._place_action(ee, held, grip)
+
+    def _place_action(self, ee: np.ndarray, held: bool, grip: float) -> np.ndarray:
+        config, phase, steps = self.config, self.phase, self.phase_steps
+        hz = self.backend.spec.control_hz
+        drop = BIN_CENTRES[self.backend.layout.colour[self.brick]] + self.drop_jitter
         if phase == Phase.CARRY:
             if not held and steps > 3:
-                self._set(Phase.HOVER)
-            elif np.linalg.norm(ee[:2] - bin_xy) <= 0.006:
+                self._set(Phase.RECOVER)
+            elif np.linalg.norm(ee[:2] - drop) <= 0.005:
                 self._set(Phase.LOWER)
-            return self._action(np.array([*bin_xy, config.carry_z]), self.yaw, grip)
+            return self._action(np.array([*drop, config.carry_z]), self.yaw, grip)
         if phase == Phase.LOWER:
             if ee[2] <= config.release_z + 0.004:
                 self._set(Phase.RELEASE)
-            return self._action(np.array([*bin_xy, config.release_z]), self.yaw, grip)
+            return self._action(np.array([*drop, config.release_z]), self.yaw, grip)
         if phase == Phase.RELEASE:
             if steps >= config.release_s * hz:
                 self._set(Phase.RISE)
-            return self._action(np.array([*bin_xy, config.release_z]), self.yaw, 1.0)
-        if ee[2] >= config.carry_z - 0.01:
-            self.brick = -1  # the tracker picks the next target
-        return self._action(np.array([*bin_xy, config.carry_z]), self.yaw, 1.0)
+            return self._action(np.array([*drop, config.release_z]), self.yaw, 1.0)
+        if ee[2] >= config.carry_z - 0.005:
+            self.brick = -1  # done: the tracker picks the next target
+            self._set(Phase.HOVER)
+        return self._action(np.array([*drop, config.carry_z]), self.yaw, 1.0)
 
     def _action(self, position: np.ndarray, yaw: float, openness: float) -> np.ndarray:
         action = self.backend.hold_command()

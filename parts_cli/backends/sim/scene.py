@@ -122,7 +122,7 @@ def scene_xml(config: SimConfig) -> str:
     tx, ty = TABLE_HALF
     return f"""<mujoco model="parts_lego_sort">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{TIMESTEP}" integrator="implicitfast" cone="elliptic" impratio="10">
+  <option timestep="{TIMESTEP}" integrator="Euler" cone="elliptic" impratio="10">
     <flag sleep="enable"/>
   </option>
   <visual>

@@ -1,7 +1,8 @@
 """Ground-truth bookkeeping of one `lego_sort` episode: targets, stages, progress.
 
 The task rule targets one brick at a time: it keeps the current target while that brick
-is loose (on the table or held), else picks the loose brick nearest the gripper.
+is held, or loose on the table with fewer than MAX_FAILURES failed grasps in a row; else
+it picks the nearest loose brick not deferred that way (all, once every one is).
 Per-brick stages, each conditional on the one before (from simulator truth only):
 
     approach   entry state reached          / bricks targeted
@@ -26,7 +27,8 @@ CLOSE_BELOW = 0.6  # a gripper command below this after entry starts a grasp att
 REOPEN_ABOVE = 0.75  # a command above this ends the attempt
 GRASP_HOLD_S = 1.0  # held and lifted for this long = grasp success
 ATTEMPT_TIMEOUT_S = 10.0
-DROP_STEPS = 4  # contact lost this many control steps in a row = dropped
+DROP_STEPS = 4
+MAX_FAILURES = 3  # failed grasps in a row after which the rule moves on to another brick  # contact lost this many control steps in a row = dropped
 
 
 @dataclass
@@ -42,6 +44,7 @@ class LegoTracker:
 
     colour: np.ndarray  # (N,) bin index per brick
     deadline_s: float
+    failures: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     target: int = -1
     targeted: set[int] = field(default_factory=set)
     approached: set[int] = field(default_factory=set)
@@ -59,24 +62,35 @@ class LegoTracker:
     progress_at_deadline: float | None = None
     time: float = 0.0
 
+    def __post_init__(self) -> None:
+        if len(self.failures) != len(self.colour):
+            self.failures = np.zeros(len(self.colour), dtype=np.int64)
+
     def eligible(self, state: BrickState, held: np.ndarray) -> np.ndarray:
-        """(N,) bricks the rule may target: not sorted, on the table (outside bins) or held."""
-        return ~self.sorted_now & ~state.off_table & ((state.bin < 0) | held)
+        """(N,) bricks the rule may target: not sorted, on the table away from the bins, or held."""
+        return ~self.sorted_now & ~state.off_table & ~state.near_bin & (state.bin < 0)
 
     def choose_target(self, state: BrickState, ee: np.ndarray, held: np.ndarray) -> int:
         eligible = self.eligible(state, held)
-        if self.target >= 0 and eligible[self.target]:
-            return self.target
+        current = self.target
+        if current >= 0 and held[current]:
+            return current
+        if current >= 0 and eligible[current] and self.failures[current] < MAX_FAILURES:
+            return current
         if not eligible.any():
             return -1
+        fresh = eligible & (self.failures < MAX_FAILURES)
+        if not fresh.any():  # every loose brick was deferred: give them all another round
+            self.failures[eligible] = 0
+            fresh = eligible
         distance = np.linalg.norm(state.pos[:, :2] - ee[None, :2], axis=1)
-        return int(np.where(eligible, distance, np.inf).argmin())
+        return int(np.where(fresh, distance, np.inf).argmin())
 
     def update(self, t: float, state: BrickState, ee: np.ndarray, opening: float, command: float) -> None:
         """Advance the bookkeeping with the state at time `t` (arm 0's gripper)."""
         self.time = t
         held = held_by(state, 0)
-        self.sorted_now = (state.bin == self.colour) & ~state.touch.any(axis=1)
+        self.sorted_now = (state.bin == self.colour) & ~held
         self._progress(t)
         self.target = self.choose_target(state, ee, held)
         if self.target >= 0:
@@ -124,6 +138,7 @@ class LegoTracker:
 
     def _end_attempt(self, t: float, success: bool) -> None:
         assert self.attempt is not None
+        self.failures[self.attempt.brick] = 0 if success else self.failures[self.attempt.brick] + 1
         self.attempts.append(
             {"brick": self.attempt.brick, "start": self.attempt.start, "end": t, "success": success}
         )

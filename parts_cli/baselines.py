@@ -1,0 +1,261 @@
+"""Full-task RL baselines at a matched budget, composed from the same runtime and learner.
+
+The paper's full-task baselines (Sec. IV-B) train on the complete task with a terminal
+label (on LEGO the progress score). Here they are PARTS's own machinery with a synthetic
+"bottleneck" that is the whole episode:
+
+    selector   fires at the episode's first step, once per episode (entry always holds)
+    residual   active for the whole episode: `full-task` on every action coordinate of the
+               robot (bounds 2 cm, 0.3 rad, and the contract's gripper bound), `full-task-masked`
+               on the contract's own mask and bounds
+    verifier   pending until the deadline (the motion budget is the episode) or the task is
+               complete; then the terminal reward r = progress score in [0, 1] on the last
+               step, and the label "success" (B+ of the BC term) when progress >= 0.7
+    reset      none: the next episode starts from the task's initial state
+    learner    the same chunk-level TD3+BC, with gamma = 1 - 1/(steps per episode) so that
+               the terminal reward reaches the episode's first chunks, and as many gradient
+               updates per episode as PARTS makes per budget (updates_per_attempt)
+
+The budget is charged exactly as for PARTS (every policy step). A baseline run folder
+has `baseline.json`; `parts eval` names it `full_task_rl` / `full_task_rl_masked`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from parts_cli.backends.protocol import Backend, Observation
+from parts_cli.catalogue import TaskSpec
+from parts_cli.contract.load import load_contracts
+from parts_cli.contract.models import Contract
+from parts_cli.errors import InputError
+from parts_cli.learner.online import OnlineTrainer, TrainConfig
+from parts_cli.programs.interfaces import Judgement, ResetResult, Verdict
+from parts_cli.replay import AttemptRecord, ReplayStore
+from parts_cli.rollout.session import Session, open_session
+from parts_cli.runs import read_json, write_json
+
+BASELINES = {"full-task": "full_task_rl", "full-task-masked": "full_task_rl_masked"}
+SUCCESS_PROGRESS = 0.7  # a terminal progress at least this counts as a success (BC's B+)
+FULL_BOUNDS = {"m": 0.02, "rad": 0.3}  # full-task residual bounds per unit; gripper: the contract's
+BASELINE_LEARNER = {"updates_per_attempt": 600, "warmup_attempts": 1}
+BASELINE_FILE = "baseline.json"
+
+
+def check_kind(kind: str) -> str:
+    if kind not in BASELINES:
+        raise InputError(f"--baseline: {kind!r} is not a baseline (known: {', '.join(BASELINES)})")
+    return BASELINES[kind]
+
+
+def baseline_contract(kind: str, contract: Contract, spec: TaskSpec) -> Contract:
+    """The synthetic whole-episode contract of baseline `kind`, built from a PARTS contract."""
+    name = check_kind(kind)
+    deadline = float(spec.deadline_s or 150.0)
+    steps = deadline * spec.control_hz
+    data = contract.model_dump(mode="json")
+    if kind == "full-task":
+        coordinates = [c for c in spec.actions if c.name.split(".")[0] in spec.arms]
+        bounds = {
+            c.name: contract.action.bounds.get(c.name, FULL_BOUNDS.get(c.unit, 0.5))
+            for c in coordinates
+        }
+        data["action"] = {"mask": list(bounds), "bounds": bounds, "clip": {}, "smoothing": 0.0}
+    learner = {**data["learner"], **BASELINE_LEARNER, "gamma": 1.0 - 1.0 / steps}
+    data.update(
+        name=name,
+        description=f"{name}: the residual over the whole episode, terminal reward = progress",
+        entry={"when": "task.time >= 0 s", "frames": 1},
+        budget={"max_s": deadline},
+        compose={"recurs": False},
+        learner=learner,
+        reset={"retry_in_place": False, "fallback": "restage"},
+    )
+    return Contract.model_validate(data)
+
+
+class EpisodeStartSelector:
+    """Activates the whole-episode bottleneck once, at the episode's first step."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self.fired = False
+
+    def reset(self) -> None:
+        self.fired = False
+
+    def select(self, obs: Observation) -> str | None:
+        if self.fired:
+            return None
+        self.fired = True
+        return self.name
+
+    def attempt_ended(self, name: str, success: bool) -> None:
+        pass
+
+    def rearm(self, name: str) -> None:
+        pass  # once per episode: the base finishes the episode after the verdict
+
+
+class TerminalProgressVerifier:
+    """Pending until the episode's last step or task completion; then the progress score."""
+
+    def __init__(self, backend: Backend, max_steps: int, check_every: int = 30) -> None:
+        self.backend = backend
+        self.max_steps = max_steps
+        self.check_every = check_every
+        self.last_progress = 0.0
+
+    def start(self, obs: Observation) -> None:
+        self.last_progress = 0.0
+
+    def verify(self, obs: Observation, steps: int) -> Judgement:
+        complete = steps % self.check_every == 0 and self.backend.task_report().success
+        if steps < self.max_steps and not complete:
+            return Judgement(Verdict.PENDING)
+        progress = float(self.backend.task_report().progress)
+        self.last_progress = progress
+        verdict = Verdict.SUCCESS if progress >= SUCCESS_PROGRESS else Verdict.FAILURE
+        return Judgement(verdict, {"progress": progress}, f"terminal progress {progress:.2f}")
+
+
+class NoReset:
+    """Nothing to prepare: one attempt per episode, and the next episode resets the task."""
+
+    def start(self, obs: Observation) -> None:
+        pass
+
+    def reset(
+        self, backend: Backend, obs: Observation, success: bool, retries: int, entry_holds: bool
+    ) -> ResetResult:
+        return ResetResult(ok=True, action="none", message="full-task baseline: no reset")
+
+
+def baseline_session(
+    paths: Sequence[Path],
+    backend: str = "sim",
+    base_policy: str | None = None,
+    seed: int = 0,
+    program_paths: Any = None,
+) -> Session:
+    """A session over a baseline's synthetic contract file, with the baseline's programs."""
+    session = open_session(list(paths), backend, base_policy, seed)
+    return with_baseline_programs(session)
+
+
+def with_baseline_programs(session: Session) -> Session:
+    """Replace a synthetic contract's generated programs with the baseline's own."""
+    (contract,) = session.contracts
+    max_steps = round(float(contract.budget.max_s or 150.0) * session.spec.control_hz)
+    verifier = TerminalProgressVerifier(session.backend, max_steps)
+    return dataclasses.replace(
+        session,
+        selector=EpisodeStartSelector(contract.name),  # type: ignore[arg-type]
+        verifiers={contract.name: verifier},
+        resets={contract.name: NoReset()},
+        programs=None,
+    )
+
+
+class ProgressRewardStore:
+    """The run's replay store, writing the terminal reward = progress into each attempt."""
+
+    def __init__(self, store: ReplayStore, verifier: TerminalProgressVerifier) -> None:
+        self.store = store
+        self.verifier = verifier
+
+    def write(self, record: AttemptRecord) -> int:
+        record.rewards[:] = 0.0
+        last_steps = int(record.steps[-1])
+        record.rewards[-1, max(last_steps - 1, 0)] = self.verifier.last_progress  # r_T = progress
+        record.meta["progress"] = self.verifier.last_progress
+        return self.store.write(record)
+
+    def load(self) -> list[AttemptRecord]:
+        return self.store.load()
+
+    def __len__(self) -> int:
+        return len(self.store)
+
+
+def attach_progress_reward(trainer: OnlineTrainer) -> OnlineTrainer:
+    """Make the trainer record the terminal progress reward (composition on its stores)."""
+    for name, store in list(trainer.stores.items()):
+        verifier = trainer.session.verifiers[name]
+        assert isinstance(verifier, TerminalProgressVerifier) and isinstance(store, ReplayStore)
+        trainer.stores[name] = ProgressRewardStore(store, verifier)  # type: ignore[assignment]
+    return trainer
+
+
+def write_baseline_contract(
+    kind: str, contract_path: Path, folder: Path, spec: TaskSpec | None = None
+) -> Path:
+    """The synthetic contract as a YAML file (what the run folder keeps as its contract).
+
+    The source contract is fully checked against its task when `spec` is not given; the
+    synthetic file is checked again when the run's session opens it.
+    """
+    if spec is None:
+        from parts_cli.tasks import get_task_spec
+
+        contract = load_contracts([contract_path])[0]
+        spec = get_task_spec(contract.task)
+    else:
+        contract = Contract.model_validate(yaml.safe_load(Path(contract_path).read_text()))
+    synthetic = baseline_contract(kind, contract, spec)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{synthetic.name}.yaml"
+    path.write_text(
+        yaml.safe_dump(synthetic.model_dump(mode="json", exclude_none=True), sort_keys=False)
+    )
+    return path
+
+
+def start_baseline_run(
+    kind: str,
+    contract_path: Path,
+    config: TrainConfig,
+    runs_root: Path,
+    name: str | None,
+    session_factory: Any = None,
+    spec: TaskSpec | None = None,
+) -> OnlineTrainer:
+    """A new baseline run folder (its synthetic contract, baseline.json) and its trainer."""
+    from parts_cli.learner.train import start_run
+
+    check_kind(kind)
+    staging = runs_root / ".baselines"
+    path = write_baseline_contract(kind, contract_path, staging, spec)
+    config = config.model_copy(update={"contracts": [str(path)]})
+    factory = session_factory or baseline_session
+    trainer = start_run(config, runs_root, name, session_factory=factory)
+    record = {"kind": kind, "name": BASELINES[kind], "source_contract": str(contract_path),
+              "success_progress": SUCCESS_PROGRESS, "learner_overrides": BASELINE_LEARNER}  # fmt: skip
+    write_json(trainer.run_dir / BASELINE_FILE, record)
+    return attach_progress_reward(trainer)
+
+
+def resume_baseline_run(
+    runs_root: Path, run: str | None, budget_s: float | None, session_factory: Any = None
+) -> OnlineTrainer:
+    """Continue a baseline run (what `parts train --resume` calls when baseline.json is there)."""
+    from parts_cli.learner.train import resume_run
+    from parts_cli.runs import resolve_run
+
+    run_dir = resolve_run(runs_root, run)
+    if not (run_dir / BASELINE_FILE).is_file():
+        raise InputError(f"{run_dir} is not a baseline run (no {BASELINE_FILE})")
+    check_kind(str(read_json(run_dir / BASELINE_FILE)["kind"]))
+    trainer = resume_run(
+        runs_root, str(run_dir), budget_s, session_factory=session_factory or baseline_session
+    )
+    return attach_progress_reward(trainer)
+
+
+def is_baseline_run(run_dir: Path) -> bool:
+    return (run_dir / BASELINE_FILE).is_file()

@@ -1,0 +1,93 @@
+"""`parts bench lego`: base, PARTS, PARTS without retraining and both full-task baselines."""
+
+from __future__ import annotations
+
+import datetime as dt
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+from parts_cli.cli.common import console, handle_errors
+
+
+@handle_errors
+def lego_command(
+    train_seeds: Annotated[
+        int,
+        typer.Option("--train-seeds", min=1, help="Training seeds (every method once per seed)."),
+    ] = 3,
+    budget: Annotated[
+        str, typer.Option("--budget", help="Rollout budget per method (e.g. 20m).")
+    ] = "20m",
+    episodes: Annotated[
+        int, typer.Option("--episodes", min=1, help="Evaluation episodes per policy.")
+    ] = 20,
+    seeds: Annotated[
+        str | None,
+        typer.Option("--seeds", help="Evaluation seeds (range or list); overrides --episodes."),
+    ] = None,
+    rho: Annotated[
+        float, typer.Option("--rho", help="Retraining's fraction of failures kept.")
+    ] = 0.2,
+    contract: Annotated[Path, typer.Option("--contract", help="The PARTS contract.")] = Path(
+        "contracts/lego_grasp.yaml"
+    ),
+    methods: Annotated[
+        str, typer.Option("--methods", help="Comma-separated trained methods.")
+    ] = "parts,parts_no_retrain,full_task_rl,full_task_rl_masked",
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Bench folder (default: runs/bench-lego-<time>).")
+    ] = None,
+) -> None:
+    """The paper's comparison on lego_sort at a matched rollout budget; table, figure, bench.json."""
+    from parts_cli.errors import InputError
+    from parts_cli.evaluation.bench import POLICIES, BenchConfig, run_bench
+    from parts_cli.evaluation.episodes import parse_seeds
+    from parts_cli.learner.curation import check_rho
+    from parts_cli.runs import parse_duration
+
+    check_rho(rho)
+    chosen = [name.strip() for name in methods.split(",") if name.strip()]
+    unknown = [name for name in chosen if name not in POLICIES[1:]]
+    if unknown or not chosen:
+        raise InputError(f"--methods: unknown {unknown} (known: {', '.join(POLICIES[1:])})")
+    if not contract.is_file():
+        raise InputError(f"--contract: {contract} does not exist")
+    config = BenchConfig(
+        contract=str(contract), train_seeds=train_seeds, budget_s=parse_duration(budget),
+        eval_seeds=parse_seeds(seeds, episodes, "lego_sort"), rho=rho, methods=chosen,
+    )  # fmt: skip
+    folder = out or Path("runs") / f"bench-lego-{dt.datetime.now():%Y%m%d-%H%M%S}"
+    if folder.exists() and any(folder.iterdir()):
+        raise InputError(f"--out: {folder} exists and is not empty (nothing overwritten)")
+    with console.status("bench") as status:
+
+        def stage(text: str) -> None:
+            console.log(text)
+            status.update(text)
+
+        result = run_bench(folder, config, stage=stage)
+    table = Table(
+        title=f"bench lego: {train_seeds} training seed(s), {len(config.eval_seeds)} episodes, mean +- spread"
+    )
+    for column in ("policy", "progress", "full-task success", "grasp stage"):
+        table.add_column(column)
+    for name, policy in result["policies"].items():
+        grasp = policy["grasp_stage_mean_spread"]
+        table.add_row(
+            name,
+            "{:.3f} +- {:.3f}".format(*policy["progress_mean_spread"]),
+            "{:.2f} +- {:.2f}".format(*policy["full_task_success_mean_spread"]),
+            "n/a" if grasp is None else "{:.2f} +- {:.2f}".format(*grasp),
+        )
+    console.print(table)
+    console.print(
+        f"wall-clock {result['wall_s'] / 60:.1f} min; {folder}/bench.md, bench.png, bench.json"
+    )
+
+
+def register_lego(bench_app: typer.Typer) -> None:
+    """Add `lego` to the `parts bench` group."""
+    bench_app.command("lego")(lego_command)

@@ -1,0 +1,212 @@
+"""Demonstration episodes for the SFT base policy: record them with the scripted demonstrator, read them back.
+
+Folder format (`parts-demos/1`), written atomically (a temp folder renamed at the end):
+
+    DIR/meta.json            task, control_hz, action_names, policy_input_layout, proprio_layout,
+                             brick_size, brick_widths, seeds, seed_ranges, demonstrator config,
+                             phase_names, and per episode {file, seed, steps, progress, success, stages}
+    DIR/episode_0000.npz     policy_input (T, O) float32   the base policy's input at step t
+                             actions      (T, A) float32   the action executed after observing t
+                             proprio      (T, P) float32   ee x, y, z, yaw, gripper command, gap
+                             time         (T,)   float64   robot time of the observation (s)
+                             phase        (T,)   int8      demonstrator phase (index into phase_names)
+
+An episode ends when every brick is sorted or at the task's deadline.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from parts_cli.errors import InputError
+
+FORMAT = "parts-demos/1"
+ARRAYS = ("policy_input", "actions", "proprio", "time", "phase")
+DEFAULT_IMPERFECT_RATE = 0.1  # deliberately misaligned approaches, so recoveries are demonstrated
+
+
+@dataclass
+class Episode:
+    """One demonstration episode's arrays (see the module docstring for shapes)."""
+
+    seed: int
+    policy_input: np.ndarray
+    actions: np.ndarray
+    proprio: np.ndarray
+    time: np.ndarray
+    phase: np.ndarray
+
+
+def record_episode(backend: Any, demonstrator: Any, seed: int) -> tuple[Episode, dict[str, Any]]:
+    """Run the demonstrator for one episode of `seed`; return its arrays and its task report."""
+    from parts_cli.backends.sim.demonstrator import Phase
+
+    phases = list(Phase)
+    obs = backend.reset(seed)
+    demonstrator.reset()
+    deadline = backend.config.deadline_s
+    rows: dict[str, list[Any]] = {name: [] for name in ARRAYS}
+    while backend.data.time < deadline - 1e-9 and backend.tracker.completion_s is None:
+        action = demonstrator.act()
+        rows["policy_input"].append(obs.policy_input)
+        rows["actions"].append(action.astype(np.float32))
+        rows["proprio"].append(obs.proprio)
+        rows["time"].append(obs.time)
+        rows["phase"].append(phases.index(demonstrator.phase))
+        obs = backend.step(action)
+    report = backend.task_report()
+    episode = Episode(
+        seed=seed,
+        policy_input=np.asarray(rows["policy_input"], dtype=np.float32),
+        actions=np.asarray(rows["actions"], dtype=np.float32),
+        proprio=np.asarray(rows["proprio"], dtype=np.float32),
+        time=np.asarray(rows["time"], dtype=np.float64),
+        phase=np.asarray(rows["phase"], dtype=np.int8),
+    )
+    summary = {
+        "seed": seed,
+        "steps": len(episode.time),
+        "progress": report.progress,
+        "success": report.success,
+        "stages": {k: list(v) for k, v in report.stages.items()},
+    }
+    return episode, summary
+
+
+def _resolve_seeds(episodes: int, seeds: Sequence[int] | None) -> list[int]:
+    from parts_cli.backends.sim.seeds import SEED_RANGES, check_seeds
+
+    if seeds is None:
+        if not 1 <= episodes <= len(SEED_RANGES["demonstrations"]):
+            raise InputError(f"--episodes: {episodes} is not in 1..{len(SEED_RANGES['demonstrations'])}")
+        return list(SEED_RANGES["demonstrations"][:episodes])
+    chosen = [int(s) if isinstance(s, np.integer) else s for s in seeds]
+    if not chosen:
+        raise InputError("--seeds: no seed given")
+    if len(set(chosen)) != len(chosen):
+        raise InputError("--seeds: a seed is repeated")
+    return check_seeds(chosen, "demonstrations")
+
+
+def _write_npz(path: Path, episode: Episode) -> None:
+    arrays = {name: getattr(episode, name) for name in ARRAYS}
+    with open(path, "wb") as handle:
+        np.savez_compressed(handle, **arrays)  # type: ignore[arg-type]
+
+
+def demos(
+    out: Path,
+    episodes: int = 50,
+    seeds: Sequence[int] | None = None,
+    brick_size: str = "demo",
+    *,
+    imperfect_rate: float = DEFAULT_IMPERFECT_RATE,
+    overwrite: bool = False,
+    on_episode: Callable[[dict[str, Any]], None] | None = None,
+) -> dict[str, Any]:
+    """Record demonstrations of `lego_sort` into `out`; returns the meta written to meta.json.
+
+    `seeds` (demonstration range 0..999) overrides `episodes`. `brick_size` is `demo`
+    (large bricks, what the SFT base is trained on) or `test` (for the control recipe).
+    """
+    from parts_cli.backends.sim import SimBackend, SimConfig, policy_input
+    from parts_cli.backends.sim.demonstrator import DemoConfig, Demonstrator, Phase
+    from parts_cli.backends.sim.seeds import SEED_RANGES
+
+    if brick_size not in ("demo", "test"):
+        raise InputError(f"--brick-size: {brick_size!r} is not `demo` or `test`")
+    if not 0.0 <= imperfect_rate <= 1.0:
+        raise InputError(f"imperfect rate {imperfect_rate} is not in [0, 1]")
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
+        raise InputError(f"{out}: exists and is not empty (choose another --out or pass overwrite)")
+    chosen = _resolve_seeds(episodes, seeds)
+    backend = SimBackend("lego_sort", SimConfig(brick_size=brick_size, evidence=False))  # type: ignore[arg-type]
+    config = DemoConfig(imperfect_rate=imperfect_rate)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    staging.chmod(0o755)
+    try:
+        records = []
+        for index, seed in enumerate(chosen):
+            demonstrator = Demonstrator(backend, config, seed=seed)
+            episode, summary = record_episode(backend, demonstrator, seed)
+            summary["file"] = f"episode_{index:04d}.npz"
+            _write_npz(staging / summary["file"], episode)
+            records.append(summary)
+            if on_episode is not None:
+                on_episode(summary)
+        meta = {
+            "format": FORMAT,
+            "task": "lego_sort",
+            "control_hz": backend.spec.control_hz,
+            "action_names": backend.spec.action_names(),
+            "policy_input_layout": policy_input.layout(backend.spec.arms),
+            "proprio_layout": [f"{a}.{n}" for a in backend.spec.arms for n in ("ee.x", "ee.y", "ee.z", "ee.yaw", "gripper.command", "gripper.gap")],
+            "brick_size": brick_size,
+            "brick_widths": list(backend.config.brick_widths()),
+            "seeds": chosen,
+            "seed_ranges": {k: [r.start, r.stop - 1] for k, r in SEED_RANGES.items()},
+            "demonstrator": config.model_dump(),
+            "phase_names": [p.value for p in Phase],
+            "episodes": records,
+        }
+        (staging / "meta.json").write_text(json.dumps(meta, indent=2))
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(staging, out)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    finally:
+        backend.close()
+    return meta
+
+
+def read_meta(folder: Path) -> dict[str, Any]:
+    """The meta.json of a demonstration folder; a missing or foreign folder is an input error."""
+    folder = Path(folder)
+    path = folder / "meta.json"
+    if not folder.is_dir():
+        raise InputError(f"{folder}: no such demonstration folder")
+    if not path.is_file():
+        raise InputError(f"{folder}: not a demonstration folder (no meta.json)")
+    try:
+        meta = json.loads(path.read_text())
+    except json.JSONDecodeError as error:
+        raise InputError(f"{path}:{error.lineno}:{error.colno}: invalid JSON ({error.msg})") from None
+    if meta.get("format") != FORMAT:
+        raise InputError(f"{path}: format {meta.get('format')!r} is not {FORMAT!r}")
+    return dict(meta)
+
+
+def load_episode(folder: Path, record: dict[str, Any]) -> Episode:
+    """Load one episode listed in meta.json, checking its arrays' shapes."""
+    path = Path(folder) / str(record["file"])
+    if not path.is_file():
+        raise InputError(f"{path}: episode file listed in meta.json is missing")
+    with np.load(path, allow_pickle=False) as data:
+        missing = [name for name in ARRAYS if name not in data.files]
+        if missing:
+            raise InputError(f"{path}: missing array(s) {', '.join(missing)}")
+        arrays = {name: data[name] for name in ARRAYS}
+    steps = len(arrays["time"])
+    for name, array in arrays.items():
+        if len(array) != steps:
+            raise InputError(f"{path}: {name} has {len(array)} rows, time has {steps}")
+    return Episode(seed=int(record["seed"]), **arrays)
+
+
+def read_demos(folder: Path) -> tuple[dict[str, Any], list[Episode]]:
+    """(meta, episodes) of a demonstration folder."""
+    meta = read_meta(folder)
+    return meta, [load_episode(folder, record) for record in meta["episodes"]]

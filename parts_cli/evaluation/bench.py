@@ -1,0 +1,278 @@
+"""`parts bench lego`: the paper's comparison in one command, at a matched rollout budget.
+
+    for each training seed s (0, 1, ...):
+      parts             online for half the budget -> retrain (rho, `best`) -> redeploy: online
+                        to the full budget
+      parts_no_retrain  the same run forked at the retraining point (identical first half),
+                        online to the full budget without retraining (the paired ablation)
+      full_task_rl, full_task_rl_masked   the whole budget on full-task episodes
+      evaluation        all of them and the base on the same held-out seeds
+    -> bench.json (per seed, mean and spread across seeds), bench.md, bench.png
+
+Every run is a normal run folder under the bench folder, so each can be inspected,
+evaluated again or resumed on its own.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from parts_cli.evaluation.episodes import EvalTarget
+from parts_cli.evaluation.evaluate import evaluate_targets
+from parts_cli.evaluation.report import Evaluation
+from parts_cli.evaluation.stats import mean_and_spread
+from parts_cli.runs import write_atomic, write_json
+
+POLICIES = ("base", "parts", "parts_no_retrain", "full_task_rl", "full_task_rl_masked")
+
+
+class BenchConfig(BaseModel):
+    """Everything that fixes one bench (recorded in bench.json)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    contract: str = Field(
+        default="contracts/lego_grasp.yaml", description="The PARTS contract of the task."
+    )
+    train_seeds: int = Field(
+        default=3, ge=1, description="Training seeds 0 .. N-1 (one of every method each)."
+    )
+    budget_s: float = Field(
+        default=1200.0, gt=0, description="Rollout budget per method (robot seconds)."
+    )
+    eval_seeds: list[int] = Field(
+        default_factory=lambda: list(range(1000, 1020)), description="Evaluation seeds."
+    )
+    rho: float = Field(
+        default=0.2, ge=0.0, le=1.0, description="Retraining's fraction of failures kept."
+    )
+    retrain_updates: int = Field(
+        default=2000, ge=1, description="Offline updates of the retraining."
+    )
+    candidates: int = Field(
+        default=4, ge=1, description="Retraining candidates (selected by the `best` rule)."
+    )
+    methods: list[str] = Field(
+        default_factory=lambda: list(POLICIES[1:]), description="Trained methods to run."
+    )
+
+
+Stage = Callable[[str], None]
+
+
+def train_parts(
+    root: Path, config: BenchConfig, seed: int, stage: Stage
+) -> tuple[Path, Path | None]:
+    """PARTS (half online, retrain, redeploy) and, forked at the retrain point, the no-retrain ablation."""
+    from parts_cli.learner.online import TrainConfig
+    from parts_cli.learner.retrain import RetrainConfig, retrain, select_candidate
+    from parts_cli.learner.train import resume_run, start_run
+
+    half = config.budget_s / 2
+    train_config = TrainConfig(contracts=[config.contract], seed=seed, budget_s=half)
+    stage(f"seed {seed}: parts, online phase 1 ({half / 60:.1f} min of budget)")
+    start_run(train_config, root, f"parts_s{seed}").run()
+    parts = root / f"parts_s{seed}"
+    ablation = None
+    if "parts_no_retrain" in config.methods:
+        ablation = root / f"parts_no_retrain_s{seed}"
+        shutil.copytree(parts, ablation, symlinks=True)
+    stage(f"seed {seed}: parts, retraining (rho {config.rho})")
+    result = retrain(
+        parts,
+        RetrainConfig(rho=config.rho, updates=config.retrain_updates, candidates=config.candidates),
+    )
+    select_candidate(result, result.best())
+    stage(f"seed {seed}: parts, online phase 2 (redeployed)")
+    resume_run(root, parts.name, config.budget_s).run()
+    if ablation is not None:
+        stage(f"seed {seed}: parts_no_retrain, online to the full budget")
+        resume_run(root, ablation.name, config.budget_s).run()
+    return parts, ablation
+
+
+def train_baseline(root: Path, config: BenchConfig, seed: int, kind: str, stage: Stage) -> Path:
+    from parts_cli.baselines import BASELINES, start_baseline_run
+    from parts_cli.learner.online import TrainConfig
+
+    name = f"{BASELINES[kind]}_s{seed}"
+    stage(f"seed {seed}: {BASELINES[kind]} ({config.budget_s / 60:.1f} min of full-task episodes)")
+    train_config = TrainConfig(contracts=[config.contract], seed=seed, budget_s=config.budget_s)
+    start_baseline_run(kind, Path(config.contract), train_config, root, name).run()
+    return root / name
+
+
+def bench_seed(root: Path, config: BenchConfig, seed: int, stage: Stage) -> list[Path]:
+    """Train every method of one training seed; the run folders, in POLICIES order."""
+    runs: list[Path] = []
+    if "parts" in config.methods:
+        parts, ablation = train_parts(root, config, seed, stage)
+        runs += [parts] + ([ablation] if ablation is not None else [])
+    for kind, name in (("full-task", "full_task_rl"), ("full-task-masked", "full_task_rl_masked")):
+        if name in config.methods:
+            runs.append(train_baseline(root, config, seed, kind, stage))
+    return runs
+
+
+def run_bench(
+    folder: Path, config: BenchConfig, stage: Stage = lambda text: None
+) -> dict[str, Any]:
+    """The whole comparison; writes bench.json, bench.md and bench.png into `folder`."""
+    from parts_cli.evaluation.targets import base_target, run_target
+    from parts_cli.rollout.session import open_session
+
+    started = time.perf_counter()
+    folder.mkdir(parents=True, exist_ok=True)
+    write_json(folder / "bench_config.json", config.model_dump())
+    per_seed: dict[int, Evaluation] = {}
+    timings: dict[str, float] = {}
+    base_summary = None
+    for seed in range(config.train_seeds):
+        seed_start = time.perf_counter()
+        runs = bench_seed(folder, config, seed, stage)
+        timings[f"train_s{seed}"] = time.perf_counter() - seed_start
+        targets: list[EvalTarget] = [run_target(run_dir) for run_dir in runs]
+        if base_summary is None:
+            session = open_session([Path(config.contract)], "sim", None, 0)
+            targets.insert(0, base_target(session))
+        stage(
+            f"seed {seed}: evaluating {', '.join(t.name for t in targets)} on {len(config.eval_seeds)} seeds"
+        )
+        eval_start = time.perf_counter()
+        evaluation, _ = evaluate_targets(targets, config.eval_seeds, folder / f"eval_s{seed}")
+        timings[f"eval_s{seed}"] = time.perf_counter() - eval_start
+        if base_summary is None:
+            base_summary = evaluation.policies["base"]
+        else:  # the base is deterministic on the same seeds: evaluated once, reported with each seed
+            evaluation.policies = {"base": base_summary, **evaluation.policies}
+        per_seed[seed] = evaluation
+    result = aggregate(per_seed, config, timings, time.perf_counter() - started)
+    write_json(folder / "bench.json", result)
+    write_atomic(folder / "bench.md", render_bench(result).encode())
+    plot_bench(folder / "bench.png", result)
+    return result
+
+
+def aggregate(
+    per_seed: dict[int, Evaluation], config: BenchConfig, timings: dict[str, float], wall_s: float
+) -> dict[str, Any]:
+    """Mean and spread across training seeds, beside every seed's own figures and intervals."""
+    names = [name for name in POLICIES if all(name in e.policies for e in per_seed.values())]
+    policies: dict[str, Any] = {}
+    for name in names:
+        progress = [e.policies[name].progress for e in per_seed.values()]
+        success = [e.policies[name].full_task_success.value or 0.0 for e in per_seed.values()]
+        grasp = [_stage_rate(e, name, "grasp") for e in per_seed.values()]
+        policies[name] = {
+            "progress_mean_spread": list(mean_and_spread(progress)),
+            "full_task_success_mean_spread": list(mean_and_spread(success)),
+            "grasp_stage_mean_spread": list(mean_and_spread([g for g in grasp if g is not None])) if any(g is not None for g in grasp) else None,
+            "per_seed": {str(seed): e.policies[name].to_json() for seed, e in per_seed.items()},
+        }  # fmt: skip
+    task = next(iter(per_seed.values())).task
+    return {
+        "task": task,
+        "config": config.model_dump(),
+        "train_seeds": list(per_seed),
+        "eval_seeds": config.eval_seeds,
+        "policies": policies,
+        "timings_s": {key: round(value, 1) for key, value in timings.items()},
+        "wall_s": round(wall_s, 1),
+    }
+
+
+def _stage_rate(evaluation: Evaluation, name: str, stage: str) -> float | None:
+    rate = evaluation.policies[name].stages().get(stage)
+    return rate.value if rate is not None else None
+
+
+def render_bench(result: dict[str, Any]) -> str:
+    """bench.md: mean +- spread across training seeds, and each seed's progress with its interval."""
+    seeds = result["train_seeds"]
+    lines = [
+        f"# Bench: {result['task']}",
+        "",
+        f"{len(seeds)} training seed(s) {seeds}; {len(result['eval_seeds'])} evaluation episodes per policy "
+        f"(seeds {result['eval_seeds'][0]}-{result['eval_seeds'][-1]}); rollout budget "
+        f"{result['config']['budget_s'] / 60:.1f} min per method; wall-clock {result['wall_s'] / 60:.1f} min.",
+        "Mean +- standard deviation across training seeds; per seed: progress [95% bootstrap CI].",
+        "",
+        "| policy | progress | full-task success | grasp stage | "
+        + " | ".join(f"seed {s}" for s in seeds)
+        + " |",
+        "|---|---|---|---|" + "---|" * len(seeds),
+    ]
+    for name, policy in result["policies"].items():
+        progress, success = policy["progress_mean_spread"], policy["full_task_success_mean_spread"]
+        grasp = policy["grasp_stage_mean_spread"]
+        cells = [f"{progress[0]:.3f} +- {progress[1]:.3f}", f"{success[0]:.2f} +- {success[1]:.2f}"]
+        cells.append("n/a" if grasp is None else f"{grasp[0]:.2f} +- {grasp[1]:.2f}")
+        for seed in seeds:
+            entry = policy["per_seed"][str(seed)]
+            low, high = entry["progress_ci95"]
+            cells.append(f"{entry['progress']:.3f} [{low:.3f}, {high:.3f}]")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "![bench](bench.png)",
+        "",
+        "Timings (s): " + ", ".join(f"{k} {v}" for k, v in result["timings_s"].items()),
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def plot_bench(path: Path, result: dict[str, Any]) -> Path:
+    """Progress (light) and full-task success (dark) per policy: mean across seeds, spread as error bars."""
+    import os
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    names = list(result["policies"])
+    policies = [result["policies"][name] for name in names]
+    x = np.arange(len(names))
+    figure, axis = plt.subplots(figsize=(max(6.0, 1.5 * len(names) + 2), 4))
+    progress = [p["progress_mean_spread"] for p in policies]
+    success = [p["full_task_success_mean_spread"] for p in policies]
+    axis.bar(
+        x - 0.2,
+        [m for m, _ in progress],
+        0.4,
+        yerr=[s for _, s in progress],
+        color="#9ecae1",
+        capsize=3,
+        label="progress",
+    )
+    axis.bar(
+        x + 0.2,
+        [m for m, _ in success],
+        0.4,
+        yerr=[s for _, s in success],
+        color="#08519c",
+        capsize=3,
+        label="full-task success",
+    )
+    for index, (mean, _) in enumerate(progress):
+        axis.text(index - 0.2, mean + 0.02, f"{mean:.2f}", ha="center", fontsize=8)
+    axis.set_xticks(x, names)
+    axis.set_ylim(0, 1.1)
+    seeds = len(result["train_seeds"])
+    axis.set_title(
+        f"{result['task']}: {len(result['eval_seeds'])} episodes x {seeds} training seed(s), matched budget"
+    )
+    axis.legend(fontsize=8, loc="upper left")
+    figure.tight_layout()
+    temp = path.parent / f".tmp-{path.stem}-{os.getpid()}.png"
+    figure.savefig(temp, dpi=110)
+    plt.close(figure)
+    os.replace(temp, path)
+    return path

@@ -1,0 +1,52 @@
+"""`parts eval` as a library call: every target on the same seeds, then the outputs.
+
+targets = [base, run_1, run_2, ...]  ->  run_target(each, seeds)  ->  Evaluation
+-> <folder>/evaluation.json, episodes.json, results.png, report.md (+ videos/)
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from parts_cli.evaluation.episodes import EpisodeCallback, EvalTarget, VideoPlan, run_target
+from parts_cli.evaluation.report import Evaluation, write_outputs
+from parts_cli.runs import write_json
+
+
+def evaluate_targets(
+    targets: Sequence[EvalTarget],
+    seeds: Sequence[int],
+    folder: Path,
+    json_path: Path | None = None,
+    video_episodes: int = 0,
+    on_episode: EpisodeCallback | None = None,
+    max_episode_s: float | None = None,
+) -> tuple[Evaluation, dict[str, Path]]:
+    """Run every target on `seeds` and write the evaluation's files into `folder`."""
+    started = time.perf_counter()
+    video = VideoPlan(folder / "videos", video_episodes) if video_episodes > 0 else None
+    policies = {}
+    for target in targets:
+        summary = run_target(target, seeds, on_episode, video, max_episode_s)
+        if target.name.startswith("full_task_rl"):
+            summary.contracts = []  # its synthetic whole-episode contract is no bottleneck
+        policies[target.name] = summary
+    task = targets[0].session.spec.name
+    evaluation = Evaluation(task=task, seeds=list(seeds), policies=policies)
+    evaluation.sources = {target.name: _source(target) for target in targets}
+    evaluation.wall_s = time.perf_counter() - started
+    paths = write_outputs(folder, evaluation, video.written if video is not None else [])
+    if json_path is not None:
+        write_json(json_path, evaluation.to_json())
+        paths["json_copy"] = json_path
+    return evaluation, paths
+
+
+def _source(target: EvalTarget) -> dict[str, object]:
+    source: dict[str, object] = {"contracts": [c.name for c in target.session.contracts]}
+    if target.run_dir is not None:
+        source.update(run=str(target.run_dir), checkpoint=target.checkpoint)
+    source["notes"] = list(target.notes)
+    return source

@@ -1,0 +1,79 @@
+"""From `parts eval`'s arguments to what is evaluated, on which seeds, written where."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from parts_cli.errors import InputError, Problem
+from parts_cli.evaluation.episodes import EvalTarget, parse_seeds
+from parts_cli.evaluation.targets import base_target, run_target, task_contract_paths, unique_names
+from parts_cli.rollout.session import open_session
+from parts_cli.runs import resolve_run
+
+
+@dataclass
+class EvalPlan:
+    targets: list[EvalTarget]  # the base first
+    seeds: list[int]
+    folder: Path
+
+
+def plan_evaluation(
+    runs_root: Path,
+    runs: Sequence[str],
+    episodes: int,
+    seeds: str | None,
+    base_only: bool,
+    task: str | None,
+    contracts: Sequence[Path],
+    backend: str,
+    base_policy: str | None,
+    out: Path | None,
+) -> EvalPlan:
+    """Check every argument first (nothing runs or is written on bad input)."""
+    if base_only:
+        if runs:
+            raise InputError(
+                "--base-only evaluates no run",
+                [Problem(what="drop --run, or drop --base-only", where="--run")],
+            )
+        if task is None and not contracts:
+            raise InputError(
+                "--base-only needs --task (e.g. --task lego_sort)",
+                [Problem(what="no task", where="--task")],
+            )
+        paths = list(contracts) or task_contract_paths(str(task))
+        session = open_session(paths, backend, base_policy, 0)
+        if task is not None and session.spec.name != task:
+            raise InputError(
+                f"--contract: the contracts are of task {session.spec.name!r}, not {task!r}"
+            )
+        seed_list = parse_seeds(seeds, episodes, session.spec.name)
+        return EvalPlan(
+            [base_target(session)], seed_list, out or runs_root / f"eval-base-{session.spec.name}"
+        )
+    run_dirs = (
+        [resolve_run(runs_root, name) for name in runs] if runs else [resolve_run(runs_root, None)]
+    )
+    if len({d.resolve() for d in run_dirs}) != len(run_dirs):
+        raise InputError("--run: a run is given twice")
+    targets = [run_target(run_dir) for run_dir in run_dirs]
+    tasks = sorted({target.session.spec.name for target in targets})
+    if len(tasks) != 1:
+        raise InputError(
+            f"--run: the runs belong to several tasks ({', '.join(tasks)}); compare one task's runs"
+        )
+    seed_list = parse_seeds(seeds, episodes, tasks[0])
+    unique_names(targets)
+    parts_runs = [t for t in targets if not t.name.startswith("full_task_rl")]
+    if parts_runs:
+        base = base_target(
+            parts_runs[0].session,
+            [f"contracts of {parts_runs[0].name} run passively: zero residual"],
+        )
+    else:
+        session = open_session(task_contract_paths(tasks[0]), "sim", None, 0)
+        base = base_target(session)
+    return EvalPlan([base, *targets], seed_list, out or run_dirs[0] / "eval")

@@ -1,0 +1,143 @@
+"""What `parts eval` evaluates: the base once, and each run folder's current residuals.
+
+A run's name in the results follows what it is: a baseline run (its `baseline.json`)
+is `full_task_rl` or `full_task_rl_masked`; a PARTS run whose history has a retraining is
+`parts`, one without is `parts_no_retrain` (the ablation). Two runs of the same kind get
+the run folder's name as a suffix. The base runs with the contracts of the first PARTS
+run (or the task's own contracts), passively: a zero residual, attempts counted.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from parts_cli.checkpoints import current_checkpoint, load_actor, read_config
+from parts_cli.contract.models import Contract
+from parts_cli.errors import InputError, Problem
+from parts_cli.evaluation.episodes import EvalTarget
+from parts_cli.rollout.session import Session, open_session
+from parts_cli.runs import read_json
+
+SessionFactory = Callable[..., Session]
+BASELINE_FILE = "baseline.json"  # written by parts_cli.baselines into a baseline run's folder
+
+
+def run_kind(run_dir: Path) -> str:
+    """parts, parts_no_retrain, full_task_rl or full_task_rl_masked."""
+    if (run_dir / BASELINE_FILE).is_file():
+        return str(read_json(run_dir / BASELINE_FILE)["name"])
+    history = read_json(run_dir / "history.json") if (run_dir / "history.json").is_file() else []
+    return (
+        "parts" if any(phase.get("kind") == "retrain" for phase in history) else "parts_no_retrain"
+    )
+
+
+def run_target(run_dir: Path, session_factory: SessionFactory | None = None) -> EvalTarget:
+    """The run's own contracts, programs and base policy, with its current residual actors."""
+    from parts_cli import baselines
+    from parts_cli.learner.online import TrainConfig
+
+    for needed in ("config.json", "contracts/order.json"):
+        if not (run_dir / needed).is_file():
+            raise InputError(f"{run_dir}: not a run folder of this version (no {needed})")
+    config = TrainConfig.model_validate(read_json(run_dir / "config.json"))
+    names = [str(name) for name in read_json(run_dir / "contracts" / "order.json")]
+    checkpoint = current_checkpoint(run_dir)
+    if checkpoint is None:
+        raise InputError(
+            f"{run_dir}: no checkpoint to evaluate",
+            [
+                Problem(
+                    what="checkpoints/current is missing", where=str(run_dir), hint="train it first"
+                )
+            ],
+        )
+    factory = session_factory or open_session
+    if baselines.is_baseline_run(run_dir):  # the whole-episode programs, not generated ones
+        factory = _with_baseline_programs(session_factory or open_session)
+    session = factory(
+        [run_dir / "contracts" / f"{name}.yaml" for name in names],
+        config.backend,
+        config.base_policy,
+        config.seed,
+        program_paths=[run_dir / "programs" / f"{name}.yaml" for name in names],
+    )
+    _check_checkpoint(checkpoint, session.contracts)
+    actors = {name: load_actor(run_dir, name, checkpoint) for name in names}
+    return EvalTarget(
+        run_kind(run_dir), session, actors, run_dir=run_dir, checkpoint=checkpoint.name
+    )
+
+
+def _with_baseline_programs(factory: SessionFactory) -> SessionFactory:
+    from parts_cli.baselines import with_baseline_programs
+
+    def build(*args: object, **kwargs: object) -> Session:
+        kwargs.pop("program_paths", None)
+        return with_baseline_programs(factory(*args, **kwargs))
+
+    return build
+
+
+def _check_checkpoint(checkpoint: Path, contracts: Sequence[Contract]) -> None:
+    """Every contract's checkpoint must be that contract's, of that task."""
+    for contract in contracts:
+        folder = checkpoint / contract.name
+        if not (folder / "config.json").is_file():
+            raise InputError(f"{checkpoint}: no checkpoint of contract {contract.name!r}")
+        saved = read_config(folder)
+        if (
+            saved.get("contract") != contract.name
+            or saved.get("task", contract.task) != contract.task
+        ):
+            raise InputError(
+                "a checkpoint belongs to another contract or task",
+                [
+                    Problem(
+                        what=f"{saved.get('contract')!r} of {saved.get('task', '?')}",
+                        where=str(folder),
+                        hint=f"expected {contract.name!r} of {contract.task}",
+                    )
+                ],
+            )
+
+
+def unique_names(targets: list[EvalTarget]) -> None:
+    """Suffix the run folder's name where two runs have the same kind (in place)."""
+    kinds = [target.name for target in targets]
+    for target in targets:
+        if kinds.count(target.name) > 1 and target.run_dir is not None:
+            target.name = f"{target.name}_{target.run_dir.name}"
+
+
+def task_contract_paths(task: str, folder: Path = Path("contracts")) -> list[Path]:
+    """The task's contracts: every `contracts/*.yaml` whose `task` is `task`."""
+    import yaml
+
+    paths = []
+    for path in sorted(folder.glob("*.yaml")):
+        try:
+            data = yaml.safe_load(path.read_text())
+        except (OSError, yaml.YAMLError):
+            continue
+        if isinstance(data, dict) and data.get("task") == task:
+            paths.append(path)
+    if not paths:
+        raise InputError(
+            f"no contract of task {task!r} in {folder}/",
+            [
+                Problem(
+                    what="--base-only needs the task's contracts to count bottleneck attempts",
+                    where=str(folder),
+                    hint="pass --contract FILE",
+                )
+            ],
+        )
+    return paths
+
+
+def base_target(session: Session, notes: list[str] | None = None) -> EvalTarget:
+    return EvalTarget(
+        "base", session, None, notes=notes or ["contracts run passively: zero residual"]
+    )

@@ -1,0 +1,431 @@
+"""Success-reweighted retraining and redeployment (paper Sec. III-D), per bottleneck.
+
+online replay D_k (read only) -> curate: D~_k = D_k^+ U Sample_rho(D_k^-)   (seeded)
+  -> fresh actor and twin critics (a seed unlike the online networks')
+  -> offline TD3+BC on D~_k; a candidate checkpoint every updates / N steps
+  -> scores: offline losses on held-out curated attempts; optionally local success
+     from the task's natural entry states (robot time charged to the run's budget)
+  -> selection (operator prompt, or `best`: the highest Wilson lower bound of local
+     success where scored, then the lowest held-out critic loss)
+  -> the chosen candidate becomes `checkpoints/current`; history.json gets a
+     `retrain` phase; the next `parts train --resume` learns online from it and from
+     D~_k plus whatever is recorded after it (`redeploy_records`)
+
+runs/NAME/retrain/r<k>/curated/<contract>/attempt_*.npz   D~_k (a replay of its own)
+                       checkpoints/c<j>/<contract>/...     the candidates
+                       retrain.json                        composition, scores, choice
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+
+from parts_cli.checkpoints import current_checkpoint, load_networks, read_config, save_checkpoint
+from parts_cli.contract.models import Contract
+from parts_cli.errors import InputError, Problem
+from parts_cli.evaluation.stats import wilson_interval
+from parts_cli.learner.curation import (
+    CuratedSet,
+    check_rho,
+    curate,
+    read_online_replay,
+    write_curated,
+)
+from parts_cli.learner.networks import make_networks
+from parts_cli.learner.td3bc import Networks, critic_loss, td3bc_update, td_target
+from parts_cli.policy.residual import ResidualDims
+from parts_cli.replay import AttemptRecord, ReplayBuffer
+from parts_cli.runs import append_history, read_json, write_json
+
+SELECTION_RULE = (
+    "best = highest 95% Wilson lower bound of local success (where a local evaluation ran), "
+    "then lowest held-out critic loss, then the later candidate"
+)
+
+
+class RetrainConfig(BaseModel):
+    """Settings of one retraining (recorded in retrain.json)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    rho: float = Field(ge=0.0, le=1.0, description="Fraction of failed attempts kept in D~_k.")
+    candidates: int = Field(
+        default=4, ge=1, description="Candidate checkpoints, evenly spaced over training."
+    )
+    updates: int = Field(
+        default=2000, ge=1, description="Offline TD3+BC updates of the fresh networks."
+    )
+    local_eval: int = Field(
+        default=0, ge=0, description="Attempts per bottleneck of local evaluation (0: none)."
+    )
+    seed: int | None = Field(
+        default=None, description="Seeds curation and the fresh networks (default: from the run)."
+    )
+    holdout: float = Field(
+        default=0.15, ge=0.0, lt=1.0, description="Curated attempts held out to score losses."
+    )
+
+
+@dataclass
+class Candidate:
+    """One scored candidate checkpoint (all bottlenecks)."""
+
+    index: int  # j, from 1
+    updates: int  # offline updates when it was taken
+    folder: Path  # its checkpoint folder (under the retrain folder once committed)
+    scores: dict[str, dict[str, float]] = field(default_factory=dict)  # contract -> offline scores
+    local: dict[str, tuple[int, int]] = field(
+        default_factory=dict
+    )  # contract -> (successes, attempts)
+
+    def local_lower_bound(self) -> float | None:
+        """The lowest Wilson lower bound of local success across bottlenecks (None: not scored)."""
+        bounds = [wilson_interval(s, n)[0] for s, n in self.local.values() if n > 0]
+        return min(bounds) if bounds else None
+
+    def critic_loss(self) -> float:
+        return float(sum(score["heldout_critic_loss"] for score in self.scores.values()))
+
+    def to_json(self) -> dict[str, Any]:
+        local = {name: {"successes": s, "attempts": n, "wilson_low": wilson_interval(s, n)[0] if n else None}
+                 for name, (s, n) in self.local.items()}  # fmt: skip
+        return {"index": self.index, "updates": self.updates, "folder": self.folder.name, "scores": self.scores,
+                "local": local}  # fmt: skip
+
+
+@dataclass
+class RetrainResult:
+    """A finished retraining, before or after a candidate is selected."""
+
+    run_dir: Path
+    retrain_id: int  # k
+    folder: Path  # runs/NAME/retrain/r<k>
+    config: RetrainConfig
+    curated: dict[str, CuratedSet]
+    candidates: list[Candidate]
+    dims: dict[str, ResidualDims]
+    online_last_ids: dict[str, int]
+    local_charged_s: float = 0.0
+    wall_s: float = 0.0
+    selected: int | None = None
+
+    def best(self) -> int:
+        """The candidate the stated rule picks (SELECTION_RULE)."""
+
+        def key(candidate: Candidate) -> tuple[float, float, int]:
+            low = candidate.local_lower_bound()
+            return (low if low is not None else -1.0, -candidate.critic_loss(), candidate.index)
+
+        return max(self.candidates, key=key).index
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "retrain": self.retrain_id,
+            "config": self.config.model_dump(),
+            "rule": SELECTION_RULE,
+            "best": self.best(),
+            "selected": self.selected,
+            "composition": {name: curated.composition() for name, curated in self.curated.items()},
+            "candidates": [candidate.to_json() for candidate in self.candidates],
+            "online_last_attempt_ids": self.online_last_ids,
+            "local_eval_charged_s": self.local_charged_s,
+            "wall_s": round(self.wall_s, 1),
+        }
+
+
+# (networks per bottleneck, attempts) -> ((successes, attempts) per bottleneck, robot seconds charged)
+LocalScorer = Callable[[dict[str, Networks], int], tuple[dict[str, tuple[int, int]], float]]
+
+
+def run_contracts(run_dir: Path) -> list[Contract]:
+    """The run's own resolved contracts, in order; an older or foreign folder is bad input."""
+    needed = ["config.json", "state.json", "contracts/order.json"]
+    missing = [name for name in needed if not (run_dir / name).is_file()]
+    if missing or not (run_dir / "replay").is_dir():
+        raise InputError(
+            f"{run_dir}: not a run folder of this version of parts",
+            [Problem(what=f"missing {', '.join(missing) or 'replay/'}", where=str(run_dir),
+                     hint="retrain a run made by `parts train` of this version")],
+        )  # fmt: skip
+    contracts = []
+    for name in read_json(run_dir / "contracts" / "order.json"):
+        path = run_dir / "contracts" / f"{name}.json"
+        try:
+            contracts.append(Contract.model_validate(read_json(path)))
+        except (OSError, ValueError) as error:
+            raise InputError(
+                f"{path}: not a resolved contract of this version",
+                [Problem(what=str(error)[:200], where=str(path))],
+            ) from None
+    return contracts
+
+
+def checked_dims(run_dir: Path, contract: Contract, records: list[AttemptRecord]) -> ResidualDims:
+    """The networks' sizes from the run's current checkpoint, checked against the contract and replay."""
+    checkpoint = current_checkpoint(run_dir)
+    if checkpoint is None or not (checkpoint / contract.name / "config.json").is_file():
+        raise InputError(
+            f"{run_dir}: no checkpoint of contract {contract.name!r} to take the network sizes from"
+        )
+    saved = read_config(checkpoint / contract.name)
+    where = str(checkpoint / contract.name / "config.json")
+    if saved.get("contract") != contract.name or saved.get("task", contract.task) != contract.task:
+        raise InputError(
+            "the run's checkpoint belongs to another contract or task",
+            [Problem(what=f"checkpoint of {saved.get('contract')!r} ({saved.get('task', '?')}), "
+                     f"the run's contract is {contract.name!r} ({contract.task})", where=where)],
+        )  # fmt: skip
+    dims = ResidualDims(**saved["dims"])
+    for record in records:
+        shapes = (record.states.shape[1], record.nominal.shape[1:], record.residual.shape[2])
+        expected = (dims.state_dim, (dims.chunk_size, dims.action_dim), dims.residual_dim)
+        if shapes != expected:
+            raise InputError(
+                "replay and checkpoint of the run disagree on the networks' sizes",
+                [Problem(what=f"attempt {record.attempt_id}: {shapes} vs {expected}", where=where)],
+            )
+    return dims
+
+
+def _split(
+    curated: CuratedSet, holdout: float, rng: np.random.Generator
+) -> tuple[ReplayBuffer, ReplayBuffer]:
+    """Training and held-out buffers; with fewer than 5 attempts both use all of them."""
+    records = list(curated.records)
+    held = max(1, round(holdout * len(records))) if holdout > 0 and len(records) >= 5 else 0
+    order = rng.permutation(len(records))
+    train, test = ReplayBuffer(), ReplayBuffer()
+    for rank, index in enumerate(order):
+        (test if rank < held else train).add(records[index])
+    if held == 0:
+        for record in records:
+            test.add(record)
+    return train, test
+
+
+def offline_scores(
+    nets: Networks, test: ReplayBuffer, contract: Contract, generator: torch.Generator
+) -> dict[str, float]:
+    """Held-out critic loss, BC error to successful residuals, mean Q (no gradients)."""
+    batch = test.sample(min(1024, max(test.transitions, 1)), generator)
+    with torch.no_grad():
+        zero_noise = torch.zeros_like(batch.residual)
+        target = td_target(
+            batch, nets.actor_target, nets.critic_target, contract.learner.gamma, zero_noise
+        )
+        loss, info = critic_loss(nets.critic, batch, target)
+        predicted = nets.actor(batch.state, batch.nominal)
+        positive = batch.success > 0.5
+        errors = ((predicted - batch.residual) ** 2).sum(dim=(1, 2))
+        bc = float(errors[positive].mean()) if bool(positive.any()) else float("nan")
+    return {"heldout_critic_loss": float(loss), "bc_success": bc, "q_mean": info["q1"]}
+
+
+def train_candidates(
+    curated: dict[str, CuratedSet],
+    contracts: dict[str, Contract],
+    dims: dict[str, ResidualDims],
+    config: RetrainConfig,
+    seed: int,
+    folder: Path,
+) -> list[Candidate]:
+    """Fresh networks per bottleneck trained offline; a scored checkpoint every updates / N."""
+    generator = torch.Generator().manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    splits = {name: _split(curated[name], config.holdout, rng) for name in curated}
+    nets = {
+        name: make_networks(dims[name], contracts[name].learner, seed=seed + 7) for name in curated
+    }
+    marks = sorted(
+        {
+            max(1, round(config.updates * (j + 1) / config.candidates))
+            for j in range(config.candidates)
+        }
+    )
+    candidates, done = [], 0
+    for index, mark in enumerate(marks, start=1):
+        for name, (train, _) in splits.items():
+            learner = contracts[name].learner
+            for _ in range(mark - done):
+                td3bc_update(
+                    nets[name], train.sample(learner.batch_size, generator), learner, generator
+                )
+        done = mark
+        candidate = Candidate(
+            index=index, updates=mark, folder=folder / "checkpoints" / f"c{index}"
+        )
+        for name, (_, test) in splits.items():
+            candidate.scores[name] = offline_scores(nets[name], test, contracts[name], generator)
+        info = {
+            "retrain_candidate": index,
+            "offline_updates": mark,
+            "task": contracts[next(iter(nets))].task,
+        }
+        save_checkpoint(folder, f"c{index}", nets, {n: dims[n] for n in nets}, info)
+        candidates.append(candidate)
+    return candidates
+
+
+def _next_retrain_id(run_dir: Path) -> int:
+    existing = [int(p.name[1:]) for p in (run_dir / "retrain").glob("r*") if p.name[1:].isdigit()]
+    return max(existing, default=0) + 1
+
+
+def retrain(
+    run_dir: Path,
+    config: RetrainConfig,
+    local_scorer: LocalScorer | None = None,
+    on_stage: Callable[[str], None] = lambda text: None,
+) -> RetrainResult:
+    """Curate, train and score candidates into a new `retrain/r<k>`; nothing else changes."""
+    check_rho(config.rho)
+    started = time.perf_counter()
+    contracts = run_contracts(run_dir)
+    train_config = read_json(run_dir / "config.json")
+    torch.set_num_threads(
+        int(train_config.get("torch_threads", 1))
+    )  # 2 shared cores: more threads only contend
+    records = {c.name: read_online_replay(run_dir / "replay" / c.name) for c in contracts}
+    if not any(record.success for rows in records.values() for record in rows):
+        total = sum(len(rows) for rows in records.values())
+        raise InputError(
+            f"{run_dir}: no successful attempt to retrain on",
+            [Problem(what=f"{total} recorded attempts, none successful", where=str(run_dir / "replay"),
+                     hint="train longer first (`parts train --resume`)")],
+        )  # fmt: skip
+    usable = [c for c in contracts if any(r.success for r in records[c.name])]
+    dims = {c.name: checked_dims(run_dir, c, records[c.name]) for c in usable}
+    retrain_id = _next_retrain_id(run_dir)
+    seed = (
+        config.seed
+        if config.seed is not None
+        else 1000 * int(train_config.get("seed", 0)) + retrain_id
+    )
+    curated = {
+        c.name: curate(records[c.name], config.rho, seed + index) for index, c in enumerate(usable)
+    }
+    final = run_dir / "retrain" / f"r{retrain_id}"
+    temp = run_dir / "retrain" / f".tmp-r{retrain_id}-{os.getpid()}"
+    shutil.rmtree(temp, ignore_errors=True)
+    try:
+        for name, curated_set in curated.items():
+            write_curated(temp / "curated" / name, curated_set)
+        on_stage(
+            f"training fresh networks offline ({config.updates} updates, {config.candidates} candidates)"
+        )
+        candidates = train_candidates(
+            curated, {c.name: c for c in usable}, dims, config, seed, temp
+        )
+        result = RetrainResult(
+            run_dir, retrain_id, final, config, curated, candidates, dims,
+            online_last_ids={n: max((r.attempt_id for r in rows), default=-1) for n, rows in records.items()},
+        )  # fmt: skip
+        if local_scorer is not None and config.local_eval > 0:
+            for candidate in candidates:
+                on_stage(f"local evaluation of candidate {candidate.index}")
+                nets = {
+                    n: load_networks(temp, n, c.learner, candidate.folder)[0]
+                    for n, c in _by_name(usable).items()
+                }
+                candidate.local, charged = local_scorer(nets, config.local_eval)
+                result.local_charged_s += charged
+        result.wall_s = time.perf_counter() - started
+        write_json(temp / "retrain.json", result.to_json())
+        os.replace(temp, final)
+    except BaseException:
+        shutil.rmtree(temp, ignore_errors=True)
+        raise
+    for candidate in candidates:
+        candidate.folder = final / "checkpoints" / candidate.folder.name
+    return result
+
+
+def _by_name(contracts: list[Contract]) -> dict[str, Contract]:
+    return {contract.name: contract for contract in contracts}
+
+
+def select_candidate(result: RetrainResult, index: int) -> Path:
+    """Make candidate `index` the run's current checkpoint and record the retrain phase."""
+    if index not in [candidate.index for candidate in result.candidates]:
+        known = ", ".join(str(c.index) for c in result.candidates)
+        raise InputError(
+            f"candidate {index} does not exist",
+            [Problem(what=f"choose one of {known}", where="selection")],
+        )
+    candidate = next(c for c in result.candidates if c.index == index)
+    run_dir = result.run_dir
+    contracts = _by_name(run_contracts(run_dir))
+    networks: dict[str, Networks] = {}
+    for name in result.dims:
+        networks[name], _ = load_networks(
+            result.folder, name, contracts[name].learner, candidate.folder
+        )
+    carried = _carry_unretrained(run_dir, contracts, networks, result)
+    label = f"retrain{result.retrain_id}_c{index}"
+    info = {
+        "retrain": result.retrain_id,
+        "candidate": index,
+        "task": next(iter(contracts.values())).task,
+    }
+    save_checkpoint(run_dir, label, networks, {**result.dims, **carried}, info)
+    result.selected = index
+    write_json(result.folder / "retrain.json", result.to_json())
+    history = read_json(run_dir / "history.json") if (run_dir / "history.json").exists() else []
+    state = read_json(run_dir / "state.json")
+    phase = {
+        "id": len(history) + 1, "kind": "retrain", "retrain": result.retrain_id, "rho": result.config.rho,
+        "selected": index, "best": result.best(), "rule": SELECTION_RULE, "checkpoint": label,
+        "curated_replay": f"retrain/r{result.retrain_id}/curated",
+        "online_last_attempt_ids": result.online_last_ids,
+        "composition": {n: {k: v for k, v in c.composition().items() if not k.endswith("_ids")} for n, c in result.curated.items()},
+        "budget_spent_s": float(state.get("spent_s", 0.0)), "local_eval_charged_s": result.local_charged_s,
+        "wall_s": round(result.wall_s, 1), "ended": time.time(),
+    }  # fmt: skip
+    append_history(run_dir, phase)
+    return run_dir / "checkpoints" / label
+
+
+def _carry_unretrained(
+    run_dir: Path,
+    contracts: dict[str, Contract],
+    networks: dict[str, Networks],
+    result: RetrainResult,
+) -> dict[str, ResidualDims]:
+    """Bottlenecks without a success keep their current networks in the new checkpoint."""
+    carried = {}
+    for name, contract in contracts.items():
+        if name not in networks and current_checkpoint(run_dir) is not None:
+            networks[name], carried[name] = load_networks(run_dir, name, contract.learner)
+    return carried
+
+
+def redeploy_records(run_dir: Path, contract: str) -> list[AttemptRecord] | None:
+    """The replay a resumed online phase starts from after a retraining, None before any.
+
+    D~_k of the latest retrain phase, then every online attempt recorded after it
+    (ids above the last id curation saw). The online replay folder itself is untouched.
+    """
+    path = run_dir / "history.json"
+    phases = read_json(path) if path.exists() else []
+    retrains = [phase for phase in phases if phase.get("kind") == "retrain"]
+    if not retrains:
+        return None
+    phase = retrains[-1]
+    curated_folder = run_dir / str(phase["curated_replay"]) / contract
+    if not curated_folder.is_dir():
+        return None  # this bottleneck was not retrained: its whole replay
+    last = int(phase["online_last_attempt_ids"].get(contract, -1))
+    later = [r for r in read_online_replay(run_dir / "replay" / contract) if r.attempt_id > last]
+    curated = read_online_replay(curated_folder)
+    return [copy.copy(record) for record in curated] + later

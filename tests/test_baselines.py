@@ -1,0 +1,104 @@
+"""Full-task baselines: the same runtime and learner, a whole-episode bottleneck, progress reward."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+from eval_fakes import constant_actor, progress_session, write_contract
+from rollout_fakes import SPEC, make_contract
+
+from parts_cli import baselines
+from parts_cli.baselines import (
+    SUCCESS_PROGRESS,
+    baseline_contract,
+    resume_baseline_run,
+    start_baseline_run,
+    with_baseline_programs,
+)
+from parts_cli.errors import InputError
+from parts_cli.evaluation.episodes import run_target
+from parts_cli.evaluation.targets import run_target as target_of_run
+from parts_cli.learner.curation import read_online_replay
+from parts_cli.learner.online import TrainConfig
+from parts_cli.rollout.session import Session
+
+
+def baseline_factory(paths: Any, *args: Any, **kwargs: Any) -> Session:
+    return with_baseline_programs(progress_session(paths))
+
+
+def test_synthetic_contracts() -> None:
+    contract = make_contract()
+    full = baseline_contract("full-task", contract, SPEC)
+    masked = baseline_contract("full-task-masked", contract, SPEC)
+    assert full.name == "full_task_rl" and masked.name == "full_task_rl_masked"
+    assert full.action.mask == SPEC.action_names()
+    assert full.action.bounds["right.x"] == 0.02 and full.action.bounds["right.gripper"] == 0.5
+    assert (
+        masked.action.mask == contract.action.mask
+        and masked.action.bounds == contract.action.bounds
+    )
+    steps = SPEC.deadline_s * SPEC.control_hz  # type: ignore[operator]
+    for synthetic in (full, masked):
+        assert synthetic.budget.max_s == SPEC.deadline_s
+        assert synthetic.learner.gamma == pytest.approx(1 - 1 / steps)
+    with pytest.raises(InputError):
+        baseline_contract("dsrl", contract, SPEC)
+
+
+@pytest.mark.parametrize("kind", ["full-task", "full-task-masked"])
+def test_baseline_trains_on_whole_episodes_with_the_progress_reward(
+    tmp_path: Path, kind: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    torch.set_num_threads(1)
+    monkeypatch.setattr(
+        baselines, "BASELINE_LEARNER", {"updates_per_attempt": 4, "warmup_attempts": 1}
+    )
+    contract = write_contract(tmp_path)
+    config = TrainConfig(contracts=[str(contract)], budget_s=45.0, seed=0)
+    trainer = start_baseline_run(
+        kind, contract, config, tmp_path, "b1", session_factory=baseline_factory, spec=SPEC
+    )
+    trainer.run()
+    run = tmp_path / "b1"
+    name = json.loads((run / "baseline.json").read_text())["name"]
+    records = read_online_replay(run / "replay" / name)
+    assert len(records) >= 2  # one attempt per episode
+    for record in records:
+        steps = int(record.steps.sum())
+        # the residual was active for the whole episode: to the deadline, or to task completion
+        assert steps == 20 * 30 or (record.meta["progress"] == 1.0 and steps % 30 == 0)
+        assert record.rewards.sum() == pytest.approx(record.meta["progress"])
+        assert record.success == (record.meta["progress"] >= SUCCESS_PROGRESS)
+    assert trainer.networks[name].updates > 0
+    target = target_of_run(run, baseline_factory)
+    assert target.name == name
+    resumed = resume_baseline_run(tmp_path, "b1", 70.0, session_factory=baseline_factory)
+    resumed.run()
+    assert len(read_online_replay(run / "replay" / name)) > len(records)
+
+
+def test_full_task_residual_is_active_over_the_whole_episode() -> None:
+    contract = baseline_contract("full-task", make_contract(), SPEC)
+    session = progress_session()
+    session = with_baseline_programs(
+        Session(
+            session.spec, session.backend, session.base_policy, [contract], session.selector, {}, {}
+        )
+    )
+    from parts_cli.policy.residual import ResidualActor
+
+    actor = constant_actor(ResidualActor(session.residual_dims(contract)), 0.5)
+    from parts_cli.evaluation.episodes import EvalTarget
+
+    summary = run_target(EvalTarget("full_task_rl", session, {contract.name: actor}), [1000])
+    commands = np.array(session.backend.commands)  # type: ignore[attr-defined]
+    assert len(commands) == 20 * 30 and summary.episodes[0].attempts[0][0] == "full_task_rl"
+    assert np.all(
+        commands[:, 0] == pytest.approx(0.1 + 0.5 * 0.02)
+    )  # x: base 0.1 + B * u on every step

@@ -1,0 +1,134 @@
+"""`parts eval`: residuals really switched in, paired with the base, every field reported."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from eval_fakes import constant_actor, progress_session, trained_run
+
+from parts_cli.checkpoints import load_actor
+from parts_cli.errors import InputError
+from parts_cli.evaluation.episodes import EvalTarget, parse_seeds, run_target
+from parts_cli.evaluation.evaluate import evaluate_targets
+from parts_cli.evaluation.summary import EpisodeOutcome, PolicySummary
+from parts_cli.evaluation.targets import run_target as target_of_run
+from parts_cli.policy.residual import ResidualActor
+
+SEEDS = [1000, 1001, 1002, 1003, 1004, 1005]
+
+
+def _target(name: str, actors: dict[str, ResidualActor] | None) -> EvalTarget:
+    return EvalTarget(name, progress_session(), actors)
+
+
+def _actor(value: float | None) -> dict[str, ResidualActor]:
+    session = progress_session()
+    actor = ResidualActor(session.residual_dims(session.contracts[0]))
+    return {"toy_grasp": actor if value is None else constant_actor(actor, value)}
+
+
+def test_zero_residual_equals_base_and_fixed_residual_differs() -> None:
+    base = run_target(_target("base", None), SEEDS)
+    zero = run_target(_target("parts", _actor(None)), SEEDS)  # untrained actor: exactly zero
+    fixed = run_target(_target("parts", _actor(0.9)), SEEDS)  # opens the gripper: nothing held
+    assert zero.to_json() == base.to_json()
+    def episodes(summary: PolicySummary) -> list[dict[str, object]]:
+        return [{k: v for k, v in e.to_json().items() if k != "wall_s"} for e in summary.episodes]
+
+    assert episodes(zero) == episodes(base)
+    assert base.bottlenecks()["toy_grasp"].trials >= len(SEEDS)
+    assert fixed.to_json() != base.to_json()
+    assert (
+        fixed.bottlenecks()["toy_grasp"].successes == 0 < base.bottlenecks()["toy_grasp"].successes
+    )
+
+
+def test_json_and_report_contain_every_field(tmp_path: Path) -> None:
+    targets = [_target("base", None), _target("parts", _actor(-0.3))]
+    evaluation, paths = evaluate_targets(
+        targets, SEEDS[:3], tmp_path / "eval", json_path=tmp_path / "out.json"
+    )
+    data = json.loads((tmp_path / "out.json").read_text())
+    assert data == json.loads(paths["json"].read_text())
+    assert set(data) == {"task", "episodes", "seeds", "policies"}
+    assert (
+        data["episodes"] == 3
+        and data["seeds"] == SEEDS[:3]
+        and set(data["policies"]) == {"base", "parts"}
+    )
+    for policy in data["policies"].values():
+        assert set(policy) == {
+            "full_task_success", "full_task_success_ci95", "progress", "progress_ci95",
+            "per_stage", "mean_completion_s", "bottlenecks",
+        }  # fmt: skip
+        assert set(policy["per_stage"]) == {"grasp", "grasp_ci95"}
+        assert set(policy["bottlenecks"]["toy_grasp"]) == {
+            "attempts",
+            "success_rate",
+            "success_rate_ci95",
+        }
+        for key in ("full_task_success", "progress"):
+            low, high = policy[f"{key}_ci95"]
+            assert 0.0 <= low <= policy[key] <= high <= 1.0
+    report = paths["report"].read_text()
+    for text in (
+        "progress",
+        "full-task success",
+        "mean completion",
+        "stage: grasp",
+        "bottleneck: toy_grasp",
+        "results.png",
+    ):
+        assert text in report
+    assert paths["chart"].stat().st_size > 1000
+
+
+def test_mean_completion_only_over_successes_and_null_without() -> None:
+    def episode(seed: int, success: bool, completion: float | None) -> EpisodeOutcome:
+        return EpisodeOutcome(
+            seed, float(success), success, completion, {"grasp": (int(success), 1)}, []
+        )
+
+    summary = PolicySummary(
+        [episode(1, True, 10.0), episode(2, False, None), episode(3, True, 20.0)], []
+    )
+    assert summary.mean_completion_s == 15.0
+    assert PolicySummary([episode(1, False, None)], []).to_json()["mean_completion_s"] is None
+
+
+def test_trained_run_is_evaluated_with_its_checkpoint(tmp_path: Path) -> None:
+    run_dir = trained_run(tmp_path, budget_s=10.0)
+    target = target_of_run(run_dir, progress_session)
+    assert target.name == "parts_no_retrain" and target.checkpoint is not None
+    expected = load_actor(run_dir, "toy_grasp").state_dict()
+    loaded = target.actors["toy_grasp"].state_dict() if target.actors else {}
+    assert all((loaded[key] == value).all() for key, value in expected.items())
+
+
+def test_seed_parsing() -> None:
+    assert parse_seeds("1000-1003", 20, "lego_sort") == [1000, 1001, 1002, 1003]
+    assert parse_seeds("1000,1005", 20, "lego_sort") == [1000, 1005]
+    assert parse_seeds(None, 3, "lego_sort") == [1000, 1001, 1002]
+    for bad in ("5-9", "abc", "1003-1000", "1000,1000", "2000"):
+        with pytest.raises(InputError):
+            parse_seeds(bad, 20, "lego_sort")
+
+
+def test_video_writer_writes_a_readable_mp4(tmp_path: Path) -> None:
+    import cv2
+    import numpy as np
+
+    from parts_cli.evaluation.video import VideoWriter
+
+    writer = VideoWriter(tmp_path / "clip.mp4", 64, 32)
+    for index in range(10):
+        writer.write(np.full((32, 64, 3), index * 20, dtype=np.uint8))
+    path = writer.close()
+    capture = cv2.VideoCapture(str(path))
+    frames = 0
+    while capture.read()[0]:
+        frames += 1
+    capture.release()
+    assert frames == 10 and not list(tmp_path.glob(".tmp-*"))

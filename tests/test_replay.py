@@ -1,0 +1,78 @@
+"""Per-bottleneck replay: attempt files round-trip, half-written files are discarded, sampling."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from parts_cli.replay import AttemptRecord, ReplayBuffer, ReplayStore
+
+
+def record(n: int = 3, success: bool = True, seed: int = 0) -> AttemptRecord:
+    rng = np.random.default_rng(seed)
+    rewards = np.zeros((n, 4), dtype=np.float32)
+    if success:
+        rewards[-1, 1] = 1.0
+    done = np.zeros(n, dtype=np.float32)
+    done[-1] = 1.0
+    states = rng.normal(size=(n, 6)).astype(np.float32)
+    nominal = rng.normal(size=(n, 4, 5)).astype(np.float32)
+    return AttemptRecord(
+        contract="grasp",
+        states=states,
+        nominal=nominal,
+        residual=rng.uniform(-1, 1, size=(n, 4, 1)).astype(np.float32),
+        rewards=rewards,
+        steps=np.full(n, 2, dtype=np.int32),
+        done=done,
+        next_states=np.concatenate([states[1:], states[-1:]]),
+        next_nominal=np.concatenate([nominal[1:], nominal[-1:]]),
+        success=success,
+        source="verifier",
+        meta={"episode_seed": seed, "budget_spent_s": 1.5},
+    )
+
+
+def test_attempts_round_trip_in_order(tmp_path: Path) -> None:
+    store = ReplayStore(tmp_path / "grasp")
+    originals = [record(3, True, 0), record(5, False, 1)]
+    assert [store.write(r) for r in originals] == [0, 1]
+    loaded = ReplayStore(tmp_path / "grasp").load()
+    assert [r.attempt_id for r in loaded] == [0, 1]
+    for original, copy in zip(originals, loaded, strict=True):
+        for name in ("states", "nominal", "residual", "rewards", "steps", "done", "next_states"):
+            assert np.array_equal(getattr(original, name), getattr(copy, name))
+        assert (copy.success, copy.source, copy.meta) == (
+            original.success,
+            original.source,
+            original.meta,
+        )
+    assert loaded[0].local_reward == 1.0 and loaded[1].local_reward == 0.0
+
+
+def test_a_half_written_attempt_is_discarded_and_numbering_continues(tmp_path: Path) -> None:
+    store = ReplayStore(tmp_path)
+    store.write(record())
+    (tmp_path / ".tmp-000001-999.npz").write_bytes(
+        b"PK\x03\x04 truncated"
+    )  # a write cut by kill -9
+    reopened = ReplayStore(tmp_path)
+    assert len(reopened.load()) == 1
+    assert not list(tmp_path.glob(".tmp-*"))
+    assert reopened.write(record()) == 1
+
+
+def test_buffer_samples_whole_transitions_with_their_attempt_outcome() -> None:
+    buffer = ReplayBuffer()
+    buffer.add(record(3, True, 0))
+    buffer.add(record(2, False, 1))
+    assert buffer.transitions == 5 and buffer.successes() == 1
+    batch = buffer.sample(64, torch.Generator().manual_seed(0))
+    assert batch.state.shape == (64, 6) and batch.nominal.shape == (64, 4, 5)
+    assert batch.residual.shape == (64, 4, 1) and batch.rewards.shape == (64, 4)
+    # Rows of the successful attempt have success 1; a reward only sits on a terminal row.
+    rewarded = batch.rewards.sum(dim=1) > 0
+    assert torch.all(batch.done[rewarded] == 1) and torch.all(batch.success[rewarded] == 1)
+    assert set(batch.success.tolist()) == {0.0, 1.0}

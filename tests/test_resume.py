@@ -1,0 +1,139 @@
+"""Kill -9 and resume: a training run killed at random moments (many inside replay and
+checkpoint writes, which PARTS_FAULT_PAUSE slows down) resumes with every completed attempt
+present, no duplicate, no corrupt file, and the budget carried over."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rollout_fakes import write_contract
+
+from parts_cli.checkpoints import current_checkpoint, load_actor
+from parts_cli.replay import ReplayStore
+
+TESTS = Path(__file__).resolve().parent
+
+CHILD = """
+import sys
+sys.path.insert(0, {tests!r})
+from pathlib import Path
+from rollout_fakes import fake_session_factory
+from parts_cli.learner.online import TrainConfig
+from parts_cli.learner.train import resume_run, start_run
+
+root = Path({root!r})
+if sys.argv[1] == "start":
+    config = TrainConfig(contracts=[{contract!r}], budget_s={budget}, checkpoint_every=2)
+    trainer = start_run(config, root, "run", fake_session_factory)
+else:
+    trainer = resume_run(root, "run", None, fake_session_factory)
+def announce(status):
+    print("recorded", status.attempts, flush=True)
+trainer.on_progress = announce
+trainer.run()
+print("finished", flush=True)
+"""
+
+
+def attempt_files(run: Path) -> dict[str, str]:
+    """attempt file name -> sha256 of its content (every file must load)."""
+    store = ReplayStore(run / "replay" / "toy_grasp")
+    files = sorted((run / "replay" / "toy_grasp").glob("attempt_*.npz"))
+    store.load()  # raises on a corrupt file
+    return {path.name: hashlib.sha256(path.read_bytes()).hexdigest() for path in files}
+
+
+def temporaries(run: Path) -> int:
+    return sum(1 for path in run.rglob(".tmp-*"))
+
+
+def spawn(script: Path, mode: str) -> subprocess.Popen[str]:
+    env = {**os.environ, "PARTS_FAULT_PAUSE": "0.03"}
+    return subprocess.Popen(
+        [sys.executable, str(script), mode],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+
+
+def run_until_killed(script: Path, mode: str, delay: float) -> int:
+    """Start a child, SIGKILL it `delay` s after its first recorded attempt; the last id it announced."""
+    child = spawn(script, mode)
+    announced = 0
+    assert child.stdout is not None
+    line = (
+        child.stdout.readline()
+    )  # blocks until the first attempt is recorded (or the child exits)
+    if line.startswith("recorded"):
+        announced = int(line.split()[1])
+    time.sleep(delay)
+    os.kill(child.pid, signal.SIGKILL)
+    out, err = child.communicate()
+    for line in out.splitlines():
+        if line.startswith("recorded"):
+            announced = int(line.split()[1])
+    assert child.returncode in (-signal.SIGKILL, 0), err
+    return announced
+
+
+@pytest.mark.slow
+def test_sigkill_inside_writes_loses_nothing_and_resumes(tmp_path: Path) -> None:
+    root = tmp_path / "runs"
+    contract = write_contract(tmp_path)
+    script = tmp_path / "child.py"
+    script.write_text(
+        CHILD.format(tests=str(TESTS), root=str(root), contract=str(contract), budget=40.0)
+    )
+    run = root / "run"
+    rng = random.Random(0)
+    seen: dict[str, str] = {}
+    spent_before = 0.0
+    leftovers = 0
+    for round_index in range(4):
+        announced = run_until_killed(
+            script, "start" if round_index == 0 else "resume", rng.uniform(0.2, 1.0)
+        )
+        leftovers += temporaries(run)
+        files = attempt_files(run)
+        # Every attempt announced as recorded is there; nothing seen earlier vanished or changed.
+        assert len(files) >= announced
+        assert all(files.get(name) == digest for name, digest in seen.items())
+        assert len(set(files.values())) == len(files)  # no duplicate attempt
+        assert list(files) == [f"attempt_{i:06d}.npz" for i in range(len(files))]
+        seen = files
+        state = json.loads((run / "state.json").read_text())
+        assert state["spent_s"] >= spent_before  # the budget only ever grows
+        spent_before = state["spent_s"]
+        checkpoint = current_checkpoint(run)
+        if checkpoint is not None:
+            load_actor(run, "toy_grasp")  # the current checkpoint is always complete
+    assert leftovers > 0, "no kill landed inside a write; the test did not test what it says"
+
+    final = spawn(script, "resume")
+    out, err = final.communicate(timeout=300)
+    assert final.returncode == 0, err
+    assert "finished" in out
+    files = attempt_files(run)
+    assert all(files.get(name) == digest for name, digest in seen.items())
+    assert len(set(files.values())) == len(files)
+    state = json.loads((run / "state.json").read_text())
+    assert state["total_s"] == 40.0 and 40.0 - 1e-6 <= state["spent_s"] < 40.0 + 0.1
+    history = json.loads((run / "history.json").read_text())
+    assert history[-1]["end_reason"] == "budget"
+    spent = [
+        ReplayStore(run / "replay" / "toy_grasp").load()[i].meta["budget_spent_s"]
+        for i in range(len(files))
+    ]
+    assert np.all(np.diff(spent) > 0)  # budget carried over across the kills: never restarted

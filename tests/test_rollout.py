@@ -1,0 +1,253 @@
+"""The runtime loop on the fake grasp task: composition in the loop, guard, labels, resets, budget."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from rollout_fakes import CONTRACT, GRIPPER, HZ, FakeBackend, FakeBase, fake_session, make_contract
+
+from parts_cli.policy.residual import ResidualActor, ResidualDims
+from parts_cli.replay import AttemptRecord
+from parts_cli.rollout.loop import AttemptSummary, RolloutHooks, RolloutMode, Runtime
+from parts_cli.rollout.session import Session
+
+torch.set_num_threads(1)
+
+
+class LoggingBase(FakeBase):
+    """Remembers every chunk it returned, and at which backend step it was asked."""
+
+    def __init__(self, backend: FakeBackend) -> None:
+        super().__init__()
+        self.backend = backend
+        self.chunks: list[tuple[int, np.ndarray]] = []
+
+    def infer(self, obs, noise=None):  # type: ignore[no-untyped-def]
+        chunk = super().infer(obs, noise)
+        self.chunks.append((self.backend.steps, chunk.actions.copy()))
+        return chunk
+
+
+class Collector:
+    def __init__(self) -> None:
+        self.summaries: list[AttemptSummary] = []
+        self.records: list[AttemptRecord] = []
+
+    def __call__(self, summary: AttemptSummary, record: AttemptRecord | None) -> None:
+        self.summaries.append(summary)
+        if record is not None:
+            self.records.append(record)
+
+
+def run(session: Session, mode: RolloutMode = RolloutMode.train, seconds: float = 6.0, **hooks):  # type: ignore[no-untyped-def]
+    collector = Collector()
+    runtime = Runtime(
+        session.backend,
+        session.base_policy,
+        session.selector,
+        session.bottlenecks(hooks.pop("actors", None), exploration=hooks.pop("explore", False)),
+        mode,
+        RolloutHooks(on_attempt=collector, record=True, **hooks),
+        np.random.default_rng(0),
+        max_episode_s=seconds,
+    )
+    return runtime.run_episode(7), collector
+
+
+def constant_actor(value: float) -> ResidualActor:
+    dims = ResidualDims(
+        feature_dim=4, proprio_dim=6, chunk_size=4, action_dim=5, residual_dim=1, hidden=8
+    )
+    actor = ResidualActor(dims)
+    with torch.no_grad():
+        actor.head.bias.fill_(float(np.arctanh(value)))
+    return actor
+
+
+def executed_base_rows(base: LoggingBase) -> dict[int, np.ndarray]:
+    """Backend step index -> the base action planned for it (latest query wins)."""
+    rows: dict[int, np.ndarray] = {}
+    for step, actions in base.chunks:
+        for offset in range(base.execute_steps):
+            rows[step + offset] = actions[offset]
+    return rows
+
+
+def test_zero_residual_sends_the_base_actions_bit_for_bit() -> None:
+    session = fake_session()
+    base = session.base_policy = LoggingBase(session.backend)  # type: ignore[assignment,arg-type]
+    result, collector = run(session)
+    assert len(collector.summaries) >= 3
+    planned = executed_base_rows(base)
+    for step, command in enumerate(session.backend.commands):  # type: ignore[attr-defined]
+        assert command.astype(np.float32).tobytes() == planned[step].tobytes()
+    assert result.charged_s == len(session.backend.commands) / HZ  # type: ignore[attr-defined]
+
+
+def test_residual_moves_only_the_masked_coordinate_by_its_bound_and_starts_at_a_query() -> None:
+    session = fake_session()
+    base = session.base_policy = LoggingBase(session.backend)  # type: ignore[assignment,arg-type]
+    _, collector = run(session, actors={"toy_grasp": constant_actor(-0.5)})
+    planned = executed_base_rows(base)
+    query_steps = {step for step, _ in base.chunks}
+    moved = 0
+    for step, command in enumerate(session.backend.commands):  # type: ignore[attr-defined]
+        expected = planned[step].astype(np.float64)
+        assert np.array_equal(np.delete(command, GRIPPER), np.delete(expected, GRIPPER))
+        if command[GRIPPER] != expected[GRIPPER]:
+            moved += 1
+            assert (
+                abs(command[GRIPPER] - expected[GRIPPER] - (-0.25)) < 1e-6
+                or command[GRIPPER] == 0.0
+            )
+    assert moved > 0
+    for summary in collector.summaries:
+        assert round(summary.start_s * HZ) in query_steps  # every attempt began with a base query
+    for record in collector.records:
+        assert record.residual.shape[1:] == (4, 1)
+        assert np.allclose(record.residual, -0.5, atol=1e-6)
+
+
+def test_nan_from_the_actor_never_reaches_the_backend_and_fails_the_attempt() -> None:
+    session = fake_session()
+    actor = constant_actor(0.1)
+    with torch.no_grad():
+        actor.head.bias.fill_(float("nan"))
+    _, collector = run(session, actors={"toy_grasp": actor}, seconds=3.0)
+    commands = session.backend.commands  # type: ignore[attr-defined]
+    assert all(np.all(np.isfinite(c)) for c in commands)  # FakeBackend also asserts this per step
+    guarded = [s for s in collector.summaries if s.source == "guard"]
+    assert guarded and not any(s.success for s in guarded)
+    first = guarded[0]
+    entry_step = round(first.start_s * HZ)
+    assert first.steps == 1
+    assert np.array_equal(commands[entry_step], commands[entry_step - 1])  # the command was held
+
+
+def test_uncertain_verdicts_are_labelled_by_the_human() -> None:
+    success = {**CONTRACT["success"], "postcondition": "ee.z >= 50 cm", "uncertain": "brick.held"}
+    contract = make_contract(success=success, budget={"max_s": 0.5})
+    session = fake_session(contract)
+    _, collector = run(session, seconds=4.0)
+    labelled = [s for s in collector.summaries if s.verdict == "uncertain"]
+    assert labelled and all(s.source == "human" for s in labelled)
+    assert session.backend.human.labels == len(labelled)  # type: ignore[attr-defined]
+    assert all(s.success == bool(s.ground_truth) for s in labelled)
+
+
+def test_review_mode_asks_the_human_about_every_label_and_records_overrides() -> None:
+    backend = FakeBackend()
+    backend.human.wrong = True  # a reviewer who always disagrees
+    session = fake_session(make_contract(labels="review"), backend)
+    _, collector = run(session, seconds=4.0)
+    assert collector.summaries
+    assert backend.human.labels == len(collector.summaries)
+    for summary in collector.summaries:
+        assert summary.source == "override"
+        assert summary.success == (summary.verdict != "success")
+
+
+def test_training_resets_retry_then_restage_and_are_not_charged() -> None:
+    session = fake_session()
+    result, collector = run(session, seconds=6.0)
+    backend = session.backend
+    assert "open" in backend.primitives and backend.restages > 0  # type: ignore[attr-defined]
+    kinds = [e.kind for e in result.events]
+    assert kinds.count("entry") == len(collector.summaries) == kinds.count("verdict")
+    assert "reset" in kinds
+    assert result.charged_s == backend.steps / HZ  # type: ignore[attr-defined]
+
+
+def test_eval_mode_hands_back_to_the_base_without_resets() -> None:
+    session = fake_session()
+    result, collector = run(session, RolloutMode.eval, seconds=6.0)
+    backend = session.backend
+    assert collector.summaries  # the grasp was attempted
+    assert backend.primitives == [] and backend.restages == 0  # type: ignore[attr-defined]
+    assert "reset" not in [e.kind for e in result.events]
+
+
+def test_records_hold_chunk_transitions_with_rewards_summing_to_the_label() -> None:
+    session = fake_session()
+    _, collector = run(session, seconds=10.0, explore=True)
+    assert any(r.success for r in collector.records) and any(
+        not r.success for r in collector.records
+    )
+    for record in collector.records:
+        n = record.transitions
+        assert record.rewards.shape == (n, 4) and record.steps.shape == (n,)
+        assert record.local_reward == float(record.success)
+        assert record.done.tolist() == [0.0] * (n - 1) + [1.0]
+        assert np.array_equal(record.next_states[:-1], record.states[1:])
+        assert record.steps[:-1].tolist() == [2] * (n - 1)  # E = 2 rows ran per chunk
+        assert np.all(np.abs(record.residual) <= 1.0)
+
+
+class Budget:
+    def __init__(self, total: float) -> None:
+        self.total, self.spent = total, 0.0
+
+    @property
+    def exhausted(self) -> bool:
+        return self.spent >= self.total
+
+    def charge(self, seconds: float) -> None:
+        self.spent += seconds
+
+
+def test_budget_ends_the_episode_and_abandons_the_attempt_in_progress() -> None:
+    session = fake_session()
+    budget = Budget(0.5)  # the base reaches the entry at ~0.13 s; the attempt needs longer
+    result, collector = run(session, seconds=10.0, budget=budget)
+    assert result.end_reason == "budget"
+    assert abs(budget.spent - 0.5) < 1.0 / HZ
+    assert collector.summaries == []  # the unfinished attempt was never recorded
+
+
+def carry_contract():  # type: ignore[no-untyped-def]
+    """A second bottleneck of the fake task: while carrying, correct the height (right.z)."""
+    return make_contract(
+        name="toy_carry",
+        entry={"when": "gripper.opening <= 0.6 and ee.z >= 5 cm", "frames": 1},
+        action={"mask": ["right.z"], "bounds": {"right.z": 0.01}},
+        success={"postcondition": "ee.z >= 7 cm", "hold_s": 0.1},
+        budget={"max_s": 1.0},
+        reset={"retry_in_place": False, "fallback": "restage"},
+        compose={"recurs": True},
+    )
+
+
+def two_contract_session() -> Session:
+    from parts_cli.programs.compose import TaskSelector
+    from parts_cli.programs.reset import ContractReset
+    from parts_cli.programs.selector import ContractSelector
+    from parts_cli.programs.verifier import ContractVerifier
+    from rollout_fakes import SPEC
+
+    session = fake_session()
+    carry = carry_contract()
+    contracts = [session.contracts[0], carry]
+    selectors = {c.name: ContractSelector(c, SPEC) for c in contracts}
+    session.contracts = contracts
+    session.selector = TaskSelector(contracts, selectors)
+    session.verifiers[carry.name] = ContractVerifier(carry, SPEC)
+    session.resets[carry.name] = ContractReset(carry, SPEC)
+    return session
+
+
+def test_several_contracts_each_get_their_own_attempts_and_masks() -> None:
+    session = two_contract_session()
+    base = session.base_policy = LoggingBase(session.backend)  # type: ignore[assignment,arg-type]
+    actors = {"toy_grasp": constant_actor(-0.2), "toy_carry": constant_actor(0.5)}
+    result, collector = run(session, RolloutMode.eval, seconds=4.0, actors=actors)
+    names = [s.contract for s in collector.summaries]
+    assert "toy_grasp" in names and "toy_carry" in names
+    planned = executed_base_rows(base)
+    for step, command in enumerate(session.backend.commands):  # type: ignore[attr-defined]
+        expected = planned[step].astype(np.float64)
+        changed = {i for i in range(5) if command[i] != expected[i]}
+        assert changed <= {GRIPPER} or changed <= {2}  # one contract's mask at a time
+    records = {r.contract for r in collector.records}
+    assert records == {"toy_grasp", "toy_carry"}
+    carry = [r for r in collector.records if r.contract == "toy_carry"][0]
+    assert carry.residual.shape[1:] == (4, 1)

@@ -1,0 +1,122 @@
+"""`parts train` / `parts dry-run`: the run folder, stopping, resuming, budgets, bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from rollout_fakes import fake_session, fake_session_factory, make_contract, write_contract
+from typer.testing import CliRunner
+
+from parts_cli.checkpoints import current_checkpoint, load_actor
+from parts_cli.cli.app import app
+from parts_cli.learner.metrics import read_metrics
+from parts_cli.learner.online import TrainConfig
+from parts_cli.learner.train import resume_run, start_run
+from parts_cli.replay import ReplayStore
+from parts_cli.rollout.dry_run import dry_run
+from parts_cli.runs import parse_duration
+
+torch.set_num_threads(1)
+runner = CliRunner()
+
+
+def new_run(tmp_path: Path, budget_s: float = 8.0):  # type: ignore[no-untyped-def]
+    config = TrainConfig(
+        contracts=[str(write_contract(tmp_path))], budget_s=budget_s, checkpoint_every=3
+    )
+    return start_run(config, tmp_path / "runs", "r1", fake_session_factory)
+
+
+def test_a_run_folder_describes_itself(tmp_path: Path) -> None:
+    trainer = new_run(tmp_path)
+    status = trainer.run()
+    run = tmp_path / "runs" / "r1"
+    assert status.end_reason == "budget" and status.attempts > 3 and status.updates > 0
+    assert (tmp_path / "runs" / "latest").resolve() == run.resolve()
+    assert TrainConfig.model_validate_json((run / "config.json").read_text()).budget_s == 8.0
+    assert (run / "contracts" / "toy_grasp.yaml").exists() and (
+        run / "contracts" / "toy_grasp.json"
+    ).exists()
+    assert len(ReplayStore(run / "replay" / "toy_grasp")) == status.attempts
+    assert len(read_metrics(run)) == status.attempts
+    assert list((run / "tb").glob("events.out.tfevents.*"))
+    assert (run / "learning_curve.png").stat().st_size > 1000
+    checkpoint = current_checkpoint(run)
+    assert (
+        checkpoint is not None
+        and json.loads((checkpoint / "toy_grasp" / "config.json").read_text())["attempts"]
+        == status.attempts
+    )
+    assert load_actor(run, "toy_grasp").dims.chunk_size == 4
+    state = json.loads((run / "state.json").read_text())
+    assert state["total_s"] == 8.0 and state["spent_s"] == pytest.approx(8.0, abs=1e-6)
+    [phase] = json.loads((run / "history.json").read_text())
+    assert phase["kind"] == "online" and phase["attempts"] == status.attempts
+
+
+def test_stop_request_ends_after_the_current_attempt_with_everything_saved(tmp_path: Path) -> None:
+    trainer = new_run(tmp_path, budget_s=60.0)
+    trainer.stop_requested = lambda: trainer.status.attempts >= 4
+    status = trainer.run()
+    run = tmp_path / "runs" / "r1"
+    assert status.end_reason == "stopped" and status.attempts == 4
+    assert len(ReplayStore(run / "replay" / "toy_grasp")) == 4
+    assert json.loads((run / "history.json").read_text())[-1]["end_reason"] == "stopped"
+    # resume keeps the total budget and continues numbering the attempts
+    resumed = resume_run(tmp_path / "runs", None, None, fake_session_factory)
+    assert resumed.ledger.total_s == 60.0 and resumed.ledger.spent_s == pytest.approx(
+        status.budget_spent_s
+    )
+    assert resumed.status.attempts == 4
+    resumed.stop_requested = lambda: resumed.status.attempts >= 6
+    assert resumed.run().attempts == 6
+    assert [r.attempt_id for r in ReplayStore(run / "replay" / "toy_grasp").load()] == list(
+        range(6)
+    )
+    assert [p["id"] for p in json.loads((run / "history.json").read_text())] == [1, 2]
+
+
+def test_resume_with_a_new_budget_sets_the_total(tmp_path: Path) -> None:
+    new_run(tmp_path, budget_s=4.0).run()
+    trainer = resume_run(tmp_path / "runs", "r1", 10.0, fake_session_factory)
+    assert trainer.ledger.total_s == 10.0
+    trainer.run()
+    state = json.loads((tmp_path / "runs" / "r1" / "state.json").read_text())
+    assert state["spent_s"] == pytest.approx(10.0, abs=1e-6)
+
+
+def test_cli_rejects_bad_input_with_exit_2(tmp_path: Path) -> None:
+    new_run(tmp_path, budget_s=4.0).run()
+    runs = str(tmp_path / "runs")
+    below = runner.invoke(app, ["train", "--resume", "r1", "--runs-dir", runs, "--budget", "2s"])
+    assert below.exit_code == 2 and "--budget" in below.output and "already spent" in below.output
+    assert json.loads((tmp_path / "runs" / "r1" / "state.json").read_text())["total_s"] == 4.0
+    assert runner.invoke(app, ["train"]).exit_code == 2
+    bad = runner.invoke(app, ["train", "--contract", "c.yaml", "--budget", "soon"])
+    assert bad.exit_code == 2 and "--budget" in bad.output
+    taken = runner.invoke(app, ["train", "--contract", "c.yaml", "--run", "r1", "--runs-dir", runs])
+    assert taken.exit_code == 2 and "exists" in taken.output
+    both = runner.invoke(app, ["train", "--resume", "--contract", "c.yaml", "--runs-dir", runs])
+    assert both.exit_code == 2
+    missing = runner.invoke(app, ["train", "--resume", "--runs-dir", str(tmp_path / "none")])
+    assert missing.exit_code == 2 and "Traceback" not in missing.output
+
+
+def test_durations() -> None:
+    assert parse_duration("20m") == 1200.0 and parse_duration("90s") == 90.0
+    assert parse_duration("1.5h") == 5400.0 and parse_duration("45") == 45.0
+
+
+def test_dry_run_compares_the_verifier_with_ground_truth() -> None:
+    report = dry_run(fake_session(), episodes=2, max_episode_s=6.0)
+    matrix = report.confusion["toy_grasp"]
+    assert matrix.true_positive > 0 and matrix.true_negative > 0
+    assert len(report.episodes) == 2 and report.episodes[0].events[0].kind == "entry"
+    never = dry_run(
+        fake_session(make_contract(entry={"when": "ee.z >= 50 cm"})), episodes=1, max_episode_s=2.0
+    )
+    assert any("never fired" in flag for flag in never.flags)
+    json.dumps(report.to_json())
