@@ -31,7 +31,7 @@ from parts_cli.errors import InputError
 
 FORMAT = "parts-demos/1"
 ARRAYS = ("policy_input", "actions", "proprio", "time", "phase")
-DEFAULT_IMPERFECT_RATE = 0.1  # deliberately misaligned approaches, so recoveries are demonstrated
+DEFAULT_IMPERFECT_RATE = 0.2  # deliberately misaligned approaches, so recoveries are demonstrated
 
 
 @dataclass
@@ -87,7 +87,9 @@ def _resolve_seeds(episodes: int, seeds: Sequence[int] | None) -> list[int]:
 
     if seeds is None:
         if not 1 <= episodes <= len(SEED_RANGES["demonstrations"]):
-            raise InputError(f"--episodes: {episodes} is not in 1..{len(SEED_RANGES['demonstrations'])}")
+            raise InputError(
+                f"--episodes: {episodes} is not in 1..{len(SEED_RANGES['demonstrations'])}"
+            )
         return list(SEED_RANGES["demonstrations"][:episodes])
     chosen = [int(s) if isinstance(s, np.integer) else s for s in seeds]
     if not chosen:
@@ -110,6 +112,7 @@ def demos(
     brick_size: str = "demo",
     *,
     imperfect_rate: float = DEFAULT_IMPERFECT_RATE,
+    deadline_s: float | None = None,
     overwrite: bool = False,
     on_episode: Callable[[dict[str, Any]], None] | None = None,
 ) -> dict[str, Any]:
@@ -117,6 +120,7 @@ def demos(
 
     `seeds` (demonstration range 0..999) overrides `episodes`. `brick_size` is `demo`
     (large bricks, what the SFT base is trained on) or `test` (for the control recipe).
+    `deadline_s` shortens episodes (tests); `on_episode` receives each episode's summary.
     """
     from parts_cli.backends.sim import SimBackend, SimConfig, policy_input
     from parts_cli.backends.sim.demonstrator import DemoConfig, Demonstrator, Phase
@@ -130,7 +134,12 @@ def demos(
     if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
         raise InputError(f"{out}: exists and is not empty (choose another --out or pass overwrite)")
     chosen = _resolve_seeds(episodes, seeds)
-    backend = SimBackend("lego_sort", SimConfig(brick_size=brick_size, evidence=False))  # type: ignore[arg-type]
+    sim_config = SimConfig(brick_size=brick_size, evidence=False)  # type: ignore[arg-type]
+    if deadline_s is not None:
+        if not 0 < deadline_s <= sim_config.deadline_s:
+            raise InputError(f"deadline {deadline_s} s is not in (0, {sim_config.deadline_s}]")
+        sim_config = sim_config.model_copy(update={"deadline_s": float(deadline_s)})
+    backend = SimBackend("lego_sort", sim_config)
     config = DemoConfig(imperfect_rate=imperfect_rate)
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
@@ -149,9 +158,14 @@ def demos(
             "format": FORMAT,
             "task": "lego_sort",
             "control_hz": backend.spec.control_hz,
+            "deadline_s": backend.config.deadline_s,
             "action_names": backend.spec.action_names(),
             "policy_input_layout": policy_input.layout(backend.spec.arms),
-            "proprio_layout": [f"{a}.{n}" for a in backend.spec.arms for n in ("ee.x", "ee.y", "ee.z", "ee.yaw", "gripper.command", "gripper.gap")],
+            "proprio_layout": [
+                f"{a}.{n}"
+                for a in backend.spec.arms
+                for n in ("ee.x", "ee.y", "ee.z", "ee.yaw", "gripper.command", "gripper.gap")
+            ],
             "brick_size": brick_size,
             "brick_widths": list(backend.config.brick_widths()),
             "seeds": chosen,
@@ -183,7 +197,9 @@ def read_meta(folder: Path) -> dict[str, Any]:
     try:
         meta = json.loads(path.read_text())
     except json.JSONDecodeError as error:
-        raise InputError(f"{path}:{error.lineno}:{error.colno}: invalid JSON ({error.msg})") from None
+        raise InputError(
+            f"{path}:{error.lineno}:{error.colno}: invalid JSON ({error.msg})"
+        ) from None
     if meta.get("format") != FORMAT:
         raise InputError(f"{path}: format {meta.get('format')!r} is not {FORMAT!r}")
     return dict(meta)

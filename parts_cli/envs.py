@@ -28,6 +28,7 @@ from parts_cli.backends.sim import SimBackend, SimConfig  # noqa: E402
 from parts_cli.backends.sim.seeds import SEED_RANGES  # noqa: E402
 
 LEGO_SORT_ID = "parts/LegoSort-v0"
+OBS_BOUND = 10.0  # every entry is a position (m), an angle (rad) or a fraction: far inside this
 
 
 class LegoSortEnv(gymnasium.Env[dict[str, np.ndarray], np.ndarray]):
@@ -54,10 +55,12 @@ class LegoSortEnv(gymnasium.Env[dict[str, np.ndarray], np.ndarray]):
         )
         obs = self.backend.reset(0)
         assert obs.policy_input is not None
-        self.observation_space = spaces.Dict(
+        self.observation_space = spaces.Dict(  # type: ignore[assignment]
             {
-                "policy_input": spaces.Box(-np.inf, np.inf, obs.policy_input.shape, np.float32),
-                "proprio": spaces.Box(-np.inf, np.inf, obs.proprio.shape, np.float32),
+                "policy_input": spaces.Box(
+                    -OBS_BOUND, OBS_BOUND, obs.policy_input.shape, np.float32
+                ),
+                "proprio": spaces.Box(-OBS_BOUND, OBS_BOUND, obs.proprio.shape, np.float32),
             }
         )
 
@@ -66,24 +69,40 @@ class LegoSortEnv(gymnasium.Env[dict[str, np.ndarray], np.ndarray]):
         return {"policy_input": obs.policy_input, "proprio": obs.proprio}
 
     def _info(self, obs: Observation) -> dict[str, Any]:
-        return {"time": obs.time, "sorted": int(self.backend.tracker.sorted_now.sum()), "seed": self.backend.seed}
+        return {
+            "time": obs.time,
+            "sorted": int(self.backend.tracker.sorted_now.sum()),
+            "seed": self.backend.seed,
+        }
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         super().reset(seed=seed)
         training = SEED_RANGES["training"]
-        episode_seed = seed if seed is not None else int(self.np_random.integers(training.start, training.stop))
+        episode_seed = (
+            seed
+            if seed is not None
+            else int(self.np_random.integers(training.start, training.stop))
+        )
         obs = self.backend.reset(episode_seed)
         return self._observation(obs), self._info(obs)
 
-    def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+    def step(
+        self, action: np.ndarray
+    ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         before = int(self.backend.tracker.sorted_now.sum())
         obs = self.backend.step(np.asarray(action, dtype=np.float64))
         after = int(self.backend.tracker.sorted_now.sum())
         terminated = self.backend.tracker.completion_s is not None
         truncated = self.backend.data.time >= self.backend.config.deadline_s - 1e-9
-        return self._observation(obs), float(after - before), terminated, truncated and not terminated, self._info(obs)
+        return (
+            self._observation(obs),
+            float(after - before),
+            terminated,
+            truncated and not terminated,
+            self._info(obs),
+        )
 
     def render(self) -> np.ndarray | None:  # type: ignore[override]
         if self.render_mode != "rgb_array":
@@ -98,7 +117,9 @@ class LegoSortEnv(gymnasium.Env[dict[str, np.ndarray], np.ndarray]):
 def register() -> None:
     """Register the sim tasks' ids with Gymnasium (idempotent)."""
     if LEGO_SORT_ID not in gymnasium.registry:
-        gymnasium.register(id=LEGO_SORT_ID, entry_point="parts_cli.envs:LegoSortEnv", max_episode_steps=4500)
+        gymnasium.register(
+            id=LEGO_SORT_ID, entry_point="parts_cli.envs:LegoSortEnv", max_episode_steps=4500
+        )
 
 
 register()

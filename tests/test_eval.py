@@ -34,6 +34,7 @@ def test_zero_residual_equals_base_and_fixed_residual_differs() -> None:
     zero = run_target(_target("parts", _actor(None)), SEEDS)  # untrained actor: exactly zero
     fixed = run_target(_target("parts", _actor(0.9)), SEEDS)  # opens the gripper: nothing held
     assert zero.to_json() == base.to_json()
+
     def episodes(summary: PolicySummary) -> list[dict[str, object]]:
         return [{k: v for k, v in e.to_json().items() if k != "wall_s"} for e in summary.episodes]
 
@@ -132,3 +133,38 @@ def test_video_writer_writes_a_readable_mp4(tmp_path: Path) -> None:
         frames += 1
     capture.release()
     assert frames == 10 and not list(tmp_path.glob(".tmp-*"))
+
+
+@pytest.mark.slow
+def test_cli_base_only_on_the_sim(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from typer.testing import CliRunner
+
+    from parts_cli.cli.app import app
+    from parts_cli.policy.base import SHIPPED_CHECKPOINT
+
+    if not (SHIPPED_CHECKPOINT / "config.json").is_file():
+        pytest.skip("no shipped base policy yet")
+    repo = Path(__file__).resolve().parent.parent
+    out = tmp_path / "base.json"
+    args = ["eval", "--base-only", "--task", "lego_sort", "--seeds", "1000", "--json", str(out)]
+    args += [
+        "--contract",
+        str(repo / "contracts" / "lego_grasp.yaml"),
+        "--out",
+        str(tmp_path / "eval"),
+        "--video",
+    ]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    data = json.loads(out.read_text())
+    assert (
+        data["task"] == "lego_sort"
+        and data["seeds"] == [1000]
+        and list(data["policies"]) == ["base"]
+    )
+    base = data["policies"]["base"]
+    assert set(base["per_stage"]) >= {"approach", "grasp", "transport", "place"}
+    assert base["bottlenecks"]["lego_grasp"]["attempts"] > 0
+    assert (tmp_path / "eval" / "videos" / "base_seed1000.mp4").stat().st_size > 10_000
+    bad = CliRunner().invoke(app, ["eval", "--base-only", "--task", "lego_sort", "--seeds", "5"])
+    assert bad.exit_code == 2 and "evaluation range" in bad.output

@@ -23,7 +23,9 @@ MARGIN = 0.25  # trained local success must beat the zero residual's by this muc
 
 @pytest.mark.slow
 def test_trained_residual_beats_the_untrained_one_on_held_out_seeds(tmp_path: Path) -> None:
-    config = TrainConfig(contracts=[str(write_contract(tmp_path))], budget_s=100.0, checkpoint_every=50)
+    config = TrainConfig(
+        contracts=[str(write_contract(tmp_path))], budget_s=100.0, checkpoint_every=50
+    )
     trainer = start_run(config, tmp_path / "runs", "learn", fake_session_factory)
     trainer.run()
     actor = trainer.networks["toy_grasp"].actor.eval()
@@ -31,5 +33,8 @@ def test_trained_residual_beats_the_untrained_one_on_held_out_seeds(tmp_path: Pa
     trained = evaluate_local(fake_session(), {"toy_grasp": actor}, attempts=40)["toy_grasp"]
     assert untrained.attempts >= 40 and trained.attempts >= 40
     assert 0.3 < untrained.success_rate < 0.8  # the fake's base fails on narrow bricks
-    assert trained.success_rate >= untrained.success_rate + MARGIN, (untrained.success_rate, trained.success_rate)
+    assert trained.success_rate >= untrained.success_rate + MARGIN, (
+        untrained.success_rate,
+        trained.success_rate,
+    )
     assert trained.true_success_rate >= untrained.true_success_rate + MARGIN

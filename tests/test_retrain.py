@@ -141,11 +141,11 @@ def test_bad_input_is_refused_and_nothing_is_overwritten(run_dir: Path, tmp_path
         )
     # a checkpoint of another contract
     config = current_checkpoint(run) / "toy_grasp" / "config.json"  # type: ignore[operator]
-    data = json.loads(config.read_text())
-    config.write_text(json.dumps({**data, "contract": "other"}))
+    original = config.read_bytes()
+    config.write_text(json.dumps({**json.loads(original), "contract": "other"}))
     with pytest.raises(InputError, match="another contract"):
         retrain(run, RetrainConfig(rho=0.2, updates=5, candidates=1))
-    config.write_text(json.dumps(data))
+    config.write_bytes(original)
     # an older run format
     (run / "contracts" / "order.json").rename(run / "order.json.bak")
     with pytest.raises(InputError, match="not a run folder"):
@@ -168,7 +168,9 @@ def test_a_run_without_successes_is_refused(run_dir: Path, tmp_path: Path) -> No
     assert not (run / "retrain").exists() or not any((run / "retrain").iterdir())
 
 
-def test_cli_retrain_best_and_bad_rho(run_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_cli_retrain_best_and_bad_rho(
+    run_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     from typer.testing import CliRunner
 
     from parts_cli.cli.app import app

@@ -218,16 +218,18 @@ def carry_contract():  # type: ignore[no-untyped-def]
 
 
 def two_contract_session() -> Session:
+    from rollout_fakes import SPEC
+
     from parts_cli.programs.compose import TaskSelector
+    from parts_cli.programs.interfaces import Selector
     from parts_cli.programs.reset import ContractReset
     from parts_cli.programs.selector import ContractSelector
     from parts_cli.programs.verifier import ContractVerifier
-    from rollout_fakes import SPEC
 
     session = fake_session()
     carry = carry_contract()
     contracts = [session.contracts[0], carry]
-    selectors = {c.name: ContractSelector(c, SPEC) for c in contracts}
+    selectors: dict[str, Selector] = {c.name: ContractSelector(c, SPEC) for c in contracts}
     session.contracts = contracts
     session.selector = TaskSelector(contracts, selectors)
     session.verifiers[carry.name] = ContractVerifier(carry, SPEC)

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any, cast
 
 import typer
 from pydantic import ValidationError
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
+from parts_cli.backends.protocol import Backend, TaskReport
 from parts_cli.cli.common import console, handle_errors
 from parts_cli.errors import InputError, Problem
 
@@ -26,21 +27,27 @@ TaskOption = Annotated[str, typer.Option("--task", help="Task name.")]
 @handle_errors
 def demos_command(
     out: Annotated[Path, typer.Option("--out", help="Folder to write the demonstrations to.")],
-    episodes: Annotated[int, typer.Option("--episodes", min=1, help="Episodes to record.")] = 40,
+    episodes: Annotated[int, typer.Option("--episodes", help="Episodes to record.")] = 50,
     brick_size: Annotated[
-        str, typer.Option("--brick-size", help="`demo` (large) or `test` (small) bricks.")
+        str, typer.Option("--brick-size", help="`demo` (large bricks) or `test` (the small ones).")
     ] = "demo",
-    task: TaskOption = "lego_sort",
-    seed: Annotated[
-        int | None,
-        typer.Option("--seed", help="First episode seed (default: the task's demo range)."),
-    ] = None,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace a non-empty --out.")
+    ] = False,
 ) -> None:
-    """Record scripted demonstrations in the sim (one .npz per episode + meta.json)."""
-    from parts_cli.policy.base_demos import record
+    """Record scripted lego_sort demonstrations in the sim (one .npz per episode + meta.json)."""
+    from parts_cli.demos import demos
 
-    summary = record(out=out, episodes=episodes, brick_size=brick_size, task=task, seed=seed)
-    console.print(f"[green]wrote[/] {summary}")
+    def report(summary: dict[str, Any]) -> None:
+        console.print(
+            f"seed {summary['seed']}: {summary['steps']} steps, progress {summary['progress']:.2f}",
+            highlight=False,
+        )
+
+    meta = demos(
+        out, episodes=episodes, brick_size=brick_size, overwrite=overwrite, on_episode=report
+    )
+    console.print(f"[green]wrote[/] {len(meta['episodes'])} episodes to {out}")
 
 
 @base_app.command("train")
@@ -139,13 +146,77 @@ def info_command(
         "features z": str(policy.feature_dim),
         "flow steps K": str(config.network.flow_steps),
         "parameters": f"{sum(p.numel() for p in policy.net.parameters()):,}",
-        "demonstrations": f"{config.training.get('demo_episodes')} episodes, bricks {config.training.get('demo_brick_sizes')}",
+        "demonstrations": f"{config.training.get('demo_episodes')} episodes, {config.training.get('demo_brick_size')} bricks {config.training.get('demo_brick_widths')}",
         "trained": f"{config.training.get('steps')} steps, {config.training.get('train_seconds')} s",
         "inference": f"{time_inference(policy):.2f} ms per chunk (median, batch 1, CPU)",
     }
     for key, value in rows.items():
         table.add_row(key, str(value))
     console.print(table)
+
+
+def _parse_seeds(text: str) -> list[int]:
+    """`1000-1019` or `1000,1003,1007`."""
+    try:
+        if "-" in text:
+            first, last = (int(part) for part in text.split("-", 1))
+            return list(range(first, last + 1))
+        return [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise InputError(f"--seeds: {text!r} is not a range `A-B` or a list `A,B,C`") from None
+
+
+@base_app.command("eval")
+@handle_errors
+def eval_command(
+    checkpoint: Annotated[
+        Path | None, typer.Argument(help="Checkpoint folder (default: the shipped one).")
+    ] = None,
+    seeds: Annotated[
+        str, typer.Option("--seeds", help="Evaluation seeds, `A-B` or `A,B`.")
+    ] = "1000-1019",
+    brick_size: Annotated[
+        str, typer.Option("--brick-size", help="`test` or `demo` bricks.")
+    ] = "test",
+    json_path: Annotated[
+        Path | None, typer.Option("--json", help="Write the summary as JSON.")
+    ] = None,
+) -> None:
+    """Full-task episodes of the base policy alone in the sim, measured from ground truth."""
+    import json
+
+    from parts_cli.backends.sim import SimBackend, SimConfig
+    from parts_cli.backends.sim.seeds import check_seeds
+    from parts_cli.policy.base import load_base_policy
+    from parts_cli.policy.base_eval import evaluate_base
+    from parts_cli.tasks import get_task_spec
+
+    if brick_size not in ("demo", "test"):
+        raise InputError(f"--brick-size: {brick_size!r} is not `demo` or `test`")
+    seed_list = check_seeds(_parse_seeds(seeds), "evaluation")
+    policy = load_base_policy(checkpoint, get_task_spec("lego_sort"))
+    config = SimConfig.model_validate({"brick_size": brick_size, "evidence": False})
+
+    def report(seed: int, episode: TaskReport) -> None:
+        stages = "  ".join(f"{k} {s}/{t}" for k, (s, t) in episode.stages.items())
+        console.print(f"seed {seed}: progress {episode.progress:.2f}  {stages}", highlight=False)
+
+    def make_backend() -> Backend:
+        return cast(Backend, SimBackend("lego_sort", config))
+
+    summary = evaluate_base(make_backend, policy, seed_list, report)
+    table = Table(title=f"base policy, {len(seed_list)} episodes, {brick_size} bricks")
+    table.add_column("measure")
+    table.add_column("value", justify="right")
+    table.add_row("progress", f"{summary.progress:.3f}")
+    table.add_row("full-task success", f"{summary.success_rate:.2f}")
+    for stage, (successes, trials) in summary.stages.items():
+        rate = summary.stage_rate(stage)
+        table.add_row(stage, f"{rate:.3f} ({successes}/{trials})" if rate is not None else "-")
+    table.add_row("inference", f"{summary.to_json()['infer_ms_median']:.2f} ms/chunk (median)")
+    console.print(table)
+    if json_path is not None:
+        json_path.write_text(json.dumps(summary.to_json(), indent=2) + "\n")
 
 
 def register(app: typer.Typer) -> None:

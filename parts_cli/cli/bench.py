@@ -1,9 +1,99 @@
-"""CLI commands of this area (filled in by its owner)."""
+"""`parts bench ...`: performance figures (a benchmark, not a timed test)."""
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import typer
+from rich.table import Table
+
+from parts_cli.cli.common import console, handle_errors
+from parts_cli.errors import InputError
+
+bench_app = typer.Typer(help="Measure how fast the sim and the runtime run.", no_args_is_help=True)
+
+
+@bench_app.command("sim")
+@handle_errors
+def bench_sim(
+    steps: int = typer.Option(1500, "--steps", help="Control steps of the benchmark trajectory."),
+    repeats: int = typer.Option(3, "--repeats", help="Timed repeats; the best one is reported."),
+    json_path: Path | None = typer.Option(
+        None, "--json", help="Also write the figures to this JSON file."
+    ),
+) -> None:
+    """Bare mj_step rate, env control steps/s, their ratio, wrist-evidence cost per frame."""
+    from parts_cli.backends.sim.bench import measure_sim
+
+    if steps < 30:
+        raise InputError(f"--steps: {steps} is too few (at least 30)")
+    if repeats < 1:
+        raise InputError(f"--repeats: {repeats} must be >= 1")
+    result = measure_sim(steps=steps, repeats=repeats)
+    table = Table(title=f"parts bench sim (lego_sort, {steps} control steps, best of {repeats})")
+    table.add_column("measure")
+    table.add_column("value", justify="right")
+    rows = [
+        ("bare mj_step (physics steps/s)", f"{result.physics_steps_per_s:,.0f}"),
+        (
+            "bare mj_step (control steps/s, 16 substeps)",
+            f"{result.physics_control_steps_per_s:,.0f}",
+        ),
+        ("env control steps/s, no rendering", f"{result.env_steps_per_s:,.0f}"),
+        ("env / bare physics ratio", f"{result.env_to_physics_ratio:.2f}"),
+        ("backend overhead per control step", f"{result.overhead_us_per_step:,.0f} us"),
+        ("wrist evidence per frame (render + OpenCV)", f"{result.evidence_ms_per_frame:.2f} ms"),
+        ("wrist render alone per frame", f"{result.render_ms_per_frame:.2f} ms"),
+        ("env control steps/s, evidence at 10 Hz", f"{result.env_steps_per_s_with_evidence:,.0f}"),
+    ]
+    for name, value in rows:
+        table.add_row(name, value)
+    console.print(table)
+    if json_path is not None:
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = json_path.with_suffix(json_path.suffix + ".tmp")
+        tmp.write_text(json.dumps(result.to_json(), indent=2))
+        tmp.replace(json_path)
+
+
+@bench_app.command("scripted")
+@handle_errors
+def bench_scripted(
+    episodes: int = typer.Option(10, "--episodes", help="Full-task episodes per configuration."),
+    first_seed: int = typer.Option(1000, "--first-seed", help="First evaluation seed."),
+    offset: float = typer.Option(
+        -0.2, "--offset", help="Closing correction (openness) of the third row."
+    ),
+) -> None:
+    """Calibration: scripted runs with the shifted closure, the correct one, and a closing correction."""
+    from parts_cli.backends.sim.calibration import STAGES, scripted_rates
+    from parts_cli.backends.sim.seeds import check_seeds
+
+    if not 1 <= episodes <= 1000:
+        raise InputError(f"--episodes: {episodes} is not in 1..1000")
+    if not -0.5 <= offset <= 0.5:
+        raise InputError(f"--offset: {offset} is outside the residual's bound of 0.5")
+    seeds = check_seeds(
+        list(range(first_seed, first_seed + episodes)), "evaluation", "--first-seed"
+    )
+    table = Table(title=f"scripted lego_sort on test bricks, seeds {seeds[0]}-{seeds[-1]}")
+    for column in ("closing command", *STAGES, "P(place | grasp)", "progress"):
+        table.add_column(column, justify="right")
+    runs = (("demo brick (shifted)", "demo", 0.0), ("test brick (correct)", "true", 0.0),
+            (f"demo brick {offset:+.2f} while closing", "demo", offset))  # fmt: skip
+    for label, closure, closing_offset in runs:
+        rates = scripted_rates(seeds, closure=closure, closing_offset=closing_offset)
+        cells = [
+            f"{rates.rate(stage):.3f} ({rates.stage_counts[stage][0]}/{rates.stage_counts[stage][1]})"
+            for stage in STAGES
+        ]
+        table.add_row(
+            label, *cells, f"{rates.transport_and_place():.3f}", f"{rates.mean_progress():.3f}"
+        )
+    console.print(table)
 
 
 def register(app: typer.Typer) -> None:
-    """Add this module's commands to the `parts` app."""
+    """Add `parts bench` to the `parts` app."""
+    app.add_typer(bench_app, name="bench")

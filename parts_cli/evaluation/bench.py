@@ -64,10 +64,11 @@ class BenchConfig(BaseModel):
 
 
 Stage = Callable[[str], None]
+SessionFactory = Callable[..., Any]  # open_session's signature (tests pass a fake task's)
 
 
 def train_parts(
-    root: Path, config: BenchConfig, seed: int, stage: Stage
+    root: Path, config: BenchConfig, seed: int, stage: Stage, factory: SessionFactory
 ) -> tuple[Path, Path | None]:
     """PARTS (half online, retrain, redeploy) and, forked at the retrain point, the no-retrain ablation."""
     from parts_cli.learner.online import TrainConfig
@@ -77,56 +78,76 @@ def train_parts(
     half = config.budget_s / 2
     train_config = TrainConfig(contracts=[config.contract], seed=seed, budget_s=half)
     stage(f"seed {seed}: parts, online phase 1 ({half / 60:.1f} min of budget)")
-    start_run(train_config, root, f"parts_s{seed}").run()
+    start_run(train_config, root, f"parts_s{seed}", session_factory=factory).run()
     parts = root / f"parts_s{seed}"
     ablation = None
     if "parts_no_retrain" in config.methods:
         ablation = root / f"parts_no_retrain_s{seed}"
         shutil.copytree(parts, ablation, symlinks=True)
     stage(f"seed {seed}: parts, retraining (rho {config.rho})")
-    result = retrain(
-        parts,
-        RetrainConfig(rho=config.rho, updates=config.retrain_updates, candidates=config.candidates),
+    settings = RetrainConfig(
+        rho=config.rho, updates=config.retrain_updates, candidates=config.candidates
     )
+    result = retrain(parts, settings)
     select_candidate(result, result.best())
     stage(f"seed {seed}: parts, online phase 2 (redeployed)")
-    resume_run(root, parts.name, config.budget_s).run()
+    resume_run(root, parts.name, config.budget_s, session_factory=factory).run()
     if ablation is not None:
         stage(f"seed {seed}: parts_no_retrain, online to the full budget")
-        resume_run(root, ablation.name, config.budget_s).run()
+        resume_run(root, ablation.name, config.budget_s, session_factory=factory).run()
     return parts, ablation
 
 
-def train_baseline(root: Path, config: BenchConfig, seed: int, kind: str, stage: Stage) -> Path:
+def baseline_factory(factory: SessionFactory) -> SessionFactory:
+    """Sessions of a baseline's synthetic contract with the baseline's programs."""
+    from parts_cli.baselines import with_baseline_programs
+
+    def build(*args: Any, **kwargs: Any) -> Any:
+        kwargs.pop("program_paths", None)
+        return with_baseline_programs(factory(*args, **kwargs))
+
+    return build
+
+
+def train_baseline(
+    root: Path, config: BenchConfig, seed: int, kind: str, stage: Stage, factory: SessionFactory
+) -> Path:
     from parts_cli.baselines import BASELINES, start_baseline_run
     from parts_cli.learner.online import TrainConfig
 
     name = f"{BASELINES[kind]}_s{seed}"
     stage(f"seed {seed}: {BASELINES[kind]} ({config.budget_s / 60:.1f} min of full-task episodes)")
     train_config = TrainConfig(contracts=[config.contract], seed=seed, budget_s=config.budget_s)
-    start_baseline_run(kind, Path(config.contract), train_config, root, name).run()
+    contract = Path(config.contract)
+    start_baseline_run(kind, contract, train_config, root, name, baseline_factory(factory)).run()
     return root / name
 
 
-def bench_seed(root: Path, config: BenchConfig, seed: int, stage: Stage) -> list[Path]:
+def bench_seed(
+    root: Path, config: BenchConfig, seed: int, stage: Stage, factory: SessionFactory
+) -> list[Path]:
     """Train every method of one training seed; the run folders, in POLICIES order."""
     runs: list[Path] = []
     if "parts" in config.methods:
-        parts, ablation = train_parts(root, config, seed, stage)
+        parts, ablation = train_parts(root, config, seed, stage, factory)
         runs += [parts] + ([ablation] if ablation is not None else [])
     for kind, name in (("full-task", "full_task_rl"), ("full-task-masked", "full_task_rl_masked")):
         if name in config.methods:
-            runs.append(train_baseline(root, config, seed, kind, stage))
+            runs.append(train_baseline(root, config, seed, kind, stage, factory))
     return runs
 
 
 def run_bench(
-    folder: Path, config: BenchConfig, stage: Stage = lambda text: None
+    folder: Path,
+    config: BenchConfig,
+    stage: Stage = lambda text: None,
+    factory: SessionFactory | None = None,
 ) -> dict[str, Any]:
     """The whole comparison; writes bench.json, bench.md and bench.png into `folder`."""
     from parts_cli.evaluation.targets import base_target, run_target
     from parts_cli.rollout.session import open_session
 
+    factory = factory or open_session
     started = time.perf_counter()
     folder.mkdir(parents=True, exist_ok=True)
     write_json(folder / "bench_config.json", config.model_dump())
@@ -135,15 +156,14 @@ def run_bench(
     base_summary = None
     for seed in range(config.train_seeds):
         seed_start = time.perf_counter()
-        runs = bench_seed(folder, config, seed, stage)
+        runs = bench_seed(folder, config, seed, stage, factory)
         timings[f"train_s{seed}"] = time.perf_counter() - seed_start
-        targets: list[EvalTarget] = [run_target(run_dir) for run_dir in runs]
+        targets: list[EvalTarget] = [run_target(run_dir, factory) for run_dir in runs]
         if base_summary is None:
-            session = open_session([Path(config.contract)], "sim", None, 0)
+            session = factory([Path(config.contract)], "sim", None, 0)
             targets.insert(0, base_target(session))
-        stage(
-            f"seed {seed}: evaluating {', '.join(t.name for t in targets)} on {len(config.eval_seeds)} seeds"
-        )
+        names = ", ".join(t.name for t in targets)
+        stage(f"seed {seed}: evaluating {names} on {len(config.eval_seeds)} seeds")
         eval_start = time.perf_counter()
         evaluation, _ = evaluate_targets(targets, config.eval_seeds, folder / f"eval_s{seed}")
         timings[f"eval_s{seed}"] = time.perf_counter() - eval_start

@@ -89,6 +89,17 @@ class TrainStatus:
         )
 
 
+def learner_records(
+    run_dir: Path, contract: str, online: list[AttemptRecord]
+) -> list[AttemptRecord]:
+    """What the learner trains on: after a retraining (redeploy), the curated replay D~_k plus
+    the attempts recorded since; otherwise every online attempt of the run."""
+    from parts_cli.learner.retrain import redeploy_records
+
+    redeployed = redeploy_records(run_dir, contract)
+    return online if redeployed is None else redeployed
+
+
 class OnlineTrainer:
     """One online phase of a run folder (new or resumed)."""
 
@@ -99,17 +110,18 @@ class OnlineTrainer:
         self.run_dir, self.config, self.session, self.ledger = run_dir, config, session, ledger
         self.contracts = {contract.name: contract for contract in session.contracts}
         self.stores = {name: ReplayStore(run_dir / "replay" / name) for name in self.contracts}
+        recorded = {name: store.load() for name, store in self.stores.items()}
         self.buffers = {name: ReplayBuffer() for name in self.contracts}
-        for name, store in self.stores.items():
-            for record in store.load():
+        for name in self.contracts:
+            for record in learner_records(run_dir, name, recorded[name]):
                 self.buffers[name].add(record)
         self.networks, self.dims = self._networks()
         history = read_json(run_dir / "history.json") if (run_dir / "history.json").exists() else []
         self.phase_id = len(history) + 1
         self.generator = torch.Generator().manual_seed(config.seed * 7919 + self.phase_id)
         self.metrics = MetricsLog(run_dir)
-        attempts = sum(len(buffer.attempts) for buffer in self.buffers.values())
-        successes = sum(buffer.successes() for buffer in self.buffers.values())
+        attempts = sum(len(records) for records in recorded.values())
+        successes = sum(record.success for records in recorded.values() for record in records)
         self.status = TrainStatus(run_dir, ledger.total_s, ledger.spent_s, attempts, successes)
         self.status.updates = sum(nets.updates for nets in self.networks.values())
         self.stop_requested: Callable[[], bool] = lambda: False
@@ -223,7 +235,8 @@ class OnlineTrainer:
         save_checkpoint(self.run_dir, label, self.networks, self.dims, info)
 
     def all_records(self) -> list[AttemptRecord]:
+        """Every online attempt of the run (all phases), in budget order."""
         return sorted(
-            (record for buffer in self.buffers.values() for record in buffer.attempts),
+            (record for store in self.stores.values() for record in store.load()),
             key=lambda record: float(record.meta.get("budget_spent_s", 0.0)),
         )

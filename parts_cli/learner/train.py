@@ -41,7 +41,6 @@ def start_run(
         [Path(p) for p in config.contracts], config.backend, config.base_policy, config.seed
     )
     run_dir = create_run(runs_root, name)
-    write_json(run_dir / "config.json", config.model_dump(mode="json"))
     for path, contract in zip(config.contracts, session.contracts, strict=True):
         (run_dir / "contracts").mkdir(exist_ok=True)
         shutil.copyfile(path, run_dir / "contracts" / f"{contract.name}.yaml")
@@ -56,6 +55,8 @@ def start_run(
         copy_to(run_dir)
     ledger = BudgetLedger(run_dir / "state.json", config.budget_s)
     ledger.save()
+    # config.json last: a folder without it (killed while being set up) is not a run.
+    write_json(run_dir / "config.json", config.model_dump(mode="json"))
     return OnlineTrainer(run_dir, config, session, ledger)
 
 

@@ -27,7 +27,7 @@ from safetensors.torch import load_file, save_file
 from parts_cli.backends.protocol import Observation
 from parts_cli.catalogue import TaskSpec
 from parts_cli.errors import InputError, Problem
-from parts_cli.policy.base_data import action_offset, observation_vector
+from parts_cli.policy.base_data import ChunkCodec, action_offset, observation_vector
 from parts_cli.policy.base_model import FlowPolicyConfig, FlowPolicyNet
 from parts_cli.policy.protocol import BaseChunk
 
@@ -66,16 +66,30 @@ class BasePolicyConfig(BaseModel):
     )
     observation_mean: list[float] = Field(description="Per-coordinate mean of the network input.")
     observation_std: list[float] = Field(description="Per-coordinate std of the network input.")
-    action_mean: list[float] = Field(
-        description="Per-coordinate mean of the (relative) chunk actions."
+    observation_fine_gain: float = Field(
+        default=0.0, description="Gain of the symlog fine channel of the input (0: none)."
     )
-    action_std: list[float] = Field(
-        description="Per-coordinate std of the (relative) chunk actions."
+    action_scale: list[float] = Field(
+        description="Per-coordinate symlog scale of the relative chunk (0: linear)."
     )
+    action_mean: list[float] = Field(description="Per-coordinate mean of the compressed chunk.")
+    action_std: list[float] = Field(description="Per-coordinate std of the compressed chunk.")
     network: FlowPolicyConfig = Field(description="Network sizes, C and the Euler steps K.")
     training: dict[str, Any] = Field(
         default_factory=dict, description="How the checkpoint was made."
     )
+
+
+def codec_of(config: BasePolicyConfig) -> ChunkCodec:
+    """The checkpoint's normalisation, as the codec training used."""
+
+    def array(values: list[float]) -> np.ndarray:
+        return np.asarray(values, dtype=np.float32)
+
+    return ChunkCodec(
+        array(config.observation_mean), array(config.observation_std), config.observation_fine_gain,
+        array(config.action_scale), array(config.action_mean), array(config.action_std),
+    )  # fmt: skip
 
 
 class FlowBasePolicy:
@@ -92,10 +106,7 @@ class FlowBasePolicy:
         self.execute_steps = config.execute_steps  # E
         self.feature_dim = config.network.feature_dim  # Z
         self.action_dim = config.network.action_dim  # A
-        self._obs_mean = torch.tensor(config.observation_mean)
-        self._obs_std = torch.tensor(config.observation_std)
-        self._act_mean = np.asarray(config.action_mean, dtype=np.float32)
-        self._act_std = np.asarray(config.action_std, dtype=np.float32)
+        self.codec = codec_of(config)
         self._low = np.asarray(config.action_low, dtype=np.float32)
         self._high = np.asarray(config.action_high, dtype=np.float32)
         self._seed = seed
@@ -127,14 +138,12 @@ class FlowBasePolicy:
                 f"the base policy's ({self.config.policy_input_dim},), ({self.config.proprio_dim},)"
             )
         raw = observation_vector(obs.policy_input, obs.proprio, self.config.use_proprio)
+        observation = torch.from_numpy(self.codec.encode_observation(raw))[None]
         with torch.inference_mode():
-            observation = (
-                torch.as_tensor(raw, dtype=torch.float32)[None] - self._obs_mean
-            ) / self._obs_std
             chunk, features = self.net.sample(
                 observation, torch.as_tensor(noise, dtype=torch.float32)[None]
             )
-        actions = chunk[0].numpy() * self._act_std + self._act_mean
+        actions = self.codec.decode_chunk(chunk[0].numpy())  # (C, A) relative
         actions = (
             actions
             + action_offset(obs.proprio, self.config.relative_axes, self.action_dim)[None, :]

@@ -207,3 +207,79 @@ def normalisation(values: np.ndarray, min_std: float = 1e-3) -> tuple[np.ndarray
     return flat.mean(axis=0).astype(np.float32), np.maximum(flat.std(axis=0), min_std).astype(
         np.float32
     )
+
+
+def symlog(values: np.ndarray) -> np.ndarray:
+    """sign(x) log(1 + |x|): fine near zero, compressed far from it (as DreamerV3 encodes inputs)."""
+    return np.sign(values) * np.log1p(np.abs(values))
+
+
+def symexp(values: np.ndarray) -> np.ndarray:
+    return np.sign(values) * np.expm1(np.abs(values))
+
+
+@dataclass
+class ChunkCodec:
+    """Raw observations and relative chunks <-> the network's normalised space.
+
+    Observation: o_net = [(o - mean) / std, symlog(fine_gain * o / std)]: the second half
+    resolves millimetres near zero (a target straight below the fingers), which plain
+    z-scores of metre-scale inputs blur. Chunk: each relative coordinate k is first
+    compressed, y = symlog(a_k / scale_k) (scale_k = 0: left linear), then z-scored.
+    """
+
+    observation_mean: np.ndarray  # (O',)
+    observation_std: np.ndarray  # (O',)
+    fine_gain: float  # 0: no fine channel
+    action_scale: np.ndarray  # (A,) symlog scale per coordinate, 0 = linear
+    action_mean: np.ndarray  # (A,) of the compressed chunk
+    action_std: np.ndarray  # (A,)
+
+    def encode_observation(self, raw: np.ndarray) -> np.ndarray:
+        """(..., O') raw -> (..., O' or 2 O') network input."""
+        coarse = (raw - self.observation_mean) / self.observation_std
+        if self.fine_gain <= 0:
+            return coarse.astype(np.float32)
+        fine = symlog(self.fine_gain * raw / self.observation_std)
+        return np.concatenate([coarse, fine], axis=-1).astype(np.float32)
+
+    def compress(self, chunk: np.ndarray) -> np.ndarray:
+        """(..., A) relative actions -> compressed (not yet normalised)."""
+        scaled = np.where(
+            self.action_scale > 0,
+            chunk / np.where(self.action_scale > 0, self.action_scale, 1.0),
+            chunk,
+        )
+        return np.where(self.action_scale > 0, symlog(scaled), chunk)
+
+    def encode_chunk(self, chunk: np.ndarray) -> np.ndarray:
+        return ((self.compress(chunk) - self.action_mean) / self.action_std).astype(np.float32)
+
+    def decode_chunk(self, normalised: np.ndarray) -> np.ndarray:
+        """(..., A) network output -> relative actions."""
+        compressed = normalised * self.action_std + self.action_mean
+        return np.where(
+            self.action_scale > 0, symexp(compressed) * self.action_scale, compressed
+        ).astype(np.float32)
+
+
+def fit_codec(
+    observations: np.ndarray,
+    chunks: np.ndarray,
+    relative_axes: list[tuple[int, int]],
+    fine_gain: float,
+    fine_fraction: float,
+) -> ChunkCodec:
+    """Statistics from the training pairs; relative coordinates get a symlog scale of `fine_fraction` x std."""
+    obs_mean, obs_std = normalisation(observations)
+    _, raw_std = normalisation(chunks)
+    scale = np.zeros(chunks.shape[-1], dtype=np.float32)
+    if fine_fraction > 0:
+        for action_index, _ in relative_axes:
+            scale[action_index] = fine_fraction * raw_std[action_index]
+    codec = ChunkCodec(
+        obs_mean, obs_std, fine_gain, scale, np.zeros_like(scale), np.ones_like(scale)
+    )
+    act_mean, act_std = normalisation(codec.compress(chunks))
+    codec.action_mean, codec.action_std = act_mean, act_std
+    return codec

@@ -17,7 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from parts_cli.catalogue import TaskSpec
 from parts_cli.errors import InputError, Problem
 from parts_cli.policy.base import BasePolicyConfig
-from parts_cli.policy.base_data import DemoSet, chunk_pairs, normalisation
+from parts_cli.policy.base_data import DemoSet, chunk_pairs, fit_codec
 from parts_cli.policy.base_model import FlowPolicyConfig, FlowPolicyNet
 
 
@@ -48,6 +48,14 @@ class BaseTrainConfig(BaseModel):
     relative_position: bool = Field(
         default=True,
         description="Express x, y, z, yaw chunks relative to the current end-effector pose.",
+    )
+    fine_gain: float = Field(
+        default=20.0, ge=0, description="Gain of the input's symlog fine channel (0: off)."
+    )
+    fine_fraction: float = Field(
+        default=0.05,
+        ge=0,
+        description="Symlog scale of relative chunk coordinates, x their std (0: linear).",
     )
     seed: int = Field(default=0, description="Seed of initialisation, batching and flow noise.")
     threads: int = Field(default=2, ge=1, description="torch CPU threads while training.")
@@ -124,10 +132,9 @@ def train_base_policy(
     torch.manual_seed(config.seed)
     relative_axes = relative_axes_for(spec, config.relative_position)
     observations, chunks = chunk_pairs(demos, config.chunk_size, config.use_proprio, relative_axes)
-    obs_mean, obs_std = normalisation(observations)
-    act_mean, act_std = normalisation(chunks)
-    obs_tensor = torch.from_numpy((observations - obs_mean) / obs_std)  # (N, O)
-    chunk_tensor = torch.from_numpy((chunks - act_mean) / act_std)  # (N, C, A)
+    codec = fit_codec(observations, chunks, relative_axes, config.fine_gain, config.fine_fraction)
+    obs_tensor = torch.from_numpy(codec.encode_observation(observations))  # (N, O_net)
+    chunk_tensor = torch.from_numpy(codec.encode_chunk(chunks))  # (N, C, A)
     network = FlowPolicyConfig(
         observation_dim=obs_tensor.shape[1],
         action_dim=chunk_tensor.shape[2],
@@ -151,10 +158,12 @@ def train_base_policy(
         use_proprio=config.use_proprio,
         relative_axes=relative_axes,
         observation_layout=demos.meta.get("policy_input_layout", demos.meta.get("layout")),
-        observation_mean=obs_mean.tolist(),
-        observation_std=obs_std.tolist(),
-        action_mean=act_mean.tolist(),
-        action_std=act_std.tolist(),
+        observation_mean=codec.observation_mean.tolist(),
+        observation_std=codec.observation_std.tolist(),
+        observation_fine_gain=codec.fine_gain,
+        action_scale=codec.action_scale.tolist(),
+        action_mean=codec.action_mean.tolist(),
+        action_std=codec.action_std.tolist(),
         network=network,
         training={
             "recipe": config.model_dump(),
@@ -162,7 +171,8 @@ def train_base_policy(
             "demo_episodes": len(demos.episodes),
             "demo_steps": demos.steps,
             "demo_seeds": demos.meta.get("seeds"),
-            "demo_brick_sizes": demos.meta.get("brick_sizes", demos.meta.get("brick_size")),
+            "demo_brick_size": demos.meta.get("brick_size"),
+            "demo_brick_widths": demos.meta.get("brick_widths"),
             "steps": steps_done,
             "final_flow_loss": final_loss,
             "train_seconds": round(elapsed, 1),

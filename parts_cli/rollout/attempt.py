@@ -86,9 +86,11 @@ class ExplorationNoise:
 
         eps_0 ~ N(0, sigma);   eps_j = rho * eps_{j-1} + sqrt(1 - rho^2) * N(0, sigma)
 
-    Each draw is added to every row of the chunk (a chunk is one action of the chunk-level
-    MDP; white noise per row would average out in a lagging gripper). rho (the contract's
-    `learner.exploration_correlation`) keeps the offset similar over an attempt's chunks.
+    Each draw is added to every row of its chunk: white noise per control step would
+    average out in a lagging actuator such as a gripper, and an attempt would never try a
+    consistently different correction. rho = exp(-chunk duration / tau), with tau the
+    contract's `learner.exploration_correlation_s`, so the offset stays similar for about
+    tau seconds of an attempt (tau = 0: independent chunks).
     """
 
     def __init__(self, sigma: float, rho: float, dim: int, rng: np.random.Generator) -> None:
@@ -122,6 +124,7 @@ class Attempt:
     start_time: float
     max_steps: int
     rng: np.random.Generator
+    chunk_s: float  # robot seconds between base queries: E / control rate
     steps: int = 0
     transitions: list[_Transition] = field(default_factory=list)
     failed_by_guard: bool = False
@@ -129,7 +132,8 @@ class Attempt:
     def __post_init__(self) -> None:
         layout = self.bottleneck.layout
         self.smoother = ResidualSmoother(layout.smoothing, layout.residual_dim)
-        rho = self.bottleneck.contract.learner.exploration_correlation
+        tau = self.bottleneck.contract.learner.exploration_correlation_s
+        rho = float(np.exp(-self.chunk_s / tau)) if tau > 0 else 0.0
         self.noise = ExplorationNoise(
             self.bottleneck.exploration_std, rho, layout.residual_dim, self.rng
         )

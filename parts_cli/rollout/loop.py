@@ -193,6 +193,7 @@ class Runtime:
             start_time=episode.elapsed,
             max_steps=bottleneck.max_steps(self.backend.spec.control_hz),
             rng=self.rng,
+            chunk_s=self.base.execute_steps * self.dt,
         )
         episode.chunk = None  # re-query: the attempt starts at a fresh base chunk
         episode.event("entry", name)

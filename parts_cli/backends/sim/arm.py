@@ -11,6 +11,9 @@ ee x, y, z, yaw, gripper command, finger gap.
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+
 import mujoco
 import numpy as np
 
@@ -26,6 +29,18 @@ ACTION_HIGH = np.array([0.6, 0.6, 0.6, np.pi, 1.0])
 def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
     """Wrap to [-pi, pi)."""
     return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
+
+
+@dataclass
+class ArmReading:
+    """Every arm's measured state at one instant (read once per control step)."""
+
+    ee: np.ndarray  # (n_arms, 3) fingertip centres
+    yaw: np.ndarray  # (n_arms,)
+    gap: np.ndarray  # (n_arms,) pad gap (m)
+    opening: np.ndarray  # (n_arms,) gap / max_gap
+    force: np.ndarray  # (n_arms,) mean finger force (N)
+    command: np.ndarray  # (n_arms, 5) last clipped command
 
 
 class ArmController:
@@ -46,6 +61,10 @@ class ArmController:
         gripper = config.gripper
         self.step_limit = np.array([gripper.max_speed] * 3 + [gripper.max_yaw_rate]) / CONTROL_HZ
         self.max_gap = gripper.max_gap
+        self._low, self._high = ACTION_LOW.tolist(), ACTION_HIGH.tolist()
+        self._limit = self.step_limit.tolist()
+        self._mocap = self.mocap.tolist()
+        self._actuators = self.actuators.tolist()
 
     def home(self, data: mujoco.MjData, openness: float = 1.0) -> None:
         """Put every arm at its home pose, gripper at `openness`, hand on its target."""
@@ -69,20 +88,32 @@ class ArmController:
         data.ctrl[handles.actuators] = openness * self.max_gap / 2
 
     def apply(self, data: mujoco.MjData, action: np.ndarray) -> None:
-        """Clip `action` (n_arms * 5,), advance the targets one control step, set finger targets."""
-        command = np.clip(action.reshape(-1, ACTION_PER_ARM), ACTION_LOW, ACTION_HIGH)
-        self.command[:] = command
-        delta = command[:, :4] - self.target
-        delta[:, 3] = wrap_angle(delta[:, 3])
-        self.target += np.clip(delta, -self.step_limit, self.step_limit)
-        self.target[:, 3] = wrap_angle(self.target[:, 3])
-        half_yaw = self.target[:, 3] / 2
-        data.mocap_pos[self.mocap] = self.target[:, :3]
-        quat = np.zeros((len(self.names), 4))
-        quat[:, 0] = np.cos(half_yaw)
-        quat[:, 3] = np.sin(half_yaw)
-        data.mocap_quat[self.mocap] = quat
-        data.ctrl[self.actuators] = (command[:, 4:5] * self.max_gap / 2).repeat(2, axis=1)
+        """Clip `action` (n_arms * 5,), advance the targets one control step, set finger targets.
+
+        Plain-float arithmetic: a handful of numbers per arm is faster without numpy calls.
+        """
+        values = action.tolist()
+        low, high, limit = self._low, self._high, self._limit
+        for k in range(len(self.names)):
+            command = [
+                min(max(v, lo), hi)
+                for v, lo, hi in zip(values[5 * k : 5 * k + 5], low, high, strict=True)
+            ]
+            target = self.target[k].tolist()
+            for i in range(3):
+                target[i] += min(max(command[i] - target[i], -limit[i]), limit[i])
+            turn = (command[3] - target[3] + math.pi) % (2 * math.pi) - math.pi
+            yaw = (target[3] + min(max(turn, -limit[3]), limit[3]) + math.pi) % (
+                2 * math.pi
+            ) - math.pi
+            target[3] = yaw
+            self.command[k] = command
+            self.target[k] = target
+            data.mocap_pos[self._mocap[k]] = target[:3]
+            data.mocap_quat[self._mocap[k]] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+            finger = command[4] * self.max_gap / 2
+            data.ctrl[self._actuators[k][0]] = finger
+            data.ctrl[self._actuators[k][1]] = finger
 
     def ee_pos(self, data: mujoco.MjData) -> np.ndarray:
         """(n_arms, 3) fingertip-centre positions."""
@@ -101,11 +132,23 @@ class ArmController:
         """(n_arms,) mean absolute finger actuator force (N)."""
         return np.abs(data.actuator_force[self.actuators]).mean(axis=1)
 
-    def proprio(self, data: mujoco.MjData) -> np.ndarray:
-        """(n_arms * 6,) float32: per arm ee x, y, z, yaw, gripper command, finger gap."""
-        out = np.empty((len(self.names), PROPRIO_PER_ARM), dtype=np.float32)
-        out[:, :3] = self.ee_pos(data)
-        out[:, 3] = self.ee_yaw(data)
-        out[:, 4] = self.command[:, 4]
-        out[:, 5] = self.gap(data)
-        return out.reshape(-1)
+    def read(self, data: mujoco.MjData) -> ArmReading:
+        gap = self.gap(data)
+        return ArmReading(
+            ee=self.ee_pos(data),
+            yaw=self.ee_yaw(data),
+            gap=gap,
+            opening=gap / self.max_gap,
+            force=self.grip_force(data),
+            command=self.command.copy(),
+        )
+
+
+def proprio(reading: ArmReading) -> np.ndarray:
+    """(n_arms * 6,) float32: per arm ee x, y, z, yaw, gripper command, finger gap."""
+    out = np.empty((len(reading.yaw), PROPRIO_PER_ARM), dtype=np.float32)
+    out[:, :3] = reading.ee
+    out[:, 3] = reading.yaw
+    out[:, 4] = reading.command[:, 4]
+    out[:, 5] = reading.gap
+    return out.reshape(-1)

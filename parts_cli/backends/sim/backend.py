@@ -15,7 +15,7 @@ import numpy as np
 
 from parts_cli.backends.protocol import MotionResult, Observation, TaskReport
 from parts_cli.backends.sim import policy_input
-from parts_cli.backends.sim.arm import ACTION_PER_ARM, ArmController
+from parts_cli.backends.sim.arm import ACTION_PER_ARM, ArmController, proprio
 from parts_cli.backends.sim.bricks import (
     HELD_LIFT,
     BrickState,
@@ -37,11 +37,16 @@ from parts_cli.tasks import get_task_spec
 
 SIM_TASKS = ("lego_sort",)
 MAX_SEED = 2**31 - 1
+STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
 
 
 def check_seed(seed: object, where: str = "seed") -> int:
     """A seed must be an integer in [0, 2**31); anything else is an input error."""
-    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or not 0 <= int(seed) <= MAX_SEED:
+    if (
+        isinstance(seed, bool)
+        or not isinstance(seed, int | np.integer)
+        or not 0 <= int(seed) <= MAX_SEED
+    ):
         raise InputError(f"{where}: impossible seed {seed!r} (an integer in 0..{MAX_SEED})")
     return int(seed)
 
@@ -59,7 +64,9 @@ class SimBackend:
     ) -> None:
         self.spec: TaskSpec = get_task_spec(task)
         if task not in SIM_TASKS:
-            raise InputError(f"task {task!r} has no sim scene yet (sim tasks: {', '.join(SIM_TASKS)})")
+            raise InputError(
+                f"task {task!r} has no sim scene yet (sim tasks: {', '.join(SIM_TASKS)})"
+            )
         self.config = (config or SimConfig()).model_copy(update={"arms": self.spec.arms})
         self.scene: Scene = build_scene(self.config)
         self.model = self.scene.model
@@ -74,10 +81,13 @@ class SimBackend:
         self._base_inertia = self.model.body_inertia[self.scene.brick_bodies].copy()
         self._clock0 = 0.0
         self._steps = 0
+        self._saved = np.empty(mujoco.mj_stateSize(self.model, STATE_SPEC))
+        self.instabilities = 0  # numerical blow-ups recovered from (see _recover_instability)
         self.seed = 0
         self.layout: Layout = sample_layout(0, self.config, self.scene.brick_widths)
         self.tracker = LegoTracker(colour=self.layout.colour, deadline_s=self.config.deadline_s)
         self.state: BrickState = brick_state(self.scene, self.data, self.config.bricks.height, 2)
+        self.reading = self.arms.read(self.data)
         self.human = SimulatedHuman(self, error_rate=human_error_rate, seed=human_seed)
 
     # -- protocol ---------------------------------------------------------------------------
@@ -91,7 +101,9 @@ class SimBackend:
     def _start_episode(self, seed: int) -> None:
         mujoco.mj_resetData(self.model, self.data)
         self.layout = sample_layout(seed, self.config, self.scene.brick_widths)
-        apply_layout(self.scene, self.data, self.layout, self.config.bricks.height, self._base_inertia)
+        apply_layout(
+            self.scene, self.data, self.layout, self.config.bricks.height, self._base_inertia
+        )
         self.arms.home(self.data)
         mujoco.mj_forward(self.model, self.data)
         self.tracker = LegoTracker(colour=self.layout.colour, deadline_s=self.config.deadline_s)
@@ -104,21 +116,43 @@ class SimBackend:
         """One control period with `action` (A,) in the task's action order."""
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (self.action_dim,):
-            raise InputError(f"action has shape {action.shape}, the task expects ({self.action_dim},)")
+            raise InputError(
+                f"action has shape {action.shape}, the task expects ({self.action_dim},)"
+            )
         if not np.all(np.isfinite(action)):
             action = self.arms.command.reshape(-1).copy()  # hold the last command
         self.arms.apply(self.data, action)
+        mujoco.mj_getState(self.model, self.data, self._saved, STATE_SPEC)
         mujoco.mj_step(self.model, self.data, nstep=SUBSTEPS)
+        if self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number:
+            self._recover_instability()
         self._steps += 1
         self.refresh_state()
         return self.observe()
 
+    def _recover_instability(self) -> None:
+        """MuJoCo reset the state after a numerical blow-up: go back one step, bricks at rest."""
+        self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number = 0
+        mujoco.mj_setState(self.model, self.data, self._saved, STATE_SPEC)
+        for address in self.scene.brick_qvel:
+            self.data.qvel[address : address + 6] = 0.0
+        mujoco.mj_step(self.model, self.data, nstep=SUBSTEPS)
+        self.instabilities += 1
+
     def refresh_state(self) -> None:
         """Recompute ground truth, task bookkeeping and (every few steps) wrist evidence."""
-        self.state = brick_state(self.scene, self.data, self.config.bricks.height, 2 * len(self.arms.names))
-        ee = self.arms.ee_pos(self.data)[0]
-        opening = float(self.arms.gap(self.data)[0]) / self.arms.max_gap
-        self.tracker.update(self.data.time, self.state, ee, opening, float(self.arms.command[0, 4]))
+        self.state = brick_state(
+            self.scene, self.data, self.config.bricks.height, 2 * len(self.arms.names)
+        )
+        self.reading = self.arms.read(self.data)
+        reading = self.reading
+        self.tracker.update(
+            self.data.time,
+            self.state,
+            reading.ee[0],
+            float(reading.opening[0]),
+            float(reading.command[0, 4]),
+        )
         if self.camera is not None and self._steps % self.config.evidence_every == 0:
             self.camera.capture(self.data, self.robot_time())
 
@@ -127,9 +161,13 @@ class SimBackend:
         signals, times = publish_signals(self, now)
         return Observation(
             time=now,
-            proprio=self.arms.proprio(self.data),
+            proprio=proprio(self.reading),
             signals=signals,
             signal_times=times,
+            images={
+                camera: self.render(camera, *self.config.image_size)
+                for camera in self.config.images
+            },
             policy_input=self.policy_input(),
             info={"seed": self.seed, "target": self.tracker.target, "episode_time": self.data.time},
         )
@@ -137,12 +175,11 @@ class SimBackend:
     def policy_input(self) -> np.ndarray:
         """(17 * n_arms,) float32, laid out as `policy_input.layout(arms)`."""
         out = np.zeros((len(self.arms.names), len(policy_input.FIELDS)), dtype=np.float32)
-        ee_all, yaw_all = self.arms.ee_pos(self.data), self.arms.ee_yaw(self.data)
-        gaps = self.arms.gap(self.data) / self.arms.max_gap
+        reading = self.reading
         left = max(0.0, 1.0 - self.data.time / self.config.deadline_s)
         for k in range(len(self.arms.names)):
             policy_input.fill_arm(
-                out[k], ee_all[k], float(yaw_all[k]), float(self.arms.command[k, 4]), float(gaps[k]),
+                out[k], reading.ee[k], float(reading.yaw[k]), float(reading.command[k, 4]), float(reading.opening[k]),
                 self.tracker.target, self.state, held_by(self.state, k),
                 self.layout.perceived_width, self.layout.colour, left,
             )  # fmt: skip
@@ -195,7 +232,9 @@ class SimBackend:
     # -- helpers ----------------------------------------------------------------------------
     def arm_index(self, arm: str) -> int:
         if arm not in self.arms.names:
-            raise InputError(f"unknown arm {arm!r} (arms of {self.spec.name}: {', '.join(self.arms.names)})")
+            raise InputError(
+                f"unknown arm {arm!r} (arms of {self.spec.name}: {', '.join(self.arms.names)})"
+            )
         return self.arms.names.index(arm)
 
     def _check_subtask(self, subtask: str) -> None:

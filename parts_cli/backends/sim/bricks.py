@@ -75,7 +75,9 @@ def sample_layout(seed: int, config: SimConfig, widths: np.ndarray) -> Layout:
     )
 
 
-def apply_layout(scene: Scene, data: mujoco.MjData, layout: Layout, height: float, base_inertia: np.ndarray) -> None:
+def apply_layout(
+    scene: Scene, data: mujoco.MjData, layout: Layout, height: float, base_inertia: np.ndarray
+) -> None:
     """Write a layout into the model (mass, friction, colour) and the state (poses at rest)."""
     model = scene.model
     bodies, geoms = scene.brick_bodies, scene.brick_geoms
@@ -86,7 +88,12 @@ def apply_layout(scene: Scene, data: mujoco.MjData, layout: Layout, height: floa
     model.geom_rgba[geoms, :3] = rgb
     for i, address in enumerate(scene.brick_qpos):
         data.qpos[address : address + 3] = [layout.xy[i, 0], layout.xy[i, 1], height / 2]
-        data.qpos[address + 3 : address + 7] = [np.cos(layout.yaw[i] / 2), 0, 0, np.sin(layout.yaw[i] / 2)]
+        data.qpos[address + 3 : address + 7] = [
+            np.cos(layout.yaw[i] / 2),
+            0,
+            0,
+            np.sin(layout.yaw[i] / 2),
+        ]
     for address in scene.brick_qvel:
         data.qvel[address : address + 6] = 0.0
 
@@ -106,33 +113,40 @@ class BrickState:
     on_table: np.ndarray  # (N,) bool, resting on the table top outside any bin
 
 
+_BIN_HALF = np.array(BIN_HALF_INNER)
+_NEAR_MARGIN = 2 * BIN_WALL[0] + 0.015  # walls plus about half a brick
+_BIN_IDS = np.arange(len(BIN_CENTRES))
+
+
 def bin_index(xy: np.ndarray, margin: float) -> np.ndarray:
     """(N,) bin whose inner area (shrunk by `margin`) contains each point, -1 if none."""
     rel = np.abs(xy[:, None, :] - BIN_CENTRES[None, :, :])  # (N, 3, 2)
-    half = np.array(BIN_HALF_INNER) - margin
-    inside = np.all(rel <= half, axis=2)  # (N, 3)
-    return np.where(inside.any(axis=1), inside.argmax(axis=1), -1)
+    inside = (rel <= _BIN_HALF - margin).all(axis=2)  # (N, 3)
+    return (inside * (_BIN_IDS + 1)).max(axis=1) - 1
 
 
 def brick_state(scene: Scene, data: mujoco.MjData, height: float, n_pads: int) -> BrickState:
     """Read every brick's ground truth from `data` (positions, bins, pad contacts)."""
-    pos = data.xpos[scene.brick_bodies].copy()
+    pos = data.xpos[scene.brick_bodies]  # fancy indexing copies
     quat = data.xquat[scene.brick_bodies]
     yaw = 2 * np.arctan2(quat[:, 3], quat[:, 0])
     lift = pos[:, 2] - height / 2
-    above = bin_index(pos[:, :2], 0.0)
+    rel = np.abs(pos[:, None, :2] - BIN_CENTRES[None, :, :])  # (N, 3, 2)
+    inside = (rel <= _BIN_HALF).all(axis=2)
+    above = (inside * (_BIN_IDS + 1)).max(axis=1) - 1
+    near_bin = (rel <= _BIN_HALF + _NEAR_MARGIN).all(axis=2).any(axis=1)
     in_bin = np.where(pos[:, 2] < BIN_STACK_HEIGHT, above, -1)
-    near_bin = bin_index(pos[:, :2], -(2 * BIN_WALL[0] + 0.015)) >= 0
     touch = np.zeros((len(pos), n_pads), dtype=bool)
     ncon = data.ncon
     if ncon:
         pairs = data.contact.geom[:ncon]  # (ncon, 2)
         brick = scene.geom_brick[pairs]
         pad = scene.geom_pad[pairs]
-        for a, b in ((0, 1), (1, 0)):
-            hit = (brick[:, a] >= 0) & (pad[:, b] >= 0)
-            touch[brick[hit, a], pad[hit, b]] = True
-    off = (pos[:, 2] < -0.03) | (np.abs(pos[:, 0]) > TABLE_HALF[0]) | (np.abs(pos[:, 1]) > TABLE_HALF[1])
+        hit = (brick[:, 0] >= 0) & (pad[:, 1] >= 0)
+        touch[brick[hit, 0], pad[hit, 1]] = True
+        hit = (brick[:, 1] >= 0) & (pad[:, 0] >= 0)
+        touch[brick[hit, 1], pad[hit, 0]] = True
+    off = (pos[:, 2] < -0.03) | (np.abs(pos[:, :2]) > TABLE_HALF).any(axis=1)
     on_table = (in_bin < 0) & ~off & (lift < 0.004)
     return BrickState(pos, yaw, lift, in_bin, above, near_bin, touch, off, on_table)
 

@@ -35,13 +35,17 @@ class GripperConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    max_gap: float = Field(0.05, description="Pad gap (m) at openness 1.")
-    finger_kp: float = Field(60.0, description="Finger position-actuator stiffness (N/m).")
-    finger_kv: float = Field(1.0, description="Finger joint damping (N s/m).")
-    finger_force_max: float = Field(1.2, description="Force cap of each finger actuator (N).")
-    pad_friction: float = Field(0.1, description="Pad friction; MuJoCo uses the max of the pair.")
-    max_speed: float = Field(0.05, description="Velocity limit of the EE target (m/s).")
-    max_yaw_rate: float = Field(2.0, description="Yaw-rate limit of the EE target (rad/s).")
+    max_gap: float = Field(default=0.05, description="Pad gap (m) at openness 1.")
+    finger_kp: float = Field(default=60.0, description="Finger position-actuator stiffness (N/m).")
+    finger_kv: float = Field(default=1.0, description="Finger joint damping (N s/m).")
+    finger_force_max: float = Field(
+        default=1.2, description="Force cap of each finger actuator (N)."
+    )
+    pad_friction: float = Field(
+        default=0.1, description="Pad friction; MuJoCo uses the max of the pair."
+    )
+    max_speed: float = Field(default=0.05, description="Velocity limit of the EE target (m/s).")
+    max_yaw_rate: float = Field(default=2.0, description="Yaw-rate limit of the EE target (rad/s).")
 
 
 class BrickConfig(BaseModel):
@@ -49,14 +53,18 @@ class BrickConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    count: int = Field(10, description="Bricks on the table.")
-    height: float = Field(0.018, description="Brick height (m).")
-    length_ratio: float = Field(1.0, description="Length / width of the footprint.")
-    mass_range: tuple[float, float] = Field((0.008, 0.02), description="Mass (kg), uniform per brick.")
-    friction_range: tuple[float, float] = Field(
-        (0.35, 0.8), description="Sliding friction, uniform per brick."
+    count: int = Field(default=10, description="Bricks on the table.")
+    height: float = Field(default=0.018, description="Brick height (m).")
+    length_ratio: float = Field(default=1.0, description="Length / width of the footprint.")
+    mass_range: tuple[float, float] = Field(
+        default=(0.008, 0.02), description="Mass (kg), uniform per brick."
     )
-    width_noise: float = Field(0.001, description="Std (m) of the perceived-width estimate.")
+    friction_range: tuple[float, float] = Field(
+        default=(0.35, 0.8), description="Sliding friction, uniform per brick."
+    )
+    width_noise: float = Field(
+        default=0.001, description="Std (m) of the perceived-width estimate."
+    )
 
 
 class SimConfig(BaseModel):
@@ -64,14 +72,28 @@ class SimConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    arms: tuple[str, ...] = Field(("right",), description="Arms; each gets one gripper.")
-    brick_size: BrickSize = Field("test", description="`demo` (large) or `test` (small) bricks.")
-    gripper: GripperConfig = Field(default_factory=GripperConfig)
-    bricks: BrickConfig = Field(default_factory=BrickConfig)
-    deadline_s: float = Field(150.0, description="Episode deadline (s of simulated time).")
-    evidence: bool = Field(True, description="Render the wrist camera for image-derived signals.")
-    wrist_size: int = Field(64, description="Wrist-camera image side (px).")
-    evidence_every: int = Field(3, description="Render the wrist camera every N control steps.")
+    arms: tuple[str, ...] = Field(default=("right",), description="Arms; each gets one gripper.")
+    brick_size: BrickSize = Field(
+        default="test", description="`demo` (large) or `test` (small) bricks."
+    )
+    gripper: GripperConfig = Field(
+        default_factory=lambda: GripperConfig(), description="The gripper."
+    )
+    bricks: BrickConfig = Field(default_factory=lambda: BrickConfig(), description="The bricks.")
+    deadline_s: float = Field(default=150.0, description="Episode deadline (s of simulated time).")
+    evidence: bool = Field(
+        default=True, description="Render the wrist camera for image-derived signals."
+    )
+    wrist_size: int = Field(default=64, description="Wrist-camera image side (px).")
+    evidence_every: int = Field(
+        default=3, description="Render the wrist camera every N control steps."
+    )
+    images: tuple[str, ...] = Field(
+        default=(), description="Cameras (`head`, `<arm>_wrist`) rendered into every observation."
+    )
+    image_size: tuple[int, int] = Field(
+        default=(320, 240), description="Width, height of `images`."
+    )
 
     def brick_widths(self) -> tuple[float, ...]:
         """Width of each brick, cycling through the size set."""

@@ -9,11 +9,19 @@ one phase machine per brick:
 
 Approach openness is fixed (`APPROACH_GAP`, only moderately wider than a demo brick);
 the closing command is `(width - squeeze) / max_gap`, where `width` is the target's
-perceived width (`closure="perceived"`) or the demonstration brick width whatever the
-brick (`closure="demo"`: how a policy fitted to large bricks behaves on small ones).
-`closing_offset` is added to the openness during the closing phase only (what a
-grasp residual would learn). `imperfect_rate` misaligns some approaches on purpose,
+true width (`closure="true"`, the default: demonstrations close on the real brick, so
+the command does not follow the noise of the perceived width), its perceived width
+(`"perceived"`), or the demonstration brick width whatever the brick (`"demo"`: how a
+policy fitted to large bricks behaves on small ones).
+`closing_offset` is added to the openness while closing and lifting only (what a grasp
+residual would learn). Once the lifted brick is verified held, the carry squeezes with
+`carry_grip` (closed), as a teleoperator holds the trigger down while transporting. `imperfect_rate` misaligns some approaches on purpose,
 so that the demonstrations contain missed grasps and their recoveries.
+
+Like a policy that reacts to its own gripper state, the descent ends (and the grasp
+proceeds) as soon as the measured openness drops CLOSING_SEEN below the approach
+openness: a correction that narrows the gripper during the descent starts the grasp
+too early, so only a correction applied while closing helps.
 """
 
 from __future__ import annotations
@@ -45,6 +53,7 @@ class Phase(str, enum.Enum):
     RECOVER = "recover"
 
 
+CLOSING_SEEN = 0.08  # measured openness this far below the approach: the grasp has begun
 PLACING = (Phase.CARRY, Phase.LOWER, Phase.RELEASE, Phase.RISE)
 
 
@@ -53,31 +62,70 @@ class DemoConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    closure: Literal["perceived", "demo"] = Field("perceived", description="Width used for the closing command.")
-    squeeze: float = Field(0.014, description="Closing command = width - squeeze (m of gap).")
-    approach_gap: float = Field(APPROACH_GAP, description="Pad gap while approaching (m).")
-    closing_offset: float = Field(0.0, description="Openness added while closing (a residual's job).")
-    hover_z: float = Field(0.05, description="Fingertip height above the target before descending (m).")
-    grasp_z: float = Field(0.006, description="Fingertip height at which the gripper closes (m).")
-    carry_z: float = Field(0.11, description="Transport height (m).")
-    release_z: float = Field(0.06, description="Fingertip height at which a brick is released (m).")
-    transit_radius: float = Field(0.03, description="Farther than this from the target, travel at carry height (m).")
-    descend_speed: float = Field(0.02, description="Speed of the final descent (m/s).")
-    recover_s: float = Field(1.0, description="Pause with the gripper reopened after a failed lift (s).")
-    drop_jitter: float = Field(0.02, description="Uniform jitter of the release point in the bin (m).")
-    close_s: float = Field(0.7, description="Time given to the fingers to close (s).")
-    release_s: float = Field(0.5, description="Time given to the fingers to open (s).")
-    align_tol: float = Field(0.003, description="Planar alignment needed before descending (m).")
-    closure_noise: float = Field(0.03, description="Std of the per-attempt closing openness (a policy's spread).")
-    approach_noise: float = Field(0.0015, description="Std of the per-attempt planar aim (m).")
-    imperfect_rate: float = Field(0.0, description="Fraction of approaches misaligned on purpose.")
-    imperfect_offset: float = Field(0.9, description="Misalignment, in brick widths, across the pads.")
+    closure: Literal["true", "perceived", "demo"] = Field(
+        default="true",
+        description="Width used for the closing command: the brick's, its perceived, or a demo brick's.",
+    )
+    squeeze: float = Field(
+        default=0.014, description="Closing command = width - squeeze (m of gap)."
+    )
+    approach_gap: float = Field(default=APPROACH_GAP, description="Pad gap while approaching (m).")
+    closing_offset: float = Field(
+        default=0.0, description="Openness added while closing and lifting (a residual's job)."
+    )
+    descent_offset: float = Field(
+        default=0.0,
+        description="Openness added during the final descent (a constant correction would do this).",
+    )
+    carry_grip: float = Field(
+        default=0.0,
+        description="Openness commanded once the lifted brick is verified held (carry).",
+    )
+    hover_z: float = Field(
+        default=0.04, description="Fingertip height above the target before descending (m)."
+    )
+    grasp_z: float = Field(
+        default=0.006, description="Fingertip height at which the gripper closes (m)."
+    )
+    carry_z: float = Field(default=0.12, description="Transport height (m).")
+    release_z: float = Field(
+        default=0.06, description="Fingertip height at which a brick is released (m)."
+    )
+    transit_radius: float = Field(
+        default=0.03, description="Farther than this from the target, travel at carry height (m)."
+    )
+    descend_speed: float = Field(default=0.03, description="Speed of the final descent (m/s).")
+    recover_s: float = Field(
+        default=1.5, description="Pause with the gripper reopened after a failed lift (s)."
+    )
+    drop_jitter: float = Field(
+        default=0.02, description="Uniform jitter of the release point in the bin (m)."
+    )
+    close_s: float = Field(default=0.7, description="Time given to the fingers to close (s).")
+    release_s: float = Field(default=0.5, description="Time given to the fingers to open (s).")
+    align_tol: float = Field(
+        default=0.003, description="Planar alignment needed before descending (m)."
+    )
+    closure_noise: float = Field(
+        default=0.03, description="Std of the per-attempt closing openness (a policy's spread)."
+    )
+    approach_noise: float = Field(
+        default=0.0015, description="Std of the per-attempt planar aim (m)."
+    )
+    imperfect_rate: float = Field(
+        default=0.0, description="Fraction of approaches misaligned on purpose."
+    )
+    imperfect_offset: float = Field(
+        default=0.9, description="Misalignment, in brick widths, across the pads."
+    )
 
 
 class Demonstrator:
     """Produces one action per control step for arm 0 of a `SimBackend`."""
 
-    def __init__(self, backend: SimBackend, config: DemoConfig | None = None, seed: int = 0) -> None:
+    def __init__(
+        self, backend: SimBackend, config: DemoConfig | None = None, seed: int = 0
+    ) -> None:
         self.backend = backend
         self.config = config or DemoConfig()
         self.rng = np.random.default_rng(seed)
@@ -103,10 +151,13 @@ class Demonstrator:
     def closure(self) -> float:
         """Closing openness for the current target brick."""
         backend, config = self.backend, self.config
+        brick = max(self.brick, 0)
         if config.closure == "demo":
             width = DEMO_BRICK_WIDTHS[0]
+        elif config.closure == "perceived":
+            width = float(backend.layout.perceived_width[brick])
         else:
-            width = float(backend.layout.perceived_width[max(self.brick, 0)])
+            width = float(backend.scene.brick_widths[brick])
         openness = (width - config.squeeze) / backend.arms.max_gap + self.grip_jitter
         return float(np.clip(openness, 0.0, 1.0))
 
@@ -144,15 +195,25 @@ class Demonstrator:
             width = float(backend.scene.brick_widths[self.brick])
             side = self.rng.choice([-1.0, 1.0])
             # along the hand's x axis (across the pads): the pads catch only an edge
-            self.offset += side * config.imperfect_offset * width * np.array([np.cos(self.yaw), np.sin(self.yaw)])
+            self.offset += (
+                side
+                * config.imperfect_offset
+                * width
+                * np.array([np.cos(self.yaw), np.sin(self.yaw)])
+            )
 
-    def _phase_action(self, ee: np.ndarray, brick: np.ndarray, held: bool, approach: float, grip: float) -> np.ndarray:
+    def _phase_action(
+        self, ee: np.ndarray, brick: np.ndarray, held: bool, approach: float, grip: float
+    ) -> np.ndarray:
         config, phase, steps = self.config, self.phase, self.phase_steps
         hz = self.backend.spec.control_hz
         aim = brick[:2] + self.offset
         if phase == Phase.HOVER:
             near = np.linalg.norm(ee[:2] - aim) <= config.transit_radius
-            reached = np.linalg.norm(ee[:2] - aim) <= config.align_tol and abs(ee[2] - config.hover_z) < 0.004
+            reached = (
+                np.linalg.norm(ee[:2] - aim) <= config.align_tol
+                and abs(ee[2] - config.hover_z) < 0.004
+            )
             if reached or steps > 12 * hz:
                 self._set(Phase.DESCEND)
                 self.descend_z = float(ee[2])
@@ -160,25 +221,32 @@ class Demonstrator:
             return self._action(np.array([*aim, height]), self.yaw, approach)
         if phase == Phase.DESCEND:
             self.descend_z = max(config.grasp_z, self.descend_z - config.descend_speed / hz)
-            if ee[2] <= config.grasp_z + 0.002 or steps > 5 * hz:
+            closing = self.backend.reading.opening[0] < approach - CLOSING_SEEN
+            if ee[2] <= config.grasp_z + 0.002 or steps > 5 * hz or closing:
                 self._set(Phase.CLOSE)
-            return self._action(np.array([*aim, self.descend_z]), self.yaw, approach)
+            return self._action(
+                np.array([*aim, self.descend_z]), self.yaw, approach + config.descent_offset
+            )
         if phase == Phase.CLOSE:
             if steps >= config.close_s * hz:
                 self._set(Phase.LIFT)
-            return self._action(np.array([*aim, config.grasp_z]), self.yaw, grip + config.closing_offset)
+            return self._action(
+                np.array([*aim, config.grasp_z]), self.yaw, grip + config.closing_offset
+            )
         if phase == Phase.LIFT:
             if ee[2] >= config.carry_z - 0.005:
                 lifted = held and self.backend.state.lift[self.brick] >= 0.03
                 self._set(Phase.CARRY if lifted else Phase.RECOVER)
-            return self._action(np.array([ee[0], ee[1], config.carry_z]), self.yaw, grip)
+            return self._action(
+                np.array([ee[0], ee[1], config.carry_z]), self.yaw, grip + config.closing_offset
+            )
         if phase == Phase.RECOVER:
             if steps >= config.recover_s * hz:
                 self._set(Phase.HOVER)
             return self._action(np.array([ee[0], ee[1], config.carry_z]), self.yaw, approach)
-        return self._place_action(ee, held, grip)
+        return self._place_action(ee, held)
 
-    def _place_action(self, ee: np.ndarray, held: bool, grip: float) -> np.ndarray:
+    def _place_action(self, ee: np.ndarray, held: bool) -> np.ndarray:
         config, phase, steps = self.config, self.phase, self.phase_steps
         hz = self.backend.spec.control_hz
         drop = BIN_CENTRES[self.backend.layout.colour[self.brick]] + self.drop_jitter
@@ -187,11 +255,11 @@ class Demonstrator:
                 self._set(Phase.RECOVER)
             elif np.linalg.norm(ee[:2] - drop) <= 0.005:
                 self._set(Phase.LOWER)
-            return self._action(np.array([*drop, config.carry_z]), self.yaw, grip)
+            return self._action(np.array([*drop, config.carry_z]), self.yaw, config.carry_grip)
         if phase == Phase.LOWER:
             if ee[2] <= config.release_z + 0.004:
                 self._set(Phase.RELEASE)
-            return self._action(np.array([*drop, config.release_z]), self.yaw, grip)
+            return self._action(np.array([*drop, config.release_z]), self.yaw, config.carry_grip)
         if phase == Phase.RELEASE:
             if steps >= config.release_s * hz:
                 self._set(Phase.RISE)

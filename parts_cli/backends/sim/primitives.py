@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from parts_cli.backends.protocol import MotionResult
-from parts_cli.backends.sim.arm import ACTION_HIGH, ACTION_LOW, ACTION_PER_ARM, wrap_angle
+from parts_cli.backends.sim.arm import ACTION_PER_ARM, wrap_angle
 from parts_cli.backends.sim.scene import TABLE_HALF
 from parts_cli.errors import InputError
 
@@ -27,7 +27,11 @@ SETTLED_GAP_SPEED = 1e-4  # m per control step: the fingers stopped
 
 
 def _reachable(x: float, y: float, z: float) -> bool:
-    return abs(x) <= TABLE_HALF[0] and abs(y) <= TABLE_HALF[1] and WORKSPACE_Z[0] <= z <= WORKSPACE_Z[1]
+    return (
+        abs(x) <= TABLE_HALF[0]
+        and abs(y) <= TABLE_HALF[1]
+        and WORKSPACE_Z[0] <= z <= WORKSPACE_Z[1]
+    )
 
 
 def _command(backend: SimBackend, k: int, **values: float) -> np.ndarray:
@@ -38,10 +42,14 @@ def _command(backend: SimBackend, k: int, **values: float) -> np.ndarray:
     return action.reshape(-1)
 
 
-def move_ee_to(backend: SimBackend, k: int, max_steps: int, params: dict[str, float]) -> MotionResult:
+def move_ee_to(
+    backend: SimBackend, k: int, max_steps: int, params: dict[str, float]
+) -> MotionResult:
     x, y, z = (float(params[key]) for key in ("x", "y", "z"))
     if not _reachable(x, y, z):
-        return MotionResult(False, 0, f"target ({x:.3f}, {y:.3f}, {z:.3f}) m is outside the workspace")
+        return MotionResult(
+            False, 0, f"target ({x:.3f}, {y:.3f}, {z:.3f}) m is outside the workspace"
+        )
     yaw = float(params.get("yaw", backend.arms.command[k, 3]))
     action = _command(backend, k, x=x, y=y, z=z, yaw=yaw)
     for step in range(1, max_steps + 1):
@@ -50,7 +58,11 @@ def move_ee_to(backend: SimBackend, k: int, max_steps: int, params: dict[str, fl
         yaw_error = abs(float(wrap_angle(backend.arms.ee_yaw(backend.data)[k] - yaw)))
         if error <= REACH_TOL and yaw_error <= YAW_TOL:
             return MotionResult(True, step)
-    return MotionResult(False, max_steps, f"did not reach the target in {max_steps} steps ({error * 100:.1f} cm off)")
+    return MotionResult(
+        False,
+        max_steps,
+        f"did not reach the target in {max_steps} steps ({error * 100:.1f} cm off)",
+    )
 
 
 def _gripper_to(backend: SimBackend, k: int, max_steps: int, openness: float) -> MotionResult:
@@ -65,11 +77,15 @@ def _gripper_to(backend: SimBackend, k: int, max_steps: int, openness: float) ->
     return MotionResult(False, max_steps, f"the fingers were still moving after {max_steps} steps")
 
 
-def open_gripper(backend: SimBackend, k: int, max_steps: int, params: dict[str, float]) -> MotionResult:
+def open_gripper(
+    backend: SimBackend, k: int, max_steps: int, params: dict[str, float]
+) -> MotionResult:
     return _gripper_to(backend, k, max_steps, 1.0)
 
 
-def close_gripper(backend: SimBackend, k: int, max_steps: int, params: dict[str, float]) -> MotionResult:
+def close_gripper(
+    backend: SimBackend, k: int, max_steps: int, params: dict[str, float]
+) -> MotionResult:
     return _gripper_to(backend, k, max_steps, 0.0)
 
 
@@ -79,11 +95,15 @@ def hold(backend: SimBackend, k: int, max_steps: int, params: dict[str, float]) 
     for _ in range(min(steps, max_steps)):
         backend.step(action)
     if steps > max_steps:
-        return MotionResult(False, max_steps, f"holding {steps} steps exceeds the budget of {max_steps}")
+        return MotionResult(
+            False, max_steps, f"holding {steps} steps exceeds the budget of {max_steps}"
+        )
     return MotionResult(True, steps)
 
 
-def lower_until_contact(backend: SimBackend, k: int, max_steps: int, params: dict[str, float]) -> MotionResult:
+def lower_until_contact(
+    backend: SimBackend, k: int, max_steps: int, params: dict[str, float]
+) -> MotionResult:
     z = float(params["z"])
     if z < WORKSPACE_Z[0]:
         return MotionResult(False, 0, f"height {z:.3f} m is below the table")
@@ -96,7 +116,9 @@ def lower_until_contact(backend: SimBackend, k: int, max_steps: int, params: dic
             return MotionResult(True, step, "contact")
         if backend.arms.ee_pos(backend.data)[k, 2] <= z + REACH_TOL / 2:
             return MotionResult(True, step, "height reached")
-    return MotionResult(False, max_steps, f"neither contact nor height {z:.3f} m within {max_steps} steps")
+    return MotionResult(
+        False, max_steps, f"neither contact nor height {z:.3f} m within {max_steps} steps"
+    )
 
 
 def _in_contact_below(backend: SimBackend, k: int) -> bool:
@@ -124,7 +146,9 @@ PRIMITIVES: dict[str, Callable[[SimBackend, int, int, dict[str, float]], MotionR
 }
 
 
-def run_primitive(backend: SimBackend, name: str, arm: str, max_steps: int, params: dict[str, float]) -> MotionResult:
+def run_primitive(
+    backend: SimBackend, name: str, arm: str, max_steps: int, params: dict[str, float]
+) -> MotionResult:
     """Check the name and parameters against the task's catalogue, then run the primitive."""
     declared = backend.spec.primitive(name)
     if declared is None or name not in PRIMITIVES:

@@ -62,7 +62,7 @@ def _arm_xml(arm: str, config: SimConfig) -> tuple[str, str, str, str]:
       <freejoint name="{arm}_hand_free"/>
       <geom name="{arm}_palm" type="box" size="0.014 {half_gap + 0.012} 0.006"
             pos="0 0 {CAMERA_HEIGHT + 0.012}" mass="0.3" rgba="0.35 0.35 0.38 1"/>
-      <site name="{arm}_ee" pos="0 0 0" size="0.003" rgba="1 1 0 0.5"/>
+      <site name="{arm}_ee" pos="0 0 0" size="0.003" rgba="1 1 0 0"/>
       <camera name="{arm}_wrist" pos="0 0 {CAMERA_HEIGHT}" xyaxes="0 1 0 -1 0 0" fovy="{WRIST_FOVY}"/>
       {fingers}
     </body>"""
@@ -214,9 +214,15 @@ def build_scene(config: SimConfig) -> Scene:
     model = mujoco.MjModel.from_xml_string(scene_xml(config))
     arms = {arm: _arm_handles(model, arm) for arm in config.arms}
     count = config.bricks.count
-    bodies = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"brick{i}") for i in range(count)])
-    geoms = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, f"brick{i}") for i in range(count)])
-    joints = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, f"brick{i}_free") for i in range(count)]
+    bodies = np.array(
+        [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"brick{i}") for i in range(count)]
+    )
+    geoms = np.array(
+        [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, f"brick{i}") for i in range(count)]
+    )
+    joints = [
+        mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, f"brick{i}_free") for i in range(count)
+    ]
     geom_brick = np.full(model.ngeom, -1, dtype=np.int64)
     geom_brick[geoms] = np.arange(count)
     geom_pad = np.full(model.ngeom, -1, dtype=np.int64)

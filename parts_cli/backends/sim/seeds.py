@@ -1,8 +1,8 @@
 """Disjoint seed ranges of the sim tasks (recorded so no evaluation seed is ever trained on).
 
-    demonstrations   0 .. 999      scripted demonstrations for the SFT base policy
-    evaluation    1000 .. 1999     full-task evaluation episodes
-    training      2000 .. 8999     restaging and RL rollouts
+demonstrations   0 .. 999      scripted demonstrations for the SFT base policy
+evaluation    1000 .. 1999     full-task evaluation episodes
+training      2000 .. 8999     restaging and RL rollouts
 """
 
 from __future__ import annotations

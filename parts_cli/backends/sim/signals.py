@@ -20,34 +20,36 @@ FAR = 1.0  # distance reported when there is no loose brick (m)
 
 
 def _arm_signals(backend: SimBackend, out: dict[str, float]) -> None:
-    arms, data, state = backend.arms, backend.data, backend.state
-    ee = arms.ee_pos(data)
-    yaw = arms.ee_yaw(data)
-    gap = arms.gap(data)
-    force = arms.grip_force(data)
-    over = bin_index(ee[:, :2], 0.0)
-    for k, arm in enumerate(arms.names):
+    reading, state = backend.reading, backend.state
+    over = bin_index(reading.ee[:, :2], 0.0)
+    ee, yaw, gap = reading.ee.tolist(), reading.yaw.tolist(), reading.gap.tolist()
+    opening, force, command = (
+        reading.opening.tolist(),
+        reading.force.tolist(),
+        reading.command[:, 4].tolist(),
+    )
+    for k, arm in enumerate(backend.arms.names):
         held = bool(held_by(state, k).any())
-        out[f"{arm}.ee.x"] = float(ee[k, 0])
-        out[f"{arm}.ee.y"] = float(ee[k, 1])
-        out[f"{arm}.ee.z"] = float(ee[k, 2])
-        out[f"{arm}.ee.yaw"] = float(yaw[k])
-        out[f"{arm}.ee.height"] = float(ee[k, 2])  # the table top is z = 0
-        out[f"{arm}.gripper.opening"] = float(gap[k] / arms.max_gap)
-        out[f"{arm}.gripper.command"] = float(arms.command[k, 4])
-        out[f"{arm}.gripper.gap"] = float(gap[k])
+        out[f"{arm}.ee.x"] = ee[k][0]
+        out[f"{arm}.ee.y"] = ee[k][1]
+        out[f"{arm}.ee.z"] = ee[k][2]
+        out[f"{arm}.ee.yaw"] = yaw[k]
+        out[f"{arm}.ee.height"] = ee[k][2]  # the table top is z = 0
+        out[f"{arm}.gripper.opening"] = opening[k]
+        out[f"{arm}.gripper.command"] = command[k]
+        out[f"{arm}.gripper.gap"] = gap[k]
         out[f"{arm}.gripper.contact"] = float(held)
-        out[f"{arm}.gripper.force"] = float(force[k])
+        out[f"{arm}.gripper.force"] = force[k]
         out[f"{arm}.ee.over_bin"] = float(over[k] >= 0)
 
 
 def _brick_signals(backend: SimBackend, out: dict[str, float]) -> None:
     state = backend.state
-    ee = backend.arms.ee_pos(backend.data)[0]
+    offset = state.pos - backend.reading.ee[0]  # (N, 3)
     loose = (state.bin < 0) & ~state.off_table
-    planar = np.linalg.norm(state.pos[:, :2] - ee[None, :2], axis=1)
-    out["brick.distance"] = float(planar[loose].min()) if loose.any() else FAR
-    nearest = int(np.linalg.norm(state.pos - ee[None, :], axis=1).argmin())
+    planar = offset[:, 0] ** 2 + offset[:, 1] ** 2
+    out["brick.distance"] = float(np.sqrt(planar[loose].min())) if loose.any() else FAR
+    nearest = int((planar + offset[:, 2] ** 2).argmin())
     out["brick.lift_height"] = float(state.lift[nearest])
     out["brick.in_bin"] = float(state.bin[nearest] >= 0)
     out["brick.width"] = float(backend.layout.perceived_width[nearest])

@@ -9,6 +9,10 @@ Per-brick stages, each conditional on the one before (from simulator truth only)
     grasp      lifted >= 3 cm, held 1 s      / grasp attempts (closings after entry)
     transport  held above the right bin      / successful grasps
     place      resting in the right bin      / transports
+
+Only resolved trials count: a stage still in progress when the episode ends (the brick
+being approached, the attempt, transport or placement under way at the deadline) is
+neither a success nor a trial.
 """
 
 from __future__ import annotations
@@ -47,6 +51,7 @@ class LegoTracker:
     failures: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     target: int = -1
     targeted: set[int] = field(default_factory=set)
+    abandoned: set[int] = field(default_factory=set)  # targeted, then left before entry
     approached: set[int] = field(default_factory=set)
     armed: bool = False
     attempt: Attempt | None = None
@@ -55,8 +60,10 @@ class LegoTracker:
     carrying: int = -1
     lost_steps: int = 0
     transports_ok: int = 0
+    transports_failed: int = 0
     pending_place: set[int] = field(default_factory=set)
     places_ok: int = 0
+    places_failed: int = 0
     sorted_now: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     completion_s: float | None = None
     progress_at_deadline: float | None = None
@@ -83,16 +90,22 @@ class LegoTracker:
         if not fresh.any():  # every loose brick was deferred: give them all another round
             self.failures[eligible] = 0
             fresh = eligible
-        distance = np.linalg.norm(state.pos[:, :2] - ee[None, :2], axis=1)
+        offset = state.pos[:, :2] - ee[:2]
+        distance = offset[:, 0] ** 2 + offset[:, 1] ** 2
         return int(np.where(fresh, distance, np.inf).argmin())
 
-    def update(self, t: float, state: BrickState, ee: np.ndarray, opening: float, command: float) -> None:
+    def update(
+        self, t: float, state: BrickState, ee: np.ndarray, opening: float, command: float
+    ) -> None:
         """Advance the bookkeeping with the state at time `t` (arm 0's gripper)."""
         self.time = t
         held = held_by(state, 0)
         self.sorted_now = (state.bin == self.colour) & ~held
         self._progress(t)
+        previous = self.target
         self.target = self.choose_target(state, ee, held)
+        if previous >= 0 and self.target != previous and previous not in self.approached:
+            self.abandoned.add(previous)
         if self.target >= 0:
             self.targeted.add(self.target)
             self._entry(state, ee, opening)
@@ -110,7 +123,8 @@ class LegoTracker:
     def _entry(self, state: BrickState, ee: np.ndarray, opening: float) -> None:
         b = self.target
         height_ok = ENTRY_HEIGHT[0] <= ee[2] <= ENTRY_HEIGHT[1]
-        near = float(np.linalg.norm(state.pos[b, :2] - ee[:2])) <= ENTRY_DISTANCE
+        dx, dy = float(state.pos[b, 0] - ee[0]), float(state.pos[b, 1] - ee[1])
+        near = dx * dx + dy * dy <= ENTRY_DISTANCE**2
         if opening >= ENTRY_OPENING and height_ok and near and state.bin[b] < 0:
             self.approached.add(b)
             self.armed = True
@@ -155,6 +169,7 @@ class LegoTracker:
             return
         self.lost_steps = 0 if held[b] else self.lost_steps + 1
         if self.lost_steps >= DROP_STEPS:
+            self.transports_failed += 1
             self.carrying = -1
 
     def _place(self, state: BrickState, held: np.ndarray) -> None:
@@ -163,6 +178,7 @@ class LegoTracker:
                 self.places_ok += 1
                 self.pending_place.discard(b)
             elif not held[b] and (state.on_table[b] or state.off_table[b] or state.bin[b] >= 0):
+                self.places_failed += 1
                 self.pending_place.discard(b)
 
     def progress(self) -> float:
@@ -177,10 +193,10 @@ class LegoTracker:
             success=success,
             completion_s=self.completion_s,
             stages={
-                "approach": (len(self.approached), len(self.targeted)),
+                "approach": (len(self.approached), len(self.approached | self.abandoned)),
                 "grasp": (self.grasps_ok, len(self.attempts)),
-                "transport": (self.transports_ok, self.grasps_ok),
-                "place": (self.places_ok, self.transports_ok),
+                "transport": (self.transports_ok, self.transports_ok + self.transports_failed),
+                "place": (self.places_ok, self.places_ok + self.places_failed),
             },
             details={
                 "time_s": self.time,

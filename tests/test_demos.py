@@ -1,0 +1,58 @@
+"""Demonstration recording: the documented folder format, atomic writes, seed ranges."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from parts_cli.backends.sim.seeds import SEED_RANGES, check_disjoint
+from parts_cli.demos import demos, read_demos, read_meta
+from parts_cli.errors import InputError
+
+
+def test_records_episodes_in_the_documented_format(tmp_path: Path) -> None:
+    out = tmp_path / "demos"
+    meta = demos(out, seeds=[3, 4], deadline_s=20.0)
+    assert sorted(p.name for p in out.iterdir()) == [
+        "episode_0000.npz",
+        "episode_0001.npz",
+        "meta.json",
+    ]
+    meta_read, episodes = read_demos(out)
+    assert meta_read == meta and meta["seeds"] == [3, 4] and meta["brick_size"] == "demo"
+    assert meta["action_names"] == ["right.x", "right.y", "right.z", "right.yaw", "right.gripper"]
+    for episode in episodes:
+        steps = len(episode.time)
+        assert steps == 600  # 20 s at 30 Hz
+        assert episode.policy_input.shape == (steps, len(meta["policy_input_layout"]))
+        assert episode.actions.shape == (steps, 5) and episode.proprio.shape == (steps, 6)
+        assert np.all(np.diff(episode.time) > 0)
+    # the demonstrator really picks bricks: the gripper closes and at least one is placed
+    assert min(episodes[0].actions[:, 4]) < 0.5
+    assert sum(r["stages"]["place"][0] for r in meta["episodes"]) >= 1
+
+
+def test_bad_input_writes_nothing(tmp_path: Path) -> None:
+    out = tmp_path / "demos"
+    with pytest.raises(InputError, match="not a demonstrations seed"):
+        demos(out, seeds=[1500])  # an evaluation seed
+    with pytest.raises(InputError, match="brick-size"):
+        demos(out, episodes=1, brick_size="huge")
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+    out.mkdir()
+    (out / "keep.txt").write_text("x")
+    with pytest.raises(InputError, match="not empty"):
+        demos(out, episodes=1)
+    with pytest.raises(InputError, match="no such demonstration folder"):
+        read_meta(tmp_path / "missing")
+    with pytest.raises(InputError, match="no meta.json"):
+        read_meta(out)
+
+
+def test_seed_ranges_are_disjoint() -> None:
+    check_disjoint()
+    with pytest.raises(ValueError, match="overlap"):
+        check_disjoint({"a": range(0, 10), "b": range(5, 20)})
+    assert 1000 in SEED_RANGES["evaluation"] and 2000 in SEED_RANGES["training"]

@@ -1,0 +1,59 @@
+"""`bench lego`'s pipeline on the fake task: every method trained, evaluated, aggregated."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from eval_fakes import progress_session, write_contract
+from rollout_fakes import SPEC
+
+from parts_cli import baselines
+from parts_cli.evaluation.bench import POLICIES, BenchConfig, run_bench
+from parts_cli.tasks import TASKS
+
+
+@pytest.mark.slow
+def test_bench_trains_evaluates_and_aggregates(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    torch.set_num_threads(1)
+    monkeypatch.setitem(TASKS, "toy_grasp", lambda: SPEC)
+    monkeypatch.setattr(
+        baselines, "BASELINE_LEARNER", {"updates_per_attempt": 4, "warmup_attempts": 1}
+    )
+    contract = write_contract(tmp_path)
+    config = BenchConfig(
+        contract=str(contract), train_seeds=2, budget_s=20.0, eval_seeds=[1000, 1001, 1002],
+        retrain_updates=20, candidates=2,
+    )  # fmt: skip
+    stages: list[str] = []
+    result = run_bench(tmp_path / "bench", config, stages.append, factory=progress_session)
+    assert list(result["policies"]) == list(POLICIES)
+    for name, policy in result["policies"].items():
+        assert set(policy["per_seed"]) == {"0", "1"}
+        mean, spread = policy["progress_mean_spread"]
+        values = [policy["per_seed"][s]["progress"] for s in ("0", "1")]
+        assert mean == pytest.approx(sum(values) / 2) and spread >= 0.0, name
+    assert (
+        result["policies"]["base"]["progress_mean_spread"][1] == 0.0
+    )  # the same base, the same seeds
+    folder = tmp_path / "bench"
+    for path in (
+        "bench.json",
+        "bench.md",
+        "bench.png",
+        "eval_s0/evaluation.json",
+        "eval_s1/report.md",
+    ):
+        assert (folder / path).is_file(), path
+    history = json.loads((folder / "parts_s0" / "history.json").read_text())
+    assert [phase["kind"] for phase in history] == ["online", "retrain", "online"]
+    ablation = json.loads((folder / "parts_no_retrain_s0" / "history.json").read_text())
+    assert [phase["kind"] for phase in ablation] == ["online", "online"]
+    assert history[0]["attempts"] == ablation[0]["attempts"]  # forked at the retraining point
+    state = json.loads((folder / "full_task_rl_s1" / "state.json").read_text())
+    assert state["spent_s"] == pytest.approx(20.0, abs=0.1)  # the same budget as PARTS
+    assert "| parts |" in (folder / "bench.md").read_text()

@@ -1,0 +1,134 @@
+"""The training loop over the network: the sim behind `parts robot serve`, the base policy
+behind an openpi-compatible server, both on loopback; a client killed mid-run resumes.
+
+Needs a base-policy checkpoint: the shipped one, or $PARTS_BASE_CHECKPOINT.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from parts_cli.backends.sim import SimBackend
+from parts_cli.learner.online import TrainConfig
+from parts_cli.learner.train import resume_run, start_run
+from parts_cli.policy.base import SHIPPED_CHECKPOINT, load_base_policy
+from parts_cli.rollout.session import Session
+from parts_cli.serve import resolve_backend, resolve_base_policy
+from parts_cli.serve.hosting import HostedServer
+from parts_cli.serve.policy_server import PolicyService
+from parts_cli.serve.robot_server import RobotService, host_robot
+from parts_cli.tasks import get_task_spec
+
+ROOT = Path(__file__).resolve().parent.parent
+CONTRACT = ROOT / "contracts" / "lego_grasp.yaml"
+CHECKPOINT = Path(os.environ.get("PARTS_BASE_CHECKPOINT", SHIPPED_CHECKPOINT))
+TOKEN = "train-token"
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(not (CHECKPOINT / "config.json").is_file(), reason="no base-policy checkpoint yet"),
+]
+
+
+def networked_session(
+    paths: list[Path], backend: str, base_policy: str | None, seed: int, program_paths: object = None
+) -> Session:
+    """`open_session`, with the backend and base policy named by URL (the issue-6 resolvers)."""
+    from parts_cli.contract.load import load_contracts
+    from parts_cli.programs.loader import load_programs
+
+    contracts = load_contracts([Path(p) for p in paths])
+    robot = resolve_backend(backend, contracts[0].task, token=TOKEN)
+    policy = resolve_base_policy(base_policy, robot.spec, seed=seed)
+    located = list(program_paths) if isinstance(program_paths, list) else [Path(p) for p in paths]
+    programs = load_programs(contracts, robot.spec, located)
+    return Session(
+        spec=robot.spec,
+        backend=robot,
+        base_policy=policy,
+        contracts=contracts,
+        selector=programs.selector,
+        verifiers=programs.verifiers,
+        resets=programs.resets,
+        programs=programs,
+    )
+
+
+@pytest.fixture
+def servers() -> Iterator[tuple[str, str, RobotService, PolicyService]]:
+    robot_server, robot = host_robot(lambda: SimBackend("lego_sort"), TOKEN)
+    policy = PolicyService(load_base_policy(CHECKPOINT, spec=get_task_spec("lego_sort")), "lego_sort")
+    policy_server = HostedServer(policy.handle, "127.0.0.1", 0, max_frame_bytes=None)
+    with robot_server, policy_server:
+        yield f"remote://127.0.0.1:{robot_server.port}", policy_server.url, robot, policy
+    robot.close()
+
+
+def attempts_on_disk(run: Path) -> list[str]:
+    return sorted(path.name for path in (run / "replay").rglob("attempt_*.npz"))
+
+
+def test_train_over_robot_server_and_openpi_policy(servers, tmp_path: Path) -> None:
+    robot_url, policy_url, robot, policy = servers
+    config = TrainConfig(contracts=[str(CONTRACT)], backend=robot_url, base_policy=policy_url, budget_s=15.0)
+    trainer = start_run(config, tmp_path, "remote", networked_session)
+    deadline = time.monotonic() + 240.0
+    trainer.stop_requested = lambda: time.monotonic() > deadline
+    status = trainer.run()
+    assert policy.queries > 0 and robot.backend.robot_time() > 0.0
+    assert status.end_reason == "budget", status
+    assert status.attempts > 0 and len(attempts_on_disk(tmp_path / "remote")) == status.attempts
+
+
+CHILD = textwrap.dedent(
+    """
+    import sys
+    sys.path.insert(0, {tests!r})
+    from pathlib import Path
+    from test_robot_server_train import networked_session
+    from parts_cli.learner.online import TrainConfig
+    from parts_cli.learner.train import start_run
+    config = TrainConfig(contracts=[{contract!r}], backend={robot!r}, base_policy={policy!r}, budget_s=600.0)
+    trainer = start_run(config, Path({root!r}), "killed", networked_session)
+    trainer.on_progress = lambda status: print("recorded", status.attempts, flush=True)
+    trainer.run()
+    """
+)
+
+
+def test_client_killed_mid_run_resumes_with_nothing_lost(servers, tmp_path: Path) -> None:
+    robot_url, policy_url, robot, _ = servers
+    script = CHILD.format(
+        tests=str(Path(__file__).parent), contract=str(CONTRACT), robot=robot_url, policy=policy_url, root=str(tmp_path)
+    )
+    child = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    assert child.stdout is not None
+    first = child.stdout.readline()  # the first attempt is on disk
+    assert first.startswith("recorded"), first
+    time.sleep(0.5)  # somewhere inside the next attempt
+    child.send_signal(signal.SIGKILL)
+    child.wait()
+    before = attempts_on_disk(tmp_path / "killed")
+    assert before and robot.backend.robot_time() > 0.0
+    deadline = time.monotonic() + 5.0
+    while robot.controlled and time.monotonic() < deadline:  # the server notices at once
+        time.sleep(0.05)
+    assert not robot.controlled
+    trainer = resume_run(tmp_path, "killed", None, networked_session)
+    stop_at = time.monotonic() + 240.0
+    run = tmp_path / "killed"
+    trainer.stop_requested = lambda: len(attempts_on_disk(run)) > len(before) or time.monotonic() > stop_at
+    trainer.run()
+    after = attempts_on_disk(tmp_path / "killed")
+    assert set(before) <= set(after) and len(after) > len(before)

@@ -1,0 +1,99 @@
+"""The MuJoCo sim backend of lego_sort: real physics, a few hundred steps per test."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from parts_cli.backends.protocol import Backend, Human
+from parts_cli.backends.sim import SimBackend, SimConfig
+from parts_cli.backends.sim import policy_input as layout
+from parts_cli.errors import InputError
+
+
+@pytest.fixture(scope="module")
+def backend() -> Iterator[SimBackend]:
+    sim = SimBackend("lego_sort", SimConfig(evidence=False))
+    yield sim
+    sim.close()
+
+
+def _wiggle(sim: SimBackend, steps: int, seed: int) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    action = sim.hold_command()
+    out = []
+    for _ in range(steps):
+        action[:3] += rng.normal(0.0, 0.004, 3)
+        action[2] = np.clip(action[2], 0.01, 0.2)
+        action[4] = rng.uniform(0.2, 1.0)
+        policy_input = sim.step(action).policy_input
+        assert policy_input is not None
+        out.append(policy_input)
+    return out
+
+
+def test_implements_the_protocol(backend: SimBackend) -> None:
+    assert isinstance(backend, Backend)
+    assert isinstance(backend.human, Human)
+
+
+def test_reset_and_steps_are_deterministic_by_seed(backend: SimBackend) -> None:
+    first = backend.reset(1001)
+    run_a = _wiggle(backend, 200, seed=5)
+    second = backend.reset(1001)
+    run_b = _wiggle(backend, 200, seed=5)
+    assert first.signals == second.signals
+    np.testing.assert_array_equal(np.stack(run_a), np.stack(run_b))
+    other = backend.reset(1002)
+    assert other.policy_input is not None and first.policy_input is not None
+    assert not np.array_equal(other.policy_input, first.policy_input)
+
+
+def test_step_shapes_signals_and_no_nan(backend: SimBackend) -> None:
+    backend.reset(1003)
+    _wiggle(backend, 300, seed=1)
+    obs = backend.observe()
+    assert obs.proprio.shape == (6,) and obs.proprio.dtype == np.float32
+    assert obs.policy_input is not None and obs.policy_input.shape == (len(layout.FIELDS),)
+    assert np.all(np.isfinite(obs.policy_input)) and np.all(np.isfinite(obs.proprio))
+    expected = {f"right.{s.name}" if s.per_arm else s.name for s in backend.spec.signals}
+    assert set(obs.signals) == expected == set(obs.signal_times)
+    assert all(np.isfinite(v) for v in obs.signals.values())
+    assert obs.time == pytest.approx(10.0, abs=1e-6)
+
+
+def test_bad_input_is_an_input_error(backend: SimBackend) -> None:
+    for seed in (-1, 2**40, "7", 1.5, True):
+        with pytest.raises(InputError, match="impossible seed"):
+            backend.reset(seed)  # type: ignore[arg-type]
+    with pytest.raises(InputError, match="unknown task"):
+        SimBackend("lego_sortt")
+    with pytest.raises(InputError, match="no sim scene"):
+        SimBackend("cable_insert")
+    with pytest.raises(InputError, match="unknown arm"):
+        backend.ground_truth("grasp", "left")
+    with pytest.raises(InputError, match="unknown subtask"):
+        backend.restage("insert", 2000)
+    with pytest.raises(InputError, match="shape"):
+        backend.step(np.zeros(3))
+
+
+def test_nan_action_holds_the_last_command(backend: SimBackend) -> None:
+    backend.reset(1004)
+    before = backend.hold_command()
+    backend.step(np.full(5, np.nan))
+    np.testing.assert_array_equal(backend.hold_command(), before)
+
+
+def test_restage_gives_a_grasp_entry_state(backend: SimBackend) -> None:
+    t0 = backend.robot_time()
+    obs = backend.restage("grasp", 2500)
+    assert backend.robot_time() >= t0  # robot time stays monotonic
+    s = obs.signals
+    assert s["right.gripper.opening"] >= 0.8
+    assert 0.005 <= s["right.ee.height"] <= 0.06
+    assert s["brick.distance"] <= 0.02 and s["brick.in_bin"] == 0.0
+    assert obs.policy_input is not None and obs.policy_input[13] == 1.0  # target.valid
+    assert backend.ground_truth("grasp", "right") is False

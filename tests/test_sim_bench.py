@@ -1,0 +1,34 @@
+"""`parts bench sim` and `parts bench scripted` through the CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from typer.testing import CliRunner
+
+from parts_cli.cli.app import app
+
+runner = CliRunner()
+
+
+def test_bench_sim_prints_the_table_and_writes_json(tmp_path: Path) -> None:
+    out = tmp_path / "bench.json"
+    result = runner.invoke(
+        app, ["bench", "sim", "--steps", "60", "--repeats", "1", "--json", str(out)]
+    )
+    assert result.exit_code == 0, result.output
+    assert "env control steps/s" in result.output and "wrist evidence per frame" in result.output
+    figures = json.loads(out.read_text())
+    assert figures["steps"] == 60
+    assert figures["physics_steps_per_s"] > figures["env_steps_per_s"] > 0
+    assert 0 < figures["env_to_physics_ratio"] <= 1.0
+    assert figures["evidence_ms_per_frame"] > figures["render_ms_per_frame"] > 0
+
+
+def test_bench_bad_input_exits_2_without_traceback() -> None:
+    for args in (["bench", "sim", "--steps", "5"], ["bench", "scripted", "--offset", "-0.7"],
+                 ["bench", "scripted", "--first-seed", "5"]):  # fmt: skip
+        result = runner.invoke(app, args)
+        assert result.exit_code == 2, result.output
+        assert "Traceback" not in result.output

@@ -1,0 +1,110 @@
+"""Grasp physics, primitives, stages and wrist evidence on the real MuJoCo scene."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from parts_cli.backends.sim import SimBackend, SimConfig
+from parts_cli.backends.sim.demonstrator import DemoConfig, Demonstrator
+from parts_cli.errors import InputError
+
+
+@pytest.fixture(scope="module")
+def backend() -> Iterator[SimBackend]:
+    sim = SimBackend("lego_sort", SimConfig(evidence=False))
+    yield sim
+    sim.close()
+
+
+def _grasp_and_lift(sim: SimBackend, seed: int, squeeze: float) -> bool:
+    """Restage over a brick, close to (width - squeeze), lift 8 cm; is it still held 1 s later?"""
+    sim.restage("grasp", seed)
+    brick = sim.tracker.target
+    x, y = sim.state.pos[brick, :2]
+    assert sim.primitive("move_ee_to", "right", 90, x=float(x), y=float(y), z=0.006).ok
+    width = float(sim.scene.brick_widths[brick])
+    action = sim.hold_command()
+    action[4] = (width - squeeze) / sim.config.gripper.max_gap
+    for _ in range(20):
+        sim.step(action)
+    assert sim.primitive("move_ee_to", "right", 120, x=float(x), y=float(y), z=0.086).ok
+    assert sim.primitive("hold", "right", 30, seconds=1.0).ok
+    return bool(sim.ground_truth("grasp", "right"))
+
+
+@pytest.mark.parametrize("seed", [2001, 2002])
+def test_too_small_a_closure_slips_and_a_proper_one_holds(backend: SimBackend, seed: int) -> None:
+    assert _grasp_and_lift(backend, seed, squeeze=0.014) is True
+    assert _grasp_and_lift(backend, seed, squeeze=0.0) is False  # closing to the width: no grip
+
+
+def test_primitives_succeed_and_report_failure(backend: SimBackend) -> None:
+    backend.reset(1005)
+    assert backend.primitive("move_ee_to", "right", 120, x=0.05, y=-0.05, z=0.1).ok
+    assert backend.primitive("open", "right", 30).ok
+    assert backend.primitive("close", "right", 30).ok
+    assert backend.primitive("hold", "right", 15, seconds=0.3).ok
+    lowered = backend.primitive("lower_until_contact", "right", 200, z=0.0)
+    assert lowered.ok and backend.observe().signals["right.ee.z"] < 0.01
+    far = backend.primitive("move_ee_to", "right", 50, x=2.0, y=0.0, z=0.1)
+    assert not far.ok and "outside" in far.message
+    short = backend.primitive("move_ee_to", "right", 3, x=-0.25, y=0.05, z=0.2)
+    assert not short.ok and short.steps == 3
+    assert not backend.primitive("hold", "right", 5, seconds=1.0).ok
+    with pytest.raises(InputError, match="unknown primitive"):
+        backend.primitive("teleport", "right", 5)
+    with pytest.raises(InputError, match="needs parameter"):
+        backend.primitive("move_ee_to", "right", 5, x=0.0)
+
+
+def test_task_report_stages_follow_one_pick_and_place(backend: SimBackend) -> None:
+    backend.reset(1006)
+    demonstrator = Demonstrator(backend, DemoConfig(closure="perceived", closure_noise=0.0), seed=0)
+    for _ in range(1500):
+        backend.step(demonstrator.act())
+        if backend.tracker.places_ok >= 1:
+            break
+    report = backend.task_report()
+    assert report.stages["place"] == (1, 1)
+    assert report.stages["transport"] == (1, 1)
+    assert report.stages["grasp"][0] == 1
+    assert report.stages["approach"][0] >= 1
+    assert report.progress == pytest.approx(0.1) and not report.success
+
+
+def test_human_labels_from_truth_and_restores_a_fallen_brick() -> None:
+    sim = SimBackend("lego_sort", SimConfig(evidence=False), human_error_rate=1.0)
+    sim.reset(1007)
+    assert sim.human.label("grasp", {"arm": "right"}) is True  # truth False, always flipped
+    address = sim.scene.brick_qpos[0]
+    sim.data.qpos[address : address + 3] = [0.6, 0.0, -0.5]  # on the floor
+    sim.step(sim.hold_command())
+    assert sim.state.off_table[0]
+    assert sim.human.restore_scene("grasp", "brick fell") is True
+    assert not sim.state.off_table[0] and sim.state.on_table[0]
+    sim.close()
+
+
+def test_wrist_evidence_is_rendered_at_10_hz_and_sees_a_held_brick() -> None:
+    sim = SimBackend("lego_sort", SimConfig(evidence=True, brick_size="test"))
+    sim.reset(1008)
+    times = []
+    for _ in range(6):
+        obs = sim.step(sim.hold_command())
+        times.append(obs.signal_times["wrist.brick_held"])
+    assert times == pytest.approx([0.0, 0.0, 0.1, 0.1, 0.1, 0.2], abs=1e-6)
+    assert obs.signal_times["right.ee.z"] == pytest.approx(0.2, abs=1e-6)
+    demonstrator = Demonstrator(sim, DemoConfig(closure="perceived", closure_noise=0.0), seed=0)
+    held, centred = [], []
+    for _ in range(600):
+        obs = sim.step(demonstrator.act())
+        if demonstrator.phase.value == "carry":
+            held.append(obs.signals["wrist.brick_held"])
+        if demonstrator.phase.value == "descend":
+            centred.append(obs.signals["wrist.brick_centered"])
+    assert held and np.mean(held) > 0.9
+    assert centred and centred[-1] == 1.0
+    sim.close()
