@@ -78,8 +78,8 @@ def test_json_and_report_contain_every_field(tmp_path: Path) -> None:
         "progress",
         "full-task success",
         "mean completion",
-        "stage: grasp",
-        "bottleneck: toy_grasp",
+        "stage grasp",
+        "bottleneck toy_grasp",
         "results.png",
     ):
         assert text in report

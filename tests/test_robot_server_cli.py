@@ -8,6 +8,7 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import socket
+from pathlib import Path
 
 from typer.testing import CliRunner
 
@@ -65,3 +66,18 @@ def test_bench_reports_every_row() -> None:
     assert rows["robot step: 14-D action, no images"]["goal_p99_ms"] == 2.0
     assert rows["robot step: 14-D action, 3 x 224x224 RGB"]["samples"] == 20
     assert any(name.startswith("openpi query: client overhead") for name in rows)
+
+
+def test_a_contract_checked_against_a_robot_servers_catalogue(tmp_path) -> None:
+    root = Path(__file__).resolve().parent.parent
+    server, service = host_robot(lambda: SimBackend("lego_sort"), "tok")
+    with server:
+        url = f"remote://127.0.0.1:{server.port}"
+        result = runner.invoke(app, ["robot", "catalogue", url, "--token", "tok", "--json"])
+    service.close()
+    catalogue = tmp_path / "robot.json"
+    catalogue.write_text(result.output)
+    contract = str(root / "contracts" / "lego_grasp.yaml")
+    result = runner.invoke(app, ["contract", "validate", contract, "--catalogue", str(catalogue)])
+    assert result.exit_code == 0, result.output
+    assert "1 contract(s) valid" in result.output

@@ -37,12 +37,18 @@ CHECKPOINT = Path(os.environ.get("PARTS_BASE_CHECKPOINT", SHIPPED_CHECKPOINT))
 TOKEN = "train-token"
 pytestmark = [
     pytest.mark.slow,
-    pytest.mark.skipif(not (CHECKPOINT / "config.json").is_file(), reason="no base-policy checkpoint yet"),
+    pytest.mark.skipif(
+        not (CHECKPOINT / "config.json").is_file(), reason="no base-policy checkpoint yet"
+    ),
 ]
 
 
 def networked_session(
-    paths: list[Path], backend: str, base_policy: str | None, seed: int, program_paths: object = None
+    paths: list[Path],
+    backend: str,
+    base_policy: str | None,
+    seed: int,
+    program_paths: object = None,
 ) -> Session:
     """`open_session`, with the backend and base policy named by URL (the issue-6 resolvers)."""
     from parts_cli.contract.load import load_contracts
@@ -68,7 +74,9 @@ def networked_session(
 @pytest.fixture
 def servers() -> Iterator[tuple[str, str, RobotService, PolicyService]]:
     robot_server, robot = host_robot(lambda: SimBackend("lego_sort"), TOKEN)
-    policy = PolicyService(load_base_policy(CHECKPOINT, spec=get_task_spec("lego_sort")), "lego_sort")
+    policy = PolicyService(
+        load_base_policy(CHECKPOINT, spec=get_task_spec("lego_sort")), "lego_sort"
+    )
     policy_server = HostedServer(policy.handle, "127.0.0.1", 0, max_frame_bytes=None)
     with robot_server, policy_server:
         yield f"remote://127.0.0.1:{robot_server.port}", policy_server.url, robot, policy
@@ -81,7 +89,9 @@ def attempts_on_disk(run: Path) -> list[str]:
 
 def test_train_over_robot_server_and_openpi_policy(servers, tmp_path: Path) -> None:
     robot_url, policy_url, robot, policy = servers
-    config = TrainConfig(contracts=[str(CONTRACT)], backend=robot_url, base_policy=policy_url, budget_s=15.0)
+    config = TrainConfig(
+        contracts=[str(CONTRACT)], backend=robot_url, base_policy=policy_url, budget_s=40.0
+    )
     trainer = start_run(config, tmp_path, "remote", networked_session)
     deadline = time.monotonic() + 240.0
     trainer.stop_requested = lambda: time.monotonic() > deadline
@@ -100,35 +110,75 @@ CHILD = textwrap.dedent(
     from parts_cli.learner.online import TrainConfig
     from parts_cli.learner.train import start_run
     config = TrainConfig(contracts=[{contract!r}], backend={robot!r}, base_policy={policy!r}, budget_s=600.0)
-    trainer = start_run(config, Path({root!r}), "killed", networked_session)
-    trainer.on_progress = lambda status: print("recorded", status.attempts, flush=True)
-    trainer.run()
+    start_run(config, Path({root!r}), "killed", networked_session).run()
     """
 )
 
 
-def test_client_killed_mid_run_resumes_with_nothing_lost(servers, tmp_path: Path) -> None:
-    robot_url, policy_url, robot, _ = servers
-    script = CHILD.format(
-        tests=str(Path(__file__).parent), contract=str(CONTRACT), robot=robot_url, policy=policy_url, root=str(tmp_path)
-    )
-    child = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
-    assert child.stdout is not None
-    first = child.stdout.readline()  # the first attempt is on disk
-    assert first.startswith("recorded"), first
-    time.sleep(0.5)  # somewhere inside the next attempt
-    child.send_signal(signal.SIGKILL)
-    child.wait()
-    before = attempts_on_disk(tmp_path / "killed")
-    assert before and robot.backend.robot_time() > 0.0
-    deadline = time.monotonic() + 5.0
-    while robot.controlled and time.monotonic() < deadline:  # the server notices at once
+def wait_for(condition, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, "timed out"
         time.sleep(0.05)
-    assert not robot.controlled
+
+
+def test_client_killed_mid_run_resumes_with_nothing_lost(servers, tmp_path: Path) -> None:
+    robot_url, policy_url, robot, policy = servers
+    script = CHILD.format(
+        tests=str(Path(__file__).parent),
+        contract=str(CONTRACT),
+        robot=robot_url,
+        policy=policy_url,
+        root=str(tmp_path),
+    )
+    child = subprocess.Popen([sys.executable, "-c", script])
+    try:
+        wait_for(lambda: robot.backend.robot_time() > 12.0, 120.0)  # deep inside the first episode
+    finally:
+        child.send_signal(signal.SIGKILL)
+        child.wait()
+    run = tmp_path / "killed"
+    before = attempts_on_disk(run)
+    wait_for(lambda: not robot.controlled, 2.0)  # the server lets go at once; the robot holds
+    held_at, queries = robot.backend.robot_time(), policy.queries
+    time.sleep(0.2)
+    assert robot.backend.robot_time() == held_at
     trainer = resume_run(tmp_path, "killed", None, networked_session)
     stop_at = time.monotonic() + 240.0
-    run = tmp_path / "killed"
-    trainer.stop_requested = lambda: len(attempts_on_disk(run)) > len(before) or time.monotonic() > stop_at
+    trainer.stop_requested = lambda: (
+        len(attempts_on_disk(run)) > len(before) or time.monotonic() > stop_at
+    )
     trainer.run()
-    after = attempts_on_disk(tmp_path / "killed")
-    assert set(before) <= set(after) and len(after) > len(before)
+    after = attempts_on_disk(run)
+    assert set(before) <= set(after) and policy.queries > queries  # nothing lost, and it went on
+    assert not list(run.rglob(".tmp-*"))
+    assert len(after) > len(before)
+
+
+@pytest.mark.xfail(
+    reason="rollout/session.py:open_session does not call parts_cli.serve.resolve_* yet",
+    strict=False,
+)
+def test_parts_train_cli_over_the_network(
+    servers, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from typer.testing import CliRunner
+
+    from parts_cli.cli.app import app
+
+    robot_url, policy_url, robot, policy = servers
+    monkeypatch.setenv("PARTS_ROBOT_TOKEN", TOKEN)
+    args = [
+        "train",
+        "--contract",
+        str(CONTRACT),
+        "--backend",
+        robot_url,
+        "--base-policy",
+        policy_url,
+    ]
+    args += ["--budget", "40s", "--runs-dir", str(tmp_path), "--run", "cli", "--quiet"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert policy.queries > 0 and robot.backend.robot_time() > 0.0
+    assert (tmp_path / "cli" / "config.json").is_file()

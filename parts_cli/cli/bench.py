@@ -31,7 +31,7 @@ def bench_sim(
     if repeats < 1:
         raise InputError(f"--repeats: {repeats} must be >= 1")
     result = measure_sim(steps=steps, repeats=repeats)
-    table = Table(title=f"parts bench sim (lego_sort, {steps} control steps, best of {repeats})")
+    table = Table(title=f"bench sim: lego_sort, {steps} steps, best of {repeats}")
     table.add_column("measure")
     table.add_column("value", justify="right")
     rows = [
@@ -78,14 +78,19 @@ def bench_scripted(
         list(range(first_seed, first_seed + episodes)), "evaluation", "--first-seed"
     )
     table = Table(title=f"scripted lego_sort on test bricks, seeds {seeds[0]}-{seeds[-1]}")
-    for column in ("closing command", *STAGES, "P(place | grasp)", "progress"):
+    for column in ("closing", *STAGES, "P(place|grasp)", "progress"):
         table.add_column(column, justify="right")
-    runs = (("demo brick (shifted)", "demo", 0.0), ("test brick (correct)", "true", 0.0),
-            (f"demo brick {offset:+.2f} while closing", "demo", offset))  # fmt: skip
+    # shifted: closing computed for the demo brick; correct: for the real (test) brick;
+    # last row: shifted plus a correction of `offset` openness while closing and lifting
+    runs = (
+        ("shifted", "demo", 0.0),
+        ("correct", "true", 0.0),
+        (f"shifted{offset:+.2f}", "demo", offset),
+    )
     for label, closure, closing_offset in runs:
         rates = scripted_rates(seeds, closure=closure, closing_offset=closing_offset)
         cells = [
-            f"{rates.rate(stage):.3f} ({rates.stage_counts[stage][0]}/{rates.stage_counts[stage][1]})"
+            f"{rates.rate(stage):.2f} {rates.stage_counts[stage][0]}/{rates.stage_counts[stage][1]}"
             for stage in STAGES
         ]
         table.add_row(

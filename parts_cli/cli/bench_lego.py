@@ -37,6 +37,10 @@ def lego_command(
     methods: Annotated[
         str, typer.Option("--methods", help="Comma-separated trained methods.")
     ] = "parts,parts_no_retrain,full_task_rl,full_task_rl_masked",
+    base_policy: Annotated[
+        str | None,
+        typer.Option("--base-policy", help="Base-policy checkpoint (default: the shipped one)."),
+    ] = None,
     out: Annotated[
         Path | None, typer.Option("--out", help="Bench folder (default: runs/bench-lego-<time>).")
     ] = None,
@@ -57,7 +61,7 @@ def lego_command(
         raise InputError(f"--contract: {contract} does not exist")
     config = BenchConfig(
         contract=str(contract), train_seeds=train_seeds, budget_s=parse_duration(budget),
-        eval_seeds=parse_seeds(seeds, episodes, "lego_sort"), rho=rho, methods=chosen,
+        eval_seeds=parse_seeds(seeds, episodes, "lego_sort"), rho=rho, methods=chosen, base_policy=base_policy,
     )  # fmt: skip
     folder = out or Path("runs") / f"bench-lego-{dt.datetime.now():%Y%m%d-%H%M%S}"
     if folder.exists() and any(folder.iterdir()):

@@ -58,6 +58,9 @@ class BenchConfig(BaseModel):
     candidates: int = Field(
         default=4, ge=1, description="Retraining candidates (selected by the `best` rule)."
     )
+    base_policy: str | None = Field(
+        default=None, description="Base-policy checkpoint; None: the shipped one."
+    )
     methods: list[str] = Field(
         default_factory=lambda: list(POLICIES[1:]), description="Trained methods to run."
     )
@@ -72,11 +75,13 @@ def train_parts(
 ) -> tuple[Path, Path | None]:
     """PARTS (half online, retrain, redeploy) and, forked at the retrain point, the no-retrain ablation."""
     from parts_cli.learner.online import TrainConfig
-    from parts_cli.learner.retrain import RetrainConfig, retrain, select_candidate
+    from parts_cli.learner.retrain import NoSuccessError, RetrainConfig, retrain, select_candidate
     from parts_cli.learner.train import resume_run, start_run
 
     half = config.budget_s / 2
-    train_config = TrainConfig(contracts=[config.contract], seed=seed, budget_s=half)
+    train_config = TrainConfig(
+        contracts=[config.contract], seed=seed, budget_s=half, base_policy=config.base_policy
+    )
     stage(f"seed {seed}: parts, online phase 1 ({half / 60:.1f} min of budget)")
     start_run(train_config, root, f"parts_s{seed}", session_factory=factory).run()
     parts = root / f"parts_s{seed}"
@@ -88,8 +93,12 @@ def train_parts(
     settings = RetrainConfig(
         rho=config.rho, updates=config.retrain_updates, candidates=config.candidates
     )
-    result = retrain(parts, settings)
-    select_candidate(result, result.best())
+    try:
+        result = retrain(parts, settings)
+        select_candidate(result, result.best())
+    except NoSuccessError as error:  # recorded; PARTS then goes on online only
+        stage(f"seed {seed}: retraining skipped: {error.message}")
+        write_json(parts / "retrain_skipped.json", {"reason": error.message})
     stage(f"seed {seed}: parts, online phase 2 (redeployed)")
     resume_run(root, parts.name, config.budget_s, session_factory=factory).run()
     if ablation is not None:
@@ -117,7 +126,12 @@ def train_baseline(
 
     name = f"{BASELINES[kind]}_s{seed}"
     stage(f"seed {seed}: {BASELINES[kind]} ({config.budget_s / 60:.1f} min of full-task episodes)")
-    train_config = TrainConfig(contracts=[config.contract], seed=seed, budget_s=config.budget_s)
+    train_config = TrainConfig(
+        contracts=[config.contract],
+        seed=seed,
+        budget_s=config.budget_s,
+        base_policy=config.base_policy,
+    )
     contract = Path(config.contract)
     start_baseline_run(kind, contract, train_config, root, name, baseline_factory(factory)).run()
     return root / name
@@ -125,15 +139,17 @@ def train_baseline(
 
 def bench_seed(
     root: Path, config: BenchConfig, seed: int, stage: Stage, factory: SessionFactory
-) -> list[Path]:
-    """Train every method of one training seed; the run folders, in POLICIES order."""
-    runs: list[Path] = []
+) -> dict[str, Path]:
+    """Train every method of one training seed: policy name -> run folder, in POLICIES order."""
+    runs: dict[str, Path] = {}
     if "parts" in config.methods:
         parts, ablation = train_parts(root, config, seed, stage, factory)
-        runs += [parts] + ([ablation] if ablation is not None else [])
+        runs["parts"] = parts
+        if ablation is not None:
+            runs["parts_no_retrain"] = ablation
     for kind, name in (("full-task", "full_task_rl"), ("full-task-masked", "full_task_rl_masked")):
         if name in config.methods:
-            runs.append(train_baseline(root, config, seed, kind, stage, factory))
+            runs[name] = train_baseline(root, config, seed, kind, stage, factory)
     return runs
 
 
@@ -158,10 +174,18 @@ def run_bench(
         seed_start = time.perf_counter()
         runs = bench_seed(folder, config, seed, stage, factory)
         timings[f"train_s{seed}"] = time.perf_counter() - seed_start
-        targets: list[EvalTarget] = [run_target(run_dir, factory) for run_dir in runs]
+        targets: list[EvalTarget] = []
+        for (
+            name,
+            run_dir,
+        ) in (
+            runs.items()
+        ):  # named by role: a PARTS run whose retraining was skipped is still `parts`
+            targets.append(run_target(run_dir, factory))
+            targets[-1].name = name
         if base_summary is None:
-            session = factory([Path(config.contract)], "sim", None, 0)
-            targets.insert(0, base_target(session))
+            session = factory([Path(config.contract)], "sim", config.base_policy, 0)
+            targets.insert(0, base_target(session, base_policy=config.base_policy))
         names = ", ".join(t.name for t in targets)
         stage(f"seed {seed}: evaluating {names} on {len(config.eval_seeds)} seeds")
         eval_start = time.perf_counter()

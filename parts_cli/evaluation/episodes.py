@@ -91,6 +91,7 @@ class EvalTarget:
     actors: dict[str, ResidualActor] | None  # None: zero residuals (the base)
     run_dir: Path | None = None
     checkpoint: str | None = None  # the checkpoint evaluated (its folder name)
+    base_policy: str = "shipped"  # the base-policy checkpoint the session runs
     notes: list[str] = field(default_factory=list)
 
 

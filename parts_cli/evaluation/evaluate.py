@@ -46,6 +46,7 @@ def evaluate_targets(
 
 def _source(target: EvalTarget) -> dict[str, object]:
     source: dict[str, object] = {"contracts": [c.name for c in target.session.contracts]}
+    source["base_policy"] = target.base_policy
     if target.run_dir is not None:
         source.update(run=str(target.run_dir), checkpoint=target.checkpoint)
     source["notes"] = list(target.notes)

@@ -51,9 +51,8 @@ def plan_evaluation(
                 f"--contract: the contracts are of task {session.spec.name!r}, not {task!r}"
             )
         seed_list = parse_seeds(seeds, episodes, session.spec.name)
-        return EvalPlan(
-            [base_target(session)], seed_list, out or runs_root / f"eval-base-{session.spec.name}"
-        )
+        folder = out or runs_root / f"eval-base-{session.spec.name}"
+        return EvalPlan([base_target(session, base_policy=base_policy)], seed_list, folder)
     run_dirs = (
         [resolve_run(runs_root, name) for name in runs] if runs else [resolve_run(runs_root, None)]
     )
@@ -72,8 +71,10 @@ def plan_evaluation(
         base = base_target(
             parts_runs[0].session,
             [f"contracts of {parts_runs[0].name} run passively: zero residual"],
+            parts_runs[0].base_policy,
         )
     else:
-        session = open_session(task_contract_paths(tasks[0]), "sim", None, 0)
-        base = base_target(session)
+        policy = None if targets[0].base_policy == "shipped" else targets[0].base_policy
+        session = open_session(task_contract_paths(tasks[0]), "sim", policy, 0)
+        base = base_target(session, base_policy=policy)
     return EvalPlan([base, *targets], seed_list, out or run_dirs[0] / "eval")

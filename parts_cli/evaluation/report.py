@@ -79,11 +79,11 @@ def fmt_rate(rate: float | None, ci: list[float] | None = None) -> str:
     if rate is None:
         return "n/a"
     text = f"{100 * rate:.0f}%"
-    return text if ci is None else f"{text} [{100 * ci[0]:.0f}, {100 * ci[1]:.0f}]"
+    return text if ci is None else f"{text} [{100 * ci[0]:.0f}-{100 * ci[1]:.0f}]"
 
 
 def fmt_counted(rate: Rate) -> str:
-    return f"{fmt_rate(rate.value, rate.ci95)} ({rate.successes}/{rate.trials})"
+    return f"{rate.successes}/{rate.trials} {fmt_rate(rate.value, rate.ci95)}"
 
 
 def summary_rows(evaluation: Evaluation) -> tuple[list[str], list[list[str]]]:
@@ -92,8 +92,8 @@ def summary_rows(evaluation: Evaluation) -> tuple[list[str], list[list[str]]]:
     stages = list(first.stages())
     contracts = list(first.contracts)
     header = ["policy", "progress [95% CI]", "full-task success", "mean completion (s)"]
-    header += [f"stage: {stage}" for stage in stages] + [
-        f"bottleneck: {name}" for name in contracts
+    header += [f"stage {stage}" for stage in stages] + [
+        f"bottleneck {name}" for name in contracts
     ]
     rows = []
     for name, summary in evaluation.policies.items():
@@ -101,7 +101,7 @@ def summary_rows(evaluation: Evaluation) -> tuple[list[str], list[list[str]]]:
         completion = summary.mean_completion_s
         row = [
             name,
-            f"{summary.progress:.3f} [{low:.3f}, {high:.3f}]",
+            f"{summary.progress:.3f} [{low:.2f}-{high:.2f}]",
             fmt_counted(summary.full_task_success),
         ]
         row.append("n/a" if completion is None else f"{completion:.1f}")

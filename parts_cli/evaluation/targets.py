@@ -66,7 +66,12 @@ def run_target(run_dir: Path, session_factory: SessionFactory | None = None) -> 
     _check_checkpoint(checkpoint, session.contracts)
     actors = {name: load_actor(run_dir, name, checkpoint) for name in names}
     return EvalTarget(
-        run_kind(run_dir), session, actors, run_dir=run_dir, checkpoint=checkpoint.name
+        run_kind(run_dir),
+        session,
+        actors,
+        run_dir,
+        checkpoint.name,
+        config.base_policy or "shipped",
     )
 
 
@@ -137,7 +142,8 @@ def task_contract_paths(task: str, folder: Path = Path("contracts")) -> list[Pat
     return paths
 
 
-def base_target(session: Session, notes: list[str] | None = None) -> EvalTarget:
-    return EvalTarget(
-        "base", session, None, notes=notes or ["contracts run passively: zero residual"]
-    )
+def base_target(
+    session: Session, notes: list[str] | None = None, base_policy: str | None = None
+) -> EvalTarget:
+    notes = notes or ["contracts run passively: zero residual"]
+    return EvalTarget("base", session, None, notes=notes, base_policy=base_policy or "shipped")

@@ -54,6 +54,10 @@ SELECTION_RULE = (
 )
 
 
+class NoSuccessError(InputError):
+    """The run has no successful attempt: there is nothing to retrain on."""
+
+
 class RetrainConfig(BaseModel):
     """Settings of one retraining (recorded in retrain.json)."""
 
@@ -299,7 +303,7 @@ def retrain(
     records = {c.name: read_online_replay(run_dir / "replay" / c.name) for c in contracts}
     if not any(record.success for rows in records.values() for record in rows):
         total = sum(len(rows) for rows in records.values())
-        raise InputError(
+        raise NoSuccessError(
             f"{run_dir}: no successful attempt to retrain on",
             [Problem(what=f"{total} recorded attempts, none successful", where=str(run_dir / "replay"),
                      hint="train longer first (`parts train --resume`)")],

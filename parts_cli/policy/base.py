@@ -55,6 +55,10 @@ class BasePolicyConfig(BaseModel):
     )
     policy_input_dim: int = Field(description="O: length of `Observation.policy_input`.")
     proprio_dim: int = Field(description="P: length of `Observation.proprio`.")
+    input_indices: list[int] = Field(
+        description="Entries of [policy_input (, proprio)] the network reads, in order."
+    )
+    input_names: list[str] = Field(default_factory=list, description="Their names.")
     use_proprio: bool = Field(
         description="Whether proprio is appended to `policy_input` as network input."
     )
@@ -74,6 +78,11 @@ class BasePolicyConfig(BaseModel):
     )
     action_mean: list[float] = Field(description="Per-coordinate mean of the compressed chunk.")
     action_std: list[float] = Field(description="Per-coordinate std of the compressed chunk.")
+    noise_scale: float = Field(
+        default=1.0,
+        ge=0.0,
+        description="Std of the initial noise drawn when `infer` gets none (1: the trained N(0, I)).",
+    )
     network: FlowPolicyConfig = Field(description="Network sizes, C and the Euler steps K.")
     training: dict[str, Any] = Field(
         default_factory=dict, description="How the checkpoint was made."
@@ -107,6 +116,7 @@ class FlowBasePolicy:
         self.feature_dim = config.network.feature_dim  # Z
         self.action_dim = config.network.action_dim  # A
         self.codec = codec_of(config)
+        self.noise_scale = float(config.noise_scale)
         self._low = np.asarray(config.action_low, dtype=np.float32)
         self._high = np.asarray(config.action_high, dtype=np.float32)
         self._seed = seed
@@ -127,7 +137,7 @@ class FlowBasePolicy:
             raise InputError("the observation carries no `policy_input` for the base policy")
         shape = (self.chunk_size, self.action_dim)
         if noise is None:
-            noise = self._rng.standard_normal(shape).astype(np.float32)
+            noise = self.noise_scale * self._rng.standard_normal(shape).astype(np.float32)
         elif noise.shape != shape:
             raise InputError(f"noise has shape {noise.shape}, the policy expects {shape}")
         if obs.policy_input.shape != (self.config.policy_input_dim,) or obs.proprio.shape != (
@@ -137,7 +147,9 @@ class FlowBasePolicy:
                 f"observation sizes policy_input {obs.policy_input.shape}, proprio {obs.proprio.shape} do not match "
                 f"the base policy's ({self.config.policy_input_dim},), ({self.config.proprio_dim},)"
             )
-        raw = observation_vector(obs.policy_input, obs.proprio, self.config.use_proprio)
+        raw = observation_vector(
+            obs.policy_input, obs.proprio, self.config.use_proprio, self.config.input_indices
+        )
         observation = torch.from_numpy(self.codec.encode_observation(raw))[None]
         with torch.inference_mode():
             chunk, features = self.net.sample(

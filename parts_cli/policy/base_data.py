@@ -165,12 +165,23 @@ def load_demos(folder: Path) -> DemoSet:
 
 
 def observation_vector(
-    policy_input: np.ndarray, proprio: np.ndarray, use_proprio: bool
+    policy_input: np.ndarray, proprio: np.ndarray, use_proprio: bool, keep: list[int] | None = None
 ) -> np.ndarray:
-    """The network's raw input: (..., O) or (..., O + P)."""
-    if not use_proprio:
-        return policy_input
-    return np.concatenate([policy_input, proprio], axis=-1)
+    """The network's raw input: [policy_input (, proprio)] (..., O'), restricted to `keep`."""
+    raw = np.concatenate([policy_input, proprio], axis=-1) if use_proprio else policy_input
+    return raw if keep is None else raw[..., keep]
+
+
+def kept_inputs(names: list[str], ignore: tuple[str, ...]) -> list[int]:
+    """Indices of the input names that do not end with an ignored suffix.
+
+    Ignoring `gripper.command` (the policy's own last command) avoids the copycat
+    failure of behaviour cloning: a policy that sees its previous action learns to
+    repeat it and misses the moments where the demonstrator switches.
+    """
+    return [
+        i for i, name in enumerate(names) if not any(name.endswith(suffix) for suffix in ignore)
+    ]
 
 
 def action_offset(
@@ -183,8 +194,26 @@ def action_offset(
     return offset
 
 
+def input_names(demos: DemoSet, use_proprio: bool) -> list[str]:
+    """Names of the raw input entries (from meta.json's layouts; positional where absent)."""
+    first = demos.episodes[0]
+    layout = demos.meta.get("policy_input_layout") or [
+        f"policy_input.{i}" for i in range(first.policy_input.shape[1])
+    ]
+    if not use_proprio:
+        return [str(name) for name in layout]
+    proprio = demos.meta.get("proprio_layout") or [
+        f"proprio.{i}" for i in range(first.proprio.shape[1])
+    ]
+    return [str(name) for name in [*layout, *proprio]]
+
+
 def chunk_pairs(
-    demos: DemoSet, chunk_size: int, use_proprio: bool, relative_axes: list[tuple[int, int]]
+    demos: DemoSet,
+    chunk_size: int,
+    use_proprio: bool,
+    relative_axes: list[tuple[int, int]],
+    keep: list[int] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """All training pairs: observations (N, O') and relative chunks (N, C, A)."""
     observations, chunks = [], []
@@ -194,7 +223,9 @@ def chunk_pairs(
         index = np.minimum(np.arange(length)[:, None] + steps[None, :], length - 1)  # (T, C)
         chunk = episode.actions[index]  # (T, C, A)
         chunk = chunk - action_offset(episode.proprio, relative_axes, action_dim)[:, None, :]
-        observations.append(observation_vector(episode.policy_input, episode.proprio, use_proprio))
+        observations.append(
+            observation_vector(episode.policy_input, episode.proprio, use_proprio, keep)
+        )
         chunks.append(chunk)
     return np.concatenate(observations).astype(np.float32), np.concatenate(chunks).astype(
         np.float32

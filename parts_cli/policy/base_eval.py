@@ -106,15 +106,10 @@ def evaluate_base(
 
 
 def time_inference(policy: FlowBasePolicy, queries: int = 200) -> float:
-    """Median ms per chunk at batch 1 on a typical observation (the training mean)."""
+    """Median ms per chunk at batch 1 (the cost does not depend on the values)."""
     config = policy.config
-    mean = np.asarray(config.observation_mean, dtype=np.float32)
-    policy_input = mean[: config.policy_input_dim]
-    proprio = (
-        mean[config.policy_input_dim :]
-        if config.use_proprio
-        else np.zeros(config.proprio_dim, np.float32)
-    )
+    policy_input = np.zeros(config.policy_input_dim, dtype=np.float32)
+    proprio = np.zeros(config.proprio_dim, dtype=np.float32)
     observation = Observation(
         time=0.0, proprio=proprio, signals={}, signal_times={}, policy_input=policy_input
     )

@@ -17,7 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from parts_cli.catalogue import TaskSpec
 from parts_cli.errors import InputError, Problem
 from parts_cli.policy.base import BasePolicyConfig
-from parts_cli.policy.base_data import DemoSet, chunk_pairs, fit_codec
+from parts_cli.policy.base_data import DemoSet, chunk_pairs, fit_codec, input_names, kept_inputs
 from parts_cli.policy.base_model import FlowPolicyConfig, FlowPolicyNet
 
 
@@ -32,7 +32,7 @@ class BaseTrainConfig(BaseModel):
     )
     feature_dim: int = Field(default=128, ge=1, description="Z: size of the feature vector z.")
     encoder_hidden: int = Field(default=256, ge=8, description="Encoder width.")
-    head_hidden: int = Field(default=384, ge=8, description="Velocity network width.")
+    head_hidden: int = Field(default=256, ge=8, description="Velocity network width.")
     flow_steps: int = Field(default=8, ge=1, description="K: Euler steps at inference.")
     epochs: float = Field(
         default=20.0, gt=0, description="Passes over all (observation, chunk) pairs."
@@ -42,8 +42,12 @@ class BaseTrainConfig(BaseModel):
         default=1e-3, gt=0, description="Peak Adam learning rate (cosine decay)."
     )
     weight_decay: float = Field(default=1e-5, ge=0, description="AdamW weight decay.")
+    ignore_inputs: list[str] = Field(
+        default=["gripper.command"],
+        description="Input entries (by name suffix) the policy does not see (its own last command).",
+    )
     use_proprio: bool = Field(
-        default=True, description="Append proprio to policy_input as network input."
+        default=False, description="Append proprio to policy_input as network input."
     )
     relative_position: bool = Field(
         default=True,
@@ -131,7 +135,11 @@ def train_base_policy(
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
     relative_axes = relative_axes_for(spec, config.relative_position)
-    observations, chunks = chunk_pairs(demos, config.chunk_size, config.use_proprio, relative_axes)
+    names = input_names(demos, config.use_proprio)
+    keep = kept_inputs(names, tuple(config.ignore_inputs))
+    observations, chunks = chunk_pairs(
+        demos, config.chunk_size, config.use_proprio, relative_axes, keep
+    )
     codec = fit_codec(observations, chunks, relative_axes, config.fine_gain, config.fine_fraction)
     obs_tensor = torch.from_numpy(codec.encode_observation(observations))  # (N, O_net)
     chunk_tensor = torch.from_numpy(codec.encode_chunk(chunks))  # (N, C, A)
@@ -156,6 +164,8 @@ def train_base_policy(
         policy_input_dim=demos.episodes[0].policy_input.shape[1],
         proprio_dim=demos.episodes[0].proprio.shape[1],
         use_proprio=config.use_proprio,
+        input_indices=keep,
+        input_names=[names[i] for i in keep],
         relative_axes=relative_axes,
         observation_layout=demos.meta.get("policy_input_layout", demos.meta.get("layout")),
         observation_mean=codec.observation_mean.tolist(),

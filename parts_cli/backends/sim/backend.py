@@ -26,7 +26,7 @@ from parts_cli.backends.sim.bricks import (
     sample_layout,
 )
 from parts_cli.backends.sim.config import APPROACH_GAP, CONTROL_HZ, SUBSTEPS, SimConfig
-from parts_cli.backends.sim.evidence import WristCamera
+from parts_cli.backends.sim.evidence import WristCamera, make_renderer
 from parts_cli.backends.sim.human import SimulatedHuman
 from parts_cli.backends.sim.scene import Scene, build_scene
 from parts_cli.backends.sim.signals import publish_signals
@@ -249,7 +249,7 @@ class SimBackend:
             raise InputError(f"unknown camera {camera!r}")
         key = (width, height)
         if key not in self._renderers:
-            self._renderers[key] = mujoco.Renderer(self.model, height, width)
+            self._renderers[key] = make_renderer(self.model, height, width)
         renderer = self._renderers[key]
         renderer.update_scene(self.data, camera=cam)
         return renderer.render()

@@ -36,7 +36,7 @@ class GripperConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     max_gap: float = Field(default=0.05, description="Pad gap (m) at openness 1.")
-    finger_kp: float = Field(default=60.0, description="Finger position-actuator stiffness (N/m).")
+    finger_kp: float = Field(default=55.0, description="Finger position-actuator stiffness (N/m).")
     finger_kv: float = Field(default=1.0, description="Finger joint damping (N s/m).")
     finger_force_max: float = Field(
         default=1.2, description="Force cap of each finger actuator (N)."
@@ -44,7 +44,7 @@ class GripperConfig(BaseModel):
     pad_friction: float = Field(
         default=0.1, description="Pad friction; MuJoCo uses the max of the pair."
     )
-    max_speed: float = Field(default=0.05, description="Velocity limit of the EE target (m/s).")
+    max_speed: float = Field(default=0.08, description="Velocity limit of the EE target (m/s).")
     max_yaw_rate: float = Field(default=2.0, description="Yaw-rate limit of the EE target (rad/s).")
 
 
@@ -57,10 +57,10 @@ class BrickConfig(BaseModel):
     height: float = Field(default=0.018, description="Brick height (m).")
     length_ratio: float = Field(default=1.0, description="Length / width of the footprint.")
     mass_range: tuple[float, float] = Field(
-        default=(0.008, 0.02), description="Mass (kg), uniform per brick."
+        default=(0.010, 0.020), description="Mass (kg), uniform per brick."
     )
     friction_range: tuple[float, float] = Field(
-        default=(0.35, 0.8), description="Sliding friction, uniform per brick."
+        default=(0.4, 0.8), description="Sliding friction, uniform per brick."
     )
     width_noise: float = Field(
         default=0.001, description="Std (m) of the perceived-width estimate."

@@ -53,7 +53,7 @@ class Phase(str, enum.Enum):
     RECOVER = "recover"
 
 
-CLOSING_SEEN = 0.08  # measured openness this far below the approach: the grasp has begun
+CLOSING_SEEN = 0.05  # measured openness this far below the approach: the grasp has begun
 PLACING = (Phase.CARRY, Phase.LOWER, Phase.RELEASE, Phase.RISE)
 
 

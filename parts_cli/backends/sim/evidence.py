@@ -21,6 +21,8 @@ import cv2
 import mujoco
 import numpy as np
 
+from parts_cli.errors import PartsRuntimeError
+
 SATURATION_MIN = 110
 VALUE_MIN = 50
 PAD_VALUE_MAX = 45  # finger pads are near-black
@@ -80,11 +82,22 @@ def wrist_evidence(rgb: np.ndarray) -> dict[str, float]:
     }
 
 
+def make_renderer(model: mujoco.MjModel, height: int, width: int) -> mujoco.Renderer:
+    """An offscreen renderer; without a GL context, a runtime error that says how to get one."""
+    try:
+        return mujoco.Renderer(model, height, width)
+    except Exception as error:  # mujoco raises FatalError or RuntimeError depending on the platform
+        raise PartsRuntimeError(
+            f"offscreen rendering is unavailable ({error}); set MUJOCO_GL=egl before mujoco is "
+            "first imported and install libegl1 libegl-mesa0 libgl1-mesa-dri, or run with evidence off"
+        ) from None
+
+
 class WristCamera:
     """Renders each arm's wrist camera and keeps the latest evidence with its capture time."""
 
     def __init__(self, model: mujoco.MjModel, cameras: dict[str, int], size: int) -> None:
-        self.renderer = mujoco.Renderer(model, size, size)
+        self.renderer = make_renderer(model, size, size)
         self.cameras = cameras
         self.values: dict[str, float] = {}
         self.times: dict[str, float] = {}

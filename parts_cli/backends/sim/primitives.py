@@ -107,8 +107,8 @@ def lower_until_contact(
     z = float(params["z"])
     if z < WORKSPACE_Z[0]:
         return MotionResult(False, 0, f"height {z:.3f} m is below the table")
-    speed = backend.config.gripper.max_speed / backend.spec.control_hz / 2
-    target = float(backend.arms.command[k, 2])
+    speed = backend.config.gripper.max_speed / backend.spec.control_hz
+    target = float(backend.arms.target[k, 2])  # where the arm is headed now, not a stale command
     for step in range(1, max_steps + 1):
         target = max(z, target - speed)
         backend.step(_command(backend, k, z=target))

@@ -122,6 +122,10 @@ def scene_xml(config: SimConfig) -> str:
     tx, ty = TABLE_HALF
     return f"""<mujoco model="parts_lego_sort">
   <compiler angle="radian" autolimits="true"/>
+  <default>
+    <!-- stiff contacts (time constant 5 ms, >= 2 timesteps): light bricks would sink otherwise -->
+    <geom solref="0.005 1"/>
+  </default>
   <option timestep="{TIMESTEP}" integrator="Euler" cone="elliptic" impratio="10">
     <flag sleep="enable"/>
   </option>
