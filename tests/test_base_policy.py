@@ -17,7 +17,7 @@ from parts_cli.catalogue import arm_actions
 from parts_cli.cli.app import app
 from parts_cli.errors import InputError
 from parts_cli.policy.base import FlowBasePolicy, load_base_policy, save_checkpoint
-from parts_cli.policy.base_data import load_demos
+from parts_cli.policy.base_data import DemoEpisode, deliberate_misses, load_demos
 from parts_cli.policy.base_model import FlowPolicyConfig, FlowPolicyNet
 from parts_cli.policy.base_train import BaseTrainConfig, train_base_policy
 from parts_cli.policy.protocol import BasePolicy
@@ -209,3 +209,24 @@ def test_train_rejects_missing_or_malformed_demos(tmp_path: Path) -> None:
     result = runner.invoke(app, ["base", "train", "--demos", str(bad), "--out", str(out)])
     assert result.exit_code == 2 and "policy_input" in result.output
     assert not out.exists() and list(tmp_path.glob(".ckpt*")) == []
+
+
+def test_deliberate_misaligned_approaches_are_not_imitated() -> None:
+    layout = [
+        "right.ee.x",
+        "right.ee.y",
+        "right.target.dx",
+        "right.target.dy",
+        "right.target.valid",
+    ]
+    meta = {
+        "policy_input_layout": layout,
+        "phase_names": ["hover", "descend", "close", "lift"],
+        "action_names": SPEC.action_names(),
+    }
+    policy_input = np.array([[0.0, 0.0, 0.1, 0.0, 1.0]] * 4, dtype=np.float32)  # target at x = 0.1
+    actions = np.zeros((4, 5), dtype=np.float32)
+    actions[:, 0] = [0.1, 0.13, 0.13, 0.13]  # aims: on target, then 3 cm off
+    phase = np.array([0, 0, 3, 1])  # the off-target aim at step 2 is a lift, not an approach
+    episode = DemoEpisode("e", policy_input, actions, np.zeros((4, 6), np.float32), phase)
+    assert deliberate_misses(episode, meta).tolist() == [False, True, False, True]

@@ -57,3 +57,24 @@ def test_bench_trains_evaluates_and_aggregates(
     state = json.loads((folder / "full_task_rl_s1" / "state.json").read_text())
     assert state["spent_s"] == pytest.approx(20.0, abs=0.1)  # the same budget as PARTS
     assert "| parts |" in (folder / "bench.md").read_text()
+
+
+def test_bench_lego_cli_refuses_bad_input(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from parts_cli.cli.app import app
+
+    runner = CliRunner()
+    taken = tmp_path / "taken"
+    taken.mkdir()
+    (taken / "bench.json").write_text("{}")
+    for args in (
+        ["--rho", "2"],
+        ["--methods", "dsrl"],
+        ["--seeds", "5"],
+        ["--out", str(taken)],
+        ["--budget", "0m"],
+    ):
+        result = runner.invoke(app, ["bench", "lego", *args])
+        assert result.exit_code == 2, (args, result.output)
+    assert (taken / "bench.json").read_text() == "{}"

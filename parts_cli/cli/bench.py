@@ -101,4 +101,7 @@ def bench_scripted(
 
 def register(app: typer.Typer) -> None:
     """Add `parts bench` to the `parts` app."""
+    from parts_cli.cli.bench_lego import register_lego  # `parts bench lego` (issue 5's comparison)
+
+    register_lego(bench_app)
     app.add_typer(bench_app, name="bench")

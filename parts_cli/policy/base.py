@@ -178,6 +178,9 @@ def save_checkpoint(config: BasePolicyConfig, net: FlowPolicyNet, out: Path) -> 
         }
         save_file(tensors, str(staging / WEIGHTS_FILE), metadata={"format": FORMAT})
         (staging / CONFIG_FILE).write_text(config.model_dump_json(indent=2) + "\n")
+        staging.chmod(0o755)  # mkdtemp makes it private; a checkpoint is meant to be shared
+        for path in staging.iterdir():
+            path.chmod(0o644)
         if out.exists():
             retired = Path(tempfile.mkdtemp(prefix=f".{out.name}.old.", dir=out.parent))
             os.replace(out, retired / out.name)

@@ -33,6 +33,7 @@ class DemoEpisode:
     policy_input: np.ndarray  # (T, O)
     actions: np.ndarray  # (T, A)
     proprio: np.ndarray  # (T, P)
+    phase: np.ndarray | None = None  # (T,) demonstrator phase index, where recorded
 
 
 @dataclass
@@ -127,7 +128,50 @@ def _read_episode(path: Path, action_dim: int) -> DemoEpisode:
             f"{path}: malformed episode",
             problems or [Problem(what="empty episode", where=str(path))],
         )
-    return DemoEpisode(path.stem, arrays["policy_input"], arrays["actions"], arrays["proprio"])
+    phase = _read_phase(path, length)
+    return DemoEpisode(
+        path.stem, arrays["policy_input"], arrays["actions"], arrays["proprio"], phase
+    )
+
+
+def _read_phase(path: Path, length: int) -> np.ndarray | None:
+    with np.load(path, allow_pickle=False) as data:
+        if "phase" not in data.files:
+            return None
+        phase = np.asarray(data["phase"]).astype(np.int64)
+    return phase if phase.shape == (length,) else None
+
+
+APPROACH_PHASES = ("hover", "descend", "close")
+
+
+def deliberate_misses(
+    episode: DemoEpisode, meta: dict[str, Any], tolerance: float = 0.01
+) -> np.ndarray:
+    """(T,) True where the demonstrator aims off its target on purpose.
+
+    The recorder misaligns some approaches deliberately so that the demonstrations
+    contain missed grasps and their recoveries. Those aims are not behaviour to
+    imitate: like DART, we keep the states they lead to (the recoveries) and drop
+    the deliberate mistakes as labels. A step is one when the demonstrator is
+    approaching (`hover`, `descend`, `close`) and its commanded x, y lies more than
+    `tolerance` from the target's centre.
+    """
+    flagged = np.zeros(len(episode.actions), dtype=bool)
+    layout, phases = meta.get("policy_input_layout"), meta.get("phase_names")
+    actions = [str(name) for name in meta.get("action_names", [])]
+    if episode.phase is None or not layout or not phases:
+        return flagged
+    approach = np.isin(episode.phase, [phases.index(p) for p in APPROACH_PHASES if p in phases])
+    for arm in sorted({name.split(".")[0] for name in actions}):
+        needed = [f"{arm}.{k}" for k in ("ee.x", "ee.y", "target.dx", "target.dy", "target.valid")]
+        if not all(name in layout for name in needed) or f"{arm}.x" not in actions:
+            continue
+        ex, ey, dx, dy, valid = (episode.policy_input[:, layout.index(name)] for name in needed)
+        aim = episode.actions[:, [actions.index(f"{arm}.x"), actions.index(f"{arm}.y")]]
+        off_target = np.hypot(aim[:, 0] - (ex + dx), aim[:, 1] - (ey + dy)) > tolerance
+        flagged |= approach & (valid > 0.5) & off_target
+    return flagged
 
 
 def load_demos(folder: Path) -> DemoSet:
@@ -223,10 +267,10 @@ def chunk_pairs(
         index = np.minimum(np.arange(length)[:, None] + steps[None, :], length - 1)  # (T, C)
         chunk = episode.actions[index]  # (T, C, A)
         chunk = chunk - action_offset(episode.proprio, relative_axes, action_dim)[:, None, :]
-        observations.append(
-            observation_vector(episode.policy_input, episode.proprio, use_proprio, keep)
-        )
-        chunks.append(chunk)
+        usable = ~deliberate_misses(episode, demos.meta)[index].any(axis=1)  # (T,)
+        observation = observation_vector(episode.policy_input, episode.proprio, use_proprio, keep)
+        observations.append(observation[usable])
+        chunks.append(chunk[usable])
     return np.concatenate(observations).astype(np.float32), np.concatenate(chunks).astype(
         np.float32
     )
