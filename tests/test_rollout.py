@@ -253,3 +253,19 @@ def test_several_contracts_each_get_their_own_attempts_and_masks() -> None:
     assert records == {"toy_grasp", "toy_carry"}
     carry = [r for r in collector.records if r.contract == "toy_carry"][0]
     assert carry.residual.shape[1:] == (4, 1)
+
+
+def test_training_restages_when_the_base_does_not_reach_an_entry() -> None:
+    session = fake_session(make_contract(entry={"when": "ee.z >= 50 cm", "frames": 1}))
+    result, collector = run(session, seconds=5.0, approach_timeout_s=1.0)
+    assert collector.summaries == []
+    restages = [e for e in result.events if e.kind == "restage"]
+    assert len(restages) == 4 and "no entry for 1 s" in restages[0].detail
+    assert session.backend.restages == 4  # type: ignore[attr-defined]
+    eval_result, _ = run(
+        fake_session(make_contract(entry={"when": "ee.z >= 50 cm"})),
+        RolloutMode.eval,
+        seconds=3.0,
+        approach_timeout_s=1.0,
+    )
+    assert not [e for e in eval_result.events if e.kind == "restage"]  # evaluation never restages

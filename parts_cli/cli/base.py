@@ -27,13 +27,17 @@ TaskOption = Annotated[str, typer.Option("--task", help="Task name.")]
 @handle_errors
 def demos_command(
     out: Annotated[Path, typer.Option("--out", help="Folder to write the demonstrations to.")],
-    episodes: Annotated[int, typer.Option("--episodes", help="Episodes to record.")] = 50,
+    episodes: Annotated[int, typer.Option("--episodes", help="Episodes to record.")] = 32,
     brick_size: Annotated[
         str, typer.Option("--brick-size", help="`demo` (large bricks) or `test` (the small ones).")
     ] = "demo",
     overwrite: Annotated[
         bool, typer.Option("--overwrite", help="Replace a non-empty --out.")
     ] = False,
+    imperfect_rate: Annotated[
+        float,
+        typer.Option("--imperfect-rate", help="Fraction of approaches misaligned on purpose."),
+    ] = 0.1,
 ) -> None:
     """Record scripted lego_sort demonstrations in the sim (one .npz per episode + meta.json)."""
     from parts_cli.demos import demos
@@ -45,7 +49,12 @@ def demos_command(
         )
 
     meta = demos(
-        out, episodes=episodes, brick_size=brick_size, overwrite=overwrite, on_episode=report
+        out,
+        episodes=episodes,
+        brick_size=brick_size,
+        imperfect_rate=imperfect_rate,
+        overwrite=overwrite,
+        on_episode=report,
     )
     console.print(f"[green]wrote[/] {len(meta['episodes'])} episodes to {out}")
 

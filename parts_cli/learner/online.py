@@ -51,6 +51,11 @@ class TrainConfig(BaseModel):
         default=25, ge=1, description="Checkpoint after this many attempts."
     )
     torch_threads: int = Field(default=1, ge=1, description="CPU threads for the learner.")
+    approach_timeout_s: float | None = Field(
+        default=15.0,
+        gt=0,
+        description="Restage when the base has not reached an entry for this long (charged; None: never).",
+    )
 
 
 EPISODE_SEED_BASE = 100_000  # training episodes: 100000 + 10000 * seed + episode
@@ -149,6 +154,7 @@ class OnlineTrainer:
             should_stop=self.stop_requested,
             budget=self.ledger,
             record=True,
+            approach_timeout_s=self.config.approach_timeout_s,
         )
         rng = np.random.default_rng([self.config.seed, self.phase_id])
         runtime = Runtime(

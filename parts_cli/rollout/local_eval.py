@@ -50,6 +50,7 @@ def evaluate_local(
     attempts: int,
     seed_start: int = HELD_OUT_SEED_BASE,
     max_episodes: int = 1000,
+    approach_timeout_s: float | None = 15.0,
 ) -> dict[str, LocalResult]:
     """At least `attempts` attempts of every bottleneck (or `max_episodes` episodes)."""
     results = {contract.name: LocalResult() for contract in session.contracts}
@@ -63,7 +64,9 @@ def evaluate_local(
     def enough() -> bool:
         return all(result.attempts >= attempts for result in results.values())
 
-    hooks = RolloutHooks(on_attempt=on_attempt, should_stop=enough)
+    hooks = RolloutHooks(
+        on_attempt=on_attempt, should_stop=enough, approach_timeout_s=approach_timeout_s
+    )
     runtime = Runtime(
         session.backend,
         session.base_policy,

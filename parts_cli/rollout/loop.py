@@ -28,7 +28,7 @@ from parts_cli.replay import AttemptRecord
 from parts_cli.rollout.attempt import Attempt, Bottleneck
 from parts_cli.rollout.composition import is_finite
 from parts_cli.rollout.labels import DEADLINE_LABEL, GUARD_LABEL, Label, budget_label, resolve_label
-from parts_cli.rollout.resets import training_reset
+from parts_cli.rollout.resets import restage, training_reset
 
 
 class RolloutMode(str, enum.Enum):
@@ -77,6 +77,7 @@ class RolloutHooks:
     should_stop: Callable[[], bool] | None = None  # checked between attempts
     budget: ChargedBudget | None = None
     record: bool = False  # build AttemptRecords (replay) for `on_attempt`
+    approach_timeout_s: float | None = None  # train: restage when no entry fires this long
 
 
 @dataclass
@@ -100,6 +101,8 @@ class _Episode:
     last_command: np.ndarray | None = None
     steps: int = 0
     elapsed: float = 0.0  # charged robot time of this episode
+    idle_since: float = 0.0  # elapsed when the last attempt ended (or the scene was restaged)
+    last_bottleneck: str | None = None
     retries: dict[str, int] = field(default_factory=dict)
     ended: str | None = None
     result_attempts: list[AttemptSummary] = field(default_factory=list)
@@ -148,6 +151,9 @@ class Runtime:
                 name = self.selector.select(episode.obs)
                 if name is not None:
                     self._begin_attempt(episode, name)
+                elif self._approach_timed_out(episode):
+                    self._restage(episode)
+                    continue
             if episode.chunk is None or episode.cursor >= self.base.execute_steps:
                 self._query(episode)
             self._step(episode)
@@ -183,6 +189,23 @@ class Runtime:
             if episode.steps % round(1.0 / self.dt) == 0 and self.backend.task_report().success:
                 return "task_complete"
         return None
+
+    def _approach_timed_out(self, episode: _Episode) -> bool:
+        """Training: the base has not reached an entry for `approach_timeout_s` of policy time."""
+        timeout = self.hooks.approach_timeout_s
+        return (
+            self.mode == RolloutMode.train
+            and timeout is not None
+            and episode.elapsed - episode.idle_since >= timeout
+        )
+
+    def _restage(self, episode: _Episode) -> None:
+        name = episode.last_bottleneck or next(iter(self.bottlenecks))
+        outcome = restage(self.backend, self.base, self.selector, self.bottlenecks[name])
+        episode.obs, episode.chunk, episode.idle_since = outcome.obs, None, episode.elapsed
+        for kind, detail in outcome.events:
+            episode.event(kind, name, f"no entry for {self.hooks.approach_timeout_s:g} s: {detail}")
+        episode.ended = outcome.end_reason
 
     def _begin_attempt(self, episode: _Episode, name: str) -> None:
         bottleneck = self.bottlenecks[name]
@@ -270,6 +293,7 @@ class Runtime:
         record = attempt.record(label.success, label.source, meta) if self.hooks.record else None
         episode.attempt = None
         episode.chunk = None  # the base continues from a fresh query
+        episode.idle_since, episode.last_bottleneck = episode.elapsed, bottleneck.name
         episode.result_attempts.append(summary)
         episode.event(
             "verdict", bottleneck.name, f"{label.verdict} -> {label.success} ({label.source})"

@@ -5,6 +5,7 @@
     reset program failed otherwise                            -> the human restores the scene
     the human could not                                       -> backend.restage
     restage impossible                                        -> the episode ends
+    no entry within the approach timeout (loop.py)            -> backend.restage
 
 The reset program decides between retrying in place and restaging (the contract's
 retry-or-reset rule) and calls the backend's primitives and `restage` itself. None of
@@ -60,16 +61,18 @@ def training_reset(
         base_policy.reset()
         selector.rearm(name)
         return outcome
-    return _restage(backend, base_policy, selector, bottleneck, outcome)
+    return restage(backend, base_policy, selector, bottleneck, outcome)
 
 
-def _restage(
+def restage(
     backend: Backend,
     base_policy: BasePolicy,
     selector: Selector,
     bottleneck: Bottleneck,
-    outcome: ResetOutcome,
+    outcome: ResetOutcome | None = None,
 ) -> ResetOutcome:
+    """backend.restage(subtask) with the bottleneck's next seed; the episode ends if impossible."""
+    outcome = outcome or ResetOutcome(obs=backend.observe())
     seed = bottleneck.next_restage_seed()
     try:
         outcome.obs = backend.restage(bottleneck.contract.subtask, seed)
