@@ -77,6 +77,7 @@ CONTRACT: dict[str, Any] = {
         "updates_per_attempt": 8,
         "warmup_attempts": 2,
         "exploration_noise": 0.25,
+        "exploration_correlation_s": 2.0,  # the fake needs a consistent offset over an attempt
     },
 }
 

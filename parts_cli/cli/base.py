@@ -145,6 +145,7 @@ def info_command(
 
     policy = load_base_policy(checkpoint, get_task_spec(task))
     config = policy.config
+    training = config.training
     table = Table(title="base policy", show_header=False)
     rows = {
         "task": config.task,
@@ -155,7 +156,8 @@ def info_command(
         "features z": str(policy.feature_dim),
         "flow steps K": str(config.network.flow_steps),
         "parameters": f"{sum(p.numel() for p in policy.net.parameters()):,}",
-        "demonstrations": f"{config.training.get('demo_episodes')} episodes, {config.training.get('demo_brick_size')} bricks {config.training.get('demo_brick_widths')}",
+        "demonstrations": f"{training.get('demo_episodes')} episodes, {training.get('demo_brick_size')} "
+        f"bricks of {sorted(set(training.get('demo_brick_widths') or []))} m",
         "trained": f"{config.training.get('steps')} steps, {config.training.get('train_seconds')} s",
         "inference": f"{time_inference(policy):.2f} ms per chunk (median, batch 1, CPU)",
     }

@@ -141,8 +141,8 @@ class Learner(_Strict):
     """Fraction of each batch whose nominal chunk is zeroed."""
     exploration_noise: float = Field(default=0.3, ge=0.0)
     """Std of Gaussian noise added to the normalised residual before clipping."""
-    exploration_correlation_s: float = Field(default=2.0, ge=0.0)
-    """Correlation time tau (s) of the exploration noise: one draw per residual chunk, AR(1) across an attempt's chunks with rho = exp(-chunk duration / tau); 0 = independent chunks."""
+    exploration_correlation_s: float = Field(default=0.0, ge=0.0)
+    """Correlation time tau (s) of the exploration noise, drawn once per residual chunk: AR(1) across an attempt's chunks with rho = exp(-chunk duration / tau); 0 = independent chunks."""
     target_noise: float = Field(default=0.2, ge=0.0)
     """Std of target policy smoothing noise."""
     target_noise_clip: float = Field(default=0.5, ge=0.0)

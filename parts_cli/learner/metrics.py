@@ -86,7 +86,7 @@ def plot_learning_curve(
     for contract in sorted({record.contract for record in records}):
         mine = [record for record in records if record.contract == contract]
         spent, rate = rolling_success(mine)
-        axis.plot(spent, rate, label=f"{contract} (training attempts, last 20)")
+        axis.plot(spent, rate, label=f"{contract}: training attempts, with exploration (last 20)")
     for name, point in (held_out or {}).items():
         axis.scatter(
             [point["budget_min"]], [point["success_rate"]], marker="o", label=name, zorder=3

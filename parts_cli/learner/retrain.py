@@ -205,16 +205,16 @@ def checked_dims(run_dir: Path, contract: Contract, records: list[AttemptRecord]
 def _split(
     curated: CuratedSet, holdout: float, rng: np.random.Generator
 ) -> tuple[ReplayBuffer, ReplayBuffer]:
-    """Training and held-out buffers; with fewer than 5 attempts both use all of them."""
-    records = list(curated.records)
-    held = max(1, round(holdout * len(records))) if holdout > 0 and len(records) >= 5 else 0
-    order = rng.permutation(len(records))
+    """Training and held-out buffers, stratified by outcome (a class of < 5 attempts is not split)."""
     train, test = ReplayBuffer(), ReplayBuffer()
-    for rank, index in enumerate(order):
-        (test if rank < held else train).add(records[index])
-    if held == 0:
-        for record in records:
-            test.add(record)
+    for outcome in (True, False):
+        records = [record for record in curated.records if record.success == outcome]
+        held = max(1, round(holdout * len(records))) if holdout > 0 and len(records) >= 5 else 0
+        for rank, index in enumerate(rng.permutation(len(records))):
+            (test if rank < held else train).add(records[index])
+        if held == 0:  # too few to hold any out: scored on the attempts it trains on
+            for record in records:
+                test.add(record)
     return train, test
 
 

@@ -86,11 +86,13 @@ class ExplorationNoise:
 
         eps_0 ~ N(0, sigma);   eps_j = rho * eps_{j-1} + sqrt(1 - rho^2) * N(0, sigma)
 
-    Each draw is added to every row of its chunk: white noise per control step would
-    average out in a lagging actuator such as a gripper, and an attempt would never try a
-    consistently different correction. rho = exp(-chunk duration / tau), with tau the
-    contract's `learner.exploration_correlation_s`, so the offset stays similar for about
-    tau seconds of an attempt (tau = 0: independent chunks).
+    Each draw is added to every row of its chunk (a chunk is one action of the chunk-level
+    MDP; white noise per control step would average out in a lagging actuator such as a
+    gripper). rho = exp(-chunk duration / tau) with tau the contract's
+    `learner.exploration_correlation_s`; the default tau = 0 draws each chunk independently
+    (on the LEGO sim an offset held over a whole attempt also perturbs the approach, where
+    the base reacts to it, and learned much worse). A task whose correction must be held
+    longer than a chunk to show its effect may set tau to a few seconds.
     """
 
     def __init__(self, sigma: float, rho: float, dim: int, rng: np.random.Generator) -> None:
