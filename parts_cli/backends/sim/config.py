@@ -36,7 +36,7 @@ class GripperConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     max_gap: float = Field(default=0.05, description="Pad gap (m) at openness 1.")
-    finger_kp: float = Field(default=55.0, description="Finger position-actuator stiffness (N/m).")
+    finger_kp: float = Field(default=75.0, description="Finger position-actuator stiffness (N/m).")
     finger_kv: float = Field(default=1.0, description="Finger joint damping (N s/m).")
     finger_force_max: float = Field(
         default=1.2, description="Force cap of each finger actuator (N)."
