@@ -43,7 +43,11 @@ from parts_cli.runs import read_json, write_json
 BASELINES = {"full-task": "full_task_rl", "full-task-masked": "full_task_rl_masked"}
 SUCCESS_PROGRESS = 0.7  # a terminal progress at least this counts as a success (BC's B+)
 FULL_BOUNDS = {"m": 0.02, "rad": 0.3}  # full-task residual bounds per unit; gripper: the contract's
-BASELINE_LEARNER = {"updates_per_attempt": 600, "warmup_attempts": 1}
+# Updates per episode so that the total matches PARTS's (~175 attempts x 32 per 20 min);
+# lambda_- = lambda_+: with a terminal reward the replay holds few or no successful episodes,
+# and with the default 0.1 the normalised Q term alone drifted the residual away from the base
+# (measured: progress 0.0 against the base's 0.08 on lego_sort, bench of 2026-12-13).
+BASELINE_LEARNER = {"updates_per_attempt": 600, "warmup_attempts": 1, "lambda_minus": 2.5}
 BASELINE_FILE = "baseline.json"
 
 

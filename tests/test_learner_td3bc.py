@@ -175,3 +175,17 @@ def test_update_delays_the_actor_and_learns_a_reward() -> None:
     for _ in range(300):
         td3bc_update(nets, batch, config, generator)
     assert nets.actor(state, batch.nominal).mean().item() > 0.3
+
+
+def test_value_term_is_not_amplified_when_the_critic_is_near_zero() -> None:
+    class SmallTwin(Twin):
+        def __init__(self) -> None:
+            super().__init__()
+            self.q1 = SumCritic(0.05)
+
+    actor = ConstantActor(torch.zeros(2, 2, 1))
+    config = Learner(lambda_q=1.0, lambda_plus=0.0, lambda_minus=0.0)
+    batch = tiny_batch()
+    loss, info = actor_loss(actor, SmallTwin(), batch, batch.nominal, config)  # type: ignore[arg-type]
+    # Q1 = 0.05 everywhere: divided by max(mean|Q|, 1) = 1, not by 0.05.
+    assert loss.item() == pytest.approx(-0.05)

@@ -6,7 +6,7 @@ import json
 import signal
 from pathlib import Path
 from types import FrameType
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.live import Live
@@ -14,9 +14,11 @@ from rich.table import Table
 
 from parts_cli.cli.common import console, handle_errors
 from parts_cli.errors import InputError
-from parts_cli.learner.online import OnlineTrainer, TrainConfig, TrainStatus
-from parts_cli.rollout.dry_run import DryRunReport
 from parts_cli.runs import parse_duration, write_json
+
+if TYPE_CHECKING:  # torch loads only when a command runs, not for `parts --help`
+    from parts_cli.learner.online import OnlineTrainer, TrainStatus
+    from parts_cli.rollout.dry_run import DryRunReport
 
 ContractOption = Annotated[
     list[Path] | None,
@@ -194,6 +196,7 @@ def register(app: typer.Typer) -> None:
         quiet: Annotated[bool, typer.Option("--quiet", help="No live display.")] = False,
     ) -> None:
         """Train a residual per bottleneck with TD3+BC until the rollout budget is spent."""
+        from parts_cli.learner.online import TrainConfig
         from parts_cli.learner.train import resume_run as resume_training
         from parts_cli.learner.train import start_run
 

@@ -92,9 +92,7 @@ def summary_rows(evaluation: Evaluation) -> tuple[list[str], list[list[str]]]:
     stages = list(first.stages())
     contracts = list(first.contracts)
     header = ["policy", "progress [95% CI]", "full-task success", "mean completion (s)"]
-    header += [f"stage {stage}" for stage in stages] + [
-        f"bottleneck {name}" for name in contracts
-    ]
+    header += [f"stage {stage}" for stage in stages] + [f"bottleneck {name}" for name in contracts]
     rows = []
     for name, summary in evaluation.policies.items():
         low, high = summary.progress_ci95
@@ -218,7 +216,11 @@ def _stage_panel(axis: Any, names: list[str], summaries: list[PolicySummary]) ->
     x = np.arange(len(measures))
     for index, name in enumerate(names):
         values = [rates[index].value or 0.0 for _, rates in measures]
-        errors = _errors(values, [rates[index].ci95 for _, rates in measures])
+        # no trials (n/a): no bar and no interval
+        intervals = [
+            rates[index].ci95 if rates[index].trials else [0.0, 0.0] for _, rates in measures
+        ]
+        errors = _errors(values, intervals)
         axis.bar(
             x + (index - (len(names) - 1) / 2) * width,
             values,

@@ -11,8 +11,9 @@ transitions (s, A-bar, U, r_0..r_{C-1}, d, s', A-bar'):
 U is stored in the mask's own coordinates (C, d_k), so M is the identity there. n is the
 number of control steps the chunk actually ran before the next query (n = C when the
 runtime executes whole chunks, E <= C otherwise, fewer at an attempt's end); with n = C
-this is the paper's gamma^C. lambda_Q multiplies Q / mean|Q| (detached), TD3+BC's
-normalisation, so that the BC weights mean the same whatever the reward scale.
+this is the paper's gamma^C. lambda_Q multiplies Q / max(mean|Q|, 1) (detached): TD3+BC's
+normalisation, so the BC weights mean the same whatever the reward scale, but never an
+amplification of a critic that is still near zero (sparse 0/1 rewards, no success yet).
 Reference dropout zeroes A-bar in a random subset of the batch's rows of the actor's input.
 """
 
@@ -94,13 +95,15 @@ def actor_loss(
     actor_nominal: torch.Tensor,
     config: LearnerConfig,
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """L_pi = -lambda_Q Q_1(s, U_hat)/mean|Q_1| + lambda_+ BC on B+ + lambda_- ||U_hat||^2 on B-.
+    """L_pi = -lambda_Q Q_1(s, U_hat)/max(mean|Q_1|, 1) + lambda_+ BC on B+ + lambda_- ||U_hat||^2 on B-.
 
     `actor_nominal` (B, C, A) is the batch's A-bar after reference dropout.
     """
     predicted = actor(batch.state, actor_nominal)  # (B, C, d) U_hat
     q = critic.q1(batch.state, predicted)  # (B,)
-    q_scale = q.abs().mean().detach().clamp_min(1e-6)
+    # TD3+BC's normalisation, floored at 1: local rewards are 0/1, so |Q| <= 1 is common, and
+    # dividing a near-zero critic (no success yet) by its own size would amplify its noise.
+    q_scale = q.abs().mean().detach().clamp_min(1.0)
     value_term = -config.lambda_q * q.mean() / q_scale
     positive = batch.success > 0.5  # (B,) rows of B+
     negative = ~positive
