@@ -13,8 +13,9 @@ label (on LEGO the progress score). Here they are PARTS's own machinery with a s
                step, and the label "success" (B+ of the BC term) when progress >= 0.7
     reset      none: the next episode starts from the task's initial state
     learner    the same chunk-level TD3+BC, with gamma = 1 - 1/(steps per episode) so that
-               the terminal reward reaches the episode's first chunks, and as many gradient
-               updates per episode as PARTS makes per budget (updates_per_attempt)
+               the terminal reward reaches the episode's first chunks, as many gradient
+               updates per episode as PARTS makes per budget (updates_per_attempt), and
+               lambda_- = 2.5: failed episodes anchor the residual at zero (the base)
 
 The budget is charged exactly as for PARTS (every policy step). A baseline run folder
 has `baseline.json`; `parts eval` names it `full_task_rl` / `full_task_rl_masked`.
