@@ -155,10 +155,6 @@ def test_client_killed_mid_run_resumes_with_nothing_lost(servers, tmp_path: Path
     assert len(after) > len(before)
 
 
-@pytest.mark.xfail(
-    reason="rollout/session.py:open_session does not call parts_cli.serve.resolve_* yet",
-    strict=False,
-)
 def test_parts_train_cli_over_the_network(
     servers, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

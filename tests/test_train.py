@@ -120,3 +120,20 @@ def test_dry_run_compares_the_verifier_with_ground_truth() -> None:
     )
     assert any("never fired" in flag for flag in never.flags)
     json.dumps(report.to_json())
+
+
+def test_baseline_flag_rejects_an_unknown_kind_and_several_contracts(tmp_path: Path) -> None:
+    runner = CliRunner()
+    unknown = runner.invoke(
+        app,
+        ["train", "--baseline", "nope", "-c", "contracts/lego_grasp.yaml", "--runs-dir", str(tmp_path)],
+    )
+    assert unknown.exit_code == 2
+    assert "--baseline 'nope'" in unknown.output
+    two = runner.invoke(
+        app,
+        ["train", "--baseline", "full-task", "-c", "contracts/lego_grasp.yaml", "-c",
+         "contracts/lego_grasp.yaml", "--runs-dir", str(tmp_path)],
+    )  # fmt: skip
+    assert two.exit_code == 2
+    assert not any(tmp_path.iterdir())  # nothing written for bad input

@@ -27,12 +27,12 @@ needs_base = pytest.mark.skipif(
 )
 torch.set_num_threads(1)
 
-# The budget: 20 min of simulated rollouts (about 3.5-5 min of wall-clock here; 10 min
+# The budget: 20 min of simulated rollouts (about 3-5 min of wall-clock here; 10 min
 # of budget did not yet beat the base). Measured with this seed and these 40 held-out attempts
-# (`parts train --budget 20m --eval-attempts 40`, sim finger_kp 75): base 0.30 -> trained 0.38.
+# (`parts train --budget 20m --eval-attempts 40`, base policy of commit 60f8be8): 0.275 -> 0.40.
 LEARNING_BUDGET_S = 1200.0
 HELD_OUT_ATTEMPTS = 40
-MARGIN = 0.05  # trained local success must beat the zero residual's by this much
+MARGIN = 0.10  # trained local success must beat the zero residual's by this much
 
 
 @needs_base

@@ -55,7 +55,8 @@ class TaskReport:
     progress: float  # task progress score in [0, 1]
     success: bool  # full-task success
     completion_s: float | None  # when the task was completed, None if not
-    stages: dict[str, tuple[int, int]]  # stage -> (successes, trials), each conditional on the one before
+    # stage -> (successes, trials), each stage conditional on the one before
+    stages: dict[str, tuple[int, int]]
     details: dict[str, Any] = field(default_factory=dict)
 
 

@@ -24,10 +24,16 @@ ContractOption = Annotated[
     list[Path] | None,
     typer.Option("--contract", "-c", help="Contract file; repeat for several bottlenecks."),
 ]
-BackendOption = Annotated[str, typer.Option("--backend", help="`sim` (default) or `module:Class`.")]
+BackendOption = Annotated[
+    str,
+    typer.Option("--backend", help="`sim` (default), `remote://HOST:PORT` or `module:Class`."),
+]
 BasePolicyOption = Annotated[
     str | None,
-    typer.Option("--base-policy", help="Base-policy checkpoint folder (default: the shipped one)."),
+    typer.Option(
+        "--base-policy",
+        help="Checkpoint folder, or `ws://HOST:PORT` (openpi server); default: the shipped one.",
+    ),
 ]
 
 
@@ -155,6 +161,30 @@ def render_dry_run(report: DryRunReport) -> None:
         )
 
 
+def _start_baseline(
+    kind: str, contracts: list[Path], config: Any, runs_dir: Path, run: str | None
+) -> OnlineTrainer:
+    """A full-task baseline run built from the one PARTS contract it is compared with."""
+    from parts_cli.baselines import BASELINES, start_baseline_run
+
+    if kind not in BASELINES:
+        raise InputError(f"--baseline {kind!r}: use one of {', '.join(BASELINES)}")
+    if len(contracts) != 1:
+        raise InputError("--baseline: give exactly one --contract (the one it is compared with)")
+    return start_baseline_run(kind, contracts[0], config, runs_dir, run)
+
+
+def _resume_trainer(runs_dir: Path, run: str | None, budget_s: float | None) -> OnlineTrainer:
+    """Resume a PARTS run or a baseline run, whichever the folder holds."""
+    from parts_cli.baselines import is_baseline_run, resume_baseline_run
+    from parts_cli.learner.train import resume_run
+    from parts_cli.runs import resolve_run
+
+    if is_baseline_run(resolve_run(runs_dir, run)):
+        return resume_baseline_run(runs_dir, run, budget_s)
+    return resume_run(runs_dir, run, budget_s)
+
+
 def register(app: typer.Typer) -> None:
     """Add `train` and `dry-run` to the `parts` app."""
 
@@ -194,17 +224,25 @@ def register(app: typer.Typer) -> None:
             ),
         ] = 0,
         quiet: Annotated[bool, typer.Option("--quiet", help="No live display.")] = False,
+        baseline: Annotated[
+            str | None,
+            typer.Option(
+                "--baseline",
+                help="`full-task` or `full-task-masked`: full-task RL from the contract, same budget.",
+            ),
+        ] = None,
     ) -> None:
         """Train a residual per bottleneck with TD3+BC until the rollout budget is spent."""
         from parts_cli.learner.online import TrainConfig
-        from parts_cli.learner.train import resume_run as resume_training
         from parts_cli.learner.train import start_run
 
         budget_s = parse_duration(budget) if budget is not None else None
         if resume:
-            if contract:
-                raise InputError("--resume continues a run with its own contracts; drop --contract")
-            trainer = resume_training(runs_dir, resume_run, budget_s)
+            if contract or baseline:
+                raise InputError(
+                    "--resume continues a run with its own contracts; drop --contract/--baseline"
+                )
+            trainer = _resume_trainer(runs_dir, resume_run, budget_s)
         else:
             if not contract:
                 raise InputError("--contract: give at least one contract file (or --resume a run)")
@@ -220,7 +258,10 @@ def register(app: typer.Typer) -> None:
                 budget_s=budget_s if budget_s is not None else 1200.0,
                 checkpoint_every=checkpoint_every,
             )
-            trainer = start_run(config, runs_dir, run)
+            if baseline is not None:
+                trainer = _start_baseline(baseline, contract, config, runs_dir, run)
+            else:
+                trainer = start_run(config, runs_dir, run)
         status = run_trainer(trainer, quiet)
         console.print(
             f"[bold]{status.end_reason}[/]: {status.attempts} attempts, local success {status.success_rate:.0%} "

@@ -95,7 +95,8 @@ def plot_learning_curve(
     axis.set_ylabel("local success rate")
     axis.set_ylim(-0.02, 1.02)
     axis.grid(alpha=0.3)
-    axis.legend(loc="lower right", fontsize=8)
+    if records or held_out:  # no attempts yet: an empty plot without a legend
+        axis.legend(loc="lower right", fontsize=8)
     figure.tight_layout()
     path = run_dir / "learning_curve.png"
     temp = run_dir / f".tmp-learning_curve-{os.getpid()}.png"

@@ -6,11 +6,9 @@
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import cast
 
 import numpy as np
 
@@ -86,20 +84,10 @@ class Session:
 
 
 def open_backend(name: str, task: str) -> Backend:
-    """`sim` (MuJoCo, the default) or `module:Class` (a Backend constructed as Class(task=...))."""
-    if name == "sim":
-        from parts_cli.backends.sim.backend import SimBackend
+    """`sim` (MuJoCo, the default), `remote://HOST:PORT` (a robot server) or `module:Class`."""
+    from parts_cli.serve import resolve_backend
 
-        return cast(Backend, SimBackend(task=task))
-    if ":" in name and not name.startswith(("remote://", "ws://")):
-        module_name, _, class_name = name.partition(":")
-        try:
-            cls = getattr(importlib.import_module(module_name), class_name)
-        except (ImportError, AttributeError) as error:
-            raise InputError(f"--backend {name}: cannot import it ({error})") from None
-        backend: Backend = cls(task=task)
-        return backend
-    raise InputError(f"--backend {name!r}: unknown backend (use `sim` or `module:Class`)")
+    return resolve_backend(name, task)
 
 
 def open_session(
@@ -115,8 +103,8 @@ def open_session(
     `program_paths[i]` instead (a resumed run uses the copies in its own folder).
     """
     from parts_cli.contract.load import load_contracts
-    from parts_cli.policy.base import load_base_policy
     from parts_cli.programs.loader import load_programs
+    from parts_cli.serve import resolve_base_policy
     from parts_cli.tasks import get_task_spec
 
     paths = [Path(path) for path in contract_paths]
@@ -128,9 +116,7 @@ def open_session(
         )
     spec = get_task_spec(tasks[0])
     robot = open_backend(backend, spec.name)
-    policy = load_base_policy(
-        Path(base_policy) if base_policy else None, spec=robot.spec, seed=seed
-    )
+    policy = resolve_base_policy(base_policy, robot.spec, seed=seed)
     programs = load_programs(contracts, robot.spec, list(program_paths) if program_paths else paths)
     return Session(
         spec=robot.spec,

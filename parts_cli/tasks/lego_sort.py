@@ -16,20 +16,48 @@ SIGNALS = (
     Signal(name="ee.y", unit="m", description="end-effector y in the table frame", per_arm=True),
     Signal(name="ee.z", unit="m", description="end-effector (fingertip centre) z", per_arm=True),
     Signal(name="ee.yaw", unit="rad", description="end-effector yaw", per_arm=True),
-    Signal(name="ee.height", unit="m", description="fingertip height above the table top", per_arm=True),
     Signal(
-        name="gripper.opening", unit="1", description="measured openness, 0 closed .. 1 open", per_arm=True
+        name="ee.height", unit="m", description="fingertip height above the table top", per_arm=True
+    ),
+    Signal(
+        name="gripper.opening",
+        unit="1",
+        description="measured openness, 0 closed .. 1 open",
+        per_arm=True,
     ),
     Signal(name="gripper.command", unit="1", description="commanded openness", per_arm=True),
-    Signal(name="gripper.gap", unit="m", description="distance between the finger pads", per_arm=True),
-    Signal(name="gripper.contact", unit="bool", description="both finger pads touch an object", per_arm=True),
+    Signal(
+        name="gripper.gap", unit="m", description="distance between the finger pads", per_arm=True
+    ),
+    Signal(
+        name="gripper.contact",
+        unit="bool",
+        description="both finger pads touch an object",
+        per_arm=True,
+    ),
     Signal(name="gripper.force", unit="N", description="mean finger grip force", per_arm=True),
-    Signal(name="ee.over_bin", unit="bool", description="the end effector is above a bin", per_arm=True),
+    Signal(
+        name="ee.over_bin", unit="bool", description="the end effector is above a bin", per_arm=True
+    ),
     # scene perception (from the simulator's segmentation / a real robot's detector)
-    Signal(name="brick.distance", unit="m", description="planar distance from the EE to the nearest loose brick"),
-    Signal(name="brick.lift_height", unit="m", description="height of the brick nearest the gripper above the table"),
-    Signal(name="brick.in_bin", unit="bool", description="the brick nearest the gripper lies inside a bin"),
-    Signal(name="brick.width", unit="m", description="estimated width of the brick nearest the gripper"),
+    Signal(
+        name="brick.distance",
+        unit="m",
+        description="planar distance from the EE to the nearest loose brick",
+    ),
+    Signal(
+        name="brick.lift_height",
+        unit="m",
+        description="height of the brick nearest the gripper above the table",
+    ),
+    Signal(
+        name="brick.in_bin",
+        unit="bool",
+        description="the brick nearest the gripper lies inside a bin",
+    ),
+    Signal(
+        name="brick.width", unit="m", description="estimated width of the brick nearest the gripper"
+    ),
     # image-derived evidence from the wrist camera (OpenCV on a rendered image, 10 Hz)
     Signal(
         name="wrist.brick_centered",
