@@ -126,7 +126,15 @@ def test_baseline_flag_rejects_an_unknown_kind_and_several_contracts(tmp_path: P
     runner = CliRunner()
     unknown = runner.invoke(
         app,
-        ["train", "--baseline", "nope", "-c", "contracts/lego_grasp.yaml", "--runs-dir", str(tmp_path)],
+        [
+            "train",
+            "--baseline",
+            "nope",
+            "-c",
+            "contracts/lego_grasp.yaml",
+            "--runs-dir",
+            str(tmp_path),
+        ],
     )
     assert unknown.exit_code == 2
     assert "--baseline 'nope'" in unknown.output
