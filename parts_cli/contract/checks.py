@@ -13,7 +13,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from parts_cli.catalogue import TaskSpec
+from parts_cli.catalogue import ActionCoordinate, TaskSpec
 from parts_cli.contract.models import Action, Budget, Compose, Reset, Success
 from parts_cli.contract.predicate import CompiledExpression, compile_expression
 from parts_cli.contract.source import Loc, Located, format_path
@@ -172,22 +172,11 @@ def _check_bound(
     checker: Checker, spec: TaskSpec, mask: list[str] | None, coordinate: str, bound: float
 ) -> None:
     loc: Loc = ("action", "bounds", coordinate)
-    info = spec.coordinate(coordinate)
+    info = _masked_coordinate(
+        checker, spec, mask, loc, "bound", "add it to `action.mask` or remove the bound"
+    )
     if info is None:
-        checker.add(
-            loc,
-            f"`{coordinate}` is not an action coordinate of {spec.name}",
-            nearest(coordinate, spec.action_names(), "coordinates"),
-            key=True,
-        )
         return
-    if mask is not None and coordinate not in mask:
-        checker.add(
-            loc,
-            f"bound on `{coordinate}`, which is not in the mask",
-            "add it to `action.mask` or remove the bound",
-            key=True,
-        )
     span, unit = info.high - info.low, _unit_word(info.unit)
     if not bound > 0:
         checker.add(
@@ -203,6 +192,24 @@ def _check_bound(
         )
 
 
+def _masked_coordinate(
+    checker: Checker, spec: TaskSpec, mask: list[str] | None, loc: Loc, what: str, hint: str
+) -> ActionCoordinate | None:
+    """The coordinate a bound or clip entry names; reports an unknown or unmasked one."""
+    coordinate = str(loc[-1])
+    info = spec.coordinate(coordinate)
+    if info is None:
+        checker.add(
+            loc,
+            f"`{coordinate}` is not an action coordinate of {spec.name}",
+            nearest(coordinate, spec.action_names(), "coordinates"),
+            key=True,
+        )
+    elif mask is not None and coordinate not in mask:
+        checker.add(loc, f"{what} on `{coordinate}`, which is not in the mask", hint, key=True)
+    return info
+
+
 def _unit_word(unit: str) -> str:
     return "normalised units" if unit == "1" else unit
 
@@ -216,22 +223,16 @@ def _check_clip(
     high: float,
 ) -> None:
     loc: Loc = ("action", "clip", coordinate)
-    info = spec.coordinate(coordinate)
+    info = _masked_coordinate(
+        checker,
+        spec,
+        mask,
+        loc,
+        "clip range",
+        "only masked coordinates are changed by the residual",
+    )
     if info is None:
-        checker.add(
-            loc,
-            f"`{coordinate}` is not an action coordinate of {spec.name}",
-            nearest(coordinate, spec.action_names(), "coordinates"),
-            key=True,
-        )
         return
-    if mask is not None and coordinate not in mask:
-        checker.add(
-            loc,
-            f"clip range on `{coordinate}`, which is not in the mask",
-            "only masked coordinates are changed by the residual",
-            key=True,
-        )
     if not low < high:
         checker.add(
             loc,
