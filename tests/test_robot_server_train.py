@@ -24,8 +24,6 @@ from parts_cli.backends.sim import SimBackend
 from parts_cli.learner.online import TrainConfig
 from parts_cli.learner.train import resume_run, start_run
 from parts_cli.policy.base import SHIPPED_CHECKPOINT, load_base_policy
-from parts_cli.rollout.session import Session
-from parts_cli.serve import resolve_backend, resolve_base_policy
 from parts_cli.serve.hosting import HostedServer
 from parts_cli.serve.policy_server import PolicyService
 from parts_cli.serve.robot_server import RobotService, host_robot
@@ -43,36 +41,12 @@ pytestmark = [
 ]
 
 
-def networked_session(
-    paths: list[Path],
-    backend: str,
-    base_policy: str | None,
-    seed: int,
-    program_paths: object = None,
-) -> Session:
-    """`open_session`, with the backend and base policy named by URL (the issue-6 resolvers)."""
-    from parts_cli.contract.load import load_contracts
-    from parts_cli.programs.loader import load_programs
-
-    contracts = load_contracts([Path(p) for p in paths])
-    robot = resolve_backend(backend, contracts[0].task, token=TOKEN)
-    policy = resolve_base_policy(base_policy, robot.spec, seed=seed)
-    located = list(program_paths) if isinstance(program_paths, list) else [Path(p) for p in paths]
-    programs = load_programs(contracts, robot.spec, located)
-    return Session(
-        spec=robot.spec,
-        backend=robot,
-        base_policy=policy,
-        contracts=contracts,
-        selector=programs.selector,
-        verifiers=programs.verifiers,
-        resets=programs.resets,
-        programs=programs,
-    )
-
-
 @pytest.fixture
-def servers() -> Iterator[tuple[str, str, RobotService, PolicyService]]:
+def servers(
+    monkeypatch: pytest.MonkeyPatch,
+) -> Iterator[tuple[str, str, RobotService, PolicyService]]:
+    # open_session resolves remote:// with this token (child processes inherit it too)
+    monkeypatch.setenv("PARTS_ROBOT_TOKEN", TOKEN)
     robot_server, robot = host_robot(lambda: SimBackend("lego_sort"), TOKEN)
     policy = PolicyService(
         load_base_policy(CHECKPOINT, spec=get_task_spec("lego_sort")), "lego_sort"
@@ -92,7 +66,7 @@ def test_train_over_robot_server_and_openpi_policy(servers, tmp_path: Path) -> N
     config = TrainConfig(
         contracts=[str(CONTRACT)], backend=robot_url, base_policy=policy_url, budget_s=40.0
     )
-    trainer = start_run(config, tmp_path, "remote", networked_session)
+    trainer = start_run(config, tmp_path, "remote")
     deadline = time.monotonic() + 240.0
     trainer.stop_requested = lambda: time.monotonic() > deadline
     status = trainer.run()
@@ -103,14 +77,11 @@ def test_train_over_robot_server_and_openpi_policy(servers, tmp_path: Path) -> N
 
 CHILD = textwrap.dedent(
     """
-    import sys
-    sys.path.insert(0, {tests!r})
     from pathlib import Path
-    from test_robot_server_train import networked_session
     from parts_cli.learner.online import TrainConfig
     from parts_cli.learner.train import start_run
     config = TrainConfig(contracts=[{contract!r}], backend={robot!r}, base_policy={policy!r}, budget_s=600.0)
-    start_run(config, Path({root!r}), "killed", networked_session).run()
+    start_run(config, Path({root!r}), "killed").run()
     """
 )
 
@@ -125,7 +96,6 @@ def wait_for(condition, timeout_s: float) -> None:
 def test_client_killed_mid_run_resumes_with_nothing_lost(servers, tmp_path: Path) -> None:
     robot_url, policy_url, robot, policy = servers
     script = CHILD.format(
-        tests=str(Path(__file__).parent),
         contract=str(CONTRACT),
         robot=robot_url,
         policy=policy_url,
@@ -143,7 +113,7 @@ def test_client_killed_mid_run_resumes_with_nothing_lost(servers, tmp_path: Path
     held_at, queries = robot.backend.robot_time(), policy.queries
     time.sleep(0.2)
     assert robot.backend.robot_time() == held_at
-    trainer = resume_run(tmp_path, "killed", None, networked_session)
+    trainer = resume_run(tmp_path, "killed", None)
     stop_at = time.monotonic() + 240.0
     trainer.stop_requested = lambda: (
         len(attempts_on_disk(run)) > len(before) or time.monotonic() > stop_at
