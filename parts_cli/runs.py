@@ -17,9 +17,11 @@ Every file is written atomically (temporary name, fsync, `os.replace`).
 from __future__ import annotations
 
 import datetime as dt
+import io
 import json
 import os
 import re
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -45,16 +47,31 @@ def fault_pause(point: str) -> None:
         time.sleep(float(pause))
 
 
-def write_atomic(path: Path, data: bytes) -> None:
+def write_atomic(path: Path, data: bytes | str) -> None:
     """Write `data` to `path` so that a reader sees the old file or the new one, never a part."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    temp = path.parent / f".tmp-{path.name}-{os.getpid()}"
-    with open(temp, "wb") as handle:
-        handle.write(data)
-        handle.flush()
-        fault_pause("write")
-        os.fsync(handle.fileno())
-    os.replace(temp, path)
+    handle, temp = tempfile.mkstemp(dir=path.parent, prefix=f".tmp-{path.name}-")
+    try:
+        with os.fdopen(handle, "wb") as stream:
+            stream.write(data.encode() if isinstance(data, str) else data)
+            stream.flush()
+            fault_pause("write")
+            os.fsync(stream.fileno())
+        os.replace(temp, path)
+    except BaseException:
+        Path(temp).unlink(missing_ok=True)
+        raise
+
+
+def save_figure(figure: Any, path: Path, dpi: int = 110) -> Path:
+    """Save a matplotlib figure as PNG atomically and close it."""
+    import matplotlib.pyplot as plt
+
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png", dpi=dpi)
+    plt.close(figure)
+    write_atomic(path, buffer.getvalue())
+    return path
 
 
 def write_json(path: Path, payload: Any) -> None:

@@ -10,8 +10,6 @@ import ast
 import enum
 import inspect
 import json
-import os
-import tempfile
 import textwrap
 import types
 import typing
@@ -24,6 +22,7 @@ from pydantic.fields import FieldInfo
 
 from parts_cli.contract import predicate
 from parts_cli.contract.models import Contract
+from parts_cli.runs import write_atomic
 
 SCHEMA_PATH = Path("schema/contract.schema.json")
 REFERENCE_PATH = Path("docs/contract-reference.md")
@@ -40,15 +39,7 @@ def contract_schema() -> str:
 
 def write_atomically(path: Path, text: str) -> None:
     """Write via a temporary file in the same folder, then rename (never half-written)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(handle, "w", encoding="utf-8") as file:
-            file.write(text)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
+    write_atomic(path, text)
 
 
 def contract_reference() -> str:

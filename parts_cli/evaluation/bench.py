@@ -27,7 +27,7 @@ from parts_cli.evaluation.episodes import EvalTarget
 from parts_cli.evaluation.evaluate import evaluate_targets
 from parts_cli.evaluation.report import Evaluation
 from parts_cli.evaluation.stats import mean_and_spread
-from parts_cli.runs import write_atomic, write_json
+from parts_cli.runs import save_figure, write_atomic, write_json
 
 POLICIES = ("base", "parts", "parts_no_retrain", "full_task_rl", "full_task_rl_masked")
 
@@ -273,7 +273,6 @@ def render_bench(result: dict[str, Any]) -> str:
 
 def plot_bench(path: Path, result: dict[str, Any]) -> Path:
     """Progress (light) and full-task success (dark) per policy: mean across seeds, spread as error bars."""
-    import os
 
     import matplotlib
 
@@ -315,8 +314,4 @@ def plot_bench(path: Path, result: dict[str, Any]) -> Path:
     )
     axis.legend(fontsize=8, loc="upper left")
     figure.tight_layout()
-    temp = path.parent / f".tmp-{path.stem}-{os.getpid()}.png"
-    figure.savefig(temp, dpi=110)
-    plt.close(figure)
-    os.replace(temp, path)
-    return path
+    return save_figure(figure, path)

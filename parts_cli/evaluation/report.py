@@ -12,13 +12,12 @@ Every file is written atomically (temporary name, then `os.replace`).
 from __future__ import annotations
 
 import datetime as dt
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from parts_cli.evaluation.summary import PolicySummary, Rate
-from parts_cli.runs import write_atomic, write_json
+from parts_cli.runs import save_figure, write_atomic, write_json
 
 
 @dataclass
@@ -196,11 +195,7 @@ def plot_results(path: Path, evaluation: Evaluation) -> Path:
     top.legend(fontsize=8, loc="upper left")
     _stage_panel(bottom, names, summaries)
     figure.tight_layout()
-    temp = path.parent / f".tmp-{path.stem}-{os.getpid()}.png"
-    figure.savefig(temp, dpi=110)
-    plt.close(figure)
-    os.replace(temp, path)
-    return path
+    return save_figure(figure, path)
 
 
 def _stage_panel(axis: Any, names: list[str], summaries: list[PolicySummary]) -> None:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Any
 
@@ -11,6 +10,7 @@ import numpy as np
 
 from parts_cli.replay import AttemptRecord
 from parts_cli.rollout.loop import AttemptSummary
+from parts_cli.runs import save_figure
 
 
 class MetricsLog:
@@ -98,9 +98,4 @@ def plot_learning_curve(
     if records or held_out:  # no attempts yet: an empty plot without a legend
         axis.legend(loc="lower right", fontsize=8)
     figure.tight_layout()
-    path = run_dir / "learning_curve.png"
-    temp = run_dir / f".tmp-learning_curve-{os.getpid()}.png"
-    figure.savefig(temp, dpi=110)
-    plt.close(figure)
-    os.replace(temp, path)
-    return path
+    return save_figure(figure, run_dir / "learning_curve.png")
