@@ -44,14 +44,15 @@ success:
 budget:
   max_s: 6.0
 
-# Reset goal (training only): lower the held brick at its current planar position to the
-# recorded grasp height, release and reopen; after an empty or missed grasp, reopen and
+# Reset goal (training only): lower the held brick at its current planar position until it
+# touches the table (at most down to 0.4 cm, the grasp height), release and reopen, rise back to
+# the attempt's entry height; after an empty or missed grasp, reopen and
 # retry in place while the entry conditions still hold. Resets have a finite budget and
 # report failure (then the backend restages the subtask).
 reset:
   after_success:
     - primitive: lower_until_contact
-      args: {z: at_entry(ee.z)}
+      args: {z: 0.4 cm}
       max_steps: 90
     - primitive: open
       max_steps: 30

@@ -32,6 +32,7 @@ from parts_cli.errors import InputError
 FORMAT = "parts-demos/1"
 ARRAYS = ("policy_input", "actions", "proprio", "time", "phase")
 DEFAULT_IMPERFECT_RATE = 0.2  # deliberately misaligned approaches, so recoveries are demonstrated
+DEFAULT_PERTURB_RATE = 0.3  # DART perturbations per second of approach (executed, not labelled)
 
 
 @dataclass
@@ -62,7 +63,7 @@ def record_episode(backend: Any, demonstrator: Any, seed: int) -> tuple[Episode,
         rows["proprio"].append(obs.proprio)
         rows["time"].append(obs.time)
         rows["phase"].append(phases.index(demonstrator.phase))
-        obs = backend.step(action)
+        obs = backend.step(demonstrator.perturb(action))
     report = backend.task_report()
     episode = Episode(
         seed=seed,
@@ -112,6 +113,7 @@ def demos(
     brick_size: str = "demo",
     *,
     imperfect_rate: float = DEFAULT_IMPERFECT_RATE,
+    perturb_rate: float = DEFAULT_PERTURB_RATE,
     deadline_s: float | None = None,
     overwrite: bool = False,
     on_episode: Callable[[dict[str, Any]], None] | None = None,
@@ -120,6 +122,8 @@ def demos(
 
     `seeds` (demonstration range 0..999) overrides `episodes`. `brick_size` is `demo`
     (large bricks, what the SFT base is trained on) or `test` (for the control recipe).
+    `perturb_rate` (per second of approach) executes DART perturbations whose
+    corrections are recorded, not the perturbations themselves.
     `deadline_s` shortens episodes (tests); `on_episode` receives each episode's summary.
     """
     from parts_cli.backends.sim import SimBackend, SimConfig, policy_input
@@ -130,6 +134,8 @@ def demos(
         raise InputError(f"--brick-size: {brick_size!r} is not `demo` or `test`")
     if not 0.0 <= imperfect_rate <= 1.0:
         raise InputError(f"imperfect rate {imperfect_rate} is not in [0, 1]")
+    if not 0.0 <= perturb_rate <= 10.0:
+        raise InputError(f"perturbation rate {perturb_rate} is not in [0, 10] per second")
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
         raise InputError(f"{out}: exists and is not empty (choose another --out or pass overwrite)")
@@ -140,7 +146,7 @@ def demos(
             raise InputError(f"deadline {deadline_s} s is not in (0, {sim_config.deadline_s}]")
         sim_config = sim_config.model_copy(update={"deadline_s": float(deadline_s)})
     backend = SimBackend("lego_sort", sim_config)
-    config = DemoConfig(imperfect_rate=imperfect_rate)
+    config = DemoConfig(imperfect_rate=imperfect_rate, perturb_rate=perturb_rate)
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     staging.chmod(0o755)
@@ -170,7 +176,7 @@ def demos(
             "brick_widths": list(backend.config.brick_widths()),
             "seeds": chosen,
             "seed_ranges": {k: [r.start, r.stop - 1] for k, r in SEED_RANGES.items()},
-            "demonstrator": config.model_dump(),
+            "demonstrator": config.model_dump(mode="json"),
             "phase_names": [p.value for p in Phase],
             "episodes": records,
         }

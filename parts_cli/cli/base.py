@@ -38,6 +38,13 @@ def demos_command(
         float,
         typer.Option("--imperfect-rate", help="Fraction of approaches misaligned on purpose."),
     ] = 0.1,
+    perturb_rate: Annotated[
+        float,
+        typer.Option(
+            "--perturb-rate",
+            help="DART perturbations per second of approach (executed; the correction is recorded).",
+        ),
+    ] = 0.3,
 ) -> None:
     """Record scripted lego_sort demonstrations in the sim (one .npz per episode + meta.json)."""
     from parts_cli.demos import demos
@@ -53,6 +60,7 @@ def demos_command(
         episodes=episodes,
         brick_size=brick_size,
         imperfect_rate=imperfect_rate,
+        perturb_rate=perturb_rate,
         overwrite=overwrite,
         on_episode=report,
     )

@@ -22,7 +22,7 @@ SUBSTEPS = 16  # whole physics steps per control period: 16 * (1/480 s) = 1/30 s
 
 # Brick widths (m) along the gripper's closing axis.
 DEMO_BRICK_WIDTHS: tuple[float, ...] = (0.032,)
-TEST_BRICK_WIDTHS: tuple[float, ...] = (0.026, 0.022)
+TEST_BRICK_WIDTHS: tuple[float, ...] = (0.026, 0.023)
 
 # The demonstrator's fixed approach gap (m): only moderately wider than a demo brick.
 APPROACH_GAP = 0.044

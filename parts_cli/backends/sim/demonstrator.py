@@ -4,8 +4,8 @@ It reads the simulator's state (the same quantities `policy_input` exposes) and 
 one phase machine per brick:
 
     hover -> descend -> close -> lift --held?--> carry -> lower -> release -> rise -> (next)
-               ^                   |  no                 | dropped
-               +-------------------+---------------------+   (re-approach the same brick)
+      ^                            |  no                 | dropped
+      +----------------------------+---------------------+   (reopen, re-approach the same brick)
 
 Approach openness is fixed (`APPROACH_GAP`, only moderately wider than a demo brick);
 the closing command is `(width - squeeze) / max_gap`, where `width` is the target's
@@ -17,6 +17,11 @@ policy fitted to large bricks behaves on small ones).
 residual would learn). Once the lifted brick is verified held, the carry squeezes with
 `carry_grip` (closed), as a teleoperator holds the trigger down while transporting. `imperfect_rate` misaligns some approaches on purpose,
 so that the demonstrations contain missed grasps and their recoveries.
+
+Every decision depends on what the policy observes, never on a hidden timer that a
+memoryless policy could not see: after a failed lift the demonstrator goes straight back
+to hovering over the brick with the gripper reopening, and only descends once the
+measured openness is back at the approach openness.
 
 Like a policy that reacts to its own gripper state, the descent ends (and the grasp
 proceeds) as soon as the measured openness drops CLOSING_SEEN below the approach
@@ -50,11 +55,11 @@ class Phase(str, enum.Enum):
     LOWER = "lower"
     RELEASE = "release"
     RISE = "rise"
-    RECOVER = "recover"
 
 
 CLOSING_SEEN = 0.05  # measured openness this far below the approach: the grasp has begun
 PLACING = (Phase.CARRY, Phase.LOWER, Phase.RELEASE, Phase.RISE)
+APPROACHING = (Phase.HOVER, Phase.DESCEND)
 
 
 class DemoConfig(BaseModel):
@@ -95,8 +100,8 @@ class DemoConfig(BaseModel):
         default=0.03, description="Farther than this from the target, travel at carry height (m)."
     )
     descend_speed: float = Field(default=0.03, description="Speed of the final descent (m/s).")
-    recover_s: float = Field(
-        default=1.5, description="Pause with the gripper reopened after a failed lift (s)."
+    hover_timeout_s: float = Field(
+        default=4.0, description="Descend anyway after hovering this long (s)."
     )
     drop_jitter: float = Field(
         default=0.02, description="Uniform jitter of the release point in the bin (m)."
@@ -117,6 +122,20 @@ class DemoConfig(BaseModel):
     )
     imperfect_offset: float = Field(
         default=0.9, description="Misalignment, in brick widths, across the pads."
+    )
+    perturb_rate: float = Field(
+        default=0.0,
+        ge=0.0,
+        description="Perturbations started per second of approach (DART: executed, not labelled).",
+    )
+    perturb_s: tuple[float, float] = Field(
+        default=(0.3, 1.0), description="Duration range of one perturbation (s)."
+    )
+    perturb_xy: float = Field(
+        default=0.06, ge=0.0, description="Radius of the planar perturbation offset (m)."
+    )
+    perturb_z: float = Field(
+        default=0.04, ge=0.0, description="Largest upward perturbation offset (m)."
     )
 
 
@@ -141,6 +160,37 @@ class Demonstrator:
         self.descend_z = 0.0
         self.grip_jitter = 0.0
         self.drop_jitter = np.zeros(2)
+        self.perturb_steps = 0
+        self.perturb_offset = np.zeros(3)
+
+    def perturb(self, action: np.ndarray) -> np.ndarray:
+        """The action to execute: `action` (the label) plus the current perturbation, if any.
+
+        As in DART, a recorder executes the perturbed command and records the clean one,
+        so the demonstrations show how the demonstrator corrects states off its own path.
+        Perturbations start only while approaching (hover, descend) and move the position
+        target, never the gripper.
+        """
+        config = self.config
+        if self.perturb_steps <= 0 and config.perturb_rate > 0 and self.phase in APPROACHING:
+            if self.rng.random() < config.perturb_rate / self.backend.spec.control_hz:
+                low, high = config.perturb_s
+                self.perturb_steps = int(self.rng.uniform(low, high) * self.backend.spec.control_hz)
+                radius = config.perturb_xy * np.sqrt(self.rng.random())
+                angle = self.rng.uniform(-np.pi, np.pi)
+                self.perturb_offset = np.array(
+                    [
+                        radius * np.cos(angle),
+                        radius * np.sin(angle),
+                        self.rng.uniform(0.0, config.perturb_z),
+                    ]
+                )
+        if self.perturb_steps <= 0:
+            return action
+        self.perturb_steps -= 1
+        executed = action.copy()
+        executed[:3] += self.perturb_offset
+        return executed
 
     def _set(self, phase: Phase) -> None:
         self.phase = phase
@@ -214,7 +264,8 @@ class Demonstrator:
                 np.linalg.norm(ee[:2] - aim) <= config.align_tol
                 and abs(ee[2] - config.hover_z) < 0.004
             )
-            if reached or steps > 12 * hz:
+            opened = self.backend.reading.opening[0] >= approach - CLOSING_SEEN
+            if opened and (reached or steps > config.hover_timeout_s * hz):
                 self._set(Phase.DESCEND)
                 self.descend_z = float(ee[2])
             height = config.hover_z if near else config.carry_z
@@ -236,14 +287,10 @@ class Demonstrator:
         if phase == Phase.LIFT:
             if ee[2] >= config.carry_z - 0.005:
                 lifted = held and self.backend.state.lift[self.brick] >= 0.03
-                self._set(Phase.CARRY if lifted else Phase.RECOVER)
+                self._set(Phase.CARRY if lifted else Phase.HOVER)
             return self._action(
                 np.array([ee[0], ee[1], config.carry_z]), self.yaw, grip + config.closing_offset
             )
-        if phase == Phase.RECOVER:
-            if steps >= config.recover_s * hz:
-                self._set(Phase.HOVER)
-            return self._action(np.array([ee[0], ee[1], config.carry_z]), self.yaw, approach)
         return self._place_action(ee, held)
 
     def _place_action(self, ee: np.ndarray, held: bool) -> np.ndarray:
@@ -252,7 +299,7 @@ class Demonstrator:
         drop = BIN_CENTRES[self.backend.layout.colour[self.brick]] + self.drop_jitter
         if phase == Phase.CARRY:
             if not held and steps > 3:
-                self._set(Phase.RECOVER)
+                self._set(Phase.HOVER)
             elif np.linalg.norm(ee[:2] - drop) <= 0.005:
                 self._set(Phase.LOWER)
             return self._action(np.array([*drop, config.carry_z]), self.yaw, config.carry_grip)
