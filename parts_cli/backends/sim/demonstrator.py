@@ -172,19 +172,20 @@ class Demonstrator:
         target, never the gripper.
         """
         config = self.config
-        if self.perturb_steps <= 0 and config.perturb_rate > 0 and self.phase in APPROACHING:
-            if self.rng.random() < config.perturb_rate / self.backend.spec.control_hz:
-                low, high = config.perturb_s
-                self.perturb_steps = int(self.rng.uniform(low, high) * self.backend.spec.control_hz)
-                radius = config.perturb_xy * np.sqrt(self.rng.random())
-                angle = self.rng.uniform(-np.pi, np.pi)
-                self.perturb_offset = np.array(
-                    [
-                        radius * np.cos(angle),
-                        radius * np.sin(angle),
-                        self.rng.uniform(0.0, config.perturb_z),
-                    ]
-                )
+        starts = config.perturb_rate / self.backend.spec.control_hz  # chance per control step
+        idle = self.perturb_steps <= 0 and config.perturb_rate > 0 and self.phase in APPROACHING
+        if idle and self.rng.random() < starts:
+            low, high = config.perturb_s
+            self.perturb_steps = int(self.rng.uniform(low, high) * self.backend.spec.control_hz)
+            radius = config.perturb_xy * np.sqrt(self.rng.random())
+            angle = self.rng.uniform(-np.pi, np.pi)
+            self.perturb_offset = np.array(
+                [
+                    radius * np.cos(angle),
+                    radius * np.sin(angle),
+                    self.rng.uniform(0.0, config.perturb_z),
+                ]
+            )
         if self.perturb_steps <= 0:
             return action
         self.perturb_steps -= 1
