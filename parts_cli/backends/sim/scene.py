@@ -166,6 +166,7 @@ class ArmHandles:
     finger_qvel: np.ndarray  # (2,)
     actuators: np.ndarray  # (2,) actuator ids
     pads: np.ndarray  # (2,) geom ids
+    geoms: np.ndarray  # every geom of the hand and its fingers
     ee_site: int
     camera: int
 
@@ -196,10 +197,11 @@ def _arm_handles(model: mujoco.MjModel, arm: str) -> ArmHandles:
     target = int(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"{arm}_target"))
     fingers = [jid(f"{arm}_f{side}") for side in ("l", "r")]
     free = jid(f"{arm}_hand_free")
+    hand = int(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"{arm}_hand"))
     return ArmHandles(
         name=arm,
         mocap=int(model.body_mocapid[target]),
-        hand_body=int(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"{arm}_hand")),
+        hand_body=hand,
         hand_qpos=int(model.jnt_qposadr[free]),
         hand_qvel=int(model.jnt_dofadr[free]),
         finger_qpos=np.array([model.jnt_qposadr[j] for j in fingers]),
@@ -208,6 +210,7 @@ def _arm_handles(model: mujoco.MjModel, arm: str) -> ArmHandles:
             [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{arm}_f{s}") for s in "lr"]
         ),
         pads=np.array([gid(f"{arm}_pad_{side}") for side in ("l", "r")]),
+        geoms=np.nonzero(model.body_rootid[model.geom_bodyid] == hand)[0],
         ee_site=int(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, f"{arm}_ee")),
         camera=int(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, f"{arm}_wrist")),
     )
