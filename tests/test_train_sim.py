@@ -27,9 +27,9 @@ needs_base = pytest.mark.skipif(
 )
 torch.set_num_threads(1)
 
-# The budget: 20 min of simulated rollouts (about 3-5 min of wall-clock here; 10 min
-# of budget did not yet beat the base). Measured with this seed and these 40 held-out attempts
-# (`parts train --budget 20m --eval-attempts 40`, base policy of commit 60f8be8): 0.275 -> 0.40.
+# The budget: 20 min of simulated rollouts (about 2 min of wall-clock here). Measured with
+# this seed (`parts train --budget 20m --eval-attempts 80`, the shipped base): 0.425 -> 0.825 on 80
+# held-out attempts; seed 1 gave 0.425 -> 0.725.
 LEARNING_BUDGET_S = 1200.0
 HELD_OUT_ATTEMPTS = 40
 MARGIN = 0.10  # trained local success must beat the zero residual's by this much
