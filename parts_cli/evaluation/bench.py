@@ -272,7 +272,8 @@ def render_bench(result: dict[str, Any]) -> str:
 
 
 def plot_bench(path: Path, result: dict[str, Any]) -> Path:
-    """Progress (light) and full-task success (dark) per policy: mean across seeds, spread as error bars."""
+    """Progress (light) and full-task success (dark) per policy: mean across training seeds with their
+    spread as error bars; with a single training seed, its per-episode 95% intervals instead."""
 
     import matplotlib
 
@@ -284,33 +285,39 @@ def plot_bench(path: Path, result: dict[str, Any]) -> Path:
     policies = [result["policies"][name] for name in names]
     x = np.arange(len(names))
     figure, axis = plt.subplots(figsize=(max(6.0, 1.5 * len(names) + 2), 4))
-    progress = [p["progress_mean_spread"] for p in policies]
-    success = [p["full_task_success_mean_spread"] for p in policies]
+    seeds = result["train_seeds"]
+
+    def bars(field: str) -> tuple[np.ndarray, np.ndarray]:
+        """Heights and (2, n) error bars below/above them."""
+        means = np.array([p[f"{field}_mean_spread"][0] for p in policies])
+        if len(seeds) == 1:
+            ci = np.array([p["per_seed"][str(seeds[0])][f"{field}_ci95"] for p in policies])
+            return means, np.clip(np.stack([means - ci[:, 0], ci[:, 1] - means]), 0.0, None)
+        spread = np.array([p[f"{field}_mean_spread"][1] for p in policies])
+        return means, np.stack([spread, spread])
+
+    progress, progress_err = bars("progress")
+    success, success_err = bars("full_task_success")
     axis.bar(
-        x - 0.2,
-        [m for m, _ in progress],
-        0.4,
-        yerr=[s for _, s in progress],
-        color="#9ecae1",
-        capsize=3,
-        label="progress",
+        x - 0.2, progress, 0.4, yerr=progress_err, color="#9ecae1", capsize=3, label="progress"
     )
     axis.bar(
         x + 0.2,
-        [m for m, _ in success],
+        success,
         0.4,
-        yerr=[s for _, s in success],
+        yerr=success_err,
         color="#08519c",
         capsize=3,
         label="full-task success",
     )
-    for index, (mean, _) in enumerate(progress):
-        axis.text(index - 0.2, mean + 0.02, f"{mean:.2f}", ha="center", fontsize=8)
+    for index, mean in enumerate(progress):
+        axis.text(index - 0.32, mean + 0.02, f"{mean:.2f}", ha="center", fontsize=8)
     axis.set_xticks(x, names)
     axis.set_ylim(0, 1.1)
-    seeds = len(result["train_seeds"])
+    bars_are = "95% CI" if len(seeds) == 1 else "spread across seeds"
     axis.set_title(
-        f"{result['task']}: {len(result['eval_seeds'])} episodes x {seeds} training seed(s), matched budget"
+        f"{result['task']}: {len(result['eval_seeds'])} episodes x {len(seeds)} training seed(s), "
+        f"matched budget (bars: {bars_are})"
     )
     axis.legend(fontsize=8, loc="upper left")
     figure.tight_layout()
