@@ -174,7 +174,8 @@ class BudgetLedger:
 
     @property
     def exhausted(self) -> bool:
-        return self.spent_s >= self.total_s - 1e-9
+        # Charged time is a sum of control periods: allow its rounding (a microsecond of robot time).
+        return self.spent_s >= self.total_s - 1e-6
 
     def charge(self, seconds: float) -> None:
         self.spent_s += seconds

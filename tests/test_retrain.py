@@ -182,6 +182,9 @@ def test_cli_retrain_best_and_bad_rho(
     assert bad.exit_code == 2 and "rho" in bad.output and not (run / "retrain").exists()
     missing = runner.invoke(app, ["retrain", "--rho", "0.2", "--run", "nope", "--select", "best"])
     assert missing.exit_code == 2
+    spent = runner.invoke(app, ["retrain", "--rho", "0.2", "--run", run.name, "--local-eval", "2"])
+    assert spent.exit_code == 2 and "whole rollout budget" in spent.output, spent.output
+    assert not (run / "retrain").exists()
     args = ["retrain", "--rho", "0.2", "--run", run.name, "--candidates", "2", "--updates", "10"]
     prompted = runner.invoke(app, args, input="1\n")
     assert prompted.exit_code == 0, prompted.output

@@ -167,12 +167,21 @@ def retrain_command(
     from parts_cli.evaluation.local import run_local_scorer
     from parts_cli.learner.curation import check_rho
     from parts_cli.learner.retrain import SELECTION_RULE, RetrainConfig, retrain, select_candidate
-    from parts_cli.runs import resolve_run
+    from parts_cli.runs import BudgetLedger, resolve_run
 
     check_rho(rho)
     if select not in ("prompt", "best"):
         raise InputError(f"--select: {select!r} is neither `prompt` nor `best`")
     run_dir = resolve_run(RUNS_ROOT, run)
+    if local_eval > 0:
+        ledger = BudgetLedger.load(run_dir / "state.json")
+        if ledger.exhausted:
+            raise InputError(
+                f"--local-eval: run {run_dir.name} has spent its whole rollout budget "
+                f"({ledger.spent_s / 60:.1f} of {ledger.total_s / 60:.1f} min), so a local evaluation "
+                "has no robot time to be charged to; drop --local-eval (candidates are then ranked "
+                "by held-out critic loss), or stop the online phase (Ctrl-C) before its budget is spent"
+            )
     config = RetrainConfig(
         rho=rho, candidates=candidates, updates=updates, local_eval=local_eval, seed=seed
     )
