@@ -79,6 +79,25 @@ def test_stop_request_ends_after_the_current_attempt_with_everything_saved(tmp_p
     assert [p["id"] for p in json.loads((run / "history.json").read_text())] == [1, 2]
 
 
+def test_resume_removes_what_a_kill_left_half_written(tmp_path: Path) -> None:
+    new_run(tmp_path, budget_s=4.0).run()
+    run = tmp_path / "runs" / "r1"
+    state = (run / "state.json").read_text()
+    stale = [
+        run / ".tmp-state.json-k9",
+        run / ".tmp-history.json-k9",
+        run / "checkpoints" / ".tmp-c-1",
+    ]
+    stale[0].write_text('{"total_s": 1')  # a torn write of state.json
+    stale[1].write_text("[")
+    stale[2].mkdir()
+    (stale[2] / "actor.safetensors").write_bytes(b"\0")
+    trainer = resume_run(tmp_path / "runs", "r1", None, fake_session_factory)
+    assert not any(path.exists() for path in stale) and not list(run.rglob(".tmp-*"))
+    assert json.loads((run / "state.json").read_text()) == json.loads(state)
+    assert trainer.ledger.total_s == 4.0
+
+
 def test_resume_with_a_new_budget_sets_the_total(tmp_path: Path) -> None:
     new_run(tmp_path, budget_s=4.0).run()
     trainer = resume_run(tmp_path / "runs", "r1", 10.0, fake_session_factory)

@@ -93,7 +93,7 @@ def resume_run(
     if budget_s is not None:
         write_json(run_dir / "config.json", config.model_dump(mode="json"))
     ledger.save()
-    _remove_partial_checkpoints(run_dir)
+    _remove_partial_writes(run_dir)
     return OnlineTrainer(run_dir, config, session, ledger)
 
 
@@ -106,8 +106,8 @@ def _spent_in_replay(run_dir: Path, names: Sequence[str]) -> float:
     return spent
 
 
-def _remove_partial_checkpoints(run_dir: Path) -> None:
-    for temp in (
-        (run_dir / "checkpoints").glob(".tmp-*") if (run_dir / "checkpoints").exists() else []
-    ):
+def _remove_partial_writes(run_dir: Path) -> None:
+    """Drop what a kill -9 left half-written anywhere in the run folder (checkpoints, state.json,
+    history, a retraining): every atomic writer stages into a `.tmp-*` sibling first."""
+    for temp in sorted(run_dir.rglob(".tmp-*"), reverse=True):
         shutil.rmtree(temp, ignore_errors=True) if temp.is_dir() else temp.unlink(missing_ok=True)
