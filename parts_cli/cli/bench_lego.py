@@ -44,11 +44,18 @@ def lego_command(
     out: Annotated[
         Path | None, typer.Option("--out", help="Bench folder (default: runs/bench-lego-<time>).")
     ] = None,
+    workers: Annotated[
+        int | None,
+        typer.Option(
+            "--workers", min=1, help="Evaluation processes (same results). Default: one per core."
+        ),
+    ] = None,
 ) -> None:
     """The paper's comparison on lego_sort at a matched rollout budget; table, figure, bench.json."""
     from parts_cli.errors import InputError
     from parts_cli.evaluation.bench import POLICIES, BenchConfig, run_bench
     from parts_cli.evaluation.episodes import parse_seeds
+    from parts_cli.evaluation.parallel import default_workers
     from parts_cli.learner.curation import check_rho
     from parts_cli.runs import parse_duration
 
@@ -62,6 +69,7 @@ def lego_command(
     config = BenchConfig(
         contract=str(contract), train_seeds=train_seeds, budget_s=parse_duration(budget),
         eval_seeds=parse_seeds(seeds, episodes, "lego_sort"), rho=rho, methods=chosen, base_policy=base_policy,
+        workers=workers or default_workers(),
     )  # fmt: skip
     folder = out or Path("runs") / f"bench-lego-{dt.datetime.now():%Y%m%d-%H%M%S}"
     if folder.exists() and any(folder.iterdir()):

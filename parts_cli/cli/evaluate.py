@@ -75,9 +75,18 @@ def eval_command(
             "--out", help="Folder for report.md, the chart and JSON (default: <run>/eval)."
         ),
     ] = None,
+    workers: Annotated[
+        int | None,
+        typer.Option(
+            "--workers",
+            min=1,
+            help="Processes sharing the episodes (sim; same results). Default: one per core.",
+        ),
+    ] = None,
 ) -> None:
     """Full-task episodes of the base policy and of each run's residuals, on the same seeds."""
     from parts_cli.evaluation.evaluate import evaluate_targets
+    from parts_cli.evaluation.parallel import default_workers
     from parts_cli.evaluation.plan import plan_evaluation
 
     plan = plan_evaluation(
@@ -108,6 +117,7 @@ def eval_command(
             json_path,
             video_episodes if video else 0,
             on_episode,
+            workers=workers or default_workers(),
         )
     console.print(evaluation_table(evaluation))
     for key in ("report", "chart", "json"):

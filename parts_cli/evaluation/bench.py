@@ -64,6 +64,9 @@ class BenchConfig(BaseModel):
     methods: list[str] = Field(
         default_factory=lambda: list(POLICIES[1:]), description="Trained methods to run."
     )
+    workers: int = Field(
+        default=1, ge=1, description="Evaluation processes (the same results, sooner)."
+    )
 
 
 Stage = Callable[[str], None]
@@ -189,7 +192,9 @@ def run_bench(
         names = ", ".join(t.name for t in targets)
         stage(f"seed {seed}: evaluating {names} on {len(config.eval_seeds)} seeds")
         eval_start = time.perf_counter()
-        evaluation, _ = evaluate_targets(targets, config.eval_seeds, folder / f"eval_s{seed}")
+        evaluation, _ = evaluate_targets(
+            targets, config.eval_seeds, folder / f"eval_s{seed}", workers=config.workers
+        )
         timings[f"eval_s{seed}"] = time.perf_counter() - eval_start
         if base_summary is None:
             base_summary = evaluation.policies["base"]

@@ -23,6 +23,7 @@ import numpy as np
 
 from parts_cli.backends.protocol import Backend
 from parts_cli.errors import InputError, Problem
+from parts_cli.evaluation.parallel import TargetRecipe
 from parts_cli.evaluation.summary import EpisodeOutcome, PolicySummary
 from parts_cli.evaluation.video import FrameRecorder
 from parts_cli.policy.residual import ResidualActor
@@ -93,6 +94,7 @@ class EvalTarget:
     checkpoint: str | None = None  # the checkpoint evaluated (its folder name)
     base_policy: str = "shipped"  # the base-policy checkpoint the session runs
     notes: list[str] = field(default_factory=list)
+    recipe: TargetRecipe | None = None  # how a worker process rebuilds it (None: serial only)
 
 
 @dataclass

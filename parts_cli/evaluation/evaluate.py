@@ -11,6 +11,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from parts_cli.evaluation.episodes import EpisodeCallback, EvalTarget, VideoPlan, run_target
+from parts_cli.evaluation.parallel import can_parallelise, run_targets_parallel
 from parts_cli.evaluation.report import Evaluation, write_outputs
 from parts_cli.runs import write_json
 
@@ -23,13 +24,21 @@ def evaluate_targets(
     video_episodes: int = 0,
     on_episode: EpisodeCallback | None = None,
     max_episode_s: float | None = None,
+    workers: int = 1,
 ) -> tuple[Evaluation, dict[str, Path]]:
-    """Run every target on `seeds` and write the evaluation's files into `folder`."""
+    """Run every target on `seeds` and write the evaluation's files into `folder`.
+
+    With `workers` > 1 the episodes are shared out among that many processes when every
+    target can be rebuilt there (see parts_cli.evaluation.parallel); the results are the same.
+    """
     started = time.perf_counter()
     video = VideoPlan(folder / "videos", video_episodes) if video_episodes > 0 else None
+    if workers > 1 and can_parallelise(targets, video is not None):
+        summaries = run_targets_parallel(targets, seeds, workers, on_episode, max_episode_s)
+    else:
+        summaries = [run_target(t, seeds, on_episode, video, max_episode_s) for t in targets]
     policies = {}
-    for target in targets:
-        summary = run_target(target, seeds, on_episode, video, max_episode_s)
+    for target, summary in zip(targets, summaries, strict=True):
         if target.name.startswith("full_task_rl"):
             summary.contracts = []  # its synthetic whole-episode contract is no bottleneck
         policies[target.name] = summary

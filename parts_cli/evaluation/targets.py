@@ -16,6 +16,7 @@ from parts_cli.checkpoints import current_checkpoint, load_actor, read_config
 from parts_cli.contract.models import Contract
 from parts_cli.errors import InputError, Problem
 from parts_cli.evaluation.episodes import EvalTarget
+from parts_cli.evaluation.parallel import TargetRecipe
 from parts_cli.rollout.session import Session, open_session
 from parts_cli.runs import read_json
 
@@ -65,6 +66,7 @@ def run_target(run_dir: Path, session_factory: SessionFactory | None = None) -> 
     )
     _check_checkpoint(checkpoint, session.contracts)
     actors = {name: load_actor(run_dir, name, checkpoint) for name in names}
+    rebuildable = session_factory in (None, open_session) and config.backend == "sim"
     return EvalTarget(
         run_kind(run_dir),
         session,
@@ -72,6 +74,7 @@ def run_target(run_dir: Path, session_factory: SessionFactory | None = None) -> 
         run_dir,
         checkpoint.name,
         config.base_policy or "shipped",
+        recipe=TargetRecipe(run_dir=str(run_dir.resolve())) if rebuildable else None,
     )
 
 
@@ -146,4 +149,12 @@ def base_target(
     session: Session, notes: list[str] | None = None, base_policy: str | None = None
 ) -> EvalTarget:
     notes = notes or ["contracts run passively: zero residual"]
-    return EvalTarget("base", session, None, notes=notes, base_policy=base_policy or "shipped")
+    opened = session.opened_with
+    recipe = (
+        TargetRecipe(session=opened, base_policy=base_policy)
+        if opened is not None and opened.backend == "sim"
+        else None
+    )
+    return EvalTarget(
+        "base", session, None, notes=notes, base_policy=base_policy or "shipped", recipe=recipe
+    )

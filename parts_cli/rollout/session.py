@@ -34,6 +34,17 @@ class EntryPredicate:
         return self.expression.truth(obs.signals)
 
 
+@dataclass(frozen=True)
+class SessionArgs:
+    """What `open_session` was called with (plain data: a worker process can reopen it)."""
+
+    contract_paths: tuple[str, ...]
+    backend: str
+    base_policy: str | None
+    seed: int
+    program_paths: tuple[str, ...] | None
+
+
 @dataclass
 class Session:
     spec: TaskSpec
@@ -44,6 +55,7 @@ class Session:
     verifiers: dict[str, Verifier]
     resets: dict[str, ResetProgram]
     programs: object | None = None  # the ProgramSet (copy_to(run_dir)), when loaded from files
+    opened_with: SessionArgs | None = None  # set by open_session; None for hand-built sessions
 
     def bottlenecks(
         self, actors: dict[str, ResidualActor] | None = None, exploration: bool = False
@@ -127,4 +139,11 @@ def open_session(
         verifiers=programs.verifiers,
         resets=programs.resets,
         programs=programs,
+        opened_with=SessionArgs(
+            tuple(str(path.resolve()) for path in paths),
+            backend,
+            base_policy,
+            seed,
+            tuple(str(Path(path).resolve()) for path in program_paths) if program_paths else None,
+        ),
     )

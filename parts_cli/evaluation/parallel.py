@@ -1,0 +1,134 @@
+"""Evaluation episodes in worker processes: the same episodes, the same outcomes, sooner.
+
+    parent: targets (each with a recipe) x seeds -> jobs, interleaved across policies
+    worker (spawned, one core each): rebuild each target once from its recipe, then per job
+        run_target(target, [seed]) -> EpisodeOutcome as JSON
+    parent: outcomes back in seed order -> one PolicySummary per target, as a serial run gives
+
+Every full-task episode is a function of its seed alone (the backend resets from the seed and
+the runtime reseeds the base policy's noise), so splitting seeds across processes changes
+nothing but the wall-clock; tests/test_eval_parallel.py checks that against a serial run.
+
+Workers are spawned, not forked: the parent already holds torch thread pools and an EGL
+context, which a forked child inherits half-initialised (it hangs). A target can only be
+rebuilt when it is described by a `TargetRecipe` (sim sessions opened from files, run
+folders); anything else (a real robot, a test's fake session) runs serially.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from parts_cli.errors import PartsRuntimeError
+from parts_cli.rollout.session import SessionArgs
+
+if TYPE_CHECKING:
+    from parts_cli.evaluation.episodes import EpisodeCallback, EvalTarget
+    from parts_cli.evaluation.summary import PolicySummary
+
+
+@dataclass(frozen=True)
+class TargetRecipe:
+    """How a worker process rebuilds one evaluation target (plain data, picklable)."""
+
+    run_dir: str | None = None  # a run folder: its contracts, programs, current residuals
+    session: SessionArgs | None = None  # otherwise the base, on this sim session (passive)
+    base_policy: str | None = None  # as the base target records it
+
+
+def default_workers() -> int:
+    """One worker per core, at most 8 (each holds a MuJoCo scene and the base policy)."""
+    return max(1, min(os.cpu_count() or 1, 8))
+
+
+def can_parallelise(targets: Sequence[EvalTarget], video: bool) -> bool:
+    """Every target has a recipe, and no episode is filmed (videos are written serially)."""
+    return not video and all(target.recipe is not None for target in targets)
+
+
+def run_targets_parallel(
+    targets: Sequence[EvalTarget],
+    seeds: Sequence[int],
+    workers: int,
+    on_episode: EpisodeCallback | None = None,
+    max_episode_s: float | None = None,
+) -> list[PolicySummary]:
+    """Each target's summary over `seeds`, the episodes shared out among `workers` processes."""
+    from parts_cli.evaluation.summary import EpisodeOutcome, PolicySummary
+
+    recipes = [target.recipe for target in targets if target.recipe is not None]
+    assert len(recipes) == len(targets), "every target needs a recipe (see can_parallelise)"
+    # Interleave policies so that every worker gets a mix and all finish together.
+    jobs = [(index, seed) for seed in seeds for index in range(len(targets))]
+    outcomes: dict[tuple[int, int], EpisodeOutcome] = {}
+    context = get_context("spawn")
+    pool = ProcessPoolExecutor(
+        max_workers=min(workers, len(jobs)), mp_context=context, initializer=_init_worker
+    )
+    try:
+        pending: dict[Future[dict[str, Any]], tuple[int, int]] = {
+            pool.submit(_episode, recipes[index], seed, max_episode_s): (index, seed)
+            for index, seed in jobs
+        }
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for future in done:
+                index, seed = pending.pop(future)
+                outcome = EpisodeOutcome.from_json(future.result())
+                outcomes[(index, seed)] = outcome
+                if on_episode is not None:
+                    on_episode(targets[index].name, seed, outcome)
+    except BrokenProcessPool as error:
+        raise PartsRuntimeError(
+            f"an evaluation worker process died ({error}); rerun with --workers 1 to see why"
+        ) from None
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+    return [
+        PolicySummary(
+            episodes=[outcomes[(index, seed)] for seed in seeds],
+            contracts=[contract.name for contract in target.session.contracts],
+        )
+        for index, target in enumerate(targets)
+    ]
+
+
+_BUILT: dict[TargetRecipe, EvalTarget] = {}  # per worker process: each target built once
+
+
+def _init_worker() -> None:
+    import torch
+
+    torch.set_num_threads(1)  # one core per worker; the pool is the parallelism
+
+
+def _episode(recipe: TargetRecipe, seed: int, max_episode_s: float | None) -> dict[str, Any]:
+    from parts_cli.evaluation.episodes import run_target
+
+    if recipe not in _BUILT:
+        _BUILT[recipe] = build_target(recipe)
+    summary = run_target(_BUILT[recipe], [seed], max_episode_s=max_episode_s)
+    return summary.episodes[0].to_json()
+
+
+def build_target(recipe: TargetRecipe) -> EvalTarget:
+    """The target a recipe describes, built the way the parent built it."""
+    from parts_cli.evaluation import targets
+    from parts_cli.rollout.session import open_session
+
+    if recipe.run_dir is not None:
+        return targets.run_target(Path(recipe.run_dir))
+    assert recipe.session is not None
+    args = recipe.session
+    programs = [Path(p) for p in args.program_paths] if args.program_paths is not None else None
+    session = open_session(
+        [Path(p) for p in args.contract_paths], "sim", args.base_policy, args.seed, programs
+    )
+    return targets.base_target(session, base_policy=recipe.base_policy)
