@@ -39,7 +39,7 @@ from parts_cli.learner.online import OnlineTrainer, TrainConfig
 from parts_cli.programs.interfaces import Judgement, ResetResult, Verdict
 from parts_cli.replay import AttemptRecord, ReplayStore
 from parts_cli.rollout.session import Session, open_session
-from parts_cli.runs import read_json, write_json
+from parts_cli.runs import read_json, write_atomic, write_json
 
 BASELINES = {"full-task": "full_task_rl", "full-task-masked": "full_task_rl_masked"}
 SUCCESS_PROGRESS = 0.7  # a terminal progress at least this counts as a success (BC's B+)
@@ -215,9 +215,8 @@ def write_baseline_contract(
     synthetic = baseline_contract(kind, contract, spec)
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"{synthetic.name}.yaml"
-    path.write_text(
-        yaml.safe_dump(synthetic.model_dump(mode="json", exclude_none=True), sort_keys=False)
-    )
+    text = yaml.safe_dump(synthetic.model_dump(mode="json", exclude_none=True), sort_keys=False)
+    write_atomic(path, text)  # bench jobs of several seeds write the same file side by side
     return path
 
 

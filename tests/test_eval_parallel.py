@@ -72,3 +72,35 @@ def test_targets_without_a_recipe_run_serially(tmp_path: Path) -> None:
     assert fake.recipe is None and not can_parallelise([fake], video=False)
     evaluation, _ = evaluate_targets([fake], [1000, 1001], tmp_path / "eval", workers=4)
     assert [o.seed for o in evaluation.policies[fake.name].episodes] == [1000, 1001]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (SHIPPED_CHECKPOINT / "config.json").exists(), reason="no base policy")
+def test_bench_training_in_workers_writes_the_serial_runs(tmp_path: Path) -> None:
+    from parts_cli.evaluation.bench import BenchConfig, bench_seed, train_in_workers
+    from parts_cli.replay import ReplayStore
+
+    torch.set_num_threads(1)
+    config = BenchConfig(
+        contract=str(CONTRACT), train_seeds=1, budget_s=16.0, eval_seeds=[1000],
+        retrain_updates=20, candidates=1, methods=["parts", "parts_no_retrain", "full_task_rl"],
+        workers=2,
+    )  # fmt: skip
+    stages: list[str] = []
+    parallel = train_in_workers(tmp_path / "parallel", config, stages.append)[0]
+    serial = bench_seed(tmp_path / "serial", config, 0, lambda text: None, open_session)
+    assert list(parallel) == list(serial) == ["parts", "parts_no_retrain", "full_task_rl"]
+    assert sum("trained" in text for text in stages) == 2  # parts (with its ablation), full_task_rl
+    recorded = 0
+    for name in serial:
+        assert (parallel[name] / "state.json").read_text() == (
+            serial[name] / "state.json"
+        ).read_text()  # the same budget spent, the same episodes
+        for contract in [p.name for p in (serial[name] / "replay").iterdir()]:
+            ours = ReplayStore(parallel[name] / "replay" / contract).load()
+            theirs = ReplayStore(serial[name] / "replay" / contract).load()
+            assert len(ours) == len(theirs), name
+            for a, b in zip(ours, theirs, strict=True):
+                assert a.success == b.success and (a.residual == b.residual).all(), name
+            recorded += len(ours)
+    assert recorded > 0  # the PARTS runs' grasp attempts (a 16 s full-task episode is cut short)

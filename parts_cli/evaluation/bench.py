@@ -156,13 +156,82 @@ def bench_seed(
     return runs
 
 
+TRAINING_JOBS = {
+    "parts": "parts",
+    "full_task_rl": "full-task",
+    "full_task_rl_masked": "full-task-masked",
+}
+
+
+def train_in_workers(folder: Path, config: BenchConfig, stage: Stage) -> dict[int, dict[str, Path]]:
+    """Every seed's training runs as independent jobs in `config.workers` spawned processes.
+
+    A job is one method of one seed (PARTS with its forked ablation is one job); each is seeded
+    and single-threaded, so its run folder is the one a serial bench writes.
+    """
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from multiprocessing import get_context
+
+    jobs = [
+        (seed, job)
+        for seed in range(config.train_seeds)
+        for job in TRAINING_JOBS
+        if job in config.methods
+    ]
+    results: dict[tuple[int, str], dict[str, str]] = {}
+    with ProcessPoolExecutor(
+        max_workers=min(config.workers, len(jobs)), mp_context=get_context("spawn")
+    ) as pool:
+        futures = {
+            pool.submit(_training_job, str(folder), config.model_dump(), seed, job): (seed, job)
+            for seed, job in jobs
+        }
+        stage(f"training {len(jobs)} runs in {min(config.workers, len(jobs))} processes")
+        for future in as_completed(futures):
+            seed, job = futures[future]
+            results[(seed, job)] = future.result()
+            stage(f"seed {seed}: {job} trained ({len(results)}/{len(jobs)} runs)")
+    runs: dict[int, dict[str, Path]] = {}
+    for seed in range(config.train_seeds):
+        found = {
+            name: Path(path)
+            for (s, _), paths in results.items()
+            if s == seed
+            for name, path in paths.items()
+        }
+        runs[seed] = {name: found[name] for name in POLICIES[1:] if name in found}
+    return runs
+
+
+def _training_job(folder: str, config_data: dict[str, Any], seed: int, job: str) -> dict[str, str]:
+    from parts_cli.rollout.session import open_session
+
+    config = BenchConfig.model_validate(config_data)
+
+    def quiet(text: str) -> None:  # the parent reports each finished job
+        pass
+
+    if job == "parts":
+        parts, ablation = train_parts(Path(folder), config, seed, quiet, open_session)
+        named = (
+            {"parts": parts} if ablation is None else {"parts": parts, "parts_no_retrain": ablation}
+        )
+        return {name: str(path) for name, path in named.items()}
+    kind = TRAINING_JOBS[job]
+    return {job: str(train_baseline(Path(folder), config, seed, kind, quiet, open_session))}
+
+
 def run_bench(
     folder: Path,
     config: BenchConfig,
     stage: Stage = lambda text: None,
     factory: SessionFactory | None = None,
 ) -> dict[str, Any]:
-    """The whole comparison; writes bench.json, bench.md and bench.png into `folder`."""
+    """The whole comparison; writes bench.json, bench.md and bench.png into `folder`.
+
+    With `config.workers` > 1 and the sim's own sessions, the training runs go to worker
+    processes first (`train_in_workers`), then each seed is evaluated; the figures are the same.
+    """
     from parts_cli.evaluation.targets import base_target, run_target
     from parts_cli.rollout.session import open_session
 
@@ -173,10 +242,18 @@ def run_bench(
     per_seed: dict[int, Evaluation] = {}
     timings: dict[str, float] = {}
     base_summary = None
+    trained: dict[int, dict[str, Path]] = {}
+    if config.workers > 1 and factory is open_session:
+        train_start = time.perf_counter()
+        trained = train_in_workers(folder, config, stage)
+        timings["train_all"] = time.perf_counter() - train_start
     for seed in range(config.train_seeds):
         seed_start = time.perf_counter()
-        runs = bench_seed(folder, config, seed, stage, factory)
-        timings[f"train_s{seed}"] = time.perf_counter() - seed_start
+        if seed in trained:
+            runs = trained[seed]
+        else:
+            runs = bench_seed(folder, config, seed, stage, factory)
+            timings[f"train_s{seed}"] = time.perf_counter() - seed_start
         targets: list[EvalTarget] = []
         for (
             name,
