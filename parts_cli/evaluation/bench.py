@@ -65,7 +65,7 @@ class BenchConfig(BaseModel):
         default_factory=lambda: list(POLICIES[1:]), description="Trained methods to run."
     )
     workers: int = Field(
-        default=1, ge=1, description="Evaluation processes (the same results, sooner)."
+        default=1, ge=1, description="Training and evaluation processes (the same results, sooner)."
     )
 
 
@@ -140,85 +140,70 @@ def train_baseline(
     return root / name
 
 
-def bench_seed(
-    root: Path, config: BenchConfig, seed: int, stage: Stage, factory: SessionFactory
-) -> dict[str, Path]:
-    """Train every method of one training seed: policy name -> run folder, in POLICIES order."""
-    runs: dict[str, Path] = {}
-    if "parts" in config.methods:
-        parts, ablation = train_parts(root, config, seed, stage, factory)
-        runs["parts"] = parts
-        if ablation is not None:
-            runs["parts_no_retrain"] = ablation
-    for kind, name in (("full-task", "full_task_rl"), ("full-task-masked", "full_task_rl_masked")):
-        if name in config.methods:
-            runs[name] = train_baseline(root, config, seed, kind, stage, factory)
-    return runs
-
-
+# One training job per entry: PARTS (with its forked no-retrain ablation) or a full-task baseline.
 TRAINING_JOBS = {
-    "parts": "parts",
+    "parts": None,
     "full_task_rl": "full-task",
     "full_task_rl_masked": "full-task-masked",
 }
 
 
-def train_in_workers(folder: Path, config: BenchConfig, stage: Stage) -> dict[int, dict[str, Path]]:
-    """Every seed's training runs as independent jobs in `config.workers` spawned processes.
+def train_job(
+    root: Path, config: BenchConfig, seed: int, job: str, stage: Stage, factory: SessionFactory
+) -> dict[str, Path]:
+    """One job's run folders, by policy name."""
+    kind = TRAINING_JOBS[job]
+    if kind is None:
+        parts, ablation = train_parts(root, config, seed, stage, factory)
+        return (
+            {"parts": parts} if ablation is None else {"parts": parts, "parts_no_retrain": ablation}
+        )
+    return {job: train_baseline(root, config, seed, kind, stage, factory)}
 
-    A job is one method of one seed (PARTS with its forked ablation is one job); each is seeded
-    and single-threaded, so its run folder is the one a serial bench writes.
+
+def bench_seed(
+    root: Path, config: BenchConfig, seed: int, stage: Stage, factory: SessionFactory
+) -> dict[str, Path]:
+    """Train every method of one training seed: policy name -> run folder, in POLICIES order."""
+    runs: dict[str, Path] = {}
+    for job in TRAINING_JOBS:
+        if job in config.methods:
+            runs.update(train_job(root, config, seed, job, stage, factory))
+    return runs
+
+
+def train_in_workers(folder: Path, config: BenchConfig, stage: Stage) -> dict[int, dict[str, Path]]:
+    """Every seed's training jobs (`TRAINING_JOBS`) in `config.workers` spawned processes.
+
+    Each job is seeded and single-threaded, so its run folders are the ones a serial bench writes.
     """
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from multiprocessing import get_context
 
-    jobs = [
-        (seed, job)
-        for seed in range(config.train_seeds)
-        for job in TRAINING_JOBS
-        if job in config.methods
-    ]
-    results: dict[tuple[int, str], dict[str, str]] = {}
-    with ProcessPoolExecutor(
-        max_workers=min(config.workers, len(jobs)), mp_context=get_context("spawn")
-    ) as pool:
+    jobs = [(seed, job) for seed in range(config.train_seeds) for job in TRAINING_JOBS if job in config.methods]  # fmt: skip
+    found: dict[int, dict[str, Path]] = {seed: {} for seed in range(config.train_seeds)}
+    workers = min(config.workers, len(jobs))
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
         futures = {
             pool.submit(_training_job, str(folder), config.model_dump(), seed, job): (seed, job)
             for seed, job in jobs
         }
-        stage(f"training {len(jobs)} runs in {min(config.workers, len(jobs))} processes")
-        for future in as_completed(futures):
+        stage(f"training {len(jobs)} runs in {workers} processes")
+        for done, future in enumerate(as_completed(futures), start=1):
             seed, job = futures[future]
-            results[(seed, job)] = future.result()
-            stage(f"seed {seed}: {job} trained ({len(results)}/{len(jobs)} runs)")
-    runs: dict[int, dict[str, Path]] = {}
-    for seed in range(config.train_seeds):
-        found = {
-            name: Path(path)
-            for (s, _), paths in results.items()
-            if s == seed
-            for name, path in paths.items()
-        }
-        runs[seed] = {name: found[name] for name in POLICIES[1:] if name in found}
-    return runs
+            found[seed].update(future.result())
+            stage(f"seed {seed}: {job} trained ({done}/{len(jobs)} runs)")
+    return {seed: {n: runs[n] for n in POLICIES[1:] if n in runs} for seed, runs in found.items()}
 
 
-def _training_job(folder: str, config_data: dict[str, Any], seed: int, job: str) -> dict[str, str]:
+def _training_job(folder: str, config_data: dict[str, Any], seed: int, job: str) -> dict[str, Path]:
     from parts_cli.rollout.session import open_session
-
-    config = BenchConfig.model_validate(config_data)
 
     def quiet(text: str) -> None:  # the parent reports each finished job
         pass
 
-    if job == "parts":
-        parts, ablation = train_parts(Path(folder), config, seed, quiet, open_session)
-        named = (
-            {"parts": parts} if ablation is None else {"parts": parts, "parts_no_retrain": ablation}
-        )
-        return {name: str(path) for name, path in named.items()}
-    kind = TRAINING_JOBS[job]
-    return {job: str(train_baseline(Path(folder), config, seed, kind, quiet, open_session))}
+    config = BenchConfig.model_validate(config_data)
+    return train_job(Path(folder), config, seed, job, quiet, open_session)
 
 
 def run_bench(
