@@ -6,6 +6,11 @@ import os
 
 # Offscreen rendering without a GPU: must be set before anything imports mujoco.
 os.environ.setdefault("MUJOCO_GL", "egl")
+# One OpenMP thread per process unless the user sets another count (training commands set their
+# own): rollouts run batch-1 networks that gain nothing from intra-op threads, and spinning
+# OpenMP threads starve every other process on the machine (two `parts eval` side by side on
+# 2 cores: 78 s each with torch's default threads, 13 s with one). Before anything imports torch.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import typer  # noqa: E402
 
