@@ -7,7 +7,13 @@ from pathlib import Path
 
 import pytest
 import torch
-from rollout_fakes import fake_session, fake_session_factory, make_contract, write_contract
+from rollout_fakes import (
+    CONTRACT,
+    fake_session,
+    fake_session_factory,
+    make_contract,
+    write_contract,
+)
 from typer.testing import CliRunner
 
 from parts_cli.checkpoints import current_checkpoint, load_actor
@@ -139,6 +145,31 @@ def test_dry_run_compares_the_verifier_with_ground_truth() -> None:
     )
     assert any("never fired" in flag for flag in never.flags)
     json.dumps(report.to_json())
+
+
+def test_dry_run_measures_what_exploration_noise_alone_costs() -> None:
+    plain = dry_run(fake_session(), episodes=3, max_episode_s=6.0, exploration=True)
+    assert plain.explored is not None and plain.clean["toy_grasp"].successes > 0
+    # No noise: the second pass is the first one, attempt for attempt.
+    silent = make_contract(learner={**CONTRACT["learner"], "exploration_noise": 0.0})
+    same = dry_run(fake_session(silent), episodes=3, max_episode_s=6.0, exploration=True)
+    assert same.explored is not None
+    assert vars(same.explored["toy_grasp"]) == vars(same.clean["toy_grasp"])
+    assert not any("exploration noise" in flag for flag in same.flags)
+    # A fresh draw per chunk as wide as the action range: one positive draw while the brick
+    # is held opens the gripper out of its holding band.
+    loud = make_contract(
+        learner={**CONTRACT["learner"], "exploration_noise": 3.0, "exploration_correlation_s": 0.0}
+    )
+    noisy = dry_run(fake_session(loud), episodes=3, max_episode_s=6.0, exploration=True)
+    assert noisy.explored is not None
+    clean, explored = noisy.clean["toy_grasp"], noisy.explored["toy_grasp"]
+    assert clean.rate is not None and explored.rate is not None
+    assert explored.rate < clean.rate / 2
+    assert any("exploration noise alone (sigma 3" in flag for flag in noisy.flags)
+    assert json.loads(json.dumps(noisy.to_json()))["local_success_with_exploration"]["toy_grasp"]
+    # Without the option nothing extra runs or is flagged.
+    assert dry_run(fake_session(loud), episodes=1, max_episode_s=6.0).explored is None
 
 
 def test_baseline_flag_rejects_an_unknown_kind_and_several_contracts(tmp_path: Path) -> None:

@@ -18,7 +18,7 @@ from parts_cli.runs import parse_duration, write_json
 
 if TYPE_CHECKING:  # torch loads only when a command runs, not for `parts --help`
     from parts_cli.learner.online import OnlineTrainer, TrainStatus
-    from parts_cli.rollout.dry_run import DryRunReport
+    from parts_cli.rollout.dry_run import DryRunReport, LocalRate
 
 ContractOption = Annotated[
     list[Path] | None,
@@ -153,12 +153,29 @@ def render_dry_run(report: DryRunReport) -> None:
         agreement = matrix.agreement
         extra = f", {matrix.unknown} without ground truth" if matrix.unknown else ""
         console.print(f"agreement: {'-' if agreement is None else f'{agreement:.0%}'}{extra}")
+    if report.explored is not None:
+        console.print(exploration_table(report))
     for flag in report.flags:
         console.print(f"[bold yellow]flag:[/] {flag}")
     if not report.flags:
         console.print(
             "[green]no flags: every entry fired and the verifier agreed with ground truth[/]"
         )
+
+
+def exploration_table(report: DryRunReport) -> Table:
+    """Local success (verifier labels) of the zero residual, without and with exploration noise."""
+    table = Table(title="local success before any learning: zero residual, without and with noise")
+    for column in ("contract", "sigma", "zero residual", "+ exploration noise"):
+        table.add_column(column)
+
+    def cell(rate: LocalRate) -> str:
+        return "-" if rate.rate is None else f"{rate.rate:.0%} ({rate.successes}/{rate.attempts})"
+
+    assert report.explored is not None
+    for name, clean in report.clean.items():
+        table.add_row(name, f"{report.noise[name]:g}", cell(clean), cell(report.explored[name]))
+    return table
 
 
 def _start_baseline(
@@ -293,6 +310,14 @@ def register(app: typer.Typer) -> None:
                 "--episode-seconds", min=1.0, help="Shorter episodes than the task's deadline."
             ),
         ] = None,
+        exploration: Annotated[
+            bool,
+            typer.Option(
+                "--exploration",
+                help="Run the seeds again with the contract's exploration noise on the zero "
+                "residual and compare local success (flags a noise that alone halves it).",
+            ),
+        ] = False,
     ) -> None:
         """Review the programs: base policy + programs + zero residual, verifier vs ground truth."""
         from parts_cli.rollout.dry_run import dry_run
@@ -301,7 +326,7 @@ def register(app: typer.Typer) -> None:
         if not contract:
             raise InputError("--contract: give at least one contract file")
         session = open_session(contract, backend, base_policy)
-        report = dry_run(session, episodes, max_episode_s=episode_seconds)
+        report = dry_run(session, episodes, max_episode_s=episode_seconds, exploration=exploration)
         render_dry_run(report)
         if json_path is not None:
             json_path.write_text(json.dumps(report.to_json(), indent=2, default=str) + "\n")

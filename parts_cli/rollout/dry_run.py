@@ -9,10 +9,19 @@ backend's ground truth at the verdict (the simulator's; a human's on a real robo
     label failure        FN               TN
 
 Flags: a contract whose entry never fired, and a verifier that disagreed with the truth.
+
+With `exploration=True` the same seeds run once more with the contract's exploration noise
+on the zero residual (`learner.exploration_noise`, as training draws it). Local success
+with and without the noise is what the learner's first attempts will look like: a noise
+that alone cuts it below half (on the LEGO sim sigma 0.3 takes the base's local grasp
+success from 42% to 5% of 80 attempts: a positive draw while the brick is held opens the
+gripper) means the
+learner starts from failures its own exploration caused, and is flagged.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -21,6 +30,19 @@ from parts_cli.rollout.loop import EpisodeResult, RolloutHooks, RolloutMode, Run
 from parts_cli.rollout.session import Session
 
 DRY_RUN_SEED_BASE = 800_000
+EXPLORATION_FLAG_RATIO = 0.5  # flag exploration noise that alone halves local success
+
+
+@dataclass
+class LocalRate:
+    """Attempts and verifier successes of one bottleneck in one pass."""
+
+    successes: int = 0
+    attempts: int = 0
+
+    @property
+    def rate(self) -> float | None:
+        return self.successes / self.attempts if self.attempts else None
 
 
 @dataclass
@@ -58,6 +80,9 @@ class DryRunReport:
     episodes: list[EpisodeResult] = field(default_factory=list)
     confusion: dict[str, Confusion] = field(default_factory=dict)
     flags: list[str] = field(default_factory=list)
+    clean: dict[str, LocalRate] = field(default_factory=dict)  # zero residual
+    explored: dict[str, LocalRate] | None = None  # zero residual + exploration noise
+    noise: dict[str, float] = field(default_factory=dict)  # contract -> sigma
 
     def to_json(self) -> dict[str, object]:
         return {
@@ -71,6 +96,13 @@ class DryRunReport:
                 for episode in self.episodes
             ],
             "confusion": {name: vars(matrix) for name, matrix in self.confusion.items()},
+            "local_success": {name: vars(rate) for name, rate in self.clean.items()},
+            "local_success_with_exploration": (
+                None
+                if self.explored is None
+                else {name: vars(rate) for name, rate in self.explored.items()}
+            ),
+            "exploration_noise": self.noise,
             "flags": self.flags,
         }
 
@@ -80,24 +112,28 @@ def dry_run(
     episodes: int = 5,
     seed_start: int = DRY_RUN_SEED_BASE,
     max_episode_s: float | None = None,
+    exploration: bool = False,
 ) -> DryRunReport:
-    """Run `episodes` base-policy episodes with the programs and a zero residual."""
-    report = DryRunReport(confusion={contract.name: Confusion() for contract in session.contracts})
-    runtime = Runtime(
-        session.backend,
-        session.base_policy,
-        session.selector,
-        session.bottlenecks(None, exploration=False),
-        RolloutMode.train,
-        RolloutHooks(),
-        np.random.default_rng(seed_start),
-        max_episode_s=max_episode_s,
+    """Run `episodes` base-policy episodes with the programs and a zero residual.
+
+    `exploration`: then the same seeds again with the contract's exploration noise.
+    """
+    names = [contract.name for contract in session.contracts]
+    report = DryRunReport(
+        confusion={name: Confusion() for name in names},
+        clean={name: LocalRate() for name in names},
+        noise={c.name: c.learner.exploration_noise for c in session.contracts},
     )
-    for index in range(episodes):
-        episode = runtime.run_episode(seed_start + index)
+    for episode in _episodes(session, episodes, seed_start, max_episode_s, exploration=False):
         report.episodes.append(episode)
         for attempt in episode.attempts:
             report.confusion[attempt.contract].add(attempt.success, attempt.ground_truth)
+            _count(report.clean[attempt.contract], attempt.success)
+    if exploration:
+        report.explored = {name: LocalRate() for name in names}
+        for episode in _episodes(session, episodes, seed_start, max_episode_s, exploration=True):
+            for attempt in episode.attempts:
+                _count(report.explored[attempt.contract], attempt.success)
     for name, matrix in report.confusion.items():
         fired = sum(1 for e in report.episodes for a in e.attempts if a.contract == name)
         if fired == 0:
@@ -107,4 +143,51 @@ def dry_run(
                 f"{name}: the verifier disagreed with ground truth on {matrix.disagreements} attempts "
                 f"({matrix.false_positive} false successes, {matrix.false_negative} missed successes)"
             )
+        flag = _exploration_flag(name, report)
+        if flag:
+            report.flags.append(flag)
     return report
+
+
+def _episodes(
+    session: Session,
+    episodes: int,
+    seed_start: int,
+    max_episode_s: float | None,
+    exploration: bool,
+) -> Iterator[EpisodeResult]:
+    """One pass over the seeds; the noise draws from its own seeded generator."""
+    runtime = Runtime(
+        session.backend,
+        session.base_policy,
+        session.selector,
+        session.bottlenecks(None, exploration=exploration),
+        RolloutMode.train,
+        RolloutHooks(),
+        np.random.default_rng(seed_start),
+        max_episode_s=max_episode_s,
+    )
+    for index in range(episodes):
+        yield runtime.run_episode(seed_start + index)
+
+
+def _count(rate: LocalRate, success: bool) -> None:
+    rate.attempts += 1
+    rate.successes += int(success)
+
+
+def _exploration_flag(name: str, report: DryRunReport) -> str | None:
+    """The flag for a noise that alone cuts local success below EXPLORATION_FLAG_RATIO of it."""
+    if report.explored is None:
+        return None
+    clean, explored = report.clean[name], report.explored[name]
+    if not clean.successes or explored.rate is None or clean.rate is None:
+        return None
+    if explored.rate >= EXPLORATION_FLAG_RATIO * clean.rate:
+        return None
+    return (
+        f"{name}: exploration noise alone (sigma {report.noise[name]:g} on a zero residual) cuts "
+        f"local success from {clean.rate:.0%} ({clean.successes}/{clean.attempts}) to "
+        f"{explored.rate:.0%} ({explored.successes}/{explored.attempts}): the learner's first "
+        "attempts will mostly fail because of its own noise (learner.exploration_noise)"
+    )
