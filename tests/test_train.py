@@ -147,6 +147,21 @@ def test_dry_run_compares_the_verifier_with_ground_truth() -> None:
     json.dumps(report.to_json())
 
 
+def test_dry_run_tells_a_motion_budget_cut_from_a_verifier_miss() -> None:
+    # A persistence longer than the motion budget: every held brick runs out of budget first.
+    slow = make_contract(success={**CONTRACT["success"], "hold_s": 5.0})
+    report = dry_run(fake_session(slow), episodes=2, max_episode_s=6.0)
+    matrix = report.confusion["toy_grasp"]
+    assert matrix.false_negative > 0 and matrix.missed_at_budget == matrix.false_negative
+    assert any("ended by the motion budget while the brick was held" in f for f in report.flags)
+    assert (
+        dry_run(fake_session(), episodes=2, max_episode_s=6.0)
+        .confusion["toy_grasp"]
+        .missed_at_budget
+        == 0
+    )
+
+
 def test_dry_run_measures_what_exploration_noise_alone_costs() -> None:
     plain = dry_run(fake_session(), episodes=3, max_episode_s=6.0, exploration=True)
     assert plain.explored is not None and plain.clean["toy_grasp"].successes > 0

@@ -152,6 +152,8 @@ def render_dry_run(report: DryRunReport) -> None:
         console.print(table)
         agreement = matrix.agreement
         extra = f", {matrix.unknown} without ground truth" if matrix.unknown else ""
+        if matrix.missed_at_budget:
+            extra += f"; {matrix.missed_at_budget} missed successes ended by the motion budget"
         console.print(f"agreement: {'-' if agreement is None else f'{agreement:.0%}'}{extra}")
     if report.explored is not None:
         console.print(exploration_table(report))

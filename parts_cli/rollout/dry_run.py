@@ -9,6 +9,9 @@ backend's ground truth at the verdict (the simulator's; a human's on a real robo
     label failure        FN               TN
 
 Flags: a contract whose entry never fired, and a verifier that disagreed with the truth.
+A missed success (FN) that the motion budget ended is counted apart: the brick was held
+but the postcondition had not yet persisted for `success.hold_s` (the budget, not the
+verifier's evidence, is then the thing to look at).
 
 With `exploration=True` the same seeds run once more with the contract's exploration noise
 on the zero residual (`learner.exploration_noise`, as training draws it). Local success
@@ -26,7 +29,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from parts_cli.rollout.loop import EpisodeResult, RolloutHooks, RolloutMode, Runtime
+from parts_cli.rollout.loop import (
+    AttemptSummary,
+    EpisodeResult,
+    RolloutHooks,
+    RolloutMode,
+    Runtime,
+)
 from parts_cli.rollout.session import Session
 
 DRY_RUN_SEED_BASE = 800_000
@@ -52,8 +61,9 @@ class Confusion:
     false_negative: int = 0
     true_negative: int = 0
     unknown: int = 0  # ground truth not available
+    missed_at_budget: int = 0  # of the false negatives: ended by the motion budget
 
-    def add(self, label: bool, truth: bool | None) -> None:
+    def add(self, label: bool, truth: bool | None, at_budget: bool = False) -> None:
         if truth is None:
             self.unknown += 1
         elif label and truth:
@@ -62,6 +72,7 @@ class Confusion:
             self.false_positive += 1
         elif truth:
             self.false_negative += 1
+            self.missed_at_budget += int(at_budget)
         else:
             self.true_negative += 1
 
@@ -127,7 +138,9 @@ def dry_run(
     for episode in _episodes(session, episodes, seed_start, max_episode_s, exploration=False):
         report.episodes.append(episode)
         for attempt in episode.attempts:
-            report.confusion[attempt.contract].add(attempt.success, attempt.ground_truth)
+            report.confusion[attempt.contract].add(
+                attempt.success, attempt.ground_truth, at_budget=_ended_by_budget(attempt)
+            )
             _count(report.clean[attempt.contract], attempt.success)
     if exploration:
         report.explored = {name: LocalRate() for name in names}
@@ -141,7 +154,9 @@ def dry_run(
         if matrix.disagreements:
             report.flags.append(
                 f"{name}: the verifier disagreed with ground truth on {matrix.disagreements} attempts "
-                f"({matrix.false_positive} false successes, {matrix.false_negative} missed successes)"
+                f"({matrix.false_positive} false successes, {matrix.false_negative} missed successes"
+                + _budget_note(matrix)
+                + ")"
             )
         flag = _exploration_flag(name, report)
         if flag:
@@ -169,6 +184,20 @@ def _episodes(
     )
     for index in range(episodes):
         yield runtime.run_episode(seed_start + index)
+
+
+def _ended_by_budget(attempt: AttemptSummary) -> bool:
+    """The runtime's budget label, or the verifier's own motion-budget verdict."""
+    return attempt.source == "budget" or attempt.reason.startswith("motion budget")
+
+
+def _budget_note(matrix: Confusion) -> str:
+    if not matrix.missed_at_budget:
+        return ""
+    return (
+        f", {matrix.missed_at_budget} of them ended by the motion budget while the brick was held, "
+        "before the postcondition had persisted for success.hold_s"
+    )
 
 
 def _count(rate: LocalRate, success: bool) -> None:
