@@ -153,7 +153,7 @@ def test_dry_run_tells_a_motion_budget_cut_from_a_verifier_miss() -> None:
     report = dry_run(fake_session(slow), episodes=2, max_episode_s=6.0)
     matrix = report.confusion["toy_grasp"]
     assert matrix.false_negative > 0 and matrix.missed_at_budget == matrix.false_negative
-    assert any("ended by the motion budget while the brick was held" in f for f in report.flags)
+    assert any("ended by the motion budget while the ground truth held" in f for f in report.flags)
     assert (
         dry_run(fake_session(), episodes=2, max_episode_s=6.0)
         .confusion["toy_grasp"]

@@ -9,7 +9,7 @@ backend's ground truth at the verdict (the simulator's; a human's on a real robo
     label failure        FN               TN
 
 Flags: a contract whose entry never fired, and a verifier that disagreed with the truth.
-A missed success (FN) that the motion budget ended is counted apart: the brick was held
+A missed success (FN) that the motion budget ended is counted apart: the ground truth held
 but the postcondition had not yet persisted for `success.hold_s` (the budget, not the
 verifier's evidence, is then the thing to look at).
 
@@ -18,8 +18,7 @@ on the zero residual (`learner.exploration_noise`, as training draws it). Local 
 with and without the noise is what the learner's first attempts will look like: a noise
 that alone cuts it below half (on the LEGO sim sigma 0.3 takes the base's local grasp
 success from 42% to 5% of 80 attempts: a positive draw while the brick is held opens the
-gripper) means the
-learner starts from failures its own exploration caused, and is flagged.
+gripper) means the learner starts from failures its own exploration caused, and is flagged.
 """
 
 from __future__ import annotations
@@ -48,6 +47,10 @@ class LocalRate:
 
     successes: int = 0
     attempts: int = 0
+
+    def add(self, success: bool) -> None:
+        self.attempts += 1
+        self.successes += int(success)
 
     @property
     def rate(self) -> float | None:
@@ -141,12 +144,12 @@ def dry_run(
             report.confusion[attempt.contract].add(
                 attempt.success, attempt.ground_truth, at_budget=_ended_by_budget(attempt)
             )
-            _count(report.clean[attempt.contract], attempt.success)
+            report.clean[attempt.contract].add(attempt.success)
     if exploration:
         report.explored = {name: LocalRate() for name in names}
         for episode in _episodes(session, episodes, seed_start, max_episode_s, exploration=True):
             for attempt in episode.attempts:
-                _count(report.explored[attempt.contract], attempt.success)
+                report.explored[attempt.contract].add(attempt.success)
     for name, matrix in report.confusion.items():
         fired = sum(1 for e in report.episodes for a in e.attempts if a.contract == name)
         if fired == 0:
@@ -195,14 +198,9 @@ def _budget_note(matrix: Confusion) -> str:
     if not matrix.missed_at_budget:
         return ""
     return (
-        f", {matrix.missed_at_budget} of them ended by the motion budget while the brick was held, "
-        "before the postcondition had persisted for success.hold_s"
+        f", {matrix.missed_at_budget} of them ended by the motion budget while the ground truth "
+        "held, before the postcondition had persisted for success.hold_s"
     )
-
-
-def _count(rate: LocalRate, success: bool) -> None:
-    rate.attempts += 1
-    rate.successes += int(success)
 
 
 def _exploration_flag(name: str, report: DryRunReport) -> str | None:
