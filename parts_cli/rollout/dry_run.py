@@ -28,13 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from parts_cli.rollout.loop import (
-    AttemptSummary,
-    EpisodeResult,
-    RolloutHooks,
-    RolloutMode,
-    Runtime,
-)
+from parts_cli.rollout.loop import EpisodeResult, RolloutHooks, RolloutMode, Runtime
 from parts_cli.rollout.session import Session
 
 DRY_RUN_SEED_BASE = 800_000
@@ -142,7 +136,7 @@ def dry_run(
         report.episodes.append(episode)
         for attempt in episode.attempts:
             report.confusion[attempt.contract].add(
-                attempt.success, attempt.ground_truth, at_budget=_ended_by_budget(attempt)
+                attempt.success, attempt.ground_truth, at_budget=attempt.out_of_budget
             )
             report.clean[attempt.contract].add(attempt.success)
     if exploration:
@@ -187,11 +181,6 @@ def _episodes(
     )
     for index in range(episodes):
         yield runtime.run_episode(seed_start + index)
-
-
-def _ended_by_budget(attempt: AttemptSummary) -> bool:
-    """The runtime's budget label, or the verifier's own motion-budget verdict."""
-    return attempt.source == "budget" or attempt.reason.startswith("motion budget")
 
 
 def _budget_note(matrix: Confusion) -> str:

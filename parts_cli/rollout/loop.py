@@ -67,6 +67,7 @@ class AttemptSummary:
     end_s: float
     ground_truth: bool | None  # backend.ground_truth(subtask, arm) at the verdict
     episode_seed: int
+    out_of_budget: bool = False  # the attempt had run its whole motion budget
 
 
 @dataclass
@@ -287,6 +288,7 @@ class Runtime:
             end_s=episode.elapsed,
             ground_truth=truth,
             episode_seed=episode.seed,
+            out_of_budget=attempt.out_of_budget,
         )
         meta = {"episode_seed": episode.seed, "verdict": label.verdict, "reason": label.reason}
         meta.update({"ground_truth": truth, "steps": attempt.steps})
