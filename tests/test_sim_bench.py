@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
 from typer.testing import CliRunner
 
 from parts_cli.cli.app import app
@@ -21,9 +22,11 @@ def test_bench_sim_prints_the_table_and_writes_json(tmp_path: Path) -> None:
     assert "env control steps/s" in result.output and "wrist evidence per frame" in result.output
     figures = json.loads(out.read_text())
     assert figures["steps"] == 60
-    assert figures["physics_steps_per_s"] > figures["env_steps_per_s"] > 0
-    assert 0 < figures["env_to_physics_ratio"] <= 1.0
-    assert figures["evidence_ms_per_frame"] > figures["render_ms_per_frame"] > 0
+    # Figures, not wall-clock verdicts: which of two timings wins depends on the machine's load.
+    assert all(figures[key] > 0 for key in ("physics_steps_per_s", "env_steps_per_s",
+               "evidence_ms_per_frame", "render_ms_per_frame"))  # fmt: skip
+    ratio = figures["env_steps_per_s"] / figures["physics_control_steps_per_s"]
+    assert figures["env_to_physics_ratio"] == pytest.approx(ratio)
 
 
 def test_bench_bad_input_exits_2_without_traceback() -> None:
