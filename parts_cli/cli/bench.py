@@ -11,7 +11,10 @@ from rich.table import Table
 from parts_cli.cli.common import console, handle_errors
 from parts_cli.errors import InputError
 
-bench_app = typer.Typer(help="Measure how fast the sim and the runtime run.", no_args_is_help=True)
+bench_app = typer.Typer(
+    help="Benchmarks: the sim and runtime speed, the scripted task, the whole PARTS comparison.",
+    no_args_is_help=True,
+)
 
 
 @bench_app.command("sim")
