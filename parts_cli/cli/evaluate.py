@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.table import Table
@@ -83,11 +83,39 @@ def eval_command(
             help="Processes sharing the episodes (sim; same results). Default: one per core.",
         ),
     ] = None,
+    local: Annotated[
+        bool,
+        typer.Option(
+            "--local",
+            help="Instead: held-out local success of each checkpoint of the run(s), without "
+            "noise, on the same seeds (the learning curve); writes local_curve.json and the PNG.",
+        ),
+    ] = False,
+    attempts: Annotated[
+        int, typer.Option("--attempts", min=1, help="--local: attempts per checkpoint.")
+    ] = 40,
+    checkpoints: Annotated[
+        str,
+        typer.Option(
+            "--checkpoints", help="--local: `all`, `current`, or names (ckpt_000100,...)."
+        ),
+    ] = "all",
 ) -> None:
     """Full-task episodes of the base policy and of each run's residuals, on the same seeds."""
     from parts_cli.evaluation.evaluate import evaluate_targets
     from parts_cli.evaluation.parallel import default_workers
     from parts_cli.evaluation.plan import plan_evaluation
+
+    if local:
+        full_task_only = {"--base-only": base_only, "--video": video, "--seeds": seeds is not None}
+        full_task_only.update({"--out": out is not None, "--task": task is not None})
+        clashing = [flag for flag, given in full_task_only.items() if given]
+        if clashing:
+            from parts_cli.errors import InputError
+
+            raise InputError(f"--local: {', '.join(clashing)} apply to full-task evaluation only")
+        eval_local(run or [], attempts, checkpoints, json_path, workers or default_workers())
+        return
 
     plan = plan_evaluation(
         RUNS_ROOT,
@@ -124,6 +152,62 @@ def eval_command(
         console.print(f"{key}: {paths[key]}")
     if json_path is not None:
         console.print(f"json: {json_path}")
+
+
+def eval_local(
+    runs: list[str], attempts: int, checkpoints: str, json_path: Path | None, workers: int
+) -> None:
+    """`parts eval --local`: each run's checkpoints on the same held-out seeds, in a table."""
+    from parts_cli.evaluation.local_curve import local_curve, select_checkpoints
+    from parts_cli.runs import resolve_run, write_json
+
+    run_dirs = [resolve_run(RUNS_ROOT, name) for name in runs] or [resolve_run(RUNS_ROOT, None)]
+    chosen = {run_dir: select_checkpoints(run_dir, checkpoints) for run_dir in run_dirs}
+    payload = {}
+    for run_dir, points in chosen.items():
+        console.print(
+            f"{run_dir}: {len(points)} points x {attempts}+ held-out attempts (seeds from 900000)"
+        )
+        with console.status("") as status:
+            curve = local_curve(
+                run_dir,
+                points,
+                attempts,
+                workers,
+                on_point=lambda point: status.update(f"{point.checkpoint.name} done"),
+            )
+        console.print(local_curve_table(run_dir, curve))
+        console.print(f"json: {run_dir / 'local_curve.json'}")
+        console.print(f"chart: {run_dir / 'learning_curve.png'}")
+        payload[str(run_dir)] = [point.to_json() for point in curve]
+    if json_path is not None:
+        write_json(json_path, {"attempts": attempts, "runs": payload})
+        console.print(f"json: {json_path}")
+
+
+def local_curve_table(run_dir: Path, curve: list[Any]) -> Table:
+    from parts_cli.evaluation.stats import wilson_interval
+
+    table = Table(title=f"{run_dir.name}: held-out local success per checkpoint")
+    table.add_column("checkpoint", no_wrap=True)
+    table.add_column("budget", justify="right")
+    table.add_column("attempts", justify="right")
+    contracts = sorted({name for point in curve for name in point.results})
+    for name in contracts:
+        table.add_column(name, justify="right", no_wrap=True)
+        table.add_column("95% CI", justify="right", no_wrap=True)
+        table.add_column("truth", justify="right")
+    for point in curve:
+        info = point.checkpoint
+        attempts = "-" if info.attempts is None else str(info.attempts)
+        row = [info.name, f"{info.budget_spent_s / 60:.1f} min", attempts]
+        for name in contracts:
+            result = point.results[name]
+            low, high = wilson_interval(result.successes, result.attempts)
+            row.append(f"{result.success_rate:.1%} {result.successes}/{result.attempts}")
+            row += [f"{low:.2f}-{high:.2f}", f"{result.true_success_rate:.0%}"]
+        table.add_row(*row)
+    return table
 
 
 def evaluation_table(evaluation: object) -> Table:

@@ -70,7 +70,7 @@ def run_targets_parallel(
     outcomes: dict[tuple[int, int], EpisodeOutcome] = {}
     context = get_context("spawn")
     pool = ProcessPoolExecutor(
-        max_workers=min(workers, len(jobs)), mp_context=context, initializer=_init_worker
+        max_workers=min(workers, len(jobs)), mp_context=context, initializer=init_worker
     )
     try:
         pending: dict[Future[dict[str, Any]], tuple[int, int]] = {
@@ -103,7 +103,7 @@ def run_targets_parallel(
 _BUILT: dict[TargetRecipe, EvalTarget] = {}  # per worker process: each target built once
 
 
-def _init_worker() -> None:
+def init_worker() -> None:
     import torch
 
     torch.set_num_threads(1)  # one core per worker; the pool is the parallelism

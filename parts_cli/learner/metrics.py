@@ -3,14 +3,18 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from parts_cli.replay import AttemptRecord
 from parts_cli.rollout.loop import AttemptSummary
 from parts_cli.runs import save_figure
+
+if TYPE_CHECKING:
+    from parts_cli.evaluation.local_curve import CurvePoint
 
 
 class MetricsLog:
@@ -74,10 +78,20 @@ def rolling_success(
 
 
 def plot_learning_curve(
-    run_dir: Path, records: list[AttemptRecord], held_out: dict[str, Any] | None = None
+    run_dir: Path,
+    records: list[AttemptRecord],
+    held_out: dict[str, Any] | None = None,
+    curve: Sequence[CurvePoint] | None = None,
 ) -> Path:
-    """learning_curve.png: local success (rolling, training attempts) against budget spent."""
+    """learning_curve.png: local success against budget spent.
+
+    The training attempts' rolling rate (with exploration noise), the held-out points of
+    `parts train --eval-attempts`, and the held-out curve over checkpoints of `parts eval
+    --local` (95% Wilson intervals as error bars).
+    """
     import matplotlib
+
+    from parts_cli.evaluation.stats import wilson_interval
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -91,11 +105,21 @@ def plot_learning_curve(
         axis.scatter(
             [point["budget_min"]], [point["success_rate"]], marker="o", label=name, zorder=3
         )
+    for contract in sorted({name for point in curve or [] for name in point.results}):
+        points = [point for point in curve or [] if contract in point.results]
+        budget = [point.checkpoint.budget_spent_s / 60.0 for point in points]
+        results = [point.results[contract] for point in points]
+        rate = np.array([result.success_rate for result in results])
+        bounds = np.array([wilson_interval(r.successes, r.attempts) for r in results])  # (n, 2)
+        axis.errorbar(
+            budget, rate, yerr=np.abs(bounds.T - rate), marker="o", capsize=3, zorder=3,
+            label=f"{contract}: held-out, no noise ({results[0].attempts}+ attempts per point)",
+        )  # fmt: skip
     axis.set_xlabel("rollout budget spent (min of robot time)")
     axis.set_ylabel("local success rate")
     axis.set_ylim(-0.02, 1.02)
     axis.grid(alpha=0.3)
-    if records or held_out:  # no attempts yet: an empty plot without a legend
+    if records or held_out or curve:  # no attempts yet: an empty plot without a legend
         axis.legend(loc="lower right", fontsize=8)
     figure.tight_layout()
     return save_figure(figure, run_dir / "learning_curve.png")

@@ -8,6 +8,7 @@ explores, nothing is charged. The same seeds with `actors=None` give the base's 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -39,9 +40,19 @@ class LocalResult:
             "attempts": self.attempts,
             "successes": self.successes,
             "success_rate": self.success_rate,
+            "true_successes": self.true_successes,
             "true_success_rate": self.true_success_rate,
             "seeds": self.seeds,
         }
+
+    @classmethod
+    def from_json(cls, row: dict[str, Any]) -> LocalResult:
+        return cls(
+            attempts=int(row["attempts"]),
+            successes=int(row["successes"]),
+            true_successes=int(row["true_successes"]),
+            seeds=[int(seed) for seed in row["seeds"]],
+        )
 
 
 def evaluate_local(

@@ -1,0 +1,225 @@
+"""The held-out learning curve: local success of a run's checkpoints, on the same seeds.
+
+    parts eval --local [--run RUN] [--attempts 40] [--checkpoints all|current|NAME,...]
+
+A run's training attempts carry exploration noise, so their success rate is not the
+residual's. This measures the residual each checkpoint holds the way `parts train
+--eval-attempts` does at the end (`evaluate_local`: held-out seeds from 900000, restaging
+practice, no noise, nothing learned, nothing charged), and the zero residual on the same
+seeds as the point at budget 0, so every point is paired with the base's. Checkpoints are
+shared out among worker processes, one core each; an evaluation is a function of its seeds
+alone, so the number of workers changes nothing but the wall-clock.
+
+    runs/NAME/local_curve.json     {"attempts", "seed_start", "points": [...]}
+    runs/NAME/learning_curve.png   the training curve with the held-out curve beside it
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+from parts_cli.checkpoints import current_checkpoint, load_actor, read_config
+from parts_cli.errors import InputError, PartsRuntimeError, Problem
+from parts_cli.evaluation.parallel import init_worker
+from parts_cli.evaluation.stats import wilson_interval
+from parts_cli.evaluation.targets import SessionFactory, run_target
+from parts_cli.replay import AttemptRecord, ReplayStore
+from parts_cli.rollout.local_eval import HELD_OUT_SEED_BASE, LocalResult, evaluate_local
+from parts_cli.rollout.session import Session
+from parts_cli.runs import read_json, write_json
+
+BASE = "base"  # the zero residual's point (budget 0)
+
+
+@dataclass(frozen=True)
+class CheckpointInfo:
+    """One point of the curve: a checkpoint folder, or `base` for the zero residual."""
+
+    name: str
+    budget_spent_s: float
+    attempts: int | None  # training attempts when it was saved (None: not recorded)
+
+
+@dataclass
+class CurvePoint:
+    checkpoint: CheckpointInfo
+    results: dict[str, LocalResult]  # per contract
+
+    def to_json(self) -> dict[str, Any]:
+        contracts = {}
+        for name, result in self.results.items():
+            contracts[name] = {
+                **result.to_json(),
+                "success_rate_ci95": list(wilson_interval(result.successes, result.attempts)),
+            }
+        return {
+            "checkpoint": self.checkpoint.name,
+            "budget_spent_s": self.checkpoint.budget_spent_s,
+            "attempts_trained": self.checkpoint.attempts,
+            "contracts": contracts,
+        }
+
+
+def run_checkpoints(run_dir: Path) -> list[CheckpointInfo]:
+    """The base point, then every complete checkpoint of the run in budget order."""
+    names = [str(name) for name in read_json(run_dir / "contracts" / "order.json")]
+    history = read_json(run_dir / "history.json") if (run_dir / "history.json").is_file() else []
+    retrained: dict[str, tuple[float, int | None]] = {}  # checkpoint -> (budget, attempts)
+    attempts_so_far: int | None = None
+    for phase in history:
+        if phase.get("kind") == "online":
+            attempts_so_far = phase.get("attempts", attempts_so_far)
+        elif phase.get("kind") == "retrain" and "checkpoint" in phase:
+            budget = float(phase.get("budget_spent_s", 0.0))
+            retrained[str(phase["checkpoint"])] = (budget, attempts_so_far)
+    points = []
+    for folder in sorted((run_dir / "checkpoints").glob("*")):
+        config_path = folder / names[0] / "config.json"
+        if folder.name.startswith(".") or not config_path.is_file():
+            continue  # `current`, a half-written `.tmp-*`
+        config = read_config(folder / names[0])
+        if folder.name in retrained:  # trained offline on the replay of the attempts before it
+            budget, attempts = retrained[folder.name]
+        else:
+            budget, attempts = float(config.get("budget_spent_s", 0.0)), config.get("attempts")
+        points.append(CheckpointInfo(folder.name, budget, attempts))
+    # In budget order; at one budget, a retraining comes after the online checkpoint it followed.
+    points.sort(key=lambda p: (p.budget_spent_s, p.attempts or 0, p.name in retrained))
+    return [CheckpointInfo(BASE, 0.0, 0), *points]
+
+
+def select_checkpoints(run_dir: Path, spec: str) -> list[CheckpointInfo]:
+    """`all`, `current` (the base and the current checkpoint) or a comma-separated list."""
+    available = run_checkpoints(run_dir)
+    if spec == "all":
+        return available
+    by_name = {point.name: point for point in available}
+    if spec == "current":
+        current = current_checkpoint(run_dir)
+        if current is None:
+            raise InputError(f"{run_dir}: no checkpoint to evaluate (train it first)")
+        return [by_name[BASE], by_name[current.name]]
+    wanted = [name.strip() for name in spec.split(",") if name.strip()]
+    unknown = [name for name in wanted if name not in by_name]
+    if unknown or not wanted:
+        raise InputError(
+            "--checkpoints: no such checkpoint",
+            [
+                Problem(
+                    what=", ".join(unknown) or "(empty)",
+                    where=str(run_dir / "checkpoints"),
+                    hint=f"known: all, current, {', '.join(by_name)}",
+                )
+            ],
+        )
+    return [point for point in available if point.name in wanted]
+
+
+def local_curve(
+    run_dir: Path,
+    checkpoints: Sequence[CheckpointInfo],
+    attempts: int,
+    workers: int = 1,
+    session_factory: SessionFactory | None = None,
+    on_point: Callable[[CurvePoint], None] | None = None,
+) -> list[CurvePoint]:
+    """Each checkpoint's held-out local success (in `checkpoints` order); written and plotted."""
+    target = run_target(run_dir, session_factory)  # checks the run folder and its checkpoints
+    if target.name.startswith("full_task_rl"):
+        raise InputError(
+            f"{run_dir}: a full-task baseline run has no bottleneck attempts to evaluate locally"
+        )
+    if workers > 1 and target.recipe is not None and len(checkpoints) > 1:
+        results = _in_workers(run_dir, checkpoints, attempts, workers, on_point)
+    else:
+        results = []
+        for point in checkpoints:
+            curve_point = CurvePoint(point, _evaluate(target.session, run_dir, point, attempts))
+            if on_point is not None:
+                on_point(curve_point)
+            results.append(curve_point)
+    write_json(
+        run_dir / "local_curve.json",
+        {
+            "attempts": attempts,
+            "seed_start": HELD_OUT_SEED_BASE,
+            "points": [point.to_json() for point in results],
+        },
+    )
+    from parts_cli.learner.metrics import plot_learning_curve
+
+    plot_learning_curve(run_dir, run_records(run_dir), curve=results)
+    return results
+
+
+def run_records(run_dir: Path) -> list[AttemptRecord]:
+    """Every online attempt of the run, in budget order (what the training curve plots)."""
+    names = [str(name) for name in read_json(run_dir / "contracts" / "order.json")]
+    records = [record for name in names for record in ReplayStore(run_dir / "replay" / name).load()]
+    return sorted(records, key=lambda record: float(record.meta.get("budget_spent_s", 0.0)))
+
+
+def _evaluate(
+    session: Session, run_dir: Path, point: CheckpointInfo, attempts: int
+) -> dict[str, LocalResult]:
+    if point.name == BASE:
+        return evaluate_local(session, None, attempts)
+    folder = run_dir / "checkpoints" / point.name
+    actors = {
+        contract.name: load_actor(run_dir, contract.name, folder).eval()
+        for contract in session.contracts
+    }
+    return evaluate_local(session, actors, attempts)
+
+
+def _in_workers(
+    run_dir: Path,
+    checkpoints: Sequence[CheckpointInfo],
+    attempts: int,
+    workers: int,
+    on_point: Callable[[CurvePoint], None] | None,
+) -> list[CurvePoint]:
+    done_points: dict[str, CurvePoint] = {}
+    pool = ProcessPoolExecutor(
+        max_workers=min(workers, len(checkpoints)),
+        mp_context=get_context("spawn"),  # see parallel.py: a fork inherits EGL half-initialised
+        initializer=init_worker,
+    )
+    try:
+        pending: dict[Future[dict[str, dict[str, Any]]], CheckpointInfo] = {
+            pool.submit(_worker_point, str(run_dir.resolve()), point, attempts): point
+            for point in checkpoints
+        }
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for future in done:
+                point = pending.pop(future)
+                results = {
+                    name: LocalResult.from_json(row) for name, row in future.result().items()
+                }
+                done_points[point.name] = CurvePoint(point, results)
+                if on_point is not None:
+                    on_point(done_points[point.name])
+    except BrokenProcessPool as error:
+        raise PartsRuntimeError(
+            f"a local-evaluation worker process died ({error}); rerun with --workers 1 to see why"
+        ) from None
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+    return [done_points[point.name] for point in checkpoints]
+
+
+_SESSIONS: dict[str, Session] = {}  # per worker process: the run's session, built once
+
+
+def _worker_point(run_dir: str, point: CheckpointInfo, attempts: int) -> dict[str, Any]:
+    if run_dir not in _SESSIONS:
+        _SESSIONS[run_dir] = run_target(Path(run_dir)).session
+    results = _evaluate(_SESSIONS[run_dir], Path(run_dir), point, attempts)
+    return {name: result.to_json() for name, result in results.items()}
