@@ -283,9 +283,15 @@ def register(app: typer.Typer) -> None:
                 trainer = start_run(config, runs_dir, run)
         status = run_trainer(trainer, quiet)
         console.print(
-            f"[bold]{status.end_reason}[/]: {status.attempts} attempts, local success {status.success_rate:.0%} "
-            f"(recent {status.recent_rate:.0%}), {status.updates} updates, run folder {trainer.run_dir}"
+            f"[bold]{status.end_reason}[/]: {status.attempts} attempts, local success with exploration "
+            f"noise {status.success_rate:.0%} (recent {status.recent_rate:.0%}), {status.updates} updates, "
+            f"run folder {trainer.run_dir}"
         )
+        if baseline is None:
+            console.print(
+                f"[dim]without the noise, every checkpoint on held-out seeds: "
+                f"parts eval --local --run {trainer.run_dir}[/]"
+            )
         if eval_attempts:
             report = held_out_report(trainer, eval_attempts)
             for name, row in report.items():
