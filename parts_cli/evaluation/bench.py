@@ -177,22 +177,23 @@ def train_in_workers(folder: Path, config: BenchConfig, stage: Stage) -> dict[in
 
     Each job is seeded and single-threaded, so its run folders are the ones a serial bench writes.
     """
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-    from multiprocessing import get_context
+    from parts_cli.evaluation.parallel import map_in_processes
 
     jobs = [(seed, job) for seed in range(config.train_seeds) for job in TRAINING_JOBS if job in config.methods]  # fmt: skip
     found: dict[int, dict[str, Path]] = {seed: {} for seed in range(config.train_seeds)}
     workers = min(config.workers, len(jobs))
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        futures = {
-            pool.submit(_training_job, str(folder), config.model_dump(), seed, job): (seed, job)
-            for seed, job in jobs
-        }
-        stage(f"training {len(jobs)} runs in {workers} processes")
-        for done, future in enumerate(as_completed(futures), start=1):
-            seed, job = futures[future]
-            found[seed].update(future.result())
-            stage(f"seed {seed}: {job} trained ({done}/{len(jobs)} runs)")
+    done = 0
+
+    def finished(index: int, runs: dict[str, Path]) -> None:
+        nonlocal done
+        done += 1
+        seed, job = jobs[index]
+        found[seed].update(runs)
+        stage(f"seed {seed}: {job} trained ({done}/{len(jobs)} runs)")
+
+    stage(f"training {len(jobs)} runs in {workers} processes")
+    calls = [(str(folder), config.model_dump(), seed, job) for seed, job in jobs]
+    map_in_processes(_training_job, calls, workers, finished, "a bench training")
     return {seed: {n: runs[n] for n in POLICIES[1:] if n in runs} for seed, runs in found.items()}
 
 

@@ -17,16 +17,13 @@ alone, so the number of workers changes nothing but the wall-clock.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
 from parts_cli.checkpoints import current_checkpoint, load_actor, read_config
-from parts_cli.errors import InputError, PartsRuntimeError, Problem
-from parts_cli.evaluation.parallel import init_worker
+from parts_cli.errors import InputError, Problem
+from parts_cli.evaluation.parallel import map_in_processes
 from parts_cli.evaluation.stats import wilson_interval
 from parts_cli.evaluation.targets import SessionFactory, run_target
 from parts_cli.replay import AttemptRecord, ReplayStore
@@ -185,34 +182,17 @@ def _in_workers(
     workers: int,
     on_point: Callable[[CurvePoint], None] | None,
 ) -> list[CurvePoint]:
-    done_points: dict[str, CurvePoint] = {}
-    pool = ProcessPoolExecutor(
-        max_workers=min(workers, len(checkpoints)),
-        mp_context=get_context("spawn"),  # see parallel.py: a fork inherits EGL half-initialised
-        initializer=init_worker,
-    )
-    try:
-        pending: dict[Future[dict[str, dict[str, Any]]], CheckpointInfo] = {
-            pool.submit(_worker_point, str(run_dir.resolve()), point, attempts): point
-            for point in checkpoints
-        }
-        while pending:
-            done, _ = wait(pending, return_when=FIRST_COMPLETED)
-            for future in done:
-                point = pending.pop(future)
-                results = {
-                    name: LocalResult.from_json(row) for name, row in future.result().items()
-                }
-                done_points[point.name] = CurvePoint(point, results)
-                if on_point is not None:
-                    on_point(done_points[point.name])
-    except BrokenProcessPool as error:
-        raise PartsRuntimeError(
-            f"a local-evaluation worker process died ({error}); rerun with --workers 1 to see why"
-        ) from None
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
-    return [done_points[point.name] for point in checkpoints]
+    def point_of(index: int, rows: dict[str, dict[str, Any]]) -> CurvePoint:
+        results = {name: LocalResult.from_json(row) for name, row in rows.items()}
+        return CurvePoint(checkpoints[index], results)
+
+    def finished(index: int, rows: dict[str, dict[str, Any]]) -> None:
+        if on_point is not None:
+            on_point(point_of(index, rows))
+
+    jobs = [(str(run_dir.resolve()), point, attempts) for point in checkpoints]
+    rows = map_in_processes(_worker_point, jobs, workers, finished, "a local-evaluation")
+    return [point_of(index, row) for index, row in enumerate(rows)]
 
 
 _SESSIONS: dict[str, Session] = {}  # per worker process: the run's session, built once

@@ -18,7 +18,7 @@ folders); anything else (a real robot, a test's fake session) runs serially.
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
@@ -67,30 +67,17 @@ def run_targets_parallel(
     assert len(recipes) == len(targets), "every target needs a recipe (see can_parallelise)"
     # Interleave policies so that every worker gets a mix and all finish together.
     jobs = [(index, seed) for seed in seeds for index in range(len(targets))]
+
     outcomes: dict[tuple[int, int], EpisodeOutcome] = {}
-    context = get_context("spawn")
-    pool = ProcessPoolExecutor(
-        max_workers=min(workers, len(jobs)), mp_context=context, initializer=init_worker
-    )
-    try:
-        pending: dict[Future[dict[str, Any]], tuple[int, int]] = {
-            pool.submit(_episode, recipes[index], seed, max_episode_s): (index, seed)
-            for index, seed in jobs
-        }
-        while pending:
-            done, _ = wait(pending, return_when=FIRST_COMPLETED)
-            for future in done:
-                index, seed = pending.pop(future)
-                outcome = EpisodeOutcome.from_json(future.result())
-                outcomes[(index, seed)] = outcome
-                if on_episode is not None:
-                    on_episode(targets[index].name, seed, outcome)
-    except BrokenProcessPool as error:
-        raise PartsRuntimeError(
-            f"an evaluation worker process died ({error}); rerun with --workers 1 to see why"
-        ) from None
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+
+    def finished(job: int, result: dict[str, Any]) -> None:
+        index, seed = jobs[job]
+        outcomes[(index, seed)] = EpisodeOutcome.from_json(result)
+        if on_episode is not None:
+            on_episode(targets[index].name, seed, outcomes[(index, seed)])
+
+    calls = [(recipes[index], seed, max_episode_s) for index, seed in jobs]
+    map_in_processes(_episode, calls, workers, finished, "an evaluation")
     return [
         PolicySummary(
             episodes=[outcomes[(index, seed)] for seed in seeds],
@@ -98,6 +85,44 @@ def run_targets_parallel(
         )
         for index, target in enumerate(targets)
     ]
+
+
+def map_in_processes(
+    function: Callable[..., Any],
+    jobs: Sequence[tuple[Any, ...]],
+    workers: int,
+    on_result: Callable[[int, Any], None] | None = None,
+    what: str = "a",
+) -> list[Any]:
+    """`function(*job)` for every job in spawned worker processes; the results in job order.
+
+    `on_result(job_index, result)` runs in the parent as each job finishes. A worker that
+    dies is a runtime error naming `what` ran in it.
+    """
+    results: dict[int, Any] = {}
+    pool = ProcessPoolExecutor(
+        max_workers=max(1, min(workers, len(jobs))),
+        mp_context=get_context("spawn"),
+        initializer=init_worker,
+    )
+    try:
+        pending: dict[Future[Any], int] = {
+            pool.submit(function, *job): index for index, job in enumerate(jobs)
+        }
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for future in done:
+                index = pending.pop(future)
+                results[index] = future.result()
+                if on_result is not None:
+                    on_result(index, results[index])
+    except BrokenProcessPool as error:
+        raise PartsRuntimeError(
+            f"{what} worker process died ({error}); rerun with --workers 1 to see why"
+        ) from None
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+    return [results[index] for index in range(len(jobs))]
 
 
 _BUILT: dict[TargetRecipe, EvalTarget] = {}  # per worker process: each target built once
