@@ -100,6 +100,9 @@ def test_cli_refuses_full_task_options_and_unknown_checkpoints(tmp_path: Path) -
     )
     assert unknown.exit_code == 2 and "nope" in unknown.output
     assert not (run_dir / "local_curve.json").exists()  # nothing written on bad input
+    (run_dir / "baseline.json").write_text(json.dumps({"name": "full_task_rl"}))
+    baseline = runner.invoke(app, ["eval", "--local", "--run", str(run_dir)])
+    assert baseline.exit_code == 2 and "full-task baseline" in baseline.output
 
 
 @pytest.mark.slow

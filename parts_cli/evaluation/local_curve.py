@@ -25,13 +25,14 @@ from parts_cli.checkpoints import current_checkpoint, load_actor, read_config
 from parts_cli.errors import InputError, Problem
 from parts_cli.evaluation.parallel import map_in_processes
 from parts_cli.evaluation.stats import wilson_interval
-from parts_cli.evaluation.targets import SessionFactory, run_target
+from parts_cli.evaluation.targets import SessionFactory, run_kind, run_target
 from parts_cli.replay import AttemptRecord, ReplayStore
 from parts_cli.rollout.local_eval import HELD_OUT_SEED_BASE, LocalResult, evaluate_local
 from parts_cli.rollout.session import Session
 from parts_cli.runs import read_json, write_json
 
 BASE = "base"  # the zero residual's point (budget 0)
+_BASELINE_RUN = "a full-task baseline run has no bottleneck attempts to evaluate locally"
 
 
 @dataclass(frozen=True)
@@ -93,6 +94,8 @@ def run_checkpoints(run_dir: Path) -> list[CheckpointInfo]:
 
 def select_checkpoints(run_dir: Path, spec: str) -> list[CheckpointInfo]:
     """`all`, `current` (the base and the current checkpoint) or a comma-separated list."""
+    if run_kind(run_dir).startswith("full_task_rl"):
+        raise InputError(f"{run_dir}: {_BASELINE_RUN}")
     available = run_checkpoints(run_dir)
     if spec == "all":
         return available
@@ -129,9 +132,7 @@ def local_curve(
     """Each checkpoint's held-out local success (in `checkpoints` order); written and plotted."""
     target = run_target(run_dir, session_factory)  # checks the run folder and its checkpoints
     if target.name.startswith("full_task_rl"):
-        raise InputError(
-            f"{run_dir}: a full-task baseline run has no bottleneck attempts to evaluate locally"
-        )
+        raise InputError(f"{run_dir}: {_BASELINE_RUN}")
     if workers > 1 and target.recipe is not None and len(checkpoints) > 1:
         results = _in_workers(run_dir, checkpoints, attempts, workers, on_point)
     else:
