@@ -44,8 +44,9 @@ def test_every_checkpoint_in_budget_order_with_the_base_first(tmp_path: Path) ->
         run_dir,
         {"kind": "retrain", "checkpoint": "retrain1_c1", "budget_spent_s": last.budget_spent_s},
     )
-    names = [point.name for point in run_checkpoints(run_dir)]
-    assert names[-2:] == [last.name, "retrain1_c1"]
+    points = run_checkpoints(run_dir)
+    assert [point.name for point in points[-2:]] == [last.name, "retrain1_c1"]
+    assert points[-1].retrained and not any(point.retrained for point in points[:-1])
     assert [p.name for p in select_checkpoints(run_dir, "current")] == [BASE, "retrain1_c1"]
     with pytest.raises(InputError) as error:
         select_checkpoints(run_dir, f"{last.name},ckpt_999999")
@@ -78,7 +79,9 @@ def test_the_curve_pairs_each_checkpoint_with_the_base_on_the_same_seeds(tmp_pat
     assert data["attempts"] == ATTEMPTS and data["seed_start"] == 900_000
     assert [point["checkpoint"] for point in data["points"]] == seen
     for point in data["points"]:
-        assert set(point) == {"checkpoint", "budget_spent_s", "attempts_trained", "contracts"}
+        assert set(point) == {
+            "checkpoint", "budget_spent_s", "attempts_trained", "retrained", "contracts",
+        }  # fmt: skip
         row = point["contracts"]["toy_grasp"]
         low, high = row["success_rate_ci95"]
         assert 0.0 <= low <= row["success_rate"] <= high <= 1.0

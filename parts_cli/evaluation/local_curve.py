@@ -42,6 +42,7 @@ class CheckpointInfo:
     name: str
     budget_spent_s: float
     attempts: int | None  # training attempts when it was saved (None: not recorded)
+    retrained: bool = False  # a retraining's selected candidate (trained offline)
 
 
 @dataclass
@@ -60,6 +61,7 @@ class CurvePoint:
             "checkpoint": self.checkpoint.name,
             "budget_spent_s": self.checkpoint.budget_spent_s,
             "attempts_trained": self.checkpoint.attempts,
+            "retrained": self.checkpoint.retrained,
             "contracts": contracts,
         }
 
@@ -86,9 +88,9 @@ def run_checkpoints(run_dir: Path) -> list[CheckpointInfo]:
             budget, attempts = retrained[folder.name]
         else:
             budget, attempts = float(config.get("budget_spent_s", 0.0)), config.get("attempts")
-        points.append(CheckpointInfo(folder.name, budget, attempts))
+        points.append(CheckpointInfo(folder.name, budget, attempts, folder.name in retrained))
     # In budget order; at one budget, a retraining comes after the online checkpoint it followed.
-    points.sort(key=lambda p: (p.budget_spent_s, p.attempts or 0, p.name in retrained))
+    points.sort(key=lambda p: (p.budget_spent_s, p.attempts or 0, p.retrained))
     return [CheckpointInfo(BASE, 0.0, 0), *points]
 
 

@@ -111,10 +111,17 @@ def plot_learning_curve(
         results = [point.results[contract] for point in points]
         rate = np.array([result.success_rate for result in results])
         bounds = np.array([wilson_interval(r.successes, r.attempts) for r in results])  # (n, 2)
-        axis.errorbar(
+        line = axis.errorbar(
             budget, rate, yerr=np.abs(bounds.T - rate), marker="o", capsize=3, zorder=3,
             label=f"{contract}: held-out, no noise ({results[0].attempts}+ attempts per point)",
         )  # fmt: skip
+        retrained = [i for i, point in enumerate(points) if point.checkpoint.retrained]
+        if retrained:
+            axis.scatter(
+                [budget[i] for i in retrained], rate[retrained], marker="D", s=60, zorder=4,
+                color=line.lines[0].get_color(), edgecolors="black",
+                label=f"{contract}: retrained candidate (deployed)",
+            )  # fmt: skip
     axis.set_xlabel("rollout budget spent (min of robot time)")
     axis.set_ylabel("local success rate")
     axis.set_ylim(-0.02, 1.02)
