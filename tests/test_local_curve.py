@@ -62,6 +62,8 @@ def test_the_curve_pairs_each_checkpoint_with_the_base_on_the_same_seeds(tmp_pat
     _with_constant_checkpoint(run_dir, "ckpt_closing", -0.3, {"budget_spent_s": spent + 2.0})
     chosen = select_checkpoints(run_dir, "ckpt_opening,ckpt_closing")
     chosen = [run_checkpoints(run_dir)[0], *chosen]
+    in_flight = run_dir / "replay" / "toy_grasp" / ".tmp-000999-1.npz"  # a live run's next write
+    in_flight.write_bytes(b"partial")
     seen: list[str] = []
     curve = local_curve(
         run_dir, chosen, ATTEMPTS, session_factory=progress_session,
@@ -87,6 +89,7 @@ def test_the_curve_pairs_each_checkpoint_with_the_base_on_the_same_seeds(tmp_pat
         assert 0.0 <= low <= row["success_rate"] <= high <= 1.0
         assert row["successes"] <= row["attempts"] and row["true_successes"] <= row["attempts"]
     assert (run_dir / "learning_curve.png").stat().st_size > 1000
+    assert in_flight.read_bytes() == b"partial"  # read only: nothing of the run's replay touched
 
 
 def test_cli_refuses_full_task_options_and_unknown_checkpoints(tmp_path: Path) -> None:

@@ -26,7 +26,7 @@ from parts_cli.errors import InputError, Problem
 from parts_cli.evaluation.parallel import map_in_processes
 from parts_cli.evaluation.stats import wilson_interval
 from parts_cli.evaluation.targets import SessionFactory, run_kind, run_target
-from parts_cli.replay import AttemptRecord, ReplayStore
+from parts_cli.replay import AttemptRecord
 from parts_cli.rollout.local_eval import HELD_OUT_SEED_BASE, LocalResult, evaluate_local
 from parts_cli.rollout.session import Session
 from parts_cli.runs import read_json, write_json
@@ -159,9 +159,14 @@ def local_curve(
 
 
 def run_records(run_dir: Path) -> list[AttemptRecord]:
-    """Every online attempt of the run, in budget order (what the training curve plots)."""
+    """Every online attempt of the run, in budget order (what the training curve plots).
+
+    Read only: a run still training may be writing its next attempt's temporary file.
+    """
+    from parts_cli.learner.curation import read_online_replay
+
     names = [str(name) for name in read_json(run_dir / "contracts" / "order.json")]
-    records = [record for name in names for record in ReplayStore(run_dir / "replay" / name).load()]
+    records = [record for name in names for record in read_online_replay(run_dir / "replay" / name)]
     return sorted(records, key=lambda record: float(record.meta.get("budget_spent_s", 0.0)))
 
 
