@@ -71,7 +71,8 @@ def status_table(status: TrainStatus) -> Table:
     table.add_row("attempts", f"{status.attempts} ({status.successes} successes)")
     table.add_row(
         "local success",
-        f"recent {status.recent_rate:.0%} (last {len(status.recent)}), overall {status.success_rate:.0%}",
+        f"recent {status.recent_rate:.0%} (last {len(status.recent)}), overall {status.success_rate:.0%}"
+        " [dim](with exploration noise)[/]",
     )
     table.add_row("learner updates", str(status.updates))
     losses = ", ".join(
