@@ -102,13 +102,13 @@ def run_trainer(trainer: OnlineTrainer, quiet: bool) -> TrainStatus:
 
 def held_out_report(trainer: OnlineTrainer, attempts: int) -> dict[str, Any]:
     """Local success of the base (zero residual) and the trained residual on held-out seeds."""
+    from parts_cli.evaluation.local_curve import BASE, CheckpointInfo, CurvePoint
     from parts_cli.learner.metrics import plot_learning_curve
     from parts_cli.rollout.local_eval import evaluate_local
 
     actors = {name: nets.actor.eval() for name, nets in trainer.networks.items()}
     base = evaluate_local(trainer.session, None, attempts)
     trained = evaluate_local(trainer.session, actors, attempts)
-    spent_min = trainer.ledger.spent_s / 60.0
     report = {
         name: {
             "base": base[name].to_json(),
@@ -118,17 +118,9 @@ def held_out_report(trainer: OnlineTrainer, attempts: int) -> dict[str, Any]:
         for name in base
     }
     write_json(trainer.run_dir / "local_eval.json", report)
-    points = {}
-    for name in base:
-        points[f"{name} base (held-out)"] = {
-            "budget_min": 0.0,
-            "success_rate": base[name].success_rate,
-        }
-        points[f"{name} trained (held-out)"] = {
-            "budget_min": spent_min,
-            "success_rate": trained[name].success_rate,
-        }
-    plot_learning_curve(trainer.run_dir, trainer.all_records(), points)
+    at_end = CheckpointInfo("trained", trainer.ledger.spent_s, trainer.status.attempts)
+    curve = [CurvePoint(CheckpointInfo(BASE, 0.0, 0), base), CurvePoint(at_end, trained)]
+    plot_learning_curve(trainer.run_dir, trainer.all_records(), curve=curve)
     return report
 
 

@@ -26,7 +26,6 @@ from parts_cli.errors import InputError, Problem
 from parts_cli.evaluation.parallel import map_in_processes
 from parts_cli.evaluation.stats import wilson_interval
 from parts_cli.evaluation.targets import SessionFactory, run_kind, run_target
-from parts_cli.replay import AttemptRecord
 from parts_cli.rollout.local_eval import HELD_OUT_SEED_BASE, LocalResult, evaluate_local
 from parts_cli.rollout.session import Session
 from parts_cli.runs import read_json, write_json
@@ -152,22 +151,13 @@ def local_curve(
             "points": [point.to_json() for point in results],
         },
     )
+    from parts_cli.learner.curation import read_run_replay
     from parts_cli.learner.metrics import plot_learning_curve
 
-    plot_learning_curve(run_dir, run_records(run_dir), curve=results)
-    return results
-
-
-def run_records(run_dir: Path) -> list[AttemptRecord]:
-    """Every online attempt of the run, in budget order (what the training curve plots).
-
-    Read only: a run still training may be writing its next attempt's temporary file.
-    """
-    from parts_cli.learner.curation import read_online_replay
-
+    # Read only: a run still training may be writing its next attempt's temporary file.
     names = [str(name) for name in read_json(run_dir / "contracts" / "order.json")]
-    records = [record for name in names for record in read_online_replay(run_dir / "replay" / name)]
-    return sorted(records, key=lambda record: float(record.meta.get("budget_spent_s", 0.0)))
+    plot_learning_curve(run_dir, read_run_replay(run_dir, names), curve=results)
+    return results
 
 
 def _evaluate(

@@ -99,6 +99,12 @@ def read_online_replay(folder: Path) -> list[AttemptRecord]:
     return [read_attempt(path) for path in sorted(folder.glob("attempt_*.npz"))]
 
 
+def read_run_replay(run_dir: Path, contracts: Sequence[str]) -> list[AttemptRecord]:
+    """Every online attempt of a run's bottlenecks, read only, in budget order (all phases)."""
+    records = [r for name in contracts for r in read_online_replay(run_dir / "replay" / name)]
+    return sorted(records, key=lambda record: float(record.meta.get("budget_spent_s", 0.0)))
+
+
 def write_curated(folder: Path, curated: CuratedSet) -> Path:
     """Write D~_k as a replay folder of its own (new ids; the online id kept in meta)."""
     store = ReplayStore(folder)

@@ -80,14 +80,12 @@ def rolling_success(
 def plot_learning_curve(
     run_dir: Path,
     records: list[AttemptRecord],
-    held_out: dict[str, Any] | None = None,
     curve: Sequence[CurvePoint] | None = None,
 ) -> Path:
     """learning_curve.png: local success against budget spent.
 
-    The training attempts' rolling rate (with exploration noise), the held-out points of
-    `parts train --eval-attempts`, and the held-out curve over checkpoints of `parts eval
-    --local` (95% Wilson intervals as error bars).
+    The training attempts' rolling rate (with exploration noise) and the held-out points, without
+    noise, of `parts train --eval-attempts` or `parts eval --local` (95% Wilson intervals).
     """
     import matplotlib
 
@@ -101,10 +99,6 @@ def plot_learning_curve(
         mine = [record for record in records if record.contract == contract]
         spent, rate = rolling_success(mine)
         axis.plot(spent, rate, label=f"{contract}: training attempts, with exploration (last 20)")
-    for name, point in (held_out or {}).items():
-        axis.scatter(
-            [point["budget_min"]], [point["success_rate"]], marker="o", label=name, zorder=3
-        )
     for contract in sorted({name for point in curve or [] for name in point.results}):
         points = [point for point in curve or [] if contract in point.results]
         budget = [point.checkpoint.budget_spent_s / 60.0 for point in points]
@@ -126,7 +120,7 @@ def plot_learning_curve(
     axis.set_ylabel("local success rate")
     axis.set_ylim(-0.02, 1.02)
     axis.grid(alpha=0.3)
-    if records or held_out or curve:  # no attempts yet: an empty plot without a legend
+    if records or curve:  # no attempts yet: an empty plot without a legend
         axis.legend(loc="lower right", fontsize=8)
     figure.tight_layout()
     return save_figure(figure, run_dir / "learning_curve.png")

@@ -242,7 +242,6 @@ class OnlineTrainer:
 
     def all_records(self) -> list[AttemptRecord]:
         """Every online attempt of the run (all phases), in budget order."""
-        return sorted(
-            (record for store in self.stores.values() for record in store.load()),
-            key=lambda record: float(record.meta.get("budget_spent_s", 0.0)),
-        )
+        from parts_cli.learner.curation import read_run_replay
+
+        return read_run_replay(self.run_dir, list(self.contracts))
