@@ -1,8 +1,14 @@
 # yaml-language-server: $schema=../schema/contract.schema.json
-# The paper's right-arm LEGO grasp (appendix "Human Contracts and Executable Scaffolding"),
-# field for field: gripper openness only, bound 0.5, clip to [0, 1], lift 0.05 m above the
-# attempt's grasp height held 1.0 s on fresh wrist evidence, lower-release-reopen reset,
-# retry in place after a miss, hand back to the base policy in evaluation.
+# The right-arm LEGO grasp, revised from the paper's contract (contracts/lego_grasp_paper.yaml,
+# the appendix's "Human Contracts and Executable Scaffolding" field for field) after the
+# program review (`parts dry-run --exploration`) and the learner's measurements on this sim:
+#   - entry: the moment the base starts closing on a brick centred between the fingers (the
+#     paper's entry, the gripper still open, leaves the residual to learn *when* to close,
+#     and exploration noise drawn before the fingers straddle the brick closes them early);
+#   - motion budget 8 s (6 s ended attempts with the brick held before the 1 s hold was over);
+#   - learner: exploration drawn once per attempt, lambda_Q 10 (a closure that is the same
+#     over the attempt is what succeeds here, and it is what the critic can then tell apart).
+# Mask, bounds, clip, success, reset and evaluation are the paper's.
 name: lego_grasp
 task: lego_sort
 subtask: grasp
@@ -11,13 +17,14 @@ description: >
   Grasp a small brick from the table. The frozen base policy approaches, lifts, transports
   and places; the residual corrects right-gripper openness only.
 
-# Entry states: the gripper is open and in the tabletop grasp band, the right wrist view
-# confirms a brick near the gripper centre, outside the sorting bins; several consecutive
-# qualifying observations before the residual is switched in.
+# Entry states: the base has begun to close the gripper (commanded openness at most 0.75)
+# in the tabletop grasp band, and the right wrist view confirms a brick near the gripper
+# centre (within 1 cm), outside the sorting bins; several consecutive qualifying
+# observations before the residual is switched in.
 entry:
   when: >
-    gripper.opening >= 0.8 and ee.height <= 6 cm and ee.height >= 0.5 cm
-    and wrist.brick_centered and brick.distance <= 2 cm and not brick.in_bin
+    gripper.command <= 0.75 and ee.height <= 6 cm and ee.height >= 0.5 cm
+    and wrist.brick_centered and brick.distance <= 1 cm and not brick.in_bin
   frames: 3
 
 # Correctable actions: M = right gripper openness only (the other coordinates follow the
@@ -42,12 +49,13 @@ success:
 
 # Termination: the attempt ends on its outcome or after its motion budget.
 budget:
-  max_s: 6.0
+  max_s: 8.0
 
 # Reset goal (training only): lower the held brick at its current planar position until it
 # touches the table (at most down to 0.4 cm, the grasp height), release and reopen, rise back to
-# the attempt's entry height; after an empty or missed grasp, reopen and
-# retry in place while the entry conditions still hold. Resets have a finite budget and
+# the attempt's entry height; after an empty or missed grasp, reopen and retry in place
+# while the entry conditions still hold (reopened, the gripper no longer meets this entry,
+# so the backend restages the next attempt). Resets have a finite budget and
 # report failure (then the backend restages the subtask).
 reset:
   after_success:
@@ -78,3 +86,8 @@ labels: auto
 # One grasp per brick: the bottleneck recurs at every new entry.
 compose:
   recurs: true
+
+# Learner (TD3+BC, paper Sec. III-B); the weights not named here are the defaults.
+learner:
+  lambda_q: 10.0                   # the critic's value against BC to successful residuals
+  exploration_correlation_s: 10.0  # one exploration draw per attempt (attempts last <= 8 s)

@@ -12,7 +12,8 @@ label (on LEGO the progress score). Here they are PARTS's own machinery with a s
                complete; then the terminal reward r = progress score in [0, 1] on the last
                step, and the label "success" (B+ of the BC term) when progress >= 0.7
     reset      none: the next episode starts from the task's initial state
-    learner    the same chunk-level TD3+BC, with gamma = 1 - 1/(steps per episode) so that
+    learner    the same chunk-level TD3+BC from its defaults (a contract's own learner
+               section tunes its local attempts, not a whole episode), with gamma = 1 - 1/(steps per episode) so that
                the terminal reward reaches the episode's first chunks, as many gradient
                updates per episode as PARTS makes per budget (updates_per_attempt), and
                lambda_- = 2.5: failed episodes anchor the residual at zero (the base)
@@ -34,6 +35,7 @@ from parts_cli.backends.protocol import Backend, Observation
 from parts_cli.catalogue import TaskSpec
 from parts_cli.contract.load import load_contracts
 from parts_cli.contract.models import Contract
+from parts_cli.contract.models import Learner as LearnerConfig
 from parts_cli.errors import InputError
 from parts_cli.learner.online import OnlineTrainer, TrainConfig
 from parts_cli.programs.interfaces import Judgement, ResetResult, Verdict
@@ -71,7 +73,8 @@ def baseline_contract(kind: str, contract: Contract, spec: TaskSpec) -> Contract
             for c in coordinates
         }
         data["action"] = {"mask": list(bounds), "bounds": bounds, "clip": {}, "smoothing": 0.0}
-    learner = {**data["learner"], **BASELINE_LEARNER, "gamma": 1.0 - 1.0 / steps}
+    # The learner's defaults, not the contract's own tuning (that is for its local attempts).
+    learner = {**LearnerConfig().model_dump(), **BASELINE_LEARNER, "gamma": 1.0 - 1.0 / steps}
     data.update(
         name=name,
         description=f"{name}: the residual over the whole episode, terminal reward = progress",

@@ -51,7 +51,7 @@ def test_validate_valid_contracts_prints_a_summary_and_exits_0() -> None:
     assert "lego_grasp" in text and "cable_insert" in text
     assert "right.gripper +/- 0.5 (normalised), clip [0, 1]" in text
     assert "right.x +/- 0.01 m" in text
-    assert "held 1 s" in text and "6 s per attempt" in text and "240 steps per attempt" in text
+    assert "held 1 s" in text and "8 s per attempt" in text and "240 steps per attempt" in text
     assert "retry in place up to 3 times" in text
     assert "2 contract(s) valid" in text
     assert "Traceback" not in result.output
