@@ -84,6 +84,23 @@ def test_zero_residual_sends_the_base_actions_bit_for_bit() -> None:
     assert result.charged_s == len(session.backend.commands) / HZ  # type: ignore[attr-defined]
 
 
+def test_a_passive_contract_in_evaluation_leaves_the_base_alone() -> None:
+    """Base-only evaluation: attempts are counted, but the base is queried every E steps as if
+    no contract ran (no re-query at an entry or a verdict), so its actions are its own."""
+    session = fake_session()
+    base = session.base_policy = LoggingBase(session.backend)  # type: ignore[assignment,arg-type]
+    base.execute_steps = 3  # entries then fall inside a chunk
+    _, collector = run(session, mode=RolloutMode.eval)
+    assert collector.summaries  # the bottleneck's attempts were still judged
+    assert any(round(s.start_s * HZ) % base.execute_steps for s in collector.summaries)
+    assert [step for step, _ in base.chunks] == list(
+        range(0, len(session.backend.commands), base.execute_steps)  # type: ignore[attr-defined]
+    )
+    planned = executed_base_rows(base)
+    for step, command in enumerate(session.backend.commands):  # type: ignore[attr-defined]
+        assert command.astype(np.float32).tobytes() == planned[step].tobytes()
+
+
 def test_residual_moves_only_the_masked_coordinate_by_its_bound_and_starts_at_a_query() -> None:
     session = fake_session()
     base = session.base_policy = LoggingBase(session.backend)  # type: ignore[assignment,arg-type]

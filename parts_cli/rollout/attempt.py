@@ -53,6 +53,11 @@ class Bottleneck:
     def name(self) -> str:
         return self.contract.name
 
+    @property
+    def passive(self) -> bool:
+        """A zero residual without exploration: the attempt observes, the base acts unchanged."""
+        return self.actor is None and self.exploration_std == 0.0
+
     def max_steps(self, control_hz: float) -> int:
         """The attempt's motion budget in control steps."""
         budget = self.contract.budget

@@ -1,7 +1,8 @@
 """The runtime loop: one generic implementation for training, dry runs and evaluation.
 
     every step:   no attempt active -> g_t = selector.select(obs); a name starts an attempt
-    every E steps (and when an attempt starts): query the base -> A-bar (C, A), z
+    every E steps (and when an attempt starts, unless its residual is passive): query the base
+                  -> A-bar (C, A), z
     active k:     a_t = clip(a-bar_t + B_k * M_k * u_t); otherwise a_t = a-bar_t
     attempt ends: verifier verdict (uncertain -> human label) or motion budget
       train: reset program (retry in place / restage / human), the base continues
@@ -219,7 +220,11 @@ class Runtime:
             rng=self.rng,
             chunk_s=self.base.execute_steps * self.dt,
         )
-        episode.chunk = None  # re-query: the attempt starts at a fresh base chunk
+        if bottleneck.passive and episode.chunk is not None:
+            # Nothing to correct: the base's chunk runs on untouched (the base alone, counted).
+            episode.attempt.new_chunk(episode.chunk, episode.obs)
+        else:
+            episode.chunk = None  # re-query: the residual starts at a fresh base chunk
         episode.event("entry", name)
 
     def _query(self, episode: _Episode) -> None:
@@ -294,7 +299,8 @@ class Runtime:
         meta.update({"ground_truth": truth, "steps": attempt.steps})
         record = attempt.record(label.success, label.source, meta) if self.hooks.record else None
         episode.attempt = None
-        episode.chunk = None  # the base continues from a fresh query
+        if not bottleneck.passive or self.mode == RolloutMode.train:
+            episode.chunk = None  # the base continues from a fresh query (resets move the robot)
         episode.idle_since, episode.last_bottleneck = episode.elapsed, bottleneck.name
         episode.result_attempts.append(summary)
         episode.event(
