@@ -1,7 +1,8 @@
 # yaml-language-server: $schema=../schema/contract.schema.json
-# The right-arm LEGO grasp, revised from the paper's contract (contracts/lego_grasp_paper.yaml,
-# the appendix's "Human Contracts and Executable Scaffolding" field for field) after the
-# program review (`parts dry-run --exploration`) and the learner's measurements on this sim:
+# The right-arm LEGO grasp, revised from the paper's contract (the appendix's "Human
+# Contracts and Executable Scaffolding", field for field in
+# examples/contracts/lego_grasp_paper.yaml) after the program review (`parts dry-run
+# --exploration`) and the learner's measurements on this sim:
 #   - entry: the moment the base starts closing on a brick centred between the fingers (the
 #     paper's entry, the gripper still open, leaves the residual to learn *when* to close,
 #     and exploration noise drawn before the fingers straddle the brick closes them early);

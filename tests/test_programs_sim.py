@@ -20,7 +20,7 @@ from parts_cli.programs.interfaces import Judgement, Verdict
 from parts_cli.programs.loader import ProgramSet, load_programs
 
 ROOT = Path(__file__).resolve().parents[1]
-PAPER = ROOT / "contracts" / "lego_grasp_paper.yaml"
+PAPER = ROOT / "examples" / "contracts" / "lego_grasp_paper.yaml"
 DEFAULT = ROOT / "contracts" / "lego_grasp.yaml"
 GRIPPER, Z = 4, 2  # action indices of right.gripper, right.z
 

@@ -1,4 +1,4 @@
-# yaml-language-server: $schema=../schema/contract.schema.json
+# yaml-language-server: $schema=../../schema/contract.schema.json
 # The paper's right-arm LEGO grasp (appendix "Human Contracts and Executable Scaffolding"),
 # field for field, kept for comparison (contracts/lego_grasp.yaml is the revised default):
 # gripper openness only, bound 0.5, clip to [0, 1], lift 0.05 m above the attempt's grasp
