@@ -155,7 +155,7 @@ def local_curve(
     from parts_cli.learner.metrics import plot_learning_curve
 
     # Read only: a run still training may be writing its next attempt's temporary file.
-    names = [str(name) for name in read_json(run_dir / "contracts" / "order.json")]
+    names = [contract.name for contract in target.session.contracts]
     plot_learning_curve(run_dir, read_run_replay(run_dir, names), curve=results)
     return results
 

@@ -99,8 +99,9 @@ def plot_learning_curve(
         mine = [record for record in records if record.contract == contract]
         spent, rate = rolling_success(mine)
         axis.plot(spent, rate, label=f"{contract}: training attempts, with exploration (last 20)")
-    for contract in sorted({name for point in curve or [] for name in point.results}):
-        points = [point for point in curve or [] if contract in point.results]
+    curve = curve or []
+    for contract in sorted({name for point in curve for name in point.results}):
+        points = [point for point in curve if contract in point.results]
         budget = [point.checkpoint.budget_spent_s / 60.0 for point in points]
         results = [point.results[contract] for point in points]
         rate = np.array([result.success_rate for result in results])
