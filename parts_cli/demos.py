@@ -125,11 +125,8 @@ def demos(
     `perturb_rate` (per second of approach) executes DART perturbations whose
     corrections are recorded, not the perturbations themselves.
     `deadline_s` shortens episodes (tests); `on_episode` receives each episode's summary.
-    The demonstration arm travels horizontally at `DEMO_MAX_SPEED_XY`, faster than the
-    deployed one (see `parts_cli.backends.sim.config`).
     """
     from parts_cli.backends.sim import SimBackend, SimConfig, policy_input
-    from parts_cli.backends.sim.config import DEMO_MAX_SPEED_XY, GripperConfig
     from parts_cli.backends.sim.demonstrator import DemoConfig, Demonstrator, Phase
     from parts_cli.backends.sim.seeds import SEED_RANGES
 
@@ -143,11 +140,7 @@ def demos(
     if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
         raise InputError(f"{out}: exists and is not empty (choose another --out or pass overwrite)")
     chosen = _resolve_seeds(episodes, seeds)
-    sim_config = SimConfig(
-        brick_size=brick_size,  # type: ignore[arg-type]
-        evidence=False,
-        gripper=GripperConfig(max_speed_xy=DEMO_MAX_SPEED_XY),
-    )
+    sim_config = SimConfig(brick_size=brick_size, evidence=False)  # type: ignore[arg-type]
     if deadline_s is not None:
         if not 0 < deadline_s <= sim_config.deadline_s:
             raise InputError(f"deadline {deadline_s} s is not in (0, {sim_config.deadline_s}]")
@@ -181,7 +174,6 @@ def demos(
             ],
             "brick_size": brick_size,
             "brick_widths": list(backend.config.brick_widths()),
-            "arm_max_speed_xy": backend.config.gripper.max_speed_xy,
             "seeds": chosen,
             "seed_ranges": {k: [r.start, r.stop - 1] for k, r in SEED_RANGES.items()},
             "demonstrator": config.model_dump(mode="json"),

@@ -7,7 +7,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from parts_cli.backends.sim.config import DEMO_MAX_SPEED_XY
 from parts_cli.backends.sim.seeds import SEED_RANGES, check_disjoint
 from parts_cli.demos import demos, read_demos, read_meta
 from parts_cli.errors import InputError
@@ -24,7 +23,6 @@ def test_records_episodes_in_the_documented_format(tmp_path: Path) -> None:
     meta_read, episodes = read_demos(out)
     assert meta_read == meta and meta["seeds"] == [3, 4] and meta["brick_size"] == "demo"
     assert meta["action_names"] == ["right.x", "right.y", "right.z", "right.yaw", "right.gripper"]
-    assert meta["arm_max_speed_xy"] == DEMO_MAX_SPEED_XY  # the faster demonstration arm
     for episode in episodes:
         steps = len(episode.time)
         assert steps == 600  # 20 s at 30 Hz

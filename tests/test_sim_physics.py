@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from parts_cli.backends.sim import SimBackend, SimConfig
-from parts_cli.backends.sim.config import DEMO_MAX_SPEED_XY
 from parts_cli.backends.sim.demonstrator import DemoConfig, Demonstrator
 from parts_cli.errors import InputError
 
@@ -40,20 +39,6 @@ def _grasp_and_lift(sim: SimBackend, seed: int, squeeze: float) -> bool:
 def test_too_small_a_closure_slips_and_a_proper_one_holds(backend: SimBackend, seed: int) -> None:
     assert _grasp_and_lift(backend, seed, squeeze=0.014) is True
     assert _grasp_and_lift(backend, seed, squeeze=0.0) is False  # closing to the width: no grip
-
-
-def test_the_deployed_arm_crosses_the_table_slower_than_the_demonstration_arm(
-    backend: SimBackend,
-) -> None:
-    backend.reset(1005)
-    start = backend.arms.target[0, :3].copy()
-    action = backend.hold_command()
-    action[:3] = start + 0.3  # far along every axis: each moves by its limit
-    backend.step(action)
-    hz, gripper = backend.spec.control_hz, backend.config.gripper
-    moved = backend.arms.target[0, :3] - start
-    assert moved == pytest.approx([gripper.max_speed_xy / hz] * 2 + [gripper.max_speed / hz])
-    assert gripper.max_speed_xy < DEMO_MAX_SPEED_XY == gripper.max_speed  # vertical: the same
 
 
 def test_primitives_succeed_and_report_failure(backend: SimBackend) -> None:

@@ -1,8 +1,7 @@
 """End-effector control of the mocap-driven grippers, and their proprioception.
 
 Each control step the mocap target of every arm moves toward the commanded pose
-(x, y, z, yaw) by at most `max_speed_xy / control_hz` along x and y, `max_speed / control_hz`
-along z (and `max_yaw_rate / control_hz`),
+(x, y, z, yaw) by at most `max_speed / control_hz` (and `max_yaw_rate / control_hz`),
 so a far command takes physical time; the hand follows the target through a soft
 weld. Gripper openness g maps to each finger's position target g * max_gap / 2.
 
@@ -60,17 +59,7 @@ class ArmController:
         self.command = np.zeros((len(handles), ACTION_PER_ARM))  # last clipped command
         self.target = np.zeros((len(handles), 4))  # current mocap pose x, y, z, yaw
         gripper = config.gripper
-        self.step_limit = (
-            np.array(
-                [
-                    gripper.max_speed_xy,
-                    gripper.max_speed_xy,
-                    gripper.max_speed,
-                    gripper.max_yaw_rate,
-                ]
-            )
-            / CONTROL_HZ
-        )
+        self.step_limit = np.array([gripper.max_speed] * 3 + [gripper.max_yaw_rate]) / CONTROL_HZ
         self.max_gap = gripper.max_gap
         self._low, self._high = ACTION_LOW.tolist(), ACTION_HIGH.tolist()
         self._limit = self.step_limit.tolist()

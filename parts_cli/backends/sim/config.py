@@ -27,13 +27,6 @@ TEST_BRICK_WIDTHS: tuple[float, ...] = (0.026, 0.023)
 # The demonstrator's fixed approach gap (m): only moderately wider than a demo brick.
 APPROACH_GAP = 0.044
 
-# Horizontal speed limits (m/s) of the EE target. The demonstrations come from a faster arm
-# than the one the policy is deployed on (as the paper's come from a public dataset recorded
-# on other hardware): travel between bricks and bins takes the deployed arm longer, while
-# vertical motion, and with it the grasp and lift, is the same on both.
-DEMO_MAX_SPEED_XY = 0.08
-DEPLOY_MAX_SPEED_XY = 0.05
-
 BrickSize = Literal["demo", "test"]
 
 
@@ -51,13 +44,7 @@ class GripperConfig(BaseModel):
     pad_friction: float = Field(
         default=0.1, description="Pad friction; MuJoCo uses the max of the pair."
     )
-    max_speed: float = Field(
-        default=0.08, description="Vertical velocity limit of the EE target (m/s)."
-    )
-    max_speed_xy: float = Field(
-        default=DEPLOY_MAX_SPEED_XY,
-        description="Horizontal velocity limit of the EE target, per axis (m/s).",
-    )
+    max_speed: float = Field(default=0.08, description="Velocity limit of the EE target (m/s).")
     max_yaw_rate: float = Field(default=2.0, description="Yaw-rate limit of the EE target (rad/s).")
 
 
