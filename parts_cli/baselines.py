@@ -13,8 +13,9 @@ label (on LEGO the progress score). Here they are PARTS's own machinery with a s
                step, and the label "success" (B+ of the BC term) when progress >= 0.7
     reset      none: the next episode starts from the task's initial state
     learner    the same chunk-level TD3+BC from its defaults (a contract's own learner
-               section tunes its local attempts, not a whole episode), with gamma = 1 - 1/(steps per episode) so that
-               the terminal reward reaches the episode's first chunks, as many gradient
+               section tunes its local attempts, not a whole episode), with
+               gamma = 1 - 1/(steps per episode) so that the terminal reward reaches the
+               episode's first chunks, as many gradient
                updates per episode as PARTS makes per budget (updates_per_attempt), and
                lambda_- = 2.5: failed episodes anchor the residual at zero (the base)
 
