@@ -114,6 +114,7 @@ def demos(
     *,
     imperfect_rate: float = DEFAULT_IMPERFECT_RATE,
     perturb_rate: float = DEFAULT_PERTURB_RATE,
+    notice_distance: float | None = None,
     deadline_s: float | None = None,
     overwrite: bool = False,
     on_episode: Callable[[dict[str, Any]], None] | None = None,
@@ -123,7 +124,9 @@ def demos(
     `seeds` (demonstration range 0..999) overrides `episodes`. `brick_size` is `demo`
     (large bricks, what the SFT base is trained on) or `test` (for the control recipe).
     `perturb_rate` (per second of approach) executes DART perturbations whose
-    corrections are recorded, not the perturbations themselves.
+    corrections are recorded, not the perturbations themselves. `notice_distance` (m)
+    makes the demonstrator see a lost brick only that far along the carry (see
+    `Demonstrator`); None sees it at the top of the lift.
     `deadline_s` shortens episodes (tests); `on_episode` receives each episode's summary.
     """
     from parts_cli.backends.sim import SimBackend, SimConfig, policy_input
@@ -136,6 +139,8 @@ def demos(
         raise InputError(f"imperfect rate {imperfect_rate} is not in [0, 1]")
     if not 0.0 <= perturb_rate <= 10.0:
         raise InputError(f"perturbation rate {perturb_rate} is not in [0, 10] per second")
+    if notice_distance is not None and not 0.0 < notice_distance <= 0.5:
+        raise InputError(f"--notice-distance: {notice_distance} m is not in (0, 0.5]")
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
         raise InputError(f"{out}: exists and is not empty (choose another --out or pass overwrite)")
@@ -146,7 +151,9 @@ def demos(
             raise InputError(f"deadline {deadline_s} s is not in (0, {sim_config.deadline_s}]")
         sim_config = sim_config.model_copy(update={"deadline_s": float(deadline_s)})
     backend = SimBackend("lego_sort", sim_config)
-    config = DemoConfig(imperfect_rate=imperfect_rate, perturb_rate=perturb_rate)
+    config = DemoConfig(
+        imperfect_rate=imperfect_rate, perturb_rate=perturb_rate, notice_distance=notice_distance
+    )
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     staging.chmod(0o755)

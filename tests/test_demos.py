@@ -40,6 +40,8 @@ def test_bad_input_writes_nothing(tmp_path: Path) -> None:
         demos(out, seeds=[1500])  # an evaluation seed
     with pytest.raises(InputError, match="brick-size"):
         demos(out, episodes=1, brick_size="huge")
+    with pytest.raises(InputError, match="notice-distance"):
+        demos(out, episodes=1, notice_distance=-0.05)
     assert not out.exists() and list(tmp_path.iterdir()) == []
     out.mkdir()
     (out / "keep.txt").write_text("x")

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from parts_cli.backends.sim import SimBackend, SimConfig
-from parts_cli.backends.sim.demonstrator import DemoConfig, Demonstrator
+from parts_cli.backends.sim.demonstrator import DemoConfig, Demonstrator, Phase
 from parts_cli.errors import InputError
 
 
@@ -73,6 +73,39 @@ def test_task_report_stages_follow_one_pick_and_place(backend: SimBackend) -> No
     assert report.stages["grasp"][0] == 1
     assert report.stages["approach"][0] >= 1
     assert report.progress == pytest.approx(0.1) and not report.success
+
+
+def _first_failed_grasp(sim: SimBackend, notice: float | None) -> tuple[list[Phase], list[float]]:
+    """A closure 1 cm wider than the script's lets brick 0 go: phases and hand-brick distances."""
+    sim.reset(1006)
+    config = DemoConfig(
+        closure="perceived", closure_noise=0.0, closing_offset=0.2, notice_distance=notice
+    )
+    demonstrator = Demonstrator(sim, config, seed=0)
+    phases, distances = [], []
+    for _ in range(900):
+        sim.step(demonstrator.act())
+        ee = sim.arms.ee_pos(sim.data)[0]
+        phases.append(demonstrator.phase)
+        distances.append(float(np.hypot(*(sim.state.pos[0, :2] - ee[:2]))))
+        if len(sim.tracker.attempts) >= 2:
+            break
+    first, second = sim.tracker.attempts[:2]
+    assert first["brick"] == second["brick"] == 0 and not first["success"]
+    return phases, distances
+
+
+def test_a_lost_brick_is_seen_at_the_top_of_the_lift_or_late_on_the_way(
+    backend: SimBackend,
+) -> None:
+    phases, distances = _first_failed_grasp(backend, None)
+    lifted = phases.index(Phase.LIFT)
+    assert Phase.CARRY not in phases and max(distances[lifted:]) < 0.02  # back over the brick
+    phases, distances = _first_failed_grasp(backend, 0.08)
+    seen = phases.index(Phase.REOPEN)
+    assert phases[seen - 1] == Phase.CARRY and distances[seen] > 0.08  # carried on, then seen
+    after = phases[seen:]
+    assert Phase.HOVER in after and Phase.CLOSE in after and Phase.LOWER not in phases
 
 
 def test_human_labels_from_truth_and_restores_a_fallen_brick() -> None:

@@ -45,6 +45,13 @@ def demos_command(
             help="DART perturbations per second of approach (executed; the correction is recorded).",
         ),
     ] = 0.3,
+    notice_distance: Annotated[
+        float | None,
+        typer.Option(
+            "--notice-distance",
+            help="See a lost brick only this far along the carry (m); default: at the top of the lift.",
+        ),
+    ] = None,
 ) -> None:
     """Record scripted lego_sort demonstrations in the sim (one .npz per episode + meta.json)."""
     from parts_cli.demos import demos
@@ -61,6 +68,7 @@ def demos_command(
         brick_size=brick_size,
         imperfect_rate=imperfect_rate,
         perturb_rate=perturb_rate,
+        notice_distance=notice_distance,
         overwrite=overwrite,
         on_episode=report,
     )

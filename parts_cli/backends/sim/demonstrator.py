@@ -7,6 +7,14 @@ one phase machine per brick:
       ^                            |  no                 | dropped
       +----------------------------+---------------------+   (reopen, re-approach the same brick)
 
+With `notice_distance` set, a lost brick is seen late instead, the way a policy executing
+open-loop chunks sees it: the lift always goes on into the carry, and only once the brick
+is `notice_distance` behind the hand (planar; the policy sees the target's offset) does
+the demonstrator stop, reopen in place (`reopen`) and re-approach as on any approach. A
+failed grasp then costs more time than a slip seen at the top of the lift. The measured
+openness tells the way back from the carry, so a policy fitted to it has no point where
+going on and going back balance (turning back without stopping to reopen leaves one).
+
 Approach openness is fixed (`APPROACH_GAP`, only moderately wider than a demo brick);
 the closing command is `(width - squeeze) / max_gap`, where `width` is the target's
 true width (`closure="true"`, the default: demonstrations close on the real brick, so
@@ -55,6 +63,7 @@ class Phase(str, enum.Enum):
     LOWER = "lower"
     RELEASE = "release"
     RISE = "rise"
+    REOPEN = "reopen"
 
 
 CLOSING_SEEN = 0.05  # measured openness this far below the approach: the grasp has begun
@@ -95,6 +104,11 @@ class DemoConfig(BaseModel):
     carry_z: float = Field(default=0.12, description="Transport height (m).")
     release_z: float = Field(
         default=0.06, description="Fingertip height at which a brick is released (m)."
+    )
+    notice_distance: float | None = Field(
+        default=None,
+        gt=0.0,
+        description="None: a lost brick is seen at the top of the lift; else when this far behind (m).",
     )
     transit_radius: float = Field(
         default=0.03, description="Farther than this from the target, travel at carry height (m)."
@@ -288,7 +302,8 @@ class Demonstrator:
         if phase == Phase.LIFT:
             if ee[2] >= config.carry_z - 0.005:
                 lifted = held and self.backend.state.lift[self.brick] >= 0.03
-                self._set(Phase.CARRY if lifted else Phase.HOVER)
+                late = config.notice_distance is not None  # seen on the way, if lost
+                self._set(Phase.CARRY if lifted or late else Phase.HOVER)
             return self._action(
                 np.array([ee[0], ee[1], config.carry_z]), self.yaw, grip + config.closing_offset
             )
@@ -299,11 +314,16 @@ class Demonstrator:
         hz = self.backend.spec.control_hz
         drop = BIN_CENTRES[self.backend.layout.colour[self.brick]] + self.drop_jitter
         if phase == Phase.CARRY:
-            if not held and steps > 3:
-                self._set(Phase.HOVER)
+            if not held and self._lost(ee, steps):
+                self._set(Phase.HOVER if config.notice_distance is None else Phase.REOPEN)
             elif np.linalg.norm(ee[:2] - drop) <= 0.005:
                 self._set(Phase.LOWER)
             return self._action(np.array([*drop, config.carry_z]), self.yaw, config.carry_grip)
+        if phase == Phase.REOPEN:
+            approach = config.approach_gap / self.backend.arms.max_gap
+            if self.backend.reading.opening[0] >= approach - CLOSING_SEEN:
+                self._set(Phase.HOVER)  # open, high, away from the brick: an ordinary approach
+            return self._action(ee.copy(), self.yaw, approach)
         if phase == Phase.LOWER:
             if ee[2] <= config.release_z + 0.004:
                 self._set(Phase.RELEASE)
@@ -316,6 +336,13 @@ class Demonstrator:
             self.brick = -1  # done: the tracker picks the next target
             self._set(Phase.HOVER)
         return self._action(np.array([*drop, config.carry_z]), self.yaw, 1.0)
+
+    def _lost(self, ee: np.ndarray, steps: int) -> bool:
+        """The carried brick, not held, is seen lost: at once, or once left far enough behind."""
+        if self.config.notice_distance is None:
+            return steps > 3
+        behind = self.backend.state.pos[self.brick, :2] - ee[:2]
+        return float(np.hypot(*behind)) > self.config.notice_distance
 
     def _action(self, position: np.ndarray, yaw: float, openness: float) -> np.ndarray:
         action = self.backend.hold_command()
