@@ -12,8 +12,8 @@ open-loop chunks sees it: the lift always goes on into the carry, and only once 
 is `notice_distance` behind the hand (planar; the policy sees the target's offset) does
 the demonstrator stop, reopen in place (`reopen`) and re-approach as on any approach. A
 failed grasp then costs more time than a slip seen at the top of the lift. The measured
-openness tells the way back from the carry, so a policy fitted to it has no point where
-going on and going back balance (turning back without stopping to reopen leaves one).
+openness tells the way back apart from the carry, so a policy fitted to it has no point
+where going on and going back balance (turning back without stopping to reopen has one).
 
 Approach openness is fixed (`APPROACH_GAP`, only moderately wider than a demo brick);
 the closing command is `(width - squeeze) / max_gap`, where `width` is the target's
