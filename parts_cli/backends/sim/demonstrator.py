@@ -307,9 +307,9 @@ class Demonstrator:
             return self._action(
                 np.array([ee[0], ee[1], config.carry_z]), self.yaw, grip + config.closing_offset
             )
-        return self._place_action(ee, held)
+        return self._place_action(ee, held, approach)
 
-    def _place_action(self, ee: np.ndarray, held: bool) -> np.ndarray:
+    def _place_action(self, ee: np.ndarray, held: bool, approach: float) -> np.ndarray:
         config, phase, steps = self.config, self.phase, self.phase_steps
         hz = self.backend.spec.control_hz
         drop = BIN_CENTRES[self.backend.layout.colour[self.brick]] + self.drop_jitter
@@ -320,7 +320,6 @@ class Demonstrator:
                 self._set(Phase.LOWER)
             return self._action(np.array([*drop, config.carry_z]), self.yaw, config.carry_grip)
         if phase == Phase.REOPEN:
-            approach = config.approach_gap / self.backend.arms.max_gap
             if self.backend.reading.opening[0] >= approach - CLOSING_SEEN:
                 self._set(Phase.HOVER)  # open, high, away from the brick: an ordinary approach
             return self._action(ee.copy(), self.yaw, approach)
