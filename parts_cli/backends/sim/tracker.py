@@ -31,8 +31,8 @@ CLOSE_BELOW = 0.6  # a gripper command below this after entry starts a grasp att
 REOPEN_ABOVE = 0.75  # a command above this ends the attempt
 GRASP_HOLD_S = 1.0  # held and lifted for this long = grasp success
 ATTEMPT_TIMEOUT_S = 10.0
-DROP_STEPS = 4
-MAX_FAILURES = 3  # failed grasps in a row after which the rule moves on to another brick  # contact lost this many control steps in a row = dropped
+DROP_STEPS = 4  # contact lost this many control steps in a row = dropped
+MAX_FAILURES = 3  # failed grasps in a row after which the rule moves on to another brick
 
 
 @dataclass
