@@ -99,6 +99,21 @@ def test_mean_completion_only_over_successes_and_null_without() -> None:
     assert PolicySummary([episode(1, False, None)], []).to_json()["mean_completion_s"] is None
 
 
+def test_stage_groups_pool_over_episodes_and_survive_the_episode_json() -> None:
+    def episode(seed: int, small: tuple[int, int], large: tuple[int, int]) -> EpisodeOutcome:
+        grasp = (small[0] + large[0], small[1] + large[1])
+        groups = {"grasp": {"2.3 cm": small, "2.6 cm": large}}
+        return EpisodeOutcome(seed, 0.5, False, None, {"grasp": grasp}, [], stage_groups=groups)
+
+    episodes = [episode(1, (1, 4), (3, 4)), episode(2, (0, 3), (2, 2))]
+    pooled = PolicySummary(episodes, []).stage_groups()["grasp"]
+    assert (pooled["2.3 cm"].successes, pooled["2.3 cm"].trials) == (1, 7)
+    assert (pooled["2.6 cm"].successes, pooled["2.6 cm"].trials) == (5, 6)
+    assert [EpisodeOutcome.from_json(e.to_json()) for e in episodes] == episodes
+    legacy = {k: v for k, v in episodes[0].to_json().items() if k != "stage_groups"}
+    assert EpisodeOutcome.from_json(legacy).stage_groups == {}  # episodes.json of older runs
+
+
 def test_trained_run_is_evaluated_with_its_checkpoint(tmp_path: Path) -> None:
     run_dir = trained_run(tmp_path, budget_s=10.0)
     target = target_of_run(run_dir, progress_session)
@@ -165,6 +180,13 @@ def test_cli_base_only_on_the_sim(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
     base = data["policies"]["base"]
     assert set(base["per_stage"]) >= {"approach", "grasp", "transport", "place"}
     assert base["bottlenecks"]["lego_grasp"]["attempts"] > 0
+    # the grasp trials split by brick size: every attempt in exactly one size, both test sizes
+    (episode,) = json.loads((tmp_path / "eval" / "episodes.json").read_text())["policies"]["base"]
+    by_size = episode["stage_groups"]["grasp"]
+    assert set(by_size) == {"2.6 cm", "2.3 cm"}
+    assert [sum(c[i] for c in by_size.values()) for i in (0, 1)] == episode["stages"]["grasp"]
+    assert "grasp 2.3 cm" in (tmp_path / "eval" / "report.md").read_text()
+    assert "grasp 2.6 cm" in result.output
     assert (tmp_path / "eval" / "videos" / "base_seed1000.mp4").stat().st_size > 10_000
     bad = CliRunner().invoke(app, ["eval", "--base-only", "--task", "lego_sort", "--seeds", "5"])
     assert bad.exit_code == 2 and "evaluation range" in bad.output

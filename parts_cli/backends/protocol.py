@@ -58,6 +58,9 @@ class TaskReport:
     # stage -> (successes, trials), each stage conditional on the one before
     stages: dict[str, tuple[int, int]]
     details: dict[str, Any] = field(default_factory=dict)
+    # stage -> group -> (successes, trials): a stage's trials split by a property of the
+    # object (the sim: grasp per brick size); a stage's groups sum to its counts
+    stage_groups: dict[str, dict[str, tuple[int, int]]] = field(default_factory=dict)
 
 
 @runtime_checkable

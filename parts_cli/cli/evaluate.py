@@ -148,6 +148,9 @@ def eval_command(
             workers=workers or default_workers(),
         )
     console.print(evaluation_table(evaluation))
+    groups = group_table(evaluation)
+    if groups is not None:
+        console.print(groups)
     for key in ("report", "chart", "json"):
         console.print(f"{key}: {paths[key]}")
     if json_path is not None:
@@ -218,6 +221,21 @@ def evaluation_table(evaluation: object) -> Table:
     table = Table(title=f"{evaluation.task}: {len(evaluation.seeds)} episodes per policy (95% CI)")
     for column in header:
         table.add_column(column, overflow="fold")
+    for row in rows:
+        table.add_row(*row)
+    return table
+
+
+def group_table(evaluation: object) -> Table | None:
+    from parts_cli.evaluation.report import Evaluation, group_rows
+
+    assert isinstance(evaluation, Evaluation)
+    header, rows = group_rows(evaluation)
+    if not header:
+        return None
+    table = Table(title="stages by group (ground truth, 95% CI)")
+    for column in header:
+        table.add_column(column)
     for row in rows:
         table.add_row(*row)
     return table

@@ -110,6 +110,24 @@ def summary_rows(evaluation: Evaluation) -> tuple[list[str], list[list[str]]]:
     return header, rows
 
 
+def group_rows(evaluation: Evaluation) -> tuple[list[str], list[list[str]]]:
+    """Header and rows of the stages split by group (the sim: grasp per brick size); no
+    columns when the backend reports no groups."""
+    columns: list[tuple[str, str]] = []
+    for summary in evaluation.policies.values():
+        for stage, groups in summary.stage_groups().items():
+            columns += [(stage, group) for group in groups if (stage, group) not in columns]
+    if not columns:
+        return [], []
+    header = ["policy"] + [f"{stage} {group}" for stage, group in columns]
+    rows = []
+    for name, summary in evaluation.policies.items():
+        split = summary.stage_groups()
+        rates = [split.get(stage, {}).get(group, Rate(0, 0)) for stage, group in columns]
+        rows.append([name] + [fmt_counted(rate) for rate in rates])
+    return header, rows
+
+
 def render_report(evaluation: Evaluation, chart_name: str, videos: list[Path]) -> str:
     """report.md: what was evaluated, on which seeds, and the table with intervals."""
     header, rows = summary_rows(evaluation)
@@ -127,6 +145,15 @@ def render_report(evaluation: Evaluation, chart_name: str, videos: list[Path]) -
         "|" + "---|" * len(header),
     ]
     lines += ["| " + " | ".join(row) + " |" for row in rows]
+    group_header, group_table = group_rows(evaluation)
+    if group_header:
+        lines += [
+            "",
+            "A stage's trials split by group (ground truth; the sim: grasp per brick size):",
+            "",
+        ]
+        lines += ["| " + " | ".join(group_header) + " |", "|" + "---|" * len(group_header)]
+        lines += ["| " + " | ".join(row) + " |" for row in group_table]
     lines += ["", f"![results]({chart_name})", "", "## What was evaluated", ""]
     for name, source in evaluation.sources.items():
         details = ", ".join(f"{key}: {value}" for key, value in source.items() if key != "notes")

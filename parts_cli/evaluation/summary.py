@@ -5,6 +5,7 @@
                                per stage          sum s/t    Wilson (stages are per brick)
                                mean completion s  successful episodes only (None if none)
                                per bottleneck     attempts, success rate  Wilson
+                               per stage group    sum s/t    Wilson (the sim: grasp per brick size)
 
 Stage counts come from the backend's ground truth (`TaskReport.stages`), never from a
 verifier. A bottleneck attempt counts as a success by ground truth where the backend
@@ -34,6 +35,7 @@ class EpisodeOutcome:
     attempts: list[tuple[str, bool, bool | None]]  # (contract, label, ground truth) per attempt
     end_reason: str = ""
     wall_s: float = 0.0
+    stage_groups: dict[str, dict[str, tuple[int, int]]] = field(default_factory=dict)
 
     @classmethod
     def from_result(cls, result: EpisodeResult, wall_s: float = 0.0) -> EpisodeOutcome:
@@ -47,6 +49,10 @@ class EpisodeOutcome:
             attempts=[(a.contract, bool(a.success), a.ground_truth) for a in result.attempts],
             end_reason=result.end_reason,
             wall_s=wall_s,
+            stage_groups={
+                stage: {group: (int(s), int(t)) for group, (s, t) in groups.items()}
+                for stage, groups in report.stage_groups.items()
+            },
         )
 
     def to_json(self) -> dict[str, Any]:
@@ -59,6 +65,10 @@ class EpisodeOutcome:
             "attempts": [list(attempt) for attempt in self.attempts],
             "end_reason": self.end_reason,
             "wall_s": round(self.wall_s, 2),
+            "stage_groups": {
+                stage: {group: list(counts) for group, counts in groups.items()}
+                for stage, groups in self.stage_groups.items()
+            },
         }
 
     @classmethod
@@ -72,6 +82,10 @@ class EpisodeOutcome:
             attempts=[(str(a[0]), bool(a[1]), a[2]) for a in data["attempts"]],
             end_reason=str(data.get("end_reason", "")),
             wall_s=float(data.get("wall_s", 0.0)),
+            stage_groups={
+                stage: {group: (int(c[0]), int(c[1])) for group, c in groups.items()}
+                for stage, groups in data.get("stage_groups", {}).items()
+            },
         )
 
 
@@ -123,6 +137,20 @@ class PolicySummary:
                 sum(e.stages.get(name, (0, 0))[1] for e in self.episodes),
             )
             for name in names
+        }
+
+    def stage_groups(self) -> dict[str, dict[str, Rate]]:
+        """stage -> group -> pooled rate, groups in the order the episodes first report them."""
+        pooled: dict[str, dict[str, list[int]]] = {}
+        for episode in self.episodes:
+            for stage, groups in episode.stage_groups.items():
+                for group, (successes, trials) in groups.items():
+                    pair = pooled.setdefault(stage, {}).setdefault(group, [0, 0])
+                    pair[0] += successes
+                    pair[1] += trials
+        return {
+            stage: {group: Rate(ok, n) for group, (ok, n) in groups.items()}
+            for stage, groups in pooled.items()
         }
 
     def bottlenecks(self) -> dict[str, Rate]:

@@ -85,7 +85,7 @@ class SimBackend:
         self.instabilities = 0  # numerical blow-ups recovered from (see _recover_instability)
         self.seed = 0
         self.layout: Layout = sample_layout(0, self.config, self.scene.brick_widths)
-        self.tracker = LegoTracker(colour=self.layout.colour, deadline_s=self.config.deadline_s)
+        self.tracker = self._new_tracker()
         self.state: BrickState = brick_state(self.scene, self.data, self.config.bricks.height, 2)
         self.reading = self.arms.read(self.data)
         self.human = SimulatedHuman(self, error_rate=human_error_rate, seed=human_seed)
@@ -106,7 +106,7 @@ class SimBackend:
         )
         self.arms.home(self.data)
         mujoco.mj_forward(self.model, self.data)
-        self.tracker = LegoTracker(colour=self.layout.colour, deadline_s=self.config.deadline_s)
+        self.tracker = self._new_tracker()
         self._steps = 0
         if self.camera is not None:
             self.camera.clear()
@@ -220,6 +220,10 @@ class SimBackend:
 
     def task_report(self) -> TaskReport:
         return self.tracker.report()
+
+    def _new_tracker(self) -> LegoTracker:
+        sizes = tuple(f"{100 * w:.1f} cm" for w in self.scene.brick_widths)
+        return LegoTracker(self.layout.colour, self.config.deadline_s, group=sizes)
 
     def close(self) -> None:
         if self.camera is not None:

@@ -48,6 +48,7 @@ class LegoTracker:
 
     colour: np.ndarray  # (N,) bin index per brick
     deadline_s: float
+    group: tuple[str, ...] = ()  # (N,) label per brick for the report's grasp split ("2.6 cm")
     failures: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     target: int = -1
     targeted: set[int] = field(default_factory=set)
@@ -204,4 +205,13 @@ class LegoTracker:
                 "attempts": list(self.attempts),
                 "deadline_reached": self.progress_at_deadline is not None,
             },
+            stage_groups={"grasp": self._grasps_by_group()} if self.group else {},
         )
+
+    def _grasps_by_group(self) -> dict[str, tuple[int, int]]:
+        counts = {label: [0, 0] for label in dict.fromkeys(self.group)}  # first-seen order
+        for attempt in self.attempts:
+            pair = counts[self.group[int(attempt["brick"])]]
+            pair[0] += bool(attempt["success"])
+            pair[1] += 1
+        return {label: (ok, n) for label, (ok, n) in counts.items()}
