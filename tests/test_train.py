@@ -18,11 +18,12 @@ from typer.testing import CliRunner
 
 from parts_cli.checkpoints import current_checkpoint, load_actor
 from parts_cli.cli.app import app
+from parts_cli.errors import InputError
 from parts_cli.learner.metrics import read_metrics
 from parts_cli.learner.online import TrainConfig
 from parts_cli.learner.train import resume_run, start_run
 from parts_cli.replay import ReplayStore
-from parts_cli.rollout.dry_run import dry_run
+from parts_cli.rollout.dry_run import constant_residuals, dry_run
 from parts_cli.runs import parse_duration
 
 torch.set_num_threads(1)
@@ -185,6 +186,43 @@ def test_dry_run_measures_what_exploration_noise_alone_costs() -> None:
     assert json.loads(json.dumps(noisy.to_json()))["local_success_with_exploration"]["toy_grasp"]
     # Without the option nothing extra runs or is flagged.
     assert dry_run(fake_session(loud), episodes=1, max_episode_s=6.0).explored is None
+
+
+def test_dry_run_measures_a_constant_residual_against_the_zero_one() -> None:
+    session = fake_session()
+    # A constant of zero is the zero residual: the extra pass repeats the first, attempt for attempt.
+    zero = dry_run(
+        session, 3, max_episode_s=6.0, constants=constant_residuals(session, ["right.gripper=0"])
+    )
+    assert zero.constant is not None and zero.clean["toy_grasp"].successes > 0
+    assert vars(zero.constant["toy_grasp"]) == vars(zero.clean["toy_grasp"])
+    # The gripper held open by the whole bound: nothing is ever grasped.
+    opened_spec = constant_residuals(session, ["right.gripper=+0.5"])
+    assert opened_spec == {"toy_grasp": {"right.gripper": 0.5}}
+    opened = dry_run(fake_session(), 3, max_episode_s=6.0, constants=opened_spec)
+    assert opened.constant is not None
+    assert opened.constant["toy_grasp"].successes == 0 < opened.clean["toy_grasp"].successes
+    data = json.loads(json.dumps(opened.to_json()))
+    assert data["constant_residual"] == {"toy_grasp": {"right.gripper": 0.5}}
+    assert data["local_success_with_constant"]["toy_grasp"]["attempts"] > 0
+    assert dry_run(fake_session(), 1, max_episode_s=6.0).constant is None
+    for spec, message in (
+        ("right.gripper", "expected COORDINATE=VALUE"),
+        ("right.gripper=closed", "expected COORDINATE=VALUE"),
+        ("right.gripper=nan", "expected COORDINATE=VALUE"),
+        ("right.yaw=0.1", "right.yaw is in no contract's action mask .toy_grasp: right.gripper."),
+        ("right.gripper=-0.6", "-0.6 is beyond toy_grasp's bound of \\+-0.5 on right.gripper"),
+    ):
+        with pytest.raises(InputError, match=message):
+            constant_residuals(session, [spec])
+
+
+def test_dry_run_cli_rejects_a_constant_beyond_the_bound() -> None:
+    result = runner.invoke(
+        app, ["dry-run", "-c", "contracts/lego_grasp.yaml", "--constant", "right.gripper=-0.7"]
+    )
+    assert result.exit_code == 2 and "Traceback" not in result.output
+    assert "--constant right.gripper=-0.7: -0.7 is beyond lego_grasp's bound" in result.output
 
 
 def test_baseline_flag_rejects_an_unknown_kind_and_several_contracts(tmp_path: Path) -> None:

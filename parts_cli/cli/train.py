@@ -148,8 +148,8 @@ def render_dry_run(report: DryRunReport) -> None:
         if matrix.missed_at_budget:
             extra += f"; {matrix.missed_at_budget} missed successes ended by the motion budget"
         console.print(f"agreement: {'-' if agreement is None else f'{agreement:.0%}'}{extra}")
-    if report.explored is not None:
-        console.print(exploration_table(report))
+    if report.explored is not None or report.constant is not None:
+        console.print(local_success_table(report))
     for flag in report.flags:
         console.print(f"[bold yellow]flag:[/] {flag}")
     if not report.flags:
@@ -158,18 +158,32 @@ def render_dry_run(report: DryRunReport) -> None:
         )
 
 
-def exploration_table(report: DryRunReport) -> Table:
-    """Local success (verifier labels) of the zero residual, without and with exploration noise."""
-    table = Table(title="local success before any learning: zero residual, without and with noise")
-    for column in ("contract", "sigma", "zero residual", "+ exploration noise"):
+def local_success_table(report: DryRunReport) -> Table:
+    """Local success (verifier labels) before any learning: the zero residual, with the
+    exploration noise and with a constant residual (the passes that ran)."""
+    table = Table(title="local success before any learning (verifier labels, same seeds)")
+    columns = ["contract", "zero residual"]
+    if report.explored is not None:
+        columns += ["+ exploration noise (sigma)"]
+    if report.constant is not None:
+        columns += ["constant residual"]
+    for column in columns:
         table.add_column(column)
 
-    def cell(rate: LocalRate) -> str:
-        return "-" if rate.rate is None else f"{rate.rate:.0%} ({rate.successes}/{rate.attempts})"
+    def cell(rate: LocalRate | None) -> str:
+        if rate is None or rate.rate is None:
+            return "-"
+        return f"{rate.rate:.0%} ({rate.successes}/{rate.attempts})"
 
-    assert report.explored is not None
     for name, clean in report.clean.items():
-        table.add_row(name, f"{report.noise[name]:g}", cell(clean), cell(report.explored[name]))
+        row = [name, cell(clean)]
+        if report.explored is not None:
+            row.append(f"{cell(report.explored[name])} ({report.noise[name]:g})")
+        if report.constant is not None:
+            values = report.constants.get(name, {})
+            spec = ", ".join(f"{coord} {value:+g}" for coord, value in values.items())
+            row.append(f"{cell(report.constant[name])} ({spec or 'zero'})")
+        table.add_row(*row)
     return table
 
 
@@ -319,15 +333,31 @@ def register(app: typer.Typer) -> None:
                 "residual and compare local success (flags a noise that alone halves it).",
             ),
         ] = False,
+        constant: Annotated[
+            list[str] | None,
+            typer.Option(
+                "--constant",
+                help="COORD=VALUE: run the seeds again with this fixed residual (action units, "
+                "within the contract's bound; repeat for several coordinates) and compare local "
+                "success: the correction that needs no learning.",
+            ),
+        ] = None,
     ) -> None:
         """Review the programs: base policy + programs + zero residual, verifier vs ground truth."""
-        from parts_cli.rollout.dry_run import dry_run
+        from parts_cli.rollout.dry_run import constant_residuals, dry_run
         from parts_cli.rollout.session import open_session
 
         if not contract:
             raise InputError("--contract: give at least one contract file")
         session = open_session(contract, backend, base_policy)
-        report = dry_run(session, episodes, max_episode_s=episode_seconds, exploration=exploration)
+        constants = constant_residuals(session, constant or [])
+        report = dry_run(
+            session,
+            episodes,
+            max_episode_s=episode_seconds,
+            exploration=exploration,
+            constants=constants,
+        )
         render_dry_run(report)
         if json_path is not None:
             json_path.write_text(json.dumps(report.to_json(), indent=2, default=str) + "\n")

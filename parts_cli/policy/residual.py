@@ -9,6 +9,7 @@ makes the networks indifferent to the scale of z, which differs between base pol
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
 import torch
@@ -55,6 +56,19 @@ class ResidualActor(nn.Module):
         self.head = nn.Linear(dims.hidden, dims.chunk_size * dims.residual_dim)
         nn.init.zeros_(self.head.weight)  # untrained actor: exactly zero residual
         nn.init.zeros_(self.head.bias)
+
+    @classmethod
+    def constant(cls, dims: ResidualDims, residual: Sequence[float]) -> ResidualActor:
+        """An actor that outputs `residual` (d_k values in [-1, 1]) at every step, whatever it
+        sees: the fixed correction a learned residual has to beat."""
+        values = torch.as_tensor(list(residual), dtype=torch.float32)
+        if values.shape != (dims.residual_dim,) or not bool(torch.isfinite(values).all()):
+            raise ValueError(f"a constant residual needs {dims.residual_dim} finite values")
+        actor = cls(dims)
+        inside = values.clamp(-1.0 + 1e-6, 1.0 - 1e-6)  # tanh never reaches +-1 exactly
+        with torch.no_grad():
+            actor.head.bias.copy_(torch.atanh(inside).repeat(dims.chunk_size))
+        return actor
 
     def forward(self, state: torch.Tensor, nominal: torch.Tensor) -> torch.Tensor:
         """state (B, S), nominal (B, C, A) -> U (B, C, d_k) in [-1, 1]."""

@@ -19,6 +19,12 @@ with and without the noise is what the learner's first attempts will look like: 
 that alone cuts it below half (on the LEGO sim sigma 0.3 takes the base's local grasp
 success from 42% to 5% of 80 attempts: a positive draw while the brick is held opens the
 gripper) means the learner starts from failures its own exploration caused, and is flagged.
+
+With `constant` (`--constant right.gripper=-0.25`) the same seeds run once more with a fixed
+residual on the named masked coordinates (action units, within the contract's bounds): the
+correction that needs no learning. A constant that already reaches what training is after
+says the bottleneck needs a fixed offset, not RL; on a task built to need RL it should fall
+short of the trained residual.
 """
 
 from __future__ import annotations
@@ -28,6 +34,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from parts_cli.errors import InputError
+from parts_cli.policy.residual import ResidualActor
+from parts_cli.rollout.composition import action_layout
 from parts_cli.rollout.loop import EpisodeResult, RolloutHooks, RolloutMode, Runtime
 from parts_cli.rollout.session import Session
 
@@ -91,6 +100,10 @@ class DryRunReport:
     clean: dict[str, LocalRate] = field(default_factory=dict)  # zero residual
     explored: dict[str, LocalRate] | None = None  # zero residual + exploration noise
     noise: dict[str, float] = field(default_factory=dict)  # contract -> sigma
+    constant: dict[str, LocalRate] | None = None  # a fixed residual (`constants`)
+    constants: dict[str, dict[str, float]] = field(
+        default_factory=dict
+    )  # contract -> coord -> value
 
     def to_json(self) -> dict[str, object]:
         return {
@@ -111,6 +124,12 @@ class DryRunReport:
                 else {name: vars(rate) for name, rate in self.explored.items()}
             ),
             "exploration_noise": self.noise,
+            "local_success_with_constant": (
+                None
+                if self.constant is None
+                else {name: vars(rate) for name, rate in self.constant.items()}
+            ),
+            "constant_residual": self.constants,
             "flags": self.flags,
         }
 
@@ -121,10 +140,13 @@ def dry_run(
     seed_start: int = DRY_RUN_SEED_BASE,
     max_episode_s: float | None = None,
     exploration: bool = False,
+    constants: dict[str, dict[str, float]] | None = None,
 ) -> DryRunReport:
     """Run `episodes` base-policy episodes with the programs and a zero residual.
 
     `exploration`: then the same seeds again with the contract's exploration noise.
+    `constants` (contract -> coordinate -> value, from `constant_residuals`): then the same
+    seeds with that fixed residual (a contract not named keeps its zero residual).
     """
     names = [contract.name for contract in session.contracts]
     report = DryRunReport(
@@ -144,6 +166,14 @@ def dry_run(
         for episode in _episodes(session, episodes, seed_start, max_episode_s, exploration=True):
             for attempt in episode.attempts:
                 report.explored[attempt.contract].add(attempt.success)
+    if constants:
+        report.constants = constants
+        report.constant = {name: LocalRate() for name in names}
+        actors = _constant_actors(session, constants)
+        passes = _episodes(session, episodes, seed_start, max_episode_s, False, actors)
+        for episode in passes:
+            for attempt in episode.attempts:
+                report.constant[attempt.contract].add(attempt.success)
     for name, matrix in report.confusion.items():
         fired = sum(1 for e in report.episodes for a in e.attempts if a.contract == name)
         if fired == 0:
@@ -167,13 +197,14 @@ def _episodes(
     seed_start: int,
     max_episode_s: float | None,
     exploration: bool,
+    actors: dict[str, ResidualActor] | None = None,
 ) -> Iterator[EpisodeResult]:
     """One pass over the seeds; the noise draws from its own seeded generator."""
     runtime = Runtime(
         session.backend,
         session.base_policy,
         session.selector,
-        session.bottlenecks(None, exploration=exploration),
+        session.bottlenecks(actors, exploration=exploration),
         RolloutMode.train,
         RolloutHooks(),
         np.random.default_rng(seed_start),
@@ -181,6 +212,57 @@ def _episodes(
     )
     for index in range(episodes):
         yield runtime.run_episode(seed_start + index)
+
+
+def constant_residuals(session: Session, specs: list[str]) -> dict[str, dict[str, float]]:
+    """`COORD=VALUE` specs -> contract -> coordinate -> value, for every contract whose mask
+    holds the coordinate; InputError naming the spec for a malformed one, a coordinate no
+    contract corrects, or a value beyond a contract's bound."""
+    result: dict[str, dict[str, float]] = {}
+    for spec in specs:
+        name, sep, text = spec.partition("=")
+        name = name.strip()
+        try:
+            value = float(text)
+        except ValueError:
+            value = float("nan")
+        if not sep or not name or not np.isfinite(value):
+            raise InputError(
+                f"--constant {spec!r}: expected COORDINATE=VALUE, e.g. right.gripper=-0.25"
+            )
+        holders = [c for c in session.contracts if name in c.action.mask]
+        if not holders:
+            masks = "; ".join(f"{c.name}: {', '.join(c.action.mask)}" for c in session.contracts)
+            raise InputError(f"--constant {spec}: {name} is in no contract's action mask ({masks})")
+        for contract in holders:
+            bound = float(contract.action.bounds[name])
+            if abs(value) > bound:
+                raise InputError(
+                    f"--constant {spec}: {value:g} is beyond {contract.name}'s bound of "
+                    f"+-{bound:g} on {name}"
+                )
+            result.setdefault(contract.name, {})[name] = value
+    return result
+
+
+def _constant_actors(
+    session: Session, constants: dict[str, dict[str, float]]
+) -> dict[str, ResidualActor]:
+    """Per contract: an actor holding the normalised residual value / bound on its mask."""
+    actors = {}
+    for contract in session.contracts:
+        values = constants.get(contract.name)
+        if not values:
+            continue
+        layout = action_layout(contract, session.spec)
+        normalised = [
+            values.get(name, 0.0) / bound
+            for name, bound in zip(contract.action.mask, layout.bounds, strict=True)
+        ]
+        actors[contract.name] = ResidualActor.constant(
+            session.residual_dims(contract), normalised
+        ).eval()
+    return actors
 
 
 def _budget_note(matrix: Confusion) -> str:
