@@ -101,9 +101,8 @@ class DryRunReport:
     explored: dict[str, LocalRate] | None = None  # zero residual + exploration noise
     noise: dict[str, float] = field(default_factory=dict)  # contract -> sigma
     constant: dict[str, LocalRate] | None = None  # a fixed residual (`constants`)
-    constants: dict[str, dict[str, float]] = field(
-        default_factory=dict
-    )  # contract -> coord -> value
+    # contract -> coordinate -> value of that fixed residual (action units)
+    constants: dict[str, dict[str, float]] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, object]:
         return {
