@@ -12,7 +12,14 @@ from eval_fakes import constant_actor, progress_session, trained_run
 from parts_cli.checkpoints import load_networks, save_checkpoint
 from parts_cli.contract.models import Learner
 from parts_cli.errors import InputError
-from parts_cli.evaluation.local_curve import BASE, local_curve, run_checkpoints, select_checkpoints
+from parts_cli.evaluation.local_curve import (
+    BASE,
+    constant_point,
+    constant_specs,
+    local_curve,
+    run_checkpoints,
+    select_checkpoints,
+)
 from parts_cli.policy.base import SHIPPED_CHECKPOINT
 from parts_cli.rollout.local_eval import evaluate_local
 from parts_cli.runs import append_history, read_json
@@ -111,6 +118,31 @@ def test_cli_refuses_full_task_options_and_unknown_checkpoints(tmp_path: Path) -
     assert baseline.exit_code == 2 and "full-task baseline" in baseline.output
 
 
+def test_a_constant_residual_runs_on_the_curve_seeds_and_bad_specs_are_refused(
+    tmp_path: Path,
+) -> None:
+    from typer.testing import CliRunner
+
+    from parts_cli.cli.app import app
+
+    run_dir = trained_run(tmp_path, budget_s=10.0)
+    with pytest.raises(InputError, match="0.9 is beyond toy_grasp's bound of \\+-0.5"):
+        constant_specs(run_dir, ["right.gripper=0.9"], progress_session)
+    session, residual = constant_specs(run_dir, ["right.gripper=+0.5"], progress_session)
+    assert residual == {"toy_grasp": {"right.gripper": 0.5}}
+    held_open = constant_point(session, residual, ATTEMPTS)  # the whole bound: nothing held
+    zero = constant_point(session, {"toy_grasp": {"right.gripper": 0.0}}, ATTEMPTS)
+    base = evaluate_local(progress_session(), None, ATTEMPTS)["toy_grasp"]
+    assert zero.results["toy_grasp"].to_json() == base.to_json()  # the same held-out seeds
+    assert held_open.results["toy_grasp"].successes == 0 < base.successes
+    assert held_open.label == "constant right.gripper +0.5"
+    assert held_open.to_json()["contracts"]["toy_grasp"]["attempts"] >= ATTEMPTS
+    elsewhere = CliRunner().invoke(
+        app, ["eval", "--run", str(run_dir), "--constant", "right.gripper=0"]
+    )
+    assert elsewhere.exit_code == 2 and "applies to --local only" in elsewhere.output
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(not (SHIPPED_CHECKPOINT / "config.json").exists(), reason="no base policy")
 def test_two_workers_give_the_serial_curve_on_the_sim(tmp_path: Path) -> None:
@@ -135,3 +167,18 @@ def test_two_workers_give_the_serial_curve_on_the_sim(tmp_path: Path) -> None:
     assert [p.to_json() for p in parallel] == [p.to_json() for p in serial]
     results = {p.checkpoint.name: p.results["lego_grasp"] for p in serial}
     assert results["closing"].to_json() != results[BASE].to_json()  # switched in, in workers too
+
+    from typer.testing import CliRunner
+
+    from parts_cli.cli.app import app
+
+    args = ["eval", "--local", "--run", str(run_dir), "--checkpoints", "current"]
+    args += ["--attempts", "2", "--json", str(tmp_path / "local.json")]
+    bad = CliRunner().invoke(app, [*args, "--constant", "right.gripper=-0.7"])
+    assert bad.exit_code == 2 and "beyond lego_grasp's bound of +-0.5" in bad.output
+    good = CliRunner().invoke(app, [*args, "--constant", "right.gripper=-0.25"])
+    assert good.exit_code == 0, good.output
+    (fixed,) = json.loads((tmp_path / "local.json").read_text())["constants"].values()
+    assert fixed["residual"] == {"lego_grasp": {"right.gripper": -0.25}}
+    assert fixed["contracts"]["lego_grasp"]["attempts"] >= 2
+    assert "constant right.gripper -0.25" in good.output

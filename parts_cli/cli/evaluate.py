@@ -100,6 +100,14 @@ def eval_command(
             "--checkpoints", help="--local: `all`, `current`, or names (ckpt_000100,...)."
         ),
     ] = "all",
+    constant: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--constant",
+            help="--local: COORD=VALUE, also a fixed residual on the same seeds (action units, "
+            "within the contract's bound; repeat for several coordinates).",
+        ),
+    ] = None,
 ) -> None:
     """Full-task episodes of the base policy and of each run's residuals, on the same seeds."""
     from parts_cli.evaluation.evaluate import evaluate_targets
@@ -114,8 +122,14 @@ def eval_command(
             from parts_cli.errors import InputError
 
             raise InputError(f"--local: {', '.join(clashing)} apply to full-task evaluation only")
-        eval_local(run or [], attempts, checkpoints, json_path, workers or default_workers())
+        eval_local(
+            run or [], attempts, checkpoints, json_path, workers or default_workers(), constant
+        )
         return
+    if constant:
+        from parts_cli.errors import InputError
+
+        raise InputError("--constant: applies to --local only (and to `parts dry-run`)")
 
     plan = plan_evaluation(
         RUNS_ROOT,
@@ -158,15 +172,33 @@ def eval_command(
 
 
 def eval_local(
-    runs: list[str], attempts: int, checkpoints: str, json_path: Path | None, workers: int
+    runs: list[str],
+    attempts: int,
+    checkpoints: str,
+    json_path: Path | None,
+    workers: int,
+    constants: list[str] | None = None,
 ) -> None:
-    """`parts eval --local`: each run's checkpoints on the same held-out seeds, in a table."""
-    from parts_cli.evaluation.local_curve import local_curve, select_checkpoints
+    """`parts eval --local`: each run's checkpoints on the same held-out seeds, in a table;
+    with `constants`, a fixed residual on those seeds too (a row of its own)."""
+    from parts_cli.evaluation.local_curve import (
+        constant_point,
+        constant_specs,
+        local_curve,
+        select_checkpoints,
+    )
     from parts_cli.runs import resolve_run, write_json
 
     run_dirs = [resolve_run(RUNS_ROOT, name) for name in runs] or [resolve_run(RUNS_ROOT, None)]
     chosen = {run_dir: select_checkpoints(run_dir, checkpoints) for run_dir in run_dirs}
-    payload = {}
+    # checked for every run before any episode: run -> (session, contract -> coord -> value)
+    fixed = (
+        {run_dir: constant_specs(run_dir, list(constants)) for run_dir in run_dirs}
+        if constants
+        else {}
+    )
+    payload: dict[str, Any] = {}
+    constant_payload: dict[str, Any] = {}
     for run_dir, points in chosen.items():
         console.print(
             f"{run_dir}: {len(points)} points x {attempts}+ held-out attempts (seeds from 900000)"
@@ -179,16 +211,28 @@ def eval_local(
                 workers,
                 on_point=lambda point: status.update(f"{point.checkpoint.name} done"),
             )
-        console.print(local_curve_table(run_dir, curve))
+        extra = []
+        if run_dir in fixed:
+            with console.status("a constant residual on the same seeds"):
+                fixed_point = constant_point(*fixed[run_dir], attempts)
+            extra.append((fixed_point.label, fixed_point.results))
+            constant_payload[str(run_dir)] = fixed_point.to_json()
+        console.print(local_curve_table(run_dir, curve, extra))
         console.print(f"json: {run_dir / 'local_curve.json'}")
         console.print(f"chart: {run_dir / 'learning_curve.png'}")
         payload[str(run_dir)] = [point.to_json() for point in curve]
     if json_path is not None:
-        write_json(json_path, {"attempts": attempts, "runs": payload})
+        data: dict[str, Any] = {"attempts": attempts, "runs": payload}
+        if constant_payload:
+            data["constants"] = constant_payload
+        write_json(json_path, data)
         console.print(f"json: {json_path}")
 
 
-def local_curve_table(run_dir: Path, curve: list[Any]) -> Table:
+def local_curve_table(
+    run_dir: Path, curve: list[Any], extra: list[tuple[str, dict[str, Any]]] | None = None
+) -> Table:
+    """A row per checkpoint of the curve, then one per `extra` (label, contract -> result)."""
     from parts_cli.evaluation.stats import wilson_interval
 
     table = Table(title=f"{run_dir.name}: held-out local success per checkpoint")
@@ -200,12 +244,15 @@ def local_curve_table(run_dir: Path, curve: list[Any]) -> Table:
         table.add_column(name, justify="right", no_wrap=True)
         table.add_column("95% CI", justify="right", no_wrap=True)
         table.add_column("truth", justify="right")
+    rows = []
     for point in curve:
         info = point.checkpoint
         attempts = "-" if info.attempts is None else str(info.attempts)
-        row = [info.name, f"{info.budget_spent_s / 60:.1f} min", attempts]
+        rows.append(([info.name, f"{info.budget_spent_s / 60:.1f} min", attempts], point.results))
+    rows += [([label, "-", "-"], results) for label, results in extra or []]
+    for row, results in rows:
         for name in contracts:
-            result = point.results[name]
+            result = results[name]
             low, high = wilson_interval(result.successes, result.attempts)
             row.append(f"{result.success_rate:.1%} {result.successes}/{result.attempts}")
             row += [f"{low:.2f}-{high:.2f}", f"{result.true_success_rate:.0%}"]

@@ -1,6 +1,7 @@
 """The held-out learning curve: local success of a run's checkpoints, on the same seeds.
 
     parts eval --local [--run RUN] [--attempts 40] [--checkpoints all|current|NAME,...]
+                       [--constant right.gripper=-0.25]
 
 A run's training attempts carry exploration noise, so their success rate is not the
 residual's. This measures the residual each checkpoint holds the way `parts train
@@ -8,7 +9,9 @@ residual's. This measures the residual each checkpoint holds the way `parts trai
 practice, no noise, nothing learned, nothing charged), and the zero residual on the same
 seeds as the point at budget 0, so every point is paired with the base's. Checkpoints are
 shared out among worker processes, one core each; an evaluation is a function of its seeds
-alone, so the number of workers changes nothing but the wall-clock.
+alone, so the number of workers changes nothing but the wall-clock. `--constant` adds a fixed
+residual on the same seeds (`ConstantPoint`, not a point of the curve): what a checkpoint has to
+beat for its learning to be worth the budget.
 
     runs/NAME/local_curve.json     {"attempts", "seed_start", "points": [...]}
     runs/NAME/learning_curve.png   the training curve with the held-out curve beside it
@@ -63,6 +66,46 @@ class CurvePoint:
             "retrained": self.checkpoint.retrained,
             "contracts": contracts,
         }
+
+
+@dataclass
+class ConstantPoint:
+    """A fixed residual (contract -> coordinate -> value) on the curve's held-out seeds."""
+
+    residual: dict[str, dict[str, float]]
+    results: dict[str, LocalResult]  # per contract
+
+    @property
+    def label(self) -> str:
+        values = [f"{c} {v:+g}" for per in self.residual.values() for c, v in per.items()]
+        return "constant " + ", ".join(values)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "residual": self.residual,
+            "contracts": {name: result.to_json() for name, result in self.results.items()},
+        }
+
+
+def constant_specs(
+    run_dir: Path, specs: list[str], session_factory: SessionFactory | None = None
+) -> tuple[Session, dict[str, dict[str, float]]]:
+    """The run's session and its contracts' fixed residual for `COORD=VALUE` specs
+    (InputError before any episode for a spec no contract accepts)."""
+    from parts_cli.rollout.dry_run import constant_residuals
+
+    session = run_target(run_dir, session_factory).session
+    return session, constant_residuals(session, specs)
+
+
+def constant_point(
+    session: Session, residual: dict[str, dict[str, float]], attempts: int
+) -> ConstantPoint:
+    """Held-out local success of the fixed residual, on the seeds every checkpoint gets."""
+    from parts_cli.rollout.dry_run import constant_actors
+
+    actors = constant_actors(session, residual)
+    return ConstantPoint(residual, evaluate_local(session, actors, attempts))
 
 
 def run_checkpoints(run_dir: Path) -> list[CheckpointInfo]:

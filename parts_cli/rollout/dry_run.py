@@ -168,7 +168,7 @@ def dry_run(
     if constants:
         report.constants = constants
         report.constant = {name: LocalRate() for name in names}
-        actors = _constant_actors(session, constants)
+        actors = constant_actors(session, constants)
         passes = _episodes(session, episodes, seed_start, max_episode_s, False, actors)
         for episode in passes:
             for attempt in episode.attempts:
@@ -244,7 +244,7 @@ def constant_residuals(session: Session, specs: list[str]) -> dict[str, dict[str
     return result
 
 
-def _constant_actors(
+def constant_actors(
     session: Session, constants: dict[str, dict[str, float]]
 ) -> dict[str, ResidualActor]:
     """Per contract: an actor holding the normalised residual value / bound on its mask."""
