@@ -114,6 +114,54 @@ def test_stage_groups_pool_over_episodes_and_survive_the_episode_json() -> None:
     assert EpisodeOutcome.from_json(legacy).stage_groups == {}  # episodes.json of older runs
 
 
+def test_a_constant_target_is_the_base_with_a_fixed_residual() -> None:
+    from parts_cli.evaluation.targets import constant_target
+
+    def fixed(value: float) -> PolicySummary:
+        target = constant_target(progress_session(), {"toy_grasp": {"right.gripper": value}})
+        assert target.name == "constant" and f"right.gripper {value:+g}" in target.notes[0]
+        return run_target(target, SEEDS[:3])
+
+    base = run_target(_target("base", None), SEEDS[:3])
+
+    def episodes(summary: PolicySummary) -> list[dict[str, object]]:
+        return [{k: v for k, v in e.to_json().items() if k != "wall_s"} for e in summary.episodes]
+
+    assert episodes(fixed(0.0)) == episodes(base)  # a zero constant is the base
+    held_open = fixed(0.5)  # the whole bound, opening: nothing is ever held
+    assert (
+        held_open.bottlenecks()["toy_grasp"].successes
+        == 0
+        < base.bottlenecks()["toy_grasp"].successes
+    )
+
+
+def test_constant_policy_is_planned_after_the_base_on_the_sim() -> None:
+    from parts_cli.evaluation.parallel import build_target
+    from parts_cli.evaluation.plan import plan_evaluation
+    from parts_cli.policy.base import SHIPPED_CHECKPOINT
+
+    if not (SHIPPED_CHECKPOINT / "config.json").is_file():
+        pytest.skip("no shipped base policy yet")
+    repo = Path(__file__).resolve().parent.parent
+    contract = [repo / "contracts" / "lego_grasp.yaml"]
+
+    def plan(*constants: str):  # type: ignore[no-untyped-def]
+        return plan_evaluation(
+            repo / "runs", [], 2, None, True, "lego_sort", contract, "sim", None, None, constants
+        )
+
+    base, fixed = plan("right.gripper=-0.25").targets
+    assert (base.name, fixed.name) == ("base", "constant") and base.actors is None
+    assert fixed.recipe is not None and fixed.recipe.constants == (
+        ("lego_grasp", "right.gripper", -0.25),
+    )
+    rebuilt = build_target(fixed.recipe)  # what a worker process evaluates
+    assert rebuilt.name == "constant" and rebuilt.actors is not None
+    with pytest.raises(InputError, match="right.x is in no contract's action mask"):
+        plan("right.x=0.1")
+
+
 def test_trained_run_is_evaluated_with_its_checkpoint(tmp_path: Path) -> None:
     run_dir = trained_run(tmp_path, budget_s=10.0)
     target = target_of_run(run_dir, progress_session)

@@ -121,10 +121,6 @@ def test_cli_refuses_full_task_options_and_unknown_checkpoints(tmp_path: Path) -
 def test_a_constant_residual_runs_on_the_curve_seeds_and_bad_specs_are_refused(
     tmp_path: Path,
 ) -> None:
-    from typer.testing import CliRunner
-
-    from parts_cli.cli.app import app
-
     run_dir = trained_run(tmp_path, budget_s=10.0)
     with pytest.raises(InputError, match="0.9 is beyond toy_grasp's bound of \\+-0.5"):
         constant_specs(run_dir, ["right.gripper=0.9"], progress_session)
@@ -137,10 +133,6 @@ def test_a_constant_residual_runs_on_the_curve_seeds_and_bad_specs_are_refused(
     assert held_open.results["toy_grasp"].successes == 0 < base.successes
     assert held_open.label == "constant right.gripper +0.5"
     assert held_open.to_json()["contracts"]["toy_grasp"]["attempts"] >= ATTEMPTS
-    elsewhere = CliRunner().invoke(
-        app, ["eval", "--run", str(run_dir), "--constant", "right.gripper=0"]
-    )
-    assert elsewhere.exit_code == 2 and "applies to --local only" in elsewhere.output
 
 
 @pytest.mark.slow

@@ -104,8 +104,9 @@ def eval_command(
         list[str] | None,
         typer.Option(
             "--constant",
-            help="--local: COORD=VALUE, also a fixed residual on the same seeds (action units, "
-            "within the contract's bound; repeat for several coordinates).",
+            help="COORD=VALUE: also the base with this fixed residual on the same seeds (a "
+            "`constant` policy; with --local a row beside the checkpoints). Action units, within "
+            "the contract's bound; repeat for several coordinates.",
         ),
     ] = None,
 ) -> None:
@@ -126,10 +127,6 @@ def eval_command(
             run or [], attempts, checkpoints, json_path, workers or default_workers(), constant
         )
         return
-    if constant:
-        from parts_cli.errors import InputError
-
-        raise InputError("--constant: applies to --local only (and to `parts dry-run`)")
 
     plan = plan_evaluation(
         RUNS_ROOT,
@@ -142,6 +139,7 @@ def eval_command(
         backend,
         base_policy,
         out,
+        constant or [],
     )
     total = len(plan.targets) * len(plan.seeds)
     console.print(

@@ -41,6 +41,8 @@ class TargetRecipe:
     run_dir: str | None = None  # a run folder: its contracts, programs, current residuals
     session: SessionArgs | None = None  # otherwise the base, on this sim session (passive)
     base_policy: str | None = None  # as the base target records it
+    # with `session`: a fixed residual instead of the zero one, (contract, coordinate, value)
+    constants: tuple[tuple[str, str, float], ...] = ()
 
 
 def default_workers() -> int:
@@ -156,4 +158,9 @@ def build_target(recipe: TargetRecipe) -> EvalTarget:
     session = open_session(
         [Path(p) for p in args.contract_paths], "sim", args.base_policy, args.seed, programs
     )
+    if recipe.constants:
+        residual: dict[str, dict[str, float]] = {}
+        for contract, coordinate, value in recipe.constants:
+            residual.setdefault(contract, {})[coordinate] = value
+        return targets.constant_target(session, residual, recipe.base_policy)
     return targets.base_target(session, base_policy=recipe.base_policy)

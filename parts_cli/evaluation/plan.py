@@ -31,8 +31,13 @@ def plan_evaluation(
     backend: str,
     base_policy: str | None,
     out: Path | None,
+    constants: Sequence[str] = (),
 ) -> EvalPlan:
-    """Check every argument first (nothing runs or is written on bad input)."""
+    """Check every argument first (nothing runs or is written on bad input).
+
+    `constants` (`COORD=VALUE`): also the base with that fixed residual, named `constant`,
+    right after the base: the correction that needs no learning, on the same seeds.
+    """
     if base_only:
         if runs:
             raise InputError(
@@ -52,7 +57,8 @@ def plan_evaluation(
             )
         seed_list = parse_seeds(seeds, episodes, session.spec.name)
         folder = out or runs_root / f"eval-base-{session.spec.name}"
-        return EvalPlan([base_target(session, base_policy=base_policy)], seed_list, folder)
+        base = base_target(session, base_policy=base_policy)
+        return EvalPlan([base, *_constant(base, constants)], seed_list, folder)
     run_dirs = (
         [resolve_run(runs_root, name) for name in runs] if runs else [resolve_run(runs_root, None)]
     )
@@ -77,4 +83,17 @@ def plan_evaluation(
         policy = None if targets[0].base_policy == "shipped" else targets[0].base_policy
         session = open_session(task_contract_paths(tasks[0]), "sim", policy, 0)
         base = base_target(session, base_policy=policy)
-    return EvalPlan([base, *targets], seed_list, out or run_dirs[0] / "eval")
+    fixed = _constant(base, constants)
+    return EvalPlan([base, *fixed, *targets], seed_list, out or run_dirs[0] / "eval")
+
+
+def _constant(base: EvalTarget, constants: Sequence[str]) -> list[EvalTarget]:
+    """The `constant` target on the base's contracts, or none without `--constant`."""
+    if not constants:
+        return []
+    from parts_cli.evaluation.targets import constant_target
+    from parts_cli.rollout.dry_run import constant_residuals
+
+    policy = None if base.base_policy == "shipped" else base.base_policy
+    residual = constant_residuals(base.session, list(constants))
+    return [constant_target(base.session, residual, policy)]

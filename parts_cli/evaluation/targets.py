@@ -145,6 +145,31 @@ def task_contract_paths(task: str, folder: Path = Path("contracts")) -> list[Pat
     return paths
 
 
+def constant_target(
+    session: Session, residual: dict[str, dict[str, float]], base_policy: str | None = None
+) -> EvalTarget:
+    """The base with a fixed residual (contract -> coordinate -> value, from
+    `rollout.dry_run.constant_residuals`) switched in at every entry: no learning, no budget."""
+    from parts_cli.rollout.dry_run import constant_actors
+
+    values = [(c, coord, float(v)) for c, per in residual.items() for coord, v in per.items()]
+    spec = ", ".join(f"{contract} {coord} {value:+g}" for contract, coord, value in values)
+    opened = session.opened_with
+    recipe = (
+        TargetRecipe(session=opened, base_policy=base_policy, constants=tuple(values))
+        if opened is not None and opened.backend == "sim"
+        else None
+    )
+    return EvalTarget(
+        "constant",
+        session,
+        constant_actors(session, residual),
+        notes=[f"a fixed residual, no learning: {spec}"],
+        base_policy=base_policy or "shipped",
+        recipe=recipe,
+    )
+
+
 def base_target(
     session: Session, notes: list[str] | None = None, base_policy: str | None = None
 ) -> EvalTarget:
