@@ -31,7 +31,25 @@ def test_bench_sim_prints_the_table_and_writes_json(tmp_path: Path) -> None:
 
 def test_bench_bad_input_exits_2_without_traceback() -> None:
     for args in (["bench", "sim", "--steps", "5"], ["bench", "scripted", "--offset", "-0.7"],
-                 ["bench", "scripted", "--first-seed", "5"]):  # fmt: skip
+                 ["bench", "scripted", "--first-seed", "5"],
+                 ["bench", "scripted", "--pad-compliance", "0"],
+                 ["bench", "scripted", "--offset", "-0.2", "--offset", "0.6"]):  # fmt: skip
         result = runner.invoke(app, args)
         assert result.exit_code == 2, result.output
         assert "Traceback" not in result.output
+
+
+def test_bench_scripted_sweeps_constant_corrections_with_a_row_each() -> None:
+    """One episode per row: the shifted and correct closures, then one row per --offset, with
+    the grasps split by brick size, on compliant pads."""
+    args = "bench scripted --episodes 1 --offset -0.1 --offset -0.3 --pad-compliance 0.2"
+    result = runner.invoke(app, args.split(), env={"COLUMNS": "200"})
+    assert result.exit_code == 0, result.output
+    assert "pads on 0.2 N m/rad hinges" in result.output
+    labels = ("shifted ", "correct", "shifted-0.10", "shifted-0.30", "grasp 2.6", "grasp 2.3")
+    for label in labels:
+        assert label in result.output
+    rows = [line for line in result.output.splitlines() if line.startswith("│ ")]
+    assert len(rows) == 4
+    # the correct closure sorts (nearly) every brick of the episode
+    assert float(rows[1].split("│")[-2]) >= 0.9

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from parts_cli.backends.sim import SimBackend, SimConfig
+from parts_cli.backends.sim.config import GripperConfig
 from parts_cli.backends.sim.demonstrator import DemoConfig, Demonstrator, Phase
 from parts_cli.errors import InputError
 
@@ -39,6 +40,37 @@ def _grasp_and_lift(sim: SimBackend, seed: int, squeeze: float) -> bool:
 def test_too_small_a_closure_slips_and_a_proper_one_holds(backend: SimBackend, seed: int) -> None:
     assert _grasp_and_lift(backend, seed, squeeze=0.014) is True
     assert _grasp_and_lift(backend, seed, squeeze=0.0) is False  # closing to the width: no grip
+
+
+def test_compliant_pads_splay_further_the_harder_they_squeeze() -> None:
+    """`pad_compliance`: each pad hangs from a sprung hinge and its tip tilts outward (left pad
+    +, right pad -) in proportion to the squeeze; the default scene has rigid pads."""
+    rigid = SimBackend("lego_sort", SimConfig(evidence=False))
+    names = {rigid.scene.model.joint(j).name for j in range(rigid.scene.model.njnt)}
+    assert not {"right_phl", "right_phr"} & names
+    rigid.close()
+    sim = SimBackend(
+        "lego_sort", SimConfig(evidence=False, gripper=GripperConfig(pad_compliance=0.05))
+    )
+    model = sim.scene.model
+    hinges = [model.jnt_qposadr[model.joint(f"right_ph{side}").id] for side in "lr"]
+    tilts = []
+    for squeeze in (0.004, 0.012, 0.02):
+        sim.restage("grasp", 2001)
+        assert np.allclose(sim.data.qpos[hinges], 0.0)  # a restage starts from parallel pads
+        brick = sim.tracker.target
+        x, y = sim.state.pos[brick, :2]
+        assert sim.primitive("move_ee_to", "right", 90, x=float(x), y=float(y), z=0.006).ok
+        action = sim.hold_command()
+        width = float(sim.scene.brick_widths[brick])
+        action[4] = (width - squeeze) / sim.config.gripper.max_gap
+        for _ in range(20):
+            sim.step(action)
+        left, right = sim.data.qpos[hinges]
+        assert left == pytest.approx(-right, abs=0.01)  # symmetric
+        tilts.append(float(left))
+    sim.close()
+    assert 0.01 < tilts[0] < tilts[1] < tilts[2] < 0.5, tilts
 
 
 def test_primitives_succeed_and_report_failure(backend: SimBackend) -> None:

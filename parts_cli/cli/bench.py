@@ -65,39 +65,64 @@ def bench_sim(
 def bench_scripted(
     episodes: int = typer.Option(10, "--episodes", help="Full-task episodes per configuration."),
     first_seed: int = typer.Option(1000, "--first-seed", help="First evaluation seed."),
-    offset: float = typer.Option(
-        -0.2, "--offset", help="Closing correction (openness) of the third row."
+    offset: list[float] = typer.Option(
+        [-0.2],
+        "--offset",
+        help="Closing correction (openness) added to the shifted closure, a row each; repeat "
+        "for a sweep of constant corrections.",
+    ),
+    pad_compliance: float | None = typer.Option(
+        None,
+        "--pad-compliance",
+        help="Sprung-hinge stiffness (N m/rad) of each finger pad (fingertips that tilt under a "
+        "squeeze); default: the sim's rigid pads.",
     ),
 ) -> None:
-    """Calibration: scripted runs with the shifted closure, the correct one, and a closing correction."""
+    """Calibration: scripted runs with the shifted closure, the correct one, and closing corrections."""
     from parts_cli.backends.sim.calibration import STAGES, scripted_rates
+    from parts_cli.backends.sim.config import GripperConfig
     from parts_cli.backends.sim.seeds import check_seeds
 
     if not 1 <= episodes <= 1000:
         raise InputError(f"--episodes: {episodes} is not in 1..1000")
-    if not -0.5 <= offset <= 0.5:
-        raise InputError(f"--offset: {offset} is outside the residual's bound of 0.5")
+    for value in offset:
+        if not -0.5 <= value <= 0.5:
+            raise InputError(f"--offset: {value} is outside the residual's bound of 0.5")
+    if pad_compliance is not None and not 0.0 < pad_compliance <= 100.0:
+        raise InputError(f"--pad-compliance: {pad_compliance} N m/rad is not in (0, 100]")
     seeds = check_seeds(
         list(range(first_seed, first_seed + episodes)), "evaluation", "--first-seed"
     )
-    table = Table(title=f"scripted lego_sort on test bricks, seeds {seeds[0]}-{seeds[-1]}")
-    for column in ("closing", *STAGES, "P(place|grasp)", "progress"):
-        table.add_column(column, justify="right")
+    gripper = GripperConfig(pad_compliance=pad_compliance)
+    pads = "rigid pads" if pad_compliance is None else f"pads on {pad_compliance:g} N m/rad hinges"
     # shifted: closing computed for the demo brick; correct: for the real (test) brick;
-    # last row: shifted plus a correction of `offset` openness while closing and lifting
-    runs = (
-        ("shifted", "demo", 0.0),
-        ("correct", "true", 0.0),
-        (f"shifted{offset:+.2f}", "demo", offset),
-    )
-    for label, closure, closing_offset in runs:
-        rates = scripted_rates(seeds, closure=closure, closing_offset=closing_offset)
-        cells = [
-            f"{rates.rate(stage):.2f} {rates.stage_counts[stage][0]}/{rates.stage_counts[stage][1]}"
-            for stage in STAGES
-        ]
+    # then the shifted closure plus each `offset` of openness while closing and lifting
+    runs = [("shifted", "demo", 0.0), ("correct", "true", 0.0)]
+    runs += [(f"shifted{value:+.2f}", "demo", value) for value in offset]
+    results = []
+    with console.status("scripted episodes") as status:
+        for label, closure, closing_offset in runs:
+            status.update(f"{label}: {len(seeds)} scripted episodes")
+            rates = scripted_rates(
+                seeds, closure=closure, closing_offset=closing_offset, gripper=gripper
+            )
+            results.append((label, rates))
+    groups = list(dict.fromkeys(g for _, rates in results for g in rates.grasp_groups))
+    table = Table(title=f"scripted lego_sort on test bricks ({pads}), seeds {seeds[0]}-{seeds[-1]}")
+    table.add_column("closing", no_wrap=True)
+    for column in (*STAGES, *(f"grasp {g}" for g in groups), "progress"):
+        table.add_column(column, justify="right", min_width=6, overflow="fold")
+
+    def cell(pair: list[int]) -> str:
+        successes, trials = pair
+        return f"{successes / trials:.2f} {successes}/{trials}" if trials else "-"
+
+    for label, rates in results:
         table.add_row(
-            label, *cells, f"{rates.transport_and_place():.3f}", f"{rates.mean_progress():.3f}"
+            label,
+            *(cell(rates.stage_counts[stage]) for stage in STAGES),
+            *(cell(rates.grasp_groups.get(g, [0, 0])) for g in groups),
+            f"{rates.mean_progress():.3f}",
         )
     console.print(table)
 

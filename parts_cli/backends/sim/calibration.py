@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from parts_cli.backends.sim.backend import SimBackend
-from parts_cli.backends.sim.config import SimConfig
+from parts_cli.backends.sim.config import GripperConfig, SimConfig
 from parts_cli.backends.sim.demonstrator import DemoConfig, Demonstrator
 
 STAGES = ("approach", "grasp", "transport", "place")
@@ -30,16 +30,13 @@ class ScriptedRates:
     closing_offset: float
     seeds: list[int]
     stage_counts: dict[str, list[int]] = field(default_factory=dict)  # stage -> [successes, trials]
+    grasp_groups: dict[str, list[int]] = field(default_factory=dict)  # brick size -> [s, trials]
     progress: list[float] = field(default_factory=list)
     completion_s: list[float] = field(default_factory=list)
 
     def rate(self, stage: str) -> float:
         successes, trials = self.stage_counts.get(stage, [0, 0])
         return successes / trials if trials else float("nan")
-
-    def transport_and_place(self) -> float:
-        """P(placed | grasped) = P(transport | grasp) * P(place | transport), resolved trials."""
-        return self.rate("transport") * self.rate("place")
 
     def mean_progress(self) -> float:
         return float(np.mean(self.progress)) if self.progress else float("nan")
@@ -51,10 +48,13 @@ def scripted_rates(
     brick_size: str = "test",
     closing_offset: float = 0.0,
     descent_offset: float = 0.0,
+    gripper: GripperConfig | None = None,
     on_episode: Callable[[int, dict[str, tuple[int, int]], float], None] | None = None,
 ) -> ScriptedRates:
-    """Run one scripted full-task episode per seed and pool the ground-truth stage counts."""
-    backend = SimBackend("lego_sort", SimConfig(brick_size=brick_size, evidence=False))  # type: ignore[arg-type]
+    """Run one scripted full-task episode per seed and pool the ground-truth stage counts
+    (and the grasps per brick size); `gripper` replaces the sim's default gripper."""
+    sim = SimConfig(brick_size=brick_size, evidence=False, gripper=gripper or GripperConfig())  # type: ignore[arg-type]
+    backend = SimBackend("lego_sort", sim)
     config = DemoConfig.model_validate(
         {"closure": closure, "closing_offset": closing_offset, "descent_offset": descent_offset}
     )
@@ -75,6 +75,10 @@ def scripted_rates(
                 successes, trials = report.stages[stage]
                 result.stage_counts[stage][0] += successes
                 result.stage_counts[stage][1] += trials
+            for group, (successes, trials) in report.stage_groups.get("grasp", {}).items():
+                pair = result.grasp_groups.setdefault(group, [0, 0])
+                pair[0] += successes
+                pair[1] += trials
             result.progress.append(report.progress)
             if report.completion_s is not None:
                 result.completion_s.append(report.completion_s)

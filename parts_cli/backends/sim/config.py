@@ -41,6 +41,12 @@ class GripperConfig(BaseModel):
     finger_force_max: float = Field(
         default=1.2, description="Force cap of each finger actuator (N)."
     )
+    pad_compliance: float | None = Field(
+        default=None,
+        gt=0.0,
+        description="Stiffness (N m/rad) of a sprung hinge at the top of each pad, so the pads "
+        "tilt under a squeeze as an adaptive gripper's fingertips do; None: rigid pads.",
+    )
     pad_friction: float = Field(
         default=0.1, description="Pad friction; MuJoCo uses the max of the pair."
     )

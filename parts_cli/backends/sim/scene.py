@@ -2,8 +2,9 @@
 
 Frames: the table top is the plane z = 0; x to the right, y away from the robot.
 Each arm is a free-floating hand welded (softly) to a mocap target, with gravity
-compensation, two finger pads on slide joints along the hand's y axis, a site `ee`
-at the fingertip centre and a wrist camera looking down between the fingers.
+compensation, two finger pads on slide joints along the hand's y axis (each pad optionally
+on a sprung hinge, `GripperConfig.pad_compliance`), a site `ee` at the fingertip centre
+and a wrist camera looking down between the fingers.
 
 The bins sit along the far edge (y = BIN_Y); bricks are scattered in front of them.
 """
@@ -45,13 +46,22 @@ def _arm_xml(arm: str, config: SimConfig) -> tuple[str, str, str, str]:
     px, py, pz = PAD_HALF
     fingers = ""
     for side, sign in (("l", 1.0), ("r", -1.0)):
+        pad = f"""<geom name="{arm}_pad_{side}" type="box" size="{px} {py} {pz}"
+              pos="0 {sign * py} {{z}}" mass="0.02" rgba="0.12 0.12 0.12 1"
+              friction="{gripper.pad_friction} 0.005 0.0001" condim="4"/>"""
+        if gripper.pad_compliance is None:
+            pad = pad.format(z=pz)
+        else:  # the pad hangs from a sprung hinge at its top edge and tilts under a squeeze
+            pad = f"""<body name="{arm}_padhinge_{side}" pos="0 0 {2 * pz}" gravcomp="1">
+          <joint name="{arm}_ph{side}" type="hinge" axis="1 0 0" range="-0.5 0.5"
+                 stiffness="{gripper.pad_compliance}" damping="0.002" armature="0.0001"/>
+          {pad.format(z=-pz)}
+        </body>"""
         fingers += f"""
       <body name="{arm}_finger_{side}" pos="0 0 0" gravcomp="1">
         <joint name="{arm}_f{side}" type="slide" axis="0 {sign} 0" range="0 {half_gap}"
                damping="{gripper.finger_kv}" armature="0.01"/>
-        <geom name="{arm}_pad_{side}" type="box" size="{px} {py} {pz}" pos="0 {sign * py} {pz}"
-              mass="0.02" rgba="0.12 0.12 0.12 1" friction="{gripper.pad_friction} 0.005 0.0001"
-              condim="4"/>
+        {pad}
         <geom name="{arm}_link_{side}" type="box" size="0.005 0.002 0.013"
               pos="0 {sign * (py + 0.001)} {2 * pz + 0.013}" contype="0" conaffinity="0"
               mass="0.005" rgba="0.3 0.3 0.3 1"/>
@@ -78,6 +88,10 @@ def _arm_xml(arm: str, config: SimConfig) -> tuple[str, str, str, str]:
     exclude = "".join(
         f'\n    <exclude body1="{arm}_hand" body2="{arm}_finger_{side}"/>' for side in ("l", "r")
     )
+    if gripper.pad_compliance is not None:
+        exclude += "".join(
+            f'\n    <exclude body1="{arm}_hand" body2="{arm}_padhinge_{side}"/>' for side in "lr"
+        )
     return body, actuators, equality, exclude
 
 
