@@ -16,6 +16,8 @@ from parts_cli.tasks import get_task_spec
 
 CONTRACTS = Path(__file__).resolve().parents[1] / "contracts"
 EXAMPLES = sorted(CONTRACTS.glob("*.yaml"))
+# contract variants kept beside the defaults (the paper's, the open entry): they validate too
+VARIANTS = sorted((CONTRACTS.parent / "examples" / "contracts").glob("*.yaml"))
 
 
 def write(tmp_path: Path, data: dict, name: str = "c.yaml") -> Path:
@@ -40,9 +42,13 @@ def test_there_are_examples_and_each_starts_with_the_schema_comment() -> None:
     for path in EXAMPLES:
         first = path.read_text().splitlines()[0]
         assert first == "# yaml-language-server: $schema=../schema/contract.schema.json"
+    assert {path.name for path in VARIANTS} >= {"lego_grasp_paper.yaml"}
+    for path in VARIANTS:
+        first = path.read_text().splitlines()[0]
+        assert first == "# yaml-language-server: $schema=../../schema/contract.schema.json"
 
 
-@pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.name)
+@pytest.mark.parametrize("path", EXAMPLES + VARIANTS, ids=lambda p: p.name)
 def test_every_example_contract_validates(path: Path) -> None:
     contract = load_contract(path)
     assert isinstance(contract, Contract)
