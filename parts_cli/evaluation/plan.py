@@ -80,7 +80,7 @@ def plan_evaluation(
             parts_runs[0].base_policy,
         )
     else:
-        policy = None if targets[0].base_policy == "shipped" else targets[0].base_policy
+        policy = _policy_option(targets[0])
         session = open_session(task_contract_paths(tasks[0]), "sim", policy, 0)
         base = base_target(session, base_policy=policy)
     fixed = _constant(base, constants)
@@ -94,6 +94,10 @@ def _constant(base: EvalTarget, constants: Sequence[str]) -> list[EvalTarget]:
     from parts_cli.evaluation.targets import constant_target
     from parts_cli.rollout.dry_run import constant_residuals
 
-    policy = None if base.base_policy == "shipped" else base.base_policy
     residual = constant_residuals(base.session, list(constants))
-    return [constant_target(base.session, residual, policy)]
+    return [constant_target(base.session, residual, _policy_option(base))]
+
+
+def _policy_option(target: EvalTarget) -> str | None:
+    """The --base-policy a target ran with (None: the shipped one)."""
+    return None if target.base_policy == "shipped" else target.base_policy

@@ -154,19 +154,13 @@ def constant_target(
 
     values = [(c, coord, float(v)) for c, per in residual.items() for coord, v in per.items()]
     spec = ", ".join(f"{contract} {coord} {value:+g}" for contract, coord, value in values)
-    opened = session.opened_with
-    recipe = (
-        TargetRecipe(session=opened, base_policy=base_policy, constants=tuple(values))
-        if opened is not None and opened.backend == "sim"
-        else None
-    )
     return EvalTarget(
         "constant",
         session,
         constant_actors(session, residual),
         notes=[f"a fixed residual, no learning: {spec}"],
         base_policy=base_policy or "shipped",
-        recipe=recipe,
+        recipe=_session_recipe(session, base_policy, tuple(values)),
     )
 
 
@@ -174,12 +168,17 @@ def base_target(
     session: Session, notes: list[str] | None = None, base_policy: str | None = None
 ) -> EvalTarget:
     notes = notes or ["contracts run passively: zero residual"]
-    opened = session.opened_with
-    recipe = (
-        TargetRecipe(session=opened, base_policy=base_policy)
-        if opened is not None and opened.backend == "sim"
-        else None
-    )
+    recipe = _session_recipe(session, base_policy)
     return EvalTarget(
         "base", session, None, notes=notes, base_policy=base_policy or "shipped", recipe=recipe
     )
+
+
+def _session_recipe(
+    session: Session, base_policy: str | None, constants: tuple[tuple[str, str, float], ...] = ()
+) -> TargetRecipe | None:
+    """How a worker reopens this sim session (None for other backends: serial only)."""
+    opened = session.opened_with
+    if opened is None or opened.backend != "sim":
+        return None
+    return TargetRecipe(session=opened, base_policy=base_policy, constants=constants)

@@ -46,16 +46,15 @@ def _arm_xml(arm: str, config: SimConfig) -> tuple[str, str, str, str]:
     px, py, pz = PAD_HALF
     fingers = ""
     for side, sign in (("l", 1.0), ("r", -1.0)):
+        hinged = gripper.pad_compliance is not None
         pad = f"""<geom name="{arm}_pad_{side}" type="box" size="{px} {py} {pz}"
-              pos="0 {sign * py} {{z}}" mass="0.02" rgba="0.12 0.12 0.12 1"
+              pos="0 {sign * py} {-pz if hinged else pz}" mass="0.02" rgba="0.12 0.12 0.12 1"
               friction="{gripper.pad_friction} 0.005 0.0001" condim="4"/>"""
-        if gripper.pad_compliance is None:
-            pad = pad.format(z=pz)
-        else:  # the pad hangs from a sprung hinge at its top edge and tilts under a squeeze
+        if hinged:  # the pad hangs from a sprung hinge at its top edge and tilts under a squeeze
             pad = f"""<body name="{arm}_padhinge_{side}" pos="0 0 {2 * pz}" gravcomp="1">
           <joint name="{arm}_ph{side}" type="hinge" axis="1 0 0" range="-0.5 0.5"
                  stiffness="{gripper.pad_compliance}" damping="0.002" armature="0.0001"/>
-          {pad.format(z=-pz)}
+          {pad}
         </body>"""
         fingers += f"""
       <body name="{arm}_finger_{side}" pos="0 0 0" gravcomp="1">
