@@ -19,6 +19,7 @@ import argparse
 import os
 import sys
 from pathlib import Path
+from typing import cast
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -27,6 +28,7 @@ from torch import nn  # noqa: E402
 
 from parts_cli.errors import InputError  # noqa: E402
 from parts_cli.evaluation.stats import wilson_interval  # noqa: E402
+from parts_cli.policy.residual import ResidualActor  # noqa: E402
 from parts_cli.rollout.composition import action_layout  # noqa: E402
 from parts_cli.rollout.local_eval import HELD_OUT_SEED_BASE, evaluate_local  # noqa: E402
 from parts_cli.rollout.session import open_session  # noqa: E402
@@ -79,7 +81,9 @@ def main(argv: list[str] | None = None) -> int:
         below=args.below,
         u=args.value / bound,
     )
-    result = evaluate_local(session, {contract.name: actor}, args.attempts)[contract.name]
+    # the runtime only calls the actor: any module with its signature stands in for one
+    actors = {contract.name: cast(ResidualActor, actor)}
+    result = evaluate_local(session, actors, args.attempts)[contract.name]
     low, high = wilson_interval(result.successes, result.attempts)
     print(
         f"{contract.name}: {args.coordinate} {args.value:+g} once the base's command is below "
