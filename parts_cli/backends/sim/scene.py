@@ -44,9 +44,9 @@ def _arm_xml(arm: str, config: SimConfig) -> tuple[str, str, str, str]:
     hx, hy, hz = ARM_HOME.get(arm, (0.0, -0.06, 0.14))
     half_gap = gripper.max_gap / 2
     px, py, pz = PAD_HALF
+    hinged = gripper.pad_compliance is not None
     fingers = ""
     for side, sign in (("l", 1.0), ("r", -1.0)):
-        hinged = gripper.pad_compliance is not None
         pad = f"""<geom name="{arm}_pad_{side}" type="box" size="{px} {py} {pz}"
               pos="0 {sign * py} {-pz if hinged else pz}" mass="0.02" rgba="0.12 0.12 0.12 1"
               friction="{gripper.pad_friction} 0.005 0.0001" condim="4"/>"""
@@ -87,7 +87,7 @@ def _arm_xml(arm: str, config: SimConfig) -> tuple[str, str, str, str]:
     exclude = "".join(
         f'\n    <exclude body1="{arm}_hand" body2="{arm}_finger_{side}"/>' for side in ("l", "r")
     )
-    if gripper.pad_compliance is not None:
+    if hinged:
         exclude += "".join(
             f'\n    <exclude body1="{arm}_hand" body2="{arm}_padhinge_{side}"/>' for side in "lr"
         )
