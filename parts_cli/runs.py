@@ -63,6 +63,23 @@ def write_atomic(path: Path, data: bytes | str) -> None:
         raise
 
 
+def check_output(path: Path, flag: str, *, folder: bool = False) -> Path:
+    """Refuse an output path that cannot be written before any work starts (exit 2): a file
+    where a folder is wanted or the other way round, or a place that cannot be created."""
+    if folder and path.exists() and not path.is_dir():
+        raise InputError(f"{flag}: {path} is a file, not a folder")
+    if not folder and path.is_dir():
+        raise InputError(f"{flag}: {path} is a folder; give a file name")
+    existing = path if folder and path.exists() else path.parent
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise InputError(f"{flag}: {existing} is a file, so {path} cannot be created")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise InputError(f"{flag}: {existing} is not writable, so {path} cannot be written")
+    return path
+
+
 def save_figure(figure: Any, path: Path, dpi: int = 110) -> Path:
     """Save a matplotlib figure as PNG atomically and close it."""
     import matplotlib.pyplot as plt

@@ -13,6 +13,7 @@ from rich.table import Table
 from parts_cli.backends.protocol import Backend, TaskReport
 from parts_cli.cli.common import console, handle_errors
 from parts_cli.errors import InputError, Problem
+from parts_cli.runs import check_output, write_json
 
 DEFAULT_OUT = Path("runs/base_policy")
 
@@ -55,6 +56,8 @@ def demos_command(
 ) -> None:
     """Record scripted lego_sort demonstrations in the sim (one .npz per episode + meta.json)."""
     from parts_cli.demos import demos
+
+    check_output(out, "--out", folder=True)
 
     def report(summary: dict[str, Any]) -> None:
         console.print(
@@ -121,6 +124,7 @@ def train_command(
             for e in error.errors()
         ]
         raise InputError("invalid training options", problems) from None
+    check_output(out, "--out", folder=True)
     demo_set = load_demos(demos)
     console.print(f"{len(demo_set.episodes)} episodes, {demo_set.steps} steps from {demos}")
     columns = (
@@ -210,7 +214,6 @@ def eval_command(
     ] = None,
 ) -> None:
     """Full-task episodes of the base policy alone in the sim, measured from ground truth."""
-    import json
 
     from parts_cli.backends.sim import SimBackend, SimConfig
     from parts_cli.backends.sim.seeds import check_seeds
@@ -221,6 +224,8 @@ def eval_command(
     if brick_size not in ("demo", "test"):
         raise InputError(f"--brick-size: {brick_size!r} is not `demo` or `test`")
     seed_list = check_seeds(_parse_seeds(seeds), "evaluation")
+    if json_path is not None:
+        check_output(json_path, "--json")
     policy = load_base_policy(checkpoint, get_task_spec("lego_sort"))
     config = SimConfig.model_validate({"brick_size": brick_size, "evidence": False})
 
@@ -243,7 +248,7 @@ def eval_command(
     table.add_row("inference", f"{summary.to_json()['infer_ms_median']:.2f} ms/chunk (median)")
     console.print(table)
     if json_path is not None:
-        json_path.write_text(json.dumps(summary.to_json(), indent=2) + "\n")
+        write_json(json_path, summary.to_json())
 
 
 def register(app: typer.Typer) -> None:

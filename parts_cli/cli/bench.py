@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import typer
@@ -10,6 +9,7 @@ from rich.table import Table
 
 from parts_cli.cli.common import console, handle_errors
 from parts_cli.errors import InputError
+from parts_cli.runs import check_output, write_json
 
 bench_app = typer.Typer(
     help="Benchmarks: the sim and runtime speed, the scripted task, the whole PARTS comparison.",
@@ -33,6 +33,8 @@ def bench_sim(
         raise InputError(f"--steps: {steps} is too few (at least 30)")
     if repeats < 1:
         raise InputError(f"--repeats: {repeats} must be >= 1")
+    if json_path is not None:
+        check_output(json_path, "--json")
     result = measure_sim(steps=steps, repeats=repeats)
     table = Table(title=f"bench sim: lego_sort, {steps} steps, best of {repeats}")
     table.add_column("measure")
@@ -54,10 +56,7 @@ def bench_sim(
         table.add_row(name, value)
     console.print(table)
     if json_path is not None:
-        json_path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = json_path.with_suffix(json_path.suffix + ".tmp")
-        tmp.write_text(json.dumps(result.to_json(), indent=2))
-        tmp.replace(json_path)
+        write_json(json_path, result.to_json())
 
 
 @bench_app.command("scripted")

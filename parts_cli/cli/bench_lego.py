@@ -57,7 +57,7 @@ def lego_command(
     from parts_cli.evaluation.episodes import parse_seeds
     from parts_cli.evaluation.parallel import default_workers
     from parts_cli.learner.curation import check_rho
-    from parts_cli.runs import parse_duration
+    from parts_cli.runs import check_output, parse_duration
 
     check_rho(rho)
     chosen = [name.strip() for name in methods.split(",") if name.strip()]
@@ -72,6 +72,7 @@ def lego_command(
         workers=workers or default_workers(),
     )  # fmt: skip
     folder = out or Path("runs") / f"bench-lego-{dt.datetime.now():%Y%m%d-%H%M%S}"
+    check_output(folder, "--out", folder=True)
     if folder.exists() and any(folder.iterdir()):
         raise InputError(f"--out: {folder} exists and is not empty (nothing overwritten)")
     with console.status("bench") as status:

@@ -11,7 +11,7 @@ from typing import Any, TypeVar
 import typer
 from rich.console import Console
 
-from parts_cli.errors import PartsError
+from parts_cli.errors import PartsError, PartsRuntimeError
 
 console = Console()
 err_console = Console(stderr=True, soft_wrap=True)
@@ -34,6 +34,13 @@ def render_error(error: PartsError, *, as_json: bool = False) -> None:
         err_console.print(f"  {problem.render()}", highlight=False, markup=False)
 
 
+def _describe_os_error(error: OSError) -> str:
+    """'No space left on device: runs/x/state.json', without the errno noise."""
+    what = error.strerror or str(error)
+    names = [str(name) for name in (error.filename, error.filename2) if name is not None]
+    return f"{what}: {' -> '.join(names)}" if names else what
+
+
 def handle_errors(func: F) -> F:
     """Turn `PartsError` into a clean message and its exit code (2 bad input, 1 runtime)."""
 
@@ -44,6 +51,12 @@ def handle_errors(func: F) -> F:
         except PartsError as error:
             render_error(error, as_json=bool(kwargs.get("json_output")))
             raise typer.Exit(error.exit_code) from None
+        except OSError as error:  # a full disk, a vanished folder: a runtime failure, exit 1
+            render_error(
+                PartsRuntimeError(_describe_os_error(error)),
+                as_json=bool(kwargs.get("json_output")),
+            )
+            raise typer.Exit(1) from None
         except KeyboardInterrupt:
             err_console.print("[yellow]interrupted[/]")
             raise typer.Exit(130) from None

@@ -21,6 +21,7 @@ from parts_cli.contract.reference import (
     write_atomically,
 )
 from parts_cli.errors import PartsRuntimeError
+from parts_cli.runs import check_output
 
 contract_app = typer.Typer(
     help="Check contracts; generate their schema and reference.", no_args_is_help=True
@@ -118,6 +119,7 @@ def _write_or_check(path: Path, text: str, check: bool, what: str) -> None:
             raise PartsRuntimeError(f"{path} is out of date; run `parts contract {what}`")
         console.print(f"[green]{path} is up to date[/]")
         return
+    check_output(path, "--out")
     write_atomically(path, text)
     console.print(f"[green]wrote[/] {path}")
 

@@ -114,7 +114,12 @@ def eval_command(
     from parts_cli.evaluation.evaluate import evaluate_targets
     from parts_cli.evaluation.parallel import default_workers
     from parts_cli.evaluation.plan import plan_evaluation
+    from parts_cli.runs import check_output
 
+    if json_path is not None:
+        check_output(json_path, "--json")
+    if out is not None:
+        check_output(out, "--out", folder=True)
     if local:
         full_task_only = {"--base-only": base_only, "--video": video, "--seeds": seeds is not None}
         full_task_only.update({"--out": out is not None, "--task": task is not None})

@@ -10,6 +10,7 @@ import typer
 from parts_cli.cli.common import console, err_console, handle_errors
 from parts_cli.programs.agent import AGENT_ENV, agent_command
 from parts_cli.programs.scaffold import ScaffoldResult, scaffold
+from parts_cli.runs import check_output
 
 
 def register(app: typer.Typer) -> None:
@@ -45,6 +46,8 @@ def scaffold_command(
     ] = None,
 ) -> None:
     """Write selector.py, verifier.py and reset.py for CONTRACT, with a manifest of their hashes."""
+    if out is not None:
+        check_output(out, "--out", folder=True)
     command = agent_command(agent)
     result = scaffold(
         contract,

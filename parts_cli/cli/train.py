@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import signal
 from pathlib import Path
 from types import FrameType
@@ -14,7 +13,7 @@ from rich.table import Table
 
 from parts_cli.cli.common import console, handle_errors
 from parts_cli.errors import InputError
-from parts_cli.runs import parse_duration, write_json
+from parts_cli.runs import check_output, parse_duration, write_json
 
 if TYPE_CHECKING:  # torch loads only when a command runs, not for `parts --help`
     from parts_cli.learner.online import OnlineTrainer, TrainStatus
@@ -263,6 +262,7 @@ def register(app: typer.Typer) -> None:
         from parts_cli.learner.train import start_run
 
         budget_s = parse_duration(budget) if budget is not None else None
+        check_output(runs_dir, "--runs-dir", folder=True)
         if resume:
             if contract or baseline:
                 raise InputError(
@@ -349,6 +349,8 @@ def register(app: typer.Typer) -> None:
 
         if not contract:
             raise InputError("--contract: give at least one contract file")
+        if json_path is not None:
+            check_output(json_path, "--json")
         session = open_session(contract, backend, base_policy)
         constants = constant_residuals(session, constant or [])
         report = dry_run(
@@ -360,4 +362,4 @@ def register(app: typer.Typer) -> None:
         )
         render_dry_run(report)
         if json_path is not None:
-            json_path.write_text(json.dumps(report.to_json(), indent=2, default=str) + "\n")
+            write_json(json_path, report.to_json())

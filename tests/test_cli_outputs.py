@@ -1,0 +1,95 @@
+"""Output paths are checked before any work (exit 2, nothing written), and a failing file system
+is a one-line runtime error (exit 1), never a traceback."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+import typer
+from typer.testing import CliRunner
+
+from parts_cli.cli.app import app
+from parts_cli.cli.common import handle_errors
+from parts_cli.errors import InputError
+from parts_cli.runs import check_output
+
+runner = CliRunner()
+CONTRACT = "contracts/lego_grasp.yaml"
+
+
+def _outputs(tmp_path: Path) -> tuple[Path, Path]:
+    folder = tmp_path / "a-folder"
+    folder.mkdir()
+    plain = tmp_path / "a-file"
+    plain.write_text("kept\n")
+    return folder, plain
+
+
+@pytest.mark.parametrize(
+    ("args", "fragment"),
+    [
+        (["contract", "schema", "--out", "{folder}"], "--out: {folder} is a folder"),
+        (["contract", "docs", "--out", "{file}/x.md"], "--out: {file} is a file, so"),
+        (["base", "eval", "--seeds", "1000", "--json", "{folder}"], "--json: {folder} is a folder"),
+        (["bench", "sim", "--json", "{file}/x.json"], "--json: {file} is a file, so"),
+        (
+            ["eval", "--base-only", "--task", "lego_sort", "--episodes", "1", "--json", "{folder}"],
+            "--json: {folder} is a folder",
+        ),
+        (
+            ["eval", "--base-only", "--task", "lego_sort", "--episodes", "1", "--out", "{file}"],
+            "--out: {file} is a file, not a folder",
+        ),
+        (["eval", "--local", "--json", "{folder}"], "--json: {folder} is a folder"),
+        (["train", "--contract", CONTRACT, "--runs-dir", "{file}"], "--runs-dir: {file} is a file"),
+        (["dry-run", "--contract", CONTRACT, "--json", "{folder}"], "--json: {folder} is a folder"),
+        (["scaffold", CONTRACT, "--out", "{file}"], "--out: {file} is a file, not a folder"),
+        (["base", "demos", "--out", "{file}/demos"], "--out: {file} is a file, so"),
+        (["base", "train", "--demos", "missing", "--out", "{file}"], "--out: {file} is a file"),
+    ],
+)
+def test_an_unwritable_output_exits_2_before_any_work(
+    tmp_path: Path, args: list[str], fragment: str
+) -> None:
+    folder, plain = _outputs(tmp_path)
+    fill = {"folder": str(folder), "file": str(plain)}
+    result = runner.invoke(app, [arg.format(**fill) for arg in args])
+    assert result.exit_code == 2, result.output
+    assert fragment.format(**fill) in " ".join(result.output.split())
+    assert "Traceback" not in result.output
+    # nothing was written: the folder is still empty and the file untouched
+    assert list(folder.iterdir()) == []
+    assert plain.read_text() == "kept\n"
+
+
+def test_check_output_accepts_new_paths_and_refuses_read_only_folders(tmp_path: Path) -> None:
+    assert check_output(tmp_path / "new" / "deeper" / "x.json", "--json").name == "x.json"
+    assert check_output(tmp_path / "new-folder", "--out", folder=True).name == "new-folder"
+    assert check_output(tmp_path, "--out", folder=True) == tmp_path
+    if os.geteuid() == 0:
+        return  # root writes anywhere; the permission check cannot be seen
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    try:
+        with pytest.raises(InputError, match="is not writable"):
+            check_output(locked / "x.json", "--json")
+    finally:
+        locked.chmod(0o700)
+
+
+def test_a_file_system_failure_is_one_line_and_exit_1(tmp_path: Path) -> None:
+    probe = typer.Typer()
+
+    @probe.command()
+    @handle_errors
+    def write() -> None:
+        raise OSError(28, "No space left on device", str(tmp_path / "state.json"))
+
+    result = runner.invoke(probe, [])
+    assert result.exit_code == 1
+    assert "Traceback" not in result.output
+    message = " ".join(result.output.split())
+    assert f"error: No space left on device: {tmp_path / 'state.json'}" in message
