@@ -14,6 +14,7 @@ from parts_cli.evaluation.episodes import EvalTarget, parse_seeds, run_target
 from parts_cli.evaluation.evaluate import evaluate_targets
 from parts_cli.evaluation.summary import EpisodeOutcome, PolicySummary
 from parts_cli.evaluation.targets import run_target as target_of_run
+from parts_cli.evaluation.targets import task_contract_paths
 from parts_cli.policy.residual import ResidualActor
 
 SEEDS = [1000, 1001, 1002, 1003, 1004, 1005]
@@ -178,6 +179,14 @@ def test_seed_parsing() -> None:
     for bad in ("5-9", "abc", "1003-1000", "1000,1000", "2000"):
         with pytest.raises(InputError):
             parse_seeds(bad, 20, "lego_sort")
+
+
+def test_base_only_names_an_unknown_task_before_looking_for_its_contracts(tmp_path: Path) -> None:
+    with pytest.raises(InputError, match="unknown task 'lego_srt' \\(did you mean lego_sort"):
+        task_contract_paths("lego_srt")
+    with pytest.raises(InputError, match="no contract of task 'lego_sort'"):
+        task_contract_paths("lego_sort", tmp_path)
+    assert [path.name for path in task_contract_paths("lego_sort")] == ["lego_grasp.yaml"]
 
 
 def test_video_writer_writes_a_readable_mp4(tmp_path: Path) -> None:

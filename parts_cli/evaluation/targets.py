@@ -123,6 +123,9 @@ def task_contract_paths(task: str, folder: Path = Path("contracts")) -> list[Pat
     """The task's contracts: every `contracts/*.yaml` whose `task` is `task`."""
     import yaml
 
+    from parts_cli.tasks import get_task_spec
+
+    get_task_spec(task)  # an unknown task is named as such, not as a task without contracts
     paths = []
     for path in sorted(folder.glob("*.yaml")):
         try:
