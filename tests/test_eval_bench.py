@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -78,3 +79,89 @@ def test_bench_lego_cli_refuses_bad_input(tmp_path: Path) -> None:
         result = runner.invoke(app, ["bench", "lego", *args])
         assert result.exit_code == 2, (args, result.output)
     assert (taken / "bench.json").read_text() == "{}"
+
+
+class Killed(Exception):
+    """Stands in for the bench process dying at one of its stages."""
+
+
+def _kill_at(fragment: str, stages: list[str]) -> Callable[[str], None]:
+    def stage(text: str) -> None:
+        stages.append(text)
+        if fragment in text:
+            raise Killed(text)
+
+    return stage
+
+
+def _attempts(run_dir: Path) -> int:
+    return len(list((run_dir / "replay").rglob("attempt_*.npz")))
+
+
+@pytest.mark.slow
+def test_a_bench_killed_between_its_steps_resumes_to_the_same_figures(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    torch.set_num_threads(1)
+    monkeypatch.setitem(TASKS, "toy_grasp", lambda: SPEC)
+    monkeypatch.setattr(
+        baselines, "BASELINE_LEARNER", {"updates_per_attempt": 4, "warmup_attempts": 1}
+    )
+    contract = write_contract(tmp_path)
+    config = BenchConfig(
+        contract=str(contract), train_seeds=1, budget_s=20.0, eval_seeds=[1000, 1001, 1002],
+        retrain_updates=20, candidates=2,
+    )  # fmt: skip
+    straight = run_bench(tmp_path / "straight", config, lambda text: None, progress_session)
+
+    folder = tmp_path / "killed"
+    stages: list[str] = []
+    # killed after PARTS' first online phase and its fork, before the retraining
+    with pytest.raises(Killed):
+        run_bench(folder, config, _kill_at("parts, retraining", stages), progress_session)
+    first_phase = _attempts(folder / "parts_s0")
+    assert first_phase > 0 and _attempts(folder / "parts_no_retrain_s0") == first_phase
+    # killed again after PARTS, its ablation and the first baseline, before the masked one
+    with pytest.raises(Killed):
+        run_bench(folder, config, _kill_at("full_task_rl_masked", stages), progress_session)
+    trained = {name: _attempts(folder / f"{name}_s0") for name in POLICIES[1:4]}
+    # a half-made setup of the masked baseline (no baseline.json yet) is started again
+    (folder / "full_task_rl_masked_s0").mkdir()
+    (folder / "full_task_rl_masked_s0" / "config.json").write_text("{}")
+    result = run_bench(folder, config, stages.append, progress_session)
+
+    for name in POLICIES:
+        assert result["policies"][name]["per_seed"] == straight["policies"][name]["per_seed"], name
+    for name, attempts in trained.items():
+        assert _attempts(folder / f"{name}_s0") == attempts, name  # kept, none lost or added
+        assert _attempts(tmp_path / "straight" / f"{name}_s0") == attempts, name
+    history = json.loads((folder / "parts_s0" / "history.json").read_text())
+    assert [phase["kind"] for phase in history] == ["online", "retrain", "online"]
+    ablation = json.loads((folder / "parts_no_retrain_s0" / "history.json").read_text())
+    assert [phase["kind"] for phase in ablation] == ["online", "online"]
+    assert not list(folder.glob(".fork-*"))
+
+
+def test_bench_lego_resume_takes_the_recorded_settings(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from parts_cli.cli.app import app
+
+    runner = CliRunner()
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    for args, fragment in (
+        (["--resume"], "--resume: name the bench folder"),
+        (["--resume", "--out", str(empty)], "holds no bench to resume"),
+        (
+            ["--resume", "--out", str(empty), "--budget", "5m", "--rho", "0.5"],
+            "drop --budget, --rho",
+        ),
+    ):
+        result = runner.invoke(app, ["bench", "lego", *args])
+        assert result.exit_code == 2, (args, result.output)
+        assert fragment in " ".join(result.output.split()), (args, result.output)
+    (empty / "bench_config.json").write_text('{"budget_s": -1}')
+    result = runner.invoke(app, ["bench", "lego", "--resume", "--out", str(empty)])
+    assert result.exit_code == 2 and "not a bench configuration" in result.output
+    assert list(empty.iterdir()) == [empty / "bench_config.json"]

@@ -11,9 +11,22 @@ from rich.table import Table
 
 from parts_cli.cli.common import console, handle_errors
 
+# The options a bench records in bench_config.json: `--resume` takes them from there.
+RECORDED = (
+    "train_seeds",
+    "budget",
+    "episodes",
+    "seeds",
+    "rho",
+    "contract",
+    "methods",
+    "base_policy",
+)
+
 
 @handle_errors
 def lego_command(
+    ctx: typer.Context,
     train_seeds: Annotated[
         int,
         typer.Option("--train-seeds", min=1, help="Training seeds (every method once per seed)."),
@@ -50,31 +63,54 @@ def lego_command(
             "--workers", min=1, help="Evaluation processes (same results). Default: one per core."
         ),
     ] = None,
+    resume: Annotated[
+        bool,
+        typer.Option(
+            "--resume",
+            help="Continue the stopped or killed bench in --out with its recorded settings: "
+            "finished runs are kept, the one it was in continues (only --workers may change).",
+        ),
+    ] = False,
 ) -> None:
     """The paper's comparison on lego_sort at a matched rollout budget; table, figure, bench.json."""
     from parts_cli.errors import InputError
-    from parts_cli.evaluation.bench import POLICIES, BenchConfig, run_bench
+    from parts_cli.evaluation.bench import POLICIES, BenchConfig, recorded_config, run_bench
     from parts_cli.evaluation.episodes import parse_seeds
     from parts_cli.evaluation.parallel import default_workers
     from parts_cli.learner.curation import check_rho
     from parts_cli.runs import check_output, parse_duration
 
-    check_rho(rho)
-    chosen = [name.strip() for name in methods.split(",") if name.strip()]
-    unknown = [name for name in chosen if name not in POLICIES[1:]]
-    if unknown or not chosen:
-        raise InputError(f"--methods: unknown {unknown} (known: {', '.join(POLICIES[1:])})")
-    if not contract.is_file():
-        raise InputError(f"--contract: {contract} does not exist")
-    config = BenchConfig(
-        contract=str(contract), train_seeds=train_seeds, budget_s=parse_duration(budget),
-        eval_seeds=parse_seeds(seeds, episodes, "lego_sort"), rho=rho, methods=chosen, base_policy=base_policy,
-        workers=workers or default_workers(),
-    )  # fmt: skip
-    folder = out or Path("runs") / f"bench-lego-{dt.datetime.now():%Y%m%d-%H%M%S}"
-    check_output(folder, "--out", folder=True)
-    if folder.exists() and any(folder.iterdir()):
-        raise InputError(f"--out: {folder} exists and is not empty (nothing overwritten)")
+    if resume:
+        if out is None:
+            raise InputError("--resume: name the bench folder to continue with --out")
+        given = [name for name in RECORDED if _typed(ctx, name)]
+        if given:
+            flags = ", ".join("--" + name.replace("_", "-") for name in given)
+            raise InputError(
+                f"--resume continues with the settings the bench recorded; drop {flags}"
+            )
+        config = recorded_config(out, workers or default_workers())
+        folder = out
+    else:
+        check_rho(rho)
+        chosen = [name.strip() for name in methods.split(",") if name.strip()]
+        unknown = [name for name in chosen if name not in POLICIES[1:]]
+        if unknown or not chosen:
+            raise InputError(f"--methods: unknown {unknown} (known: {', '.join(POLICIES[1:])})")
+        if not contract.is_file():
+            raise InputError(f"--contract: {contract} does not exist")
+        config = BenchConfig(
+            contract=str(contract), train_seeds=train_seeds, budget_s=parse_duration(budget),
+            eval_seeds=parse_seeds(seeds, episodes, "lego_sort"), rho=rho, methods=chosen,
+            base_policy=base_policy, workers=workers or default_workers(),
+        )  # fmt: skip
+        folder = out or Path("runs") / f"bench-lego-{dt.datetime.now():%Y%m%d-%H%M%S}"
+        check_output(folder, "--out", folder=True)
+        if folder.exists() and any(folder.iterdir()):
+            raise InputError(
+                f"--out: {folder} exists and is not empty (nothing overwritten; "
+                f"continue a stopped bench with --resume --out {folder})"
+            )
     with console.status("bench") as status:
 
         def stage(text: str) -> None:
@@ -83,7 +119,7 @@ def lego_command(
 
         result = run_bench(folder, config, stage=stage)
     table = Table(
-        title=f"bench lego: {train_seeds} training seed(s), {len(config.eval_seeds)} episodes, mean +- spread"
+        title=f"bench lego: {config.train_seeds} training seed(s), {len(config.eval_seeds)} episodes, mean +- spread"
     )
     for column in ("policy", "progress", "full-task success", "grasp stage"):
         table.add_column(column)
@@ -99,6 +135,11 @@ def lego_command(
     console.print(
         f"wall-clock {result['wall_s'] / 60:.1f} min; {folder}/bench.md, bench.png, bench.json"
     )
+
+
+def _typed(ctx: typer.Context, name: str) -> bool:
+    """Whether the option `name` was given on the command line (not left at its default)."""
+    return getattr(ctx.get_parameter_source(name), "name", "") == "COMMANDLINE"
 
 
 def register_lego(bench_app: typer.Typer) -> None:

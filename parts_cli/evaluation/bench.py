@@ -19,15 +19,19 @@ import shutil
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from parts_cli.errors import InputError
 from parts_cli.evaluation.episodes import EvalTarget
 from parts_cli.evaluation.evaluate import evaluate_targets
 from parts_cli.evaluation.report import Evaluation
 from parts_cli.evaluation.stats import mean_and_spread
-from parts_cli.runs import save_figure, write_atomic, write_json
+
+if TYPE_CHECKING:
+    from parts_cli.learner.online import OnlineTrainer
+from parts_cli.runs import read_json, save_figure, write_atomic, write_json
 
 POLICIES = ("base", "parts", "parts_no_retrain", "full_task_rl", "full_task_rl_masked")
 
@@ -69,44 +73,106 @@ class BenchConfig(BaseModel):
     )
 
 
+CONFIG_FILE = "bench_config.json"
+
+
+def recorded_config(folder: Path, workers: int) -> BenchConfig:
+    """The settings a bench folder was started with (to resume it), with `workers` anew."""
+    path = folder / CONFIG_FILE
+    if not path.is_file():
+        raise InputError(f"--out: {folder} holds no bench to resume (no {CONFIG_FILE})")
+    try:
+        config = BenchConfig.model_validate(read_json(path))
+    except ValueError as error:  # unreadable JSON or a ValidationError
+        first = str(error).splitlines()[0]
+        raise InputError(f"{path}: not a bench configuration ({first})") from None
+    return config.model_copy(update={"workers": workers})
+
+
 Stage = Callable[[str], None]
 SessionFactory = Callable[..., Any]  # open_session's signature (tests pass a fake task's)
+
+
+def _set_up(folder: Path, marker: str = "config.json") -> bool:
+    """Whether `folder` holds a run set up completely. One killed while being set up (no `marker`
+    yet, so no attempt recorded in it) is removed, to be started again."""
+    if folder.exists() and not (folder / marker).is_file():
+        shutil.rmtree(folder)
+    return folder.exists()
+
+
+def _train_to(folder: Path, budget_s: float, resume: Callable[[], OnlineTrainer]) -> None:
+    """Continue the run in `folder` until `budget_s` is spent. A run already there is left as it
+    is (no empty phase added), so a resumed bench trains exactly what an uninterrupted one does."""
+    from parts_cli.learner.train import budget_spent
+
+    if budget_spent(folder) < budget_s - 1e-6:
+        resume().run()
+
+
+def _retrained(run_dir: Path) -> bool:
+    """Whether the run's retraining is over: a `retrain` phase in its history, or skipped."""
+    history = read_json(run_dir / "history.json") if (run_dir / "history.json").exists() else []
+    done = any(phase.get("kind") == "retrain" for phase in history)
+    return done or (run_dir / "retrain_skipped.json").exists()
+
+
+def _fork(source: Path, target: Path) -> None:
+    """Copy a run folder whole or not at all (a copy killed half-way is started again)."""
+    staging = target.with_name(f".fork-{target.name}")
+    shutil.rmtree(staging, ignore_errors=True)
+    shutil.copytree(source, staging, symlinks=True)
+    staging.rename(target)
 
 
 def train_parts(
     root: Path, config: BenchConfig, seed: int, stage: Stage, factory: SessionFactory
 ) -> tuple[Path, Path | None]:
-    """PARTS (half online, retrain, redeploy) and, forked at the retrain point, the no-retrain ablation."""
+    """PARTS (half online, retrain, redeploy) and, forked at the retrain point, the no-retrain
+    ablation. Each step that a killed bench finished is kept; the one it was in continues."""
     from parts_cli.learner.online import TrainConfig
     from parts_cli.learner.retrain import NoSuccessError, RetrainConfig, retrain, select_candidate
     from parts_cli.learner.train import resume_run, start_run
 
     half = config.budget_s / 2
-    train_config = TrainConfig(
-        contracts=[config.contract], seed=seed, budget_s=half, base_policy=config.base_policy
-    )
-    stage(f"seed {seed}: parts, online phase 1 ({half / 60:.1f} min of budget)")
-    start_run(train_config, root, f"parts_s{seed}", session_factory=factory).run()
     parts = root / f"parts_s{seed}"
-    ablation = None
-    if "parts_no_retrain" in config.methods:
-        ablation = root / f"parts_no_retrain_s{seed}"
-        shutil.copytree(parts, ablation, symlinks=True)
-    stage(f"seed {seed}: parts, retraining (rho {config.rho})")
-    settings = RetrainConfig(
-        rho=config.rho, updates=config.retrain_updates, candidates=config.candidates
-    )
-    try:
-        result = retrain(parts, settings)
-        select_candidate(result, result.best())
-    except NoSuccessError as error:  # recorded; PARTS then goes on online only
-        stage(f"seed {seed}: retraining skipped: {error.message}")
-        write_json(parts / "retrain_skipped.json", {"reason": error.message})
+    with_ablation = "parts_no_retrain" in config.methods
+    ablation = root / f"parts_no_retrain_s{seed}" if with_ablation else None
+    if not _retrained(parts):
+        stage(f"seed {seed}: parts, online phase 1 ({half / 60:.1f} min of budget)")
+        if _set_up(parts):
+            _train_to(parts, half, lambda: resume_run(root, parts.name, half, factory))
+        else:
+            train_config = TrainConfig(
+                contracts=[config.contract],
+                seed=seed,
+                budget_s=half,
+                base_policy=config.base_policy,
+            )
+            start_run(train_config, root, parts.name, session_factory=factory).run()
+        if ablation is not None and not ablation.exists():
+            _fork(parts, ablation)
+        stage(f"seed {seed}: parts, retraining (rho {config.rho})")
+        settings = RetrainConfig(
+            rho=config.rho, updates=config.retrain_updates, candidates=config.candidates
+        )
+        try:
+            result = retrain(parts, settings)
+            select_candidate(result, result.best())
+        except NoSuccessError as error:  # recorded; PARTS then goes on online only
+            stage(f"seed {seed}: retraining skipped: {error.message}")
+            write_json(parts / "retrain_skipped.json", {"reason": error.message})
     stage(f"seed {seed}: parts, online phase 2 (redeployed)")
-    resume_run(root, parts.name, config.budget_s, session_factory=factory).run()
+    _train_to(
+        parts, config.budget_s, lambda: resume_run(root, parts.name, config.budget_s, factory)
+    )
     if ablation is not None:
         stage(f"seed {seed}: parts_no_retrain, online to the full budget")
-        resume_run(root, ablation.name, config.budget_s, session_factory=factory).run()
+        _train_to(
+            ablation,
+            config.budget_s,
+            lambda: resume_run(root, ablation.name, config.budget_s, factory),
+        )
     return parts, ablation
 
 
@@ -124,11 +190,24 @@ def baseline_factory(factory: SessionFactory) -> SessionFactory:
 def train_baseline(
     root: Path, config: BenchConfig, seed: int, kind: str, stage: Stage, factory: SessionFactory
 ) -> Path:
-    from parts_cli.baselines import BASELINES, start_baseline_run
+    from parts_cli.baselines import (
+        BASELINE_FILE,
+        BASELINES,
+        resume_baseline_run,
+        start_baseline_run,
+    )
     from parts_cli.learner.online import TrainConfig
 
-    name = f"{BASELINES[kind]}_s{seed}"
+    folder = root / f"{BASELINES[kind]}_s{seed}"
     stage(f"seed {seed}: {BASELINES[kind]} ({config.budget_s / 60:.1f} min of full-task episodes)")
+    sessions = baseline_factory(factory)
+    if _set_up(folder, BASELINE_FILE):
+        _train_to(
+            folder,
+            config.budget_s,
+            lambda: resume_baseline_run(root, folder.name, config.budget_s, sessions),
+        )
+        return folder
     train_config = TrainConfig(
         contracts=[config.contract],
         seed=seed,
@@ -136,8 +215,8 @@ def train_baseline(
         base_policy=config.base_policy,
     )
     contract = Path(config.contract)
-    start_baseline_run(kind, contract, train_config, root, name, baseline_factory(factory)).run()
-    return root / name
+    start_baseline_run(kind, contract, train_config, root, folder.name, sessions).run()
+    return folder
 
 
 # One training job per entry: PARTS (with its forked no-retrain ablation) or a full-task baseline.
@@ -224,7 +303,7 @@ def run_bench(
     factory = factory or open_session
     started = time.perf_counter()
     folder.mkdir(parents=True, exist_ok=True)
-    write_json(folder / "bench_config.json", config.model_dump())
+    write_json(folder / CONFIG_FILE, config.model_dump())
     per_seed: dict[int, Evaluation] = {}
     timings: dict[str, float] = {}
     base_summary = None

@@ -10,7 +10,7 @@ new run:  runs/NAME/ with config.json, contracts/ (YAML + resolved JSON), progra
 from __future__ import annotations
 
 import shutil
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from pathlib import Path
 
 from parts_cli.errors import InputError, Problem
@@ -72,7 +72,7 @@ def resume_run(
     names = [str(name) for name in read_json(run_dir / "contracts" / "order.json")]
     contract_files = [run_dir / "contracts" / f"{name}.yaml" for name in names]
     ledger = BudgetLedger.load(run_dir / "state.json")
-    ledger.spent_s = max(ledger.spent_s, _spent_in_replay(run_dir, names))
+    ledger.spent_s = budget_spent(run_dir)
     if budget_s is not None:
         if budget_s < ledger.spent_s:
             problem = Problem(
@@ -97,9 +97,11 @@ def resume_run(
     return OnlineTrainer(run_dir, config, session, ledger)
 
 
-def _spent_in_replay(run_dir: Path, names: Sequence[str]) -> float:
-    """The budget recorded with the last attempt (the ledger may lag it after a kill -9)."""
-    spent = 0.0
+def budget_spent(run_dir: Path) -> float:
+    """The rollout budget a run has spent: its ledger's figure, or the one recorded with its last
+    attempt where a kill -9 left the ledger behind."""
+    names = [str(name) for name in read_json(run_dir / "contracts" / "order.json")]
+    spent = BudgetLedger.load(run_dir / "state.json").spent_s
     for name in names:
         for record in ReplayStore(run_dir / "replay" / name).load():
             spent = max(spent, float(record.meta.get("budget_spent_s", 0.0)))
