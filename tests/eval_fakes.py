@@ -15,7 +15,7 @@ import torch
 import yaml
 from rollout_fakes import CONTRACT, FakeBackend, fake_session
 
-from parts_cli.backends.protocol import TaskReport
+from parts_cli.backends.protocol import Observation, TaskReport
 from parts_cli.contract.models import Contract
 from parts_cli.learner.online import TrainConfig
 from parts_cli.learner.train import start_run
@@ -24,12 +24,16 @@ from parts_cli.rollout.session import Session
 
 
 class ProgressBackend(FakeBackend):
+    def reset(self, seed: int) -> Observation:
+        self.episode_start = self.robot_time()  # completion is timed from the reset, as the sim's
+        return super().reset(seed)
+
     def task_report(self) -> TaskReport:
         held = bool(self.ground_truth("grasp", "right"))
         return TaskReport(
             progress=1.0 if held else 0.0,
             success=held,
-            completion_s=self.robot_time() if held else None,
+            completion_s=self.robot_time() - self.episode_start if held else None,
             stages={"grasp": (int(held), 1)},
         )
 

@@ -87,6 +87,52 @@ def test_json_and_report_contain_every_field(tmp_path: Path) -> None:
     assert paths["chart"].stat().st_size > 1000
 
 
+class Stopped(Exception):
+    pass
+
+
+def test_a_stopped_evaluation_resumes_from_its_journal(tmp_path: Path) -> None:
+    closing = _actor(-0.3)  # the same weights in every evaluation below
+
+    def targets() -> list[EvalTarget]:
+        return [_target("base", None), _target("parts", closing)]
+
+    straight, _ = evaluate_targets(targets(), SEEDS[:4], tmp_path / "straight")
+    ran: list[tuple[str, int]] = []
+
+    def stop_after_five(name: str, seed: int, outcome: object) -> None:
+        ran.append((name, seed))
+        if len(ran) == 5:
+            raise Stopped
+
+    folder = tmp_path / "eval"
+    with pytest.raises(Stopped):
+        evaluate_targets(targets(), SEEDS[:4], folder, on_episode=stop_after_five)
+    journal = folder / "journal" / "base.jsonl"
+    with open(journal, "a") as stream:  # a line torn by a kill -9
+        stream.write('{"fingerprint": "')
+    before = list(ran)
+    resumed, _ = evaluate_targets(
+        targets(), SEEDS[:4], folder, on_episode=lambda n, s, o: ran.append((n, s)), resume=True
+    )
+    assert resumed.to_json() == straight.to_json()
+    assert resumed.reused_episodes == 5 and len(ran) - len(before) == 3  # 8 episodes in all
+    assert not set(before) & set(ran[len(before) :])  # nothing run twice
+    # other weights for `parts`: its recorded episodes are not taken, the base's are
+    ran.clear()
+    other = [_target("base", None), _target("parts", _actor(0.9))]
+    changed, _ = evaluate_targets(
+        other, SEEDS[:4], folder, on_episode=lambda n, s, o: ran.append((n, s)), resume=True
+    )
+    assert sorted(ran) == [("parts", seed) for seed in SEEDS[:4]]
+    assert changed.policies["parts"].to_json() != straight.policies["parts"].to_json()
+    # without --resume the journal starts afresh
+    ran.clear()
+    evaluate_targets(targets(), SEEDS[:2], folder, on_episode=lambda n, s, o: ran.append((n, s)))
+    assert len(ran) == 4
+    assert len(journal.read_text().splitlines()) == 2
+
+
 def test_mean_completion_only_over_successes_and_null_without() -> None:
     def episode(seed: int, success: bool, completion: float | None) -> EpisodeOutcome:
         return EpisodeOutcome(

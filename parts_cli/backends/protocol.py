@@ -54,7 +54,7 @@ class TaskReport:
 
     progress: float  # task progress score in [0, 1]
     success: bool  # full-task success
-    completion_s: float | None  # when the task was completed, None if not
+    completion_s: float | None  # when the task was completed (s from the reset), None if not
     # stage -> (successes, trials), each stage conditional on the one before
     stages: dict[str, tuple[int, int]]
     details: dict[str, Any] = field(default_factory=dict)

@@ -42,6 +42,14 @@ def eval_command(
     video: Annotated[
         bool, typer.Option("--video", help="MP4s (head + wrist cameras) of the first episodes.")
     ] = False,
+    resume: Annotated[
+        bool,
+        typer.Option(
+            "--resume",
+            help="Take the episodes that a stopped or killed evaluation of the same policies "
+            "finished in the same folder from its journal instead of running them again.",
+        ),
+    ] = False,
     video_episodes: Annotated[
         int,
         typer.Option("--video-episodes", min=1, help="Episodes per policy filmed with --video."),
@@ -122,6 +130,7 @@ def eval_command(
         check_output(out, "--out", folder=True)
     if local:
         full_task_only = {"--base-only": base_only, "--video": video, "--seeds": seeds is not None}
+        full_task_only["--resume"] = resume
         full_task_only.update({"--out": out is not None, "--task": task is not None})
         clashing = [flag for flag, given in full_task_only.items() if given]
         if clashing:
@@ -163,6 +172,11 @@ def eval_command(
             video_episodes if video else 0,
             on_episode,
             workers=workers or default_workers(),
+            resume=resume,
+        )
+    if evaluation.reused_episodes:
+        console.print(
+            f"{evaluation.reused_episodes} of {total} episodes taken from {plan.folder / 'journal'}"
         )
     console.print(evaluation_table(evaluation))
     groups = group_table(evaluation)

@@ -335,7 +335,11 @@ def run_bench(
         stage(f"seed {seed}: evaluating {names} on {len(config.eval_seeds)} seeds")
         eval_start = time.perf_counter()
         evaluation, _ = evaluate_targets(
-            targets, config.eval_seeds, folder / f"eval_s{seed}", workers=config.workers
+            targets,
+            config.eval_seeds,
+            folder / f"eval_s{seed}",
+            workers=config.workers,
+            resume=True,  # a resumed bench keeps the episodes its evaluation finished
         )
         timings[f"eval_s{seed}"] = time.perf_counter() - eval_start
         if base_summary is None:

@@ -11,8 +11,10 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from parts_cli.evaluation.episodes import EpisodeCallback, EvalTarget, VideoPlan, run_target
+from parts_cli.evaluation.journal import EpisodeJournal
 from parts_cli.evaluation.parallel import can_parallelise, run_targets_parallel
 from parts_cli.evaluation.report import Evaluation, write_outputs
+from parts_cli.evaluation.summary import EpisodeOutcome
 from parts_cli.runs import write_json
 
 
@@ -25,18 +27,37 @@ def evaluate_targets(
     on_episode: EpisodeCallback | None = None,
     max_episode_s: float | None = None,
     workers: int = 1,
+    resume: bool = False,
 ) -> tuple[Evaluation, dict[str, Path]]:
     """Run every target on `seeds` and write the evaluation's files into `folder`.
+
+    Each episode goes to `folder/journal/` as it ends; with `resume`, the episodes a stopped
+    evaluation of the same policies finished there are taken from it instead of run again.
 
     With `workers` > 1 the episodes are shared out among that many processes when every
     target can be rebuilt there (see parts_cli.evaluation.parallel); the results are the same.
     """
     started = time.perf_counter()
     video = VideoPlan(folder / "videos", video_episodes) if video_episodes > 0 else None
+    journal = EpisodeJournal(folder / "journal", targets, max_episode_s, resume)
+
+    def finished(name: str, seed: int, outcome: EpisodeOutcome) -> None:
+        journal.record(name, seed, outcome)
+        if on_episode is not None:
+            on_episode(name, seed, outcome)
+
+    todo = [[s for s in seeds if journal.outcome(t.name, s) is None] for t in targets]
+    reused = len(targets) * len(seeds) - sum(len(chosen) for chosen in todo)
     if workers > 1 and can_parallelise(targets, video is not None):
-        summaries = run_targets_parallel(targets, seeds, workers, on_episode, max_episode_s)
+        ran = run_targets_parallel(targets, todo, workers, finished, max_episode_s)
     else:
-        summaries = [run_target(t, seeds, on_episode, video, max_episode_s) for t in targets]
+        ran = [
+            run_target(t, todo[i], finished, video, max_episode_s) for i, t in enumerate(targets)
+        ]
+    summaries = []
+    for target, summary in zip(targets, ran, strict=True):  # every episode is in the journal now
+        summary.episodes = [journal.done[(target.name, seed)] for seed in seeds]
+        summaries.append(summary)
     policies = {}
     for target, summary in zip(targets, summaries, strict=True):
         if target.name.startswith("full_task_rl"):
@@ -46,6 +67,7 @@ def evaluate_targets(
     evaluation = Evaluation(task=task, seeds=list(seeds), policies=policies)
     evaluation.sources = {target.name: _source(target) for target in targets}
     evaluation.wall_s = time.perf_counter() - started
+    evaluation.reused_episodes = reused
     paths = write_outputs(folder, evaluation, video.written if video is not None else [])
     if json_path is not None:
         write_json(json_path, evaluation.to_json())

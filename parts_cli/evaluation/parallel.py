@@ -57,18 +57,20 @@ def can_parallelise(targets: Sequence[EvalTarget], video: bool) -> bool:
 
 def run_targets_parallel(
     targets: Sequence[EvalTarget],
-    seeds: Sequence[int],
+    seeds: Sequence[Sequence[int]],
     workers: int,
     on_episode: EpisodeCallback | None = None,
     max_episode_s: float | None = None,
 ) -> list[PolicySummary]:
-    """Each target's summary over `seeds`, the episodes shared out among `workers` processes."""
+    """Each target's summary over its own seeds (`seeds[i]` for `targets[i]`), the episodes
+    shared out among `workers` processes."""
     from parts_cli.evaluation.summary import EpisodeOutcome, PolicySummary
 
     recipes = [target.recipe for target in targets if target.recipe is not None]
     assert len(recipes) == len(targets), "every target needs a recipe (see can_parallelise)"
     # Interleave policies so that every worker gets a mix and all finish together.
-    jobs = [(index, seed) for seed in seeds for index in range(len(targets))]
+    order = sorted({seed for chosen in seeds for seed in chosen})
+    jobs = [(index, seed) for seed in order for index in range(len(targets)) if seed in seeds[index]]  # fmt: skip
 
     outcomes: dict[tuple[int, int], EpisodeOutcome] = {}
 
@@ -79,10 +81,11 @@ def run_targets_parallel(
             on_episode(targets[index].name, seed, outcomes[(index, seed)])
 
     calls = [(recipes[index], seed, max_episode_s) for index, seed in jobs]
-    map_in_processes(_episode, calls, workers, finished, "an evaluation")
+    if calls:
+        map_in_processes(_episode, calls, workers, finished, "an evaluation")
     return [
         PolicySummary(
-            episodes=[outcomes[(index, seed)] for seed in seeds],
+            episodes=[outcomes[(index, seed)] for seed in seeds[index]],
             contracts=[contract.name for contract in target.session.contracts],
         )
         for index, target in enumerate(targets)

@@ -31,6 +31,7 @@ class Evaluation:
         default_factory=dict
     )  # name -> run, checkpoint, notes
     wall_s: float = 0.0
+    reused_episodes: int = 0  # taken from the journal of a stopped evaluation (`--resume`)
 
     def to_json(self) -> dict[str, Any]:
         """The evaluation JSON: exactly the fields later commands and checks rely on."""
@@ -47,6 +48,7 @@ class Evaluation:
             "seeds": list(self.seeds),
             "sources": self.sources,
             "wall_s": round(self.wall_s, 1),
+            "reused_episodes": self.reused_episodes,
             "policies": {
                 name: [e.to_json() for e in s.episodes] for name, s in self.policies.items()
             },

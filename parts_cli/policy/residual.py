@@ -64,7 +64,9 @@ class ResidualActor(nn.Module):
         values = torch.as_tensor(list(residual), dtype=torch.float32)
         if values.shape != (dims.residual_dim,) or not bool(torch.isfinite(values).all()):
             raise ValueError(f"a constant residual needs {dims.residual_dim} finite values")
-        actor = cls(dims)
+        with torch.random.fork_rng():  # the trunk is unused (zero head weights); seeded, the
+            torch.manual_seed(0)  # same constant is the same weights, so one fingerprint
+            actor = cls(dims)
         inside = values.clamp(-1.0 + 1e-6, 1.0 - 1e-6)  # tanh never reaches +-1 exactly
         with torch.no_grad():
             actor.head.bias.copy_(torch.atanh(inside).repeat(dims.chunk_size))

@@ -1,0 +1,120 @@
+"""Finished evaluation episodes, kept as each one ends, so that a stopped `parts eval` continues.
+
+    <eval folder>/journal/<policy>.jsonl   one line per finished episode:
+        {"fingerprint": ..., "seed": ..., "outcome": EpisodeOutcome as JSON}
+
+A line is appended and fsynced when its episode ends; a kill -9 can tear only the last line,
+which is skipped on reading. With `resume`, an episode is taken from the journal instead of run
+again when its policy's fingerprint is unchanged: the name, the contracts, the programs' hashes,
+the base policy (its weights' hash where it is a local checkpoint), every residual's weights,
+the notes (a constant residual's values) and the episode length. Without `resume` the journal
+starts afresh.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from parts_cli.evaluation.summary import EpisodeOutcome
+
+if TYPE_CHECKING:
+    from parts_cli.evaluation.episodes import EvalTarget
+
+
+def _file_hash(path: Path) -> str | None:
+    if not path.is_file():
+        return None
+    digest = hashlib.sha256()
+    with open(path, "rb") as stream:
+        for block in iter(lambda: stream.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _base_weights(base_policy: str) -> str | None:
+    """The hash of a local base-policy checkpoint's weights (a served one cannot be hashed)."""
+    from parts_cli.policy.base import SHIPPED_CHECKPOINT, WEIGHTS_FILE
+
+    if "://" in base_policy:
+        return None
+    folder = SHIPPED_CHECKPOINT if base_policy == "shipped" else Path(base_policy)
+    return _file_hash(folder / WEIGHTS_FILE)
+
+
+def fingerprint(target: EvalTarget, max_episode_s: float | None) -> str:
+    """What decides a policy's episodes, hashed (see the module docstring)."""
+    digest = hashlib.sha256()
+    sources = getattr(target.session.programs, "sources", {})
+    described: dict[str, Any] = {
+        "name": target.name,
+        "contracts": [contract.model_dump(mode="json") for contract in target.session.contracts],
+        "programs": {
+            key: getattr(source, "sha256", None) for key, source in sorted(sources.items())
+        },
+        "base_policy": target.base_policy,
+        "base_weights": _base_weights(target.base_policy),
+        "notes": list(target.notes),
+        "max_episode_s": max_episode_s,
+    }
+    digest.update(json.dumps(described, sort_keys=True, default=str).encode())
+    for name, actor in sorted((target.actors or {}).items()):
+        digest.update(name.encode())
+        for key, tensor in sorted(actor.state_dict().items()):
+            digest.update(key.encode())
+            digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
+class EpisodeJournal:
+    """The journal of one evaluation folder: what is done, and each episode as it ends."""
+
+    def __init__(
+        self,
+        folder: Path,
+        targets: Sequence[EvalTarget],
+        max_episode_s: float | None = None,
+        resume: bool = False,
+    ) -> None:
+        folder.mkdir(parents=True, exist_ok=True)
+        self.paths = {target.name: folder / f"{target.name}.jsonl" for target in targets}
+        self.fingerprints = {target.name: fingerprint(target, max_episode_s) for target in targets}
+        self.done: dict[tuple[str, int], EpisodeOutcome] = {}
+        for name, path in self.paths.items():
+            if resume:
+                self.done.update(self._read(name, path))
+            else:
+                path.unlink(missing_ok=True)
+
+    def _read(self, name: str, path: Path) -> dict[tuple[str, int], EpisodeOutcome]:
+        found: dict[tuple[str, int], EpisodeOutcome] = {}
+        if not path.is_file():
+            return found
+        text = path.read_text(encoding="utf-8")
+        if text and not text.endswith("\n"):  # torn by a kill: the next line starts afresh
+            with open(path, "a", encoding="utf-8") as stream:
+                stream.write("\n")
+        for line in text.splitlines():
+            try:
+                entry = json.loads(line)
+                if entry["fingerprint"] == self.fingerprints[name]:
+                    found[(name, int(entry["seed"]))] = EpisodeOutcome.from_json(entry["outcome"])
+            except (ValueError, KeyError, TypeError):
+                continue  # a line torn by a kill, or one of another version
+        return found
+
+    def outcome(self, name: str, seed: int) -> EpisodeOutcome | None:
+        return self.done.get((name, seed))
+
+    def record(self, name: str, seed: int, outcome: EpisodeOutcome) -> None:
+        """Append one finished episode, durably, before anything else happens."""
+        line = {"fingerprint": self.fingerprints[name], "seed": seed, "outcome": outcome.to_json()}
+        with open(self.paths[name], "a", encoding="utf-8") as stream:
+            stream.write(json.dumps(line) + "\n")
+            stream.flush()
+            os.fsync(stream.fileno())
+        self.done[(name, seed)] = outcome
