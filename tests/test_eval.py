@@ -117,6 +117,7 @@ def test_a_stopped_evaluation_resumes_from_its_journal(tmp_path: Path) -> None:
     )
     assert resumed.to_json() == straight.to_json()
     assert resumed.reused_episodes == 5 and len(ran) - len(before) == 3  # 8 episodes in all
+    assert "5 episodes taken from the journal" in (folder / "report.md").read_text()
     assert not set(before) & set(ran[len(before) :])  # nothing run twice
     # other weights for `parts`: its recorded episodes are not taken, the base's are
     ran.clear()

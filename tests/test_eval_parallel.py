@@ -104,3 +104,59 @@ def test_bench_training_in_workers_writes_the_serial_runs(tmp_path: Path) -> Non
                 assert a.success == b.success and (a.residual == b.residual).all(), name
             recorded += len(ours)
     assert recorded > 0  # the PARTS runs' grasp attempts (a 16 s full-task episode is cut short)
+
+
+WORKER_SCRIPT = """
+import os, sys, time
+from pathlib import Path
+
+def job(folder):
+    Path(folder, f"{os.getpid()}.pid").write_text("")
+    time.sleep(120)
+
+if __name__ == "__main__":
+    from parts_cli.evaluation.parallel import map_in_processes
+    import stuck
+    map_in_processes(stuck.job, [(sys.argv[1],), (sys.argv[1],)], 2)
+"""
+
+
+def test_workers_end_when_their_parent_is_killed(tmp_path: Path) -> None:
+    import contextlib
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    (tmp_path / "stuck.py").write_text(WORKER_SCRIPT)
+    pids = tmp_path / "pids"
+    pids.mkdir()
+    env = {**os.environ, "PYTHONPATH": f"{tmp_path}{os.pathsep}{ROOT}"}
+    parent = subprocess.Popen([sys.executable, str(tmp_path / "stuck.py"), str(pids)], env=env)
+    try:
+        deadline = time.monotonic() + 60
+        while len(list(pids.iterdir())) < 2 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        workers = [int(path.stem) for path in pids.iterdir()]
+        assert len(workers) == 2
+        parent.send_signal(signal.SIGKILL)
+        parent.wait()
+
+        def alive(pid: int) -> bool:
+            try:
+                os.kill(pid, 0)
+            except ProcessLookupError:
+                return False
+            status = Path(f"/proc/{pid}/stat")
+            return not (status.exists() and status.read_text().split()[2] == "Z")
+
+        deadline = time.monotonic() + 15
+        while any(alive(pid) for pid in workers) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not any(alive(pid) for pid in workers)  # no worker left running a dead job
+    finally:
+        parent.kill()
+        for path in pids.iterdir():
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(int(path.stem), signal.SIGKILL)

@@ -137,6 +137,21 @@ def init_worker() -> None:
     import torch
 
     torch.set_num_threads(1)  # one core per worker; the pool is the parallelism
+    _exit_with_parent(os.getppid())
+
+
+def _exit_with_parent(parent: int, every_s: float = 1.0) -> None:
+    """End this worker when its parent is gone (a kill -9 of `parts eval` or of a bench), instead
+    of leaving it to finish an episode nobody will read on cores that the rerun needs."""
+    import threading
+    import time
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(every_s)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 def _episode(recipe: TargetRecipe, seed: int, max_episode_s: float | None) -> dict[str, Any]:

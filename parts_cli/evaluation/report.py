@@ -133,11 +133,16 @@ def group_rows(evaluation: Evaluation) -> tuple[list[str], list[list[str]]]:
 def render_report(evaluation: Evaluation, chart_name: str, videos: list[Path]) -> str:
     """report.md: what was evaluated, on which seeds, and the table with intervals."""
     header, rows = summary_rows(evaluation)
+    reused = (
+        f"; {evaluation.reused_episodes} episodes taken from the journal of a stopped evaluation"
+        if evaluation.reused_episodes
+        else ""
+    )
     lines = [
         f"# Evaluation: {evaluation.task}",
         "",
         f"{len(evaluation.seeds)} full-task episodes per policy on seeds {_seed_text(evaluation.seeds)}, "
-        f"written {dt.datetime.now().isoformat(timespec='seconds')} ({evaluation.wall_s / 60:.1f} min wall-clock).",
+        f"written {dt.datetime.now().isoformat(timespec='seconds')} ({evaluation.wall_s / 60:.1f} min wall-clock{reused}).",
         "Every policy ran on the same seeds. Progress: mean per-episode score with a 95% bootstrap interval; "
         "rates: 95% Wilson intervals. Stages are measured from the backend's ground truth, each conditional "
         "on the one before (trials are pooled over episodes). Bottleneck success is ground truth at the "
