@@ -9,7 +9,7 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from parts_cli.cli.common import console, handle_errors
+from parts_cli.cli.common import console, handle_errors, resume_hint
 
 # The options a bench records in bench_config.json: `--resume` takes them from there.
 RECORDED = (
@@ -111,7 +111,8 @@ def lego_command(
                 f"--out: {folder} exists and is not empty (nothing overwritten; "
                 f"continue a stopped bench with --resume --out {folder})"
             )
-    with console.status("bench") as status:
+    hint = f"finished runs and episodes are kept: parts bench lego --resume --out {folder}"
+    with console.status("bench") as status, resume_hint(hint):
 
         def stage(text: str) -> None:
             console.log(text)

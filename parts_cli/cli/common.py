@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any, TypeVar
 
 import typer
@@ -62,3 +63,13 @@ def handle_errors(func: F) -> F:
             raise typer.Exit(130) from None
 
     return wrapper  # type: ignore[return-value]
+
+
+@contextlib.contextmanager
+def resume_hint(text: str) -> Iterator[None]:
+    """On Ctrl-C inside the block, say how the work done so far is picked up again."""
+    try:
+        yield
+    except KeyboardInterrupt:
+        err_console.print(f"[yellow]{text}[/]", highlight=False)
+        raise

@@ -8,7 +8,7 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
-from parts_cli.cli.common import console, handle_errors
+from parts_cli.cli.common import console, handle_errors, resume_hint
 
 RUNS_ROOT = Path("runs")
 
@@ -159,7 +159,8 @@ def eval_command(
     console.print(
         f"evaluating {', '.join(t.name for t in plan.targets)} on {len(plan.seeds)} seeds ({total} episodes)"
     )
-    with console.status("") as status:
+    with console.status("") as status, resume_hint("finished episodes are in "
+        f"{plan.folder / 'journal'}; the same command with --resume runs only the rest"):  # fmt: skip
 
         def on_episode(name: str, seed: int, outcome: object) -> None:
             status.update(f"{name}: seed {seed} progress {getattr(outcome, 'progress', 0):.2f}")
