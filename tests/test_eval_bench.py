@@ -16,20 +16,25 @@ from parts_cli.evaluation.bench import POLICIES, BenchConfig, run_bench
 from parts_cli.tasks import TASKS
 
 
-@pytest.mark.slow
-def test_bench_trains_evaluates_and_aggregates(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
+def _toy_bench(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, train_seeds: int) -> BenchConfig:
+    """A bench of the fake task: small budgets, a quick baseline learner, three episodes."""
     torch.set_num_threads(1)
     monkeypatch.setitem(TASKS, "toy_grasp", lambda: SPEC)
     monkeypatch.setattr(
         baselines, "BASELINE_LEARNER", {"updates_per_attempt": 4, "warmup_attempts": 1}
     )
     contract = write_contract(tmp_path)
-    config = BenchConfig(
-        contract=str(contract), train_seeds=2, budget_s=20.0, eval_seeds=[1000, 1001, 1002],
-        retrain_updates=20, candidates=2,
+    return BenchConfig(
+        contract=str(contract), train_seeds=train_seeds, budget_s=20.0,
+        eval_seeds=[1000, 1001, 1002], retrain_updates=20, candidates=2,
     )  # fmt: skip
+
+
+@pytest.mark.slow
+def test_bench_trains_evaluates_and_aggregates(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    config = _toy_bench(tmp_path, monkeypatch, train_seeds=2)
     stages: list[str] = []
     result = run_bench(tmp_path / "bench", config, stages.append, factory=progress_session)
     assert list(result["policies"]) == list(POLICIES)
@@ -102,16 +107,7 @@ def _attempts(run_dir: Path) -> int:
 def test_a_bench_killed_between_its_steps_resumes_to_the_same_figures(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    torch.set_num_threads(1)
-    monkeypatch.setitem(TASKS, "toy_grasp", lambda: SPEC)
-    monkeypatch.setattr(
-        baselines, "BASELINE_LEARNER", {"updates_per_attempt": 4, "warmup_attempts": 1}
-    )
-    contract = write_contract(tmp_path)
-    config = BenchConfig(
-        contract=str(contract), train_seeds=1, budget_s=20.0, eval_seeds=[1000, 1001, 1002],
-        retrain_updates=20, candidates=2,
-    )  # fmt: skip
+    config = _toy_bench(tmp_path, monkeypatch, train_seeds=1)
     straight = run_bench(tmp_path / "straight", config, lambda text: None, progress_session)
 
     folder = tmp_path / "killed"
