@@ -15,15 +15,17 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 import shutil
 from pathlib import Path
 from typing import Any
 
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from parts_cli.contract.models import Learner as LearnerConfig
-from parts_cli.errors import InputError
+from parts_cli.errors import InputError, Problem
 from parts_cli.learner.networks import make_networks
 from parts_cli.learner.td3bc import Networks
 from parts_cli.policy.residual import ResidualActor, ResidualDims
@@ -80,17 +82,48 @@ def current_checkpoint(run_dir: Path) -> Path | None:
     return folder if folder.is_dir() else None
 
 
+def _damaged(path: Path, error: BaseException) -> InputError:
+    what = str(error).splitlines()[0][:200] if str(error) else type(error).__name__
+    return InputError(
+        f"{path}: a damaged checkpoint file",
+        [Problem(what=what, where=str(path), hint="evaluate or resume from another checkpoint")],
+    )
+
+
 def read_config(folder: Path) -> dict[str, Any]:
-    config: dict[str, Any] = json.loads((folder / "config.json").read_text())
+    path = folder / "config.json"
+    try:
+        config = json.loads(path.read_text())
+    except (OSError, ValueError) as error:
+        raise _damaged(path, error) from None
+    if not isinstance(config, dict):
+        raise _damaged(path, ValueError("not a JSON object"))
     return config
+
+
+def load_weights(module: torch.nn.Module, path: Path) -> None:
+    """Load a safetensors state dict into `module`; a damaged or mismatched file is an input
+    error that names it (never a traceback, never a pickle)."""
+    try:
+        module.load_state_dict(load_file(str(path)))
+    except (SafetensorError, RuntimeError, OSError) as error:
+        raise _damaged(path, error) from None
+
+
+def _dims(folder: Path) -> tuple[dict[str, Any], ResidualDims]:
+    saved = read_config(folder)
+    try:
+        return saved, ResidualDims(**saved["dims"])
+    except (KeyError, TypeError) as error:
+        raise _damaged(folder / "config.json", error) from None
 
 
 def load_actor(run_dir: Path, contract: str, checkpoint: Path | None = None) -> ResidualActor:
     """The residual actor of `contract` from a run's current (or given) checkpoint, in eval mode."""
     folder = _contract_folder(run_dir, contract, checkpoint)
-    dims = ResidualDims(**read_config(folder)["dims"])
+    _, dims = _dims(folder)
     actor = ResidualActor(dims)
-    actor.load_state_dict(load_file(str(folder / "actor.safetensors")))
+    load_weights(actor, folder / "actor.safetensors")
     return actor.eval()
 
 
@@ -99,15 +132,17 @@ def load_networks(
 ) -> tuple[Networks, ResidualDims]:
     """Every network and optimiser state of `contract`, to continue training (resume)."""
     folder = _contract_folder(run_dir, contract, checkpoint)
-    saved = read_config(folder)
-    dims = ResidualDims(**saved["dims"])
+    saved, dims = _dims(folder)
     nets = make_networks(dims, config)
     for module in _MODULES:
-        getattr(nets, module).load_state_dict(load_file(str(folder / f"{module}.safetensors")))
-    optim = torch.load(folder / "optim.pt", weights_only=True)
-    nets.actor_optim.load_state_dict(optim["actor"])
-    nets.critic_optim.load_state_dict(optim["critic"])
-    nets.updates = int(saved["updates"])
+        load_weights(getattr(nets, module), folder / f"{module}.safetensors")
+    try:
+        optim = torch.load(folder / "optim.pt", weights_only=True)
+        nets.actor_optim.load_state_dict(optim["actor"])
+        nets.critic_optim.load_state_dict(optim["critic"])
+        nets.updates = int(saved["updates"])
+    except (OSError, RuntimeError, EOFError, KeyError, TypeError, ValueError, pickle.UnpicklingError) as error:  # fmt: skip
+        raise _damaged(folder / "optim.pt", error) from None
     return nets, dims
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,6 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from parts_cli.errors import InputError, Problem
 from parts_cli.learner.td3bc import ChunkBatch
 from parts_cli.runs import fault_pause
 
@@ -107,12 +109,25 @@ class ReplayStore:
 
 
 def read_attempt(path: Path) -> AttemptRecord:
-    with np.load(path, allow_pickle=False) as data:
-        arrays = {name: np.array(data[name]) for name in _ARRAYS}
-        meta = json.loads(str(data["meta"]))
-    contract = meta.pop("contract")
-    success = bool(meta.pop("success"))
-    source = str(meta.pop("source"))
+    """One recorded attempt; a damaged file is an input error that names it (it is never
+    skipped silently: an attempt missing from the replay would be a lost attempt)."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {name: np.array(data[name]) for name in _ARRAYS}
+            meta = json.loads(str(data["meta"]))
+        contract = meta.pop("contract")
+        success = bool(meta.pop("success"))
+        source = str(meta.pop("source"))
+    except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as error:
+        what = str(error).splitlines()[0][:200] if str(error) else type(error).__name__
+        raise InputError(
+            f"{path}: a damaged attempt file",
+            [
+                Problem(
+                    what=what, where=str(path), hint="restore it from a backup, or move it aside"
+                )
+            ],
+        ) from None
     return AttemptRecord(
         contract=contract,
         success=success,

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from parts_cli.backends.protocol import Observation
@@ -246,9 +247,9 @@ def load_base_policy(
     try:
         state = load_file(str(path / WEIGHTS_FILE))
         net.load_state_dict(state)
-    except (RuntimeError, OSError) as error:
+    except (RuntimeError, OSError, SafetensorError) as error:
         raise InputError(
-            f"{path}: weights do not fit the config",
+            f"{path}: weights are damaged or do not fit the config",
             [Problem(what=str(error)[:300], where=str(path))],
         ) from None
     return FlowBasePolicy(config, net, seed=seed)

@@ -1,0 +1,69 @@
+"""A damaged checkpoint file (truncated weights, a broken config, a torn optimiser state) is an
+input error that names the file: exit 2 from the CLI, never a traceback."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+from eval_fakes import progress_session, trained_run
+from typer.testing import CliRunner
+
+from parts_cli.checkpoints import current_checkpoint, load_actor, load_networks
+from parts_cli.cli.app import app
+from parts_cli.contract.models import Learner
+from parts_cli.errors import InputError
+from parts_cli.policy.base import SHIPPED_CHECKPOINT, load_base_policy
+
+
+def _truncate(path: Path, size: int = 100) -> None:
+    path.write_bytes(path.read_bytes()[:size])
+
+
+@pytest.mark.parametrize(
+    ("name", "loader"),
+    [
+        ("actor.safetensors", "actor"),
+        ("critic.safetensors", "networks"),
+        ("optim.pt", "networks"),
+        ("config.json", "actor"),
+    ],
+)
+def test_a_damaged_residual_checkpoint_is_named(tmp_path: Path, name: str, loader: str) -> None:
+    run = trained_run(tmp_path)
+    folder = current_checkpoint(run)
+    assert folder is not None
+    _truncate(folder / "toy_grasp" / name, 20)
+    with pytest.raises(InputError, match="a damaged checkpoint file") as caught:
+        if loader == "actor":
+            load_actor(run, "toy_grasp")
+        else:
+            load_networks(run, "toy_grasp", Learner())
+    assert name in caught.value.message
+
+
+def test_damaged_base_weights_exit_2_without_traceback(tmp_path: Path) -> None:
+    copy = tmp_path / "base"
+    shutil.copytree(SHIPPED_CHECKPOINT, copy)
+    _truncate(copy / "weights.safetensors", 1000)
+    with pytest.raises(InputError, match="weights are damaged"):
+        load_base_policy(copy)
+    result = CliRunner().invoke(app, ["base", "info", str(copy)])
+    assert result.exit_code == 2
+    assert "Traceback" not in result.output and "weights are damaged" in result.output
+
+
+def test_a_damaged_attempt_file_stops_a_resume_and_is_named(tmp_path: Path) -> None:
+    from parts_cli.learner.train import resume_run
+    from parts_cli.replay import ReplayStore
+
+    run = trained_run(tmp_path)
+    files = sorted((run / "replay" / "toy_grasp").glob("attempt_*.npz"))
+    _truncate(files[3], 50)
+    with pytest.raises(InputError, match="a damaged attempt file") as caught:
+        ReplayStore(run / "replay" / "toy_grasp").load()
+    assert files[3].name in caught.value.message
+    with pytest.raises(InputError, match=files[3].name):
+        resume_run(tmp_path, "run1", None, session_factory=progress_session)
+    assert files[3].stat().st_size == 50  # nothing rewritten or dropped
