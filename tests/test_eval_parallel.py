@@ -77,7 +77,8 @@ def test_targets_without_a_recipe_run_serially(tmp_path: Path) -> None:
 @pytest.mark.slow
 @pytest.mark.skipif(not (SHIPPED_CHECKPOINT / "config.json").exists(), reason="no base policy")
 def test_bench_training_in_workers_writes_the_serial_runs(tmp_path: Path) -> None:
-    from parts_cli.evaluation.bench import BenchConfig, bench_seed, train_in_workers
+    from parts_cli.evaluation.bench import BenchConfig
+    from parts_cli.evaluation.bench_training import bench_seed, train_in_workers
     from parts_cli.replay import ReplayStore
 
     torch.set_num_threads(1)

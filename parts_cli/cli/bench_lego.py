@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import datetime as dt
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.table import Table
 
 from parts_cli.cli.common import console, handle_errors, resume_hint
+from parts_cli.errors import InputError
 
 # The options a bench records in bench_config.json: `--resume` takes them from there.
 RECORDED = (
@@ -73,44 +74,22 @@ def lego_command(
     ] = False,
 ) -> None:
     """The paper's comparison on lego_sort at a matched rollout budget; table, figure, bench.json."""
-    from parts_cli.errors import InputError
-    from parts_cli.evaluation.bench import POLICIES, BenchConfig, recorded_config, run_bench
+    from parts_cli.evaluation.bench import BenchConfig, recorded_config, run_bench
     from parts_cli.evaluation.episodes import parse_seeds
     from parts_cli.evaluation.parallel import default_workers
-    from parts_cli.learner.curation import check_rho
-    from parts_cli.runs import check_output, parse_duration
+    from parts_cli.runs import parse_duration
 
     if resume:
-        if out is None:
-            raise InputError("--resume: name the bench folder to continue with --out")
-        given = [name for name in RECORDED if _typed(ctx, name)]
-        if given:
-            flags = ", ".join("--" + name.replace("_", "-") for name in given)
-            raise InputError(
-                f"--resume continues with the settings the bench recorded; drop {flags}"
-            )
-        config = recorded_config(out, workers or default_workers())
-        folder = out
+        folder = _resumed_folder(ctx, out)
+        config = recorded_config(folder, workers or default_workers())
     else:
-        check_rho(rho)
-        chosen = [name.strip() for name in methods.split(",") if name.strip()]
-        unknown = [name for name in chosen if name not in POLICIES[1:]]
-        if unknown or not chosen:
-            raise InputError(f"--methods: unknown {unknown} (known: {', '.join(POLICIES[1:])})")
-        if not contract.is_file():
-            raise InputError(f"--contract: {contract} does not exist")
         config = BenchConfig(
             contract=str(contract), train_seeds=train_seeds, budget_s=parse_duration(budget),
-            eval_seeds=parse_seeds(seeds, episodes, "lego_sort"), rho=rho, methods=chosen,
-            base_policy=base_policy, workers=workers or default_workers(),
+            eval_seeds=parse_seeds(seeds, episodes, "lego_sort"), rho=rho,
+            methods=_methods(methods, contract, rho), base_policy=base_policy,
+            workers=workers or default_workers(),
         )  # fmt: skip
-        folder = out or Path("runs") / f"bench-lego-{dt.datetime.now():%Y%m%d-%H%M%S}"
-        check_output(folder, "--out", folder=True)
-        if folder.exists() and any(folder.iterdir()):
-            raise InputError(
-                f"--out: {folder} exists and is not empty (nothing overwritten; "
-                f"continue a stopped bench with --resume --out {folder})"
-            )
+        folder = _new_folder(out)
     hint = f"finished runs and episodes are kept: parts bench lego --resume --out {folder}"
     with console.status("bench") as status, resume_hint(hint):
 
@@ -119,8 +98,55 @@ def lego_command(
             status.update(text)
 
         result = run_bench(folder, config, stage=stage)
+    console.print(_bench_table(result, config.train_seeds, len(config.eval_seeds)))
+    console.print(
+        f"wall-clock {result['wall_s'] / 60:.1f} min; {folder}/bench.md, bench.png, bench.json"
+    )
+
+
+def _methods(methods: str, contract: Path, rho: float) -> list[str]:
+    """The trained methods of a new bench, with its contract and rho checked."""
+    from parts_cli.evaluation.bench import POLICIES
+    from parts_cli.learner.curation import check_rho
+
+    check_rho(rho)
+    chosen = [name.strip() for name in methods.split(",") if name.strip()]
+    unknown = [name for name in chosen if name not in POLICIES[1:]]
+    if unknown or not chosen:
+        raise InputError(f"--methods: unknown {unknown} (known: {', '.join(POLICIES[1:])})")
+    if not contract.is_file():
+        raise InputError(f"--contract: {contract} does not exist")
+    return chosen
+
+
+def _new_folder(out: Path | None) -> Path:
+    """A new bench's folder: --out, or one named by the time; never one with something in it."""
+    from parts_cli.runs import check_output
+
+    folder = out or Path("runs") / f"bench-lego-{dt.datetime.now():%Y%m%d-%H%M%S}"
+    check_output(folder, "--out", folder=True)
+    if folder.exists() and any(folder.iterdir()):
+        raise InputError(
+            f"--out: {folder} exists and is not empty (nothing overwritten; "
+            f"continue a stopped bench with --resume --out {folder})"
+        )
+    return folder
+
+
+def _resumed_folder(ctx: typer.Context, out: Path | None) -> Path:
+    """The folder --resume continues; the settings it recorded are not given again."""
+    if out is None:
+        raise InputError("--resume: name the bench folder to continue with --out")
+    given = [name for name in RECORDED if _typed(ctx, name)]
+    if given:
+        flags = ", ".join("--" + name.replace("_", "-") for name in given)
+        raise InputError(f"--resume continues with the settings the bench recorded; drop {flags}")
+    return out
+
+
+def _bench_table(result: dict[str, Any], train_seeds: int, episodes: int) -> Table:
     table = Table(
-        title=f"bench lego: {config.train_seeds} training seed(s), {len(config.eval_seeds)} episodes, mean +- spread"
+        title=f"bench lego: {train_seeds} training seed(s), {episodes} episodes, mean +- spread"
     )
     for column in ("policy", "progress", "full-task success", "grasp stage"):
         table.add_column(column)
@@ -132,10 +158,7 @@ def lego_command(
             "{:.2f} +- {:.2f}".format(*policy["full_task_success_mean_spread"]),
             "n/a" if grasp is None else "{:.2f} +- {:.2f}".format(*grasp),
         )
-    console.print(table)
-    console.print(
-        f"wall-clock {result['wall_s'] / 60:.1f} min; {folder}/bench.md, bench.png, bench.json"
-    )
+    return table
 
 
 def _typed(ctx: typer.Context, name: str) -> bool:
