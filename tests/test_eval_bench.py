@@ -126,6 +126,8 @@ def test_a_bench_killed_between_its_steps_resumes_to_the_same_figures(
     (folder / "full_task_rl_masked_s0" / "config.json").write_text("{}")
     result = run_bench(folder, config, stages.append, progress_session)
 
+    assert result["resumed"] and not straight["resumed"]
+    assert "(of the invocation that resumed it)" in (folder / "bench.md").read_text()
     for name in POLICIES:
         assert result["policies"][name]["per_seed"] == straight["policies"][name]["per_seed"], name
     for name, attempts in trained.items():

@@ -100,7 +100,8 @@ def lego_command(
         result = run_bench(folder, config, stage=stage)
     console.print(_bench_table(result, config.train_seeds, len(config.eval_seeds)))
     console.print(
-        f"wall-clock {result['wall_s'] / 60:.1f} min; {folder}/bench.md, bench.png, bench.json"
+        f"wall-clock {result['wall_s'] / 60:.1f} min{' (resumed)' if result['resumed'] else ''}; "
+        f"{folder}/bench.md, bench.png, bench.json"
     )
 
 

@@ -108,6 +108,7 @@ def run_bench(
     factory = factory or open_session
     started = time.perf_counter()
     folder.mkdir(parents=True, exist_ok=True)
+    resumed = (folder / CONFIG_FILE).is_file()  # a stopped bench picked up again
     write_json(folder / CONFIG_FILE, config.model_dump())
     per_seed: dict[int, Evaluation] = {}
     timings: dict[str, float] = {}
@@ -153,6 +154,7 @@ def run_bench(
             evaluation.policies = {"base": base_summary, **evaluation.policies}
         per_seed[seed] = evaluation
     result = aggregate(per_seed, config, timings, time.perf_counter() - started)
+    result["resumed"] = resumed  # then wall_s and the timings are of the last invocation only
     write_json(folder / "bench.json", result)
     write_atomic(folder / "bench.md", render_bench(result).encode())
     plot_bench(folder / "bench.png", result)
@@ -200,7 +202,8 @@ def render_bench(result: dict[str, Any]) -> str:
         "",
         f"{len(seeds)} training seed(s) {seeds}; {len(result['eval_seeds'])} evaluation episodes per policy "
         f"(seeds {result['eval_seeds'][0]}-{result['eval_seeds'][-1]}); rollout budget "
-        f"{result['config']['budget_s'] / 60:.1f} min per method; wall-clock {result['wall_s'] / 60:.1f} min.",
+        f"{result['config']['budget_s'] / 60:.1f} min per method; wall-clock {result['wall_s'] / 60:.1f} min"
+        + (" (of the invocation that resumed it)." if result.get("resumed") else "."),
         "Mean +- standard deviation across training seeds; per seed: progress [95% bootstrap CI].",
         "",
         "| policy | progress | full-task success | grasp stage | "
