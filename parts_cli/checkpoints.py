@@ -137,10 +137,13 @@ def load_networks(
     for module in _MODULES:
         load_weights(getattr(nets, module), folder / f"{module}.safetensors")
     try:
+        nets.updates = int(saved["updates"])
+    except (KeyError, TypeError, ValueError) as error:
+        raise _damaged(folder / "config.json", error) from None
+    try:
         optim = torch.load(folder / "optim.pt", weights_only=True)
         nets.actor_optim.load_state_dict(optim["actor"])
         nets.critic_optim.load_state_dict(optim["critic"])
-        nets.updates = int(saved["updates"])
     except (OSError, RuntimeError, EOFError, KeyError, TypeError, ValueError, pickle.UnpicklingError) as error:  # fmt: skip
         raise _damaged(folder / "optim.pt", error) from None
     return nets, dims

@@ -16,6 +16,7 @@ Every file is written atomically (temporary name, fsync, `os.replace`).
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import io
 import json
@@ -23,6 +24,7 @@ import os
 import re
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -66,6 +68,10 @@ def write_atomic(path: Path, data: bytes | str) -> None:
 def check_output(path: Path, flag: str, *, folder: bool = False) -> Path:
     """Refuse an output path that cannot be written before any work starts (exit 2): a file
     where a folder is wanted or the other way round, or a place that cannot be created."""
+    if not folder and path.exists() and not path.is_dir() and not path.is_file():
+        if not os.access(path, os.W_OK):  # a device or a pipe (/dev/stdout): written through
+            raise InputError(f"{flag}: {path} is not writable")
+        return path
     if folder and path.exists() and not path.is_dir():
         raise InputError(f"{flag}: {path} is a file, not a folder")
     if not folder and path.is_dir():
@@ -93,6 +99,33 @@ def save_figure(figure: Any, path: Path, dpi: int = 110) -> Path:
 
 def write_json(path: Path, payload: Any) -> None:
     write_atomic(path, (json.dumps(payload, indent=2, default=str) + "\n").encode())
+
+
+def write_output(path: Path, payload: Any) -> None:
+    """A JSON file the user named (`--json`): atomically, except through a symlink, a device or
+    a pipe (`/dev/stdout`), which are written through rather than replaced."""
+    if path.is_symlink() or (path.exists() and not path.is_file()):
+        with open(path, "w", encoding="utf-8") as stream:
+            stream.write(json.dumps(payload, indent=2, default=str) + "\n")
+        return
+    write_json(path, payload)
+
+
+@contextlib.contextmanager
+def exclusive(folder: Path, what: str) -> Iterator[None]:
+    """Hold `folder/.lock` for the block: a second `parts` process working in the same folder
+    is refused instead of interleaving its writes. The lock goes with the process (kill -9 too)."""
+    import fcntl
+
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / ".lock", "a") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise InputError(
+                f"{folder}: another parts process is {what} there (wait for it, or stop it first)"
+            ) from None
+        yield
 
 
 def read_json(path: Path) -> Any:

@@ -93,3 +93,38 @@ def test_a_file_system_failure_is_one_line_and_exit_1(tmp_path: Path) -> None:
     assert "Traceback" not in result.output
     message = " ".join(result.output.split())
     assert f"error: No space left on device: {tmp_path / 'state.json'}" in message
+
+
+def test_one_process_at_a_time_in_a_folder(tmp_path: Path) -> None:
+    from parts_cli.runs import exclusive
+
+    with (
+        exclusive(tmp_path, "evaluating"),
+        pytest.raises(InputError, match="another parts process is training there"),
+        exclusive(tmp_path, "training"),
+    ):
+        pass
+    with exclusive(tmp_path, "training"):  # free again once the first is done
+        pass
+
+
+def test_a_json_through_a_symlink_keeps_the_link(tmp_path: Path) -> None:
+    from parts_cli.runs import write_output
+
+    target = tmp_path / "real.json"
+    target.write_text("{}")
+    link = tmp_path / "link.json"
+    link.symlink_to(target)
+    write_output(link, {"a": 1})
+    assert link.is_symlink() and '"a": 1' in target.read_text()
+    assert check_output(Path("/dev/null"), "--json") == Path(
+        "/dev/null"
+    )  # a device is written through
+    write_output(Path("/dev/null"), {"a": 1})
+
+
+def test_video_and_resume_are_refused_together() -> None:
+    result = runner.invoke(
+        app, ["eval", "--base-only", "--task", "lego_sort", "--video", "--resume"]
+    )
+    assert result.exit_code == 2 and "--video films episodes as they run" in result.output

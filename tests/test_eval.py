@@ -12,6 +12,7 @@ from parts_cli.checkpoints import load_actor
 from parts_cli.errors import InputError
 from parts_cli.evaluation.episodes import EvalTarget, parse_seeds, run_target
 from parts_cli.evaluation.evaluate import evaluate_targets
+from parts_cli.evaluation.journal import fingerprint
 from parts_cli.evaluation.summary import EpisodeOutcome, PolicySummary
 from parts_cli.evaluation.targets import run_target as target_of_run
 from parts_cli.evaluation.targets import task_contract_paths
@@ -127,6 +128,10 @@ def test_a_stopped_evaluation_resumes_from_its_journal(tmp_path: Path) -> None:
     )
     assert sorted(ran) == [("parts", seed) for seed in SEEDS[:4]]
     assert changed.policies["parts"].to_json() != straight.policies["parts"].to_json()
+    # a served base policy cannot be fingerprinted: its episodes always run again
+    served = _target("base", None)
+    served.base_policy = "ws://127.0.0.1:8000"
+    assert fingerprint(served, None) is None and fingerprint(targets()[0], None) is not None
     # without --resume the journal starts afresh
     ran.clear()
     evaluate_targets(targets(), SEEDS[:2], folder, on_episode=lambda n, s, o: ran.append((n, s)))

@@ -12,7 +12,7 @@ from eval_fakes import progress_session, write_contract
 from rollout_fakes import SPEC
 
 from parts_cli import baselines
-from parts_cli.evaluation.bench import POLICIES, BenchConfig, run_bench
+from parts_cli.evaluation.bench import POLICIES, BenchConfig, bench_inputs, run_bench
 from parts_cli.tasks import TASKS
 
 
@@ -163,3 +163,17 @@ def test_bench_lego_resume_takes_the_recorded_settings(tmp_path: Path) -> None:
     result = runner.invoke(app, ["bench", "lego", "--resume", "--out", str(empty)])
     assert result.exit_code == 2 and "not a bench configuration" in result.output
     assert list(empty.iterdir()) == [empty / "bench_config.json"]
+
+    # the contract edited since the bench started: its runs would mix two contracts
+    contract = write_contract(tmp_path)
+    config = BenchConfig(contract=str(contract))
+    recorded = config.model_copy(update={"inputs": bench_inputs(config)})
+    (empty / "bench_config.json").write_text(recorded.model_dump_json())
+    contract.write_text(contract.read_text() + "# edited\n")
+    result = runner.invoke(app, ["bench", "lego", "--resume", "--out", str(empty)])
+    assert result.exit_code == 2 and "the contract changed" in " ".join(result.output.split())
+    # a finished bench has nothing to continue (its bench.json is kept as it is)
+    (empty / "bench.json").write_text("{}")
+    result = runner.invoke(app, ["bench", "lego", "--resume", "--out", str(empty)])
+    assert result.exit_code == 2 and "is a finished bench" in " ".join(result.output.split())
+    assert (empty / "bench.json").read_text() == "{}"

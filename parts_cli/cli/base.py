@@ -13,7 +13,7 @@ from rich.table import Table
 from parts_cli.backends.protocol import Backend, TaskReport
 from parts_cli.cli.common import console, handle_errors
 from parts_cli.errors import InputError, Problem
-from parts_cli.runs import check_output, write_json
+from parts_cli.runs import check_output, write_output
 
 DEFAULT_OUT = Path("runs/base_policy")
 
@@ -248,7 +248,7 @@ def eval_command(
     table.add_row("inference", f"{summary.to_json()['infer_ms_median']:.2f} ms/chunk (median)")
     console.print(table)
     if json_path is not None:
-        write_json(json_path, summary.to_json())
+        write_output(json_path, summary.to_json())
 
 
 def register(app: typer.Typer) -> None:

@@ -9,7 +9,7 @@ from rich.table import Table
 
 from parts_cli.cli.common import console, handle_errors
 from parts_cli.errors import InputError
-from parts_cli.runs import check_output, write_json
+from parts_cli.runs import check_output, write_output
 
 bench_app = typer.Typer(
     help="Benchmarks: the sim and runtime speed, the scripted task, the whole PARTS comparison.",
@@ -56,7 +56,7 @@ def bench_sim(
         table.add_row(name, value)
     console.print(table)
     if json_path is not None:
-        write_json(json_path, result.to_json())
+        write_output(json_path, result.to_json())
 
 
 @bench_app.command("scripted")

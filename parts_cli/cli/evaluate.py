@@ -9,6 +9,7 @@ import typer
 from rich.table import Table
 
 from parts_cli.cli.common import console, handle_errors, resume_hint
+from parts_cli.errors import InputError
 
 RUNS_ROOT = Path("runs")
 
@@ -128,14 +129,14 @@ def eval_command(
         check_output(json_path, "--json")
     if out is not None:
         check_output(out, "--out", folder=True)
+    if video and resume:
+        raise InputError("--video films episodes as they run; with --resume some would not run")
     if local:
         full_task_only = {"--base-only": base_only, "--video": video, "--seeds": seeds is not None}
         full_task_only["--resume"] = resume
         full_task_only.update({"--out": out is not None, "--task": task is not None})
         clashing = [flag for flag, given in full_task_only.items() if given]
         if clashing:
-            from parts_cli.errors import InputError
-
             raise InputError(f"--local: {', '.join(clashing)} apply to full-task evaluation only")
         eval_local(
             run or [], attempts, checkpoints, json_path, workers or default_workers(), constant
@@ -205,7 +206,7 @@ def eval_local(
         local_curve,
         select_checkpoints,
     )
-    from parts_cli.runs import resolve_run, write_json
+    from parts_cli.runs import resolve_run, write_output
 
     run_dirs = [resolve_run(RUNS_ROOT, name) for name in runs] or [resolve_run(RUNS_ROOT, None)]
     chosen = {run_dir: select_checkpoints(run_dir, checkpoints) for run_dir in run_dirs}
@@ -243,7 +244,7 @@ def eval_local(
         data: dict[str, Any] = {"attempts": attempts, "runs": payload}
         if constant_payload:
             data["constants"] = constant_payload
-        write_json(json_path, data)
+        write_output(json_path, data)
         console.print(f"json: {json_path}")
 
 
@@ -340,7 +341,6 @@ def retrain_command(
     ] = None,
 ) -> None:
     """Success-reweighted retraining: curate D~ = successes + rho of failures, retrain fresh networks, pick."""
-    from parts_cli.errors import InputError
     from parts_cli.evaluation.local import run_local_scorer
     from parts_cli.learner.curation import check_rho
     from parts_cli.learner.retrain import SELECTION_RULE, RetrainConfig, retrain, select_candidate

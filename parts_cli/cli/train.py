@@ -13,7 +13,7 @@ from rich.table import Table
 
 from parts_cli.cli.common import console, handle_errors
 from parts_cli.errors import InputError
-from parts_cli.runs import check_output, parse_duration, write_json
+from parts_cli.runs import check_output, parse_duration, write_json, write_output
 
 if TYPE_CHECKING:  # torch loads only when a command runs, not for `parts --help`
     from parts_cli.learner.online import OnlineTrainer, TrainStatus
@@ -362,4 +362,4 @@ def register(app: typer.Typer) -> None:
         )
         render_dry_run(report)
         if json_path is not None:
-            write_json(json_path, report.to_json())
+            write_output(json_path, report.to_json())

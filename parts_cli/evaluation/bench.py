@@ -28,7 +28,7 @@ from parts_cli.evaluation.episodes import EvalTarget
 from parts_cli.evaluation.evaluate import evaluate_targets
 from parts_cli.evaluation.report import Evaluation
 from parts_cli.evaluation.stats import mean_and_spread
-from parts_cli.runs import read_json, save_figure, write_atomic, write_json
+from parts_cli.runs import exclusive, read_json, save_figure, write_atomic, write_json
 
 POLICIES = ("base", "parts", "parts_no_retrain", "full_task_rl", "full_task_rl_masked")
 
@@ -68,6 +68,20 @@ class BenchConfig(BaseModel):
     workers: int = Field(
         default=1, ge=1, description="Training and evaluation processes (the same results, sooner)."
     )
+    inputs: dict[str, Any] = Field(
+        default_factory=dict,
+        description="Hashes of the contract and base-policy files when the bench started.",
+    )
+
+
+def bench_inputs(config: BenchConfig) -> dict[str, Any]:
+    """What a resumed bench must still find: the contract's and the base policy's file hashes."""
+    from parts_cli.evaluation.journal import base_checkpoint_hashes, file_hash
+
+    return {
+        "contract": file_hash(Path(config.contract)),
+        "base_policy": base_checkpoint_hashes(config.base_policy or "shipped"),
+    }
 
 
 CONFIG_FILE = "bench_config.json"
@@ -83,6 +97,18 @@ def recorded_config(folder: Path, workers: int) -> BenchConfig:
     except ValueError as error:  # unreadable JSON or a ValidationError
         first = str(error).splitlines()[0]
         raise InputError(f"{path}: not a bench configuration ({first})") from None
+    if (folder / "bench.json").is_file():
+        raise InputError(
+            f"--resume: {folder} is a finished bench (bench.json); nothing to continue"
+        )
+    now = bench_inputs(config)
+    changed = [name for name, recorded in config.inputs.items() if now.get(name) != recorded]
+    if changed:
+        raise InputError(
+            f"--resume: the {' and the '.join(changed)} changed since the bench started "
+            f"({config.contract}, base policy {config.base_policy or 'shipped'}); "
+            "its runs would mix the two, so start a new bench"
+        )
     return config.model_copy(update={"workers": workers})
 
 
@@ -100,65 +126,69 @@ def run_bench(
 
     With `config.workers` > 1 and the sim's own sessions, the training runs go to worker
     processes first (`train_in_workers`), then each seed is evaluated; the figures are the same.
+    One process at a time works in `folder`.
     """
     from parts_cli.evaluation.bench_training import bench_seed, train_in_workers
     from parts_cli.evaluation.targets import base_target, run_target
     from parts_cli.rollout.session import open_session
 
-    factory = factory or open_session
-    started = time.perf_counter()
-    folder.mkdir(parents=True, exist_ok=True)
-    resumed = (folder / CONFIG_FILE).is_file()  # a stopped bench picked up again
-    write_json(folder / CONFIG_FILE, config.model_dump())
-    per_seed: dict[int, Evaluation] = {}
-    timings: dict[str, float] = {}
-    base_summary = None
-    trained: dict[int, dict[str, Path]] = {}
-    if config.workers > 1 and factory is open_session:
-        train_start = time.perf_counter()
-        trained = train_in_workers(folder, config, stage)
-        timings["train_all"] = time.perf_counter() - train_start
-    for seed in range(config.train_seeds):
-        seed_start = time.perf_counter()
-        if seed in trained:
-            runs = trained[seed]
-        else:
-            runs = bench_seed(folder, config, seed, stage, factory)
-            timings[f"train_s{seed}"] = time.perf_counter() - seed_start
-        targets: list[EvalTarget] = []
-        for (
-            name,
-            run_dir,
-        ) in (
-            runs.items()
-        ):  # named by role: a PARTS run whose retraining was skipped is still `parts`
-            targets.append(run_target(run_dir, factory))
-            targets[-1].name = name
-        if base_summary is None:
-            session = factory([Path(config.contract)], "sim", config.base_policy, 0)
-            targets.insert(0, base_target(session, base_policy=config.base_policy))
-        names = ", ".join(t.name for t in targets)
-        stage(f"seed {seed}: evaluating {names} on {len(config.eval_seeds)} seeds")
-        eval_start = time.perf_counter()
-        evaluation, _ = evaluate_targets(
-            targets,
-            config.eval_seeds,
-            folder / f"eval_s{seed}",
-            workers=config.workers,
-            resume=True,  # a resumed bench keeps the episodes its evaluation finished
-        )
-        timings[f"eval_s{seed}"] = time.perf_counter() - eval_start
-        if base_summary is None:
-            base_summary = evaluation.policies["base"]
-        else:  # the base is deterministic on the same seeds: evaluated once, reported with each seed
-            evaluation.policies = {"base": base_summary, **evaluation.policies}
-        per_seed[seed] = evaluation
-    result = aggregate(per_seed, config, timings, time.perf_counter() - started)
-    result["resumed"] = resumed  # then wall_s and the timings are of the last invocation only
-    write_json(folder / "bench.json", result)
-    write_atomic(folder / "bench.md", render_bench(result).encode())
-    plot_bench(folder / "bench.png", result)
-    return result
+    with exclusive(folder, "running a bench"):  # one process at a time in `folder`
+        factory = factory or open_session
+        started = time.perf_counter()
+        folder.mkdir(parents=True, exist_ok=True)
+        resumed = (folder / CONFIG_FILE).is_file()  # a stopped bench picked up again
+        if not resumed:
+            config = config.model_copy(update={"inputs": bench_inputs(config)})
+        write_json(folder / CONFIG_FILE, config.model_dump())
+        per_seed: dict[int, Evaluation] = {}
+        timings: dict[str, float] = {}
+        base_summary = None
+        trained: dict[int, dict[str, Path]] = {}
+        if config.workers > 1 and factory is open_session:
+            train_start = time.perf_counter()
+            trained = train_in_workers(folder, config, stage)
+            timings["train_all"] = time.perf_counter() - train_start
+        for seed in range(config.train_seeds):
+            seed_start = time.perf_counter()
+            if seed in trained:
+                runs = trained[seed]
+            else:
+                runs = bench_seed(folder, config, seed, stage, factory)
+                timings[f"train_s{seed}"] = time.perf_counter() - seed_start
+            targets: list[EvalTarget] = []
+            for (
+                name,
+                run_dir,
+            ) in (
+                runs.items()
+            ):  # named by role: a PARTS run whose retraining was skipped is still `parts`
+                targets.append(run_target(run_dir, factory))
+                targets[-1].name = name
+            if base_summary is None:
+                session = factory([Path(config.contract)], "sim", config.base_policy, 0)
+                targets.insert(0, base_target(session, base_policy=config.base_policy))
+            names = ", ".join(t.name for t in targets)
+            stage(f"seed {seed}: evaluating {names} on {len(config.eval_seeds)} seeds")
+            eval_start = time.perf_counter()
+            evaluation, _ = evaluate_targets(
+                targets,
+                config.eval_seeds,
+                folder / f"eval_s{seed}",
+                workers=config.workers,
+                resume=True,  # a resumed bench keeps the episodes its evaluation finished
+            )
+            timings[f"eval_s{seed}"] = time.perf_counter() - eval_start
+            if base_summary is None:
+                base_summary = evaluation.policies["base"]
+            else:  # the base is deterministic on the same seeds: evaluated once, reported with each seed
+                evaluation.policies = {"base": base_summary, **evaluation.policies}
+            per_seed[seed] = evaluation
+        result = aggregate(per_seed, config, timings, time.perf_counter() - started)
+        result["resumed"] = resumed  # then wall_s and the timings are of the last invocation only
+        write_json(folder / "bench.json", result)
+        write_atomic(folder / "bench.md", render_bench(result).encode())
+        plot_bench(folder / "bench.png", result)
+        return result
 
 
 def aggregate(

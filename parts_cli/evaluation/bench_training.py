@@ -86,8 +86,13 @@ def train_parts(
         if ablation is not None and not ablation.exists():
             _fork(parts, ablation)
         stage(f"seed {seed}: parts, retraining (rho {config.rho})")
+        # The seed of a run's first retraining, stated: one killed after writing its result
+        # (before selecting) runs again as r2 with the same curated set and networks.
         settings = RetrainConfig(
-            rho=config.rho, updates=config.retrain_updates, candidates=config.candidates
+            rho=config.rho,
+            updates=config.retrain_updates,
+            candidates=config.candidates,
+            seed=1000 * seed + 1,
         )
         try:
             result = retrain(parts, settings)

@@ -15,7 +15,7 @@ from parts_cli.evaluation.journal import EpisodeJournal
 from parts_cli.evaluation.parallel import can_parallelise, run_targets_parallel
 from parts_cli.evaluation.report import Evaluation, write_outputs
 from parts_cli.evaluation.summary import EpisodeOutcome
-from parts_cli.runs import write_json
+from parts_cli.runs import exclusive, write_output
 
 
 def evaluate_targets(
@@ -37,42 +37,46 @@ def evaluate_targets(
     With `workers` > 1 the episodes are shared out among that many processes when every
     target can be rebuilt there (see parts_cli.evaluation.parallel); the results are the same.
     """
-    started = time.perf_counter()
-    video = VideoPlan(folder / "videos", video_episodes) if video_episodes > 0 else None
-    journal = EpisodeJournal(folder / "journal", targets, max_episode_s, resume)
+    with exclusive(folder, "evaluating"):  # one process at a time in `folder`
+        started = time.perf_counter()
+        video = VideoPlan(folder / "videos", video_episodes) if video_episodes > 0 else None
+        journal = EpisodeJournal(folder / "journal", targets, max_episode_s, resume)
 
-    def finished(name: str, seed: int, outcome: EpisodeOutcome) -> None:
-        journal.record(name, seed, outcome)
-        if on_episode is not None:
-            on_episode(name, seed, outcome)
+        def finished(name: str, seed: int, outcome: EpisodeOutcome) -> None:
+            journal.record(name, seed, outcome)
+            if on_episode is not None:
+                on_episode(name, seed, outcome)
 
-    todo = [[s for s in seeds if journal.outcome(t.name, s) is None] for t in targets]
-    reused = len(targets) * len(seeds) - sum(len(chosen) for chosen in todo)
-    if workers > 1 and can_parallelise(targets, video is not None):
-        ran = run_targets_parallel(targets, todo, workers, finished, max_episode_s)
-    else:
-        ran = [
-            run_target(t, todo[i], finished, video, max_episode_s) for i, t in enumerate(targets)
-        ]
-    summaries = []
-    for target, summary in zip(targets, ran, strict=True):  # every episode is in the journal now
-        summary.episodes = [journal.done[(target.name, seed)] for seed in seeds]
-        summaries.append(summary)
-    policies = {}
-    for target, summary in zip(targets, summaries, strict=True):
-        if target.name.startswith("full_task_rl"):
-            summary.contracts = []  # its synthetic whole-episode contract is no bottleneck
-        policies[target.name] = summary
-    task = targets[0].session.spec.name
-    evaluation = Evaluation(task=task, seeds=list(seeds), policies=policies)
-    evaluation.sources = {target.name: _source(target) for target in targets}
-    evaluation.wall_s = time.perf_counter() - started
-    evaluation.reused_episodes = reused
-    paths = write_outputs(folder, evaluation, video.written if video is not None else [])
-    if json_path is not None:
-        write_json(json_path, evaluation.to_json())
-        paths["json_copy"] = json_path
-    return evaluation, paths
+        todo = [[s for s in seeds if journal.outcome(t.name, s) is None] for t in targets]
+        reused = len(targets) * len(seeds) - sum(len(chosen) for chosen in todo)
+        if workers > 1 and can_parallelise(targets, video is not None):
+            ran = run_targets_parallel(targets, todo, workers, finished, max_episode_s)
+        else:
+            ran = [
+                run_target(t, todo[i], finished, video, max_episode_s)
+                for i, t in enumerate(targets)
+            ]
+        summaries = []
+        for target, summary in zip(
+            targets, ran, strict=True
+        ):  # every episode is in the journal now
+            summary.episodes = [journal.done[(target.name, seed)] for seed in seeds]
+            summaries.append(summary)
+        policies = {}
+        for target, summary in zip(targets, summaries, strict=True):
+            if target.name.startswith("full_task_rl"):
+                summary.contracts = []  # its synthetic whole-episode contract is no bottleneck
+            policies[target.name] = summary
+        task = targets[0].session.spec.name
+        evaluation = Evaluation(task=task, seeds=list(seeds), policies=policies)
+        evaluation.sources = {target.name: _source(target) for target in targets}
+        evaluation.wall_s = time.perf_counter() - started
+        evaluation.reused_episodes = reused
+        paths = write_outputs(folder, evaluation, video.written if video is not None else [])
+        if json_path is not None:
+            write_output(json_path, evaluation.to_json())
+            paths["json_copy"] = json_path
+        return evaluation, paths
 
 
 def _source(target: EvalTarget) -> dict[str, object]:

@@ -5,10 +5,11 @@
 
 A line is appended and fsynced when its episode ends; a kill -9 can tear only the last line,
 which is skipped on reading. With `resume`, an episode is taken from the journal instead of run
-again when its policy's fingerprint is unchanged: the name, the contracts, the programs' hashes,
-the base policy (its weights' hash where it is a local checkpoint), every residual's weights,
-the notes (a constant residual's values) and the episode length. Without `resume` the journal
-starts afresh.
+again when its policy's fingerprint is unchanged: the package version, the name, the backend,
+the contracts, the programs' hashes, the base-policy checkpoint's config and weights, every
+residual's weights, the notes (a constant residual's values) and the episode length. A served
+base policy (`ws://`) cannot be fingerprinted, so its episodes always run again. Without
+`resume` the journal starts afresh.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ if TYPE_CHECKING:
     from parts_cli.evaluation.episodes import EvalTarget
 
 
-def _file_hash(path: Path) -> str | None:
+def file_hash(path: Path) -> str | None:
     if not path.is_file():
         return None
     digest = hashlib.sha256()
@@ -36,28 +37,39 @@ def _file_hash(path: Path) -> str | None:
     return digest.hexdigest()
 
 
-def _base_weights(base_policy: str) -> str | None:
-    """The hash of a local base-policy checkpoint's weights (a served one cannot be hashed)."""
-    from parts_cli.policy.base import SHIPPED_CHECKPOINT, WEIGHTS_FILE
+def base_checkpoint_hashes(base_policy: str) -> dict[str, str | None] | None:
+    """The hashes of a local base-policy checkpoint's files (config: normalisation, E, noise);
+    None for a served policy, whose weights cannot be seen from here."""
+    from parts_cli.policy.base import CONFIG_FILE, SHIPPED_CHECKPOINT, WEIGHTS_FILE
 
     if "://" in base_policy:
         return None
-    folder = SHIPPED_CHECKPOINT if base_policy == "shipped" else Path(base_policy)
-    return _file_hash(folder / WEIGHTS_FILE)
+    shipped = base_policy in ("shipped", "bundled")
+    folder = SHIPPED_CHECKPOINT if shipped else Path(base_policy)
+    return {name: file_hash(folder / name) for name in (CONFIG_FILE, WEIGHTS_FILE)}
 
 
-def fingerprint(target: EvalTarget, max_episode_s: float | None) -> str:
-    """What decides a policy's episodes, hashed (see the module docstring)."""
+def fingerprint(target: EvalTarget, max_episode_s: float | None) -> str | None:
+    """What decides a policy's episodes, hashed (see the module docstring); None when it cannot
+    be known (a served base policy), and then nothing is taken from the journal."""
+    from parts_cli import __version__
+
+    base = base_checkpoint_hashes(target.base_policy)
+    if base is None:
+        return None
     digest = hashlib.sha256()
     sources = getattr(target.session.programs, "sources", {})
+    opened = target.session.opened_with
     described: dict[str, Any] = {
+        "parts": __version__,
         "name": target.name,
+        "backend": opened.backend if opened is not None else type(target.session.backend).__name__,
         "contracts": [contract.model_dump(mode="json") for contract in target.session.contracts],
         "programs": {
             key: getattr(source, "sha256", None) for key, source in sorted(sources.items())
         },
         "base_policy": target.base_policy,
-        "base_weights": _base_weights(target.base_policy),
+        "base_checkpoint": base,
         "notes": list(target.notes),
         "max_episode_s": max_episode_s,
     }
@@ -101,7 +113,7 @@ class EpisodeJournal:
         for line in text.splitlines():
             try:
                 entry = json.loads(line)
-                if entry["fingerprint"] == self.fingerprints[name]:
+                if self.fingerprints[name] is not None and entry["fingerprint"] == self.fingerprints[name]:  # fmt: skip
                     found[(name, int(entry["seed"]))] = EpisodeOutcome.from_json(entry["outcome"])
             except (ValueError, KeyError, TypeError):
                 continue  # a line torn by a kill, or one of another version

@@ -109,6 +109,7 @@ def map_in_processes(
         max_workers=max(1, min(workers, len(jobs))),
         mp_context=get_context("spawn"),
         initializer=init_worker,
+        initargs=(os.getpid(),),
     )
     try:
         pending: dict[Future[Any], int] = {
@@ -133,11 +134,11 @@ def map_in_processes(
 _BUILT: dict[TargetRecipe, EvalTarget] = {}  # per worker process: each target built once
 
 
-def init_worker() -> None:
+def init_worker(parent: int) -> None:
     import torch
 
     torch.set_num_threads(1)  # one core per worker; the pool is the parallelism
-    _exit_with_parent(os.getppid())
+    _exit_with_parent(parent)  # the parent's pid from the parent: it may be gone already
 
 
 def _exit_with_parent(parent: int, every_s: float = 1.0) -> None:

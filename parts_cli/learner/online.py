@@ -28,7 +28,7 @@ from parts_cli.policy.residual import ResidualDims
 from parts_cli.replay import AttemptRecord, ReplayBuffer, ReplayStore
 from parts_cli.rollout.loop import AttemptSummary, RolloutHooks, RolloutMode, Runtime
 from parts_cli.rollout.session import Session
-from parts_cli.runs import BudgetLedger, append_history, read_json
+from parts_cli.runs import BudgetLedger, append_history, exclusive, read_json
 
 
 class TrainConfig(BaseModel):
@@ -146,7 +146,12 @@ class OnlineTrainer:
         return networks, dims
 
     def run(self) -> TrainStatus:
-        """Roll out and learn until the budget is spent or a stop is requested."""
+        """Roll out and learn until the budget is spent or a stop is requested (one process at
+        a time in a run folder: a second `parts train --resume` of it is refused)."""
+        with exclusive(self.run_dir, "training"):
+            return self._run()
+
+    def _run(self) -> TrainStatus:
         start_wall, start_spent = time.perf_counter(), self.ledger.spent_s
         actors = {name: nets.actor for name, nets in self.networks.items()}
         hooks = RolloutHooks(
