@@ -344,7 +344,7 @@ def retrain_command(
     from parts_cli.evaluation.local import run_local_scorer
     from parts_cli.learner.curation import check_rho
     from parts_cli.learner.retrain import SELECTION_RULE, RetrainConfig, retrain, select_candidate
-    from parts_cli.runs import BudgetLedger, resolve_run
+    from parts_cli.runs import BudgetLedger, exclusive, resolve_run
 
     check_rho(rho)
     if select not in ("prompt", "best"):
@@ -362,24 +362,27 @@ def retrain_command(
     config = RetrainConfig(
         rho=rho, candidates=candidates, updates=updates, local_eval=local_eval, seed=seed
     )
-    scorer = run_local_scorer(run_dir) if local_eval > 0 else None
-    with console.status("curating the replay") as status:
-        result = retrain(run_dir, config, scorer, on_stage=lambda text: status.update(text))
-    for name, curated in result.curated.items():
-        c = curated.composition()
-        console.print(
-            f"{name}: D~ = {c['successes']} successes + {c['failures_kept']}/{c['failures_total']} failures (rho {rho}, seed {c['seed']})"
+    with exclusive(run_dir, "retraining"):  # not beside a `parts train` of the same run
+        scorer = run_local_scorer(run_dir) if local_eval > 0 else None
+        with console.status("curating the replay") as status:
+            result = retrain(run_dir, config, scorer, on_stage=lambda text: status.update(text))
+        for name, curated in result.curated.items():
+            c = curated.composition()
+            console.print(
+                f"{name}: D~ = {c['successes']} successes + {c['failures_kept']}/{c['failures_total']} failures (rho {rho}, seed {c['seed']})"
+            )
+        console.print(candidate_table(result))
+        console.print(f"rule: {SELECTION_RULE}")
+        best = result.best()
+        choice = (
+            best
+            if select == "best"
+            else typer.prompt("candidate to redeploy", default=best, type=int)
         )
-    console.print(candidate_table(result))
-    console.print(f"rule: {SELECTION_RULE}")
-    best = result.best()
-    choice = (
-        best if select == "best" else typer.prompt("candidate to redeploy", default=best, type=int)
-    )
-    path = select_candidate(result, choice)
-    console.print(
-        f"[green]selected candidate {choice}[/] -> {path} (current); `parts train --resume` redeploys it"
-    )
+        path = select_candidate(result, choice)
+        console.print(
+            f"[green]selected candidate {choice}[/] -> {path} (current); `parts train --resume` redeploys it"
+        )
 
 
 def candidate_table(result: object) -> Table:
