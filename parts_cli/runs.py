@@ -9,9 +9,12 @@
       history.json         the run's phases (online, retrain, ...)
       metrics.jsonl, tb/   per-attempt metrics; TensorBoard event files
       learning_curve.png   local success against rollout budget spent
+      eval/                `parts eval`: report.md, results.png, evaluation.json, journal/
+      .lock                held by the one process working in the folder (`exclusive`)
     runs/latest -> NAME    (a symlink; a `latest.txt` pointer where links are not possible)
 
-Every file is written atomically (temporary name, fsync, `os.replace`).
+Every file is written atomically (temporary name, fsync, `os.replace`); an evaluation's journal
+is appended a fsynced line per episode instead (see parts_cli.evaluation.journal).
 """
 
 from __future__ import annotations
