@@ -25,7 +25,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from parts_cli.contract.models import Learner as LearnerConfig
-from parts_cli.errors import InputError, Problem
+from parts_cli.errors import InputError, damaged_file
 from parts_cli.learner.networks import make_networks
 from parts_cli.learner.td3bc import Networks
 from parts_cli.policy.residual import ResidualActor, ResidualDims
@@ -83,11 +83,8 @@ def current_checkpoint(run_dir: Path) -> Path | None:
 
 
 def _damaged(path: Path, error: BaseException) -> InputError:
-    what = str(error).splitlines()[0][:200] if str(error) else type(error).__name__
-    return InputError(
-        f"{path}: a damaged checkpoint file",
-        [Problem(what=what, where=str(path), hint="evaluate or resume from another checkpoint")],
-    )
+    hint = "evaluate or resume from another checkpoint"
+    return damaged_file(path, error, "a damaged checkpoint file", hint)
 
 
 def read_config(folder: Path) -> dict[str, Any]:

@@ -52,6 +52,13 @@ class PartsRuntimeError(PartsError):
     exit_code = 1
 
 
+def damaged_file(path: object, error: BaseException, what: str, hint: str) -> InputError:
+    """`path` could not be read back (truncated, torn, not what it should hold): an input error
+    naming the file and the reader's first line of complaint."""
+    detail = str(error).splitlines()[0][:200] if str(error) else type(error).__name__
+    return InputError(f"{path}: {what}", [Problem(what=detail, where=str(path), hint=hint)])
+
+
 @dataclass
 class ProblemList:
     """Collects problems while checking, then raises them together."""

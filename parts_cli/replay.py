@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from parts_cli.errors import InputError, Problem
+from parts_cli.errors import damaged_file
 from parts_cli.learner.td3bc import ChunkBatch
 from parts_cli.runs import fault_pause
 
@@ -119,15 +119,8 @@ def read_attempt(path: Path) -> AttemptRecord:
         success = bool(meta.pop("success"))
         source = str(meta.pop("source"))
     except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as error:
-        what = str(error).splitlines()[0][:200] if str(error) else type(error).__name__
-        raise InputError(
-            f"{path}: a damaged attempt file",
-            [
-                Problem(
-                    what=what, where=str(path), hint="restore it from a backup, or move it aside"
-                )
-            ],
-        ) from None
+        hint = "restore it from a backup, or move it aside"
+        raise damaged_file(path, error, "a damaged attempt file", hint) from None
     return AttemptRecord(
         contract=contract,
         success=success,

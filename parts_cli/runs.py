@@ -100,18 +100,21 @@ def save_figure(figure: Any, path: Path, dpi: int = 110) -> Path:
     return path
 
 
+def _json_text(payload: Any) -> str:
+    return json.dumps(payload, indent=2, default=str) + "\n"
+
+
 def write_json(path: Path, payload: Any) -> None:
-    write_atomic(path, (json.dumps(payload, indent=2, default=str) + "\n").encode())
+    write_atomic(path, _json_text(payload))
 
 
 def write_output(path: Path, payload: Any) -> None:
     """A JSON file the user named (`--json`): atomically, except through a symlink, a device or
     a pipe (`/dev/stdout`), which are written through rather than replaced."""
     if path.is_symlink() or (path.exists() and not path.is_file()):
-        with open(path, "w", encoding="utf-8") as stream:
-            stream.write(json.dumps(payload, indent=2, default=str) + "\n")
-        return
-    write_json(path, payload)
+        path.write_text(_json_text(payload), encoding="utf-8")
+    else:
+        write_json(path, payload)
 
 
 @contextlib.contextmanager

@@ -56,14 +56,10 @@ def evaluate_targets(
                 run_target(t, todo[i], finished, video, max_episode_s)
                 for i, t in enumerate(targets)
             ]
-        summaries = []
-        for target, summary in zip(
-            targets, ran, strict=True
-        ):  # every episode is in the journal now
-            summary.episodes = [journal.done[(target.name, seed)] for seed in seeds]
-            summaries.append(summary)
         policies = {}
-        for target, summary in zip(targets, summaries, strict=True):
+        for target, summary in zip(targets, ran, strict=True):
+            # every episode is in the journal now, those run and those taken from it
+            summary.episodes = [journal.done[(target.name, seed)] for seed in seeds]
             if target.name.startswith("full_task_rl"):
                 summary.contracts = []  # its synthetic whole-episode contract is no bottleneck
             policies[target.name] = summary
