@@ -41,9 +41,15 @@ def save_checkpoint(
     dims: dict[str, ResidualDims],
     info: dict[str, Any],
 ) -> Path:
-    """Write every bottleneck's networks under checkpoints/<label>/ and make it current."""
+    """Write every bottleneck's networks under checkpoints/<label>/ and make it current; the
+    folder written (`<label>.2`, `.3` ... where `<label>` exists: nothing saved is replaced)."""
     root = run_dir / "checkpoints"
     final = root / label
+    copy = 1
+    while final.exists():
+        copy += 1
+        final = root / f"{label}.{copy}"
+    label = final.name
     temp = root / f".tmp-{label}-{os.getpid()}"
     shutil.rmtree(temp, ignore_errors=True)
     for name, nets in networks.items():
@@ -60,8 +66,6 @@ def save_checkpoint(
         write_json(folder / "config.json", config)
         fault_pause("checkpoint")
         _fsync_tree(folder)
-    if final.exists():
-        shutil.rmtree(final)
     os.replace(temp, final)
     write_atomic(root / "current", (label + "\n").encode())
     return final

@@ -1,6 +1,7 @@
 """Demonstration episodes for the SFT base policy: record them with the scripted demonstrator, read them back.
 
-Folder format (`parts-demos/1`), written atomically (a temp folder renamed at the end):
+Folder format (`parts-demos/1`), written atomically (a fsynced temp folder put in place by
+`parts_cli.runs.replace_folder`: a kill -9 leaves the old demonstrations or the new ones):
 
     DIR/meta.json            task, control_hz, action_names, policy_input_layout, proprio_layout,
                              brick_size, brick_widths, seeds, seed_ranges, demonstrator config,
@@ -17,7 +18,6 @@ An episode ends when every brick is sorted or at the task's deadline.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import tempfile
 from collections.abc import Callable, Sequence
@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from parts_cli.errors import InputError
+from parts_cli.runs import replace_folder, settle_folder
 
 FORMAT = "parts-demos/1"
 ARRAYS = ("policy_input", "actions", "proprio", "time", "phase")
@@ -142,7 +143,8 @@ def demos(
     if notice_distance is not None and not 0.0 < notice_distance <= 0.5:
         raise InputError(f"--notice-distance: {notice_distance} m is not in (0, 0.5]")
     out = Path(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
+    existing = settle_folder(out)  # the old demonstrations too, where a kill left them aside
+    if existing.exists() and (not existing.is_dir() or any(existing.iterdir())) and not overwrite:
         raise InputError(f"{out}: exists and is not empty (choose another --out or pass overwrite)")
     chosen = _resolve_seeds(episodes, seeds)
     sim_config = SimConfig(brick_size=brick_size, evidence=False)  # type: ignore[arg-type]
@@ -155,7 +157,7 @@ def demos(
         imperfect_rate=imperfect_rate, perturb_rate=perturb_rate, notice_distance=notice_distance
     )
     out.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    staging = Path(tempfile.mkdtemp(prefix=f".tmp-{out.name}-", dir=out.parent))
     staging.chmod(0o755)
     try:
         records = []
@@ -188,9 +190,7 @@ def demos(
             "episodes": records,
         }
         (staging / "meta.json").write_text(json.dumps(meta, indent=2))
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(staging, out)
+        replace_folder(staging, out)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
@@ -201,7 +201,7 @@ def demos(
 
 def read_meta(folder: Path) -> dict[str, Any]:
     """The meta.json of a demonstration folder; a missing or foreign folder is an input error."""
-    folder = Path(folder)
+    folder = settle_folder(Path(folder))
     path = folder / "meta.json"
     if not folder.is_dir():
         raise InputError(f"{folder}: no such demonstration folder")
@@ -237,5 +237,6 @@ def load_episode(folder: Path, record: dict[str, Any]) -> Episode:
 
 def read_demos(folder: Path) -> tuple[dict[str, Any], list[Episode]]:
     """(meta, episodes) of a demonstration folder."""
+    folder = settle_folder(Path(folder))
     meta = read_meta(folder)
     return meta, [load_episode(folder, record) for record in meta["episodes"]]

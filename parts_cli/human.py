@@ -9,7 +9,8 @@ recorded so far is saved by the caller). Every answer is recorded with its sourc
 the seconds spent waiting (`waited_s`) are not robot rollout time.
 
 `OperatorKeys` reads keys typed while the robot runs (`p` pause/resume, `s` stop,
-`e` e-stop, `r` release the e-stop), one per line, from a background thread.
+`e` e-stop, `r` release the e-stop), one per line, from a background thread; `parts robot
+serve` reads `e` and `r` that way and passes every other line to the operator's prompts.
 """
 
 from __future__ import annotations
@@ -138,16 +139,33 @@ class TerminalHuman:
 
 
 class OperatorKeys:
-    """Keys typed while the robot runs, read line by line from a background thread."""
+    """Keys typed while the robot runs, read line by line from a background thread.
+
+    A line whose first letter is one of `keys` is a command: it is queued for `poll()` and
+    handed to `on_command` at once (the robot server's e-stop must not wait for a poll).
+    Any other line answers the prompt `ask()` is waiting on, so a `TerminalHuman` built with
+    `ask=keys.ask` shares the terminal with the keys.
+    """
 
     KEYS = {"p": "pause", "s": "stop", "e": "estop", "r": "release"}
 
-    def __init__(self, stream: TextIO | None = None) -> None:
+    def __init__(
+        self,
+        stream: TextIO | None = None,
+        *,
+        keys: dict[str, str] | None = None,
+        on_command: Callable[[str], None] | None = None,
+        console: Console | None = None,
+    ) -> None:
         self.stream = stream or sys.stdin
+        self.keys = dict(self.KEYS if keys is None else keys)
+        self.on_command = on_command
+        self.console = console or Console(stderr=True)
         self.paused = False
         self.stop_requested = False
         self.estop_engaged = False
         self._commands: queue.Queue[str] = queue.Queue()
+        self._answers: queue.Queue[str | None] = queue.Queue()  # None: the input ended
         self._thread = threading.Thread(target=self._read, daemon=True, name="operator-keys")
 
     def start(self) -> OperatorKeys:
@@ -156,9 +174,23 @@ class OperatorKeys:
 
     def _read(self) -> None:
         for line in self.stream:
-            command = self.KEYS.get(line.strip().lower()[:1])
-            if command:
-                self._commands.put(command)
+            command = self.keys.get(line.strip().lower()[:1])
+            if command is None:
+                self._answers.put(line.rstrip("\n"))
+                continue
+            self._commands.put(command)
+            if self.on_command is not None:
+                self.on_command(command)
+        self._answers.put(None)
+
+    def ask(self, prompt: str) -> str:
+        """The next line that is not a key (`input()` for a `TerminalHuman`); EOFError at the end."""
+        self.console.print(prompt, end="")
+        answer = self._answers.get()
+        if answer is None:
+            self._answers.put(None)  # every later prompt ends too
+            raise EOFError
+        return answer
 
     def poll(self) -> list[str]:
         """Commands typed since the last poll, applied to `paused`/`stop_requested`/`estop_engaged`."""

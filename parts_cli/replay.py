@@ -54,6 +54,10 @@ class AttemptRecord:
     def local_reward(self) -> float:
         return float(self.rewards.sum())
 
+    def finite(self) -> bool:
+        """Every state, chunk and reward is finite (a NaN from the base or a sensor is not)."""
+        return all(bool(np.isfinite(getattr(self, name)).all()) for name in _ARRAYS)
+
 
 _ARRAYS = (
     "states",
@@ -148,11 +152,18 @@ class ReplayBuffer:
 
     def __init__(self) -> None:
         self.attempts: list[AttemptRecord] = []
+        self.left_out = 0  # attempts with non-finite data: kept on disk, never learned from
         self._cache: dict[str, torch.Tensor] | None = None
 
-    def add(self, record: AttemptRecord) -> None:
+    def add(self, record: AttemptRecord) -> bool:
+        """Add an attempt to learn from; False (and left out) when any of its data is not
+        finite, since one NaN in a batch would make every network weight NaN."""
+        if not record.finite():
+            self.left_out += 1
+            return False
         self.attempts.append(record)
         self._cache = None
+        return True
 
     @property
     def transitions(self) -> int:

@@ -13,8 +13,9 @@
       .lock                held by the one process working in the folder (`exclusive`)
     runs/latest -> NAME    (a symlink; a `latest.txt` pointer where links are not possible)
 
-Every file is written atomically (temporary name, fsync, `os.replace`); an evaluation's journal
-is appended a fsynced line per episode instead (see parts_cli.evaluation.journal).
+Every file is written atomically (temporary name, fsync, `os.replace`, fsync of the folder); a
+folder that replaces a folder goes through `replace_folder`; an evaluation's journal is appended
+a fsynced line per episode instead (see parts_cli.evaluation.journal).
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ import io
 import json
 import os
 import re
-import tempfile
+import secrets
+import shutil
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -53,9 +55,11 @@ def fault_pause(point: str) -> None:
 
 
 def write_atomic(path: Path, data: bytes | str) -> None:
-    """Write `data` to `path` so that a reader sees the old file or the new one, never a part."""
+    """Write `data` to `path` so that a reader sees the old file or the new one, never a part,
+    also after a kill -9 or a power cut: the data is fsynced before the rename, and the folder
+    after it. The file's mode follows the umask, as for a file `open()` creates."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp = tempfile.mkstemp(dir=path.parent, prefix=f".tmp-{path.name}-")
+    temp, handle = _new_temp_file(path)
     try:
         with os.fdopen(handle, "wb") as stream:
             stream.write(data.encode() if isinstance(data, str) else data)
@@ -64,8 +68,102 @@ def write_atomic(path: Path, data: bytes | str) -> None:
             os.fsync(stream.fileno())
         os.replace(temp, path)
     except BaseException:
-        Path(temp).unlink(missing_ok=True)
+        temp.unlink(missing_ok=True)
         raise
+    fsync_folder(path.parent)
+
+
+def _new_temp_file(path: Path) -> tuple[Path, int]:
+    """A new `.tmp-<name>-<random>` beside `path`, open for writing; created with mode 0o666
+    so that the umask applies (`tempfile.mkstemp` would make it 0o600 whatever the umask)."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC
+    while True:
+        temp = path.parent / f".tmp-{path.name}-{secrets.token_hex(4)}"
+        try:
+            return temp, os.open(temp, flags, 0o666)
+        except FileExistsError:
+            continue
+
+
+def fsync_folder(folder: Path) -> None:
+    """Make the entries of `folder` (a rename into it) durable."""
+    try:
+        handle = os.open(folder, os.O_RDONLY)
+    except OSError:  # a platform where folders cannot be opened: nothing more can be done
+        return
+    try:
+        os.fsync(handle)
+    except OSError:  # a file system that does not sync folders (some network mounts)
+        pass
+    finally:
+        os.close(handle)
+
+
+def fsync_tree(folder: Path) -> None:
+    """fsync every file under `folder`, then every folder, deepest first."""
+    folders = [folder]
+    for path in sorted(folder.rglob("*")):
+        if path.is_dir() and not path.is_symlink():
+            folders.append(path)
+        elif path.is_file() and not path.is_symlink():
+            with open(path, "rb") as handle:
+                os.fsync(handle.fileno())
+    for path in reversed(folders):
+        fsync_folder(path)
+
+
+def aside_path(out: Path) -> Path:
+    """Where `replace_folder` keeps the old `out` while the new one is renamed in. Not a
+    `.tmp-*` name: after a kill between the two renames it is the only complete copy."""
+    return out.parent / f".old-{out.name}"
+
+
+def replace_folder(staging: Path, out: Path) -> None:
+    """Put the complete folder `staging` at `out` so that a kill -9 at any point leaves the old
+    `out` or the new one: `staging` is fsynced, the old `out` renamed aside, the new one renamed
+    in, the aside copy deleted. A kill between the renames leaves only the aside copy; readers
+    call `settle_folder`, which renames it back, and so does the next `replace_folder`."""
+    fsync_tree(staging)
+    aside = aside_path(out)
+    if aside.exists() and out.exists():  # killed after the second rename: `out` is complete
+        _remove(aside)
+    elif aside.exists():  # killed between the renames: the aside copy is the complete one
+        os.replace(aside, out)
+    if out.exists() or out.is_symlink():
+        os.replace(out, aside)
+        fsync_folder(out.parent)
+        fault_pause("replace-folder")
+    try:
+        os.replace(staging, out)
+    except BaseException:
+        if aside.exists() and not out.exists():
+            os.replace(aside, out)
+        raise
+    fsync_folder(out.parent)
+    if aside.exists() or aside.is_symlink():
+        _remove(aside)
+
+
+def settle_folder(out: Path) -> Path:
+    """The folder to read for `out`, a folder `replace_folder` writes: `out`, after renaming
+    back the old copy a kill between its renames left aside (or that copy itself, where it
+    cannot be renamed back)."""
+    aside = aside_path(out)
+    if out.exists() or not aside.is_dir():
+        return out
+    try:
+        os.rename(aside, out)
+    except OSError:  # a read-only place, or another reader renamed it first
+        return out if out.exists() else aside
+    fsync_folder(out.parent)
+    return out
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    else:
+        path.unlink(missing_ok=True)
 
 
 def check_output(path: Path, flag: str, *, folder: bool = False) -> Path:

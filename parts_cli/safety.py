@@ -8,9 +8,17 @@ checked in this order (in the spirit of HIL-SERL's safety box):
 2. outside the workspace box of the robot configuration: clipped to the box;
 3. a change from the previous command larger than `max_step_change`: limited to it.
 
-An e-stop holds everything until released. With no previous command to hold (the first
-step) an invalid value holds the whole command: `GuardedCommand.action` is None and the
-caller sends nothing; otherwise a hold re-sends the previous command. Every change is reported (`GuardedCommand.corrections`).
+An e-stop holds everything until every source that engaged it (the operator at the
+robot, the client) has released it. With no previous command to hold (the first step) an
+invalid value holds the whole command: `GuardedCommand.action` is None and the caller
+sends nothing; otherwise a hold re-sends the previous command. Every change is reported
+(`GuardedCommand.corrections`).
+
+`GuardedBackend` puts the guard in front of any backend (what `parts robot serve` and an
+in-process `--backend module:Class` robot run behind): commands pass `check`; motion
+primitives get only finite targets inside the box; while the e-stop is engaged nothing
+moves (no step, primitive, reset or restage); after anything that moved the robot the
+step limit counts from where it is now.
 """
 
 from __future__ import annotations
@@ -19,11 +27,13 @@ import difflib
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from parts_cli.backends.protocol import Backend, Human, MotionResult, Observation, TaskReport
 from parts_cli.catalogue import TaskSpec
 from parts_cli.errors import InputError, PartsRuntimeError, Problem, ProblemList
 
@@ -135,19 +145,33 @@ class CommandGuard:
         for name, limit in safety.max_step_change.items():
             self.max_change[self.names.index(name)] = limit
         self.previous: np.ndarray | None = None
-        self.stopped = False
+        self.stopped_by: set[str] = set()  # who engaged the e-stop: "operator", "client"
         self.counts: Counter[str] = Counter()  # corrections by reason, over the guard's life
 
     def reset(self, current: np.ndarray | None = None) -> None:
-        """A new episode: `current` (A,) is the command the robot holds now, if known."""
-        self.previous = None if current is None else np.asarray(current, dtype=np.float64).copy()
+        """The robot moved (a reset, a primitive): `current` (A,) is the command it holds now,
+        if known. One that is not finite, or of another shape, counts as unknown."""
+        held = None if current is None else np.asarray(current, dtype=np.float64).copy()
+        valid = held is not None and held.shape == self.low.shape and bool(np.isfinite(held).all())
+        self.previous = held if valid else None
 
-    def estop(self) -> None:
-        """Hold every command until `release()`."""
-        self.stopped = True
+    @property
+    def stopped(self) -> bool:
+        return bool(self.stopped_by)
 
-    def release(self) -> None:
-        self.stopped = False
+    def estop(self, source: str = "operator") -> None:
+        """Hold every command until `source` (and any other that engaged it) releases it."""
+        self.stopped_by.add(source)
+
+    def release(self, source: str = "operator") -> None:
+        self.stopped_by.discard(source)
+
+    def box(self, name: str) -> tuple[float, float]:
+        """The values coordinate `name` may be sent: its range, narrowed by the workspace box."""
+        index = self.names.index(name)
+        low = max(self.low[index], self.box_low[index])
+        high = min(self.high[index], self.box_high[index])
+        return float(low), float(high)
 
     def check(self, action: np.ndarray) -> GuardedCommand:
         requested = np.asarray(action, dtype=np.float64)
@@ -195,6 +219,117 @@ class CommandGuard:
         ]
         action = None if self.previous is None else self.previous.astype(np.float32)
         return GuardedCommand(action, corrections, held=True)
+
+
+class EStopEngaged(PartsRuntimeError):
+    """The e-stop is engaged: the robot does not move until it is released."""
+
+
+def current_command(backend: Any, obs: Observation | None) -> np.ndarray | None:
+    """(A,) the command the robot holds now: the backend's own `hold_command()` where it has
+    one, else read off the observation (`<arm>.ee.x|y|z|yaw`, `<arm>.gripper.command` for
+    the coordinates `<arm>.x|y|z|yaw|gripper`); None where neither gives every coordinate."""
+    hold_command = getattr(backend, "hold_command", None)
+    if callable(hold_command):
+        held = np.asarray(hold_command(), dtype=np.float64)
+        if held.shape == (len(backend.spec.actions),) and np.isfinite(held).all():
+            return held
+    if obs is None:
+        return None
+    values = []
+    for name in backend.spec.action_names():
+        arm, _, axis = name.rpartition(".")
+        signal = f"{arm}.gripper.command" if axis == "gripper" else f"{arm}.ee.{axis}"
+        value = obs.signals.get(signal)
+        if value is None or not np.isfinite(value):
+            return None
+        values.append(float(value))
+    return np.asarray(values, dtype=np.float64)
+
+
+class GuardedBackend:
+    """`backend` behind a `CommandGuard` (see the module docstring); the rest passes through."""
+
+    def __init__(self, backend: Backend, safety: SafetyConfig | None = None) -> None:
+        self.inner = backend
+        self.spec: TaskSpec = backend.spec
+        self.guard = CommandGuard(backend.spec, safety)
+        self.last: GuardedCommand | None = None  # the guard's verdict on the last step
+
+    @property
+    def human(self) -> Human:
+        return self.inner.human
+
+    @human.setter
+    def human(self, value: Human) -> None:
+        self.inner.human = value
+
+    def _refuse_if_stopped(self, what: str) -> None:
+        if self.guard.stopped:
+            by = " and ".join(sorted(self.guard.stopped_by))
+            raise EStopEngaged(f"{what} refused: the e-stop is engaged (by the {by})")
+
+    def _moved(self, obs: Observation | None) -> None:
+        self.guard.reset(current_command(self.inner, obs))
+
+    def reset(self, seed: int) -> Observation:
+        self._refuse_if_stopped("reset")
+        obs = self.inner.reset(seed)
+        self._moved(obs)
+        return obs
+
+    def restage(self, subtask: str, seed: int) -> Observation:
+        self._refuse_if_stopped("restage")
+        obs = self.inner.restage(subtask, seed)
+        self._moved(obs)
+        return obs
+
+    def step(self, action: np.ndarray) -> Observation:
+        self.last = self.guard.check(action)
+        if self.last.action is None:
+            return self.inner.observe()
+        return self.inner.step(self.last.action)
+
+    def primitive(self, name: str, arm: str, max_steps: int, **params: float) -> MotionResult:
+        """Run a primitive whose targets are finite and inside the box; else report why not."""
+        if self.guard.stopped:
+            return MotionResult(False, 0, f"{name}: the e-stop is engaged")
+        for key, value in params.items():
+            if not np.isfinite(value):
+                return MotionResult(False, 0, f"{name}: parameter {key}={value} is not finite")
+            coordinate = f"{arm}.{key}"
+            if coordinate in self.guard.names:
+                low, high = self.guard.box(coordinate)
+                if not low <= value <= high:
+                    return MotionResult(
+                        False, 0, f"{name}: {coordinate}={value:g} is outside [{low:g}, {high:g}]"
+                    )
+        result = self.inner.primitive(name, arm, max_steps, **params)
+        self._moved(self.inner.observe())
+        return result
+
+    def observe(self) -> Observation:
+        return self.inner.observe()
+
+    def robot_time(self) -> float:
+        return self.inner.robot_time()
+
+    def ground_truth(self, subtask: str, arm: str) -> bool | None:
+        return self.inner.ground_truth(subtask, arm)
+
+    def task_report(self) -> TaskReport:
+        return self.inner.task_report()
+
+    def hold_command(self) -> np.ndarray | None:
+        return None if self.guard.previous is None else self.guard.previous.copy()
+
+    def __getattr__(self, name: str) -> Any:  # hold(), render(), info() ... of the robot itself
+        if name == "inner":
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
+    def close(self) -> None:
+        self.inner.close()
 
 
 class ResetFailureLimit:

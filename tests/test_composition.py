@@ -9,7 +9,12 @@ from hypothesis.extra.numpy import arrays
 
 from parts_cli.catalogue import STANDARD_PRIMITIVES, TaskSpec, arm_actions
 from parts_cli.contract.models import Contract
-from parts_cli.rollout.composition import ResidualSmoother, action_layout, compose_command
+from parts_cli.rollout.composition import (
+    ResidualSmoother,
+    action_layout,
+    compose_command,
+    is_finite,
+)
 
 SPEC = TaskSpec(
     name="two_arm",
@@ -106,3 +111,14 @@ def test_smoothing_is_exponential_from_zero() -> None:
     smoother.reset()
     assert smoother(np.array([1.0]))[0] == 0.5
     assert action_layout(contract(0.5), SPEC).smoothing == 0.5
+
+
+def test_a_non_finite_base_value_on_a_masked_coordinate_is_held_not_clipped_to_a_bound() -> None:
+    base = np.full(10, 0.1, dtype=np.float32)
+    for bad in (np.inf, -np.inf, np.nan):
+        base[SPEC.action_index("right.gripper")] = bad
+        command = compose_command(base, np.zeros(3, dtype=np.float32), LAYOUT)
+        assert np.isnan(command[SPEC.action_index("right.gripper")])  # the loop then holds
+        assert not is_finite(command)
+        others = [i for i in range(10) if i != SPEC.action_index("right.gripper")]
+        assert np.isfinite(command[others]).all()

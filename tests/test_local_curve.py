@@ -20,6 +20,7 @@ from parts_cli.evaluation.local_curve import (
     run_checkpoints,
     select_checkpoints,
 )
+from parts_cli.learner.train import resume_run
 from parts_cli.policy.base import SHIPPED_CHECKPOINT
 from parts_cli.rollout.local_eval import evaluate_local
 from parts_cli.runs import append_history, read_json
@@ -174,3 +175,22 @@ def test_two_workers_give_the_serial_curve_on_the_sim(tmp_path: Path) -> None:
     assert fixed["residual"] == {"lego_grasp": {"right.gripper": -0.25}}
     assert fixed["contracts"]["lego_grasp"]["attempts"] >= 2
     assert "constant right.gripper -0.25" in good.output
+
+
+def test_a_checkpoint_is_never_saved_over_and_an_unchanged_one_not_saved_again(
+    tmp_path: Path,
+) -> None:
+    run_dir = trained_run(tmp_path, budget_s=30.0)
+    root = run_dir / "checkpoints"
+    current = (root / "current").read_text().strip()
+    before = sorted(p.name for p in root.iterdir())
+    inode = (root / current).stat().st_ino
+    # resuming a run whose budget is spent checkpoints the same networks: nothing new
+    resume_run(tmp_path, "run1", None, session_factory=progress_session).run()
+    assert sorted(p.name for p in root.iterdir()) == before
+    assert (root / current).stat().st_ino == inode  # not written again
+    # other networks under a label that exists: a new folder, the saved one untouched
+    weights = (root / current / "toy_grasp" / "actor.safetensors").read_bytes()
+    _with_constant_checkpoint(run_dir, current, 0.5, {"attempts": 0})
+    assert (root / "current").read_text().strip() == f"{current}.2"
+    assert (root / current / "toy_grasp" / "actor.safetensors").read_bytes() == weights

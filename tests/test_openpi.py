@@ -9,6 +9,7 @@ import threading
 import msgpack
 import numpy as np
 import pytest
+from websockets.sync.client import connect
 from websockets.sync.server import ServerConnection
 
 from parts_cli.backends.protocol import Observation
@@ -281,3 +282,27 @@ def test_parts_mapping_against_a_plain_openpi_server_says_what_to_do() -> None:
         with pytest.raises(PolicyServerError) as error:
             connect_openpi_policy(server.url, SPEC, load_mapping(None))
         assert "preset droid, aloha or custom" in error.value.problems[0].render()
+
+
+def test_a_served_policy_with_a_token_refuses_clients_without_it() -> None:
+    with host_policy(EchoPolicy(), token="k3y") as server:
+        for wrong in (None, "guess"):
+            with pytest.raises(PolicyServerError, match="missing or wrong token"):
+                OpenPIClient(server.url, token=wrong)
+        remote = connect_openpi_policy(server.url, SPEC, load_mapping(None), token="k3y")
+        assert remote.infer(observation()).actions.shape == (4, 5)
+        remote.close()
+        # openpi's own client sends the same header: `Authorization: Api-Key <key>`
+        headers = {"Authorization": "Api-Key k3y"}
+        with connect(server.url, additional_headers=headers, compression=None) as conn:
+            assert unpack(conn.recv(timeout=2))["server"] == "parts"
+
+
+def test_a_bad_request_is_answered_in_one_line_without_a_traceback() -> None:
+    with host_policy(EchoPolicy()) as server:
+        with connect(server.url, compression=None) as conn:
+            conn.recv(timeout=2)
+            conn.send(pack({"not": "an observation"}))
+            reply = conn.recv(timeout=2)
+        assert isinstance(reply, str) and reply.startswith("bad request: WireError:")
+        assert "Traceback" not in reply and "\n" not in reply

@@ -76,3 +76,13 @@ def test_buffer_samples_whole_transitions_with_their_attempt_outcome() -> None:
     rewarded = batch.rewards.sum(dim=1) > 0
     assert torch.all(batch.done[rewarded] == 1) and torch.all(batch.success[rewarded] == 1)
     assert set(batch.success.tolist()) == {0.0, 1.0}
+
+
+def test_an_attempt_with_non_finite_data_is_kept_out_of_learning() -> None:
+    buffer = ReplayBuffer()
+    poisoned = record(3, False, 1)
+    poisoned.residual[1, 2, 0] = np.nan  # e.g. the actor fed a NaN feature from a served base
+    assert buffer.add(record(3, True, 0)) and not buffer.add(poisoned)
+    assert buffer.left_out == 1 and len(buffer.attempts) == 1
+    batch = buffer.sample(64, torch.Generator().manual_seed(0))
+    assert all(torch.isfinite(t.float()).all() for t in vars(batch).values())

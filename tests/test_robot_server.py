@@ -37,7 +37,7 @@ def served() -> Iterator[tuple[str, RobotService, SimBackend]]:
     )
     server, service = host_robot(lambda: SimBackend("lego_sort"), TOKEN, config=config)
     with server:
-        yield f"remote://127.0.0.1:{server.port}", service, service.backend  # type: ignore[misc]
+        yield f"remote://127.0.0.1:{server.port}", service, service.backend.inner  # type: ignore[misc]
     service.close()
 
 
@@ -225,3 +225,64 @@ def test_served_task_must_match(served, monkeypatch) -> None:
     monkeypatch.setenv("PARTS_ROBOT_TOKEN", TOKEN)
     with pytest.raises(InputError, match="serves task 'lego_sort', not 'cable_insert'"):
         resolve_backend(url, "cable_insert")
+
+
+def test_the_operators_estop_holds_the_robot_and_only_the_operator_releases_it(served) -> None:
+    url, service, sim = served
+    robot = RemoteBackend(url, TOKEN)
+    robot.reset(0)
+    before = sim.hold_command()
+    service.estop("operator", True)  # `e` + Enter at the server's terminal
+    moved = before.copy()
+    moved[2] -= 0.05
+    robot.step(moved)
+    assert robot.held and sim.hold_command().tolist() == pytest.approx(before.tolist())
+    result = robot.primitive("move_ee_to", "right", 60, x=0.05, y=0.0, z=0.1)
+    assert not result.ok and "e-stop" in result.message
+    with pytest.raises(RobotLinkError, match="e-stop is engaged"):
+        robot.reset(1)
+    robot.estop(False)  # the client cannot release the operator's e-stop
+    assert service.guard.stopped and robot.primitive("open", "right", 30).ok is False
+    service.estop("operator", False)
+    robot.step(moved)
+    assert not robot.held and sim.hold_command()[2] == pytest.approx(moved[2])
+    robot.close()
+
+
+def test_primitive_parameters_that_are_not_finite_are_refused(served) -> None:
+    url, service, sim = served
+    with raw_client(url) as controller:
+        controller.send(pack({"auth": TOKEN}))
+        controller.recv(timeout=2)
+        controller.send(pack({"call": "reset", "args": {"seed": 0}}))
+        controller.recv(timeout=10)
+        before = sim.hold_command()
+        args = {"name": "move_ee_to", "arm": "right", "max_steps": 30}
+        controller.send(
+            pack(
+                {
+                    "call": "primitive",
+                    "args": {**args, "params": {"x": float("nan"), "y": 0.0, "z": 0.1}},
+                }
+            )
+        )
+        assert "not a finite number" in controller.recv(timeout=2)
+        assert sim.hold_command().tolist() == pytest.approx(before.tolist())
+
+
+def test_a_client_gone_before_its_hello_does_not_keep_the_robot_busy(served) -> None:
+    url, service, _ = served
+
+    class GoneAfterAuth:  # its auth frame arrives, then the link is gone before the hello
+        remote_address = ("127.0.0.1", 1)
+
+        def recv(self, timeout: float | None = None) -> bytes:
+            return pack({"auth": TOKEN})
+
+        def send(self, message: object) -> None:
+            raise websockets.ConnectionClosed(None, None)
+
+    service.handle(GoneAfterAuth())  # type: ignore[arg-type]
+    assert not service.controlled
+    robot = RemoteBackend(url, TOKEN)  # not "busy"
+    robot.close()

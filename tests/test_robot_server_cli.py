@@ -31,6 +31,9 @@ def test_serve_refuses_without_a_token_or_with_a_remote_backend(monkeypatch) -> 
         app, ["robot", "serve", "--token", "t", "--backend", "nosuchmodule:Robot"]
     )
     assert result.exit_code == 2 and "cannot import module 'nosuchmodule'" in result.output
+    monkeypatch.delenv("PARTS_POLICY_TOKEN", raising=False)
+    result = runner.invoke(app, ["base", "serve"])
+    assert result.exit_code == 2 and "the policy server needs a token" in result.output
 
 
 def test_catalogue_of_a_running_server_and_of_a_dead_one() -> None:

@@ -23,6 +23,7 @@ robot_app = typer.Typer(
 )
 
 TOKEN_ENV = "PARTS_ROBOT_TOKEN"
+POLICY_TOKEN_ENV = "PARTS_POLICY_TOKEN"
 TokenOption = Annotated[
     str | None,
     typer.Option("--token", envvar=TOKEN_ENV, help="Shared secret every client must present."),
@@ -65,8 +66,12 @@ def serve_command(
         ),
     ] = "backend",
 ) -> None:
-    """Expose a backend over the network for `--backend remote://HOST:PORT`."""
-    from parts_cli.human import TerminalHuman
+    """Expose a backend over the network for `--backend remote://HOST:PORT`.
+
+    At the server's terminal, `e` + Enter engages the e-stop (no command, primitive, reset
+    or restage reaches the robot) and `r` + Enter releases it; a client cannot release it.
+    """
+    from parts_cli.human import OperatorKeys, TerminalHuman
     from parts_cli.safety import load_robot_config
     from parts_cli.serve import resolve_backend
     from parts_cli.serve.robot_server import host_robot
@@ -82,18 +87,29 @@ def serve_command(
         raise InputError(f"--human: expected `backend` or `terminal`, got {human!r}")
     config = load_robot_config(robot_config, get_task_spec(task)) if robot_config else None
 
+    keys = OperatorKeys(keys={"e": "estop", "r": "release"}, console=err_console)
+
     def make_backend():  # runs on the server's robot thread
-        made = resolve_backend(backend, task)
+        made = resolve_backend(backend, task, guarded=False)  # the server guards it
         if human == "terminal":
-            made.human = TerminalHuman()
+            made.human = TerminalHuman(ask=keys.ask, console=err_console)
         return made
 
     server, service = host_robot(make_backend, token, host=host, port=port, config=config)
+
+    def operator_key(command: str) -> None:
+        service.estop("operator", command == "estop")
+        by = ", ".join(sorted(service.guard.stopped_by))
+        err_console.print(f"e-stop [bold red]ENGAGED[/] by the {by}" if by else "e-stop released")
+
+    keys.on_command = operator_key
+    keys.start()
     _warn_if_exposed(host)
     console.print(
         f"robot server for [bold]{task}[/] ({backend}) on remote://{host}:{server.port}; Ctrl-C stops",
         soft_wrap=True,
     )
+    console.print("e + Enter: e-stop (nothing moves until r + Enter)")
     server.start()
     try:
         threading.Event().wait()
@@ -212,15 +228,25 @@ def base_serve_command(
     port: Annotated[
         int, typer.Option("--port", min=0, max=65535, help="TCP port (0: any free one).")
     ] = 8000,
+    token: Annotated[
+        str | None,
+        typer.Option(
+            "--token",
+            envvar=POLICY_TOKEN_ENV,
+            help="API key every client must send (openpi's `Authorization: Api-Key`).",
+        ),
+    ] = None,
 ) -> None:
     """Serve a base policy over openpi's websocket protocol (for `--base-policy ws://...`)."""
     from parts_cli.serve import resolve_base_policy
     from parts_cli.serve.policy_server import host_policy
     from parts_cli.tasks import get_task_spec
 
+    if not token:
+        raise InputError(f"--token: the policy server needs a token (or set ${POLICY_TOKEN_ENV})")
     spec = get_task_spec(task)
     policy = resolve_base_policy(str(checkpoint) if checkpoint else None, spec)
-    server = host_policy(policy, host=host, port=port, task=task)
+    server = host_policy(policy, host=host, port=port, task=task, token=token)
     _warn_if_exposed(host)
     console.print(
         f"base policy for [bold]{task}[/] on ws://{host}:{server.port} (openpi protocol); Ctrl-C stops",

@@ -11,7 +11,7 @@ import typer
 from rich.live import Live
 from rich.table import Table
 
-from parts_cli.cli.common import console, handle_errors
+from parts_cli.cli.common import console, err_console, handle_errors
 from parts_cli.errors import InputError
 from parts_cli.runs import check_output, parse_duration, write_json, write_output
 
@@ -294,6 +294,11 @@ def register(app: typer.Typer) -> None:
             f"noise {status.success_rate:.0%} (recent {status.recent_rate:.0%}), {status.updates} updates, "
             f"run folder {trainer.run_dir}"
         )
+        if status.left_out:
+            err_console.print(
+                f"[yellow]warning:[/] {status.left_out} attempts held NaN or infinite values "
+                "(base chunk, features or observation): recorded in the replay, not learned from"
+            )
         if baseline is None:
             console.print(
                 f"[dim]without the noise, every checkpoint on held-out seeds: "

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from parts_cli.checkpoints import current_checkpoint, load_networks, save_checkpoint
+from parts_cli.checkpoints import current_checkpoint, load_networks, read_config, save_checkpoint
 from parts_cli.learner.metrics import MetricsLog, plot_learning_curve
 from parts_cli.learner.networks import make_networks
 from parts_cli.learner.td3bc import Networks, td3bc_update
@@ -76,6 +76,7 @@ class TrainStatus:
     wall_s: float = 0.0
     phase_spent_s: float = 0.0  # budget spent in this phase (ETA is measured on it)
     end_reason: str = ""
+    left_out: int = 0  # attempts with non-finite data, recorded but not learned from
 
     @property
     def success_rate(self) -> float:
@@ -204,7 +205,8 @@ class OnlineTrainer:
         name = summary.contract
         record.meta.update(budget_spent_s=self.ledger.spent_s, phase=self.phase_id)
         self.stores[name].write(record)  # durable before anything else happens
-        self.buffers[name].add(record)
+        if not self.buffers[name].add(record):
+            self.status.left_out += 1
         self.ledger.save()
         losses = self._learn(name)
         status = self.status
@@ -237,13 +239,28 @@ class OnlineTrainer:
         return info
 
     def checkpoint(self) -> None:
-        label = f"ckpt_{self.status.attempts:06d}"
+        """Save the networks as `ckpt_<attempts>` and make it current; nothing when the current
+        checkpoint already holds them (the same attempts and updates)."""
+        current = current_checkpoint(self.run_dir)
+        if current is not None and self._saved_in(current):
+            return
         info = {
             "attempts": self.status.attempts,
             "budget_spent_s": self.ledger.spent_s,
             "phase": self.phase_id,
         }
+        label = f"ckpt_{self.status.attempts:06d}"
         save_checkpoint(self.run_dir, label, self.networks, self.dims, info)
+
+    def _saved_in(self, checkpoint: Path) -> bool:
+        for name, nets in self.networks.items():
+            if not (checkpoint / name).is_dir():
+                return False
+            saved = read_config(checkpoint / name)
+            now = (self.status.attempts, nets.updates)
+            if (saved.get("attempts"), saved.get("updates")) != now:
+                return False
+        return True
 
     def all_records(self) -> list[AttemptRecord]:
         """Every online attempt of the run (all phases), in budget order."""

@@ -382,7 +382,7 @@ def select_candidate(result: RetrainResult, index: int) -> Path:
         "candidate": index,
         "task": next(iter(contracts.values())).task,
     }
-    save_checkpoint(run_dir, label, networks, {**result.dims, **carried}, info)
+    label = save_checkpoint(run_dir, label, networks, {**result.dims, **carried}, info).name
     result.selected = index
     write_json(result.folder / "retrain.json", result.to_json())
     history = read_json(run_dir / "history.json") if (run_dir / "history.json").exists() else []

@@ -12,7 +12,6 @@ path loads the checkpoint shipped in `parts_cli/assets/base_policy/`.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import tempfile
 import time
@@ -31,6 +30,7 @@ from parts_cli.errors import InputError, Problem
 from parts_cli.policy.base_data import ChunkCodec, action_offset, observation_vector
 from parts_cli.policy.base_model import FlowPolicyConfig, FlowPolicyNet
 from parts_cli.policy.protocol import BaseChunk
+from parts_cli.runs import replace_folder, settle_folder
 
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parent.parent / "assets" / "base_policy"
 CONFIG_FILE = "config.json"
@@ -169,10 +169,11 @@ class FlowBasePolicy:
 
 
 def save_checkpoint(config: BasePolicyConfig, net: FlowPolicyNet, out: Path) -> Path:
-    """Write `out/` (config.json + weights.safetensors) atomically: all of it or nothing."""
+    """Write `out/` (config.json + weights.safetensors) atomically: a kill -9 at any point leaves
+    the old checkpoint or the new one (see `parts_cli.runs.replace_folder`)."""
     out = out.resolve()
     out.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    staging = Path(tempfile.mkdtemp(prefix=f".tmp-{out.name}-", dir=out.parent))
     try:
         tensors = {
             name: tensor.detach().contiguous().cpu() for name, tensor in net.state_dict().items()
@@ -182,13 +183,7 @@ def save_checkpoint(config: BasePolicyConfig, net: FlowPolicyNet, out: Path) -> 
         staging.chmod(0o755)  # mkdtemp makes it private; a checkpoint is meant to be shared
         for path in staging.iterdir():
             path.chmod(0o644)
-        if out.exists():
-            retired = Path(tempfile.mkdtemp(prefix=f".{out.name}.old.", dir=out.parent))
-            os.replace(out, retired / out.name)
-            os.replace(staging, out)
-            shutil.rmtree(retired, ignore_errors=True)
-        else:
-            os.replace(staging, out)
+        replace_folder(staging, out)  # fsyncs both files before any rename
     finally:
         if staging.exists():
             shutil.rmtree(staging, ignore_errors=True)
@@ -197,6 +192,7 @@ def save_checkpoint(config: BasePolicyConfig, net: FlowPolicyNet, out: Path) -> 
 
 def read_config(path: Path) -> BasePolicyConfig:
     """The checkpoint's config; a missing or malformed one is an `InputError`."""
+    path = settle_folder(path)
     config_path = path / CONFIG_FILE
     if not config_path.is_file() or not (path / WEIGHTS_FILE).is_file():
         raise InputError(
@@ -239,7 +235,7 @@ def load_base_policy(
     path: Path | None = None, spec: TaskSpec | None = None, seed: int = 0
 ) -> FlowBasePolicy:
     """Load a checkpoint folder (default: the shipped one), checked against `spec` if given."""
-    path = Path(path) if path is not None else SHIPPED_CHECKPOINT
+    path = settle_folder(Path(path)) if path is not None else SHIPPED_CHECKPOINT
     config = read_config(path)
     if spec is not None:
         check_action_space(config, spec, str(path))

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from parts_cli.errors import InputError, Problem
+from parts_cli.runs import settle_folder
 
 EPISODE_KEYS = ("policy_input", "actions", "proprio")
 
@@ -176,6 +177,7 @@ def deliberate_misses(
 
 def load_demos(folder: Path) -> DemoSet:
     """Read and check a demonstration folder; any problem is an `InputError` (exit 2)."""
+    folder = settle_folder(folder)  # a kill while re-recording them left the old ones aside
     if not folder.is_dir():
         raise InputError(
             f"demonstration folder {folder} does not exist",

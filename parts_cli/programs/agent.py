@@ -6,15 +6,18 @@ Calling convention (also in the prompt the agent receives):
 
 - CMD is split like a shell would split it (no shell runs); a relative path in it
   (with a `/`) that exists is taken relative to where `parts scaffold` was started.
-- It runs with its working directory set to a fresh folder holding `PROMPT.md`
-  (the prompt file), `contract.yaml`, `interfaces.py`, `catalogue.json` and
+- It runs with the environment of `parts scaffold` less the secrets of parts
+  (PARTS_ROBOT_TOKEN and any other `PARTS_*` name ending in _TOKEN, _SECRET, _KEY or
+  _PASSWORD; its own API key stays), in a fresh folder holding `PROMPT.md` (the prompt
+  file), `contract.yaml`, `interfaces.py`, `catalogue.json` and
   `generated/{selector,verifier,reset}.py` (working programs to start from).
 - It must write any of `selector.py`, `verifier.py`, `reset.py` into
   <output_dir> and exit 0 within the timeout (else it is killed).
 - What it writes is accepted only if every file parses, imports in a subprocess,
   implements its interface and passes the smoke test; otherwise the generated
   programs are kept and the reasons are reported. Files it does not write stay
-  as generated.
+  as generated. What is checked and accepted is each file's bytes as read once after
+  the agent exits (and whatever it left running is killed first).
 """
 
 from __future__ import annotations
@@ -30,7 +33,12 @@ from pathlib import Path
 from parts_cli.catalogue import TaskSpec
 from parts_cli.contract.models import Contract
 from parts_cli.programs import interfaces
-from parts_cli.programs.check import check_program_files, run_with_timeout
+from parts_cli.programs.check import (
+    check_programs,
+    read_programs,
+    run_with_timeout,
+    scrubbed_environment,
+)
 from parts_cli.programs.generate import PROGRAM_FILES
 from parts_cli.programs.manifest import write_atomic
 from parts_cli.programs.prompt import agent_prompt
@@ -83,7 +91,8 @@ def run_agent(
         prompt = _prepare_workdir(work, contract, contract_text, spec, generated, episodes)
         try:
             argv = command_argv(command, Path.cwd()) + [str(prompt), str(output)]
-            finished = run_with_timeout(argv, work, timeout_s)
+            environment = scrubbed_environment(keep_foreign_secrets=True)
+            finished = run_with_timeout(argv, work, timeout_s, env=environment)
         except (OSError, ValueError) as error:
             outcome.problems.append(f"agent command could not be started: {error}")
             return outcome
@@ -97,12 +106,13 @@ def run_agent(
             outcome.problems.append(
                 f"agent wrote none of {', '.join(PROGRAM_FILES)} into the output folder"
             )
+        sources: dict[str, bytes] = {}
         if not outcome.problems:
-            outcome.problems = check_program_files(output, written, contract, spec)
+            sources, outcome.problems = read_programs(output, written)
         if not outcome.problems:
-            outcome.accepted = {
-                name: (output / name).read_text(encoding="utf-8") for name in written
-            }
+            outcome.problems = check_programs(sources, contract, spec)
+        if not outcome.problems:  # the checked bytes, not the files again
+            outcome.accepted = {name: source.decode("utf-8") for name, source in sources.items()}
     return outcome
 
 

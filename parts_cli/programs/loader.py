@@ -4,15 +4,19 @@ For a contract `contracts/lego_grasp.yaml` the files are `contracts/lego_grasp/
 {selector,verifier,reset}.py` with a `manifest.json`. A file whose code is the
 library's (only its header may differ) runs as the library class; a file that
 differs (edited by a person, written by an agent) is used as it is, but only
-after it has passed the subprocess checks of `parts_cli.programs.check`. What was
-used is copied, with hashes, into the run folder (`ProgramSet.copy_to`).
+after it has passed the subprocess checks of `parts_cli.programs.check`. Each file is read
+once: the bytes read are the ones hashed, checked and imported, so a write to the file after
+the check changes nothing. What was used is copied, with hashes, into the run folder
+(`ProgramSet.copy_to`).
 """
 
 from __future__ import annotations
 
-import importlib.util
+import hashlib
 import inspect
 import json
+import linecache
+import types
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,7 +28,7 @@ from parts_cli.contract.models import Contract
 from parts_cli.contract.predicate import CompiledExpression, compile_expression
 from parts_cli.errors import InputError, Problem
 from parts_cli.programs import compose
-from parts_cli.programs.check import check_program_files
+from parts_cli.programs.check import check_programs
 from parts_cli.programs.compose import TaskSelector
 from parts_cli.programs.generate import (
     PROGRAM_CLASSES,
@@ -119,39 +123,46 @@ def _contract_programs(
     folder = path.parent / contract.name if path is not None else None
     generated = program_texts(contract, path)
     texts: dict[str, str] = {}
+    on_disk: dict[str, bytes] = {}  # read once: hashed, checked and imported as these bytes
     edited: list[str] = []
     for filename in PROGRAM_FILES:
         file = folder / filename if folder is not None else None
         key = f"{contract.name}/{filename}"
         if file is not None and file.is_file():
-            texts[filename] = file.read_text(encoding="utf-8")
+            on_disk[filename] = file.read_bytes()
+            texts[filename] = on_disk[filename].decode("utf-8", errors="replace")
+            digest = hashlib.sha256(on_disk[filename]).hexdigest()
             programs.origins[key] = f"scaffolded file {file}"
             if not is_generated_code(filename, texts[filename]):
                 edited.append(filename)
         else:
             texts[filename] = generated[filename]
+            digest = sha256_text(texts[filename])
             programs.origins[key] = "generated in memory"
         kind = filename.removesuffix(".py")
-        programs.sources[key] = ProgramSource(kind, sha256_text(texts[filename]), texts[filename])
-    if folder is not None and (edited or any((folder / f).is_file() for f in PROGRAM_FILES)):
-        programs.notes.extend(_manifest_notes(contract, folder, texts, edited))
+        programs.sources[key] = ProgramSource(kind, digest, texts[filename])
+    if folder is not None and on_disk:
+        digests = {name: programs.sources[f"{contract.name}/{name}"].sha256 for name in on_disk}
+        programs.notes.extend(_manifest_notes(contract, folder, digests, edited))
     built: dict[str, Any] = {}
     for filename in PROGRAM_FILES:
-        if filename in edited and folder is not None:
-            continue
-        built[filename] = LIBRARY_CLASSES[filename](contract, spec)
+        if filename not in edited:
+            built[filename] = LIBRARY_CLASSES[filename](contract, spec)
     if edited and folder is not None:
-        _check_edited(contract, spec, folder, edited)
-        for filename in edited:
-            built[filename] = _import_class(folder / filename, contract.name)(contract, spec)
+        sources = {filename: on_disk[filename] for filename in edited}
+        _check_edited(contract, spec, folder, sources)
+        for filename, source in sources.items():
+            cls = _import_class(folder / filename, source, contract.name)
+            built[filename] = cls(contract, spec)
             programs.origins[f"{contract.name}/{filename}"] += " (edited, checked)"
     return built
 
 
 def _manifest_notes(
-    contract: Contract, folder: Path, texts: dict[str, str], edited: list[str]
+    contract: Contract, folder: Path, digests: dict[str, str], edited: list[str]
 ) -> list[str]:
-    """What differs from the manifest: edited files, a changed contract, no manifest."""
+    """What differs from the manifest: edited files, a changed contract, no manifest.
+    `digests`: the hashes of the program files found in `folder`, as they were read."""
     manifest = read_manifest(folder)
     if manifest is None:
         return [f"{folder}: no manifest.json; files unlike the generated code count as edited"]
@@ -163,11 +174,11 @@ def _manifest_notes(
     for filename in PROGRAM_FILES:
         file = folder / filename
         recorded = manifest.recorded_hash(filename)
-        if not file.is_file():
+        if filename not in digests:
             continue
         if recorded is None:
             notes.append(f"{file}: not in the manifest")
-        elif recorded != sha256_text(texts[filename]):
+        elif recorded != digests[filename]:
             notes.append(f"{file}: edited since it was generated; used as edited")
         elif filename in edited:
             origin = manifest.files[filename].get("origin", "?")
@@ -175,9 +186,12 @@ def _manifest_notes(
     return notes
 
 
-def _check_edited(contract: Contract, spec: TaskSpec, folder: Path, edited: list[str]) -> None:
-    """Edited files must pass the subprocess checks before they are imported here."""
-    problems = check_program_files(folder, edited, contract, spec)
+def _check_edited(
+    contract: Contract, spec: TaskSpec, folder: Path, sources: dict[str, bytes]
+) -> None:
+    """Edited files (`sources`: their bytes as read) must pass the subprocess checks before
+    they are imported here."""
+    problems = check_programs(sources, contract, spec)
     if problems:
         raise InputError(
             f"edited programs of contract {contract.name} in {folder} failed the checks",
@@ -192,15 +206,16 @@ def _check_edited(contract: Contract, spec: TaskSpec, folder: Path, edited: list
         )
 
 
-def _import_class(path: Path, contract_name: str) -> type:
-    """Import a checked program file and return its program class."""
-    digest = sha256_text(path.read_text(encoding="utf-8"))[:12]
-    module_name = f"parts_programs_{contract_name}_{path.stem}_{digest}"
-    module_spec = importlib.util.spec_from_file_location(module_name, path)
-    if module_spec is None or module_spec.loader is None:
-        raise InputError(f"{path}: cannot be imported")
-    module = importlib.util.module_from_spec(module_spec)
-    module_spec.loader.exec_module(module)
+def _import_class(path: Path, source: bytes, contract_name: str) -> type:
+    """Run `source`, the checked bytes of the program file `path`, as a module (never the file
+    as it is now, which may have changed since the check) and return its program class."""
+    digest = hashlib.sha256(source).hexdigest()[:12]
+    module = types.ModuleType(f"parts_programs_{contract_name}_{path.stem}_{digest}")
+    module.__file__ = str(path)
+    code = compile(source, str(path), "exec", dont_inherit=True)
+    lines = source.decode("utf-8").splitlines(keepends=True)
+    linecache.cache[str(path)] = (len(source), None, lines, str(path))  # tracebacks quote these
+    exec(code, module.__dict__)
     cls = getattr(module, PROGRAM_CLASSES[path.name])
     assert isinstance(cls, type)
     return cls

@@ -30,6 +30,7 @@ from parts_cli.rollout.attempt import Attempt, Bottleneck
 from parts_cli.rollout.composition import is_finite
 from parts_cli.rollout.labels import DEADLINE_LABEL, GUARD_LABEL, Label, budget_label, resolve_label
 from parts_cli.rollout.resets import restage, training_reset
+from parts_cli.safety import current_command
 
 
 class RolloutMode(str, enum.Enum):
@@ -141,6 +142,7 @@ class Runtime:
     def run_episode(self, seed: int) -> EpisodeResult:
         """One episode from the task's initial state until the deadline, budget or a stop."""
         episode = _Episode(seed=seed, obs=self.backend.reset(seed))
+        episode.last_command = current_command(self.backend, episode.obs)
         self.base.reset()
         reseed = getattr(self.base, "reseed", None)
         if reseed is not None:  # the same seed draws the same base noise (paired comparisons)
@@ -205,6 +207,7 @@ class Runtime:
         name = episode.last_bottleneck or next(iter(self.bottlenecks))
         outcome = restage(self.backend, self.base, self.selector, self.bottlenecks[name])
         episode.obs, episode.chunk, episode.idle_since = outcome.obs, None, episode.elapsed
+        episode.last_command = current_command(self.backend, episode.obs)  # hold here, not before
         for kind, detail in outcome.events:
             episode.event(kind, name, f"no entry for {self.hooks.approach_timeout_s:g} s: {detail}")
         episode.ended = outcome.end_reason
@@ -241,14 +244,17 @@ class Runtime:
         if command is None or not is_finite(command):
             if episode.attempt is not None:
                 episode.attempt.failed_by_guard = True
-            if episode.last_command is None:
+            if episode.last_command is None and episode.steps == 0:
                 raise PartsRuntimeError(
                     "the base policy's first action is not finite; nothing to hold"
                 )
             command = episode.last_command  # hold: NaN never reaches the backend
-        before = self.backend.robot_time()
-        episode.obs = self.backend.step(command)
-        charged = max(self.backend.robot_time() - before, 0.0) or self.dt
+        if command is None:  # a reset moved the robot to a pose it does not report: send nothing
+            episode.obs, charged = self.backend.observe(), self.dt
+        else:
+            before = self.backend.robot_time()
+            episode.obs = self.backend.step(command)
+            charged = max(self.backend.robot_time() - before, 0.0) or self.dt
         episode.last_command = command
         episode.cursor += 1
         episode.steps += 1
@@ -319,6 +325,7 @@ class Runtime:
                 episode.retries,
             )
             episode.obs = outcome.obs
+            episode.last_command = current_command(self.backend, episode.obs)  # it moved
             for kind, detail in outcome.events:
                 episode.event(kind, bottleneck.name, detail)
             episode.ended = outcome.end_reason

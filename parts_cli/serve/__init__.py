@@ -21,9 +21,10 @@ from parts_cli.backends.protocol import Backend
 from parts_cli.catalogue import TaskSpec
 from parts_cli.errors import InputError, Problem
 from parts_cli.policy.protocol import BasePolicy
-from parts_cli.safety import CommandGuard
+from parts_cli.safety import CommandGuard, GuardedBackend
 
 TOKEN_ENV = "PARTS_ROBOT_TOKEN"
+POLICY_TOKEN_ENV = "PARTS_POLICY_TOKEN"
 BACKEND_FORMS = "sim, remote://HOST:PORT, or module:Class"
 
 __all__ = ["CommandGuard", "resolve_backend", "resolve_base_policy", "fetch_catalogue", "TOKEN_ENV"]
@@ -52,12 +53,17 @@ def _import_backend_class(spec_str: str) -> type:
     return backend_class
 
 
-def resolve_backend(spec_str: str, task: str, *, token: str | None = None, **kw: Any) -> Backend:
+def resolve_backend(
+    spec_str: str, task: str, *, token: str | None = None, guarded: bool = True, **kw: Any
+) -> Backend:
     """The backend named by `--backend`, running `task`.
 
     `sim`: the MuJoCo sim (`kw` go to `SimBackend`). `remote://HOST:PORT`: a robot server,
-    authenticated with `token` (default: $PARTS_ROBOT_TOKEN); it must serve `task`.
-    `module:Class`: a class implementing the backend protocol, built as `Class(task=task, **kw)`.
+    authenticated with `token` (default: $PARTS_ROBOT_TOKEN); it must serve `task`, and
+    guards every command itself. `module:Class`: a class implementing the backend protocol,
+    built as `Class(task=task, **kw)`; a robot in this process, so it runs behind a
+    `GuardedBackend` with the catalogue's ranges (`guarded=False`: the caller guards it,
+    as `parts robot serve` does with the robot configuration's limits).
     """
     if spec_str == "sim":
         from parts_cli.backends.sim import SimBackend
@@ -79,7 +85,7 @@ def resolve_backend(spec_str: str, task: str, *, token: str | None = None, **kw:
             raise InputError(
                 f"--backend {spec_str}: the object does not implement the backend protocol"
             )
-        return backend
+        return cast(Backend, GuardedBackend(backend)) if guarded else backend
     raise InputError(
         f"unknown backend {spec_str!r}",
         [Problem(what=f"expected {BACKEND_FORMS}", where="--backend")],
@@ -93,7 +99,8 @@ def resolve_base_policy(
 
     None / `bundled`: the checkpoint shipped with the package. `ws://HOST:PORT`: a policy
     served by openpi (or `parts base serve`), observations mapped by the YAML `config`
-    (see `parts_cli.serve.openpi_mapping`). Anything else: a checkpoint folder. `seed`
+    (see `parts_cli.serve.openpi_mapping`), with $PARTS_POLICY_TOKEN as its API key where
+    set. Anything else: a checkpoint folder. `seed`
     seeds a local policy's initial noise (a served policy draws its own).
     """
     if spec_str is None or spec_str == "bundled":
@@ -104,7 +111,8 @@ def resolve_base_policy(
         from parts_cli.serve.openpi_client import connect_openpi_policy
         from parts_cli.serve.openpi_mapping import load_mapping
 
-        return connect_openpi_policy(spec_str, task_spec, load_mapping(config))
+        token = os.environ.get(POLICY_TOKEN_ENV)
+        return connect_openpi_policy(spec_str, task_spec, load_mapping(config), token)
     from parts_cli.policy.base import load_base_policy
 
     return load_base_policy(path=Path(spec_str), spec=task_spec, seed=seed)

@@ -1,11 +1,14 @@
 """Running a websocket server in a background thread (tests, benchmarks) or in the foreground.
 
 Each connection gets its own thread (websockets' sync server); a handler that fails
-only ends its own connection. `GET /healthz` answers 200 without a websocket.
+only ends its own connection. `GET /healthz` answers 200 without a websocket. With an
+`api_key`, a handshake without the header `Authorization: Api-Key <key>` (what openpi's
+client sends) is answered 401 before any frame.
 """
 
 from __future__ import annotations
 
+import hmac
 import http
 import threading
 from collections.abc import Callable
@@ -19,10 +22,19 @@ from parts_cli.serve.link import low_latency_threads
 Handler = Callable[[ServerConnection], None]
 
 
-def _health(connection: ServerConnection, request: Request) -> Response | None:
-    if request.path == "/healthz":
-        return connection.respond(http.HTTPStatus.OK, "OK\n")
-    return None
+def _gate(api_key: str | None) -> Callable[[ServerConnection, Request], Response | None]:
+    expected = None if api_key is None else f"Api-Key {api_key}".encode()
+
+    def process_request(connection: ServerConnection, request: Request) -> Response | None:
+        if request.path == "/healthz":
+            return connection.respond(http.HTTPStatus.OK, "OK\n")
+        if expected is not None:
+            given = request.headers.get("Authorization", "").encode()
+            if not hmac.compare_digest(given, expected):
+                return connection.respond(http.HTTPStatus.UNAUTHORIZED, "missing or wrong token\n")
+        return None
+
+    return process_request
 
 
 class HostedServer:
@@ -37,6 +49,7 @@ class HostedServer:
         max_frame_bytes: int | None,
         ping_interval_s: float | None = 1.0,
         ping_timeout_s: float | None = 3.0,
+        api_key: str | None = None,
     ) -> None:
         low_latency_threads()
         try:
@@ -49,7 +62,7 @@ class HostedServer:
                 ping_interval=ping_interval_s,
                 ping_timeout=ping_timeout_s,
                 close_timeout=1.0,
-                process_request=_health,
+                process_request=_gate(api_key),
                 server_header=None,
             )
         except OSError as error:

@@ -58,12 +58,14 @@ def open_link(
     ping_interval_s: float | None = 1.0,
     ping_timeout_s: float | None = 3.0,
     max_frame_bytes: int | None = None,
+    headers: dict[str, str] | None = None,
 ) -> ClientConnection:
     """Connect to `url`; `what` names the server in messages ("the openpi policy server")."""
     low_latency_threads()
     try:
         return connect(  # type: ignore[call-overload]
             url,
+            additional_headers=headers,
             compression=None,
             max_size=max_frame_bytes,
             open_timeout=open_timeout_s,
@@ -83,6 +85,11 @@ def open_link(
         raise error(f"cannot reach {what} at {url}: {failure}") from None
     except websockets.InvalidURI as failure:
         raise InputError(f"not a websocket address: {url!r} ({failure})") from None
+    except websockets.InvalidStatus as failure:
+        status = failure.response.status_code
+        if status in (401, 403):
+            raise error(f"{what} at {url} refused the connection: missing or wrong token") from None
+        raise error(f"{what} at {url} refused the websocket handshake: {failure}") from None
     except websockets.InvalidHandshake as failure:
         raise error(f"{what} at {url} refused the websocket handshake: {failure}") from None
 

@@ -44,9 +44,15 @@ class OpenPIClient:
     """One link to an openpi-compatible server: metadata, then request/reply pairs."""
 
     def __init__(
-        self, url: str, *, open_timeout_s: float = 10.0, ping_timeout_s: float = 60.0
+        self,
+        url: str,
+        *,
+        open_timeout_s: float = 10.0,
+        ping_timeout_s: float = 60.0,
+        token: str | None = None,
     ) -> None:
         self.url = url
+        self._headers = {"Authorization": f"Api-Key {token}"} if token else None
         self.open_timeout_s = open_timeout_s
         self.ping_timeout_s = (
             ping_timeout_s  # generous: openpi's server blocks pings while it infers
@@ -65,6 +71,7 @@ class OpenPIClient:
             open_timeout_s=self.open_timeout_s,
             ping_interval_s=5.0,
             ping_timeout_s=self.ping_timeout_s,
+            headers=self._headers,
         )
         self.metadata = receive(
             conn, timeout_s=self.open_timeout_s, error=PolicyServerError, what=WHAT
@@ -201,6 +208,9 @@ class OpenPIBasePolicy:
         self.client.close()
 
 
-def connect_openpi_policy(url: str, spec: TaskSpec, mapping: OpenPIMapping) -> OpenPIBasePolicy:
-    """Open the link (metadata first) and size the policy from metadata or a probe query."""
-    return OpenPIBasePolicy(OpenPIClient(url), spec, mapping)
+def connect_openpi_policy(
+    url: str, spec: TaskSpec, mapping: OpenPIMapping, token: str | None = None
+) -> OpenPIBasePolicy:
+    """Open the link (metadata first) and size the policy from metadata or a probe query;
+    `token` goes in openpi's `Authorization: Api-Key` header."""
+    return OpenPIBasePolicy(OpenPIClient(url, token=token), spec, mapping)

@@ -1,9 +1,11 @@
 """An openpi-compatible policy server for any `BasePolicy` (`parts base serve`, tests, benchmark).
 
 It speaks the protocol of `openpi_client` (see that module's diagram): metadata first,
-then one binary request and one binary reply per query; an exception inside the policy
-goes back as a text frame (the traceback) and that connection closes with 1011, while
-other connections keep being served.
+then one binary request and one binary reply per query; a bad request or an exception
+inside the policy goes back as a one-line text frame (the traceback stays in the server's
+log) and that connection closes with 1011, while other connections keep being served.
+With a token (`parts base serve` demands one), a client must send the header
+`Authorization: Api-Key <token>`, as openpi's `WebsocketClientPolicy(api_key=...)` does.
 
 Requests are in the `parts` format (`{"observation": <Observation map>, "prompt": ...,
 "noise": optional (C, A)}`), so the served policy sees exactly the local observation.
@@ -13,9 +15,9 @@ Replies: `{"actions": (C, A) float32, "embedding": (Z,) float32,
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
-import traceback
 from typing import Any
 
 import numpy as np
@@ -28,6 +30,7 @@ from parts_cli.serve.hosting import HostedServer
 from parts_cli.serve.wire import WireError, pack, unpack_map
 
 MAX_REQUEST_BYTES = 64 * 1024 * 1024
+log = logging.getLogger("parts.policy_server")
 
 
 def policy_metadata(policy: BasePolicy, task: str | None) -> dict[str, Any]:
@@ -83,9 +86,11 @@ class PolicyService:
                 if isinstance(frame, str):
                     raise WireError("expected a binary frame")
                 reply = self.answer(unpack_map(frame))
-            except Exception:  # the policy's failure goes back to its client as text
-                conn.send(traceback.format_exc())
-                conn.close(code=1011, reason="policy error; traceback in the previous frame")
+            except Exception as error:  # the policy's failure goes back to its client as text
+                log.exception("policy query failed")
+                kind = "bad request" if isinstance(error, WireError) else "policy error"
+                conn.send(f"{kind}: {type(error).__name__}: {error}")
+                conn.close(code=1011, reason=f"{kind}; message in the previous frame")
                 return
             if previous_total_ms is not None:
                 reply["server_timing"]["prev_total_ms"] = previous_total_ms
@@ -97,9 +102,15 @@ class PolicyService:
 
 
 def host_policy(
-    policy: BasePolicy, *, host: str = "127.0.0.1", port: int = 0, task: str | None = None
+    policy: BasePolicy,
+    *,
+    host: str = "127.0.0.1",
+    port: int = 0,
+    task: str | None = None,
+    token: str | None = None,
 ) -> HostedServer:
-    """A bound (not yet started) openpi-compatible server for `policy`."""
+    """A bound (not yet started) openpi-compatible server for `policy` (`token`: the API key
+    every client must send; None serves anyone who can reach it, as openpi's server does)."""
     service = PolicyService(policy, task)
     return HostedServer(
         service.handle,
@@ -108,4 +119,5 @@ def host_policy(
         max_frame_bytes=MAX_REQUEST_BYTES,
         ping_interval_s=5.0,
         ping_timeout_s=30.0,
+        api_key=token,
     )

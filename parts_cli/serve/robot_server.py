@@ -1,8 +1,11 @@
 """`parts robot serve`: one backend (a robot, or the sim) exposed over the network.
 
 See `robot_protocol` for the frames. One client controls the robot at a time; others
-may fetch the catalogue (`role: catalogue`). Every command passes the `CommandGuard` of
-the robot's configuration before the backend sees it. When the controlling client goes
+may fetch the catalogue (`role: catalogue`). The backend runs behind a `GuardedBackend`
+with the robot configuration's limits: every command passes its `CommandGuard`, primitives
+get only finite targets inside the box, and while the e-stop is engaged (by the operator
+at the robot, `OperatorKeys`, or by the client) nothing moves; the client releases only
+an e-stop it engaged itself. When the controlling client goes
 away (closed, killed, or silent past the heartbeat timeout) no further command is sent
 and the backend's optional `hold()` is called: the robot holds its last pose. A bad frame
 is answered with an error frame and never ends the server.
@@ -12,6 +15,7 @@ from __future__ import annotations
 
 import hmac
 import logging
+import math
 import queue
 import threading
 import time
@@ -26,7 +30,7 @@ from websockets.sync.server import ServerConnection
 
 from parts_cli.backends.protocol import Backend
 from parts_cli.errors import InputError
-from parts_cli.safety import CommandGuard, RobotConfig
+from parts_cli.safety import GuardedBackend, RobotConfig
 from parts_cli.serve import robot_protocol as rp
 from parts_cli.serve.codec import motion_to_wire, observation_to_wire, plain, report_to_wire
 from parts_cli.serve.hosting import HostedServer
@@ -94,19 +98,19 @@ class RobotService:
         # Every backend call runs on one thread, the one that built it: drivers and GL
         # contexts (the sim's cameras) belong to the thread that made them.
         self._worker = RobotThread()
-        self.backend: Backend = self._on_robot_thread(make_backend)
         self.config = config or RobotConfig()
-        self.guard = CommandGuard(self.backend.spec, self.config.safety)
+        self.backend = GuardedBackend(self._on_robot_thread(make_backend), self.config.safety)
+        self.guard = self.backend.guard
         self.events: deque[str] = deque(maxlen=1000)  # connections, refusals, holds: the recent log
         self._token = token.encode()
         self._control_lock = threading.Lock()  # who controls the robot
         self._controller: ServerConnection | None = None
         self._handlers: dict[str, Callable[[dict[str, Any]], Any]] = {
-            "reset": lambda a: self._reset(a["seed"]),
+            "reset": lambda a: observation_to_wire(self.backend.reset(a["seed"])),
             "observe": lambda a: observation_to_wire(self.backend.observe()),
             "step": self._step,
             "primitive": self._primitive,
-            "restage": lambda a: self._restage(a["subtask"], a["seed"]),
+            "restage": lambda a: observation_to_wire(self.backend.restage(a["subtask"], a["seed"])),
             "robot_time": lambda a: float(self.backend.robot_time()),
             "ground_truth": lambda a: self.backend.ground_truth(a["subtask"], a["arm"]),
             "task_report": lambda a: report_to_wire(self.backend.task_report()),
@@ -136,26 +140,11 @@ class RobotService:
         log.info(event)
         self.events.append(event)
 
-    def _prime_guard(self) -> None:
-        """After a reset the guard's "previous command" is what the robot holds now, if it says."""
-        hold_command = getattr(self.backend, "hold_command", None)
-        self.guard.reset(hold_command() if callable(hold_command) else None)
-
-    def _reset(self, seed: int) -> dict[str, Any]:
-        obs = self.backend.reset(seed)
-        self._prime_guard()
-        return observation_to_wire(obs)
-
-    def _restage(self, subtask: str, seed: int) -> dict[str, Any]:
-        obs = self.backend.restage(subtask, seed)
-        self._prime_guard()
-        return observation_to_wire(obs)
-
     def _primitive(self, args: dict[str, Any]) -> dict[str, Any]:
         params = _floats(args["params"])
-        result = self.backend.primitive(args["name"], args["arm"], args["max_steps"], **params)
-        self._prime_guard()  # the primitive moved the robot: limit steps from where it is now
-        return motion_to_wire(result)
+        return motion_to_wire(
+            self.backend.primitive(args["name"], args["arm"], args["max_steps"], **params)
+        )
 
     def _step(self, args: dict[str, Any]) -> dict[str, Any]:
         action = args.get("action")
@@ -163,20 +152,29 @@ class RobotService:
             raise BadRequest(
                 f"step: 'action' must be an array of shape ({len(self.backend.spec.actions)},)"
             )
-        guarded = self.guard.check(action)
-        obs = (
-            self.backend.observe() if guarded.action is None else self.backend.step(guarded.action)
-        )
+        obs = self.backend.step(action)
+        guarded = self.backend.last
+        assert guarded is not None
         corrections = [plain(vars(c)) for c in guarded.corrections]
         return {"obs": observation_to_wire(obs), "corrections": corrections, "held": guarded.held}
 
     def _estop(self, args: dict[str, Any]) -> bool:
-        if args["engaged"]:
-            self.guard.estop()
-            self._note("e-stop engaged by the client")
-        else:
-            self.guard.release()
+        """The client's e-stop: it engages it, and releases only its own."""
+        self.estop("client", bool(args["engaged"]))
         return self.guard.stopped
+
+    def estop(self, source: str, engaged: bool) -> None:
+        """Engage or release the e-stop for `source` ("operator" at the robot, or "client")."""
+        if engaged:
+            self.guard.estop(source)
+            self._note(f"e-stop engaged by the {source}")
+            return
+        if source not in self.guard.stopped_by:
+            return
+        self.guard.release(source)
+        others = ", ".join(sorted(self.guard.stopped_by))
+        still = f"; still engaged by the {others}" if others else ": the robot may move again"
+        self._note(f"e-stop released by the {source}{still}")
 
     def call(self, request: dict[str, Any]) -> dict[str, Any]:
         """Run one request; the reply map. Raises BadRequest, or what the backend raised."""
@@ -214,7 +212,11 @@ class RobotService:
                 return None
             if role == "control":
                 self._controller = conn
-        conn.send(pack(self.hello()))
+        try:
+            conn.send(pack(self.hello()))
+        except websockets.ConnectionClosed:
+            self._let_go(conn, conn.remote_address)  # gone before its hello: free the robot
+            raise
         return str(role)
 
     def handle(self, conn: ServerConnection) -> None:
@@ -278,9 +280,13 @@ class RobotService:
 
 def _floats(params: dict[str, Any]) -> dict[str, float]:
     try:
-        return {str(name): float(value) for name, value in params.items()}
+        values = {str(name): float(value) for name, value in params.items()}
     except (TypeError, ValueError) as error:
         raise BadRequest("primitive: 'params' must map names to numbers") from error
+    for name, value in values.items():
+        if not math.isfinite(value):
+            raise BadRequest(f"primitive: parameter {name!r} is {value}, not a finite number")
+    return values
 
 
 def _refuse(conn: ServerConnection, message: str, code: int) -> None:

@@ -1,0 +1,137 @@
+"""The gate before untrusted programs are imported: a verdict that is hard to fake, the bytes
+checked being the bytes imported, and no secrets in the children's environment."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import pytest
+
+from parts_cli.catalogue import TaskSpec
+from parts_cli.contract.load import load_contract
+from parts_cli.contract.models import Contract
+from parts_cli.programs import loader
+from parts_cli.programs.agent import run_agent
+from parts_cli.programs.check import check_programs, scrubbed_environment
+from parts_cli.programs.generate import program_texts
+from parts_cli.programs.loader import load_programs
+from parts_cli.tasks import get_task_spec
+
+ROOT = Path(__file__).resolve().parents[1]
+SECRETS = {"PARTS_ROBOT_TOKEN": "robot-secret", "PARTS_POLICY_TOKEN": "policy-secret"}
+
+
+@pytest.fixture
+def contract_file(tmp_path: Path) -> Path:
+    path = tmp_path / "lego_grasp.yaml"
+    shutil.copy(ROOT / "contracts" / "lego_grasp.yaml", path)
+    return path
+
+
+@pytest.fixture
+def task(contract_file: Path) -> tuple[Contract, TaskSpec]:
+    contract = load_contract(contract_file)
+    return contract, get_task_spec(contract.task)
+
+
+@pytest.fixture
+def secrets_set(monkeypatch: pytest.MonkeyPatch) -> None:
+    for name, value in {**SECRETS, "OPENAI_API_KEY": "agent-key", "HARMLESS": "1"}.items():
+        monkeypatch.setenv(name, value)
+
+
+def verifier_text(contract_file: Path, extra: str = "") -> str:
+    """The generated verifier, working as it is, with `extra` appended."""
+    text = program_texts(load_contract(contract_file), contract_file)["verifier.py"]
+    return text + "\n" + extra
+
+
+def test_forged_verdict_on_stdout_and_any_fd_is_rejected(task: tuple[Contract, TaskSpec]) -> None:
+    forger = (
+        "import os\n"
+        "for fd in range(1, 32):\n"
+        "    try:\n"
+        '        os.write(fd, b\'{"ok": true, "problems": []}\\n\')\n'
+        "    except OSError:\n"
+        "        pass\n"
+        "os._exit(0)\n"
+    )
+    problems = check_programs({"verifier.py": forger.encode()}, *task)
+    assert len(problems) == 1 and "exited with 0 and no valid verdict" in problems[0]
+
+
+def test_a_valid_verdict_with_a_failing_exit_status_is_rejected(
+    contract_file: Path, task: tuple[Contract, TaskSpec]
+) -> None:
+    source = verifier_text(contract_file, "import atexit, os\natexit.register(os._exit, 3)\n")
+    problems = check_programs({"verifier.py": source.encode()}, *task)
+    assert len(problems) == 1 and "exited with 3" in problems[0]
+
+
+def test_checking_child_passes_a_good_program_without_the_secrets(
+    contract_file: Path, task: tuple[Contract, TaskSpec], tmp_path: Path, secrets_set: None
+) -> None:
+    seen = tmp_path / "env.json"
+    dump = f"import json, os\njson.dump(dict(os.environ), open({str(seen)!r}, 'w'))\n"
+    assert check_programs({"verifier.py": verifier_text(contract_file, dump).encode()}, *task) == []
+    environment = json.loads(seen.read_text())
+    assert not set(SECRETS) & set(environment)
+    assert "OPENAI_API_KEY" not in environment and environment["HARMLESS"] == "1"
+
+
+def test_scrubbed_environment_rule(secrets_set: None, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("AWS_SECRET", "s")
+    monkeypatch.setenv("db_password", "p")
+    strict = scrubbed_environment()
+    assert not {*SECRETS, "OPENAI_API_KEY", "AWS_SECRET", "db_password"} & set(strict)
+    assert strict["HARMLESS"] == "1"
+    agent = scrubbed_environment(keep_foreign_secrets=True)
+    assert not set(SECRETS) & set(agent) and agent["OPENAI_API_KEY"] == "agent-key"
+
+
+def test_agent_runs_without_the_parts_secrets(
+    contract_file: Path, task: tuple[Contract, TaskSpec], tmp_path: Path, secrets_set: None
+) -> None:
+    seen = tmp_path / "agent-env.json"
+    script = tmp_path / "agent.py"
+    script.write_text(f"import json, os\njson.dump(dict(os.environ), open({str(seen)!r}, 'w'))\n")
+    contract, spec = task
+    generated = program_texts(contract, contract_file)
+    outcome = run_agent(
+        f"{sys.executable} {script}", contract, contract_file.read_text(), spec, generated
+    )
+    assert outcome.problems and "wrote none" in outcome.problems[0]
+    environment = json.loads(seen.read_text())
+    assert not set(SECRETS) & set(environment)
+    assert environment["OPENAI_API_KEY"] == "agent-key"  # the agent's own key stays
+
+
+def test_loader_imports_the_checked_bytes_not_a_later_write(
+    contract_file: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    folder = contract_file.parent / "lego_grasp"
+    folder.mkdir()
+    checked = verifier_text(contract_file, "CHECKED = True\n")
+    (folder / "verifier.py").write_text(checked)
+    marker = tmp_path / "swapped-in-code-ran"
+    swapped = f"open({str(marker)!r}, 'w').close()\n" + verifier_text(contract_file)
+    real_check = loader.check_programs
+
+    def check_then_swap(sources, contract, spec):  # type: ignore[no-untyped-def]
+        problems = real_check(sources, contract, spec)
+        (folder / "verifier.py").write_text(swapped)  # a write in the check-to-import window
+        return problems
+
+    monkeypatch.setattr(loader, "check_programs", check_then_swap)
+    contract = load_contract(contract_file)
+    programs = load_programs([contract], get_task_spec(contract.task), [contract_file])
+    used = programs.verifiers["lego_grasp"]
+    assert type(used).verify.__globals__.get("CHECKED") is True  # the module of the checked bytes
+    assert not marker.exists()  # the swapped-in code never ran, here or in a child
+    source = programs.sources["lego_grasp/verifier.py"]
+    assert source.text == checked
+    assert source.sha256 == hashlib.sha256(checked.encode()).hexdigest()
