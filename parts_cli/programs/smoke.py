@@ -1,24 +1,19 @@
-"""Smoke test of program files, run in a SUBPROCESS before any of them is imported in-process.
+"""Smoke test of program files, run in a SUBPROCESS before any of them is imported in-process
+(`parts_cli.programs.check` starts that process and reads its verdict).
 
-    python -m parts_cli.programs.smoke JOB.json
-
-JOB.json: {"folder": ..., "files": [...], "contract": {...}, "spec": {...}}. Prints one
-JSON line {"ok": bool, "problems": [...]} on stdout. Each file is imported, its class
-(`ContractSelector`, `ContractVerifier`, `ContractReset`) must implement the methods of
-its interface with the same parameters, and is run on synthetic observations built
-from the task's signal catalogue (and the reset program against a tiny fake backend):
-no exceptions, the right return types, and a verifier that ends an attempt by its
-motion budget.
+`check_file` imports one file, whose class (`ContractSelector`, `ContractVerifier`,
+`ContractReset`) must implement the methods of its interface with the same parameters,
+and runs it on synthetic observations built from the task's signal catalogue (the reset
+program against a tiny fake backend): no exceptions, the right return types, and a
+verifier that ends an attempt by its motion budget.
 """
 
 from __future__ import annotations
 
 import importlib.util
 import inspect
-import json
 import math
 import random
-import sys
 import traceback
 from pathlib import Path
 from typing import Any
@@ -268,21 +263,3 @@ def _last_frame(error: BaseException) -> str:
     frames = traceback.extract_tb(error.__traceback__)
     where = f" (line {frames[-1].lineno} of {Path(frames[-1].filename).name})" if frames else ""
     return f"{type(error).__name__}: {error}{where}"
-
-
-def main(argv: list[str]) -> int:
-    job = json.loads(Path(argv[0]).read_text(encoding="utf-8"))
-    contract = Contract.model_validate(job["contract"])
-    spec = TaskSpec.model_validate(job["spec"])
-    folder = Path(job["folder"])
-    problems: list[str] = []
-    result_stream, sys.stdout = sys.stdout, sys.stderr  # what the programs print goes to stderr
-    for name in job["files"]:
-        problems.extend(check_file(folder / name, contract, spec))
-    result_stream.write(json.dumps({"ok": not problems, "problems": problems}) + "\n")
-    result_stream.flush()
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
