@@ -222,13 +222,21 @@ def exclusive(folder: Path, what: str) -> Iterator[None]:
     import fcntl
 
     folder.mkdir(parents=True, exist_ok=True)
-    with open(folder / ".lock", "a") as handle:
+    with open(folder / ".lock", "a+") as handle:
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
+            handle.seek(0)
+            pid, _, doing = handle.read().strip().partition(" ")
+            holder = f"process {pid} is {doing}" if doing else "process is working"
             raise InputError(
-                f"{folder}: another parts process is {what} there (wait for it, or stop it first)"
+                f"{folder}: another parts {holder} there, so this one cannot start "
+                f"{what} (wait for it, or stop it first)"
             ) from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"{os.getpid()} {what}\n")  # who holds it, for the refusal's message
+        handle.flush()
         yield
 
 

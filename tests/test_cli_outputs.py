@@ -100,7 +100,11 @@ def test_one_process_at_a_time_in_a_folder(tmp_path: Path) -> None:
 
     with (
         exclusive(tmp_path, "evaluating"),
-        pytest.raises(InputError, match="another parts process is training there"),
+        pytest.raises(
+            InputError,
+            match=f"another parts process {os.getpid()} is evaluating there, "
+            "so this one cannot start training",
+        ),
         exclusive(tmp_path, "training"),
     ):
         pass

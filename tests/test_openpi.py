@@ -281,7 +281,7 @@ def test_parts_mapping_against_a_plain_openpi_server_says_what_to_do() -> None:
     with openpi_style_server(np.zeros((5, 5), dtype=np.float32)) as server:
         with pytest.raises(PolicyServerError) as error:
             connect_openpi_policy(server.url, SPEC, load_mapping(None))
-        assert "preset droid, aloha or custom" in error.value.problems[0].render()
+        assert "ws://HOST:PORT#droid" in error.value.problems[0].render()
 
 
 def test_a_served_policy_with_a_token_refuses_clients_without_it() -> None:
@@ -306,3 +306,14 @@ def test_a_bad_request_is_answered_in_one_line_without_a_traceback() -> None:
             reply = conn.recv(timeout=2)
         assert isinstance(reply, str) and reply.startswith("bad request: WireError:")
         assert "Traceback" not in reply and "\n" not in reply
+
+
+def test_the_observation_mapping_is_named_after_the_address() -> None:
+    from parts_cli.serve import resolve_base_policy
+
+    with host_policy(EchoPolicy(), task="lego_sort") as server:
+        remote = resolve_base_policy(f"{server.url}#parts", SPEC)  # the fragment stays here
+        assert remote.infer(observation()).actions.shape == (4, 5)
+        remote.close()  # type: ignore[attr-defined]
+    with pytest.raises(InputError, match="cannot read the observation mapping"):
+        resolve_base_policy("ws://127.0.0.1:9#/no/such/mapping.yaml", SPEC)

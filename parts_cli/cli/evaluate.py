@@ -89,7 +89,7 @@ def eval_command(
         typer.Option(
             "--workers",
             min=1,
-            help="Processes sharing the episodes (sim; same results). Default: one per core.",
+            help="Processes sharing the episodes (sim; same results). Default: one per core, at most 8.",
         ),
     ] = None,
     local: Annotated[

@@ -97,10 +97,13 @@ def resolve_base_policy(
 ) -> BasePolicy:
     """The base policy named by `--base-policy`.
 
-    None / `bundled`: the checkpoint shipped with the package. `ws://HOST:PORT`: a policy
-    served by openpi (or `parts base serve`), observations mapped by the YAML `config`
-    (see `parts_cli.serve.openpi_mapping`), with $PARTS_POLICY_TOKEN as its API key where
-    set. Anything else: a checkpoint folder. `seed`
+    None / `bundled`: the checkpoint shipped with the package. `ws://HOST:PORT[#MAPPING]`: a
+    policy served by openpi (or `parts base serve`), observations mapped by MAPPING (a preset,
+    `droid`, `aloha` or `parts`, or a mapping YAML file; see `parts_cli.serve.openpi_mapping`;
+    default: the YAML `config`, else `parts`), with $PARTS_POLICY_TOKEN as its API key where
+    set. The fragment stays on this side: it is never sent to the server, and a run records
+    it with the base policy, so `parts eval` and `--resume` map the same way. Anything else:
+    a checkpoint folder. `seed`
     seeds a local policy's initial noise (a served policy draws its own).
     """
     if spec_str is None or spec_str == "bundled":
@@ -109,10 +112,17 @@ def resolve_base_policy(
         return load_base_policy(spec=task_spec, seed=seed)
     if spec_str.startswith(("ws://", "wss://")):
         from parts_cli.serve.openpi_client import connect_openpi_policy
-        from parts_cli.serve.openpi_mapping import load_mapping
+        from parts_cli.serve.openpi_mapping import is_preset, load_mapping, load_preset
 
+        url, _, fragment = spec_str.partition("#")
+        if not fragment:
+            mapping = load_mapping(config)
+        elif is_preset(fragment):
+            mapping = load_preset(fragment)
+        else:
+            mapping = load_mapping(Path(fragment))
         token = os.environ.get(POLICY_TOKEN_ENV)
-        return connect_openpi_policy(spec_str, task_spec, load_mapping(config), token)
+        return connect_openpi_policy(url, task_spec, mapping, token)
     from parts_cli.policy.base import load_base_policy
 
     return load_base_policy(path=Path(spec_str), spec=task_spec, seed=seed)

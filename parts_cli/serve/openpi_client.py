@@ -138,7 +138,8 @@ class OpenPIBasePolicy:
                     Problem(
                         what="the `parts` request format needs our own server",
                         where="--base-policy",
-                        hint="for an openpi server give an observation mapping with preset droid, aloha or custom",
+                        hint="for an openpi server name its observation mapping after the address: "
+                        "ws://HOST:PORT#droid, #aloha, or #path/to/mapping.yaml",
                     )
                 ],
             )

@@ -123,10 +123,26 @@ def aloha_preset(
     )
 
 
+PRESETS = ("parts", "droid", "aloha")
+
+
+def is_preset(name: str) -> bool:
+    return name in PRESETS
+
+
+def load_preset(name: str) -> OpenPIMapping:
+    """A preset mapping by name (`--base-policy ws://HOST:PORT#droid`)."""
+    if name == "droid":
+        return droid_preset()
+    if name == "aloha":
+        return aloha_preset()
+    return OpenPIMapping(embedding_key="embedding", noise_key="noise")
+
+
 def load_mapping(path: Path | None) -> OpenPIMapping:
     """The mapping from a YAML file (`preset: droid` fills the rest from the preset), or `parts`."""
     if path is None:
-        return OpenPIMapping(embedding_key="embedding", noise_key="noise")
+        return load_preset("parts")
     try:
         raw = yaml.safe_load(path.read_text()) or {}
     except (OSError, yaml.YAMLError) as error:
