@@ -145,7 +145,9 @@ def demos(
     out = Path(out)
     existing = settle_folder(out)  # the old demonstrations too, where a kill left them aside
     if existing.exists() and (not existing.is_dir() or any(existing.iterdir())) and not overwrite:
-        raise InputError(f"{out}: exists and is not empty (choose another --out, or pass --overwrite)")
+        raise InputError(
+            f"{out}: exists and is not empty (choose another --out, or pass --overwrite)"
+        )
     chosen = _resolve_seeds(episodes, seeds)
     sim_config = SimConfig(brick_size=brick_size, evidence=False)  # type: ignore[arg-type]
     if deadline_s is not None:

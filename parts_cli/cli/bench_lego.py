@@ -61,7 +61,9 @@ def lego_command(
     workers: Annotated[
         int | None,
         typer.Option(
-            "--workers", min=1, help="Evaluation processes (same results). Default: one per core, at most 8."
+            "--workers",
+            min=1,
+            help="Evaluation processes (same results). Default: one per core, at most 8.",
         ),
     ] = None,
     resume: Annotated[
