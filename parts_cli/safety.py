@@ -253,7 +253,8 @@ class GuardedBackend:
     def __init__(self, backend: Backend, safety: SafetyConfig | None = None) -> None:
         self.inner = backend
         self.spec: TaskSpec = backend.spec
-        self.guard = CommandGuard(backend.spec, safety)
+        self.safety = safety or SafetyConfig()  # the runtime reads its reset-failure limit
+        self.guard = CommandGuard(backend.spec, self.safety)
         self.last: GuardedCommand | None = None  # the guard's verdict on the last step
 
     @property
@@ -333,15 +334,19 @@ class GuardedBackend:
 
 
 class ResetFailureLimit:
-    """Counts reset failures in a row; the limit reached stops the run (a `PartsRuntimeError`)."""
+    """Counts the reset program's failures in a row; `record` says when the limit is reached
+    (the runtime then ends the run, everything recorded so far saved). A limit of 0: none."""
 
     def __init__(self, limit: int) -> None:
         self.limit = limit
         self.in_a_row = 0
 
-    def record(self, ok: bool) -> None:
+    def record(self, ok: bool) -> bool:
         self.in_a_row = 0 if ok else self.in_a_row + 1
-        if self.in_a_row >= self.limit:
-            raise PartsRuntimeError(
-                f"stopping: {self.in_a_row} reset failures in a row (limit {self.limit}); everything so far is saved"
-            )
+        return bool(self.limit) and self.in_a_row >= self.limit
+
+    def message(self) -> str:
+        return (
+            f"stopping: {self.in_a_row} reset failures in a row (the robot configuration's "
+            f"max_consecutive_reset_failures is {self.limit}); everything so far is saved"
+        )

@@ -15,6 +15,7 @@ from websockets.sync.server import ServerConnection
 from parts_cli.backends.protocol import Observation
 from parts_cli.errors import InputError
 from parts_cli.policy.protocol import BaseChunk
+from parts_cli.serve.codec import observation_to_wire
 from parts_cli.serve.errors import PolicyServerError
 from parts_cli.serve.hosting import HostedServer
 from parts_cli.serve.openpi_client import OpenPIClient, connect_openpi_policy
@@ -317,3 +318,38 @@ def test_the_observation_mapping_is_named_after_the_address() -> None:
         remote.close()  # type: ignore[attr-defined]
     with pytest.raises(InputError, match="cannot read the observation mapping"):
         resolve_base_policy("ws://127.0.0.1:9#/no/such/mapping.yaml", SPEC)
+
+
+def test_bad_numbers_in_a_query_are_bad_requests() -> None:
+    with host_policy(EchoPolicy()) as server:
+        for noise in (np.full((4, 5), np.nan, dtype=np.float32), np.array(["x"] * 4)):
+            with connect(server.url, compression=None) as conn:
+                conn.recv(timeout=2)
+                conn.send(pack({"observation": observation_to_wire(observation()), "noise": noise}))
+                reply = conn.recv(timeout=2)
+            assert isinstance(reply, str) and reply.startswith("bad request:")
+
+
+@pytest.mark.parametrize(
+    "metadata",
+    [{"chunk_size": 0, "feature_dim": 3}, {"chunk_size": 4, "feature_dim": 3, "execute_steps": -3}],
+)
+def test_a_server_announcing_impossible_sizes_is_refused(metadata: dict) -> None:
+    def handler(conn: ServerConnection) -> None:
+        conn.send(pack(metadata))
+        for _ in conn:
+            pass
+
+    with (
+        HostedServer(handler, "127.0.0.1", 0, max_frame_bytes=None) as server,
+        pytest.raises(PolicyServerError, match="expected a positive integer"),
+    ):
+        connect_openpi_policy(server.url, SPEC, load_mapping(None))
+
+
+def test_actions_that_are_not_numbers_are_refused() -> None:
+    with (
+        openpi_style_server(np.array([["a"] * 5] * 5)) as server,
+        pytest.raises(PolicyServerError, match="not a chunk of numbers"),
+    ):
+        connect_openpi_policy(server.url, SPEC, droid_like_mapping())  # its probe query

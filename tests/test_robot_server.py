@@ -286,3 +286,28 @@ def test_a_client_gone_before_its_hello_does_not_keep_the_robot_busy(served) -> 
     assert not service.controlled
     robot = RemoteBackend(url, TOKEN)  # not "busy"
     robot.close()
+
+
+def test_requests_outside_the_catalogue_are_bad_requests(served) -> None:
+    url, service, sim = served
+    with raw_client(url) as controller:
+        controller.send(pack({"auth": TOKEN}))
+        controller.recv(timeout=2)
+        primitive = {"name": "open", "arm": "right", "max_steps": 30, "params": {}}
+        for call, args, why in (
+            ("reset", {"seed": -1}, "seed -1 is outside"),
+            ("reset", {"seed": 2**40}, "is outside"),
+            ("restage", {"subtask": "fly", "seed": 0}, "unknown subtask 'fly'"),
+            ("ground_truth", {"subtask": "grasp", "arm": "left"}, "unknown arm 'left'"),
+            ("primitive", {**primitive, "name": "dance"}, "unknown primitive 'dance'"),
+            ("primitive", {**primitive, "params": {"evil": 1.0}}, "parameters unknown evil"),
+            ("primitive", {**primitive, "name": "move_ee_to"}, "parameters missing x, y, z"),
+            ("primitive", {**primitive, "max_steps": 0}, "max_steps"),
+            ("step", {"action": np.array(["a"] * 5)}, "must hold floats"),
+            ("step", {"action": np.zeros(5, dtype=bool)}, "must hold floats"),
+        ):
+            controller.send(pack({"call": call, "args": args}))
+            reply = controller.recv(timeout=5)
+            assert isinstance(reply, str) and reply.startswith("bad_request:") and why in reply
+        controller.send(pack({"call": "robot_time", "args": {}}))
+        assert unpack(controller.recv(timeout=2))["value"] == 0.0  # nothing moved, link open

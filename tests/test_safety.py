@@ -108,9 +108,22 @@ def test_robot_config_file_checked_against_the_task(tmp_path) -> None:
 
 
 def test_consecutive_reset_failures_stop_the_run() -> None:
+    from rollout_fakes import FakeBackend, fake_session
+    from test_rollout import run
+
+    from parts_cli.backends.protocol import MotionResult
+
+    class StuckGripper(FakeBackend):  # a robot whose gripper no longer opens
+        safety = SafetyConfig(max_consecutive_reset_failures=2)
+
+        def primitive(self, name: str, arm: str, max_steps: int, **params: float) -> MotionResult:
+            self.primitives.append(name)
+            return MotionResult(ok=False, steps=max_steps, message="gripper stuck")
+
+    backend = StuckGripper(kind=1)  # a narrow brick: the base fails, the reset must open
+    result, collector = run(fake_session(backend=backend), seconds=60.0)
+    assert result.end_reason == "reset_failures"
+    assert len(collector.records) == 2  # both attempts recorded before the stop
+    assert any("2 reset failures in a row" in e.detail for e in result.events)
     limit = ResetFailureLimit(2)
-    limit.record(False)
-    limit.record(True)
-    limit.record(False)
-    with pytest.raises(PartsRuntimeError, match="2 reset failures in a row"):
-        limit.record(False)
+    assert [limit.record(ok) for ok in (False, True, False, False)] == [False] * 3 + [True]

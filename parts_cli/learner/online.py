@@ -185,7 +185,7 @@ class OnlineTrainer:
             seed = EPISODE_SEED_BASE + 10_000 * self.config.seed + self.ledger.episodes
             self.ledger.episodes += 1
             result = runtime.run_episode(seed)
-            if result.end_reason in ("stopped", "reset_failed"):
+            if result.end_reason in ("stopped", "reset_failed", "reset_failures"):
                 reason = result.end_reason
                 break
         self.ledger.save()

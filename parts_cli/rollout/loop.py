@@ -30,7 +30,7 @@ from parts_cli.rollout.attempt import Attempt, Bottleneck
 from parts_cli.rollout.composition import is_finite
 from parts_cli.rollout.labels import DEADLINE_LABEL, GUARD_LABEL, Label, budget_label, resolve_label
 from parts_cli.rollout.resets import restage, training_reset
-from parts_cli.safety import current_command
+from parts_cli.safety import ResetFailureLimit, current_command
 
 
 class RolloutMode(str, enum.Enum):
@@ -138,6 +138,11 @@ class Runtime:
         self.rng = rng or np.random.default_rng(0)
         self.max_episode_s = max_episode_s or backend.spec.deadline_s or 150.0
         self.dt = 1.0 / backend.spec.control_hz
+        # A robot's configuration may stop the run after reset failures in a row (the sim has none).
+        safety = getattr(backend, "safety", None)
+        self.reset_failure_limit = ResetFailureLimit(
+            getattr(safety, "max_consecutive_reset_failures", None) or 0
+        )
 
     def run_episode(self, seed: int) -> EpisodeResult:
         """One episode from the task's initial state until the deadline, budget or a stop."""
@@ -329,3 +334,8 @@ class Runtime:
             for kind, detail in outcome.events:
                 episode.event(kind, bottleneck.name, detail)
             episode.ended = outcome.end_reason
+            if self.reset_failure_limit.limit and self.reset_failure_limit.record(
+                outcome.program_ok
+            ):
+                episode.ended = "reset_failures"
+                episode.event("end", bottleneck.name, self.reset_failure_limit.message())

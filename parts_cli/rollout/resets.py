@@ -28,6 +28,7 @@ class ResetOutcome:
     obs: Observation
     events: list[tuple[str, str]] = field(default_factory=list)  # (kind, detail)
     end_reason: str | None = None  # set when the episode cannot go on
+    program_ok: bool = True  # the reset program did its job (no human, no restage needed)
 
 
 def training_reset(
@@ -43,7 +44,7 @@ def training_reset(
     name, contract = bottleneck.name, bottleneck.contract
     done = retries.get(name, 0)
     result = bottleneck.reset.reset(backend, obs, success, done, bottleneck.entry_holds(obs))
-    outcome = ResetOutcome(obs=backend.observe())
+    outcome = ResetOutcome(obs=backend.observe(), program_ok=result.ok)
     outcome.events.append(("reset", f"{result.action} ok={result.ok}: {result.message}"))
     if result.ok:
         retries[name] = done + 1 if result.action == "retry" and not success else 0

@@ -119,13 +119,16 @@ class OpenPIBasePolicy:
         self._first_query = True
         meta = client.metadata
         if all(isinstance(meta.get(key), int) for key in ("chunk_size", "feature_dim")):
-            self.chunk_size = int(meta["chunk_size"])  # C, announced by `parts base serve`
-            self.feature_dim = int(meta["feature_dim"])
+            self.chunk_size = _announced(
+                meta, "chunk_size", client.url
+            )  # C, from `parts base serve`
+            self.feature_dim = _announced(meta, "feature_dim", client.url)
         else:
             self._probe()
-        announced_e = meta.get("execute_steps")
         steps = mapping.execute_steps or (
-            announced_e if isinstance(announced_e, int) else self.chunk_size
+            _announced(meta, "execute_steps", client.url)
+            if "execute_steps" in meta
+            else self.chunk_size
         )
         self.execute_steps = min(int(steps), self.chunk_size)  # E <= C
 
@@ -175,7 +178,12 @@ class OpenPIBasePolicy:
                 f"{WHAT}: wrong action dimension: actions have shape {tuple(raw.shape)}, task "
                 f"{self.spec.name} has {self.action_dim} coordinates ({', '.join(self.spec.action_names())})",
             )
-        return raw.astype(np.float32)
+        if raw.shape[0] < 1 or raw.dtype.kind not in "fiu":
+            raise PolicyServerError(
+                f"{WHAT}: actions of shape {tuple(raw.shape)} and dtype {raw.dtype} are not a "
+                "chunk of numbers"
+            )
+        return raw.astype(np.float32)  # NaN stays NaN: the runtime holds it, never sends it
 
     def _features(self, obs: Observation, reply: dict[str, Any], chunk: np.ndarray) -> np.ndarray:
         key = self.mapping.embedding_key
@@ -207,6 +215,15 @@ class OpenPIBasePolicy:
 
     def close(self) -> None:
         self.client.close()
+
+
+def _announced(meta: dict[str, Any], key: str, url: str) -> int:
+    value = meta.get(key)
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise PolicyServerError(
+            f"{WHAT} at {url} announced {key} = {value!r}; expected a positive integer"
+        )
+    return value
 
 
 def connect_openpi_policy(

@@ -24,6 +24,7 @@ import numpy as np
 import websockets
 from websockets.sync.server import ServerConnection
 
+from parts_cli.errors import InputError
 from parts_cli.policy.protocol import BasePolicy
 from parts_cli.serve.codec import observation_from_wire
 from parts_cli.serve.hosting import HostedServer
@@ -59,8 +60,13 @@ class PolicyService:
             raise WireError("this server expects the parts request format: an 'observation' map")
         obs = observation_from_wire(request["observation"])
         noise = request.get("noise")
-        if noise is not None and not isinstance(noise, np.ndarray):
-            raise WireError("'noise' must be an array")
+        if noise is not None and (not isinstance(noise, np.ndarray) or noise.dtype.kind != "f"):
+            raise WireError("'noise' must be an array of floats")
+        for name, values in (("noise", noise), ("policy_input", obs.policy_input)):
+            if values is not None and not np.isfinite(values).all():
+                raise WireError(f"{name!r} holds NaN or infinite values")
+        if not np.isfinite(obs.proprio).all():
+            raise WireError("'proprio' holds NaN or infinite values")
         with self._lock:
             started = time.perf_counter()
             chunk = self.policy.infer(obs, noise)
@@ -87,8 +93,12 @@ class PolicyService:
                     raise WireError("expected a binary frame")
                 reply = self.answer(unpack_map(frame))
             except Exception as error:  # the policy's failure goes back to its client as text
-                log.exception("policy query failed")
-                kind = "bad request" if isinstance(error, WireError) else "policy error"
+                bad_request = isinstance(error, WireError | InputError)
+                kind = "bad request" if bad_request else "policy error"
+                if bad_request:  # the client's to fix: one line in the log, no traceback
+                    log.warning("%s from %s: %s", kind, conn.remote_address, error)
+                else:
+                    log.exception("policy query failed")
                 conn.send(f"{kind}: {type(error).__name__}: {error}")
                 conn.close(code=1011, reason=f"{kind}; message in the previous frame")
                 return

@@ -11,12 +11,13 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from pydantic import ValidationError
 from websockets.sync.client import ClientConnection
 
 from parts_cli.backends.protocol import Human, MotionResult, Observation, TaskReport
 from parts_cli.catalogue import TaskSpec
 from parts_cli.errors import InputError
-from parts_cli.safety import Correction
+from parts_cli.safety import Correction, SafetyConfig
 from parts_cli.serve import robot_protocol as rp
 from parts_cli.serve.codec import motion_from_wire, observation_from_wire, plain, report_from_wire
 from parts_cli.serve.errors import RobotLinkError
@@ -104,6 +105,10 @@ class RemoteBackend:
 
     def _connect(self) -> TaskSpec:
         self._conn, self.hello = _authenticated(self.url, self._token, "control")
+        try:  # the robot's limits, as its configuration states them (the runtime reads them)
+            self.safety = SafetyConfig.model_validate(self.hello.get("safety") or {})
+        except ValidationError as error:
+            raise RobotLinkError(f"{WHAT} at {self.url} sent bad safety limits: {error}") from None
         return _hello_spec(self.hello, self.url)
 
     def call(self, method: str, timeout_s: float | None, **args: Any) -> dict[str, Any]:

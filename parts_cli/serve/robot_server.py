@@ -29,6 +29,7 @@ import websockets
 from websockets.sync.server import ServerConnection
 
 from parts_cli.backends.protocol import Backend
+from parts_cli.catalogue import TaskSpec
 from parts_cli.errors import InputError
 from parts_cli.safety import GuardedBackend, RobotConfig
 from parts_cli.serve import robot_protocol as rp
@@ -74,7 +75,12 @@ class BadRequest(Exception):
     """A request the server refuses; answered with `bad_request: ...`."""
 
 
-def _arguments(method: str, raw: Any) -> dict[str, Any]:
+MAX_SEED = 2**32 - 1
+MAX_PRIMITIVE_STEPS = 100_000
+
+
+def _arguments(method: str, raw: Any, spec: TaskSpec) -> dict[str, Any]:
+    """The request's arguments, checked for type and against the task's catalogue."""
     if method not in rp.METHODS:
         raise BadRequest(f"unknown method {method!r} (known: {', '.join(rp.METHODS)})")
     if not isinstance(raw, dict):
@@ -84,7 +90,32 @@ def _arguments(method: str, raw: Any) -> dict[str, Any]:
         bool_for_number = isinstance(value, bool) and kind is not bool
         if not isinstance(value, kind) or bool_for_number:
             raise BadRequest(f"{method}: argument {name!r} is missing or has the wrong type")
+    if "seed" in raw and not 0 <= raw["seed"] <= MAX_SEED:
+        raise BadRequest(f"{method}: seed {raw['seed']} is outside [0, {MAX_SEED}]")
+    if method in ("primitive", "ground_truth") and raw["arm"] not in spec.arms:
+        raise BadRequest(f"{method}: unknown arm {raw['arm']!r} (arms: {', '.join(spec.arms)})")
+    if method in ("restage", "ground_truth") and raw["subtask"] not in spec.subtasks:
+        known = ", ".join(spec.subtasks) or "none"
+        raise BadRequest(f"{method}: unknown subtask {raw['subtask']!r} (subtasks: {known})")
+    if method == "primitive":
+        _check_primitive(raw, spec)
     return raw
+
+
+def _check_primitive(args: dict[str, Any], spec: TaskSpec) -> None:
+    primitive = spec.primitive(args["name"])
+    if primitive is None:
+        known = ", ".join(p.name for p in spec.primitives)
+        raise BadRequest(f"primitive: unknown primitive {args['name']!r} (known: {known})")
+    if not 1 <= args["max_steps"] <= MAX_PRIMITIVE_STEPS:
+        raise BadRequest(f"primitive: max_steps must lie in [1, {MAX_PRIMITIVE_STEPS}]")
+    declared = {param.name for param in primitive.params}
+    unknown = sorted(set(args["params"]) - declared)
+    missing = [p.name for p in primitive.params if p.required and p.name not in args["params"]]
+    if unknown or missing:
+        what = f"unknown {', '.join(unknown)}" if unknown else f"missing {', '.join(missing)}"
+        takes = ", ".join(sorted(declared)) or "nothing"
+        raise BadRequest(f"primitive {primitive.name}: parameters {what} (it takes {takes})")
 
 
 class RobotService:
@@ -148,10 +179,11 @@ class RobotService:
 
     def _step(self, args: dict[str, Any]) -> dict[str, Any]:
         action = args.get("action")
-        if not isinstance(action, np.ndarray) or action.shape != (len(self.backend.spec.actions),):
-            raise BadRequest(
-                f"step: 'action' must be an array of shape ({len(self.backend.spec.actions)},)"
-            )
+        size = len(self.backend.spec.actions)
+        if not isinstance(action, np.ndarray) or action.shape != (size,):
+            raise BadRequest(f"step: 'action' must be an array of shape ({size},)")
+        if action.dtype.kind != "f":
+            raise BadRequest(f"step: 'action' must hold floats, not {action.dtype}")
         obs = self.backend.step(action)
         guarded = self.backend.last
         assert guarded is not None
@@ -181,7 +213,7 @@ class RobotService:
         method = request.get("call")
         if not isinstance(method, str):
             raise BadRequest("a request is a map with 'call' (the method) and 'args'")
-        args = _arguments(method, request.get("args", {}))
+        args = _arguments(method, request.get("args", {}), self.backend.spec)
         started = time.perf_counter()
         value = self._on_robot_thread(self._handlers[method], args)
         elapsed = time.perf_counter() - started
@@ -248,8 +280,9 @@ class RobotService:
                     raise BadRequest("expected a binary frame")
                 reply = self.call(unpack_map(frame))
                 conn.send(pack(reply))
-            except (BadRequest, WireError) as error:
-                conn.send(f"bad_request: {error}")
+            except (BadRequest, WireError, InputError) as error:  # the client's to fix
+                problems = [p.render() for p in getattr(error, "problems", [])]
+                conn.send(f"bad_request: {'; '.join([str(error), *problems])}")
             except websockets.ConnectionClosed:
                 raise
             except Exception as error:  # a backend failure is the client's to handle
