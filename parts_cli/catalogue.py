@@ -6,9 +6,12 @@ Contracts are checked against a `TaskSpec`; the runtime lays out actions in
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+MAX_EPISODE_S = 600.0  # the longest episode a task may declare (a full-task attempt is one)
 
 # Units a signal or coordinate may carry. Literals in predicates are converted to
 # the SI unit of their dimension ("5 cm" -> 0.05 m) and checked against the signal's unit.
@@ -31,7 +34,7 @@ UNITS: dict[str, tuple[str, float]] = {
 class Signal(BaseModel):
     """One named observation a predicate may read."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     name: str = Field(description="Dotted name, e.g. `ee.z` or `wrist.brick_held`.")
     unit: str = Field(
@@ -39,7 +42,9 @@ class Signal(BaseModel):
     )
     description: str = Field(description="What the signal means, in one line.")
     rate_hz: float | None = Field(
-        default=None, description="Update rate when slower than control (image-derived evidence)."
+        default=None,
+        gt=0.0,
+        description="Update rate when slower than control (image-derived evidence).",
     )
     per_arm: bool = Field(
         default=False,
@@ -50,7 +55,7 @@ class Signal(BaseModel):
 class ActionCoordinate(BaseModel):
     """One coordinate of the robot's action vector."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     name: str = Field(description="`<arm>.<axis>`, e.g. `right.x`, `right.gripper`.")
     unit: str = Field(description="`m` for translations, `rad` for rotations, `1` for gripper.")
@@ -77,11 +82,17 @@ class Primitive(BaseModel):
     description: str
     params: tuple[PrimitiveParam, ...] = ()
 
+    @field_validator("params")
+    @classmethod
+    def _unique_params(cls, params: tuple[PrimitiveParam, ...]) -> tuple[PrimitiveParam, ...]:
+        _unique("parameter", (param.name for param in params))
+        return params
+
 
 class TaskSpec(BaseModel):
     """Everything a backend declares about one task."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     name: str
     description: str
@@ -92,8 +103,22 @@ class TaskSpec(BaseModel):
     subtasks: tuple[str, ...] = Field(
         default=(), description="Subtasks the backend can restage and judge from ground truth."
     )
-    control_hz: float = 30.0
-    deadline_s: float | None = None
+    control_hz: float = Field(default=30.0, gt=0.0)
+    deadline_s: float | None = Field(default=None, gt=0.0, le=MAX_EPISODE_S)
+
+    @field_validator("arms", "subtasks")
+    @classmethod
+    def _unique_words(cls, names: tuple[str, ...]) -> tuple[str, ...]:
+        _unique("name", names)
+        return names
+
+    @field_validator("signals", "actions", "primitives")
+    @classmethod
+    def _unique_entries(
+        cls, entries: tuple[Signal, ...] | tuple[ActionCoordinate, ...] | tuple[Primitive, ...]
+    ) -> tuple[Signal, ...] | tuple[ActionCoordinate, ...] | tuple[Primitive, ...]:
+        _unique("name", (entry.name for entry in entries))
+        return entries
 
     def signal(self, name: str) -> Signal | None:
         for signal in self.signals:
@@ -121,6 +146,15 @@ class TaskSpec(BaseModel):
             if primitive.name == name:
                 return primitive
         return None
+
+
+def _unique(what: str, names: Iterable[str]) -> None:
+    """A name given twice would make one entry shadow the other: a `ValueError`."""
+    seen: set[str] = set()
+    for name in names:
+        if name in seen:
+            raise ValueError(f"{what} `{name}` is given twice; names must be unique")
+        seen.add(name)
 
 
 def arm_actions(arm: str, *, gripper: bool = True) -> tuple[ActionCoordinate, ...]:
@@ -189,7 +223,7 @@ def load_task_spec(path: Path) -> TaskSpec:
     except ValidationError as error:
         problems = [
             Problem(
-                what=item["msg"],
+                what=str(item["ctx"]["error"]) if item["type"] == "value_error" else item["msg"],
                 where=str(path),
                 field=".".join(str(part) for part in item["loc"]),
             )
@@ -198,6 +232,12 @@ def load_task_spec(path: Path) -> TaskSpec:
         raise InputError(f"{path}: not a valid task catalogue", problems) from None
     unknown = [s.name for s in spec.signals if s.unit not in UNITS]
     unknown += [c.name for c in spec.actions if c.unit not in UNITS or not c.low < c.high]
+    unknown += [
+        f"{primitive.name}({param.name})"
+        for primitive in spec.primitives
+        for param in primitive.params
+        if param.unit not in UNITS
+    ]
     if unknown:
         problem = Problem(
             what=f"entries with an unknown unit or an empty range: {', '.join(unknown)}",

@@ -30,12 +30,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from parts_cli.backends.protocol import Backend, Human, MotionResult, Observation, TaskReport
 from parts_cli.catalogue import TaskSpec
-from parts_cli.errors import InputError, PartsRuntimeError, Problem, ProblemList
+from parts_cli.contract.source import YamlFile, read_yaml_mapping
+from parts_cli.errors import InputError, PartsRuntimeError, ProblemList
 
 _REPORT_TOLERANCE = 1e-6  # changes smaller than float32 rounding are applied, not reported
 
@@ -64,16 +64,30 @@ class RobotConfig(BaseModel):
     """The command guard's limits."""
 
 
+ROBOT_CONFIG_FILE = YamlFile(
+    empty="empty robot configuration: no safety limits",
+    empty_hint="write `safety: {}` to run without limits",
+    mapping_hint="write `name: ...`, `safety: {workspace: ..., max_step_change: ...}`",
+    folder_hint="give the robot configuration's YAML file",
+)
+
+
 def load_robot_config(path: Path, spec: TaskSpec) -> RobotConfig:
-    """Read and check a robot configuration against the task's action coordinates."""
+    """Read and check a robot configuration against the task's action coordinates.
+
+    Read like a contract (`parts_cli.contract.source`): a duplicate key, which would drop a
+    safety box, an empty file, which would mean no limits, and bad YAML are input errors
+    naming file:line:col."""
+    located = read_yaml_mapping(path, ROBOT_CONFIG_FILE)
+    if located.problems:
+        raise InputError(f"invalid robot configuration {path}", located.problems)
     try:
-        raw = yaml.safe_load(path.read_text()) or {}
-        config = RobotConfig.model_validate(raw)
-    except (OSError, yaml.YAMLError) as error:
-        raise InputError(f"cannot read the robot configuration {path}: {error}") from None
+        config = RobotConfig.model_validate(located.data)
     except ValidationError as error:
         problems = [
-            Problem(what=item["msg"], where=str(path), field=".".join(str(p) for p in item["loc"]))
+            located.problem(tuple(item["loc"]), "unknown field", key=True)
+            if item["type"] == "extra_forbidden"
+            else located.problem(tuple(item["loc"]), item["msg"][0].lower() + item["msg"][1:])
             for item in error.errors()
         ]
         raise InputError(f"invalid robot configuration {path}", problems) from None

@@ -20,6 +20,7 @@ from websockets.sync.client import connect
 
 from parts_cli.backends.protocol import Backend
 from parts_cli.backends.sim import SimBackend
+from parts_cli.errors import InputError
 from parts_cli.safety import RobotConfig, SafetyConfig
 from parts_cli.serve import fetch_catalogue, resolve_backend
 from parts_cli.serve.errors import RobotLinkError
@@ -81,7 +82,7 @@ def test_remote_backend_round_trip_matches_the_sim(served) -> None:
 
 def test_wrong_or_missing_token_is_refused(served) -> None:
     url, service, _ = served
-    with pytest.raises(RobotLinkError, match="auth: missing or wrong token"):
+    with pytest.raises(InputError, match="refused the token"):
         RemoteBackend(url, "wrong")
     with raw_client(url) as conn:
         conn.send(pack({"call": "observe", "args": {}}))  # no auth frame first

@@ -49,7 +49,7 @@ def test_catalogue_of_a_running_server_and_of_a_dead_one() -> None:
         result = runner.invoke(
             app, ["robot", "catalogue", f"remote://127.0.0.1:{server.port}", "--token", "bad"]
         )
-        assert result.exit_code == 1 and "wrong token" in result.output
+        assert result.exit_code == 2 and "refused the token" in result.output
     service.close()
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))

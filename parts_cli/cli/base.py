@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Annotated, Any, cast
 
@@ -12,6 +13,7 @@ from rich.table import Table
 
 from parts_cli.backends.protocol import Backend, TaskReport
 from parts_cli.cli.common import console, handle_errors
+from parts_cli.cli.evaluate import MAX_SEED
 from parts_cli.errors import InputError, Problem
 from parts_cli.runs import check_output, write_output
 
@@ -88,7 +90,9 @@ def train_command(
     epochs: Annotated[
         float | None, typer.Option("--epochs", help="Passes over the training pairs.")
     ] = None,
-    seed: Annotated[int | None, typer.Option("--seed", help="Training seed.")] = None,
+    seed: Annotated[
+        int | None, typer.Option("--seed", min=0, max=MAX_SEED, help="Training seed.")
+    ] = None,
     chunk_size: Annotated[
         int | None, typer.Option("--chunk-size", help="C: actions per chunk.")
     ] = None,
@@ -163,6 +167,8 @@ def info_command(
     from parts_cli.policy.base_eval import time_inference
     from parts_cli.tasks import get_task_spec
 
+    if checkpoint is not None:
+        _check_config(checkpoint)
     policy = load_base_policy(checkpoint, get_task_spec(task))
     config = policy.config
     training = config.training
@@ -186,15 +192,29 @@ def info_command(
     console.print(table)
 
 
-def _parse_seeds(text: str) -> list[int]:
-    """`1000-1019` or `1000,1003,1007`."""
+def _check_config(checkpoint: Path) -> None:
+    """A checkpoint's config.json that does not validate: one problem per bad field (the
+    loader would report pydantic's whole text). A missing or non-JSON one the loader names."""
+    from parts_cli.policy.base import CONFIG_FILE, BasePolicyConfig
+    from parts_cli.runs import settle_folder
+
+    path = settle_folder(checkpoint) / CONFIG_FILE
     try:
-        if "-" in text:
-            first, last = (int(part) for part in text.split("-", 1))
-            return list(range(first, last + 1))
-        return [int(part) for part in text.split(",") if part.strip()]
-    except ValueError:
-        raise InputError(f"--seeds: {text!r} is not a range `A-B` or a list `A,B,C`") from None
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return
+    try:
+        BasePolicyConfig.model_validate(data)
+    except ValidationError as error:
+        problems = [
+            Problem(
+                what=item["msg"],
+                where=str(path),
+                field=".".join(str(part) for part in item["loc"]) or "(the whole file)",
+            )
+            for item in error.errors()
+        ]
+        raise InputError(f"{path}: malformed checkpoint config", problems) from None
 
 
 @base_app.command("eval")
@@ -216,14 +236,14 @@ def eval_command(
     """Full-task episodes of the base policy alone in the sim, measured from ground truth."""
 
     from parts_cli.backends.sim import SimBackend, SimConfig
-    from parts_cli.backends.sim.seeds import check_seeds
+    from parts_cli.evaluation.episodes import parse_seeds
     from parts_cli.policy.base import load_base_policy
     from parts_cli.policy.base_eval import evaluate_base
     from parts_cli.tasks import get_task_spec
 
     if brick_size not in ("demo", "test"):
         raise InputError(f"--brick-size: {brick_size!r} is not `demo` or `test`")
-    seed_list = check_seeds(_parse_seeds(seeds), "evaluation")
+    seed_list = parse_seeds(seeds, 20, "lego_sort")
     if json_path is not None:
         check_output(json_path, "--json")
     policy = load_base_policy(checkpoint, get_task_spec("lego_sort"))

@@ -10,6 +10,7 @@ import typer
 from rich.table import Table
 
 from parts_cli.cli.common import console, handle_errors, resume_hint
+from parts_cli.cli.train import MAX_TRAIN_SEED
 from parts_cli.errors import InputError
 
 # The options a bench records in bench_config.json: `--resume` takes them from there.
@@ -30,7 +31,12 @@ def lego_command(
     ctx: typer.Context,
     train_seeds: Annotated[
         int,
-        typer.Option("--train-seeds", min=1, help="Training seeds (every method once per seed)."),
+        typer.Option(
+            "--train-seeds",
+            min=1,
+            max=MAX_TRAIN_SEED + 1,  # seeds 0, 1, ...: each a `parts train --seed`
+            help="Training seeds (every method once per seed).",
+        ),
     ] = 3,
     budget: Annotated[
         str, typer.Option("--budget", help="Rollout budget per method (e.g. 20m).")

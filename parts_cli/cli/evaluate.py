@@ -12,6 +12,19 @@ from parts_cli.cli.common import console, handle_errors, resume_hint
 from parts_cli.errors import InputError
 
 RUNS_ROOT = Path("runs")
+MAX_SEED = 2**32 - 1  # what numpy's and torch's generators take (derived seeds stay below 2**64)
+
+
+def unique_coordinates(specs: list[str] | None) -> list[str] | None:
+    """`--constant` checks: a coordinate given twice would silently keep the last value."""
+    seen: set[str] = set()
+    for spec in specs or []:
+        name = spec.partition("=")[0].strip()
+        if name in seen:
+            raise typer.BadParameter(f"{name} is given twice; give each coordinate once")
+        seen.add(name)
+    return specs
+
 
 RunsOption = Annotated[
     list[str] | None,
@@ -113,6 +126,7 @@ def eval_command(
         list[str] | None,
         typer.Option(
             "--constant",
+            callback=unique_coordinates,
             help="COORD=VALUE: also the base with this fixed residual on the same seeds (a "
             "`constant` policy; with --local a row beside the checkpoints). Action units, within "
             "the contract's bound; repeat for several coordinates.",
@@ -131,10 +145,21 @@ def eval_command(
         check_output(out, "--out", folder=True)
     if video and resume:
         raise InputError("--video films episodes as they run; with --resume some would not run")
+    base_only_flags = {
+        "--task": task is not None,
+        "--contract": bool(contract),
+        "--base-policy": base_policy is not None,
+    }
+    misplaced = [flag for flag, given in base_only_flags.items() if given]
+    if misplaced and not base_only:
+        verb = "goes" if len(misplaced) == 1 else "go"
+        raise InputError(
+            f"{', '.join(misplaced)} {verb} with --base-only: a run is evaluated with its own "
+            "task, contracts and base policy (add --base-only, or drop them)"
+        )
     if local:
         full_task_only = {"--base-only": base_only, "--video": video, "--seeds": seeds is not None}
-        full_task_only["--resume"] = resume
-        full_task_only.update({"--out": out is not None, "--task": task is not None})
+        full_task_only.update({"--resume": resume, "--out": out is not None})
         clashing = [flag for flag, given in full_task_only.items() if given]
         if clashing:
             raise InputError(f"--local: {', '.join(clashing)} apply to full-task evaluation only")
@@ -337,7 +362,10 @@ def retrain_command(
         ),
     ] = 0,
     seed: Annotated[
-        int | None, typer.Option("--seed", help="Seed of curation and the fresh networks.")
+        int | None,
+        typer.Option(
+            "--seed", min=0, max=MAX_SEED, help="Seed of curation and the fresh networks."
+        ),
     ] = None,
 ) -> None:
     """Success-reweighted retraining: curate D~ = successes + rho of failures, retrain fresh networks, pick."""

@@ -2,15 +2,28 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
 from parts_cli.cli.common import console, err_console, handle_errors
+from parts_cli.errors import InputError, PartsRuntimeError, Problem
 from parts_cli.programs.agent import AGENT_ENV, agent_command
 from parts_cli.programs.scaffold import ScaffoldResult, scaffold
 from parts_cli.runs import check_output
+
+MAX_AGENT_TIMEOUT_S = 86_400.0  # a day
+
+
+def _timeout(value: float) -> float:
+    """`--agent-timeout`: positive seconds, at most a day (NaN compares false to every bound)."""
+    if not (math.isfinite(value) and 0 < value <= MAX_AGENT_TIMEOUT_S):
+        raise typer.BadParameter(
+            f"{value:g} is not a number of seconds in (0, {MAX_AGENT_TIMEOUT_S:g}]"
+        )
+    return value
 
 
 def register(app: typer.Typer) -> None:
@@ -38,7 +51,10 @@ def scaffold_command(
         ),
     ] = None,
     agent_timeout: Annotated[
-        float, typer.Option("--agent-timeout", help="Seconds before the agent is killed.")
+        float,
+        typer.Option(
+            "--agent-timeout", callback=_timeout, help="Seconds before the agent is killed."
+        ),
     ] = 600.0,
     episodes: Annotated[
         list[Path] | None,
@@ -48,6 +64,12 @@ def scaffold_command(
     """Write selector.py, verifier.py and reset.py for CONTRACT, with a manifest of their hashes."""
     if out is not None:
         check_output(out, "--out", folder=True)
+    missing = [path for path in episodes or [] if not path.exists()]
+    if missing:
+        raise InputError(
+            f"--episodes: {missing[0]} does not exist",
+            [Problem(what="no such file or folder", where=str(path)) for path in missing],
+        )
     command = agent_command(agent)
     result = scaffold(
         contract,
@@ -58,6 +80,11 @@ def scaffold_command(
         episodes=episodes or [],
     )
     _render(result)
+    if result.agent is not None and result.agent.exit_status not in (None, 0):
+        raise PartsRuntimeError(
+            f"the agent exited with status {result.agent.exit_status}; "
+            "the generated programs are kept"
+        )
 
 
 def _render(result: ScaffoldResult) -> None:

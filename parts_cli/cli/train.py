@@ -12,6 +12,7 @@ from rich.live import Live
 from rich.table import Table
 
 from parts_cli.cli.common import console, err_console, handle_errors
+from parts_cli.cli.evaluate import unique_coordinates
 from parts_cli.errors import InputError
 from parts_cli.runs import check_output, parse_duration, write_json, write_output
 
@@ -27,6 +28,11 @@ BackendOption = Annotated[
     str,
     typer.Option("--backend", help="`sim` (default), `remote://HOST:PORT` or `module:Class`."),
 ]
+# Training episodes are seeded 100000 + 10000 * seed + i (parts_cli.learner.online) and their
+# restages 1000 * that + ...: up to seed 69 they stay below the dry-run (800000), held-out local
+# (900000) and selection (950000) seeds, and the restage seeds within the sim's 2**31 - 1.
+MAX_TRAIN_SEED = 69
+
 BasePolicyOption = Annotated[
     str | None,
     typer.Option(
@@ -226,7 +232,13 @@ def register(app: typer.Typer) -> None:
         backend: BackendOption = "sim",
         base_policy: BasePolicyOption = None,
         seed: Annotated[
-            int, typer.Option("--seed", min=0, help="Seed of episodes, noise and networks.")
+            int,
+            typer.Option(
+                "--seed",
+                min=0,
+                max=MAX_TRAIN_SEED,
+                help="Seed of episodes, noise and networks.",
+            ),
         ] = 0,
         run: Annotated[
             str | None, typer.Option("--run", help="Run folder name (default: a timestamp).")
@@ -342,6 +354,7 @@ def register(app: typer.Typer) -> None:
             list[str] | None,
             typer.Option(
                 "--constant",
+                callback=unique_coordinates,
                 help="COORD=VALUE: run the seeds again with this fixed residual (action units, "
                 "within the contract's bound; repeat for several coordinates) and compare local "
                 "success: the correction that needs no learning.",

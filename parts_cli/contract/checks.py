@@ -52,6 +52,13 @@ class Checker:
                 f"`{compiled.source}` is a number ({compiled.unit}), not a condition",
                 "compare it, e.g. `... > 0`",
             )
+        elif want == "bool" and not compiled.signals and not compiled.snapshots:
+            always = "true" if compiled.truth({}) else "false"
+            self.add(
+                loc,
+                f"`{compiled.source}` reads no signal: it is always {always}",
+                "a condition compares the task's signals, e.g. `gripper.opening > 0.8`",
+            )
         elif want is not None and want != "bool" and compiled.unit == "bool":
             self.add(loc, f"`{compiled.source}` is a condition, a number is needed here")
         elif want not in (None, "bool") and compiled.unit not in (want, "any"):
@@ -88,6 +95,8 @@ def check_sections(
         check_success(checker, sections["success"])
     if "budget" in sections:
         check_budget(checker, sections["budget"])
+        if "success" in sections and checker.spec is not None:
+            check_hold_within_budget(checker, checker.spec, sections["success"], sections["budget"])
     if "reset" in sections and checker.spec is not None:
         check_reset(checker, checker.spec, sections["reset"])
     if "compose" in sections:
@@ -283,6 +292,25 @@ def check_budget(checker: Checker, budget: Budget) -> None:
         checker.add(
             ("budget",), "no motion budget", "give `max_s` (seconds) or `max_steps` (control steps)"
         )
+
+
+def check_hold_within_budget(
+    checker: Checker, spec: TaskSpec, success: Success, budget: Budget
+) -> None:
+    """The postcondition must be able to persist `hold_s` within one attempt's budget."""
+    hold = getattr(success, "hold_s", None)
+    max_s, max_steps = getattr(budget, "max_s", None), getattr(budget, "max_steps", None)
+    seconds = max_s
+    if seconds is None and max_steps is not None:
+        seconds = max_steps / spec.control_hz
+    if hold is None or seconds is None or hold <= seconds:
+        return
+    given = f"{max_s:g} s" if max_s is not None else f"{max_steps} steps = {seconds:g} s"
+    checker.add(
+        ("success", "hold_s"),
+        f"hold_s {hold:g} s is longer than the motion budget ({given}): success can never happen",
+        "shorten hold_s or raise budget.max_s",
+    )
 
 
 def check_reset(checker: Checker, spec: TaskSpec, reset: Reset) -> None:

@@ -19,6 +19,7 @@ from parts_cli.contract.predicate import Evaluate, ExpressionError, is_unit_call
 from parts_cli.contract.units import ANY, BOOL, DIMENSIONLESS, Kind, kind_of_unit
 
 FUNCTIONS = ("abs", "min", "max", "clip", "at_entry")
+MAX_ARGUMENTS = 64  # of min(...) and max(...)
 _TRUTH = {"true": True, "false": False, "True": True, "False": False}
 _COMPARE: dict[type, tuple[str, Callable[[float, float], bool]]] = {
     ast.Lt: ("<", operator.lt),
@@ -97,8 +98,8 @@ class Compiler:
         value = node.value
         if isinstance(value, bool):
             return Compiled(_constant(float(value)), BOOL, "true" if value else "false")
-        if isinstance(value, (int, float)) and not isinstance(value, complex):
-            number = float(value)
+        if isinstance(value, (int, float)):
+            number = _finite(value)
             kind = ANY if number == 0 else DIMENSIONLESS
             return Compiled(_constant(number), kind, repr(number))
         raise ExpressionError(f"literal {value!r} is not allowed", "only numbers and true/false")
@@ -253,17 +254,23 @@ class Compiler:
         return self._function(name, args)
 
     def _unit_literal(self, node: ast.Call, unit: str) -> Compiled:
-        (arg,) = node.args
-        assert isinstance(arg, ast.Constant) and isinstance(arg.value, (int, float))
-        value = float(arg.value) * UNITS[unit][1]
+        (arg,) = node.args  # the rewriter made `_q_<unit>(<number token>)`
+        number = arg.value if isinstance(arg, ast.Constant) else None
+        if isinstance(number, bool) or not isinstance(number, (int, float)):
+            raise ExpressionError(
+                f"literal `{ast.unparse(arg)} {unit}` is not allowed", "a real number, e.g. `5 cm`"
+            )
+        value = _finite(number) * UNITS[unit][1]
         kind = kind_of_unit(unit)
         return Compiled(_constant(value), kind, f"{value!r} {kind.render()}")
 
     def _function(self, name: str, args: list[Compiled]) -> Compiled:
-        arity = {"abs": (1, 1), "clip": (3, 3)}.get(name, (2, 64))
-        if not arity[0] <= len(args) <= arity[1]:
-            usage = {"abs": "abs(x)", "clip": "clip(x, low, high)"}.get(name, f"{name}(a, b, ...)")
-            raise ExpressionError(f"`{name}` takes {usage}")
+        low, high = {"abs": (1, 1), "clip": (3, 3)}.get(name, (2, MAX_ARGUMENTS))
+        if not low <= len(args) <= high:
+            usage = {"abs": "abs(x)", "clip": "clip(x, low, high)"}.get(
+                name, f"{name}(a, b, ...) with 2 to {MAX_ARGUMENTS} arguments"
+            )
+            raise ExpressionError(f"`{name}` takes {usage}, not {len(args)}")
         for other in args[1:]:
             if not args[0].kind.same_quantity(other.kind):
                 raise _unit_mismatch(f"{name}(...)", args[0], other)
@@ -322,6 +329,20 @@ class Compiler:
                 f"compare it, e.g. `{result.text} > 0`",
             )
         return result
+
+
+def _finite(value: int | float) -> float:
+    """A number literal as a float; one beyond the float range (`1e999`) is an error."""
+    try:
+        number = float(value)
+    except OverflowError:  # an integer literal of more than 308 digits
+        number = math.inf
+    if not math.isfinite(number):
+        raise ExpressionError(
+            "a number literal is beyond the float range (about 1.8e308)",
+            "write a number of ordinary size",
+        )
+    return number
 
 
 def _constant(value: float) -> Evaluate:

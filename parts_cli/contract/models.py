@@ -9,9 +9,16 @@ from __future__ import annotations
 import enum
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat
+
+from parts_cli.catalogue import MAX_EPISODE_S
 
 Expression = str  # a predicate-language expression, see parts_cli.contract.predicate
+
+# Upper bounds of the sizes and durations the runtime turns into step counts, loops or
+# allocations: generous for any real bottleneck, far below what would overflow or exhaust memory.
+MAX_ATTEMPT_S = MAX_EPISODE_S  # one attempt's motion budget: 10 minutes of robot time at most
+MAX_STEPS = 100_000  # control steps of one attempt, primitive or reset (about 55 min at 30 Hz)
 
 
 class _Strict(BaseModel):
@@ -23,7 +30,7 @@ class Entry(_Strict):
 
     when: Expression
     """Entry predicate over the task's signals, e.g. `gripper.opening > 0.8 and wrist.brick_centered`."""
-    frames: int = Field(default=3, ge=1)
+    frames: int = Field(default=3, ge=1, le=1000, strict=True)
     """Consecutive qualifying observations required before the bottleneck activates."""
 
 
@@ -32,11 +39,11 @@ class Action(_Strict):
 
     mask: list[str]
     """Correctable action coordinates by name (e.g. `right.gripper`); all others follow the base."""
-    bounds: dict[str, float]
+    bounds: dict[str, StrictFloat]
     """Per masked coordinate, the residual bound B_k in the coordinate's own unit (m, rad, or normalised)."""
-    clip: dict[str, tuple[float, float]] = Field(default_factory=dict)
+    clip: dict[str, tuple[StrictFloat, StrictFloat]] = Field(default_factory=dict)
     """Command clip range [low, high] per coordinate, applied after the residual is added."""
-    smoothing: float = Field(default=0.0, ge=0.0, lt=1.0)
+    smoothing: float = Field(default=0.0, ge=0.0, lt=1.0, strict=True)
     """Temporal smoothing of residual rows, exponential: u_t = s * u_{t-1} + (1 - s) * u_raw (0 = none)."""
 
 
@@ -45,7 +52,7 @@ class Evidence(_Strict):
 
     signals: list[str] = Field(default_factory=list)
     """Signals whose capture timestamps decide persistence (e.g. `wrist.brick_held`)."""
-    max_age_s: float = Field(default=0.25, gt=0.0)
+    max_age_s: float = Field(default=0.25, gt=0.0, strict=True)
     """Evidence older than this (robot time minus capture time) is stale and ignored."""
 
 
@@ -56,7 +63,7 @@ class Success(_Strict):
     """Must hold (and persist `hold_s`) for success, e.g. `ee.z - at_entry(ee.z) >= 5 cm and wrist.brick_held`."""
     gates: list[Expression] = Field(default_factory=list)
     """Event gates: each must have been true at some step of the attempt before the postcondition is tested."""
-    hold_s: float = Field(default=0.0, ge=0.0)
+    hold_s: float = Field(default=0.0, ge=0.0, le=MAX_ATTEMPT_S, strict=True)
     """Persistence: the postcondition must hold for this long, measured on evidence capture times."""
     evidence: Evidence = Field(default_factory=Evidence)
     """Freshness of the evidence behind the postcondition."""
@@ -69,9 +76,9 @@ class Success(_Strict):
 class Budget(_Strict):
     """Motion budget of one attempt; the attempt ends with failure when it runs out."""
 
-    max_s: float | None = Field(default=None, gt=0.0)
+    max_s: float | None = Field(default=None, gt=0.0, le=MAX_ATTEMPT_S, strict=True)
     """Seconds of robot time per attempt."""
-    max_steps: int | None = Field(default=None, gt=0)
+    max_steps: int | None = Field(default=None, gt=0, le=MAX_STEPS, strict=True)
     """Control steps per attempt (used when `max_s` is not given)."""
 
 
@@ -80,9 +87,9 @@ class ResetStep(_Strict):
 
     primitive: str
     """Primitive name from the backend's catalogue (`move_ee_to`, `open`, `close`, `hold`, `lower_until_contact`)."""
-    args: dict[str, Expression | float] = Field(default_factory=dict)
+    args: dict[str, Expression | StrictFloat] = Field(default_factory=dict)
     """Arguments; expressions may use signals and `at_entry(...)`, e.g. `z: at_entry(ee.z)`."""
-    max_steps: int = Field(default=120, gt=0)
+    max_steps: int = Field(default=120, gt=0, le=MAX_STEPS, strict=True)
     """Step budget of this primitive; exceeding it is a reported reset failure."""
 
 
@@ -102,11 +109,11 @@ class Reset(_Strict):
     """Training only: steps that undo a success (e.g. lower to the grasp height, open)."""
     after_failure: list[ResetStep] = Field(default_factory=list)
     """Steps after a failure before retrying in place (e.g. open)."""
-    retry_in_place: bool = True
+    retry_in_place: bool = Field(default=True, strict=True)
     """After a failure, retry without restaging while the entry conditions still hold."""
-    max_retries: int = Field(default=3, ge=0)
+    max_retries: int = Field(default=3, ge=0, le=100, strict=True)
     """Consecutive in-place retries before restaging."""
-    budget_steps: int = Field(default=600, gt=0)
+    budget_steps: int = Field(default=600, gt=0, le=MAX_STEPS, strict=True)
     """Total step budget of one reset; exceeding it is a reset failure."""
     fallback: Fallback = Fallback.restage
     """What to do when the reset program fails or the entry no longer holds."""
@@ -131,37 +138,37 @@ class LabelsMode(str, enum.Enum):
 class Learner(_Strict):
     """TD3+BC learner settings for this bottleneck. Defaults follow the paper."""
 
-    lambda_q: float = Field(default=1.0, ge=0.0)
+    lambda_q: float = Field(default=1.0, ge=0.0, strict=True)
     """lambda_Q: weight of the critic value in the actor loss."""
-    lambda_plus: float = Field(default=2.5, ge=0.0)
+    lambda_plus: float = Field(default=2.5, ge=0.0, strict=True)
     """lambda_+: BC weight towards executed residuals of successful attempts."""
-    lambda_minus: float = Field(default=0.1, ge=0.0)
+    lambda_minus: float = Field(default=0.1, ge=0.0, strict=True)
     """lambda_-: penalty weight on residuals of failed attempts."""
-    reference_dropout: float = Field(default=0.3, ge=0.0, le=1.0)
+    reference_dropout: float = Field(default=0.3, ge=0.0, le=1.0, strict=True)
     """Fraction of each batch whose nominal chunk is zeroed."""
-    exploration_noise: float = Field(default=0.3, ge=0.0)
+    exploration_noise: float = Field(default=0.3, ge=0.0, strict=True)
     """Std of Gaussian noise added to the normalised residual before clipping."""
-    exploration_correlation_s: float = Field(default=0.0, ge=0.0)
+    exploration_correlation_s: float = Field(default=0.0, ge=0.0, strict=True)
     """Correlation time tau (s) of the exploration noise, drawn once per residual chunk: AR(1) across an attempt's chunks with rho = exp(-chunk duration / tau); 0 = independent chunks."""
-    target_noise: float = Field(default=0.2, ge=0.0)
+    target_noise: float = Field(default=0.2, ge=0.0, strict=True)
     """Std of target policy smoothing noise."""
-    target_noise_clip: float = Field(default=0.5, ge=0.0)
+    target_noise_clip: float = Field(default=0.5, ge=0.0, strict=True)
     """Clip of the target policy noise."""
-    gamma: float = Field(default=0.99, gt=0.0, le=1.0)
+    gamma: float = Field(default=0.99, gt=0.0, le=1.0, strict=True)
     """Per-step discount; chunks bootstrap with gamma^C."""
-    tau: float = Field(default=0.005, gt=0.0, le=1.0)
+    tau: float = Field(default=0.005, gt=0.0, le=1.0, strict=True)
     """Polyak rate of the target networks."""
-    policy_delay: int = Field(default=2, ge=1)
+    policy_delay: int = Field(default=2, ge=1, le=100, strict=True)
     """Critic updates per actor update."""
-    batch_size: int = Field(default=256, ge=1)
+    batch_size: int = Field(default=256, ge=1, le=65_536, strict=True)
     """Minibatch size."""
-    learning_rate: float = Field(default=3e-4, gt=0.0)
+    learning_rate: float = Field(default=3e-4, gt=0.0, strict=True)
     """Adam learning rate of actor and critics."""
-    hidden: int = Field(default=256, ge=1)
+    hidden: int = Field(default=256, ge=1, le=4096, strict=True)
     """Width of the hidden layers."""
-    updates_per_attempt: int = Field(default=32, ge=0)
+    updates_per_attempt: int = Field(default=32, ge=0, le=10_000, strict=True)
     """Gradient updates after each recorded attempt."""
-    warmup_attempts: int = Field(default=8, ge=0)
+    warmup_attempts: int = Field(default=8, ge=0, le=10_000, strict=True)
     """Attempts collected before the first update."""
 
 
@@ -172,9 +179,9 @@ class Compose(_Strict):
     """Contracts (by name) that must have succeeded, in order, before this one may start."""
     alternatives: str | None = Field(default=None, pattern=r"^[a-z][a-z0-9_]*$")
     """Group name: of contracts in one group whose entries hold, the highest `priority` is chosen."""
-    priority: int = 0
+    priority: int = Field(default=0, strict=True)
     """Priority within an alternatives group (higher wins)."""
-    recurs: bool = False
+    recurs: bool = Field(default=False, strict=True)
     """The bottleneck activates again at every new entry (one grasp per brick)."""
 
 

@@ -114,6 +114,8 @@ def _model_section(model: type[BaseModel]) -> list[str]:
 
 def _type_text(annotation: Any) -> str:
     origin, args = typing.get_origin(annotation), typing.get_args(annotation)
+    if origin is typing.Annotated:  # `StrictFloat`: a float that is not text or a bool
+        return _type_text(args[0])
     if origin in (typing.Union, types.UnionType):
         return " or ".join(_type_text(arg) for arg in args)
     if origin is typing.Literal:

@@ -1,12 +1,13 @@
-"""Reading a contract file as YAML while keeping the line and column of every node.
+"""Reading a contract file (or a robot configuration) as YAML, keeping every node's position.
 
 `yaml.compose` gives a node tree with marks; we construct the plain data from it
 and record, per field path, where its value (and its key) starts, so that every
-later error can say `file:line:col`.
+later error can say `file:line:col`. Duplicate keys are problems, never last-wins.
 """
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -16,9 +17,20 @@ import yaml
 from parts_cli.errors import InputError, Problem
 
 Loc = tuple[str | int, ...]
-Loader = getattr(
+_BaseLoader = getattr(
     yaml, "CSafeLoader", yaml.SafeLoader
 )  # libyaml when present: same nodes, 10x faster
+
+
+class Loader(_BaseLoader):  # type: ignore[misc, valid-type]
+    """The safe loader, reading `3e-4` and `1e5` as numbers (YAML 1.1 keeps them text)."""
+
+
+Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
+    list("-+0123456789."),
+)
 
 
 def format_path(loc: Loc) -> str:
@@ -61,14 +73,38 @@ class Located:
         return Problem(what=what, where=self.where(loc, key=key), field=format_path(loc), hint=hint)
 
 
+@dataclass(frozen=True)
+class YamlFile:
+    """How the errors about one kind of YAML file describe it."""
+
+    empty: str  # what an empty file is
+    empty_hint: str
+    mapping_hint: str  # what a top-level mapping of this kind looks like
+    folder_hint: str  # for a folder given instead of a file; `{path}` is replaced
+
+
+CONTRACT_FILE = YamlFile(
+    empty="the file is empty",
+    empty_hint="a contract is a YAML mapping",
+    mapping_hint="write `name: ...`, `task: ...`",
+    folder_hint="give the contract files, e.g. {path}/*.yaml",
+)
+
+
 def read_contract_yaml(path: Path) -> Located:
-    """Read one file; anything that is not a single YAML mapping is an `InputError`."""
-    text = _read_text(path)
+    """Read one contract file; anything that is not a single YAML mapping is an `InputError`."""
+    return read_yaml_mapping(path, CONTRACT_FILE)
+
+
+def read_yaml_mapping(path: Path, kind: YamlFile) -> Located:
+    """Read one YAML file that must hold a single mapping; `Located.problems` lists its
+    duplicate keys. An unreadable, empty or malformed file is an `InputError`."""
+    text = _read_text(path, kind)
     loader = Loader(text)
     try:
         node = loader.get_single_node()
         if node is None:
-            raise _file_error(path, "the file is empty", "a contract is a YAML mapping")
+            raise _file_error(path, kind.empty, kind.empty_hint)
         data = loader.construct_document(node)
     except yaml.MarkedYAMLError as error:
         mark = error.problem_mark or error.context_mark
@@ -80,18 +116,16 @@ def read_contract_yaml(path: Path) -> Located:
     finally:
         loader.dispose()
     if not isinstance(data, dict):
-        kind = "a list" if isinstance(data, list) else f"a {type(data).__name__}"
-        raise _file_error(
-            path, f"the document is {kind}, not a mapping", "write `name: ...`, `task: ...`"
-        )
+        shape = "a list" if isinstance(data, list) else f"a {type(data).__name__}"
+        raise _file_error(path, f"the document is {shape}, not a mapping", kind.mapping_hint)
     located = Located(path=path, data=data)
     _record(node, (), located)
     return located
 
 
-def _read_text(path: Path) -> str:
+def _read_text(path: Path, kind: YamlFile) -> str:
     if path.is_dir():
-        raise _file_error(path, "is a directory", f"give the contract files, e.g. {path}/*.yaml")
+        raise _file_error(path, "is a directory", kind.folder_hint.format(path=path))
     try:
         return path.read_text(encoding="utf-8")
     except FileNotFoundError:

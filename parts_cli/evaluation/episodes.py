@@ -47,40 +47,54 @@ def evaluation_seed_range(task: str) -> range:
 
 
 def parse_seeds(text: str | None, episodes: int, task: str) -> list[int]:
-    """`--seeds 1000-1019` or `1000,1003,1007`; without it, `episodes` seeds from the first."""
+    """`--seeds 1000-1019` or `1000,1003,1007`; without it, `episodes` seeds from the first.
+
+    Every range's ends are checked against the evaluation range before the range is
+    listed, so `1000-99999999999999` is an input error, not a list of 10^14 seeds."""
     allowed = evaluation_seed_range(task)
     if text is None or not text.strip():
-        seeds = list(range(allowed.start, allowed.start + episodes))
-    else:
-        seeds = []
-        for part in text.split(","):
-            part = part.strip()
-            low, dash, high = part.partition("-")
-            try:
-                if dash:
-                    if int(high) < int(low):
-                        raise ValueError
-                    seeds.extend(range(int(low), int(high) + 1))
-                else:
-                    seeds.append(int(part))
-            except ValueError:
-                raise InputError(
-                    "--seeds: not a list or range of seeds",
-                    [Problem(what=f"{part!r} is not a seed or a range LOW-HIGH", where="--seeds")],
-                ) from None
-    outside = [seed for seed in seeds if seed not in allowed]
-    if outside:
-        problem = Problem(
-            what=f"{outside[:5]} outside the evaluation range {allowed.start}..{allowed.stop - 1}",
-            where="--seeds",
-            hint="evaluation seeds are held out from demonstration and training seeds",
-        )
-        raise InputError("--seeds: seeds outside the task's evaluation range", [problem])
+        if episodes > len(allowed):
+            what = f"{episodes} episodes need more seeds than {allowed.start}..{allowed.stop - 1}"
+            raise InputError(
+                f"--episodes: more than the task's {len(allowed)} evaluation seeds",
+                [Problem(what=what, where="--episodes", hint=f"at most {len(allowed)}")],
+            )
+        return list(range(allowed.start, allowed.start + episodes))
+    seeds: list[int] = []
+    for part in text.split(","):
+        first, last = _seed_span(part.strip())
+        outside = [seed for seed in dict.fromkeys((first, last)) if seed not in allowed]
+        if outside:
+            problem = Problem(
+                what=f"{str(outside)[:80]} outside the evaluation range "
+                f"{allowed.start}..{allowed.stop - 1}",
+                where="--seeds",
+                hint="evaluation seeds are held out from demonstration and training seeds",
+            )
+            raise InputError("--seeds: seeds outside the task's evaluation range", [problem])
+        seeds.extend(range(first, last + 1))
+        if len(seeds) > len(allowed):  # more seeds than the range holds: some repeat
+            break
     if len(set(seeds)) != len(seeds):
         raise InputError(
             "--seeds: a seed is given twice", [Problem(what="duplicate seeds", where="--seeds")]
         )
     return seeds
+
+
+def _seed_span(part: str) -> tuple[int, int]:
+    """`1000-1019` -> (1000, 1019); `1003` -> (1003, 1003); else an input error."""
+    low, dash, high = part.partition("-")
+    try:
+        first, last = (int(low), int(high)) if dash else (int(part), int(part))
+    except ValueError:  # not a number (also one of more than Python's 4300 digits)
+        first, last = 0, -1
+    if last < first:
+        raise InputError(
+            "--seeds: not a list or range of seeds",
+            [Problem(what=f"{part[:40]!r} is not a seed or a range LOW-HIGH", where="--seeds")],
+        )
+    return first, last
 
 
 @dataclass

@@ -12,7 +12,8 @@ Calling convention (also in the prompt the agent receives):
   file), `contract.yaml`, `interfaces.py`, `catalogue.json` and
   `generated/{selector,verifier,reset}.py` (working programs to start from).
 - It must write any of `selector.py`, `verifier.py`, `reset.py` into
-  <output_dir> and exit 0 within the timeout (else it is killed).
+  <output_dir> and exit 0 within the timeout (else it is killed). A CMD that is not
+  found or not executable is an `InputError` (nothing is written).
 - What it writes is accepted only if every file parses, imports in a subprocess,
   implements its interface and passes the smoke test; otherwise the generated
   programs are kept and the reasons are reported. Files it does not write stay
@@ -22,6 +23,7 @@ Calling convention (also in the prompt the agent receives):
 
 from __future__ import annotations
 
+import errno
 import inspect
 import os
 import shlex
@@ -32,6 +34,7 @@ from pathlib import Path
 
 from parts_cli.catalogue import TaskSpec
 from parts_cli.contract.models import Contract
+from parts_cli.errors import InputError, PartsRuntimeError, Problem
 from parts_cli.programs import interfaces
 from parts_cli.programs.check import (
     check_programs,
@@ -54,6 +57,7 @@ class AgentOutcome:
     accepted: dict[str, str] = field(default_factory=dict)  # file name -> text
     problems: list[str] = field(default_factory=list)  # why nothing was accepted
     log_tail: str = ""  # the end of the agent's stdout and stderr
+    exit_status: int | None = None  # None: killed at the timeout
 
 
 def agent_command(option: str | None) -> str | None:
@@ -89,13 +93,13 @@ def run_agent(
         work, output = Path(scratch) / "work", Path(scratch) / "out"
         output.mkdir(parents=True)
         prompt = _prepare_workdir(work, contract, contract_text, spec, generated, episodes)
+        argv = _agent_argv(command) + [str(prompt), str(output)]
+        environment = scrubbed_environment(keep_foreign_secrets=True)
         try:
-            argv = command_argv(command, Path.cwd()) + [str(prompt), str(output)]
-            environment = scrubbed_environment(keep_foreign_secrets=True)
             finished = run_with_timeout(argv, work, timeout_s, env=environment)
-        except (OSError, ValueError) as error:
-            outcome.problems.append(f"agent command could not be started: {error}")
-            return outcome
+        except OSError as error:
+            raise _start_failure(argv[0], error) from None
+        outcome.exit_status = finished.returncode
         outcome.log_tail = "\n".join((finished.stdout + finished.stderr).strip().splitlines()[-20:])
         if finished.returncode is None:
             outcome.problems.append(f"agent did not finish within {timeout_s:g} s (killed)")
@@ -114,6 +118,38 @@ def run_agent(
         if not outcome.problems:  # the checked bytes, not the files again
             outcome.accepted = {name: source.decode("utf-8") for name, source in sources.items()}
     return outcome
+
+
+def _agent_argv(command: str) -> list[str]:
+    """CMD split as a shell would; text that does not split is bad input."""
+    try:
+        argv = command_argv(command, Path.cwd())
+    except ValueError as error:  # an unclosed quote
+        raise InputError(
+            f"--agent: {command!r} does not split into a command ({error})",
+            [Problem(what=str(error), where="--agent", hint="quote as in a shell")],
+        ) from None
+    if not argv or not argv[0]:
+        raise InputError("--agent: the command is empty", [Problem(what="empty", where="--agent")])
+    return argv
+
+
+def _start_failure(program: str, error: OSError) -> Exception:
+    """Not found or not executable: bad input (exit 2); any other failure to start: exit 1."""
+    reason = error.strerror or str(error)
+    if isinstance(error, (FileNotFoundError, PermissionError)) or error.errno == errno.ENOEXEC:
+        what = "not found" if isinstance(error, FileNotFoundError) else f"not executable ({reason})"
+        return InputError(
+            "--agent: the agent command cannot be started",
+            [
+                Problem(
+                    what=f"{program}: {what}",
+                    where="--agent",
+                    hint="an executable on PATH or a path to one, run as CMD <prompt_file> <output_dir>",
+                )
+            ],
+        )
+    return PartsRuntimeError(f"--agent: {program} could not be started ({reason})")
 
 
 def _prepare_workdir(

@@ -16,7 +16,7 @@ from websockets.sync.client import ClientConnection
 
 from parts_cli.backends.protocol import Human, MotionResult, Observation, TaskReport
 from parts_cli.catalogue import TaskSpec
-from parts_cli.errors import InputError
+from parts_cli.errors import InputError, Problem
 from parts_cli.safety import Correction, SafetyConfig
 from parts_cli.serve import robot_protocol as rp
 from parts_cli.serve.codec import motion_from_wire, observation_from_wire, plain, report_from_wire
@@ -55,14 +55,34 @@ def _authenticated(url: str, token: str, role: str) -> tuple[ClientConnection, d
             error=RobotLinkError,
             what=WHAT,
         )
-    except RobotLinkError:
+    except RobotLinkError as error:
         conn.close()
+        # The server's text frame names the kind of error first (robot_protocol): `auth: ...`.
+        if any(problem.what.startswith("auth:") for problem in error.problems):
+            raise InputError(
+                f"{WHAT} at {url} refused the token",
+                [
+                    Problem(
+                        what="missing or wrong token",
+                        where="--token",
+                        hint="the token `parts robot serve` was started with (or $PARTS_ROBOT_TOKEN)",
+                    )
+                ],
+            ) from None
         raise
     return conn, hello
 
 
 def fetch_catalogue(url: str, token: str) -> TaskSpec:
-    """The task catalogue (signals, action coordinates, primitives) a robot server publishes."""
+    """The task catalogue (signals, action coordinates, primitives) a robot server publishes.
+
+    Another scheme than `remote://` and a token the server refuses are input errors."""
+    scheme = url.split("://", 1)[0] if "://" in url else ""
+    if scheme != "remote":
+        raise InputError(
+            f"not a robot server address: {url!r}",
+            [Problem(what="expected remote://HOST:PORT", hint="e.g. remote://127.0.0.1:8765")],
+        )
     address = parse_ws_url(url, "remote")
     conn, hello = _authenticated(address, token, "catalogue")
     conn.close()

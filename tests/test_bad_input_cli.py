@@ -1,0 +1,206 @@
+"""Bad flags through the CLI: exit 2, one clear message, no traceback, nothing written."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import pytest
+from typer.testing import CliRunner
+
+from parts_cli.cli.app import app
+from parts_cli.cli.train import MAX_TRAIN_SEED
+from parts_cli.errors import InputError
+from parts_cli.evaluation.episodes import parse_seeds
+
+ROOT = Path(__file__).resolve().parents[1]
+CONTRACT = str(ROOT / "contracts" / "lego_grasp.yaml")
+HUGE = "99999999999999999999999"
+runner = CliRunner()
+
+
+def flat(text: str) -> str:
+    """The output without whitespace and rich's box characters (messages wrap at 80 columns)."""
+    return "".join(ch for ch in text if not ch.isspace() and ch not in "│╭╮╰╯─")
+
+
+def refused(args: list[str], *needles: str) -> str:
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output
+    for needle in needles:
+        assert flat(needle) in flat(result.output), result.output
+    return result.output
+
+
+def nothing_in(folder: Path) -> bool:
+    return not folder.exists() or not any(folder.iterdir())
+
+
+# --seeds: the bounds are checked before the range is listed -------------------------------
+
+
+def test_a_huge_seed_range_is_refused_before_it_is_listed() -> None:
+    with pytest.raises(InputError) as caught:
+        parse_seeds("1000-99999999999999", 20, "lego_sort")
+    assert (
+        "[99999999999999] outside the evaluation range 1000..1999" in caught.value.problems[0].what
+    )
+    with pytest.raises(InputError, match="a seed is given twice"):
+        parse_seeds(",".join(["1000-1999"] * 1000), 20, "lego_sort")  # 10^6 seeds, never listed
+    with pytest.raises(InputError, match="--episodes: more than"):
+        parse_seeds(None, 10**15, "lego_sort")
+    refused(["base", "eval", "--seeds", "1000-99999999999999"], "outside the evaluation range")
+
+
+# --seed: bounded by what the code can seed ---------------------------------------------------
+
+
+def test_seed_options_have_bounds(tmp_path: Path) -> None:
+    runs = tmp_path / "runs"
+    run = runs / "r1"
+    run.mkdir(parents=True)
+    for seed, bound in (("-1", "greater than or equal to 0"), (HUGE, "less than or equal to")):
+        refused(["retrain", "--run", str(run), "--select", "best", "--seed", seed], bound)
+        assert nothing_in(run)
+    train = ["train", "--contract", CONTRACT, "--budget", "1s", "--runs-dir", str(runs / "new")]
+    refused([*train, "--seed", HUGE, "--quiet"], f"less than or equal to {MAX_TRAIN_SEED}")
+    assert not (runs / "new").exists()
+    refused(
+        ["base", "train", "--demos", str(tmp_path), "--out", str(tmp_path / "b"), "--seed", HUGE],
+        "less than or equal to 4294967295",
+    )
+    assert not (tmp_path / "b").exists()
+    refused(["bench", "lego", "--train-seeds", str(MAX_TRAIN_SEED + 2)], "--train-seeds")
+
+
+def test_training_seeds_stay_clear_of_the_held_out_seeds_and_the_sims_range() -> None:
+    from parts_cli.backends.sim.backend import MAX_SEED as SIM_MAX_SEED
+    from parts_cli.evaluation.local import LOCAL_SELECTION_SEED_BASE
+    from parts_cli.learner.online import EPISODE_SEED_BASE
+    from parts_cli.rollout.dry_run import DRY_RUN_SEED_BASE
+    from parts_cli.rollout.local_eval import HELD_OUT_SEED_BASE
+
+    past_last = EPISODE_SEED_BASE + 10_000 * (MAX_TRAIN_SEED + 1)  # the episodes of seed <= MAX
+    assert past_last <= min(DRY_RUN_SEED_BASE, HELD_OUT_SEED_BASE, LOCAL_SELECTION_SEED_BASE)
+    assert past_last * 1000 <= SIM_MAX_SEED  # restages: 1000 * episode seed + ...
+
+
+# --constant, --task ---------------------------------------------------------------------------
+
+
+def test_a_coordinate_given_twice_to_constant_is_refused() -> None:
+    twice = ["--constant", "right.gripper=0.1", "--constant", "right.gripper=0.2"]
+    needle = "right.gripper is given twice"
+    refused(["dry-run", "--contract", CONTRACT, "--episodes", "1", *twice], needle)
+    refused(["eval", "--base-only", "--task", "lego_sort", *twice], needle)
+
+
+def test_task_contract_and_base_policy_go_with_base_only(tmp_path: Path) -> None:
+    refused(["eval", "--task", "lego_sort"], "--task goes with --base-only")
+    refused(
+        ["eval", "--run", str(tmp_path), "--contract", CONTRACT, "--base-policy", str(tmp_path)],
+        "--contract, --base-policy go with --base-only",
+    )
+    refused(["eval", "--local", "--task", "lego_sort"], "--task goes with --base-only")
+
+
+# parts scaffold ---------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def contract_file(tmp_path: Path) -> Path:
+    path = tmp_path / "lego_grasp.yaml"
+    shutil.copy(CONTRACT, path)
+    return path
+
+
+@pytest.mark.parametrize("timeout", ["-1", "0", "nan", "inf"])
+def test_agent_timeout_must_be_positive_seconds(contract_file: Path, timeout: str) -> None:
+    out = contract_file.parent / "out"
+    args = ["scaffold", str(contract_file), "--out", str(out), "--agent", "/bin/true"]
+    refused([*args, "--agent-timeout", timeout], "--agent-timeout", "is not a number of seconds")
+    assert not out.exists()
+
+
+def test_missing_episodes_are_refused(contract_file: Path) -> None:
+    out = contract_file.parent / "out"
+    missing = contract_file.parent / "nonexist.npz"
+    refused(
+        ["scaffold", str(contract_file), "--out", str(out), "--episodes", str(missing)],
+        f"--episodes: {missing} does not exist",
+    )
+    assert not out.exists()
+
+
+def test_an_agent_that_cannot_start_is_bad_input(contract_file: Path) -> None:
+    out = contract_file.parent / "out"
+    not_executable = contract_file.parent / "agent.txt"
+    not_executable.write_text("not a program\n")
+    for command, reason in (
+        (str(contract_file.parent / "no-such-agent"), "no-such-agent: not found"),
+        ("no-such-agent-on-path --flag", "no-such-agent-on-path: not found"),
+        (str(not_executable), "agent.txt: not executable"),
+        ("agent 'unclosed", "does not split into a command"),
+    ):
+        refused(["scaffold", str(contract_file), "--out", str(out), "--agent", command], reason)
+        assert not out.exists()
+
+
+def test_an_agent_that_ran_and_failed_exits_1_keeping_the_generated_programs(
+    contract_file: Path,
+) -> None:
+    out = contract_file.parent / "out"
+    command = f"{sys.executable} -c 'import sys; sys.exit(3)'"
+    result = runner.invoke(
+        app, ["scaffold", str(contract_file), "--out", str(out), "--agent", command]
+    )
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    assert flat("the agent exited with status 3; the generated programs are kept") in flat(
+        result.output
+    )
+    assert sorted(p.name for p in out.iterdir()) == [
+        "manifest.json",
+        "reset.py",
+        "selector.py",
+        "verifier.py",
+    ]
+
+
+# parts robot catalogue --------------------------------------------------------------------------
+
+
+def test_catalogue_refuses_other_schemes_and_a_refused_token_is_bad_input() -> None:
+    from parts_cli.backends.sim import SimBackend
+    from parts_cli.serve.robot_server import host_robot
+
+    for url in ("http://127.0.0.1:1", "ws://127.0.0.1:1", "127.0.0.1:1"):
+        refused(["robot", "catalogue", url, "--token", "x"], "expected remote://HOST:PORT")
+    server, service = host_robot(lambda: SimBackend("lego_sort"), "tok")
+    with server:
+        url = f"remote://127.0.0.1:{server.port}"
+        refused(["robot", "catalogue", url, "--token", "wrong"], "refused the token", "--token")
+    service.close()
+
+
+# parts base info --------------------------------------------------------------------------------
+
+
+def test_base_info_names_each_bad_field_of_a_malformed_config(tmp_path: Path) -> None:
+    checkpoint = tmp_path / "ckpt"
+    checkpoint.mkdir()
+    (checkpoint / "config.json").write_text(json.dumps({"chunk_size": "x", "task": 5}))
+    (checkpoint / "weights.safetensors").write_bytes(b"")
+    output = refused(["base", "info", str(checkpoint)], "malformed checkpoint config")
+    config = checkpoint / "config.json"
+    lines = [line.strip() for line in output.splitlines()[1:] if line.strip()]
+    assert f"{config}: task: Input should be a valid string" in lines
+    assert f"{config}: chunk_size: Extra inputs are not permitted" in lines
+    assert f"{config}: network: Field required" in lines
+    assert all(line.startswith(f"{config}: ") for line in lines)
+    assert "errors.pydantic.dev" not in output and "input_value" not in output
