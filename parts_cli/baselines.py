@@ -42,7 +42,7 @@ from parts_cli.learner.online import OnlineTrainer, TrainConfig
 from parts_cli.programs.interfaces import Judgement, ResetResult, Verdict
 from parts_cli.replay import AttemptRecord, ReplayStore
 from parts_cli.rollout.session import Session, open_session
-from parts_cli.runs import read_json, write_atomic, write_json
+from parts_cli.runs import write_atomic, write_json
 
 BASELINES = {"full-task": "full_task_rl", "full-task-masked": "full_task_rl_masked"}
 SUCCESS_PROGRESS = 0.7  # a terminal progress at least this counts as a success (BC's B+)
@@ -252,13 +252,14 @@ def resume_baseline_run(
     runs_root: Path, run: str | None, budget_s: float | None, session_factory: Any = None
 ) -> OnlineTrainer:
     """Continue a baseline run (what `parts train --resume` calls when baseline.json is there)."""
+    from parts_cli.evaluation.targets import baseline_field
     from parts_cli.learner.train import resume_run
     from parts_cli.runs import resolve_run
 
     run_dir = resolve_run(runs_root, run)
     if not (run_dir / BASELINE_FILE).is_file():
         raise InputError(f"{run_dir} is not a baseline run (no {BASELINE_FILE})")
-    check_kind(str(read_json(run_dir / BASELINE_FILE)["kind"]))
+    check_kind(str(baseline_field(run_dir, "kind")))
     trainer = resume_run(
         runs_root, str(run_dir), budget_s, session_factory=session_factory or baseline_session
     )

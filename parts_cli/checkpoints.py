@@ -78,12 +78,22 @@ def _fsync_tree(folder: Path) -> None:
 
 
 def current_checkpoint(run_dir: Path) -> Path | None:
-    """The folder `checkpoints/current` names, or None before the first checkpoint."""
+    """The folder `checkpoints/current` names, or None before the first checkpoint (no
+    `current` yet). A `current` that is empty or names no checkpoint folder is damage: an
+    input error naming it, never a silent fresh start that would drop the trained residual."""
     pointer = run_dir / "checkpoints" / "current"
-    if not pointer.exists():
+    if not pointer.exists() and not pointer.is_symlink():
         return None
-    folder = run_dir / "checkpoints" / pointer.read_text().strip()
-    return folder if folder.is_dir() else None
+    hint = "write the name of one of the checkpoint folders beside it into it"
+    try:
+        name = pointer.read_bytes().decode("utf-8").strip()
+    except (OSError, ValueError) as error:
+        raise damaged_file(pointer, error, "a damaged checkpoint pointer", hint) from None
+    folder = pointer.parent / name
+    if not name or name != Path(name).name or name.startswith(".") or not folder.is_dir():
+        found = f"names {name!r}, not a checkpoint folder beside it" if name else "it is empty"
+        raise damaged_file(pointer, ValueError(found), "a damaged checkpoint pointer", hint)
+    return folder
 
 
 def _damaged(path: Path, error: BaseException) -> InputError:
@@ -94,7 +104,9 @@ def _damaged(path: Path, error: BaseException) -> InputError:
 def read_config(folder: Path) -> dict[str, Any]:
     path = folder / "config.json"
     try:
-        config = json.loads(path.read_text())
+        config = json.loads(path.read_bytes().decode("utf-8"))
+    except FileNotFoundError:
+        raise _damaged(path, ValueError("no such file")) from None
     except (OSError, ValueError) as error:
         raise _damaged(path, error) from None
     if not isinstance(config, dict):

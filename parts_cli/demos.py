@@ -27,8 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from parts_cli.errors import InputError
-from parts_cli.runs import replace_folder, settle_folder
+from parts_cli.errors import InputError, damaged_file
+from parts_cli.runs import NPZ_READ_ERRORS, replace_folder, settle_folder
 
 FORMAT = "parts-demos/1"
 ARRAYS = ("policy_input", "actions", "proprio", "time", "phase")
@@ -201,6 +201,9 @@ def demos(
     return meta
 
 
+_REDO = "record the demonstrations again with `parts base demos`"
+
+
 def read_meta(folder: Path) -> dict[str, Any]:
     """The meta.json of a demonstration folder; a missing or foreign folder is an input error."""
     folder = settle_folder(Path(folder))
@@ -210,11 +213,15 @@ def read_meta(folder: Path) -> dict[str, Any]:
     if not path.is_file():
         raise InputError(f"{folder}: not a demonstration folder (no meta.json)")
     try:
-        meta = json.loads(path.read_text())
+        meta = json.loads(path.read_bytes().decode("utf-8"))
     except json.JSONDecodeError as error:
         raise InputError(
             f"{path}:{error.lineno}:{error.colno}: invalid JSON ({error.msg})"
         ) from None
+    except (OSError, ValueError) as error:  # ValueError: not UTF-8 text
+        raise damaged_file(path, error, "unreadable metadata", _REDO) from None
+    if not isinstance(meta, dict):
+        raise InputError(f"{path}: expected a JSON object, found {type(meta).__name__}")
     if meta.get("format") != FORMAT:
         raise InputError(f"{path}: format {meta.get('format')!r} is not {FORMAT!r}")
     return dict(meta)
@@ -225,11 +232,14 @@ def load_episode(folder: Path, record: dict[str, Any]) -> Episode:
     path = Path(folder) / str(record["file"])
     if not path.is_file():
         raise InputError(f"{path}: episode file listed in meta.json is missing")
-    with np.load(path, allow_pickle=False) as data:
-        missing = [name for name in ARRAYS if name not in data.files]
-        if missing:
-            raise InputError(f"{path}: missing array(s) {', '.join(missing)}")
-        arrays = {name: data[name] for name in ARRAYS}
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            missing = [name for name in ARRAYS if name not in data.files]
+            if missing:
+                raise InputError(f"{path}: missing array(s) {', '.join(missing)}")
+            arrays = {name: data[name] for name in ARRAYS}
+    except NPZ_READ_ERRORS as error:  # truncated, empty, not a zip archive
+        raise damaged_file(path, error, "not a readable .npz episode", _REDO) from None
     steps = len(arrays["time"])
     for name, array in arrays.items():
         if len(array) != steps:

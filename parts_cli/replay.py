@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import os
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,7 +22,7 @@ import torch
 
 from parts_cli.errors import damaged_file
 from parts_cli.learner.td3bc import ChunkBatch
-from parts_cli.runs import fault_pause
+from parts_cli.runs import NPZ_READ_ERRORS, fault_pause
 
 LABEL_SOURCES = ("verifier", "human", "override", "budget", "guard", "deadline")
 
@@ -122,7 +121,7 @@ def read_attempt(path: Path) -> AttemptRecord:
         contract = meta.pop("contract")
         success = bool(meta.pop("success"))
         source = str(meta.pop("source"))
-    except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as error:
+    except NPZ_READ_ERRORS as error:
         hint = "restore it from a backup, or move it aside"
         raise damaged_file(path, error, "a damaged attempt file", hint) from None
     return AttemptRecord(

@@ -15,7 +15,9 @@
 
 Every file is written atomically (temporary name, fsync, `os.replace`, fsync of the folder); a
 folder that replaces a folder goes through `replace_folder`; an evaluation's journal is appended
-a fsynced line per episode instead (see parts_cli.evaluation.journal).
+a fsynced line per episode instead (see parts_cli.evaluation.journal). Every JSON file of a run
+is read through `read_run_json` (or `read_run_model`, `read_history`, `BudgetLedger.load` ...):
+one that is missing, not UTF-8, not JSON or of the wrong shape is an input error naming it.
 """
 
 from __future__ import annotations
@@ -29,11 +31,15 @@ import re
 import secrets
 import shutil
 import time
+import zipfile
+import zlib
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
-from parts_cli.errors import InputError, Problem
+from pydantic import BaseModel, ValidationError
+
+from parts_cli.errors import InputError, Problem, damaged_file
 
 _DURATION = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*(h|m|min|s|sec)?\s*$")
 _FACTORS = {"h": 3600.0, "m": 60.0, "min": 60.0, "s": 1.0, "sec": 1.0, None: 1.0}
@@ -184,7 +190,22 @@ def check_output(path: Path, flag: str, *, folder: bool = False) -> Path:
         raise InputError(f"{flag}: {existing} is a file, so {path} cannot be created")
     if not os.access(existing, os.W_OK | os.X_OK):
         raise InputError(f"{flag}: {existing} is not writable, so {path} cannot be written")
+    _probe_writable(existing, path, flag)
     return path
+
+
+def _probe_writable(folder: Path, path: Path, flag: str) -> None:
+    """Create and remove a file in `folder`: `os.access` says yes to root everywhere, also where
+    nothing can be created (/proc, a read-only mount)."""
+    try:
+        probe, handle = _new_temp_file(folder / ".parts-probe")
+    except OSError as error:
+        reason = error.strerror or type(error).__name__
+        raise InputError(
+            f"{flag}: {folder} is not writable ({reason}), so {path} cannot be written"
+        ) from None
+    os.close(handle)
+    probe.unlink(missing_ok=True)
 
 
 def save_figure(figure: Any, path: Path, dpi: int = 110) -> Path:
@@ -240,8 +261,89 @@ def exclusive(folder: Path, what: str) -> Iterator[None]:
         yield
 
 
+# What numpy raises reading a damaged .npz: truncated, empty, not a zip, a bad CRC or deflate
+# stream, an array missing or not an array (see parts_cli.replay, parts_cli.demos).
+NPZ_READ_ERRORS = (
+    OSError,
+    ValueError,
+    KeyError,
+    TypeError,
+    EOFError,
+    zipfile.BadZipFile,
+    zlib.error,
+)
+RUN_FILE_HINT = "restore it from a backup, or start a new run"
+_SHAPES: dict[type, str] = {dict: "a JSON object", list: "a JSON list"}
+
+
+def read_run_json(
+    path: Path, what: str = "a run file", *, shape: type | None = None, hint: str = RUN_FILE_HINT
+) -> Any:
+    """The JSON that `path` (a file of a run or output folder, described by `what`) holds: a file
+    that is missing, unreadable, not UTF-8, not JSON or not of `shape` is an input error naming it."""
+    try:
+        data = json.loads(path.read_bytes().decode("utf-8"))
+    except FileNotFoundError:
+        raise damaged_file(path, ValueError("no such file"), f"{what} is missing", hint) from None
+    except (OSError, ValueError) as error:  # ValueError: UnicodeDecodeError, JSONDecodeError
+        raise damaged_file(path, error, f"{what} is damaged", hint) from None
+    if shape is not None and not isinstance(data, shape):
+        expected = _SHAPES.get(shape, shape.__name__)
+        found = ValueError(f"expected {expected}, found {type(data).__name__}")
+        raise damaged_file(path, found, f"{what} is damaged", hint)
+    return data
+
+
+_RUN_FILES = {
+    "config.json": "the run's configuration",
+    "state.json": "the run's budget ledger",
+    "history.json": "the run's history",
+    "order.json": "the run's list of contracts",
+    "baseline.json": "the baseline run's record",
+}
+
+
 def read_json(path: Path) -> Any:
-    return json.loads(path.read_text())
+    """`read_run_json`, the file described by its name (a run's config.json, state.json ...)."""
+    return read_run_json(path, _RUN_FILES.get(path.name, "a run file"))
+
+
+Model = TypeVar("Model", bound=BaseModel)
+
+
+def read_run_model(path: Path, model: type[Model], what: str = "the run's configuration") -> Model:
+    """`path`'s JSON object as a `model`; each field that does not validate is a Problem."""
+    data = read_run_json(path, what, shape=dict)
+    try:
+        return model.model_validate(data)
+    except ValidationError as error:
+        problems = [
+            Problem(what=item["msg"], where=str(path), field=".".join(str(p) for p in item["loc"]))
+            for item in error.errors()
+        ]
+        raise InputError(f"{path}: {what} is damaged (not a {model.__name__})", problems) from None
+
+
+def run_contract_names(run_dir: Path) -> list[str]:
+    """The run's contracts in order (contracts/order.json: a non-empty list of names)."""
+    path = run_dir / "contracts" / "order.json"
+    names = read_run_json(path, "the run's list of contracts", shape=list)
+    if not names or not all(isinstance(name, str) and name for name in names):
+        found = ValueError(f"expected a non-empty list of contract names, found {names!r:.80}")
+        raise damaged_file(path, found, "the run's list of contracts is damaged", RUN_FILE_HINT)
+    return names
+
+
+def read_history(run_dir: Path) -> list[dict[str, Any]]:
+    """history.json's phases (none before the first phase ends): a list of JSON objects."""
+    path = run_dir / "history.json"
+    if not path.exists():
+        return []
+    phases = read_run_json(path, "the run's history", shape=list)
+    if not all(isinstance(phase, dict) for phase in phases):
+        found = ValueError("expected a list of JSON objects (one per phase)")
+        raise damaged_file(path, found, "the run's history is damaged", RUN_FILE_HINT)
+    return phases
 
 
 def new_run_name() -> str:
@@ -296,7 +398,7 @@ def resolve_run(root: Path, name: str | None) -> Path:
     elif (root / "latest").exists():
         path = (root / "latest").resolve()
     elif (root / "latest.txt").exists():
-        path = root / (root / "latest.txt").read_text().strip()
+        path = root / (root / "latest.txt").read_bytes().decode(errors="replace").strip()
     else:
         raise InputError(
             f"no run to resume: {root}/latest does not exist (start one with `parts train`)"
@@ -325,9 +427,15 @@ class BudgetLedger:
 
     @classmethod
     def load(cls, path: Path) -> BudgetLedger:
-        state = read_json(path)
-        ledger = cls(path, float(state["total_s"]), float(state["spent_s"]))
-        ledger.episodes = int(state.get("episodes", 0))
+        """The ledger in `path`; a missing or damaged state.json is an input error naming it."""
+        state = read_run_json(path, "the run's budget ledger", shape=dict)
+        try:
+            ledger = cls(path, float(state["total_s"]), float(state["spent_s"]))
+            ledger.episodes = int(state.get("episodes", 0))
+        except (KeyError, TypeError, ValueError, OverflowError) as error:
+            detail = ValueError(f"missing {error}") if isinstance(error, KeyError) else error
+            hint = RUN_FILE_HINT
+            raise damaged_file(path, detail, "the run's budget ledger is damaged", hint) from None
         return ledger
 
     @property
@@ -354,6 +462,5 @@ class BudgetLedger:
 def append_history(run_dir: Path, phase: dict[str, Any]) -> None:
     """Add or replace (same `id`) one phase in history.json."""
     path = run_dir / "history.json"
-    phases: list[dict[str, Any]] = read_json(path) if path.exists() else []
-    phases = [p for p in phases if p.get("id") != phase.get("id")] + [phase]
+    phases = [p for p in read_history(run_dir) if p.get("id") != phase.get("id")] + [phase]
     write_json(path, phases)

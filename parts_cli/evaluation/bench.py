@@ -28,7 +28,7 @@ from parts_cli.evaluation.episodes import EvalTarget
 from parts_cli.evaluation.evaluate import evaluate_targets
 from parts_cli.evaluation.report import Evaluation
 from parts_cli.evaluation.stats import mean_and_spread
-from parts_cli.runs import exclusive, read_json, save_figure, write_atomic, write_json
+from parts_cli.runs import exclusive, read_run_json, save_figure, write_atomic, write_json
 
 POLICIES = ("base", "parts", "parts_no_retrain", "full_task_rl", "full_task_rl_masked")
 
@@ -92,9 +92,11 @@ def recorded_config(folder: Path, workers: int) -> BenchConfig:
     path = folder / CONFIG_FILE
     if not path.is_file():
         raise InputError(f"--out: {folder} holds no bench to resume (no {CONFIG_FILE})")
+    hint = "start a new bench in another --out"
+    data = read_run_json(path, "the bench's configuration", shape=dict, hint=hint)
     try:
-        config = BenchConfig.model_validate(read_json(path))
-    except ValueError as error:  # unreadable JSON or a ValidationError
+        config = BenchConfig.model_validate(data)
+    except ValueError as error:  # a ValidationError
         first = str(error).splitlines()[0]
         raise InputError(f"{path}: not a bench configuration ({first})") from None
     if (folder / "bench.json").is_file():
@@ -132,8 +134,12 @@ def run_bench(
     from parts_cli.evaluation.targets import base_target, run_target
     from parts_cli.rollout.session import open_session
 
+    factory = factory or open_session
+    # A new bench's contract, its task and the base policy are opened before its folder is made:
+    # bad input leaves nothing behind, and the same command runs once the input is fixed.
+    new = not (folder / CONFIG_FILE).is_file()
+    session = factory([Path(config.contract)], "sim", config.base_policy, 0) if new else None
     with exclusive(folder, "running a bench"):  # one process at a time in `folder`
-        factory = factory or open_session
         started = time.perf_counter()
         folder.mkdir(parents=True, exist_ok=True)
         resumed = (folder / CONFIG_FILE).is_file()  # a stopped bench picked up again
@@ -165,7 +171,7 @@ def run_bench(
                 targets.append(run_target(run_dir, factory))
                 targets[-1].name = name
             if base_summary is None:
-                session = factory([Path(config.contract)], "sim", config.base_policy, 0)
+                session = session or factory([Path(config.contract)], "sim", config.base_policy, 0)
                 targets.insert(0, base_target(session, base_policy=config.base_policy))
             names = ", ".join(t.name for t in targets)
             stage(f"seed {seed}: evaluating {names} on {len(config.eval_seeds)} seeds")

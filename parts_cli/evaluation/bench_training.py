@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from parts_cli.evaluation.bench import POLICIES, BenchConfig, SessionFactory, Stage
-from parts_cli.runs import read_json, write_json
+from parts_cli.runs import read_history, write_json
 
 if TYPE_CHECKING:
     from parts_cli.learner.online import OnlineTrainer
@@ -45,8 +45,7 @@ def _train_to(folder: Path, budget_s: float, resume: Callable[[], OnlineTrainer]
 
 def _retrained(run_dir: Path) -> bool:
     """Whether the run's retraining is over: a `retrain` phase in its history, or skipped."""
-    history = read_json(run_dir / "history.json") if (run_dir / "history.json").exists() else []
-    done = any(phase.get("kind") == "retrain" for phase in history)
+    done = any(phase.get("kind") == "retrain" for phase in read_history(run_dir))
     return done or (run_dir / "retrain_skipped.json").exists()
 
 

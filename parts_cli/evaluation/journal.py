@@ -14,6 +14,7 @@ base policy (`ws://`) cannot be fingerprinted, so its episodes always run again.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -21,6 +22,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from parts_cli.errors import InputError, Problem
 from parts_cli.evaluation.summary import EpisodeOutcome
 
 if TYPE_CHECKING:
@@ -82,6 +84,31 @@ def fingerprint(target: EvalTarget, max_episode_s: float | None) -> str | None:
     return digest.hexdigest()
 
 
+def _journal_lines(path: Path) -> tuple[list[str], bool]:
+    """The journal's lines, and whether a kill tore the last one (no newline after it).
+
+    Lines are written as ASCII JSON, so a complete line that is not UTF-8 text was damaged
+    after it was written: an input error naming the file and line. A torn last line that is
+    not text is skipped, like any torn line that does not parse.
+    """
+    *complete, last = path.read_bytes().split(b"\n")  # `last`: b"" or the torn line
+    lines = []
+    for number, line in enumerate(complete, start=1):
+        try:
+            lines.append(line.decode("utf-8"))
+        except UnicodeDecodeError as error:
+            where = f"{path}:{number}"
+            raise InputError(
+                f"{where}: a damaged journal line (not UTF-8 text)",
+                [Problem(what=str(error), where=where,
+                         hint="move the journal aside, or evaluate without --resume")],
+            ) from None  # fmt: skip
+    if last:
+        with contextlib.suppress(UnicodeDecodeError):
+            lines.append(last.decode("utf-8"))
+    return lines, bool(last)
+
+
 class EpisodeJournal:
     """The journal of one evaluation folder: what is done, and each episode as it ends."""
 
@@ -106,11 +133,11 @@ class EpisodeJournal:
         found: dict[tuple[str, int], EpisodeOutcome] = {}
         if not path.is_file():
             return found
-        text = path.read_text(encoding="utf-8")
-        if text and not text.endswith("\n"):  # torn by a kill: the next line starts afresh
+        lines, torn = _journal_lines(path)
+        if torn:  # torn by a kill: the next line starts afresh
             with open(path, "a", encoding="utf-8") as stream:
                 stream.write("\n")
-        for line in text.splitlines():
+        for line in lines:
             try:
                 entry = json.loads(line)
                 if self.fingerprints[name] is not None and entry["fingerprint"] == self.fingerprints[name]:  # fmt: skip

@@ -25,13 +25,19 @@ from pathlib import Path
 from typing import Any
 
 from parts_cli.checkpoints import current_checkpoint, load_actor, read_config
-from parts_cli.errors import InputError, Problem
+from parts_cli.errors import InputError, Problem, damaged_file
 from parts_cli.evaluation.parallel import map_in_processes
 from parts_cli.evaluation.stats import wilson_interval
 from parts_cli.evaluation.targets import SessionFactory, run_kind, run_target
 from parts_cli.rollout.local_eval import HELD_OUT_SEED_BASE, LocalResult, evaluate_local
 from parts_cli.rollout.session import Session
-from parts_cli.runs import read_json, write_json
+from parts_cli.runs import (
+    RUN_FILE_HINT,
+    read_history,
+    read_run_model,
+    run_contract_names,
+    write_json,
+)
 
 BASE = "base"  # the zero residual's point (budget 0)
 _BASELINE_RUN = "a full-task baseline run has no bottleneck attempts to evaluate locally"
@@ -110,34 +116,51 @@ def constant_point(
 
 def run_checkpoints(run_dir: Path) -> list[CheckpointInfo]:
     """The base point, then every complete checkpoint of the run in budget order."""
-    names = [str(name) for name in read_json(run_dir / "contracts" / "order.json")]
-    history = read_json(run_dir / "history.json") if (run_dir / "history.json").is_file() else []
-    retrained: dict[str, tuple[float, int | None]] = {}  # checkpoint -> (budget, attempts)
-    attempts_so_far: int | None = None
-    for phase in history:
-        if phase.get("kind") == "online":
-            attempts_so_far = phase.get("attempts", attempts_so_far)
-        elif phase.get("kind") == "retrain" and "checkpoint" in phase:
-            budget = float(phase.get("budget_spent_s", 0.0))
-            retrained[str(phase["checkpoint"])] = (budget, attempts_so_far)
+    names = run_contract_names(run_dir)
+    retrained = _retrained_checkpoints(run_dir)
     points = []
     for folder in sorted((run_dir / "checkpoints").glob("*")):
-        config_path = folder / names[0] / "config.json"
-        if folder.name.startswith(".") or not config_path.is_file():
-            continue  # `current`, a half-written `.tmp-*`
+        if folder.name.startswith(".") or not folder.is_dir():
+            continue  # `current`, a half-written `.tmp-*`; a complete one has its config
         config = read_config(folder / names[0])
-        if folder.name in retrained:  # trained offline on the replay of the attempts before it
-            budget, attempts = retrained[folder.name]
-        else:
-            budget, attempts = float(config.get("budget_spent_s", 0.0)), config.get("attempts")
+        try:
+            if folder.name in retrained:  # trained offline on the replay of the attempts before it
+                budget, attempts = retrained[folder.name]
+            else:
+                budget, attempts = float(config.get("budget_spent_s", 0.0)), config.get("attempts")
+        except (TypeError, ValueError) as error:
+            hint = "evaluate the other checkpoints by name"
+            path = folder / names[0] / "config.json"
+            raise damaged_file(path, error, "a damaged checkpoint file", hint) from None
         points.append(CheckpointInfo(folder.name, budget, attempts, folder.name in retrained))
     # In budget order; at one budget, a retraining comes after the online checkpoint it followed.
     points.sort(key=lambda p: (p.budget_spent_s, p.attempts or 0, p.retrained))
     return [CheckpointInfo(BASE, 0.0, 0), *points]
 
 
+def _retrained_checkpoints(run_dir: Path) -> dict[str, tuple[float, int | None]]:
+    """Checkpoint -> (budget, attempts) of each retraining's selected candidate in history.json."""
+    retrained: dict[str, tuple[float, int | None]] = {}
+    attempts_so_far: int | None = None
+    try:
+        for phase in read_history(run_dir):
+            if phase.get("kind") == "online":
+                attempts_so_far = phase.get("attempts", attempts_so_far)
+            elif phase.get("kind") == "retrain" and "checkpoint" in phase:
+                budget = float(phase.get("budget_spent_s", 0.0))
+                retrained[str(phase["checkpoint"])] = (budget, attempts_so_far)
+    except (TypeError, ValueError) as error:
+        path = run_dir / "history.json"
+        raise damaged_file(path, error, "the run's history is damaged", RUN_FILE_HINT) from None
+    return retrained
+
+
 def select_checkpoints(run_dir: Path, spec: str) -> list[CheckpointInfo]:
-    """`all`, `current` (the base and the current checkpoint) or a comma-separated list."""
+    """`all`, `current` (the base and the current checkpoint) or a comma-separated list; the
+    run's files are read and checked here, before any episode or write."""
+    from parts_cli.learner.online import TrainConfig
+
+    read_run_model(run_dir / "config.json", TrainConfig)
     if run_kind(run_dir).startswith("full_task_rl"):
         raise InputError(f"{run_dir}: {_BASELINE_RUN}")
     available = run_checkpoints(run_dir)
@@ -174,9 +197,19 @@ def local_curve(
     on_point: Callable[[CurvePoint], None] | None = None,
 ) -> list[CurvePoint]:
     """Each checkpoint's held-out local success (in `checkpoints` order); written and plotted."""
+    from parts_cli.learner.curation import read_run_replay
+    from parts_cli.learner.metrics import plot_learning_curve
+
     target = run_target(run_dir, session_factory)  # checks the run folder and its checkpoints
     if target.name.startswith("full_task_rl"):
         raise InputError(f"{run_dir}: {_BASELINE_RUN}")
+    # Everything read and checked before any episode, so that nothing is written on bad input.
+    # Read only: a run still training may be writing its next attempt's temporary file.
+    records = read_run_replay(run_dir, [contract.name for contract in target.session.contracts])
+    for point in checkpoints:
+        if point.name != BASE:
+            for contract in target.session.contracts:
+                load_actor(run_dir, contract.name, run_dir / "checkpoints" / point.name)
     if workers > 1 and target.recipe is not None and len(checkpoints) > 1:
         results = _in_workers(run_dir, checkpoints, attempts, workers, on_point)
     else:
@@ -194,12 +227,7 @@ def local_curve(
             "points": [point.to_json() for point in results],
         },
     )
-    from parts_cli.learner.curation import read_run_replay
-    from parts_cli.learner.metrics import plot_learning_curve
-
-    # Read only: a run still training may be writing its next attempt's temporary file.
-    names = [contract.name for contract in target.session.contracts]
-    plot_learning_curve(run_dir, read_run_replay(run_dir, names), curve=results)
+    plot_learning_curve(run_dir, records, curve=results)
     return results
 
 

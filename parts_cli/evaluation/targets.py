@@ -14,21 +14,36 @@ from pathlib import Path
 
 from parts_cli.checkpoints import current_checkpoint, load_actor, read_config
 from parts_cli.contract.models import Contract
-from parts_cli.errors import InputError, Problem
+from parts_cli.errors import InputError, Problem, damaged_file
 from parts_cli.evaluation.episodes import EvalTarget
 from parts_cli.evaluation.parallel import TargetRecipe
 from parts_cli.rollout.session import Session, open_session
-from parts_cli.runs import read_json
+from parts_cli.runs import (
+    RUN_FILE_HINT,
+    read_history,
+    read_run_json,
+    read_run_model,
+    run_contract_names,
+)
 
 SessionFactory = Callable[..., Session]
 BASELINE_FILE = "baseline.json"  # written by parts_cli.baselines into a baseline run's folder
 
 
+def baseline_field(run_dir: Path, key: str) -> object:
+    """A field of the run's baseline file (a damaged file, or one without `key`, is named)."""
+    path = run_dir / BASELINE_FILE
+    recorded = read_run_json(path, "the run's baseline description", shape=dict)
+    if key not in recorded:
+        raise damaged_file(path, KeyError(key), f"the baseline file has no {key!r}", RUN_FILE_HINT)
+    return recorded[key]
+
+
 def run_kind(run_dir: Path) -> str:
     """parts, parts_no_retrain, full_task_rl or full_task_rl_masked."""
     if (run_dir / BASELINE_FILE).is_file():
-        return str(read_json(run_dir / BASELINE_FILE)["name"])
-    history = read_json(run_dir / "history.json") if (run_dir / "history.json").is_file() else []
+        return str(baseline_field(run_dir, "name"))
+    history = read_history(run_dir)
     return (
         "parts" if any(phase.get("kind") == "retrain" for phase in history) else "parts_no_retrain"
     )
@@ -42,8 +57,8 @@ def run_target(run_dir: Path, session_factory: SessionFactory | None = None) -> 
     for needed in ("config.json", "contracts/order.json"):
         if not (run_dir / needed).is_file():
             raise InputError(f"{run_dir}: not a run folder of this version (no {needed})")
-    config = TrainConfig.model_validate(read_json(run_dir / "config.json"))
-    names = [str(name) for name in read_json(run_dir / "contracts" / "order.json")]
+    config = read_run_model(run_dir / "config.json", TrainConfig)
+    names = run_contract_names(run_dir)
     checkpoint = current_checkpoint(run_dir)
     if checkpoint is None:
         raise InputError(

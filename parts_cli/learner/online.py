@@ -28,7 +28,7 @@ from parts_cli.policy.residual import ResidualDims
 from parts_cli.replay import AttemptRecord, ReplayBuffer, ReplayStore
 from parts_cli.rollout.loop import AttemptSummary, RolloutHooks, RolloutMode, Runtime
 from parts_cli.rollout.session import Session
-from parts_cli.runs import BudgetLedger, append_history, exclusive, read_json
+from parts_cli.runs import BudgetLedger, append_history, exclusive, read_history
 
 
 class TrainConfig(BaseModel):
@@ -122,8 +122,7 @@ class OnlineTrainer:
             for record in learner_records(run_dir, name, recorded[name]):
                 self.buffers[name].add(record)
         self.networks, self.dims = self._networks()
-        history = read_json(run_dir / "history.json") if (run_dir / "history.json").exists() else []
-        self.phase_id = len(history) + 1
+        self.phase_id = len(read_history(run_dir)) + 1
         self.generator = torch.Generator().manual_seed(config.seed * 7919 + self.phase_id)
         self.metrics = MetricsLog(run_dir)
         attempts = sum(len(records) for records in recorded.values())
@@ -135,9 +134,9 @@ class OnlineTrainer:
 
     def _networks(self) -> tuple[dict[str, Networks], dict[str, ResidualDims]]:
         networks, dims = {}, {}
-        checkpoint = current_checkpoint(self.run_dir)
+        checkpoint = current_checkpoint(self.run_dir)  # damaged: refused, never started afresh
         for name, contract in self.contracts.items():
-            if checkpoint is not None and (checkpoint / name).is_dir():
+            if checkpoint is not None:  # one without this contract's networks is refused too
                 networks[name], dims[name] = load_networks(
                     self.run_dir, name, contract.learner, checkpoint
                 )

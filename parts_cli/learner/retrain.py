@@ -33,7 +33,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from parts_cli.checkpoints import current_checkpoint, load_networks, read_config, save_checkpoint
 from parts_cli.contract.models import Contract
-from parts_cli.errors import InputError, Problem
+from parts_cli.errors import InputError, Problem, damaged_file
 from parts_cli.evaluation.stats import wilson_interval
 from parts_cli.learner.curation import (
     CuratedSet,
@@ -46,7 +46,16 @@ from parts_cli.learner.networks import make_networks
 from parts_cli.learner.td3bc import Networks, critic_loss, td3bc_update, td_target
 from parts_cli.policy.residual import ResidualDims
 from parts_cli.replay import AttemptRecord, ReplayBuffer
-from parts_cli.runs import append_history, read_json, write_json
+from parts_cli.runs import (
+    RUN_FILE_HINT,
+    BudgetLedger,
+    append_history,
+    read_history,
+    read_run_json,
+    read_run_model,
+    run_contract_names,
+    write_json,
+)
 
 SELECTION_RULE = (
     "best = highest 95% Wilson lower bound of local success (where a local evaluation ran), "
@@ -163,11 +172,12 @@ def run_contracts(run_dir: Path) -> list[Contract]:
                      hint="retrain a run made by `parts train` of this version")],
         )  # fmt: skip
     contracts = []
-    for name in read_json(run_dir / "contracts" / "order.json"):
+    for name in run_contract_names(run_dir):
         path = run_dir / "contracts" / f"{name}.json"
+        data = read_run_json(path, "a resolved contract of the run", shape=dict)
         try:
-            contracts.append(Contract.model_validate(read_json(path)))
-        except (OSError, ValueError) as error:
+            contracts.append(Contract.model_validate(data))
+        except ValueError as error:
             raise InputError(
                 f"{path}: not a resolved contract of this version",
                 [Problem(what=str(error)[:200], where=str(path))],
@@ -190,7 +200,11 @@ def checked_dims(run_dir: Path, contract: Contract, records: list[AttemptRecord]
             [Problem(what=f"checkpoint of {saved.get('contract')!r} ({saved.get('task', '?')}), "
                      f"the run's contract is {contract.name!r} ({contract.task})", where=where)],
         )  # fmt: skip
-    dims = ResidualDims(**saved["dims"])
+    try:
+        dims = ResidualDims(**saved["dims"])
+    except (KeyError, TypeError, ValueError) as error:
+        hint = "retrain from another checkpoint (point checkpoints/current at it)"
+        raise damaged_file(where, error, "a damaged checkpoint file", hint) from None
     for record in records:
         shapes = (record.states.shape[1], record.nominal.shape[1:], record.residual.shape[2])
         expected = (dims.state_dim, (dims.chunk_size, dims.action_dim), dims.residual_dim)
@@ -293,13 +307,14 @@ def retrain(
     on_stage: Callable[[str], None] = lambda text: None,
 ) -> RetrainResult:
     """Curate, train and score candidates into a new `retrain/r<k>`; nothing else changes."""
+    from parts_cli.learner.online import TrainConfig
+
     check_rho(config.rho)
     started = time.perf_counter()
     contracts = run_contracts(run_dir)
-    train_config = read_json(run_dir / "config.json")
-    torch.set_num_threads(
-        int(train_config.get("torch_threads", 1))
-    )  # 2 shared cores: more threads only contend
+    train_config = read_run_model(run_dir / "config.json", TrainConfig)
+    run_phases(run_dir)  # history.json and state.json checked before anything is written
+    torch.set_num_threads(train_config.torch_threads)  # 2 shared cores: more threads only contend
     records = {c.name: read_online_replay(run_dir / "replay" / c.name) for c in contracts}
     if not any(record.success for rows in records.values() for record in rows):
         total = sum(len(rows) for rows in records.values())
@@ -311,11 +326,7 @@ def retrain(
     usable = [c for c in contracts if any(r.success for r in records[c.name])]
     dims = {c.name: checked_dims(run_dir, c, records[c.name]) for c in usable}
     retrain_id = _next_retrain_id(run_dir)
-    seed = (
-        config.seed
-        if config.seed is not None
-        else 1000 * int(train_config.get("seed", 0)) + retrain_id
-    )
+    seed = config.seed if config.seed is not None else 1000 * train_config.seed + retrain_id
     curated = {
         c.name: curate(records[c.name], config.rho, seed + index) for index, c in enumerate(usable)
     }
@@ -370,6 +381,7 @@ def select_candidate(result: RetrainResult, index: int) -> Path:
     candidate = next(c for c in result.candidates if c.index == index)
     run_dir = result.run_dir
     contracts = _by_name(run_contracts(run_dir))
+    history, spent_s = run_phases(run_dir)  # read and checked before anything is written
     networks: dict[str, Networks] = {}
     for name in result.dims:
         networks[name], _ = load_networks(
@@ -385,19 +397,22 @@ def select_candidate(result: RetrainResult, index: int) -> Path:
     label = save_checkpoint(run_dir, label, networks, {**result.dims, **carried}, info).name
     result.selected = index
     write_json(result.folder / "retrain.json", result.to_json())
-    history = read_json(run_dir / "history.json") if (run_dir / "history.json").exists() else []
-    state = read_json(run_dir / "state.json")
     phase = {
         "id": len(history) + 1, "kind": "retrain", "retrain": result.retrain_id, "rho": result.config.rho,
         "selected": index, "best": result.best(), "rule": SELECTION_RULE, "checkpoint": label,
         "curated_replay": f"retrain/r{result.retrain_id}/curated",
         "online_last_attempt_ids": result.online_last_ids,
         "composition": {n: {k: v for k, v in c.composition().items() if not k.endswith("_ids")} for n, c in result.curated.items()},
-        "budget_spent_s": float(state.get("spent_s", 0.0)), "local_eval_charged_s": result.local_charged_s,
+        "budget_spent_s": spent_s, "local_eval_charged_s": result.local_charged_s,
         "wall_s": round(result.wall_s, 1), "ended": time.time(),
     }  # fmt: skip
     append_history(run_dir, phase)
     return run_dir / "checkpoints" / label
+
+
+def run_phases(run_dir: Path) -> tuple[list[dict[str, Any]], float]:
+    """The run's history and the budget it has spent (history.json, state.json), both checked."""
+    return read_history(run_dir), BudgetLedger.load(run_dir / "state.json").spent_s
 
 
 def _carry_unretrained(
@@ -420,16 +435,18 @@ def redeploy_records(run_dir: Path, contract: str) -> list[AttemptRecord] | None
     D~_k of the latest retrain phase, then every online attempt recorded after it
     (ids above the last id curation saw). The online replay folder itself is untouched.
     """
-    path = run_dir / "history.json"
-    phases = read_json(path) if path.exists() else []
-    retrains = [phase for phase in phases if phase.get("kind") == "retrain"]
+    retrains = [phase for phase in read_history(run_dir) if phase.get("kind") == "retrain"]
     if not retrains:
         return None
     phase = retrains[-1]
-    curated_folder = run_dir / str(phase["curated_replay"]) / contract
+    try:
+        curated_folder = run_dir / str(phase["curated_replay"]) / contract
+        last = int(phase["online_last_attempt_ids"].get(contract, -1))
+    except (KeyError, TypeError, ValueError, AttributeError) as error:
+        path = run_dir / "history.json"
+        raise damaged_file(path, error, "the run's history is damaged", RUN_FILE_HINT) from None
     if not curated_folder.is_dir():
         return None  # this bottleneck was not retrained: its whole replay
-    last = int(phase["online_last_attempt_ids"].get(contract, -1))
     later = [r for r in read_online_replay(run_dir / "replay" / contract) if r.attempt_id > last]
     curated = read_online_replay(curated_folder)
     return [copy.copy(record) for record in curated] + later

@@ -21,8 +21,9 @@ from parts_cli.runs import (
     BudgetLedger,
     check_new_run,
     create_run,
-    read_json,
+    read_run_model,
     resolve_run,
+    run_contract_names,
     write_json,
 )
 
@@ -68,8 +69,9 @@ def resume_run(
 ) -> OnlineTrainer:
     """The trainer of an existing run, continuing where it stopped (or was killed)."""
     run_dir = resolve_run(runs_root, run)
-    config = TrainConfig.model_validate(read_json(run_dir / "config.json"))
-    names = [str(name) for name in read_json(run_dir / "contracts" / "order.json")]
+    # Every file of the run read and checked before anything is written into it.
+    config = read_run_model(run_dir / "config.json", TrainConfig)
+    names = run_contract_names(run_dir)
     contract_files = [run_dir / "contracts" / f"{name}.yaml" for name in names]
     ledger = BudgetLedger.load(run_dir / "state.json")
     ledger.spent_s = budget_spent(run_dir)
@@ -90,17 +92,20 @@ def resume_run(
         config.seed,
         program_paths=[run_dir / "programs" / f"{name}.yaml" for name in names],
     )
+    # Built first: it reads and checks every attempt, the history and the current checkpoint (a
+    # damaged one is refused, never replaced by fresh networks), so bad input changes nothing.
+    trainer = OnlineTrainer(run_dir, config, session, ledger)
     if budget_s is not None:
         write_json(run_dir / "config.json", config.model_dump(mode="json"))
     ledger.save()
     _remove_partial_writes(run_dir)
-    return OnlineTrainer(run_dir, config, session, ledger)
+    return trainer
 
 
 def budget_spent(run_dir: Path) -> float:
     """The rollout budget a run has spent: its ledger's figure, or the one recorded with its last
     attempt where a kill -9 left the ledger behind."""
-    names = [str(name) for name in read_json(run_dir / "contracts" / "order.json")]
+    names = run_contract_names(run_dir)
     spent = BudgetLedger.load(run_dir / "state.json").spent_s
     for name in names:
         for record in ReplayStore(run_dir / "replay" / name).load():

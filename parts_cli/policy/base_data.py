@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from parts_cli.errors import InputError, Problem
-from parts_cli.runs import settle_folder
+from parts_cli.errors import InputError, Problem, damaged_file
+from parts_cli.runs import NPZ_READ_ERRORS, settle_folder
 
 EPISODE_KEYS = ("policy_input", "actions", "proprio")
 
@@ -68,8 +68,8 @@ def _read_meta(folder: Path) -> dict[str, Any]:
             ],
         )
     try:
-        meta = json.loads(meta_path.read_text())
-    except (OSError, json.JSONDecodeError) as error:
+        meta = json.loads(meta_path.read_bytes().decode("utf-8"))
+    except (OSError, ValueError) as error:  # ValueError: not UTF-8, not JSON
         raise InputError(
             f"{meta_path}: unreadable metadata", [Problem(what=str(error), where=str(meta_path))]
         ) from None
@@ -93,10 +93,8 @@ def _read_episode(path: Path, action_dim: int) -> DemoEpisode:
             arrays = {
                 key: np.asarray(data[key], dtype=np.float32) for key in EPISODE_KEYS if key in data
             }
-    except (OSError, ValueError) as error:
-        raise InputError(
-            f"{path}: not a readable .npz episode", [Problem(what=str(error), where=str(path))]
-        ) from None
+    except NPZ_READ_ERRORS as error:  # truncated, empty, not a zip archive
+        raise _unreadable(path, error) from None
     missing = [key for key in EPISODE_KEYS if key not in arrays]
     if missing:
         raise InputError(
@@ -136,11 +134,19 @@ def _read_episode(path: Path, action_dim: int) -> DemoEpisode:
 
 
 def _read_phase(path: Path, length: int) -> np.ndarray | None:
-    with np.load(path, allow_pickle=False) as data:
-        if "phase" not in data.files:
-            return None
-        phase = np.asarray(data["phase"]).astype(np.int64)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            if "phase" not in data.files:
+                return None
+            phase = np.asarray(data["phase"]).astype(np.int64)
+    except NPZ_READ_ERRORS as error:
+        raise _unreadable(path, error) from None
     return phase if phase.shape == (length,) else None
+
+
+def _unreadable(path: Path, error: BaseException) -> InputError:
+    hint = "record the demonstrations again, or move the file aside"
+    return damaged_file(path, error, "not a readable .npz episode", hint)
 
 
 APPROACH_PHASES = ("hover", "descend", "close")
