@@ -250,27 +250,6 @@ def test_the_operators_estop_holds_the_robot_and_only_the_operator_releases_it(s
     robot.close()
 
 
-def test_primitive_parameters_that_are_not_finite_are_refused(served) -> None:
-    url, service, sim = served
-    with raw_client(url) as controller:
-        controller.send(pack({"auth": TOKEN}))
-        controller.recv(timeout=2)
-        controller.send(pack({"call": "reset", "args": {"seed": 0}}))
-        controller.recv(timeout=10)
-        before = sim.hold_command()
-        args = {"name": "move_ee_to", "arm": "right", "max_steps": 30}
-        controller.send(
-            pack(
-                {
-                    "call": "primitive",
-                    "args": {**args, "params": {"x": float("nan"), "y": 0.0, "z": 0.1}},
-                }
-            )
-        )
-        assert "not a finite number" in controller.recv(timeout=2)
-        assert sim.hold_command().tolist() == pytest.approx(before.tolist())
-
-
 def test_a_client_gone_before_its_hello_does_not_keep_the_robot_busy(served) -> None:
     url, service, _ = served
 
@@ -304,6 +283,11 @@ def test_requests_outside_the_catalogue_are_bad_requests(served) -> None:
             ("primitive", {**primitive, "params": {"evil": 1.0}}, "parameters unknown evil"),
             ("primitive", {**primitive, "name": "move_ee_to"}, "parameters missing x, y, z"),
             ("primitive", {**primitive, "max_steps": 0}, "max_steps"),
+            (
+                "primitive",
+                {**primitive, "name": "move_ee_to", "params": {"x": np.nan, "y": 0.0, "z": 0.1}},
+                "'x' is nan, not a finite number",
+            ),
             ("step", {"action": np.array(["a"] * 5)}, "must hold floats"),
             ("step", {"action": np.zeros(5, dtype=bool)}, "must hold floats"),
         ):
@@ -311,4 +295,4 @@ def test_requests_outside_the_catalogue_are_bad_requests(served) -> None:
             reply = controller.recv(timeout=5)
             assert isinstance(reply, str) and reply.startswith("bad_request:") and why in reply
         controller.send(pack({"call": "robot_time", "args": {}}))
-        assert unpack(controller.recv(timeout=2))["value"] == 0.0  # nothing moved, link open
+        assert unpack(controller.recv(timeout=2))["value"] == 0.0  # nothing ran, link open
