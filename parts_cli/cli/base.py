@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Annotated, Any, cast
 
@@ -167,8 +166,6 @@ def info_command(
     from parts_cli.policy.base_eval import time_inference
     from parts_cli.tasks import get_task_spec
 
-    if checkpoint is not None:
-        _check_config(checkpoint)
     policy = load_base_policy(checkpoint, get_task_spec(task))
     config = policy.config
     training = config.training
@@ -190,31 +187,6 @@ def info_command(
     for key, value in rows.items():
         table.add_row(key, str(value))
     console.print(table)
-
-
-def _check_config(checkpoint: Path) -> None:
-    """A checkpoint's config.json that does not validate: one problem per bad field (the
-    loader would report pydantic's whole text). A missing or non-JSON one the loader names."""
-    from parts_cli.policy.base import CONFIG_FILE, BasePolicyConfig
-    from parts_cli.runs import settle_folder
-
-    path = settle_folder(checkpoint) / CONFIG_FILE
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return
-    try:
-        BasePolicyConfig.model_validate(data)
-    except ValidationError as error:
-        problems = [
-            Problem(
-                what=item["msg"],
-                where=str(path),
-                field=".".join(str(part) for part in item["loc"]) or "(the whole file)",
-            )
-            for item in error.errors()
-        ]
-        raise InputError(f"{path}: malformed checkpoint config", problems) from None
 
 
 @base_app.command("eval")

@@ -11,7 +11,6 @@ path loads the checkpoint shipped in `parts_cli/assets/base_policy/`.
 
 from __future__ import annotations
 
-import json
 import shutil
 import tempfile
 import time
@@ -20,7 +19,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
@@ -30,7 +29,7 @@ from parts_cli.errors import InputError, Problem
 from parts_cli.policy.base_data import ChunkCodec, action_offset, observation_vector
 from parts_cli.policy.base_model import FlowPolicyConfig, FlowPolicyNet
 from parts_cli.policy.protocol import BaseChunk
-from parts_cli.runs import replace_folder, settle_folder
+from parts_cli.runs import read_run_model, replace_folder, settle_folder
 
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parent.parent / "assets" / "base_policy"
 CONFIG_FILE = "config.json"
@@ -205,13 +204,7 @@ def read_config(path: Path) -> BasePolicyConfig:
                 )
             ],
         )
-    try:
-        return BasePolicyConfig.model_validate(json.loads(config_path.read_text()))
-    except (json.JSONDecodeError, ValidationError) as error:
-        raise InputError(
-            f"{config_path}: malformed checkpoint config",
-            [Problem(what=str(error), where=str(config_path))],
-        ) from None
+    return read_run_model(config_path, BasePolicyConfig, "the base policy's configuration")
 
 
 def check_action_space(config: BasePolicyConfig, spec: TaskSpec, where: str) -> None:
