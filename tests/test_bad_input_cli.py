@@ -196,7 +196,9 @@ def test_base_info_names_each_bad_field_of_a_malformed_config(tmp_path: Path) ->
     checkpoint.mkdir()
     (checkpoint / "config.json").write_text(json.dumps({"chunk_size": "x", "task": 5}))
     (checkpoint / "weights.safetensors").write_bytes(b"")
-    output = refused(["base", "info", str(checkpoint)], "the base policy's configuration is damaged")
+    output = refused(
+        ["base", "info", str(checkpoint)], "the base policy's configuration is damaged"
+    )
     config = checkpoint / "config.json"
     lines = [line.strip() for line in output.splitlines()[1:] if line.strip()]
     assert f"{config}: task: Input should be a valid string" in lines
