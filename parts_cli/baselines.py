@@ -42,7 +42,7 @@ from parts_cli.learner.online import OnlineTrainer, TrainConfig
 from parts_cli.programs.interfaces import Judgement, ResetResult, Verdict
 from parts_cli.replay import AttemptRecord, ReplayStore
 from parts_cli.rollout.session import Session, open_session
-from parts_cli.runs import write_atomic, write_json
+from parts_cli.writes import write_atomic, write_json
 
 BASELINES = {"full-task": "full_task_rl", "full-task-masked": "full_task_rl_masked"}
 SUCCESS_PROGRESS = 0.7  # a terminal progress at least this counts as a success (BC's B+)

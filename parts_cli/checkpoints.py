@@ -29,7 +29,7 @@ from parts_cli.errors import InputError, damaged_file
 from parts_cli.learner.networks import make_networks
 from parts_cli.learner.td3bc import Networks
 from parts_cli.policy.residual import ResidualActor, ResidualDims
-from parts_cli.runs import fault_pause, write_atomic, write_json
+from parts_cli.writes import fault_pause, write_atomic, write_json
 
 _MODULES = ("actor", "critic", "actor_target", "critic_target")
 

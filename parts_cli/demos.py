@@ -1,7 +1,7 @@
 """Demonstration episodes for the SFT base policy: record them with the scripted demonstrator, read them back.
 
 Folder format (`parts-demos/1`), written atomically (a fsynced temp folder put in place by
-`parts_cli.runs.replace_folder`: a kill -9 leaves the old demonstrations or the new ones):
+`parts_cli.writes.replace_folder`: a kill -9 leaves the old demonstrations or the new ones):
 
     DIR/meta.json            task, control_hz, action_names, policy_input_layout, proprio_layout,
                              brick_size, brick_widths, seeds, seed_ranges, demonstrator config,
@@ -28,7 +28,8 @@ from typing import Any
 import numpy as np
 
 from parts_cli.errors import InputError, damaged_file
-from parts_cli.runs import NPZ_READ_ERRORS, replace_folder, settle_folder
+from parts_cli.runs import NPZ_READ_ERRORS
+from parts_cli.writes import replace_folder, settle_folder
 
 FORMAT = "parts-demos/1"
 ARRAYS = ("policy_input", "actions", "proprio", "time", "phase")

@@ -22,7 +22,8 @@ import torch
 
 from parts_cli.errors import damaged_file
 from parts_cli.learner.td3bc import ChunkBatch
-from parts_cli.runs import NPZ_READ_ERRORS, fault_pause
+from parts_cli.runs import NPZ_READ_ERRORS
+from parts_cli.writes import fault_pause
 
 LABEL_SOURCES = ("verifier", "human", "override", "budget", "guard", "deadline")
 

@@ -13,9 +13,9 @@
       .lock                held by the one process working in the folder (`exclusive`)
     runs/latest -> NAME    (a symlink; a `latest.txt` pointer where links are not possible)
 
-Every file is written atomically (temporary name, fsync, `os.replace`, fsync of the folder); a
-folder that replaces a folder goes through `replace_folder`; an evaluation's journal is appended
-a fsynced line per episode instead (see parts_cli.evaluation.journal). Every JSON file of a run
+Every file is written atomically (`parts_cli.writes`: temporary name, fsync, `os.replace`, fsync
+of the folder; a folder that replaces a folder goes through `replace_folder`); an evaluation's
+journal is appended a fsynced line per episode instead (see parts_cli.evaluation.journal). Every JSON file of a run
 is read through `read_run_json` (or `read_run_model`, `read_history`, `BudgetLedger.load` ...):
 one that is missing, not UTF-8, not JSON or of the wrong shape is an input error naming it.
 """
@@ -24,13 +24,9 @@ from __future__ import annotations
 
 import contextlib
 import datetime as dt
-import io
 import json
 import os
 import re
-import secrets
-import shutil
-import time
 import zipfile
 import zlib
 from collections.abc import Iterator
@@ -40,6 +36,7 @@ from typing import Any, TypeVar
 from pydantic import BaseModel, ValidationError
 
 from parts_cli.errors import InputError, Problem, damaged_file
+from parts_cli.writes import write_atomic, write_json
 
 _DURATION = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*(h|m|min|s|sec)?\s*$")
 _FACTORS = {"h": 3600.0, "m": 60.0, "min": 60.0, "s": 1.0, "sec": 1.0, None: 1.0}
@@ -51,189 +48,6 @@ def parse_duration(text: str, flag: str = "--budget") -> float:
     if match is None or float(match.group(1)) <= 0:
         raise InputError(f"{flag}: {text!r} is not a positive duration (write e.g. 20m, 90s, 1h)")
     return float(match.group(1)) * _FACTORS[match.group(2)]
-
-
-def fault_pause(point: str) -> None:
-    """Test hook: PARTS_FAULT_PAUSE=seconds pauses inside atomic writes (kill -9 tests aim there)."""
-    pause = os.environ.get("PARTS_FAULT_PAUSE")
-    if pause:
-        time.sleep(float(pause))
-
-
-def write_atomic(path: Path, data: bytes | str) -> None:
-    """Write `data` to `path` so that a reader sees the old file or the new one, never a part,
-    also after a kill -9 or a power cut: the data is fsynced before the rename, and the folder
-    after it. The file's mode follows the umask, as for a file `open()` creates."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temp, handle = _new_temp_file(path)
-    try:
-        with os.fdopen(handle, "wb") as stream:
-            stream.write(data.encode() if isinstance(data, str) else data)
-            stream.flush()
-            fault_pause("write")
-            os.fsync(stream.fileno())
-        os.replace(temp, path)
-    except BaseException:
-        temp.unlink(missing_ok=True)
-        raise
-    fsync_folder(path.parent)
-
-
-def _new_temp_file(path: Path) -> tuple[Path, int]:
-    """A new `.tmp-<name>-<random>` beside `path`, open for writing; created with mode 0o666
-    so that the umask applies (`tempfile.mkstemp` would make it 0o600 whatever the umask)."""
-    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC
-    while True:
-        temp = path.parent / f".tmp-{path.name}-{secrets.token_hex(4)}"
-        try:
-            return temp, os.open(temp, flags, 0o666)
-        except FileExistsError:
-            continue
-
-
-def fsync_folder(folder: Path) -> None:
-    """Make the entries of `folder` (a rename into it) durable."""
-    try:
-        handle = os.open(folder, os.O_RDONLY)
-    except OSError:  # a platform where folders cannot be opened: nothing more can be done
-        return
-    try:
-        os.fsync(handle)
-    except OSError:  # a file system that does not sync folders (some network mounts)
-        pass
-    finally:
-        os.close(handle)
-
-
-def fsync_tree(folder: Path) -> None:
-    """fsync every file under `folder`, then every folder, deepest first."""
-    folders = [folder]
-    for path in sorted(folder.rglob("*")):
-        if path.is_dir() and not path.is_symlink():
-            folders.append(path)
-        elif path.is_file() and not path.is_symlink():
-            with open(path, "rb") as handle:
-                os.fsync(handle.fileno())
-    for path in reversed(folders):
-        fsync_folder(path)
-
-
-def aside_path(out: Path) -> Path:
-    """Where `replace_folder` keeps the old `out` while the new one is renamed in. Not a
-    `.tmp-*` name: after a kill between the two renames it is the only complete copy."""
-    return out.parent / f".old-{out.name}"
-
-
-def replace_folder(staging: Path, out: Path) -> None:
-    """Put the complete folder `staging` at `out` so that a kill -9 at any point leaves the old
-    `out` or the new one: `staging` is fsynced, the old `out` renamed aside, the new one renamed
-    in, the aside copy deleted. A kill between the renames leaves only the aside copy; readers
-    call `settle_folder`, which renames it back, and so does the next `replace_folder`."""
-    fsync_tree(staging)
-    aside = aside_path(out)
-    if aside.exists() and out.exists():  # killed after the second rename: `out` is complete
-        _remove(aside)
-    elif aside.exists():  # killed between the renames: the aside copy is the complete one
-        os.replace(aside, out)
-    if out.exists() or out.is_symlink():
-        os.replace(out, aside)
-        fsync_folder(out.parent)
-        fault_pause("replace-folder")
-    try:
-        os.replace(staging, out)
-    except BaseException:
-        if aside.exists() and not out.exists():
-            os.replace(aside, out)
-        raise
-    fsync_folder(out.parent)
-    if aside.exists() or aside.is_symlink():
-        _remove(aside)
-
-
-def settle_folder(out: Path) -> Path:
-    """The folder to read for `out`, a folder `replace_folder` writes: `out`, after renaming
-    back the old copy a kill between its renames left aside (or that copy itself, where it
-    cannot be renamed back)."""
-    aside = aside_path(out)
-    if out.exists() or not aside.is_dir():
-        return out
-    try:
-        os.rename(aside, out)
-    except OSError:  # a read-only place, or another reader renamed it first
-        return out if out.exists() else aside
-    fsync_folder(out.parent)
-    return out
-
-
-def _remove(path: Path) -> None:
-    if path.is_dir() and not path.is_symlink():
-        shutil.rmtree(path)
-    else:
-        path.unlink(missing_ok=True)
-
-
-def check_output(path: Path, flag: str, *, folder: bool = False) -> Path:
-    """Refuse an output path that cannot be written before any work starts (exit 2): a file
-    where a folder is wanted or the other way round, or a place that cannot be created."""
-    if not folder and path.exists() and not path.is_dir() and not path.is_file():
-        if not os.access(path, os.W_OK):  # a device or a pipe (/dev/stdout): written through
-            raise InputError(f"{flag}: {path} is not writable")
-        return path
-    if folder and path.exists() and not path.is_dir():
-        raise InputError(f"{flag}: {path} is a file, not a folder")
-    if not folder and path.is_dir():
-        raise InputError(f"{flag}: {path} is a folder; give a file name")
-    existing = path if folder and path.exists() else path.parent
-    while not existing.exists() and existing != existing.parent:
-        existing = existing.parent
-    if not existing.is_dir():
-        raise InputError(f"{flag}: {existing} is a file, so {path} cannot be created")
-    if not os.access(existing, os.W_OK | os.X_OK):
-        raise InputError(f"{flag}: {existing} is not writable, so {path} cannot be written")
-    _probe_writable(existing, path, flag)
-    return path
-
-
-def _probe_writable(folder: Path, path: Path, flag: str) -> None:
-    """Create and remove a file in `folder`: `os.access` says yes to root everywhere, also where
-    nothing can be created (/proc, a read-only mount)."""
-    try:
-        probe, handle = _new_temp_file(folder / ".parts-probe")
-    except OSError as error:
-        reason = error.strerror or type(error).__name__
-        raise InputError(
-            f"{flag}: {folder} is not writable ({reason}), so {path} cannot be written"
-        ) from None
-    os.close(handle)
-    probe.unlink(missing_ok=True)
-
-
-def save_figure(figure: Any, path: Path, dpi: int = 110) -> Path:
-    """Save a matplotlib figure as PNG atomically and close it."""
-    import matplotlib.pyplot as plt
-
-    buffer = io.BytesIO()
-    figure.savefig(buffer, format="png", dpi=dpi)
-    plt.close(figure)
-    write_atomic(path, buffer.getvalue())
-    return path
-
-
-def _json_text(payload: Any) -> str:
-    return json.dumps(payload, indent=2, default=str) + "\n"
-
-
-def write_json(path: Path, payload: Any) -> None:
-    write_atomic(path, _json_text(payload))
-
-
-def write_output(path: Path, payload: Any) -> None:
-    """A JSON file the user named (`--json`): atomically, except through a symlink, a device or
-    a pipe (`/dev/stdout`), which are written through rather than replaced."""
-    if path.is_symlink() or (path.exists() and not path.is_file()):
-        path.write_text(_json_text(payload), encoding="utf-8")
-    else:
-        write_json(path, payload)
 
 
 @contextlib.contextmanager

@@ -14,11 +14,11 @@ from pathlib import Path
 
 import pytest
 
-from parts_cli import runs
+from parts_cli import writes
 from parts_cli.demos import FORMAT as DEMOS_FORMAT
 from parts_cli.demos import read_meta
 from parts_cli.policy.base import load_base_policy, save_checkpoint
-from parts_cli.runs import aside_path, replace_folder, settle_folder, write_atomic
+from parts_cli.writes import aside_path, replace_folder, settle_folder, write_atomic
 
 
 def folder_with(path: Path, text: str) -> Path:
@@ -89,7 +89,7 @@ def test_base_checkpoint_survives_a_failure_between_the_renames(
             raise OSError("disk gone")
         real_replace(source, target)
 
-    monkeypatch.setattr(runs.os, "replace", fail_second_rename)
+    monkeypatch.setattr(writes.os, "replace", fail_second_rename)
     with pytest.raises(OSError, match="disk gone"):
         save_tagged(shipped, out, "new")
     monkeypatch.undo()

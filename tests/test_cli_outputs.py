@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 from parts_cli.cli.app import app
 from parts_cli.cli.common import handle_errors
 from parts_cli.errors import InputError
-from parts_cli.runs import check_output
+from parts_cli.writes import check_output
 
 runner = CliRunner()
 CONTRACT = "contracts/lego_grasp.yaml"
@@ -113,7 +113,7 @@ def test_one_process_at_a_time_in_a_folder(tmp_path: Path) -> None:
 
 
 def test_a_json_through_a_symlink_keeps_the_link(tmp_path: Path) -> None:
-    from parts_cli.runs import write_output
+    from parts_cli.writes import write_output
 
     target = tmp_path / "real.json"
     target.write_text("{}")

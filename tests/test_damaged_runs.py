@@ -22,7 +22,7 @@ from parts_cli.evaluation.local_curve import local_curve, select_checkpoints
 from parts_cli.learner.retrain import RetrainConfig, retrain, select_candidate
 from parts_cli.learner.train import resume_run
 from parts_cli.policy.base import SHIPPED_CHECKPOINT
-from parts_cli.runs import check_output
+from parts_cli.writes import check_output
 
 runner = CliRunner()
 NOT_UTF8 = b"\xff\xfe{\n"

@@ -14,7 +14,7 @@ from parts_cli.backends.protocol import Backend, TaskReport
 from parts_cli.cli.common import console, handle_errors
 from parts_cli.cli.evaluate import MAX_SEED
 from parts_cli.errors import InputError, Problem
-from parts_cli.runs import check_output, write_output
+from parts_cli.writes import check_output, write_output
 
 DEFAULT_OUT = Path("runs/base_policy")
 

@@ -9,7 +9,7 @@ from rich.table import Table
 
 from parts_cli.cli.common import console, handle_errors
 from parts_cli.errors import InputError
-from parts_cli.runs import check_output, write_output
+from parts_cli.writes import check_output, write_output
 
 bench_app = typer.Typer(
     help="Benchmarks: the sim and runtime speed, the scripted task, the whole PARTS comparison.",

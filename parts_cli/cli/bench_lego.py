@@ -130,7 +130,7 @@ def _methods(methods: str, contract: Path, rho: float) -> list[str]:
 
 def _new_folder(out: Path | None) -> Path:
     """A new bench's folder: --out, or one named by the time; never one with something in it."""
-    from parts_cli.runs import check_output
+    from parts_cli.writes import check_output
 
     folder = out or Path("runs") / f"bench-lego-{dt.datetime.now():%Y%m%d-%H%M%S}"
     check_output(folder, "--out", folder=True)

@@ -21,7 +21,7 @@ from parts_cli.contract.reference import (
     write_atomically,
 )
 from parts_cli.errors import PartsRuntimeError
-from parts_cli.runs import check_output
+from parts_cli.writes import check_output
 
 contract_app = typer.Typer(
     help="Check contracts; generate their schema and reference.", no_args_is_help=True

@@ -137,7 +137,7 @@ def eval_command(
     from parts_cli.evaluation.evaluate import evaluate_targets
     from parts_cli.evaluation.parallel import default_workers
     from parts_cli.evaluation.plan import plan_evaluation
-    from parts_cli.runs import check_output
+    from parts_cli.writes import check_output
 
     if json_path is not None:
         check_output(json_path, "--json")
@@ -231,7 +231,8 @@ def eval_local(
         local_curve,
         select_checkpoints,
     )
-    from parts_cli.runs import resolve_run, write_output
+    from parts_cli.runs import resolve_run
+    from parts_cli.writes import write_output
 
     run_dirs = [resolve_run(RUNS_ROOT, name) for name in runs] or [resolve_run(RUNS_ROOT, None)]
     chosen = {run_dir: select_checkpoints(run_dir, checkpoints) for run_dir in run_dirs}

@@ -12,7 +12,7 @@ from parts_cli.cli.common import console, err_console, handle_errors
 from parts_cli.errors import InputError, PartsRuntimeError, Problem
 from parts_cli.programs.agent import AGENT_ENV, agent_command
 from parts_cli.programs.scaffold import ScaffoldResult, scaffold
-from parts_cli.runs import check_output
+from parts_cli.writes import check_output
 
 MAX_AGENT_TIMEOUT_S = 86_400.0  # a day
 

@@ -14,7 +14,8 @@ from rich.table import Table
 from parts_cli.cli.common import console, err_console, handle_errors
 from parts_cli.cli.evaluate import unique_coordinates
 from parts_cli.errors import InputError
-from parts_cli.runs import check_output, parse_duration, write_json, write_output
+from parts_cli.runs import parse_duration
+from parts_cli.writes import check_output, write_json, write_output
 
 if TYPE_CHECKING:  # torch loads only when a command runs, not for `parts --help`
     from parts_cli.learner.online import OnlineTrainer, TrainStatus

@@ -22,7 +22,7 @@ from pydantic.fields import FieldInfo
 
 from parts_cli.contract import predicate
 from parts_cli.contract.models import Contract
-from parts_cli.runs import write_atomic
+from parts_cli.writes import write_atomic
 
 SCHEMA_PATH = Path("schema/contract.schema.json")
 REFERENCE_PATH = Path("docs/contract-reference.md")

@@ -28,7 +28,8 @@ from parts_cli.evaluation.episodes import EvalTarget
 from parts_cli.evaluation.evaluate import evaluate_targets
 from parts_cli.evaluation.report import Evaluation
 from parts_cli.evaluation.stats import mean_and_spread
-from parts_cli.runs import exclusive, read_run_json, save_figure, write_atomic, write_json
+from parts_cli.runs import exclusive, read_run_json
+from parts_cli.writes import save_figure, write_atomic, write_json
 
 POLICIES = ("base", "parts", "parts_no_retrain", "full_task_rl", "full_task_rl_masked")
 

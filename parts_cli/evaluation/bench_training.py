@@ -20,7 +20,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from parts_cli.evaluation.bench import POLICIES, BenchConfig, SessionFactory, Stage
-from parts_cli.runs import read_history, write_json
+from parts_cli.runs import read_history
+from parts_cli.writes import write_json
 
 if TYPE_CHECKING:
     from parts_cli.learner.online import OnlineTrainer

@@ -15,7 +15,8 @@ from parts_cli.evaluation.journal import EpisodeJournal
 from parts_cli.evaluation.parallel import can_parallelise, run_targets_parallel
 from parts_cli.evaluation.report import Evaluation, write_outputs
 from parts_cli.evaluation.summary import EpisodeOutcome
-from parts_cli.runs import exclusive, write_output
+from parts_cli.runs import exclusive
+from parts_cli.writes import write_output
 
 
 def evaluate_targets(

@@ -31,13 +31,8 @@ from parts_cli.evaluation.stats import wilson_interval
 from parts_cli.evaluation.targets import SessionFactory, run_kind, run_target
 from parts_cli.rollout.local_eval import HELD_OUT_SEED_BASE, LocalResult, evaluate_local
 from parts_cli.rollout.session import Session
-from parts_cli.runs import (
-    RUN_FILE_HINT,
-    read_history,
-    read_run_model,
-    run_contract_names,
-    write_json,
-)
+from parts_cli.runs import RUN_FILE_HINT, read_history, read_run_model, run_contract_names
+from parts_cli.writes import write_json
 
 BASE = "base"  # the zero residual's point (budget 0)
 _BASELINE_RUN = "a full-task baseline run has no bottleneck attempts to evaluate locally"

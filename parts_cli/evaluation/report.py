@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from parts_cli.evaluation.summary import PolicySummary, Rate
-from parts_cli.runs import save_figure, write_atomic, write_json
+from parts_cli.writes import save_figure, write_atomic, write_json
 
 
 @dataclass

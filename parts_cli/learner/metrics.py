@@ -11,7 +11,7 @@ import numpy as np
 
 from parts_cli.replay import AttemptRecord
 from parts_cli.rollout.loop import AttemptSummary
-from parts_cli.runs import save_figure
+from parts_cli.writes import save_figure
 
 if TYPE_CHECKING:
     from parts_cli.evaluation.local_curve import CurvePoint

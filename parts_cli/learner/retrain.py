@@ -54,8 +54,8 @@ from parts_cli.runs import (
     read_run_json,
     read_run_model,
     run_contract_names,
-    write_json,
 )
+from parts_cli.writes import write_json
 
 SELECTION_RULE = (
     "best = highest 95% Wilson lower bound of local success (where a local evaluation ran), "

@@ -24,8 +24,8 @@ from parts_cli.runs import (
     read_run_model,
     resolve_run,
     run_contract_names,
-    write_json,
 )
+from parts_cli.writes import write_json
 
 SessionFactory = Callable[..., Session]
 

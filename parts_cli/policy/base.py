@@ -29,7 +29,8 @@ from parts_cli.errors import InputError, Problem
 from parts_cli.policy.base_data import ChunkCodec, action_offset, observation_vector
 from parts_cli.policy.base_model import FlowPolicyConfig, FlowPolicyNet
 from parts_cli.policy.protocol import BaseChunk
-from parts_cli.runs import read_run_model, replace_folder, settle_folder
+from parts_cli.runs import read_run_model
+from parts_cli.writes import replace_folder, settle_folder
 
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parent.parent / "assets" / "base_policy"
 CONFIG_FILE = "config.json"
@@ -169,7 +170,7 @@ class FlowBasePolicy:
 
 def save_checkpoint(config: BasePolicyConfig, net: FlowPolicyNet, out: Path) -> Path:
     """Write `out/` (config.json + weights.safetensors) atomically: a kill -9 at any point leaves
-    the old checkpoint or the new one (see `parts_cli.runs.replace_folder`)."""
+    the old checkpoint or the new one (see `parts_cli.writes.replace_folder`)."""
     out = out.resolve()
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".tmp-{out.name}-", dir=out.parent))

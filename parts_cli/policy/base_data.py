@@ -21,7 +21,8 @@ from typing import Any
 import numpy as np
 
 from parts_cli.errors import InputError, Problem, damaged_file
-from parts_cli.runs import NPZ_READ_ERRORS, settle_folder
+from parts_cli.runs import NPZ_READ_ERRORS
+from parts_cli.writes import settle_folder
 
 EPISODE_KEYS = ("policy_input", "actions", "proprio")
 

@@ -7,15 +7,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from parts_cli import runs
+from parts_cli import writes
 from parts_cli.errors import InputError
 
 MANIFEST = "manifest.json"
 
 
 def write_atomic(path: Path, text: str) -> None:
-    """Write `text` to `path` atomically (see `parts_cli.runs.write_atomic`)."""
-    runs.write_atomic(path, text)
+    """Write `text` to `path` atomically (see `parts_cli.writes.write_atomic`)."""
+    writes.write_atomic(path, text)
 
 
 @dataclass
