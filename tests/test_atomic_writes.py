@@ -42,7 +42,7 @@ def test_write_atomic_mode_follows_the_umask(tmp_path: Path, umask: int, mode: i
 def test_kill_between_the_renames_leaves_the_old_folder(tmp_path: Path) -> None:
     out = folder_with(tmp_path / "out", "old")
     staging = folder_with(tmp_path / ".tmp-out-1", "new")
-    code = "import sys, pathlib; from parts_cli.runs import replace_folder; replace_folder(*map(pathlib.Path, sys.argv[1:]))"
+    code = "import sys, pathlib; from parts_cli.writes import replace_folder; replace_folder(*map(pathlib.Path, sys.argv[1:]))"
     env = {**os.environ, "PARTS_FAULT_PAUSE": "30"}  # pauses between the two renames
     child = subprocess.Popen([sys.executable, "-c", code, str(staging), str(out)], env=env)
     try:
