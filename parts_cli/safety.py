@@ -285,7 +285,12 @@ class GuardedBackend:
             raise EStopEngaged(f"{what} refused: the e-stop is engaged (by the {by})")
 
     def _moved(self, obs: Observation | None) -> None:
-        self.guard.reset(current_command(self.inner, obs))
+        """The robot moved: the guard's previous command is where it is now (its own
+        `hold_command`, else read off `obs`, observed here only when needed and not given)."""
+        held = current_command(self.inner, obs)
+        if held is None and obs is None:
+            held = current_command(self.inner, self.inner.observe())
+        self.guard.reset(held)
 
     def reset(self, seed: int) -> Observation:
         self._refuse_if_stopped("reset")
@@ -320,7 +325,7 @@ class GuardedBackend:
                         False, 0, f"{name}: {coordinate}={value:g} is outside [{low:g}, {high:g}]"
                     )
         result = self.inner.primitive(name, arm, max_steps, **params)
-        self._moved(self.inner.observe())
+        self._moved(None)
         return result
 
     def observe(self) -> Observation:

@@ -334,8 +334,6 @@ class Runtime:
             for kind, detail in outcome.events:
                 episode.event(kind, bottleneck.name, detail)
             episode.ended = outcome.end_reason
-            if self.reset_failure_limit.limit and self.reset_failure_limit.record(
-                outcome.program_ok
-            ):
+            if self.reset_failure_limit.record(outcome.program_ok):
                 episode.ended = "reset_failures"
                 episode.event("end", bottleneck.name, self.reset_failure_limit.message())
