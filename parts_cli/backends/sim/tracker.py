@@ -2,7 +2,11 @@
 
 The task rule targets one brick at a time: it keeps the current target while that brick
 is held, or loose on the table with fewer than MAX_FAILURES failed grasps in a row; else
-it picks the nearest loose brick not deferred that way (all, once every one is).
+it picks the nearest loose brick not deferred that way (all, once every one is). A target
+for which the arm neither reaches the entry state, nor closes the gripper, nor holds a brick
+for TARGET_TIMEOUT_S is deferred the same way and counts as a failed approach (a brick dropped just behind a bin's
+wall, where the base policy hovers and never descends, would otherwise hold the rule, and
+the episode, until the deadline).
 Per-brick stages, each conditional on the one before (from simulator truth only):
 
     approach   entry state reached          / bricks targeted
@@ -33,6 +37,7 @@ GRASP_HOLD_S = 1.0  # held and lifted for this long = grasp success
 ATTEMPT_TIMEOUT_S = 10.0
 DROP_STEPS = 4  # contact lost this many control steps in a row = dropped
 MAX_FAILURES = 3  # failed grasps in a row after which the rule moves on to another brick
+TARGET_TIMEOUT_S = 15.0  # a target not engaged this long is deferred (an approach takes ~5 s)
 
 
 @dataclass
@@ -52,6 +57,7 @@ class LegoTracker:
     failures: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     target: int = -1
     targeted: set[int] = field(default_factory=set)
+    engaged_at: float = 0.0  # last time the target was (re)chosen, at entry, closing or holding
     abandoned: set[int] = field(default_factory=set)  # targeted, then left before entry
     approached: set[int] = field(default_factory=set)
     armed: bool = False
@@ -67,6 +73,7 @@ class LegoTracker:
     places_failed: int = 0
     sorted_now: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     completion_s: float | None = None
+    deferrals: int = 0  # targets deferred by TARGET_TIMEOUT_S
     progress_at_deadline: float | None = None
     time: float = 0.0
 
@@ -103,13 +110,17 @@ class LegoTracker:
         held = held_by(state, 0)
         self.sorted_now = (state.bin == self.colour) & ~held
         self._progress(t)
-        previous = self.target
-        self.target = self.choose_target(state, ee, held)
-        if previous >= 0 and self.target != previous and previous not in self.approached:
-            self.abandoned.add(previous)
+        self._retarget(t, state, ee, held)
         if self.target >= 0:
-            self.targeted.add(self.target)
-            self._entry(state, ee, opening)
+            closing = command < CLOSE_BELOW  # trying to grasp, entry reached or not
+            engaged = self._entry(state, ee, opening) or closing or self.attempt is not None
+            engaged = engaged or bool(held.any())
+            if engaged:
+                self.engaged_at = t
+            elif t - self.engaged_at > TARGET_TIMEOUT_S:
+                self.failures[self.target] = MAX_FAILURES  # deferred like a thrice-missed brick
+                self.deferrals += 1
+                self._retarget(t, state, ee, held)
         self._grasp(t, state, held, command)
         self._transport(state, held)
         self._place(state, held)
@@ -121,7 +132,17 @@ class LegoTracker:
         if self.progress_at_deadline is None and t >= self.deadline_s:
             self.progress_at_deadline = float(self.sorted_now.sum()) / count
 
-    def _entry(self, state: BrickState, ee: np.ndarray, opening: float) -> None:
+    def _retarget(self, t: float, state: BrickState, ee: np.ndarray, held: np.ndarray) -> None:
+        previous = self.target
+        self.target = self.choose_target(state, ee, held)
+        if previous >= 0 and self.target != previous and previous not in self.approached:
+            self.abandoned.add(previous)  # targeted and left before its entry: a failed approach
+        if self.target != previous:
+            self.engaged_at = t
+        if self.target >= 0:
+            self.targeted.add(self.target)
+
+    def _entry(self, state: BrickState, ee: np.ndarray, opening: float) -> bool:
         b = self.target
         height_ok = ENTRY_HEIGHT[0] <= ee[2] <= ENTRY_HEIGHT[1]
         dx, dy = float(state.pos[b, 0] - ee[0]), float(state.pos[b, 1] - ee[1])
@@ -129,6 +150,8 @@ class LegoTracker:
         if opening >= ENTRY_OPENING and height_ok and near and state.bin[b] < 0:
             self.approached.add(b)
             self.armed = True
+            return True
+        return False
 
     def _grasp(self, t: float, state: BrickState, held: np.ndarray, command: float) -> None:
         if self.attempt is None:
@@ -203,6 +226,7 @@ class LegoTracker:
                 "time_s": self.time,
                 "sorted": int(self.sorted_now.sum()),
                 "attempts": list(self.attempts),
+                "deferred_targets": self.deferrals,
                 "deadline_reached": self.progress_at_deadline is not None,
             },
             stage_groups={"grasp": self._grasps_by_group()} if self.group else {},
