@@ -128,6 +128,9 @@ def test_a_target_the_arm_never_engages_is_deferred_as_a_failed_approach(
     assert report.details["deferred_targets"] == 1
     assert report.stages["approach"] == (0, 1)  # the first target: a failed approach
     assert len(set(targets)) == 2 and targets[-1] >= 0  # a new target, not none
+    for _ in range(int(TARGET_TIMEOUT_S * 30)):  # still hovering: the next target goes the same way
+        backend.step(hover)
+    assert backend.task_report().details["deferred_targets"] == 2
 
 
 def _first_failed_grasp(sim: SimBackend, notice: float | None) -> tuple[list[Phase], list[float]]:

@@ -121,6 +121,7 @@ class LegoTracker:
                 self.failures[self.target] = MAX_FAILURES  # deferred like a thrice-missed brick
                 self.deferrals += 1
                 self._retarget(t, state, ee, held)
+                self.engaged_at = t  # also when the rule comes back to it (the last loose brick)
         self._grasp(t, state, held, command)
         self._transport(state, held)
         self._place(state, held)
