@@ -108,20 +108,6 @@ def read_run_json(
     return data
 
 
-_RUN_FILES = {
-    "config.json": "the run's configuration",
-    "state.json": "the run's budget ledger",
-    "history.json": "the run's history",
-    "order.json": "the run's list of contracts",
-    "baseline.json": "the baseline run's record",
-}
-
-
-def read_json(path: Path) -> Any:
-    """`read_run_json`, the file described by its name (a run's config.json, state.json ...)."""
-    return read_run_json(path, _RUN_FILES.get(path.name, "a run file"))
-
-
 Model = TypeVar("Model", bound=BaseModel)
 
 

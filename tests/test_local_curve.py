@@ -23,7 +23,7 @@ from parts_cli.evaluation.local_curve import (
 from parts_cli.learner.train import resume_run
 from parts_cli.policy.base import SHIPPED_CHECKPOINT
 from parts_cli.rollout.local_eval import evaluate_local
-from parts_cli.runs import append_history, read_json
+from parts_cli.runs import append_history, read_run_json
 
 ATTEMPTS = 6
 
@@ -43,7 +43,7 @@ def test_every_checkpoint_in_budget_order_with_the_base_first(tmp_path: Path) ->
     assert sorted(point.name for point in points[1:]) == saved
     budgets = [point.budget_spent_s for point in points]
     assert budgets == sorted(budgets) and budgets[-1] == pytest.approx(
-        read_json(run_dir / "state.json")["spent_s"]
+        read_run_json(run_dir / "state.json")["spent_s"]
     )
     # A retraining's checkpoint (no budget of its own) sits after the online one it followed.
     last = points[-1]
@@ -64,7 +64,7 @@ def test_every_checkpoint_in_budget_order_with_the_base_first(tmp_path: Path) ->
 
 def test_the_curve_pairs_each_checkpoint_with_the_base_on_the_same_seeds(tmp_path: Path) -> None:
     run_dir = trained_run(tmp_path, budget_s=20.0)
-    spent = read_json(run_dir / "state.json")["spent_s"]
+    spent = read_run_json(run_dir / "state.json")["spent_s"]
     # Two checkpoints that behave differently: one opens the gripper (nothing can be held).
     _with_constant_checkpoint(run_dir, "ckpt_opening", 0.9, {"budget_spent_s": spent + 1.0})
     _with_constant_checkpoint(run_dir, "ckpt_closing", -0.3, {"budget_spent_s": spent + 2.0})
