@@ -73,6 +73,28 @@ def test_compliant_pads_splay_further_the_harder_they_squeeze() -> None:
     assert 0.01 < tilts[0] < tilts[1] < tilts[2] < 0.5, tilts
 
 
+def test_a_pad_caught_behind_a_bin_wall_stays_within_its_stroke(backend: SimBackend) -> None:
+    """The left pad hangs just behind the green bin's front wall and the hand pulls away from
+    it: the finger's slide ends in a hard stop, so the wall cannot pull the pad off its stroke
+    (MuJoCo's default soft limit let it stretch 5 cm here)."""
+    from parts_cli.backends.sim.scene import BIN_CENTRES, BIN_HALF_INNER
+
+    backend.reset(1006)
+    half_gap = backend.config.gripper.max_gap / 2
+    wall_back = BIN_CENTRES[1, 1] - BIN_HALF_INNER[1]  # the wall's inner face (y)
+    hand_y = wall_back - half_gap + 0.004  # the open left pad starts 4 mm inside the bin
+    backend.arms.place(backend.data, 0, np.array([0.0, hand_y, 0.004, 0.0]), openness=1.0)
+    fingers = backend.arms.finger_qpos[0]
+    pull = np.array([0.0, hand_y - 0.06, 0.004, 0.0, 1.0])  # 6 cm toward the robot, still open
+    stroke, opening = [], []
+    for _ in range(60):
+        backend.step(pull)
+        stroke.append(float(backend.data.qpos[fingers].max()))
+        opening.append(float(backend.reading.opening[0]))
+    assert max(stroke) < half_gap + 0.001  # the slide stays within 1 mm of its stroke
+    assert max(opening) < 1.05  # and the measured openness stays what the fingers can do
+
+
 def test_primitives_succeed_and_report_failure(backend: SimBackend) -> None:
     backend.reset(1005)
     assert backend.primitive("move_ee_to", "right", 120, x=0.05, y=-0.05, z=0.1).ok

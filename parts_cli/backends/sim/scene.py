@@ -36,6 +36,10 @@ COLOUR_RGB: dict[str, tuple[float, float, float]] = {
 PAD_HALF = (0.008, 0.003, 0.015)  # pad half extents: x (width), y (thickness), z (height)
 CAMERA_HEIGHT = 0.058  # wrist camera above the fingertips (m)
 WRIST_FOVY = 62.0
+# The finger slides end in hard stops: as stiff as the timestep allows and nearly rigid (MuJoCo's
+# default soft limit gives about 0.5 mm per newton on a finger this light, so a pad caught behind a
+# bin wall let the hand's weld pull its slide centimetres past the stroke).
+FINGER_STOP = f'solreflimit="{2 * TIMESTEP} 1" solimplimit="0.99 0.999 0.001"'
 
 
 def _arm_xml(arm: str, config: SimConfig) -> tuple[str, str, str, str]:
@@ -59,7 +63,7 @@ def _arm_xml(arm: str, config: SimConfig) -> tuple[str, str, str, str]:
         fingers += f"""
       <body name="{arm}_finger_{side}" pos="0 0 0" gravcomp="1">
         <joint name="{arm}_f{side}" type="slide" axis="0 {sign} 0" range="0 {half_gap}"
-               damping="{gripper.finger_kv}" armature="0.01"/>
+               damping="{gripper.finger_kv}" armature="0.01" {FINGER_STOP}/>
         {pad}
         <geom name="{arm}_link_{side}" type="box" size="0.005 0.002 0.013"
               pos="0 {sign * (py + 0.001)} {2 * pz + 0.013}" contype="0" conaffinity="0"
