@@ -73,10 +73,9 @@ def test_compliant_pads_splay_further_the_harder_they_squeeze() -> None:
     assert 0.01 < tilts[0] < tilts[1] < tilts[2] < 0.5, tilts
 
 
-def test_a_pad_caught_behind_a_bin_wall_stays_within_its_stroke(backend: SimBackend) -> None:
-    """The left pad hangs just behind the green bin's front wall and the hand pulls away from
-    it: the finger's slide ends in a hard stop, so the wall cannot pull the pad off its stroke
-    (MuJoCo's default soft limit let it stretch 5 cm here)."""
+def _pull_a_caught_pad(backend: SimBackend) -> tuple[float, float]:
+    """The left pad hangs just behind the green bin's front wall and the hand pulls 6 cm away from
+    it: (the slide's largest travel past its stroke (m), the largest measured openness)."""
     from parts_cli.backends.sim.scene import BIN_CENTRES, BIN_HALF_INNER
 
     backend.reset(1006)
@@ -91,8 +90,20 @@ def test_a_pad_caught_behind_a_bin_wall_stays_within_its_stroke(backend: SimBack
         backend.step(pull)
         stroke.append(float(backend.data.qpos[fingers].max()))
         opening.append(float(backend.reading.opening[0]))
-    assert max(stroke) < half_gap + 0.001  # the slide stays within 1 mm of its stroke
-    assert max(opening) < 1.05  # and the measured openness stays what the fingers can do
+    return max(stroke) - half_gap, max(opening)
+
+
+def test_a_hard_finger_stop_keeps_a_caught_pad_within_its_stroke(backend: SimBackend) -> None:
+    """`hard_finger_stops`: the wall cannot pull the slide past its stroke; with MuJoCo's soft
+    limit (the default, which the shipped base was trained on) it is pulled centimetres past."""
+    soft_travel, soft_opening = _pull_a_caught_pad(backend)
+    assert soft_travel > 0.02 and soft_opening > 1.5
+    config = SimConfig(evidence=False, gripper=GripperConfig(hard_finger_stops=True))
+    hard = SimBackend("lego_sort", config)
+    travel, opening = _pull_a_caught_pad(hard)
+    hard.close()
+    assert travel < 0.001  # within 1 mm of the stroke
+    assert opening < 1.05  # and the measured openness stays what the fingers can do
 
 
 def test_primitives_succeed_and_report_failure(backend: SimBackend) -> None:

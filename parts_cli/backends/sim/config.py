@@ -47,6 +47,12 @@ class GripperConfig(BaseModel):
         description="Stiffness (N m/rad) of a sprung hinge at the top of each pad, so the pads "
         "tilt under a squeeze as an adaptive gripper's fingertips do; None: rigid pads.",
     )
+    hard_finger_stops: bool = Field(
+        default=False,
+        description="End each finger slide in a hard stop instead of MuJoCo's soft joint limit, "
+        "which a pad caught behind a bin wall is pulled centimetres past; off by default, "
+        "because the shipped base policy was trained without it.",
+    )
     pad_friction: float = Field(
         default=0.1, description="Pad friction; MuJoCo uses the max of the pair."
     )

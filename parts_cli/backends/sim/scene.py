@@ -3,7 +3,8 @@
 Frames: the table top is the plane z = 0; x to the right, y away from the robot.
 Each arm is a free-floating hand welded (softly) to a mocap target, with gravity
 compensation, two finger pads on slide joints along the hand's y axis (each pad optionally
-on a sprung hinge, `GripperConfig.pad_compliance`), a site `ee` at the fingertip centre
+on a sprung hinge, `GripperConfig.pad_compliance`; the slides' ends optionally hard,
+`GripperConfig.hard_finger_stops`), a site `ee` at the fingertip centre
 and a wrist camera looking down between the fingers.
 
 The bins sit along the far edge (y = BIN_Y); bricks are scattered in front of them.
@@ -36,10 +37,10 @@ COLOUR_RGB: dict[str, tuple[float, float, float]] = {
 PAD_HALF = (0.008, 0.003, 0.015)  # pad half extents: x (width), y (thickness), z (height)
 CAMERA_HEIGHT = 0.058  # wrist camera above the fingertips (m)
 WRIST_FOVY = 62.0
-# The finger slides end in hard stops: as stiff as the timestep allows and nearly rigid (MuJoCo's
-# default soft limit gives about 0.5 mm per newton on a finger this light, so a pad caught behind a
-# bin wall let the hand's weld pull its slide centimetres past the stroke).
-FINGER_STOP = f'solreflimit="{2 * TIMESTEP} 1" solimplimit="0.99 0.999 0.001"'
+# `GripperConfig.hard_finger_stops`: the slides' limits as stiff as the timestep allows and nearly
+# rigid. MuJoCo's default soft limit gives about 0.5 mm per newton on a finger this light, so a pad
+# caught behind a bin wall lets the hand's weld pull its slide centimetres past the stroke.
+HARD_FINGER_STOP = f'solreflimit="{2 * TIMESTEP} 1" solimplimit="0.99 0.999 0.001"'
 
 
 def _arm_xml(arm: str, config: SimConfig) -> tuple[str, str, str, str]:
@@ -49,6 +50,7 @@ def _arm_xml(arm: str, config: SimConfig) -> tuple[str, str, str, str]:
     half_gap = gripper.max_gap / 2
     px, py, pz = PAD_HALF
     hinged = gripper.pad_compliance is not None
+    stop = HARD_FINGER_STOP if gripper.hard_finger_stops else ""
     fingers = ""
     for side, sign in (("l", 1.0), ("r", -1.0)):
         pad = f"""<geom name="{arm}_pad_{side}" type="box" size="{px} {py} {pz}"
@@ -63,7 +65,7 @@ def _arm_xml(arm: str, config: SimConfig) -> tuple[str, str, str, str]:
         fingers += f"""
       <body name="{arm}_finger_{side}" pos="0 0 0" gravcomp="1">
         <joint name="{arm}_f{side}" type="slide" axis="0 {sign} 0" range="0 {half_gap}"
-               damping="{gripper.finger_kv}" armature="0.01" {FINGER_STOP}/>
+               damping="{gripper.finger_kv}" armature="0.01" {stop}/>
         {pad}
         <geom name="{arm}_link_{side}" type="box" size="0.005 0.002 0.013"
               pos="0 {sign * (py + 0.001)} {2 * pz + 0.013}" contype="0" conaffinity="0"
