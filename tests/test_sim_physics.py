@@ -144,24 +144,27 @@ def test_a_target_the_arm_never_engages_is_deferred_as_a_failed_approach(
     backend: SimBackend,
 ) -> None:
     """The arm hovers at home: after TARGET_TIMEOUT_S the rule gives up on its target."""
+    from parts_cli.backends.sim.config import CONTROL_HZ
     from parts_cli.backends.sim.tracker import MAX_FAILURES, TARGET_TIMEOUT_S
 
     backend.reset(1006)
     first = backend.tracker.target
     hover = backend.hold_command()
-    steps = int((TARGET_TIMEOUT_S + 1.0) * 30)
+    steps = int((TARGET_TIMEOUT_S + 1.0) * CONTROL_HZ)
     targets = []
     for _ in range(steps):
         backend.step(hover)
         targets.append(backend.tracker.target)
     changed = targets.index(next(t for t in targets if t != first))
-    assert changed / 30 == pytest.approx(TARGET_TIMEOUT_S, abs=0.1)
+    assert changed / CONTROL_HZ == pytest.approx(TARGET_TIMEOUT_S, abs=0.1)
     assert backend.tracker.failures[first] == MAX_FAILURES
     report = backend.task_report()
     assert report.details["deferred_targets"] == 1
     assert report.stages["approach"] == (0, 1)  # the first target: a failed approach
     assert len(set(targets)) == 2 and targets[-1] >= 0  # a new target, not none
-    for _ in range(int(TARGET_TIMEOUT_S * 30)):  # still hovering: the next target goes the same way
+    for _ in range(
+        int(TARGET_TIMEOUT_S * CONTROL_HZ)
+    ):  # still hovering: the next target goes the same way
         backend.step(hover)
     assert backend.task_report().details["deferred_targets"] == 2
 

@@ -4,9 +4,9 @@ The task rule targets one brick at a time: it keeps the current target while tha
 is held, or loose on the table with fewer than MAX_FAILURES failed grasps in a row; else
 it picks the nearest loose brick not deferred that way (all, once every one is). A target
 for which the arm neither reaches the entry state, nor closes the gripper, nor holds a brick
-for TARGET_TIMEOUT_S is deferred the same way and counts as a failed approach (a brick dropped just behind a bin's
-wall, where the base policy hovers and never descends, would otherwise hold the rule, and
-the episode, until the deadline).
+for TARGET_TIMEOUT_S is deferred the same way and counts as a failed approach (a brick
+dropped just behind a bin's wall, where the base policy hovers and never descends, would
+otherwise hold the rule, and the episode, until the deadline).
 Per-brick stages, each conditional on the one before (from simulator truth only):
 
     approach   entry state reached          / bricks targeted
@@ -113,8 +113,8 @@ class LegoTracker:
         self._retarget(t, state, ee, held)
         if self.target >= 0:
             closing = command < CLOSE_BELOW  # trying to grasp, entry reached or not
-            engaged = self._entry(state, ee, opening) or closing or self.attempt is not None
-            engaged = engaged or bool(held.any())
+            entered = self._entry(state, ee, opening)
+            engaged = entered or closing or self.attempt is not None or bool(held.any())
             if engaged:
                 self.engaged_at = t
             elif t - self.engaged_at > TARGET_TIMEOUT_S:
