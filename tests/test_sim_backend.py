@@ -90,7 +90,26 @@ def test_nan_action_holds_the_last_command(backend: SimBackend) -> None:
 def test_restage_gives_a_grasp_entry_state(backend: SimBackend) -> None:
     t0 = backend.robot_time()
     obs = backend.restage("grasp", 2500)
-    assert backend.robot_time() >= t0  # robot time stays monotonic
+    assert backend.robot_time() == pytest.approx(t0)  # robot time goes on without a jump
+    deadline = backend.config.deadline_s
+    # a mid-task clock, as where the base meets this entry in its episodes (never t = 0)
+    assert 0.03 * deadline <= obs.info["episode_time"] <= 0.93 * deadline
+    left = obs.policy_input[layout.FIELDS.index("time.left")]
+    assert left == pytest.approx(1.0 - obs.info["episode_time"] / deadline, abs=1e-6)
+    assert abs(obs.policy_input[layout.FIELDS.index("target.dyaw")]) <= 0.15  # aligned
+
+
+def test_restaged_hands_meet_the_brick_at_all_four_yaws(backend: SimBackend) -> None:
+    """The square brick's four grasps, as an episode's hand (which turns the least way to each
+    brick) meets them: restaging only the one nearest the brick's own yaw left local practice
+    without the hand yaws of most natural entries."""
+    yaw = layout.FIELDS.index("ee.yaw")
+    quarters = set()
+    for seed in range(40):
+        obs = backend.restage("grasp", 7000 + seed)
+        assert obs.policy_input is not None
+        quarters.add(int(np.floor(obs.policy_input[yaw] / (np.pi / 2))) % 4)
+    assert quarters == {0, 1, 2, 3}
     s = obs.signals
     assert s["right.gripper.opening"] >= 0.8
     assert 0.005 <= s["right.ee.height"] <= 0.06

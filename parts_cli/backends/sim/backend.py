@@ -15,7 +15,7 @@ import numpy as np
 
 from parts_cli.backends.protocol import MotionResult, Observation, TaskReport
 from parts_cli.backends.sim import policy_input
-from parts_cli.backends.sim.arm import ACTION_PER_ARM, ArmController, proprio
+from parts_cli.backends.sim.arm import ACTION_PER_ARM, ArmController, proprio, wrap_angle
 from parts_cli.backends.sim.bricks import (
     HELD_LIFT,
     BrickState,
@@ -38,6 +38,7 @@ from parts_cli.tasks import get_task_spec
 SIM_TASKS = ("lego_sort",)
 MAX_SEED = 2**31 - 1
 STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+RESTAGE_CLOCK = (0.03, 0.93)  # a restaged entry's episode clock, in fractions of the deadline
 
 
 def check_seed(seed: object, where: str = "seed") -> int:
@@ -191,7 +192,8 @@ class SimBackend:
         return run_primitive(self, name, arm, max_steps, params)
 
     def restage(self, subtask: str, seed: int) -> Observation:
-        """Entry state of `subtask`: for `grasp`, the gripper open a few cm above a random loose brick."""
+        """Entry state of `subtask`: for `grasp`, the gripper open a few cm above a random loose
+        brick (the hand at one of its four yaws), at an episode time between 3% and 93% of the deadline."""
         self._check_subtask(subtask)
         seed = check_seed(seed)
         self._clock0 = self.robot_time()  # robot time stays monotonic across restaging
@@ -202,6 +204,13 @@ class SimBackend:
         xy = self.layout.xy[brick] + rng.normal(0.0, 0.002, 2)
         yaw = float(self.layout.yaw[brick] + rng.normal(0.0, 0.03))
         height = float(rng.uniform(0.02, 0.04))
+        # Where the base meets this entry in its episodes: mid-task (the policy observes the
+        # time left; at t = 0 no hand is over a brick) and with the hand at any of the square
+        # brick's four yaws (the hand turns the least way to each brick, so over an episode its
+        # yaw wanders the whole circle). Local practice that saw neither did not carry over.
+        self.data.time = float(rng.uniform(*RESTAGE_CLOCK) * self.config.deadline_s)
+        self._clock0 -= self.data.time
+        yaw = float(wrap_angle(yaw + int(rng.integers(4)) * np.pi / 2))
         openness = APPROACH_GAP / self.arms.max_gap
         self.arms.place(self.data, 0, np.array([xy[0], xy[1], height, yaw]), openness)
         self.tracker.target = brick
