@@ -94,9 +94,16 @@ def test_restage_gives_a_grasp_entry_state(backend: SimBackend) -> None:
     deadline = backend.config.deadline_s
     # a mid-task clock, as where the base meets this entry in its episodes (never t = 0)
     assert 0.03 * deadline <= obs.info["episode_time"] <= 0.93 * deadline
+    assert obs.policy_input is not None
     left = obs.policy_input[layout.FIELDS.index("time.left")]
     assert left == pytest.approx(1.0 - obs.info["episode_time"] / deadline, abs=1e-6)
     assert abs(obs.policy_input[layout.FIELDS.index("target.dyaw")]) <= 0.15  # aligned
+    s = obs.signals
+    assert s["right.gripper.opening"] >= 0.8
+    assert 0.005 <= s["right.ee.height"] <= 0.06
+    assert s["brick.distance"] <= 0.02 and s["brick.in_bin"] == 0.0
+    assert obs.policy_input is not None and obs.policy_input[13] == 1.0  # target.valid
+    assert backend.ground_truth("grasp", "right") is False
 
 
 def test_restaged_hands_meet_the_brick_at_all_four_yaws(backend: SimBackend) -> None:
@@ -110,9 +117,3 @@ def test_restaged_hands_meet_the_brick_at_all_four_yaws(backend: SimBackend) -> 
         assert obs.policy_input is not None
         quarters.add(int(np.floor(obs.policy_input[yaw] / (np.pi / 2))) % 4)
     assert quarters == {0, 1, 2, 3}
-    s = obs.signals
-    assert s["right.gripper.opening"] >= 0.8
-    assert 0.005 <= s["right.ee.height"] <= 0.06
-    assert s["brick.distance"] <= 0.02 and s["brick.in_bin"] == 0.0
-    assert obs.policy_input is not None and obs.policy_input[13] == 1.0  # target.valid
-    assert backend.ground_truth("grasp", "right") is False
