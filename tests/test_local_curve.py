@@ -194,3 +194,31 @@ def test_a_checkpoint_is_never_saved_over_and_an_unchanged_one_not_saved_again(
     _with_constant_checkpoint(run_dir, current, 0.5, {"attempts": 0})
     assert (root / "current").read_text().strip() == f"{current}.2"
     assert (root / current / "toy_grasp" / "actor.safetensors").read_bytes() == weights
+
+
+def test_a_split_by_group_survives_the_json_and_shows_in_its_own_table() -> None:
+    from parts_cli.cli.evaluate import local_group_table
+    from parts_cli.evaluation.local_curve import CheckpointInfo, CurvePoint
+    from parts_cli.rollout.local_eval import GroupCounts, LocalResult
+
+    split = LocalResult(
+        attempts=5,
+        successes=3,
+        true_successes=3,
+        seeds=[900000],
+        groups={"2.3 cm": GroupCounts(3, 1, 1), "2.6 cm": GroupCounts(2, 2, 2)},
+    )
+    again = LocalResult.from_json(json.loads(json.dumps(split.to_json())))
+    assert again == split
+    old_row = {key: value for key, value in split.to_json().items() if key != "groups"}
+    assert LocalResult.from_json(old_row).groups == {}  # files written before the split
+
+    unsplit = CurvePoint(CheckpointInfo(BASE, 0.0, 0), {"lego_grasp": LocalResult(attempts=2)})
+    assert local_group_table([unsplit]) is None
+    point = CurvePoint(CheckpointInfo("ckpt_000005", 60.0, 5), {"lego_grasp": split})
+    table = local_group_table([unsplit, point])
+    assert table is not None
+    headers = [column.header for column in table.columns]
+    assert headers == ["checkpoint", "lego_grasp 2.3 cm", "lego_grasp 2.6 cm"]
+    cells = [list(column.cells) for column in table.columns]
+    assert cells[1] == ["-", "33% 1/3"] and cells[2] == ["-", "100% 2/2"]

@@ -10,6 +10,7 @@ import pytest
 from parts_cli.backends.protocol import Backend, Human
 from parts_cli.backends.sim import SimBackend, SimConfig
 from parts_cli.backends.sim import policy_input as layout
+from parts_cli.backends.sim.config import TEST_BRICK_WIDTHS
 from parts_cli.errors import InputError
 
 
@@ -104,6 +105,24 @@ def test_restage_gives_a_grasp_entry_state(backend: SimBackend) -> None:
     assert s["brick.distance"] <= 0.02 and s["brick.in_bin"] == 0.0
     assert obs.policy_input is not None and obs.policy_input[13] == 1.0  # target.valid
     assert backend.ground_truth("grasp", "right") is False
+
+
+def test_an_attempt_is_labelled_with_the_size_of_the_brick_under_the_fingers(
+    backend: SimBackend,
+) -> None:
+    """The group that splits local success by brick size is the restaged target's own width,
+    from ground truth, and there is none with the hand away from every brick."""
+    backend.reset(2501)
+    assert backend.ground_truth_group("grasp", "right") is None  # at home, over no brick
+    sizes = set()
+    for seed in range(12):
+        backend.restage("grasp", 2600 + seed)
+        width = backend.scene.brick_widths[backend.tracker.target]
+        assert backend.ground_truth_group("grasp", "right") == f"{100 * width:.1f} cm"
+        sizes.add(width)
+    assert sizes == set(TEST_BRICK_WIDTHS)
+    with pytest.raises(InputError):
+        backend.ground_truth_group("grasp", "left")
 
 
 def test_restaged_hands_meet_the_brick_at_all_four_yaws(backend: SimBackend) -> None:

@@ -58,6 +58,10 @@ def test_trained_residual_beats_the_base_grasp_on_held_out_seeds(tmp_path: Path)
     untrained = evaluate_local(trainer.session, None, HELD_OUT_ATTEMPTS)["lego_grasp"]
     trained = evaluate_local(trainer.session, actors, HELD_OUT_ATTEMPTS)["lego_grasp"]
     assert trained.attempts >= HELD_OUT_ATTEMPTS and untrained.attempts >= HELD_OUT_ATTEMPTS
+    for result in (untrained, trained):  # every attempt split by the size of its brick
+        assert set(result.groups) == {"2.6 cm", "2.3 cm"}
+        assert sum(counts.attempts for counts in result.groups.values()) == result.attempts
+        assert sum(counts.successes for counts in result.groups.values()) == result.successes
     assert trained.success_rate >= untrained.success_rate + MARGIN, (
         untrained.to_json(),
         trained.to_json(),

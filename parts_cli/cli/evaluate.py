@@ -263,6 +263,9 @@ def eval_local(
             extra.append((fixed_point.label, fixed_point.results))
             constant_payload[str(run_dir)] = fixed_point.to_json()
         console.print(local_curve_table(run_dir, curve, extra))
+        groups = local_group_table(curve, extra)
+        if groups is not None:
+            console.print(groups)
         console.print(f"json: {run_dir / 'local_curve.json'}")
         console.print(f"chart: {run_dir / 'learning_curve.png'}")
         payload[str(run_dir)] = [point.to_json() for point in curve]
@@ -302,6 +305,33 @@ def local_curve_table(
             row.append(f"{result.success_rate:.1%} {result.successes}/{result.attempts}")
             row += [f"{low:.2f}-{high:.2f}", f"{result.true_success_rate:.0%}"]
         table.add_row(*row)
+    return table
+
+
+def local_group_table(
+    curve: list[Any], extra: list[tuple[str, dict[str, Any]]] | None = None
+) -> Table | None:
+    """The same rows split by what each attempt acted on (the sim: brick size); None if unsplit."""
+    rows = [(point.checkpoint.name, point.results) for point in curve] + list(extra or [])
+    columns = sorted(
+        {(name, group) for _, results in rows for name in results for group in results[name].groups}
+    )
+    if not columns:
+        return None
+    table = Table(title="by group (the verifier's labels; ground truth in local_curve.json)")
+    table.add_column("checkpoint", no_wrap=True)
+    for name, group in columns:
+        table.add_column(f"{name} {group}", justify="right", no_wrap=True)
+    for label, results in rows:
+        cells = [label]
+        for name, group in columns:
+            counts = results[name].groups.get(group) if name in results else None
+            cells.append(
+                f"{counts.successes / counts.attempts:.0%} {counts.successes}/{counts.attempts}"
+                if counts and counts.attempts
+                else "-"
+            )
+        table.add_row(*cells)
     return table
 
 

@@ -106,6 +106,18 @@ def run_trainer(trainer: OnlineTrainer, quiet: bool) -> TrainStatus:
         signal.signal(signal.SIGINT, previous)
 
 
+def group_split(base: dict[str, Any], trained: dict[str, Any]) -> str:
+    """The split by group (`; 2.6 cm 38/40 -> 40/40, ...`), where the backend labels attempts."""
+    parts = []
+    for group in dict.fromkeys([*base, *trained]):
+        before, after = (
+            f"{row[group]['successes']}/{row[group]['attempts']}" if group in row else "-"
+            for row in (base, trained)
+        )
+        parts.append(f"{group} {before} -> {after}")
+    return "; " + ", ".join(parts) if parts else ""
+
+
 def held_out_report(trainer: OnlineTrainer, attempts: int) -> dict[str, Any]:
     """Local success of the base (zero residual) and the trained residual on held-out seeds."""
     from parts_cli.evaluation.local_curve import BASE, CheckpointInfo, CurvePoint
@@ -323,6 +335,7 @@ def register(app: typer.Typer) -> None:
                 console.print(
                     f"held-out local success of {name}: base {row['base']['success_rate']:.0%} -> "
                     f"trained {row['trained']['success_rate']:.0%} ({row['trained']['attempts']} attempts)"
+                    + group_split(row["base"]["groups"], row["trained"]["groups"])
                 )
 
     @app.command("dry-run")

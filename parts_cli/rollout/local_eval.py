@@ -21,11 +21,27 @@ HELD_OUT_SEED_BASE = 900_000  # local evaluation episodes: 900000 + i (training 
 
 
 @dataclass
+class GroupCounts:
+    """The attempts on one ground-truth group (the sim: one brick size)."""
+
+    attempts: int = 0
+    successes: int = 0
+    true_successes: int = 0
+
+    def add(self, success: bool, truth: bool | None) -> None:
+        self.attempts += 1
+        self.successes += int(success)
+        self.true_successes += int(bool(truth))
+
+
+@dataclass
 class LocalResult:
     attempts: int = 0
     successes: int = 0  # by the run's labels (verifier / human)
     true_successes: int = 0  # by the backend's ground truth at the verdict
     seeds: list[int] = field(default_factory=list)
+    # split by what each attempt acted on, where the backend labels it (the sim: brick size)
+    groups: dict[str, GroupCounts] = field(default_factory=dict)
 
     @property
     def success_rate(self) -> float:
@@ -43,6 +59,7 @@ class LocalResult:
             "true_successes": self.true_successes,
             "true_success_rate": self.true_success_rate,
             "seeds": self.seeds,
+            "groups": {name: vars(counts).copy() for name, counts in self.groups.items()},
         }
 
     @classmethod
@@ -52,6 +69,12 @@ class LocalResult:
             successes=int(row["successes"]),
             true_successes=int(row["true_successes"]),
             seeds=[int(seed) for seed in row["seeds"]],
+            groups={
+                str(name): GroupCounts(
+                    int(counts["attempts"]), int(counts["successes"]), int(counts["true_successes"])
+                )
+                for name, counts in row.get("groups", {}).items()
+            },
         )
 
 
@@ -71,6 +94,10 @@ def evaluate_local(
         result.attempts += 1
         result.successes += int(summary.success)
         result.true_successes += int(bool(summary.ground_truth))
+        if summary.group is not None:
+            result.groups.setdefault(summary.group, GroupCounts()).add(
+                summary.success, summary.ground_truth
+            )
 
     def enough() -> bool:
         return all(result.attempts >= attempts for result in results.values())

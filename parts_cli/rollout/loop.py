@@ -70,6 +70,7 @@ class AttemptSummary:
     ground_truth: bool | None  # backend.ground_truth(subtask, arm) at the verdict
     episode_seed: int
     out_of_budget: bool = False  # the attempt had run its whole motion budget
+    group: str | None = None  # backend.ground_truth_group(subtask, arm) at the entry, if it has one
 
 
 @dataclass
@@ -106,6 +107,7 @@ class _Episode:
     elapsed: float = 0.0  # charged robot time of this episode
     idle_since: float = 0.0  # elapsed when the last attempt ended (or the scene was restaged)
     last_bottleneck: str | None = None
+    attempt_group: str | None = None
     retries: dict[str, int] = field(default_factory=dict)
     ended: str | None = None
     result_attempts: list[AttemptSummary] = field(default_factory=list)
@@ -142,6 +144,11 @@ class Runtime:
         safety = getattr(backend, "safety", None)
         self.reset_failure_limit = ResetFailureLimit(
             getattr(safety, "max_consecutive_reset_failures", None) or 0
+        )
+        # A backend may label what an attempt acts on from its ground truth (the sim: the
+        # brick's size), so that local success can be split by it; the protocol does not ask it.
+        self._group_of: Callable[[str, str], str | None] | None = getattr(
+            backend, "ground_truth_group", None
         )
 
     def run_episode(self, seed: int) -> EpisodeResult:
@@ -221,6 +228,9 @@ class Runtime:
         bottleneck = self.bottlenecks[name]
         bottleneck.verifier.start(episode.obs)
         bottleneck.reset.start(episode.obs)
+        contract = bottleneck.contract
+        group_of = self._group_of
+        episode.attempt_group = group_of(contract.subtask, contract.arm) if group_of else None
         episode.attempt = Attempt(
             bottleneck=bottleneck,
             start_time=episode.elapsed,
@@ -305,9 +315,12 @@ class Runtime:
             ground_truth=truth,
             episode_seed=episode.seed,
             out_of_budget=attempt.out_of_budget,
+            group=episode.attempt_group,
         )
         meta = {"episode_seed": episode.seed, "verdict": label.verdict, "reason": label.reason}
         meta.update({"ground_truth": truth, "steps": attempt.steps})
+        if episode.attempt_group is not None:
+            meta["ground_truth_group"] = episode.attempt_group
         record = attempt.record(label.success, label.source, meta) if self.hooks.record else None
         episode.attempt = None
         if not bottleneck.passive or self.mode == RolloutMode.train:

@@ -39,6 +39,7 @@ SIM_TASKS = ("lego_sort",)
 MAX_SEED = 2**31 - 1
 STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
 RESTAGE_CLOCK = (0.03, 0.93)  # a restaged entry's episode clock, in fractions of the deadline
+GROUP_RADIUS = 0.03  # m: a brick this close to the fingertips is the one an attempt starts on
 
 
 def check_seed(seed: object, where: str = "seed") -> int:
@@ -80,6 +81,7 @@ class SimBackend:
             self.camera = WristCamera(self.model, cameras, self.config.wrist_size)
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
         self._base_inertia = self.model.body_inertia[self.scene.brick_bodies].copy()
+        self._size_labels = tuple(f"{100 * w:.1f} cm" for w in self.scene.brick_widths)
         self._clock0 = 0.0
         self._steps = 0
         self._saved = np.empty(mujoco.mj_stateSize(self.model, STATE_SPEC))
@@ -227,12 +229,22 @@ class SimBackend:
         k = self.arm_index(arm)
         return bool(np.any(held_by(self.state, k) & (self.state.lift >= HELD_LIFT)))
 
+    def ground_truth_group(self, subtask: str, arm: str) -> str | None:
+        """`grasp`: the width ("2.3 cm") of the loose brick nearest `arm`'s fingertips, within
+        GROUP_RADIUS; None when none is. Read as an attempt starts, to split local success by size."""
+        self._check_subtask(subtask)
+        k = self.arm_index(arm)
+        loose = ~self.state.off_table & (self.state.bin < 0)
+        offset = self.state.pos[:, :2] - self.reading.ee[k, :2]
+        distance = np.where(loose, np.hypot(offset[:, 0], offset[:, 1]), np.inf)
+        nearest = int(distance.argmin())
+        return self._size_labels[nearest] if distance[nearest] <= GROUP_RADIUS else None
+
     def task_report(self) -> TaskReport:
         return self.tracker.report()
 
     def _new_tracker(self) -> LegoTracker:
-        sizes = tuple(f"{100 * w:.1f} cm" for w in self.scene.brick_widths)
-        return LegoTracker(self.layout.colour, self.config.deadline_s, group=sizes)
+        return LegoTracker(self.layout.colour, self.config.deadline_s, group=self._size_labels)
 
     def close(self) -> None:
         if self.camera is not None:
