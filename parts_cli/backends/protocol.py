@@ -78,6 +78,14 @@ class Human(Protocol):
 
 @runtime_checkable
 class Backend(Protocol):
+    """The robot, simulated or real, as the runtime drives it.
+
+    Optional, outside the protocol, where a backend can tell: `safety` (the robot's limits),
+    `hold()` (keep still when the client goes away) and `ground_truth_group(subtask, arm) ->
+    str | None`, read as an attempt starts, which labels what the attempt acts on (the sim: the
+    brick's width) so that local success is split by it.
+    """
+
     spec: TaskSpec
     human: Human
 
