@@ -65,6 +65,33 @@ def test_bench_trains_evaluates_and_aggregates(
     assert "| parts |" in (folder / "bench.md").read_text()
 
 
+@pytest.mark.slow
+def test_a_bench_with_a_constant_reports_it_beside_the_base_and_refuses_a_bad_one(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from parts_cli.errors import InputError
+    from parts_cli.evaluation.evaluate import evaluate_targets
+    from parts_cli.evaluation.targets import constant_target
+
+    config = _toy_bench(tmp_path, monkeypatch, train_seeds=2)
+    refused = config.model_copy(update={"constant": ["right.gripper=0.9"]})  # over the bound
+    with pytest.raises(InputError):
+        run_bench(tmp_path / "refused", refused, factory=progress_session)
+    assert not (tmp_path / "refused").exists()  # nothing written for bad input
+
+    config = config.model_copy(update={"constant": ["right.gripper=-0.2"], "methods": ["parts"]})
+    result = run_bench(tmp_path / "bench", config, factory=progress_session)
+    assert list(result["policies"]) == ["base", "constant", "parts"]
+    fixed = result["policies"]["constant"]
+    assert fixed["per_seed"]["0"] == fixed["per_seed"]["1"]  # evaluated once, like the base
+    assert fixed["progress_mean_spread"][1] == 0.0
+    # the same figures as the fixed residual evaluated alone on the bench's seeds
+    alone = constant_target(progress_session(), {"toy_grasp": {"right.gripper": -0.2}})
+    evaluation, _ = evaluate_targets([alone], config.eval_seeds, tmp_path / "alone")
+    assert fixed["per_seed"]["0"] == evaluation.policies["constant"].to_json()
+    assert "| constant |" in (tmp_path / "bench" / "bench.md").read_text()
+
+
 def test_bench_lego_cli_refuses_bad_input(tmp_path: Path) -> None:
     from typer.testing import CliRunner
 
@@ -80,10 +107,13 @@ def test_bench_lego_cli_refuses_bad_input(tmp_path: Path) -> None:
         ["--seeds", "5"],
         ["--out", str(taken)],
         ["--budget", "0m"],
+        ["--constant", "right.gripper=9", "--out", str(tmp_path / "new")],  # over the bound
+        ["--constant", "right.x=0.01", "--out", str(tmp_path / "new")],  # off the mask
     ):
         result = runner.invoke(app, ["bench", "lego", *args])
         assert result.exit_code == 2, (args, result.output)
     assert (taken / "bench.json").read_text() == "{}"
+    assert not (tmp_path / "new").exists()
 
 
 class Killed(Exception):

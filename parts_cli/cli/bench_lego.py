@@ -1,4 +1,5 @@
-"""`parts bench lego`: base, PARTS, PARTS without retraining and both full-task baselines."""
+"""`parts bench lego`: base, PARTS, PARTS without retraining, both full-task baselines and,
+with `--constant`, a fixed correction."""
 
 from __future__ import annotations
 
@@ -23,6 +24,7 @@ RECORDED = (
     "contract",
     "methods",
     "base_policy",
+    "constant",
 )
 
 
@@ -61,6 +63,14 @@ def lego_command(
         str | None,
         typer.Option("--base-policy", help="Base-policy checkpoint (default: the shipped one)."),
     ] = None,
+    constant: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--constant",
+            help="COORD=VALUE: also the base with this fixed residual (a `constant` row, "
+            "evaluated once: the correction that needs no learning); repeat per coordinate.",
+        ),
+    ] = None,
     out: Annotated[
         Path | None, typer.Option("--out", help="Bench folder (default: runs/bench-lego-<time>).")
     ] = None,
@@ -95,7 +105,7 @@ def lego_command(
             contract=str(contract), train_seeds=train_seeds, budget_s=parse_duration(budget),
             eval_seeds=parse_seeds(seeds, episodes, "lego_sort"), rho=rho,
             methods=_methods(methods, contract, rho), base_policy=base_policy,
-            workers=workers or default_workers(),
+            constant=list(constant or []), workers=workers or default_workers(),
         )  # fmt: skip
         folder = _new_folder(out)
     hint = f"finished runs and episodes are kept: parts bench lego --resume --out {folder}"

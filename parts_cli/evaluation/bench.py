@@ -32,6 +32,7 @@ from parts_cli.runs import exclusive, read_run_json
 from parts_cli.writes import save_figure, write_atomic, write_json
 
 POLICIES = ("base", "parts", "parts_no_retrain", "full_task_rl", "full_task_rl_masked")
+CONSTANT = "constant"  # the base with a fixed residual: no learning, no budget (`--constant`)
 
 
 class BenchConfig(BaseModel):
@@ -62,6 +63,11 @@ class BenchConfig(BaseModel):
     )
     base_policy: str | None = Field(
         default=None, description="Base-policy checkpoint; None: the shipped one."
+    )
+    constant: list[str] = Field(
+        default_factory=list,
+        description="COORD=VALUE specs of a fixed residual evaluated beside the base (a "
+        "`constant` row: the correction that needs no learning); empty: none.",
     )
     methods: list[str] = Field(
         default_factory=lambda: list(POLICIES[1:]), description="Trained methods to run."
@@ -132,14 +138,17 @@ def run_bench(
     One process at a time works in `folder`.
     """
     from parts_cli.evaluation.bench_training import bench_seed, train_in_workers
-    from parts_cli.evaluation.targets import base_target, run_target
+    from parts_cli.evaluation.targets import base_target, constant_target, run_target
+    from parts_cli.rollout.dry_run import constant_residuals
     from parts_cli.rollout.session import open_session
 
     factory = factory or open_session
-    # A new bench's contract, its task and the base policy are opened before its folder is made:
-    # bad input leaves nothing behind, and the same command runs once the input is fixed.
+    # A new bench's contract, its task, the base policy and any constant are checked before its
+    # folder is made: bad input leaves nothing behind, and the same command runs once it is fixed.
     new = not (folder / CONFIG_FILE).is_file()
     session = factory([Path(config.contract)], "sim", config.base_policy, 0) if new else None
+    if session is not None and config.constant:
+        constant_residuals(session, config.constant)
     with exclusive(folder, "running a bench"):  # one process at a time in `folder`
         started = time.perf_counter()
         folder.mkdir(parents=True, exist_ok=True)
@@ -149,7 +158,7 @@ def run_bench(
         write_json(folder / CONFIG_FILE, config.model_dump())
         per_seed: dict[int, Evaluation] = {}
         timings: dict[str, float] = {}
-        base_summary = None
+        untrained: dict[str, Any] = {}  # base and constant: evaluated with the first seed only
         trained: dict[int, dict[str, Path]] = {}
         if config.workers > 1 and factory is open_session:
             train_start = time.perf_counter()
@@ -171,9 +180,12 @@ def run_bench(
             ):  # named by role: a PARTS run whose retraining was skipped is still `parts`
                 targets.append(run_target(run_dir, factory))
                 targets[-1].name = name
-            if base_summary is None:
+            if not untrained:
                 session = session or factory([Path(config.contract)], "sim", config.base_policy, 0)
                 targets.insert(0, base_target(session, base_policy=config.base_policy))
+                if config.constant:
+                    residual = constant_residuals(session, config.constant)
+                    targets.insert(1, constant_target(session, residual, config.base_policy))
             names = ", ".join(t.name for t in targets)
             stage(f"seed {seed}: evaluating {names} on {len(config.eval_seeds)} seeds")
             eval_start = time.perf_counter()
@@ -185,10 +197,12 @@ def run_bench(
                 resume=True,  # a resumed bench keeps the episodes its evaluation finished
             )
             timings[f"eval_s{seed}"] = time.perf_counter() - eval_start
-            if base_summary is None:
-                base_summary = evaluation.policies["base"]
-            else:  # the base is deterministic on the same seeds: evaluated once, reported with each seed
-                evaluation.policies = {"base": base_summary, **evaluation.policies}
+            if not untrained:
+                untrained = {
+                    n: p for n, p in evaluation.policies.items() if n in ("base", CONSTANT)
+                }
+            else:  # deterministic on the same seeds: evaluated once, reported with each seed
+                evaluation.policies = {**untrained, **evaluation.policies}
             per_seed[seed] = evaluation
         result = aggregate(per_seed, config, timings, time.perf_counter() - started)
         result["resumed"] = resumed  # then wall_s and the timings are of the last invocation only
@@ -202,7 +216,8 @@ def aggregate(
     per_seed: dict[int, Evaluation], config: BenchConfig, timings: dict[str, float], wall_s: float
 ) -> dict[str, Any]:
     """Mean and spread across training seeds, beside every seed's own figures and intervals."""
-    names = [name for name in POLICIES if all(name in e.policies for e in per_seed.values())]
+    order = (POLICIES[0], CONSTANT, *POLICIES[1:])  # the fixed correction beside the base
+    names = [name for name in order if all(name in e.policies for e in per_seed.values())]
     policies: dict[str, Any] = {}
     for name in names:
         progress = [e.policies[name].progress for e in per_seed.values()]
