@@ -24,7 +24,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field
 
 from parts_cli.errors import InputError
-from parts_cli.evaluation.episodes import EvalTarget
+from parts_cli.evaluation.episodes import CONSTANT_POLICY, EvalTarget
 from parts_cli.evaluation.evaluate import evaluate_targets
 from parts_cli.evaluation.report import Evaluation
 from parts_cli.evaluation.stats import mean_and_spread
@@ -32,7 +32,6 @@ from parts_cli.runs import exclusive, read_run_json
 from parts_cli.writes import save_figure, write_atomic, write_json
 
 POLICIES = ("base", "parts", "parts_no_retrain", "full_task_rl", "full_task_rl_masked")
-CONSTANT = "constant"  # the base with a fixed residual: no learning, no budget (`--constant`)
 
 
 class BenchConfig(BaseModel):
@@ -147,8 +146,9 @@ def run_bench(
     # folder is made: bad input leaves nothing behind, and the same command runs once it is fixed.
     new = not (folder / CONFIG_FILE).is_file()
     session = factory([Path(config.contract)], "sim", config.base_policy, 0) if new else None
+    residual = None
     if session is not None and config.constant:
-        constant_residuals(session, config.constant)
+        residual = constant_residuals(session, config.constant)
     with exclusive(folder, "running a bench"):  # one process at a time in `folder`
         started = time.perf_counter()
         folder.mkdir(parents=True, exist_ok=True)
@@ -183,8 +183,8 @@ def run_bench(
             if not untrained:
                 session = session or factory([Path(config.contract)], "sim", config.base_policy, 0)
                 targets.insert(0, base_target(session, base_policy=config.base_policy))
-                if config.constant:
-                    residual = constant_residuals(session, config.constant)
+                if config.constant:  # checked above, or reopened for a resumed bench
+                    residual = residual or constant_residuals(session, config.constant)
                     targets.insert(1, constant_target(session, residual, config.base_policy))
             names = ", ".join(t.name for t in targets)
             stage(f"seed {seed}: evaluating {names} on {len(config.eval_seeds)} seeds")
@@ -199,7 +199,7 @@ def run_bench(
             timings[f"eval_s{seed}"] = time.perf_counter() - eval_start
             if not untrained:
                 untrained = {
-                    n: p for n, p in evaluation.policies.items() if n in ("base", CONSTANT)
+                    n: p for n, p in evaluation.policies.items() if n in ("base", CONSTANT_POLICY)
                 }
             else:  # deterministic on the same seeds: evaluated once, reported with each seed
                 evaluation.policies = {**untrained, **evaluation.policies}
@@ -216,7 +216,7 @@ def aggregate(
     per_seed: dict[int, Evaluation], config: BenchConfig, timings: dict[str, float], wall_s: float
 ) -> dict[str, Any]:
     """Mean and spread across training seeds, beside every seed's own figures and intervals."""
-    order = (POLICIES[0], CONSTANT, *POLICIES[1:])  # the fixed correction beside the base
+    order = (POLICIES[0], CONSTANT_POLICY, *POLICIES[1:])  # the fixed correction beside the base
     names = [name for name in order if all(name in e.policies for e in per_seed.values())]
     policies: dict[str, Any] = {}
     for name in names:

@@ -35,6 +35,7 @@ from parts_cli.rollout.session import Session
 DEFAULT_EVAL_SEEDS = range(1000, 2000)
 
 POLICY_NAMES = ("base", "parts", "parts_no_retrain", "full_task_rl", "full_task_rl_masked")
+CONSTANT_POLICY = "constant"  # the base with a fixed residual: no learning, no budget
 
 
 def evaluation_seed_range(task: str) -> range:

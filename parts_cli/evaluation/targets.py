@@ -15,7 +15,7 @@ from pathlib import Path
 from parts_cli.checkpoints import current_checkpoint, load_actor, read_config
 from parts_cli.contract.models import Contract
 from parts_cli.errors import InputError, Problem, damaged_file
-from parts_cli.evaluation.episodes import EvalTarget
+from parts_cli.evaluation.episodes import CONSTANT_POLICY, EvalTarget
 from parts_cli.evaluation.parallel import TargetRecipe
 from parts_cli.rollout.session import Session, open_session
 from parts_cli.runs import (
@@ -173,7 +173,7 @@ def constant_target(
     values = [(c, coord, float(v)) for c, per in residual.items() for coord, v in per.items()]
     spec = ", ".join(f"{contract} {coord} {value:+g}" for contract, coord, value in values)
     return EvalTarget(
-        "constant",
+        CONSTANT_POLICY,
         session,
         constant_actors(session, residual),
         notes=[f"a fixed residual, no learning: {spec}"],
