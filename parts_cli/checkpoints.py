@@ -3,7 +3,8 @@
     checkpoints/ckpt_000040/<contract>/actor.safetensors      the residual actor (eval needs only this)
                                         critic.safetensors     twin critics
                                         actor_target.safetensors, critic_target.safetensors
-                                        optim.pt               Adam states (torch.load weights_only=True)
+                                        optim.safetensors      Adam moments and step counts
+                                        optim.json             Adam's hyper-parameters, per optimiser
                                         config.json            ResidualDims, learner config, counters
     checkpoints/current                 text: the name of the latest complete checkpoint
 
@@ -15,7 +16,6 @@ from __future__ import annotations
 
 import json
 import os
-import pickle
 import shutil
 from pathlib import Path
 from typing import Any
@@ -60,8 +60,11 @@ def save_checkpoint(
                 key: value.contiguous() for key, value in getattr(nets, module).state_dict().items()
             }
             save_file(state, str(folder / f"{module}.safetensors"))
-        optim = {"actor": nets.actor_optim.state_dict(), "critic": nets.critic_optim.state_dict()}
-        torch.save(optim, folder / "optim.pt")
+        tensors, groups = _flatten_optimisers(
+            {"actor": nets.actor_optim, "critic": nets.critic_optim}
+        )
+        save_file(tensors, str(folder / OPTIM_TENSORS))
+        write_json(folder / OPTIM_GROUPS, groups)
         config = {"contract": name, "dims": dims[name].to_json(), "updates": nets.updates, **info}
         write_json(folder / "config.json", config)
         fault_pause("checkpoint")
@@ -69,6 +72,42 @@ def save_checkpoint(
     os.replace(temp, final)
     write_atomic(root / "current", (label + "\n").encode())
     return final
+
+
+OPTIM_TENSORS = "optim.safetensors"
+OPTIM_GROUPS = "optim.json"
+LEGACY_OPTIM = "optim.pt"  # written before optimiser states left pickle; not loaded
+
+
+def _flatten_optimisers(
+    optimisers: dict[str, torch.optim.Optimizer],
+) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """Optimiser state dicts as flat tensors (`<name>/<param index>/<key>`) plus their
+    JSON-able param groups, so that a checkpoint never needs an unpickler to load."""
+    tensors: dict[str, torch.Tensor] = {}
+    groups: dict[str, Any] = {}
+    for name, optimiser in optimisers.items():
+        state = optimiser.state_dict()
+        for index, slots in state["state"].items():
+            for key, value in slots.items():
+                tensors[f"{name}/{index}/{key}"] = torch.as_tensor(value).detach().contiguous()
+        groups[name] = state["param_groups"]
+    return tensors, groups
+
+
+def _unflatten_optimiser(
+    name: str, tensors: dict[str, torch.Tensor], groups: dict[str, Any]
+) -> dict[str, Any]:
+    """The state dict `_flatten_optimisers` wrote for optimiser `name`."""
+    state: dict[int, dict[str, torch.Tensor]] = {}
+    for key, value in tensors.items():
+        owner, index, slot = key.split("/")
+        if owner == name:
+            state.setdefault(int(index), {})[slot] = value
+    param_groups = groups[name]
+    if not isinstance(param_groups, list):
+        raise TypeError(f"param groups of {name!r} are not a list")
+    return {"state": state, "param_groups": param_groups}
 
 
 def _fsync_tree(folder: Path) -> None:
@@ -101,8 +140,8 @@ def _damaged(path: Path, error: BaseException) -> InputError:
     return damaged_file(path, error, "a damaged checkpoint file", hint)
 
 
-def read_config(folder: Path) -> dict[str, Any]:
-    path = folder / "config.json"
+def read_config(folder: Path, name: str = "config.json") -> dict[str, Any]:
+    path = folder / name
     try:
         config = json.loads(path.read_bytes().decode("utf-8"))
     except FileNotFoundError:
@@ -153,13 +192,28 @@ def load_networks(
         nets.updates = int(saved["updates"])
     except (KeyError, TypeError, ValueError) as error:
         raise _damaged(folder / "config.json", error) from None
-    try:
-        optim = torch.load(folder / "optim.pt", weights_only=True)
-        nets.actor_optim.load_state_dict(optim["actor"])
-        nets.critic_optim.load_state_dict(optim["critic"])
-    except (OSError, RuntimeError, EOFError, KeyError, TypeError, ValueError, pickle.UnpicklingError) as error:  # fmt: skip
-        raise _damaged(folder / "optim.pt", error) from None
+    _load_optimisers(folder, nets)
     return nets, dims
+
+
+def _load_optimisers(folder: Path, nets: Networks) -> None:
+    if not (folder / OPTIM_TENSORS).exists() and (folder / LEGACY_OPTIM).exists():
+        raise InputError(
+            f"{folder / LEGACY_OPTIM}: an optimiser state pickled by an older parts, which this "
+            "version does not load (checkpoints load without pickle); its residual still "
+            "evaluates (`parts eval`), but to train on, start a new run"
+        )
+    path = folder / OPTIM_TENSORS
+    try:
+        tensors = load_file(str(path))
+    except (SafetensorError, OSError) as error:
+        raise _damaged(path, error) from None
+    groups = read_config(folder, OPTIM_GROUPS)
+    try:
+        nets.actor_optim.load_state_dict(_unflatten_optimiser("actor", tensors, groups))
+        nets.critic_optim.load_state_dict(_unflatten_optimiser("critic", tensors, groups))
+    except (KeyError, TypeError, ValueError, RuntimeError) as error:
+        raise _damaged(path, error) from None
 
 
 def _contract_folder(run_dir: Path, contract: str, checkpoint: Path | None) -> Path:

@@ -7,10 +7,11 @@ import shutil
 from pathlib import Path
 
 import pytest
+import torch
 from eval_fakes import progress_session, trained_run
 from typer.testing import CliRunner
 
-from parts_cli.checkpoints import current_checkpoint, load_actor, load_networks
+from parts_cli.checkpoints import current_checkpoint, load_actor, load_networks, save_checkpoint
 from parts_cli.cli.app import app
 from parts_cli.contract.models import Learner
 from parts_cli.errors import InputError
@@ -26,7 +27,8 @@ def _truncate(path: Path, size: int = 100) -> None:
     [
         ("actor.safetensors", "actor"),
         ("critic.safetensors", "networks"),
-        ("optim.pt", "networks"),
+        ("optim.safetensors", "networks"),
+        ("optim.json", "networks"),
         ("config.json", "actor"),
     ],
 )
@@ -41,6 +43,41 @@ def test_a_damaged_residual_checkpoint_is_named(tmp_path: Path, name: str, loade
         else:
             load_networks(run, "toy_grasp", Learner())
     assert name in caught.value.message
+
+
+def test_a_checkpoint_restores_the_optimisers_exactly_and_holds_no_pickle(tmp_path: Path) -> None:
+    run = trained_run(tmp_path)
+    folder = current_checkpoint(run)
+    assert folder is not None
+    for path in (folder / "toy_grasp").iterdir():  # a pickle starts with PROTO (0x80), a zip PK
+        assert path.read_bytes()[:2] not in (b"\x80\x02", b"\x80\x04", b"PK"), path.name
+    first, dims = load_networks(run, "toy_grasp", Learner())
+    copy = save_checkpoint(run, "roundtrip", {"toy_grasp": first}, {"toy_grasp": dims}, {})
+    again, _ = load_networks(run, "toy_grasp", Learner(), checkpoint=copy)
+    for optimiser in ("actor_optim", "critic_optim"):
+        saved = getattr(first, optimiser).state_dict()
+        restored = getattr(again, optimiser).state_dict()
+        assert saved["state"], "the trained run's optimisers have moments"
+        assert restored["param_groups"] == saved["param_groups"]
+        assert restored["state"].keys() == saved["state"].keys()
+        for index, slots in saved["state"].items():
+            assert float(slots["step"]) > 0
+            for key, value in slots.items():
+                assert torch.equal(restored["state"][index][key], value), (optimiser, index, key)
+
+
+def test_an_older_pickled_optimiser_state_is_refused_by_name(tmp_path: Path) -> None:
+    run = trained_run(tmp_path)
+    folder = current_checkpoint(run)
+    assert folder is not None
+    contract = folder / "toy_grasp"
+    (contract / "optim.safetensors").unlink()
+    (contract / "optim.json").unlink()
+    (contract / "optim.pt").write_bytes(b"\x80\x04not loaded")
+    with pytest.raises(InputError, match="pickled by an older parts") as caught:
+        load_networks(run, "toy_grasp", Learner())
+    assert "optim.pt" in caught.value.message
+    load_actor(run, "toy_grasp")  # evaluation needs only the actor
 
 
 def test_damaged_base_weights_exit_2_without_traceback(tmp_path: Path) -> None:
