@@ -17,8 +17,9 @@ sends nothing; otherwise a hold re-sends the previous command. Every change is r
 `GuardedBackend` puts the guard in front of any backend (what `parts robot serve` and an
 in-process `--backend module:Class` robot run behind): commands pass `check`; motion
 primitives get only finite targets inside the box; while the e-stop is engaged nothing
-moves (no step, primitive, reset or restage); after anything that moved the robot the
-step limit counts from where it is now.
+moves (no step, primitive, reset or restage, and a step holds the robot where it is, not
+where its last command was taking it); after anything that moved the robot the step limit
+counts from where it is now, and a robot that cannot say where it is may not have one.
 """
 
 from __future__ import annotations
@@ -113,10 +114,19 @@ def check_safety(safety: SafetyConfig, spec: TaskSpec, where: str = "") -> None:
                     field=f"safety.{section}.{name}",
                     hint=hint,
                 )
+    ranges = {c.name: (c.low, c.high) for c in spec.actions}
     for name, (low, high) in safety.workspace.items():
         if not low <= high:
             problems.add(
                 f"box low {low} exceeds high {high}", where=where, field=f"safety.workspace.{name}"
+            )
+        elif name in ranges and (high < ranges[name][0] or low > ranges[name][1]):
+            lo, hi = ranges[name]
+            problems.add(
+                f"box [{low:g}, {high:g}] lies outside the coordinate's range [{lo:g}, {hi:g}]",
+                where=where,
+                field=f"safety.workspace.{name}",
+                hint="no command could satisfy both",
             )
     for name, limit in safety.max_step_change.items():
         if not limit > 0:
@@ -248,10 +258,28 @@ def current_command(backend: Any, obs: Observation | None) -> np.ndarray | None:
         held = np.asarray(hold_command(), dtype=np.float64)
         if held.shape == (len(backend.spec.actions),) and np.isfinite(held).all():
             return held
+    return observed_command(backend.spec, obs)
+
+
+def still_command(backend: Any) -> np.ndarray | None:
+    """(A,) the command that keeps the robot where it is now, which an e-stop holds: the
+    backend's own `still_command()` where it has one, else its measured pose read off a fresh
+    observation (never the last command, which a rate-limited arm may still be moving toward);
+    None where neither gives every coordinate."""
+    still = getattr(backend, "still_command", None)
+    if callable(still):
+        held = np.asarray(still(), dtype=np.float64)
+        if held.shape == (len(backend.spec.actions),) and np.isfinite(held).all():
+            return held
+    return observed_command(backend.spec, backend.observe())
+
+
+def observed_command(spec: TaskSpec, obs: Observation | None) -> np.ndarray | None:
+    """(A,) the pose an observation reports, as a command; None where a coordinate is missing."""
     if obs is None:
         return None
     values = []
-    for name in backend.spec.action_names():
+    for name in spec.action_names():
         arm, _, axis = name.rpartition(".")
         signal = f"{arm}.gripper.command" if axis == "gripper" else f"{arm}.ee.{axis}"
         value = obs.signals.get(signal)
@@ -290,6 +318,13 @@ class GuardedBackend:
         held = current_command(self.inner, obs)
         if held is None and obs is None:
             held = current_command(self.inner, self.inner.observe())
+        if held is None and np.isfinite(self.guard.max_change).any():
+            arm = self.spec.arms[0]
+            raise PartsRuntimeError(
+                "the robot's safety limits set max_step_change, but the robot does not say "
+                f"where it is (no hold_command(), no {arm}.ee.* and {arm}.gripper.command "
+                "signals), so the first command after it moved could not be limited"
+            )
         self.guard.reset(held)
 
     def reset(self, seed: int) -> Observation:
@@ -305,6 +340,8 @@ class GuardedBackend:
         return obs
 
     def step(self, action: np.ndarray) -> Observation:
+        if self.guard.stopped:  # hold where the robot is now, not where it was heading
+            self.guard.reset(still_command(self.inner))
         self.last = self.guard.check(action)
         if self.last.action is None:
             return self.inner.observe()

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from parts_cli.backends.protocol import MotionResult, Observation, TaskReport
+from parts_cli.errors import PartsRuntimeError
 from parts_cli.safety import EStopEngaged, GuardedBackend, SafetyConfig, current_command
 from parts_cli.serve import resolve_backend
 from parts_cli.tasks import get_task_spec
@@ -70,6 +71,33 @@ class NanHoldDriver(Driver):
         return held
 
 
+class RateLimitedDriver(Driver):
+    """An arm that moves toward its last command by at most 1 cm per step, as a real
+    end-effector controller does, and repeats that command when asked to hold."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.command = self.pose.copy()
+
+    def step(self, action: np.ndarray) -> Observation:
+        assert np.isfinite(action).all()
+        self.sent.append(np.array(action, dtype=np.float64))
+        self.command = np.array(action, dtype=np.float64)
+        self.pose[:3] += np.clip(self.command[:3] - self.pose[:3], -0.01, 0.01)
+        self.pose[3:] = self.command[3:]
+        return self.observe()
+
+    def hold_command(self) -> np.ndarray:
+        return self.command.copy()
+
+
+class BlindDriver(Driver):
+    """A driver that publishes no pose signals and has no `hold_command`."""
+
+    def observe(self) -> Observation:
+        return Observation(0.0, self.pose.astype(np.float32), {}, {})
+
+
 def guarded(**safety: object) -> tuple[GuardedBackend, Driver]:
     driver = Driver()
     return GuardedBackend(driver, SafetyConfig(**safety)), driver  # type: ignore[arg-type]
@@ -93,6 +121,47 @@ def test_the_estop_stops_steps_primitives_resets_and_restages_until_released() -
     robot.guard.release("operator")
     assert robot.primitive("move_ee_to", "right", 60, x=0.05, y=0.0, z=0.1).ok
     assert driver.primitives == [("move_ee_to", {"x": 0.05, "y": 0.0, "z": 0.1})]
+
+
+def test_the_estop_stops_an_arm_on_its_way_to_a_far_command_where_it_is() -> None:
+    driver = RateLimitedDriver()
+    robot = GuardedBackend(driver)  # type: ignore[arg-type]
+    robot.reset(0)
+    robot.step(np.array([0.3, 0.0, 0.2, 0.0, 1.0]))  # 20 cm away: one step moves it 1 cm
+    assert driver.pose[0] == pytest.approx(0.11)
+    robot.guard.estop("operator")
+    for _ in range(20):
+        robot.step(np.array([0.3, 0.0, 0.2, 0.0, 1.0]))
+    assert driver.pose[0] == pytest.approx(0.11)  # not one step further toward 0.3
+    assert robot.last is not None and robot.last.held
+    assert driver.sent[-1].tolist() == pytest.approx([0.11, 0.0, 0.2, 0.0, 1.0])
+    robot.guard.release("operator")
+    robot.step(np.array([0.3, 0.0, 0.2, 0.0, 1.0]))
+    assert driver.pose[0] == pytest.approx(0.12)  # on its way again once released
+
+
+def test_the_estop_stops_the_sim_arm_within_a_step_of_travel() -> None:
+    from parts_cli.backends.sim import SimBackend
+
+    robot = GuardedBackend(SimBackend("lego_sort"))
+    obs = robot.reset(1000)
+    command = np.array([obs.signals[f"right.ee.{a}"] for a in AXES] + [1.0], dtype=np.float32)
+    command[2] = 0.55  # far above: the sim's target climbs 8 cm/s toward it
+    robot.step(command)
+    robot.guard.estop("operator")
+    start = robot.observe().signals["right.ee.z"]
+    for _ in range(30):
+        obs = robot.step(command)
+    assert abs(obs.signals["right.ee.z"] - start) < 0.003  # 8 cm/s would be 8 cm in 1 s
+    assert robot.last is not None and robot.last.held
+
+
+def test_a_step_limit_on_a_robot_that_cannot_say_where_it_is_stops_the_run() -> None:
+    robot = GuardedBackend(BlindDriver(), SafetyConfig(max_step_change={"right.x": 0.01}))  # type: ignore[arg-type]
+    with pytest.raises(PartsRuntimeError, match="does not say where it is"):
+        robot.reset(0)
+    unlimited = GuardedBackend(BlindDriver())  # type: ignore[arg-type]
+    unlimited.reset(0)  # no step limit: nothing to count from is fine
 
 
 def test_primitive_targets_must_be_finite_and_inside_the_box() -> None:

@@ -107,6 +107,22 @@ def test_robot_config_file_checked_against_the_task(tmp_path) -> None:
     assert error.value.problems[0].field == "safety.nonsense"
 
 
+def test_a_workspace_box_outside_a_coordinates_range_is_refused(tmp_path) -> None:
+    with pytest.raises(InputError) as error:
+        CommandGuard(SPEC, SafetyConfig(workspace={"right.z": (5.0, 6.0)}))
+    rendered = [p.render() for p in error.value.problems]
+    assert any(
+        "safety.workspace.right.z" in r and "outside the coordinate's range [0, 0.6]" in r
+        for r in rendered
+    )
+    path = tmp_path / "robot.yaml"
+    path.write_text("safety:\n  workspace: {right.gripper: [-2, -1]}\n")
+    with pytest.raises(InputError, match="safety limits do not fit"):
+        load_robot_config(path, SPEC)
+    guard = CommandGuard(SPEC, SafetyConfig(workspace={"right.z": (0.5, 6.0)}))  # overlaps
+    assert guard.box("right.z") == (0.5, 0.6)
+
+
 def test_consecutive_reset_failures_stop_the_run() -> None:
     from rollout_fakes import FakeBackend, fake_session
     from test_rollout import run

@@ -81,9 +81,11 @@ class Backend(Protocol):
     """The robot, simulated or real, as the runtime drives it.
 
     Optional, outside the protocol, where a backend can tell: `safety` (the robot's limits),
-    `hold()` (keep still when the client goes away) and `ground_truth_group(subtask, arm) ->
-    str | None`, read as an attempt starts, which labels what the attempt acts on (the sim: the
-    brick's width) so that local success is split by it.
+    `hold()` (keep still when the client goes away), `hold_command()` (A,) (the command it
+    holds now, which step limits count from) and `still_command()` (A,) (the command that stops
+    it where it is, which an e-stop sends; without one, the pose observed) and
+    `ground_truth_group(subtask, arm) -> str | None`, read as an attempt starts, which labels
+    what the attempt acts on (the sim: the brick's width) so that local success is split by it.
     """
 
     spec: TaskSpec

@@ -280,8 +280,17 @@ class SimBackend:
         return renderer.render()
 
     def hold_command(self) -> np.ndarray:
-        """(A,) the last command of every arm (what `step` repeats to hold still)."""
+        """(A,) the last command of every arm (what `step` repeats to keep on course: an arm
+        still on its way to a far command goes on toward it)."""
         return self.arms.command.reshape(-1).copy()
+
+    def still_command(self) -> np.ndarray:
+        """(A,) the command that stops every arm where it is now: its current target pose
+        (which the hand is on, up to the weld's lag) and its last gripper command, so that a
+        held brick stays held. What an e-stop holds."""
+        still = self.arms.command.copy()
+        still[:, :4] = self.arms.target
+        return still.reshape(-1)
 
     def info(self) -> dict[str, Any]:
         return {"control_hz": CONTROL_HZ, "substeps": SUBSTEPS, "action_per_arm": ACTION_PER_ARM}
