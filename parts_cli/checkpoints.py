@@ -17,8 +17,9 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import torch
 from safetensors import SafetensorError
@@ -31,6 +32,7 @@ from parts_cli.learner.td3bc import Networks
 from parts_cli.policy.residual import ResidualActor, ResidualDims
 from parts_cli.writes import fault_pause, write_atomic, write_json
 
+T = TypeVar("T")
 _MODULES = ("actor", "critic", "actor_target", "critic_target")
 
 
@@ -164,9 +166,20 @@ def load_weights(module: torch.nn.Module, path: Path) -> None:
 
 def _dims(folder: Path) -> tuple[dict[str, Any], ResidualDims]:
     saved = read_config(folder)
+    if "dims" not in saved:
+        raise _damaged(folder / "config.json", ValueError("no 'dims' (the network sizes)"))
     try:
-        return saved, ResidualDims(**saved["dims"])
-    except (KeyError, TypeError) as error:
+        return saved, ResidualDims.from_json(saved["dims"])
+    except ValueError as error:
+        raise _damaged(folder / "config.json", error) from None
+
+
+def _built(folder: Path, build: Callable[[], T]) -> T:
+    """`build()`: networks of the sizes config.json states; sizes that cannot be built (too
+    big to allocate) are a damaged config.json, not a traceback."""
+    try:
+        return build()
+    except (RuntimeError, MemoryError) as error:
         raise _damaged(folder / "config.json", error) from None
 
 
@@ -174,7 +187,7 @@ def load_actor(run_dir: Path, contract: str, checkpoint: Path | None = None) -> 
     """The residual actor of `contract` from a run's current (or given) checkpoint, in eval mode."""
     folder = _contract_folder(run_dir, contract, checkpoint)
     _, dims = _dims(folder)
-    actor = ResidualActor(dims)
+    actor = _built(folder, lambda: ResidualActor(dims))
     load_weights(actor, folder / "actor.safetensors")
     return actor.eval()
 
@@ -185,7 +198,7 @@ def load_networks(
     """Every network and optimiser state of `contract`, to continue training (resume)."""
     folder = _contract_folder(run_dir, contract, checkpoint)
     saved, dims = _dims(folder)
-    nets = make_networks(dims, config)
+    nets = _built(folder, lambda: make_networks(dims, config))
     for module in _MODULES:
         load_weights(getattr(nets, module), folder / f"{module}.safetensors")
     try:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -80,7 +81,7 @@ class ReplayStore:
         self._next_id = 1 + max((_attempt_id(path) for path in self._files()), default=-1)
 
     def _files(self) -> list[Path]:
-        return sorted(self.directory.glob("attempt_*.npz"))
+        return attempt_files(self.directory)
 
     def write(self, record: AttemptRecord) -> int:
         """Durably add one attempt; returns its id."""
@@ -135,8 +136,22 @@ def read_attempt(path: Path) -> AttemptRecord:
     )
 
 
+# `attempt_{id:06d}.npz` exactly: six digits, or more without a leading zero past a million.
+_ATTEMPT_NAME = re.compile(r"attempt_([0-9]{6}|[1-9][0-9]{6,})\.npz")
+
+
+def attempt_files(folder: Path) -> list[Path]:
+    """The attempt files of a replay folder, in id order. Other files (`attempt_old.npz`,
+    a copy, a backup) are not attempts: left where they are, never read or removed."""
+    found = [path for path in folder.glob("attempt_*.npz") if _ATTEMPT_NAME.fullmatch(path.name)]
+    return sorted(found, key=_attempt_id)
+
+
 def _attempt_id(path: Path) -> int:
-    return int(path.stem.split("_")[1])
+    match = _ATTEMPT_NAME.fullmatch(path.name)
+    if match is None:
+        raise ValueError(f"{path.name} is not named like an attempt file (attempt_000000.npz)")
+    return int(match.group(1))
 
 
 def _fsync_directory(directory: Path) -> None:

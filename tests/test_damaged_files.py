@@ -3,6 +3,7 @@ input error that names the file: exit 2 from the CLI, never a traceback."""
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -104,3 +105,28 @@ def test_a_damaged_attempt_file_stops_a_resume_and_is_named(tmp_path: Path) -> N
     with pytest.raises(InputError, match=files[3].name):
         resume_run(tmp_path, "run1", None, session_factory=progress_session)
     assert files[3].stat().st_size == 50  # nothing rewritten or dropped
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("hidden", -1), ("hidden", "abc"), ("hidden", 1.5), ("hidden", None), ("hidden", 0),
+     ("feature_dim", True), ("chunk_size", [4]), ("residual_dim", -2)],
+)  # fmt: skip
+def test_checkpoint_sizes_of_a_wrong_type_or_sign_are_a_damaged_config(
+    tmp_path: Path, field: str, value: object
+) -> None:
+    run = trained_run(tmp_path)
+    folder = current_checkpoint(run)
+    assert folder is not None
+    path = folder / "toy_grasp" / "config.json"
+    config = json.loads(path.read_text())
+    config["dims"][field] = value
+    path.write_text(json.dumps(config))
+    for load in (
+        lambda: load_actor(run, "toy_grasp"),
+        lambda: load_networks(run, "toy_grasp", Learner()),
+    ):
+        with pytest.raises(InputError, match="a damaged checkpoint file") as caught:
+            load()
+        assert str(path) in caught.value.message
+        assert f"dims.{field}" in caught.value.problems[0].what

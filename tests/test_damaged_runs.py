@@ -279,3 +279,20 @@ def test_eval_of_a_run_with_a_mistyped_config_names_the_field(tmp_path: Path) ->
         run_target(run_dir)
     assert "config.json" in error.value.message
     assert any(problem.field == "budget_s" for problem in error.value.problems)
+
+
+def test_stray_files_in_the_replay_are_not_attempts_and_are_left_alone(run: Path) -> None:
+    from parts_cli.learner.curation import read_run_replay
+
+    replay = run / "replay" / "toy_grasp"
+    ours = sorted(replay.glob("attempt_*.npz"))
+    recorded = [record.attempt_id for record in read_run_replay(run, ["toy_grasp"])]
+    stray = {"attempt_old.npz": b"not ours", "attempt_7.npz": b"", "attempt_0000001.npz": b"x"}
+    for name, data in stray.items():
+        (replay / name).write_bytes(data)
+    assert [r.attempt_id for r in read_run_replay(run, ["toy_grasp"])] == recorded
+    trainer = resume_run(run.parent, run.name, 40.0, session_factory=progress_session)
+    trainer.run()
+    assert {name: (replay / name).read_bytes() for name in stray} == stray  # not ours: untouched
+    added = sorted(set(replay.glob("attempt_*.npz")) - set(ours) - {replay / n for n in stray})
+    assert added and added[0].name == f"attempt_{len(ours):06d}.npz"  # numbering goes on

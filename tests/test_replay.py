@@ -86,3 +86,15 @@ def test_an_attempt_with_non_finite_data_is_kept_out_of_learning() -> None:
     assert buffer.left_out == 1 and len(buffer.attempts) == 1
     batch = buffer.sample(64, torch.Generator().manual_seed(0))
     assert all(torch.isfinite(t.float()).all() for t in vars(batch).values())
+
+
+def test_files_not_named_like_attempts_are_ignored_and_kept(tmp_path: Path) -> None:
+    store = ReplayStore(tmp_path)
+    store.write(record())
+    stray = ["attempt_old.npz", "attempt_12.npz", "attempt_0000003.npz", "attempt_000001a.npz"]
+    for name in stray:
+        (tmp_path / name).write_bytes(b"someone else's")
+    reopened = ReplayStore(tmp_path)
+    assert [r.attempt_id for r in reopened.load()] == [0] and len(reopened) == 1
+    assert reopened.write(record()) == 1
+    assert all((tmp_path / name).read_bytes() == b"someone else's" for name in stray)

@@ -23,7 +23,10 @@ from parts_cli.backends.sim import SimBackend
 from parts_cli.errors import InputError
 from parts_cli.safety import RobotConfig, SafetyConfig
 from parts_cli.serve import fetch_catalogue, resolve_backend
+from parts_cli.serve import robot_protocol as rp
 from parts_cli.serve.errors import RobotLinkError
+from parts_cli.serve.hosting import HostedServer
+from parts_cli.serve.loopback_bench import bench_spec
 from parts_cli.serve.remote_backend import RemoteBackend
 from parts_cli.serve.robot_server import RobotService, host_robot
 from parts_cli.serve.wire import pack, unpack
@@ -296,3 +299,118 @@ def test_requests_outside_the_catalogue_are_bad_requests(served) -> None:
             assert isinstance(reply, str) and reply.startswith("bad_request:") and why in reply
         controller.send(pack({"call": "robot_time", "args": {}}))
         assert unpack(controller.recv(timeout=2))["value"] == 0.0  # nothing ran, link open
+
+
+def test_arguments_of_a_wrong_type_or_not_taken_are_bad_requests(
+    served, caplog: pytest.LogCaptureFixture
+) -> None:
+    url, _, _ = served
+    with raw_client(url) as controller:
+        controller.send(pack({"auth": TOKEN}))
+        controller.recv(timeout=2)
+        for call, args, why in (
+            ("observe", {"seed": "abc"}, "unknown argument 'seed'"),
+            ("robot_time", {"seed": None}, "unknown argument 'seed'"),
+            ("reset", {"seed": "abc"}, "argument 'seed' is missing or has the wrong type"),
+            ("reset", {"seed": None}, "argument 'seed' is missing or has the wrong type"),
+            ("restage", {"subtask": "grasp", "seed": [1]}, "argument 'seed'"),
+            ("primitive", {"name": "open", "arm": "right", "max_steps": "30", "params": {}},
+             "argument 'max_steps'"),
+        ):  # fmt: skip
+            controller.send(pack({"call": call, "args": args}))
+            reply = controller.recv(timeout=5)
+            assert isinstance(reply, str) and reply.startswith("bad_request:") and why in reply
+        controller.send(pack({"call": "robot_time", "args": {}}))
+        assert unpack(controller.recv(timeout=2))["value"] == 0.0  # link open, server serving
+    assert not [record for record in caplog.records if record.exc_info]  # no traceback logged
+
+
+@pytest.fixture
+def scripted() -> Iterator[tuple[RemoteBackend, list[dict]]]:
+    """A RemoteBackend talking to a fake robot server that sends the replies it is given."""
+    replies: list[dict] = []
+
+    def handler(conn) -> None:
+        conn.recv()
+        hello = {
+            "protocol": rp.PROTOCOL,
+            "task": bench_spec().model_dump(mode="json"),
+            "safety": {},
+        }
+        conn.send(pack(hello))
+        for _ in conn:
+            conn.send(pack(replies.pop(0)))
+
+    with HostedServer(handler, "127.0.0.1", 0, max_frame_bytes=None) as server:
+        robot = RemoteBackend(f"remote://127.0.0.1:{server.port}", TOKEN)
+        yield robot, replies
+        robot.close()
+
+
+def _observation_frame() -> dict:
+    return {"time": 0.5, "proprio": np.zeros(3, np.float32), "signals": {}, "signal_times": {},
+            "images": {}, "policy_input": None, "info": {}}  # fmt: skip
+
+
+_STEP = {"held": False, "corrections": [], "obs": _observation_frame()}
+_TEXT_PROPRIO = {**_observation_frame(), "proprio": np.array(["p"] * 3)}
+_CORRECTION = {"coordinate": "x", "reason": "workspace", "requested": 1.0, "sent": 0.5}
+
+
+@pytest.mark.parametrize(
+    ("call", "value", "extra", "named"),
+    [
+        ("step", 5, {}, "step: value is 5"),
+        ("step", {**_STEP, "held": "no"}, {}, "step: value.held"),
+        ("step", {k: v for k, v in _STEP.items() if k != "held"}, {}, "step: no value.held"),
+        ("step", {**_STEP, "corrections": [{"x": 1}]}, {}, "value.corrections[0].coordinate"),
+        ("step", {**_STEP, "corrections": [{**_CORRECTION, "sent": "a"}]}, {}, "[0].sent"),
+        ("step", {**_STEP, "corrections": 3}, {}, "value.corrections is 3"),
+        ("step", {**_STEP, "obs": 5}, {}, "step: value.obs is 5"),
+        ("step", {**_STEP, "obs": _TEXT_PROPRIO}, {}, "step: value.obs: field 'proprio'"),
+        ("robot_time", "soon", {}, "robot_time: value is 'soon'"),
+        ("robot_time", float("nan"), {}, "robot_time: value is nan"),
+        ("robot_time", -1.0, {}, "robot_time: value is -1.0"),
+        ("robot_time", True, {}, "robot_time: value is True"),
+        ("human_label", True, {"waited_s": "x"}, "human_label: waited_s is 'x'"),
+        ("human_label", True, {"waited_s": float("inf")}, "human_label: waited_s is inf"),
+        ("human_label", 5, {}, "human_label: value is 5"),
+        ("human_restore", "yes", {}, "human_restore: value is 'yes'"),
+        ("ground_truth", [1], {}, "ground_truth: value is [1]"),
+        ("primitive", [1], {}, "primitive: value is [1]"),
+        ("task_report", 5, {}, "task_report: value is 5"),
+        ("task_report", {"progress": 0.0, "success": False, "stages": {}, "completion_s": "x"},
+         {}, "'completion_s'"),
+        ("observe", [], {}, "observe: value is []"),
+    ],
+)  # fmt: skip
+def test_a_malformed_reply_from_the_robot_server_is_a_link_error_naming_call_and_field(
+    scripted, call: str, value: object, extra: dict, named: str
+) -> None:
+    robot, replies = scripted
+    replies.append({"value": value, **extra})
+    calls = {
+        "step": lambda: robot.step(np.zeros(3, np.float32)),
+        "robot_time": robot.robot_time,
+        "human_label": lambda: robot.human.label("grasp", {}),
+        "human_restore": lambda: robot.human.restore_scene("grasp", "dropped"),
+        "ground_truth": lambda: robot.ground_truth("grasp", "right"),
+        "primitive": lambda: robot.primitive("open", "right", 10),
+        "task_report": robot.task_report,
+        "observe": robot.observe,
+    }
+    with pytest.raises(RobotLinkError, match="malformed") as caught:
+        calls[call]()
+    assert named in caught.value.message and caught.value.exit_code == 1
+    assert robot.human.waited_s == 0.0  # nothing bad charged or kept
+
+
+def test_robot_time_that_goes_back_between_resets_is_a_link_error(scripted) -> None:
+    robot, replies = scripted
+    replies.extend([{"value": 2.0}, {"value": 1.5}])
+    assert robot.robot_time() == 2.0
+    with pytest.raises(RobotLinkError, match="robot_time: value 1.5 s is before the 2 s"):
+        robot.robot_time()
+    replies.extend([{"value": _observation_frame()}, {"value": 0.1}])
+    robot.reset(0)  # a reset starts robot time again
+    assert robot.robot_time() == 0.1

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from parts_cli.errors import InputError, Problem
-from parts_cli.replay import AttemptRecord, ReplayStore, read_attempt
+from parts_cli.replay import AttemptRecord, ReplayStore, attempt_files, read_attempt
 
 
 @dataclass
@@ -96,7 +96,7 @@ def curate(records: Sequence[AttemptRecord], rho: float, seed: int) -> CuratedSe
 
 def read_online_replay(folder: Path) -> list[AttemptRecord]:
     """Every complete attempt of an online replay folder, read only (temporary files are left)."""
-    return [read_attempt(path) for path in sorted(folder.glob("attempt_*.npz"))]
+    return [read_attempt(path) for path in attempt_files(folder)]
 
 
 def read_run_replay(run_dir: Path, contracts: Sequence[str]) -> list[AttemptRecord]:

@@ -201,8 +201,8 @@ def checked_dims(run_dir: Path, contract: Contract, records: list[AttemptRecord]
                      f"the run's contract is {contract.name!r} ({contract.task})", where=where)],
         )  # fmt: skip
     try:
-        dims = ResidualDims(**saved["dims"])
-    except (KeyError, TypeError, ValueError) as error:
+        dims = ResidualDims.from_json(saved.get("dims"))
+    except ValueError as error:
         hint = "retrain from another checkpoint (point checkpoints/current at it)"
         raise damaged_file(where, error, "a damaged checkpoint file", hint) from None
     for record in records:

@@ -10,7 +10,7 @@ makes the networks indifferent to the scale of z, which differs between base pol
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 
 import torch
 from torch import nn
@@ -33,6 +33,24 @@ class ResidualDims:
 
     def to_json(self) -> dict[str, int]:
         return asdict(self)
+
+    @classmethod
+    def from_json(cls, raw: object) -> ResidualDims:
+        """The sizes `to_json` wrote; ValueError naming the first field that is missing,
+        unknown, or not a positive integer (a damaged checkpoint must not reach nn.Linear)."""
+        if not isinstance(raw, dict):
+            raise ValueError(f"'dims' must be a map of sizes, not {type(raw).__name__}")
+        names = [item.name for item in fields(cls)]
+        unknown = sorted(str(key) for key in raw if key not in names)
+        if unknown:
+            raise ValueError(f"dims: unknown field {unknown[0]!r}")
+        for name in names:
+            if name not in raw and name != "hidden":
+                raise ValueError(f"dims.{name} is missing")
+            value = raw.get(name, 1)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"dims.{name} is {value!r}, not a positive integer")
+        return cls(**raw)
 
 
 def _trunk(in_dim: int, hidden: int) -> nn.Sequential:

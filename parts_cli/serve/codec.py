@@ -7,6 +7,7 @@ Values that msgpack cannot carry (an arbitrary object in `info`) travel as text.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -59,22 +60,44 @@ def observation_to_wire(obs: Observation) -> dict[str, Any]:
     }
 
 
+def _numbers(message: dict[str, Any], name: str) -> np.ndarray:
+    """An array of real numbers (ints or floats; not text, bools or complex values)."""
+    array = _field(message, name, np.ndarray)
+    if array.dtype.kind not in "iuf":
+        raise WireError(f"field {name!r} must be an array of numbers, not of {array.dtype}")
+    return array
+
+
+def _time(message: dict[str, Any]) -> float:
+    value = _field(message, "time", (int, float))
+    if isinstance(value, bool) or not math.isfinite(value):
+        raise WireError(f"field 'time' is {value!r}, not a finite number of seconds")
+    return float(value)
+
+
+def _optional_map(message: dict[str, Any], name: str) -> dict[str, Any]:
+    value = message.get(name)
+    if value is not None and not isinstance(value, dict):
+        raise WireError(f"field {name!r} must be a map or nil, not {type(value).__name__}")
+    return dict(value or {})
+
+
 def observation_from_wire(message: dict[str, Any]) -> Observation:
     images = _field(message, "images", dict)
     for camera, image in images.items():
         if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3:
             raise WireError(f"image {camera!r} must be an (H, W, 3) uint8 array")
-    policy_input = message.get("policy_input")
-    if policy_input is not None and not isinstance(policy_input, np.ndarray):
-        raise WireError("field 'policy_input' must be an array or nil")
+    policy_input = (
+        _numbers(message, "policy_input") if message.get("policy_input") is not None else None
+    )
     return Observation(
-        time=float(_field(message, "time", (int, float))),
-        proprio=_field(message, "proprio", np.ndarray).astype(np.float32, copy=False),
+        time=_time(message),
+        proprio=_numbers(message, "proprio").astype(np.float32, copy=False),
         signals=_float_map(message, "signals"),
         signal_times=_float_map(message, "signal_times"),
         images={str(camera): image for camera, image in images.items()},
         policy_input=policy_input,
-        info=dict(message.get("info") or {}),
+        info=_optional_map(message, "info"),
     )
 
 
@@ -83,6 +106,8 @@ def motion_to_wire(result: MotionResult) -> dict[str, Any]:
 
 
 def motion_from_wire(message: dict[str, Any]) -> MotionResult:
+    if not isinstance(message, dict):
+        raise WireError(f"a motion result must be a map, not {type(message).__name__}")
     return MotionResult(
         ok=bool(_field(message, "ok", bool)),
         steps=int(_field(message, "steps", int)),
@@ -101,16 +126,22 @@ def report_to_wire(report: TaskReport) -> dict[str, Any]:
 
 
 def report_from_wire(message: dict[str, Any]) -> TaskReport:
+    if not isinstance(message, dict):
+        raise WireError(f"a task report must be a map, not {type(message).__name__}")
     stages = _field(message, "stages", dict)
     completion = message.get("completion_s")
+    if completion is not None and (
+        isinstance(completion, bool) or not isinstance(completion, int | float)
+    ):
+        raise WireError(f"field 'completion_s' is {completion!r}, not a number of seconds or nil")
     try:
         parsed = {str(name): (int(pair[0]), int(pair[1])) for name, pair in stages.items()}
-    except (TypeError, ValueError, IndexError) as error:
+    except (TypeError, ValueError, IndexError, KeyError) as error:
         raise WireError("field 'stages' must map names to [successes, trials]") from error
     return TaskReport(
         progress=float(_field(message, "progress", (int, float))),
         success=bool(_field(message, "success", bool)),
         completion_s=None if completion is None else float(completion),
         stages=parsed,
-        details=dict(message.get("details") or {}),
+        details=_optional_map(message, "details"),
     )

@@ -8,6 +8,7 @@ reconnects (the robot server frees the robot as soon as the old link is gone).
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -25,6 +26,58 @@ from parts_cli.serve.link import exchange, open_link, parse_ws_url
 from parts_cli.serve.wire import WireError
 
 WHAT = "the robot server"
+
+
+def _malformed(method: str, field: str, value: Any, expected: str) -> RobotLinkError:
+    shown = repr(value)[:80]
+    return RobotLinkError(
+        f"{WHAT} sent a malformed reply to {method}: {field} is {shown}, not {expected}"
+    )
+
+
+def _flag(method: str, field: str, value: Any) -> bool:
+    if not isinstance(value, bool | np.bool_):
+        raise _malformed(method, field, value, "true or false")
+    return bool(value)
+
+
+def _number(method: str, field: str, value: Any) -> float:
+    if isinstance(value, bool | np.bool_) or not isinstance(value, int | float | np.number):
+        raise _malformed(method, field, value, "a number")
+    return float(value)
+
+
+def _seconds(method: str, field: str, value: Any) -> float:
+    """A duration or a clock reading: a finite number of seconds, never negative (it is
+    charged to, or kept out of, the rollout budget)."""
+    seconds = _number(method, field, value)
+    if not math.isfinite(seconds) or seconds < 0.0:
+        raise _malformed(method, field, value, "a finite number of seconds >= 0")
+    return seconds
+
+
+def _map(method: str, field: str, value: Any) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise _malformed(method, field, value, "a map")
+    return value
+
+
+def _corrections(raw: Any) -> list[Correction]:
+    """The guard's corrections of a step reply (`requested` may be NaN: that is one reason)."""
+    if not isinstance(raw, list):
+        raise _malformed("step", "value.corrections", raw, "a list")
+    corrections = []
+    for index, item in enumerate(raw):
+        where = f"value.corrections[{index}]"
+        entry = _map("step", where, item)
+        coordinate, reason = entry.get("coordinate"), entry.get("reason")
+        for name, text in (("coordinate", coordinate), ("reason", reason)):
+            if not isinstance(text, str):
+                raise _malformed("step", f"{where}.{name}", text, "a string")
+        requested = _number("step", f"{where}.requested", entry.get("requested"))
+        sent = _number("step", f"{where}.sent", entry.get("sent"))
+        corrections.append(Correction(str(coordinate), str(reason), requested, sent))
+    return corrections
 
 
 def _hello_spec(hello: dict[str, Any], url: str) -> TaskSpec:
@@ -98,13 +151,18 @@ class RemoteHuman:
 
     def label(self, subtask: str, evidence: dict[str, Any]) -> bool:
         reply = self._backend.call("human_label", None, subtask=subtask, evidence=plain(evidence))
-        self.waited_s += float(reply.get("waited_s", 0.0))
-        return bool(reply["value"])
+        return self._answer("human_label", reply)
 
     def restore_scene(self, subtask: str, reason: str) -> bool:
         reply = self._backend.call("human_restore", None, subtask=subtask, reason=reason)
-        self.waited_s += float(reply.get("waited_s", 0.0))
-        return bool(reply["value"])
+        self._backend.clock_restarts()  # the operator may have reset the robot
+        return self._answer("human_restore", reply)
+
+    def _answer(self, method: str, reply: dict[str, Any]) -> bool:
+        waited = _seconds(method, "waited_s", reply.get("waited_s", 0.0))
+        answer = _flag(method, "value", reply.get("value"))
+        self.waited_s += waited
+        return answer
 
 
 class RemoteBackend:
@@ -122,9 +180,11 @@ class RemoteBackend:
         self.human: Human = human or RemoteHuman(self)
         self.last_corrections: list[Correction] = []  # what the robot's guard changed last step
         self.held = False
+        self._last_robot_time: float | None = None  # robot time is monotonic between resets
 
     def _connect(self) -> TaskSpec:
         self._conn, self.hello = _authenticated(self.url, self._token, "control")
+        self.clock_restarts()
         try:  # the robot's limits, as its configuration states them (the runtime reads them)
             self.safety = SafetyConfig.model_validate(self.hello.get("safety") or {})
         except ValidationError as error:
@@ -159,23 +219,36 @@ class RemoteBackend:
             "value"
         ]
 
-    def _observation(self, raw: Any) -> Observation:
+    def _observation(self, method: str, raw: Any) -> Observation:
+        field = "value.obs" if method == "step" else "value"
         try:
-            return observation_from_wire(raw if isinstance(raw, dict) else {})
+            return observation_from_wire(_map(method, field, raw))
         except WireError as error:
-            raise RobotLinkError(f"{WHAT} sent a malformed observation: {error}") from None
+            raise RobotLinkError(
+                f"{WHAT} sent a malformed observation in reply to {method}: {field}: {error}"
+            ) from None
+
+    def clock_restarts(self) -> None:
+        """Robot time may start again from here (a reset, a restaging, a new link)."""
+        self._last_robot_time = None
 
     def reset(self, seed: int) -> Observation:
-        return self._observation(self._value("reset", 60.0, seed=int(seed)))
+        self.clock_restarts()
+        return self._observation("reset", self._value("reset", 60.0, seed=int(seed)))
 
     def observe(self) -> Observation:
-        return self._observation(self._value("observe"))
+        return self._observation("observe", self._value("observe"))
 
     def step(self, action: np.ndarray) -> Observation:
-        value = self._value("step", action=np.asarray(action, dtype=np.float32))
-        self.held = bool(value.get("held", False))
-        self.last_corrections = [Correction(**c) for c in value.get("corrections", [])]
-        return self._observation(value.get("obs"))
+        value = _map("step", "value", self._value("step", action=np.asarray(action, np.float32)))
+        for name in ("held", "corrections", "obs"):
+            if name not in value:
+                raise RobotLinkError(f"{WHAT} sent a malformed reply to step: no value.{name}")
+        held = _flag("step", "value.held", value["held"])
+        corrections = _corrections(value["corrections"])
+        obs = self._observation("step", value["obs"])
+        self.held, self.last_corrections = held, corrections
+        return obs
 
     def primitive(self, name: str, arm: str, max_steps: int, **params: float) -> MotionResult:
         budget_s = max_steps / self.spec.control_hz * 3.0 + self.timeout_s
@@ -183,23 +256,33 @@ class RemoteBackend:
             "primitive", budget_s, name=name, arm=arm, max_steps=int(max_steps), params=params
         )
         try:
-            return motion_from_wire(raw)
+            return motion_from_wire(_map("primitive", "value", raw))
         except WireError as error:
             raise RobotLinkError(f"{WHAT} sent a malformed motion result: {error}") from None
 
     def restage(self, subtask: str, seed: int) -> Observation:
-        return self._observation(self._value("restage", 60.0, subtask=subtask, seed=int(seed)))
+        self.clock_restarts()
+        raw = self._value("restage", 60.0, subtask=subtask, seed=int(seed))
+        return self._observation("restage", raw)
 
     def robot_time(self) -> float:
-        return float(self._value("robot_time"))
+        now = _seconds("robot_time", "value", self._value("robot_time"))
+        last = self._last_robot_time
+        if last is not None and now < last:
+            raise RobotLinkError(
+                f"{WHAT} sent a malformed reply to robot_time: value {now:g} s is before the "
+                f"{last:g} s it sent last (robot time must not go back between resets)"
+            )
+        self._last_robot_time = now
+        return now
 
     def ground_truth(self, subtask: str, arm: str) -> bool | None:
         value = self._value("ground_truth", subtask=subtask, arm=arm)
-        return None if value is None else bool(value)
+        return None if value is None else _flag("ground_truth", "value", value)
 
     def task_report(self) -> TaskReport:
         try:
-            return report_from_wire(self._value("task_report"))
+            return report_from_wire(_map("task_report", "value", self._value("task_report")))
         except WireError as error:
             raise RobotLinkError(f"{WHAT} sent a malformed task report: {error}") from None
 

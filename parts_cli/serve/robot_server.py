@@ -76,6 +76,7 @@ class BadRequest(Exception):
 
 
 MAX_SEED = 2**32 - 1
+_HANDLER_CHECKS = {"step": ("action",)}  # arguments the method's handler checks itself
 MAX_PRIMITIVE_STEPS = 100_000
 
 
@@ -85,12 +86,18 @@ def _arguments(method: str, raw: Any, spec: TaskSpec) -> dict[str, Any]:
         raise BadRequest(f"unknown method {method!r} (known: {', '.join(rp.METHODS)})")
     if not isinstance(raw, dict):
         raise BadRequest("'args' must be a map")
-    for name, kind in rp.METHODS[method].items():
+    declared = rp.METHODS[method]
+    takes = [*declared, *_HANDLER_CHECKS.get(method, ())]
+    unknown = sorted(str(name) for name in raw if name not in takes)
+    if unknown:  # e.g. a seed to `observe`: refused, never compared or silently dropped
+        listed = ", ".join(takes) or "no arguments"
+        raise BadRequest(f"{method}: unknown argument {unknown[0]!r} (it takes {listed})")
+    for name, kind in declared.items():  # every type first: the range checks below compare
         value = raw.get(name)
         bool_for_number = isinstance(value, bool) and kind is not bool
         if not isinstance(value, kind) or bool_for_number:
             raise BadRequest(f"{method}: argument {name!r} is missing or has the wrong type")
-    if "seed" in raw and not 0 <= raw["seed"] <= MAX_SEED:
+    if "seed" in declared and not 0 <= raw["seed"] <= MAX_SEED:
         raise BadRequest(f"{method}: seed {raw['seed']} is outside [0, {MAX_SEED}]")
     if method in ("primitive", "ground_truth") and raw["arm"] not in spec.arms:
         raise BadRequest(f"{method}: unknown arm {raw['arm']!r} (arms: {', '.join(spec.arms)})")
