@@ -42,12 +42,19 @@ _DURATION = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*(h|m|min|s|sec)?\s*$")
 _FACTORS = {"h": 3600.0, "m": 60.0, "min": 60.0, "s": 1.0, "sec": 1.0, None: 1.0}
 
 
+MAX_DURATION_S = 1000 * 3600.0  # 1000 h of robot time; beyond it a typo (or 9e400 = inf)
+
+
 def parse_duration(text: str, flag: str = "--budget") -> float:
-    """'20m' -> 1200.0, '90s' -> 90.0, '1.5h' -> 5400.0, '45' -> 45.0 seconds."""
+    """'20m' -> 1200.0, '90s' -> 90.0, '1.5h' -> 5400.0, '45' -> 45.0 seconds; at most 1000 h."""
     match = _DURATION.match(text)
     if match is None or float(match.group(1)) <= 0:
         raise InputError(f"{flag}: {text!r} is not a positive duration (write e.g. 20m, 90s, 1h)")
-    return float(match.group(1)) * _FACTORS[match.group(2)]
+    seconds = float(match.group(1)) * _FACTORS[match.group(2)]  # inf for 400 nines
+    if not seconds <= MAX_DURATION_S:
+        shown = text.strip() if len(text.strip()) <= 24 else f"{text.strip()[:20]}..."
+        raise InputError(f"{flag}: {shown!r} is longer than the limit of 1000h")
+    return seconds
 
 
 @contextlib.contextmanager

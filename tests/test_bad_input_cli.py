@@ -17,6 +17,7 @@ from parts_cli.cli.app import app
 from parts_cli.cli.train import MAX_TRAIN_SEED
 from parts_cli.errors import InputError
 from parts_cli.evaluation.episodes import parse_seeds
+from parts_cli.runs import parse_duration
 
 ROOT = Path(__file__).resolve().parents[1]
 CONTRACT = str(ROOT / "contracts" / "lego_grasp.yaml")
@@ -77,6 +78,28 @@ def test_seed_options_have_bounds(tmp_path: Path) -> None:
     )
     assert not (tmp_path / "b").exists()
     refused(["bench", "lego", "--train-seeds", str(MAX_TRAIN_SEED + 2)], "--train-seeds")
+
+
+# --budget: a finite duration, at most 1000 h ----------------------------------------------------
+
+
+@pytest.mark.parametrize("budget", ["9" * 400, "9" * 400 + "h", "1001h", "60001m", "3600001"])
+def test_an_infinite_or_absurd_budget_is_refused_naming_the_limit(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, budget: str
+) -> None:
+    def run_forever(*args: object, **kwargs: object) -> None:
+        raise AssertionError("started with an unchecked budget (it would run for ever)")
+
+    monkeypatch.setattr("parts_cli.learner.train.start_run", run_forever)
+    monkeypatch.setattr("parts_cli.evaluation.bench.run_bench", run_forever)
+    runs = tmp_path / "runs"
+    train = ["train", "--contract", CONTRACT, "--runs-dir", str(runs), "--quiet"]
+    refused([*train, "--budget", budget], "--budget:", "is longer than the limit of 1000h")
+    assert not runs.exists()
+    bench = tmp_path / "bench"
+    refused(["bench", "lego", "--budget", budget, "--out", str(bench)], "the limit of 1000h")
+    assert not bench.exists()
+    assert parse_duration("1000h") == parse_duration("60000m") == 3_600_000.0  # the limit itself
 
 
 def test_training_seeds_stay_clear_of_the_held_out_seeds_and_the_sims_range() -> None:

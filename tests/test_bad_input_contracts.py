@@ -133,3 +133,39 @@ def test_every_shipped_contract_is_still_valid() -> None:
     assert report.ok, [problem.render() for problem in report.problems]
     result = runner.invoke(app, ["contract", "validate", *map(str, SHIPPED)])
     assert result.exit_code == 0 and f"{len(SHIPPED)} contract(s) valid" in result.output
+
+
+@pytest.mark.parametrize(
+    ("new", "message"),
+    [
+        ("frames: " + "9" * 5000, "Exceeds the limit (4300 digits) for integer string conversion"),
+        ("frames: 2001-13-01", "cannot read `2001-13-01`: month must be in 1..12"),
+    ],
+)
+def test_a_scalar_python_cannot_convert_is_a_located_yaml_error(
+    tmp_path: Path, new: str, message: str
+) -> None:
+    path = variant(tmp_path, "frames: 3", new)
+    result = runner.invoke(app, ["contract", "validate", str(path)])
+    assert result.exit_code == 2 and "Traceback" not in result.output
+    assert f"{position_of(path, 'frames:')}11: not valid YAML: " in result.output
+    assert message in result.output
+
+
+def test_a_neighbour_that_cannot_be_read_does_not_stop_a_valid_contract(tmp_path: Path) -> None:
+    # the loader reads the folder's other contracts for their names; a bad one is skipped
+    (tmp_path / "huge_int.yaml").write_text("name: other\nframes: " + "9" * 5000 + "\n")
+    (tmp_path / "huge_file.yaml").write_text("name: big\n" + "#" * (2 << 20) + "\n")
+    path = tmp_path / "lego_grasp.yaml"
+    path.write_text(LEGO_TEXT)
+    result = runner.invoke(app, ["contract", "validate", str(path)])
+    assert result.exit_code == 0 and "Traceback" not in result.output, result.output
+    assert "1 contract(s) valid" in result.output
+
+
+def test_a_file_over_1_mib_is_refused_naming_the_limit(tmp_path: Path) -> None:
+    path = tmp_path / "padded.yaml"
+    path.write_text(LEGO_TEXT + "#" * (1 << 20) + "\n")
+    result = runner.invoke(app, ["contract", "validate", str(path)])
+    assert result.exit_code == 2 and "Traceback" not in result.output
+    assert f"{path}: larger than 1 MiB, the most a YAML file here may hold" in result.output

@@ -68,3 +68,16 @@ def test_robot_serve_refuses_it_with_exit_2(tmp_path: Path) -> None:
     )
     assert result.exit_code == 2 and "Traceback" not in result.output
     assert "empty robot configuration: no safety limits" in result.output
+
+
+def test_an_integer_over_4300_digits_is_a_located_yaml_error(tmp_path: Path) -> None:
+    digits = "9" * 5000
+    path = written(tmp_path, f"name: r\nsafety:\n  max_consecutive_reset_failures: {digits}\n")
+    message, problem = rendered(path)
+    assert message == f"{path}: not valid YAML"
+    assert problem.startswith(f"{path}:3:35: not valid YAML: cannot read `9999")
+    assert "Exceeds the limit (4300 digits)" in problem
+    result = runner.invoke(
+        app, ["robot", "serve", "--token", "t", "--port", "0", "--robot-config", str(path)]
+    )
+    assert result.exit_code == 2 and "Traceback" not in result.output

@@ -230,3 +230,74 @@ def test_deliberate_misaligned_approaches_are_not_imitated() -> None:
     phase = np.array([0, 0, 3, 1])  # the off-target aim at step 2 is a lift, not an approach
     episode = DemoEpisode("e", policy_input, actions, np.zeros((4, 6), np.float32), phase)
     assert deliberate_misses(episode, meta).tolist() == [False, True, False, True]
+
+
+def _snapshot(folder: Path) -> dict[str, bytes]:
+    return {
+        str(path.relative_to(folder)): path.read_bytes() if path.is_file() else b"<dir>"
+        for path in sorted(folder.rglob("*"))
+    }
+
+
+def _no_training(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The refusal comes before the demonstrations are read or a step is trained."""
+
+    def spent(*args: object, **kwargs: object) -> None:
+        raise AssertionError("training time spent before --out was checked")
+
+    monkeypatch.setattr("parts_cli.policy.base_data.load_demos", spent)
+    monkeypatch.setattr("parts_cli.policy.base_train.train_base_policy", spent)
+
+
+@pytest.mark.parametrize("flags", [[], ["--overwrite"]])
+def test_train_never_replaces_a_folder_that_is_not_a_checkpoint(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, flags: list[str]
+) -> None:
+    precious = tmp_path / "precious"
+    (precious / "sub").mkdir(parents=True)
+    (precious / "notes.txt").write_text("mine")
+    (precious / "sub" / "data.csv").write_text("1,2\n")
+    before = _snapshot(precious)
+    _no_training(monkeypatch)
+    result = CliRunner().invoke(
+        app, ["base", "train", "--demos", str(tmp_path), "--out", str(precious), *flags]
+    )
+    assert result.exit_code == 2 and "Traceback" not in result.output, result.output
+    assert f"{precious}: exists and is not a base-policy checkpoint" in result.output
+    assert "notes.txt, sub" in result.output
+    assert _snapshot(precious) == before and sorted(tmp_path.iterdir()) == [precious]
+
+
+def test_train_replaces_a_checkpoint_only_with_overwrite(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from parts_cli.policy.base import SHIPPED_CHECKPOINT
+
+    out = tmp_path / "ckpt"
+    shutil.copytree(SHIPPED_CHECKPOINT, out)
+    before = _snapshot(out)
+    demos = write_synthetic_demos(tmp_path / "demos", episodes=1, steps=40)
+    train = ["base", "train", "--demos", str(demos), "--out", str(out), "--epochs", "0.01"]
+    with monkeypatch.context() as patch:
+        _no_training(patch)
+        refused = CliRunner().invoke(app, train)
+    assert refused.exit_code == 2 and "Traceback" not in refused.output, refused.output
+    assert f"{out}: holds a base-policy checkpoint" in refused.output
+    assert "pass --overwrite to replace it" in refused.output
+    assert _snapshot(out) == before
+    replaced = CliRunner().invoke(app, [*train, "--overwrite"])
+    assert replaced.exit_code == 0, replaced.output
+    assert _snapshot(out) != before and sorted(p.name for p in out.iterdir()) == [
+        "config.json",
+        "weights.safetensors",
+    ]
+
+
+def test_save_checkpoint_refuses_a_folder_that_is_not_a_checkpoint(tmp_path: Path) -> None:
+    policy = load_base_policy()
+    out = tmp_path / "precious"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    with pytest.raises(InputError, match="is not a base-policy checkpoint"):
+        save_checkpoint(policy.config, policy.net, out)
+    assert _snapshot(out) == {"notes.txt": b"mine"} and sorted(tmp_path.iterdir()) == [out]

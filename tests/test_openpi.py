@@ -5,14 +5,17 @@ from __future__ import annotations
 import os
 import socket
 import threading
+from pathlib import Path
 
 import msgpack
 import numpy as np
 import pytest
+from typer.testing import CliRunner
 from websockets.sync.client import connect
 from websockets.sync.server import ServerConnection
 
 from parts_cli.backends.protocol import Observation
+from parts_cli.cli.app import app
 from parts_cli.errors import InputError
 from parts_cli.policy.protocol import BaseChunk
 from parts_cli.serve.codec import observation_to_wire
@@ -353,3 +356,47 @@ def test_actions_that_are_not_numbers_are_refused() -> None:
         pytest.raises(PolicyServerError, match="not a chunk of numbers"),
     ):
         connect_openpi_policy(server.url, SPEC, droid_like_mapping())  # its probe query
+
+
+@pytest.mark.parametrize(
+    ("content", "problem"),
+    [
+        (b"\xff\xfepreset: droid\n", "{path}: not UTF-8 text (byte 0)"),
+        (b"preset: droid\nimage_size: " + b"9" * 5000 + b"\n", "{path}:2:13: not valid YAML:"),
+        (b"preset: droid\nprompt: a\nprompt: b\n", "{path}:3:1: prompt: duplicate key `prompt`"),
+    ],
+)
+def test_a_mapping_file_that_cannot_be_read_is_exit_2_naming_it(
+    tmp_path: Path, content: bytes, problem: str
+) -> None:
+    path = tmp_path / "badmap.yaml"
+    path.write_bytes(content)
+    contract = str(Path(__file__).resolve().parents[1] / "contracts" / "lego_grasp.yaml")
+    result = CliRunner().invoke(
+        app, ["dry-run", "--contract", contract, "--base-policy", f"ws://127.0.0.1:9#{path}"]
+    )
+    assert result.exit_code == 2 and "Traceback" not in result.output, result.output
+    assert problem.format(path=path) in result.output
+    assert "observation mapping" in result.output
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("proprio", np.array(["a"] * 6)), ("policy_input", np.array(["x"] * 9)), ("info", 5),
+     ("proprio", np.zeros(6, dtype=bool)), ("time", float("nan"))],
+)  # fmt: skip
+def test_a_malformed_observation_field_is_a_bad_request_not_a_policy_error(
+    caplog: pytest.LogCaptureFixture, field: str, value: object
+) -> None:
+    frame = {**observation_to_wire(observation()), field: value}
+    with host_policy(EchoPolicy()) as server:
+        with connect(server.url, compression=None) as conn:
+            conn.recv(timeout=2)
+            conn.send(pack({"observation": frame}))
+            reply = conn.recv(timeout=2)
+        assert isinstance(reply, str) and reply.startswith("bad request: WireError:")
+        assert f"'{field}'" in reply
+        remote = connect_openpi_policy(server.url, SPEC, load_mapping(None))
+        assert remote.infer(observation()).actions.shape == (4, 5)  # still serving
+        remote.close()
+    assert not [record for record in caplog.records if record.exc_info]  # no traceback logged

@@ -86,6 +86,9 @@ def train_command(
         Path, typer.Option("--demos", help="Demonstration folder (from `parts base demos`).")
     ],
     out: Annotated[Path, typer.Option("--out", help="Checkpoint folder to write.")] = DEFAULT_OUT,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace the base-policy checkpoint in --out.")
+    ] = False,
     epochs: Annotated[
         float | None, typer.Option("--epochs", help="Passes over the training pairs.")
     ] = None,
@@ -104,7 +107,7 @@ def train_command(
     task: TaskOption = "lego_sort",
 ) -> None:
     """Fine-tune the flow-matching base policy on demonstrations (reproduces the shipped one)."""
-    from parts_cli.policy.base import save_checkpoint
+    from parts_cli.policy.base import check_checkpoint_out, save_checkpoint
     from parts_cli.policy.base_data import load_demos
     from parts_cli.policy.base_train import BaseTrainConfig, TrainProgress, train_base_policy
     from parts_cli.tasks import get_task_spec
@@ -128,6 +131,7 @@ def train_command(
         ]
         raise InputError("invalid training options", problems) from None
     check_output(out, "--out", folder=True)
+    check_checkpoint_out(out, overwrite=overwrite)  # before the demos are read or a step trained
     demo_set = load_demos(demos)
     console.print(f"{len(demo_set.episodes)} episodes, {demo_set.steps} steps from {demos}")
     columns = (

@@ -11,12 +11,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from parts_cli.catalogue import TaskSpec
 from parts_cli.contract.checks import check_sections
 from parts_cli.contract.models import Contract
-from parts_cli.contract.source import Loader, Loc, Located, read_contract_yaml
+from parts_cli.contract.source import Loc, Located, read_contract_yaml
 from parts_cli.contract.structure import validate_structure
 from parts_cli.contract.summary import summarize
 from parts_cli.errors import InputError, Problem
@@ -125,9 +123,9 @@ def _contract_names(paths: list[Path]) -> dict[str, str]:
         candidates += sorted(folder.glob("*.yaml")) + sorted(folder.glob("*.yml"))
     names: dict[str, str] = {}
     for candidate in dict.fromkeys(candidates):
-        try:
-            data = yaml.load(candidate.read_text(encoding="utf-8"), Loader=Loader)
-        except (OSError, UnicodeDecodeError, yaml.YAMLError):
+        try:  # read as the files given are: a neighbour that is not a contract is skipped
+            data = read_contract_yaml(candidate).data
+        except InputError:
             continue
         if isinstance(data, dict) and isinstance(data.get("name"), str):
             names.setdefault(data["name"], str(data.get("task", "")))

@@ -25,6 +25,19 @@ _BaseLoader = getattr(
 class Loader(_BaseLoader):  # type: ignore[misc, valid-type]
     """The safe loader, reading `3e-4` and `1e5` as numbers (YAML 1.1 keeps them text)."""
 
+    def construct_object(self, node: yaml.Node, deep: bool = False) -> Any:
+        """A scalar that resolves to a number or date but cannot be one (an integer over
+        Python's 4300 digits, `2001-13-01`) is a YAML error at its position."""
+        try:
+            return super().construct_object(node, deep=deep)
+        except ValueError as error:
+            value = str(node.value)
+            shown = value if len(value) <= 24 else f"{value[:20]}... ({len(value)} characters)"
+            reason = str(error).split(";")[0]
+            raise yaml.constructor.ConstructorError(
+                None, None, f"cannot read `{shown}`: {reason}", node.start_mark
+            ) from None
+
 
 Loader.add_implicit_resolver(
     "tag:yaml.org,2002:float",
@@ -123,11 +136,18 @@ def read_yaml_mapping(path: Path, kind: YamlFile) -> Located:
     return located
 
 
+MAX_YAML_BYTES = 1 << 20  # contracts and configurations are a few KiB; /dev/zero is not one
+
+
 def _read_text(path: Path, kind: YamlFile) -> str:
     if path.is_dir():
         raise _file_error(path, "is a directory", kind.folder_hint.format(path=path))
     try:
-        return path.read_text(encoding="utf-8")
+        with path.open("rb") as file:
+            raw = file.read(MAX_YAML_BYTES + 1)  # never more: a huge file is refused, not loaded
+        if len(raw) > MAX_YAML_BYTES:
+            raise _file_error(path, "larger than 1 MiB, the most a YAML file here may hold")
+        return raw.decode("utf-8")
     except FileNotFoundError:
         raise _file_error(path, "no such file") from None
     except UnicodeDecodeError as error:

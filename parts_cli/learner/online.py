@@ -28,7 +28,13 @@ from parts_cli.policy.residual import ResidualDims
 from parts_cli.replay import AttemptRecord, ReplayBuffer, ReplayStore
 from parts_cli.rollout.loop import AttemptSummary, RolloutHooks, RolloutMode, Runtime
 from parts_cli.rollout.session import Session
-from parts_cli.runs import BudgetLedger, append_history, exclusive, read_history
+from parts_cli.runs import (
+    MAX_DURATION_S,
+    BudgetLedger,
+    append_history,
+    exclusive,
+    read_history,
+)
 
 
 class TrainConfig(BaseModel):
@@ -45,7 +51,10 @@ class TrainConfig(BaseModel):
     )
     seed: int = Field(default=0, ge=0, description="Seeds episodes, exploration and the networks.")
     budget_s: float = Field(
-        default=1200.0, gt=0, description="Total rollout budget (robot seconds)."
+        default=1200.0,
+        gt=0,
+        le=MAX_DURATION_S,
+        description="Total rollout budget (robot seconds), at most 1000 h.",
     )
     checkpoint_every: int = Field(
         default=25, ge=1, description="Checkpoint after this many attempts."

@@ -168,9 +168,31 @@ class FlowBasePolicy:
         )
 
 
+def check_checkpoint_out(out: Path, *, overwrite: bool) -> None:
+    """Refuse an `out` whose replacing would lose something, before any training: a non-empty
+    folder that is not a base-policy checkpoint (always), or a checkpoint unless `overwrite`."""
+    existing = settle_folder(out)  # the old checkpoint too, where a kill left it aside
+    if not existing.is_dir() or not any(existing.iterdir()):
+        return  # nothing there (a file where the folder goes is `check_output`'s refusal)
+    names = sorted(path.name for path in existing.iterdir())
+    if set(names) != {CONFIG_FILE, WEIGHTS_FILE}:
+        shown = ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")
+        raise InputError(
+            f"{out}: exists and is not a base-policy checkpoint (it holds {shown}); "
+            "choose another --out"
+        )
+    if not overwrite:
+        raise InputError(
+            f"{out}: holds a base-policy checkpoint (choose another --out, or pass --overwrite "
+            "to replace it)"
+        )
+
+
 def save_checkpoint(config: BasePolicyConfig, net: FlowPolicyNet, out: Path) -> Path:
     """Write `out/` (config.json + weights.safetensors) atomically: a kill -9 at any point leaves
-    the old checkpoint or the new one (see `parts_cli.writes.replace_folder`)."""
+    the old checkpoint or the new one (see `parts_cli.writes.replace_folder`). Only an empty
+    folder or an old checkpoint is replaced; any other folder is an `InputError`."""
+    check_checkpoint_out(out, overwrite=True)
     out = out.resolve()
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".tmp-{out.name}-", dir=out.parent))

@@ -128,8 +128,16 @@ def open_session(
         )
     spec = get_task_spec(tasks[0])
     robot = open_backend(backend, spec.name)
-    policy = resolve_base_policy(base_policy, robot.spec, seed=seed)
-    programs = load_programs(contracts, robot.spec, list(program_paths) if program_paths else paths)
+    try:
+        policy = resolve_base_policy(base_policy, robot.spec, seed=seed)
+        programs = load_programs(
+            contracts, robot.spec, list(program_paths) if program_paths else paths
+        )
+    except BaseException:  # a bad base policy or program: free the robot (a sim's GL context) now
+        close = getattr(robot, "close", None)
+        if callable(close):
+            close()
+        raise
     return Session(
         spec=robot.spec,
         backend=robot,

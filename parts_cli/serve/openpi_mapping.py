@@ -25,11 +25,11 @@ from typing import Any, Literal
 
 import cv2
 import numpy as np
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from parts_cli.backends.protocol import Observation
-from parts_cli.errors import InputError, Problem
+from parts_cli.contract.source import YamlFile, read_yaml_mapping
+from parts_cli.errors import InputError
 from parts_cli.serve.codec import observation_to_wire
 
 IMAGE_CODE_SIZE = 4  # the fallback image encoder pools each image to 4x4 RGB
@@ -139,16 +139,28 @@ def load_preset(name: str) -> OpenPIMapping:
     return OpenPIMapping(embedding_key="embedding", noise_key="noise")
 
 
+MAPPING_FILE = YamlFile(
+    empty="the observation mapping is empty",
+    empty_hint="write `preset: parts` to send the whole Observation",
+    mapping_hint="write `preset: droid`, `state: [...]`, `images: [...]`",
+    folder_hint="give the observation mapping's YAML file",
+)
+
+
 def load_mapping(path: Path | None) -> OpenPIMapping:
-    """The mapping from a YAML file (`preset: droid` fills the rest from the preset), or `parts`."""
+    """The mapping from a YAML file (`preset: droid` fills the rest from the preset), or `parts`.
+
+    Read like a contract (`parts_cli.contract.source`): a file that is missing, not UTF-8,
+    too large or not a single YAML mapping, and duplicate keys, are input errors naming it."""
     if path is None:
         return load_preset("parts")
     try:
-        raw = yaml.safe_load(path.read_text()) or {}
-    except (OSError, yaml.YAMLError) as error:
-        raise InputError(f"cannot read the observation mapping {path}: {error}") from error
-    if not isinstance(raw, dict):
-        raise InputError(f"{path}: the observation mapping must be a YAML map")
+        located = read_yaml_mapping(path, MAPPING_FILE)
+    except InputError as error:
+        raise InputError(f"cannot read the observation mapping {path}", error.problems) from None
+    if located.problems:
+        raise InputError(f"invalid observation mapping {path}", located.problems)
+    raw = located.data
     base: dict[str, Any] = {}
     if raw.get("preset") == "droid":
         base = droid_preset().model_dump()
@@ -160,7 +172,7 @@ def load_mapping(path: Path | None) -> OpenPIMapping:
         return OpenPIMapping.model_validate({**base, **raw})
     except ValidationError as error:
         problems = [
-            Problem(what=item["msg"], where=str(path), field=".".join(str(p) for p in item["loc"]))
+            located.problem(tuple(item["loc"]), item["msg"], key=item["type"] == "extra_forbidden")
             for item in error.errors()
         ]
         raise InputError(f"invalid observation mapping {path}", problems) from None
