@@ -340,12 +340,31 @@ def evaluation_table(evaluation: object) -> Table:
 
     assert isinstance(evaluation, Evaluation)
     header, rows = summary_rows(evaluation)
-    table = Table(title=f"{evaluation.task}: {len(evaluation.seeds)} episodes per policy (95% CI)")
-    for column in header:
-        table.add_column(column, overflow="fold")
+    return fitted_table(
+        f"{evaluation.task}: {len(evaluation.seeds)} episodes per policy (95% CI)", header, rows
+    )
+
+
+def fitted_table(title: str, header: list[str], rows: list[list[str]]) -> Table:
+    """One row per item where that fits the terminal; else turned on its side (one column per
+    item, one row per figure), so that a narrow terminal never breaks a number in two."""
+    from rich.cells import cell_len
+
+    widths = [max(cell_len(text) for text in column) for column in zip(header, *rows, strict=True)]
+    if sum(widths) + 3 * len(widths) + 1 <= console.width:  # cells, their padding and rules
+        wide = Table(title=title)
+        for column in header:
+            wide.add_column(column, no_wrap=True)
+        for row in rows:
+            wide.add_row(*row)
+        return wide
+    tall = Table(title=title)
+    tall.add_column(header[0], no_wrap=True)
     for row in rows:
-        table.add_row(*row)
-    return table
+        tall.add_column(row[0], justify="right")  # wraps at the spaces between figures
+    for index, figure in enumerate(header[1:], start=1):
+        tall.add_row(figure, *(row[index] for row in rows))
+    return tall
 
 
 def group_table(evaluation: object) -> Table | None:
@@ -448,8 +467,7 @@ def candidate_table(result: object) -> Table:
     from parts_cli.learner.retrain import RetrainResult
 
     assert isinstance(result, RetrainResult)
-    table = Table(title=f"retrain r{result.retrain_id}: candidates (best = {result.best()})")
-    for column in (
+    header = [
         "candidate",
         "updates",
         "bottleneck",
@@ -457,17 +475,19 @@ def candidate_table(result: object) -> Table:
         "BC error (successes)",
         "mean Q",
         "local success",
-    ):
-        table.add_column(column)
+    ]
+    rows = []
     for candidate in result.candidates:
         for name, score in candidate.scores.items():
             successes, attempts = candidate.local.get(name, (0, 0))
             local = f"{successes}/{attempts}" if attempts else "-"
-            table.add_row(
+            rows.append([
                 str(candidate.index), str(candidate.updates), name, f"{score['heldout_critic_loss']:.4f}",
                 f"{score['bc_success']:.4f}", f"{score['q_mean']:.3f}", local,
-            )  # fmt: skip
-    return table
+            ])  # fmt: skip
+    return fitted_table(
+        f"retrain r{result.retrain_id}: candidates (best = {result.best()})", header, rows
+    )
 
 
 def register(app: typer.Typer) -> None:
