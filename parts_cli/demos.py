@@ -1,7 +1,8 @@
 """Demonstration episodes for the SFT base policy: record them with the scripted demonstrator, read them back.
 
 Folder format (`parts-demos/1`), written atomically (a fsynced temp folder put in place by
-`parts_cli.writes.replace_folder`: a kill -9 leaves the old demonstrations or the new ones):
+`parts_cli.writes.replace_folder`: a kill -9 leaves the old demonstrations or the new ones,
+and a temp folder that the next recording to the same place removes):
 
     DIR/meta.json            task, control_hz, action_names, policy_input_layout, proprio_layout,
                              brick_size, brick_widths, seeds, seed_ranges, demonstrator config,
@@ -19,7 +20,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,7 +29,7 @@ import numpy as np
 
 from parts_cli.errors import InputError, damaged_file
 from parts_cli.runs import NPZ_READ_ERRORS
-from parts_cli.writes import replace_folder, settle_folder
+from parts_cli.writes import replace_folder, settle_folder, staging_folder
 
 FORMAT = "parts-demos/1"
 ARRAYS = ("policy_input", "actions", "proprio", "time", "phase")
@@ -159,8 +159,7 @@ def demos(
     config = DemoConfig(
         imperfect_rate=imperfect_rate, perturb_rate=perturb_rate, notice_distance=notice_distance
     )
-    out.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".tmp-{out.name}-", dir=out.parent))
+    staging = staging_folder(out)  # and the stale ones of a killed `parts base demos` go
     staging.chmod(0o755)
     try:
         records = []

@@ -1,19 +1,23 @@
 """Writing files so that nothing recorded is ever lost, and checking output paths first.
 
 Every file is written atomically: a temporary name beside it, fsync, `os.replace`, fsync of
-the folder (`write_atomic`, `write_json`, `save_figure`); a folder that replaces a folder goes
-through `replace_folder`, and its readers through `settle_folder`. A path the user names for
+the folder (`write_atomic`, `write_json`, `save_figure`); a folder that replaces a folder is
+built in a `staging_folder` (which also removes those a killed writer left) and goes through
+`replace_folder`, and its readers through `settle_folder`. A path the user names for
 output is checked before any work starts (`check_output`) and written through where it is a
 symlink, a device or a pipe (`write_output`).
 """
 
 from __future__ import annotations
 
+import glob
 import io
 import json
 import os
+import re
 import secrets
 import shutil
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -116,6 +120,43 @@ def replace_folder(staging: Path, out: Path) -> None:
     fsync_folder(out.parent)
     if aside.exists() or aside.is_symlink():
         _remove(aside)
+
+
+def staging_folder(out: Path) -> Path:
+    """A new private folder beside `out` to build it in, for `replace_folder` to put in place:
+    `.tmp-<name>-<random>.pid<this process>`. The stale ones a kill -9 of an earlier writer of
+    `out` left (their owner is gone) are removed first."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_staging(out)
+    suffix = f".pid{os.getpid()}"  # the owner, for `remove_stale_staging`
+    return Path(tempfile.mkdtemp(prefix=f".tmp-{out.name}-", suffix=suffix, dir=out.parent))
+
+
+def remove_stale_staging(out: Path) -> list[Path]:
+    """Remove the staging folders of `out` (from `staging_folder`) whose owner process is gone;
+    those of a live process, of another folder's name or of another form are left alone."""
+    # mkdtemp's random part has no `-` or `.`: `.tmp-d1-x-<random>.pid7` is not one of `d1`'s
+    pattern = re.compile(re.escape(f".tmp-{out.name}-") + r"[a-z0-9_]+\.pid(\d+)")
+    removed = []
+    for path in out.parent.glob(f".tmp-{glob.escape(out.name)}-*"):
+        found = pattern.fullmatch(path.name)
+        if found and path.is_dir() and not path.is_symlink() and not pid_alive(int(found[1])):
+            shutil.rmtree(path, ignore_errors=True)
+            removed.append(path)
+    return removed
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether process `pid` exists here (this process counts as alive)."""
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)  # signal 0: only asks whether it exists
+    except PermissionError:  # it exists, as another user's process
+        return True
+    except (ProcessLookupError, OverflowError):  # none such; a number no process can have
+        return False
+    return True
 
 
 def settle_folder(out: Path) -> Path:

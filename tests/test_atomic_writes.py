@@ -114,3 +114,20 @@ def test_demos_left_aside_by_a_kill_are_read(tmp_path: Path) -> None:
     (aside / "meta.json").write_text(json.dumps({"format": DEMOS_FORMAT, "episodes": []}))
     assert read_meta(out)["format"] == DEMOS_FORMAT
     assert (out / "meta.json").is_file() and not aside.exists()
+
+
+def test_only_staging_of_the_same_folder_with_a_dead_owner_is_stale(tmp_path: Path) -> None:
+    import tempfile
+
+    live = writes.staging_folder(tmp_path / "d1")  # this process's
+    code = "import sys, pathlib; from parts_cli.writes import staging_folder; print(staging_folder(pathlib.Path(sys.argv[1])))"
+    made = {
+        name: Path(subprocess.check_output([sys.executable, "-c", code, str(tmp_path / name)], text=True).strip())
+        for name in ("d1", "d1-2")
+    }  # fmt: skip  # each by a process that has ended since
+    unnamed = Path(tempfile.mkdtemp(prefix=".tmp-d1-", dir=tmp_path))  # no owner recorded
+    assert all(path.is_dir() for path in made.values())
+    assert writes.remove_stale_staging(tmp_path / "d1") == [made["d1"]]
+    assert not made["d1"].exists()
+    assert made["d1-2"].is_dir() and live.is_dir() and unnamed.is_dir()  # not d1's, or not stale
+    assert writes.remove_stale_staging(tmp_path / "d1-2") == [made["d1-2"]]

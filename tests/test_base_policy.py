@@ -301,3 +301,42 @@ def test_save_checkpoint_refuses_a_folder_that_is_not_a_checkpoint(tmp_path: Pat
     with pytest.raises(InputError, match="is not a base-policy checkpoint"):
         save_checkpoint(policy.config, policy.net, out)
     assert _snapshot(out) == {"notes.txt": b"mine"} and sorted(tmp_path.iterdir()) == [out]
+
+
+def test_ctrl_c_stops_training_and_saves_the_checkpoint(tmp_path: Path) -> None:
+    """A real `parts base train` sent SIGINT mid-training: it stops after the current step, saves
+    the network trained so far (config.json says how far and why) and exits 0, as `parts train`."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    demos = write_synthetic_demos(tmp_path / "demos", episodes=1, steps=60)
+    out = tmp_path / "ckpt"
+    command = [sys.executable, "-m", "parts_cli", "base", "train", "--demos", str(demos)]
+    command += ["--out", str(out), "--epochs", "1000000"]  # hours of steps: only Ctrl-C ends it
+    child = subprocess.Popen(
+        command,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    try:
+        assert child.stdout is not None
+        line = child.stdout.readline()  # printed once the demos are read, just before training
+        assert "episodes" in line, line
+        time.sleep(2.0)
+        child.send_signal(signal.SIGINT)
+        output = line + child.communicate(timeout=60)[0]
+    finally:
+        child.kill()
+    assert child.returncode == 0, output
+    training = json.loads((out / "config.json").read_text())["training"]
+    assert training["stopped_early"] == "interrupted"
+    assert 0 < training["steps"] < training["total_steps"]
+    assert f"stopped by Ctrl-C after {training['steps']} of {training['total_steps']}" in output
+    assert f"saved {out.resolve()}" in " ".join(output.split())  # rich may wrap the path
+    load_base_policy(out)  # a complete checkpoint
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt", "demos"]  # no staging left

@@ -58,3 +58,36 @@ def test_seed_ranges_are_disjoint() -> None:
     with pytest.raises(ValueError, match="overlap"):
         check_disjoint({"a": range(0, 10), "b": range(5, 20)})
     assert 1000 in SEED_RANGES["evaluation"] and 2000 in SEED_RANGES["training"]
+
+
+def test_staging_left_by_a_killed_recording_is_removed_by_the_next(tmp_path: Path) -> None:
+    """kill -9 of `parts base demos` leaves its staging folder; the next recording to the same
+    --out removes it, and leaves a live process's staging and another folder's alone."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from parts_cli.writes import staging_folder
+
+    out = tmp_path / "demos"
+    ours = staging_folder(out)  # a live writer's (this process's)
+    other = staging_folder(tmp_path / "demos-2")  # another folder's
+    command = [sys.executable, "-m", "parts_cli", "base", "demos", "--out", str(out)]
+    child = subprocess.Popen([*command, "--episodes", "2"], stdout=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and child.poll() is None:
+            killed = set(tmp_path.glob(".tmp-demos-*")) - {ours, other}
+            if killed:
+                break
+            time.sleep(0.02)
+        assert killed, "the recording never made its staging folder"
+    finally:
+        child.send_signal(signal.SIGKILL)
+        child.wait()
+    assert all(path.is_dir() for path in killed)
+    demos(out, seeds=[3], deadline_s=1.0)
+    assert not any(path.exists() for path in killed)  # the dead writer's: removed
+    assert ours.is_dir() and other.is_dir()  # a live writer's, another folder's: left
+    assert sorted(p.name for p in out.iterdir()) == ["episode_0000.npz", "meta.json"]

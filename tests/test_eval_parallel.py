@@ -66,6 +66,36 @@ def test_two_workers_give_the_serial_results(tmp_path: Path) -> None:
     assert paths["report"].is_file()
 
 
+@pytest.mark.slow
+@pytest.mark.skipif(not (SHIPPED_CHECKPOINT / "config.json").exists(), reason="no base policy")
+def test_workers_evaluate_the_checkpoint_the_parent_resolved(tmp_path: Path) -> None:
+    """Training moves `current` on while `parts eval` starts its workers: they still load the
+    checkpoint the report names (and the journal fingerprints), not the newer one."""
+    torch.set_num_threads(1)
+    config = TrainConfig(contracts=[str(CONTRACT)], budget_s=5.0, seed=0)
+    trainer = start_run(config, tmp_path / "runs", "moving", session_factory=open_session)
+    actor = trainer.networks["lego_grasp"].actor
+    run_dir = tmp_path / "runs" / "moving"
+    constant_actor(actor, -0.6)  # closes the gripper: grasps
+    save_checkpoint(run_dir, "closing", trainer.networks, trainer.dims, {})
+    resolved = run_target(run_dir)
+    assert resolved.checkpoint == "closing"
+    constant_actor(actor, 0.6)  # opens it: misses; and it becomes `current`
+    save_checkpoint(run_dir, "opening", trainer.networks, trainer.dims, {})
+    newer = run_target(run_dir)
+    assert newer.checkpoint == "opening"
+    short = 6.0  # s: long enough for a grasp attempt
+    serial, _ = evaluate_targets([resolved], SEEDS, tmp_path / "serial", max_episode_s=short)
+    parallel, _ = evaluate_targets(
+        [resolved], SEEDS, tmp_path / "parallel", max_episode_s=short, workers=2
+    )
+    moved, _ = evaluate_targets([newer], SEEDS, tmp_path / "moved", max_episode_s=short)
+    name = resolved.name
+    assert _episodes(moved, name) != _episodes(serial, name)  # the two checkpoints differ
+    assert _episodes(parallel, name) == _episodes(serial, name)
+    assert parallel.sources[name]["checkpoint"] == "closing"
+
+
 def test_targets_without_a_recipe_run_serially(tmp_path: Path) -> None:
     run_dir = trained_run(tmp_path, budget_s=10.0)
     fake = run_target(run_dir, progress_session)  # a test's session factory: not rebuildable

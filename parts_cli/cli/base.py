@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import signal
 from pathlib import Path
+from types import FrameType
 from typing import Annotated, Any, cast
 
 import typer
@@ -23,6 +25,23 @@ base_app = typer.Typer(
 )
 
 TaskOption = Annotated[str, typer.Option("--task", help="Task name.")]
+
+
+class StopAfterStep:
+    """First Ctrl-C: stop after the current training step and save the checkpoint, as
+    `--max-minutes` does. Second: stop now, saving nothing (as `parts train`'s Ctrl-C)."""
+
+    def __init__(self) -> None:
+        self.requested = False
+
+    def __call__(self) -> bool:
+        return self.requested
+
+    def handle(self, signum: int, frame: FrameType | None) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        console.print("[yellow]stopping after the current step (Ctrl-C again to stop now)[/]")
 
 
 @base_app.command("demos")
@@ -142,15 +161,27 @@ def train_command(
         TimeElapsedColumn(),
         TimeRemainingColumn(),
     )
-    with Progress(*columns, console=console, transient=False) as progress:
-        bar = progress.add_task("train", total=None, loss=float("nan"))
+    stop = StopAfterStep()
+    previous = signal.signal(signal.SIGINT, stop.handle)
+    try:
+        with Progress(*columns, console=console, transient=False) as progress:
+            bar = progress.add_task("train", total=None, loss=float("nan"))
 
-        def update(state: TrainProgress) -> None:
-            progress.update(bar, completed=state.step, total=state.total_steps, loss=state.loss)
+            def update(state: TrainProgress) -> None:
+                progress.update(bar, completed=state.step, total=state.total_steps, loss=state.loss)
 
-        net, policy_config = train_base_policy(demo_set, spec, config, on_progress=update)
-    path = save_checkpoint(policy_config, net, out)
+            net, policy_config = train_base_policy(
+                demo_set, spec, config, on_progress=update, should_stop=stop
+            )
+        path = save_checkpoint(policy_config, net, out)  # a stopped training is saved too
+    finally:
+        signal.signal(signal.SIGINT, previous)
     training = policy_config.training
+    if training["stopped_early"] is not None:
+        why = "by Ctrl-C" if training["stopped_early"] == "interrupted" else "by --max-minutes"
+        console.print(
+            f"[yellow]stopped {why}[/] after {training['steps']} of {training['total_steps']} steps"
+        )
     console.print(
         f"[green]saved[/] {path} ({training['steps']} steps, {training['train_seconds']} s, "
         f"flow loss {training['final_flow_loss']:.4f})"
@@ -185,7 +216,12 @@ def info_command(
         "parameters": f"{sum(p.numel() for p in policy.net.parameters()):,}",
         "demonstrations": f"{training.get('demo_episodes')} episodes, {training.get('demo_brick_size')} "
         f"bricks of {sorted(set(training.get('demo_brick_widths') or []))} m",
-        "trained": f"{config.training.get('steps')} steps, {config.training.get('train_seconds')} s",
+        "trained": f"{training.get('steps')} steps, {training.get('train_seconds')} s"
+        + (
+            f" (stopped early: {training['stopped_early']})"
+            if training.get("stopped_early")
+            else ""
+        ),
         "inference": f"{time_inference(policy):.2f} ms per chunk (median, batch 1, CPU)",
     }
     for key, value in rows.items():

@@ -38,7 +38,8 @@ if TYPE_CHECKING:
 class TargetRecipe:
     """How a worker process rebuilds one evaluation target (plain data, picklable)."""
 
-    run_dir: str | None = None  # a run folder: its contracts, programs, current residuals
+    run_dir: str | None = None  # a run folder: its contracts, programs and residuals
+    checkpoint: str | None = None  # with `run_dir`: the checkpoint folder the parent resolved
     session: SessionArgs | None = None  # otherwise the base, on this sim session (passive)
     base_policy: str | None = None  # as the base target records it
     # with `session`: a fixed residual instead of the zero one, (contract, coordinate, value)
@@ -169,8 +170,9 @@ def build_target(recipe: TargetRecipe) -> EvalTarget:
     from parts_cli.evaluation import targets
     from parts_cli.rollout.session import open_session
 
-    if recipe.run_dir is not None:
-        return targets.run_target(Path(recipe.run_dir))
+    if recipe.run_dir is not None:  # the parent's checkpoint, not whatever `current` is now
+        assert recipe.checkpoint is not None, "a run's recipe names its checkpoint folder"
+        return targets.run_target(Path(recipe.run_dir), checkpoint=Path(recipe.checkpoint))
     assert recipe.session is not None
     args = recipe.session
     programs = [Path(p) for p in args.program_paths] if args.program_paths is not None else None

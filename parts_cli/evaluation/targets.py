@@ -49,8 +49,15 @@ def run_kind(run_dir: Path) -> str:
     )
 
 
-def run_target(run_dir: Path, session_factory: SessionFactory | None = None) -> EvalTarget:
-    """The run's own contracts, programs and base policy, with its current residual actors."""
+def run_target(
+    run_dir: Path, session_factory: SessionFactory | None = None, checkpoint: Path | None = None
+) -> EvalTarget:
+    """The run's own contracts, programs and base policy, with the residual actors of
+    `checkpoint` (default: the one `checkpoints/current` names now).
+
+    Its recipe names that checkpoint folder, so that workers load exactly what this target
+    reports and fingerprints, even when training moves `current` on meanwhile.
+    """
     from parts_cli import baselines
     from parts_cli.learner.online import TrainConfig
 
@@ -59,7 +66,7 @@ def run_target(run_dir: Path, session_factory: SessionFactory | None = None) -> 
             raise InputError(f"{run_dir}: not a run folder of this version (no {needed})")
     config = read_run_model(run_dir / "config.json", TrainConfig)
     names = run_contract_names(run_dir)
-    checkpoint = current_checkpoint(run_dir)
+    checkpoint = checkpoint if checkpoint is not None else current_checkpoint(run_dir)
     if checkpoint is None:
         raise InputError(
             f"{run_dir}: no checkpoint to evaluate",
@@ -89,8 +96,13 @@ def run_target(run_dir: Path, session_factory: SessionFactory | None = None) -> 
         run_dir,
         checkpoint.name,
         config.base_policy or "shipped",
-        recipe=TargetRecipe(run_dir=str(run_dir.resolve())) if rebuildable else None,
+        recipe=_run_recipe(run_dir, checkpoint) if rebuildable else None,
     )
+
+
+def _run_recipe(run_dir: Path, checkpoint: Path) -> TargetRecipe:
+    """The run folder and the exact checkpoint folder resolved here, never `current` again."""
+    return TargetRecipe(run_dir=str(run_dir.resolve()), checkpoint=str(checkpoint.resolve()))
 
 
 def _with_baseline_programs(factory: SessionFactory) -> SessionFactory:

@@ -12,7 +12,6 @@ path loads the checkpoint shipped in `parts_cli/assets/base_policy/`.
 from __future__ import annotations
 
 import shutil
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -30,7 +29,7 @@ from parts_cli.policy.base_data import ChunkCodec, action_offset, observation_ve
 from parts_cli.policy.base_model import FlowPolicyConfig, FlowPolicyNet
 from parts_cli.policy.protocol import BaseChunk
 from parts_cli.runs import read_run_model
-from parts_cli.writes import replace_folder, settle_folder
+from parts_cli.writes import replace_folder, settle_folder, staging_folder
 
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parent.parent / "assets" / "base_policy"
 CONFIG_FILE = "config.json"
@@ -195,7 +194,7 @@ def save_checkpoint(config: BasePolicyConfig, net: FlowPolicyNet, out: Path) -> 
     check_checkpoint_out(out, overwrite=True)
     out = out.resolve()
     out.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".tmp-{out.name}-", dir=out.parent))
+    staging = staging_folder(out)  # also removes those a killed training left
     try:
         tensors = {
             name: tensor.detach().contiguous().cpu() for name, tensor in net.state_dict().items()

@@ -125,8 +125,14 @@ def train_base_policy(
     spec: TaskSpec,
     config: BaseTrainConfig,
     on_progress: Callable[[TrainProgress], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
 ) -> tuple[FlowPolicyNet, BasePolicyConfig]:
-    """Fit the flow-matching policy to the demonstrations; returns the network and its config."""
+    """Fit the flow-matching policy to the demonstrations; returns the network and its config.
+
+    Training ends early after the step at which `should_stop()` is true (a Ctrl-C) or
+    `config.max_minutes` have passed; `training` in the config records the steps done, the
+    steps planned and why it stopped (`stopped_early`: None, `max_minutes` or `interrupted`).
+    """
     _check_demos(demos, spec)
     if config.execute_steps > config.chunk_size:
         raise InputError(
@@ -153,7 +159,7 @@ def train_base_policy(
         flow_steps=config.flow_steps,
     )
     net = FlowPolicyNet(network)
-    final_loss, steps_done, elapsed = _fit(net, obs_tensor, chunk_tensor, config, on_progress)
+    fit = _fit(net, obs_tensor, chunk_tensor, config, on_progress, should_stop)
     policy_config = BasePolicyConfig(
         task=spec.name,
         action_names=spec.action_names(),
@@ -183,12 +189,23 @@ def train_base_policy(
             "demo_seeds": demos.meta.get("seeds"),
             "demo_brick_size": demos.meta.get("brick_size"),
             "demo_brick_widths": demos.meta.get("brick_widths"),
-            "steps": steps_done,
-            "final_flow_loss": final_loss,
-            "train_seconds": round(elapsed, 1),
+            "steps": fit.steps,
+            "total_steps": fit.total_steps,
+            "stopped_early": fit.stopped_early,
+            "final_flow_loss": fit.loss,
+            "train_seconds": round(fit.seconds, 1),
         },
     )
     return net, policy_config
+
+
+@dataclass
+class FitResult:
+    loss: float  # mean flow loss of the last logged window
+    steps: int  # gradient steps done
+    total_steps: int  # gradient steps the epochs asked for
+    seconds: float
+    stopped_early: str | None  # None, "max_minutes" or "interrupted"
 
 
 def _fit(
@@ -197,8 +214,9 @@ def _fit(
     chunks: torch.Tensor,
     config: BaseTrainConfig,
     on_progress: Callable[[TrainProgress], None] | None,
-) -> tuple[float, int, float]:
-    """Minibatch AdamW on the flow loss; returns (mean loss of the last window, steps, seconds)."""
+    should_stop: Callable[[], bool] | None = None,
+) -> FitResult:
+    """Minibatch AdamW on the flow loss, until the epochs are done or it is stopped early."""
     count = observations.shape[0]
     total_steps = max(1, int(config.epochs * count / config.batch_size))
     optimizer = torch.optim.AdamW(
@@ -209,6 +227,7 @@ def _fit(
     net.train()
     window: list[float] = []
     start, recent, step = time.perf_counter(), float("nan"), 0
+    stopped: str | None = None
     order = torch.randperm(count, generator=generator)
     cursor = 0
     for step in range(1, total_steps + 1):
@@ -224,12 +243,16 @@ def _fit(
         scheduler.step()
         window.append(float(loss.detach()))
         elapsed = time.perf_counter() - start
-        if step % 50 == 0 or step == total_steps:
+        if step < total_steps and should_stop is not None and should_stop():
+            stopped = "interrupted"
+        elif step < total_steps and config.max_minutes is not None:
+            stopped = "max_minutes" if elapsed > 60.0 * config.max_minutes else None
+        if step % 50 == 0 or step == total_steps or stopped is not None:
             recent, window = float(np.mean(window)), []
             if on_progress is not None:
                 on_progress(TrainProgress(step, total_steps, recent, elapsed))
-        if config.max_minutes is not None and elapsed > 60.0 * config.max_minutes:
+        if stopped is not None:
             break
     net.eval()
     recent = float(np.mean(window)) if window else recent
-    return recent, step, time.perf_counter() - start
+    return FitResult(recent, step, total_steps, time.perf_counter() - start, stopped)
