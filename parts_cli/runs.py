@@ -10,7 +10,7 @@
       metrics.jsonl, tb/   per-attempt metrics; TensorBoard event files
       learning_curve.png   local success against rollout budget spent
       eval/                `parts eval`: report.md, results.png, evaluation.json, journal/
-      .lock                held by the one process working in the folder (`exclusive`)
+      .lock                flocked by the one process working in the folder, naming it (`RunLock`)
     runs/latest -> NAME    (a symlink; a `latest.txt` pointer where links are not possible)
 
 Every file is written atomically (`parts_cli.writes`: temporary name, fsync, `os.replace`, fsync
@@ -30,8 +30,9 @@ import re
 import zipfile
 import zlib
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import IO, Any, TypeVar
 
 from pydantic import BaseModel, ValidationError
 
@@ -57,28 +58,89 @@ def parse_duration(text: str, flag: str = "--budget") -> float:
     return seconds
 
 
-@contextlib.contextmanager
-def exclusive(folder: Path, what: str) -> Iterator[None]:
-    """Hold `folder/.lock` for the block: a second `parts` process working in the same folder
-    is refused instead of interleaving its writes. The lock goes with the process (kill -9 too)."""
+class RunLock:
+    """A hold on `folder/.lock` (an flock) from its making until `release()`: a second `parts`
+    process working in the same folder is refused (an InputError, before it reads or writes
+    anything) instead of interleaving its writes. The kernel drops an flock with the process
+    that holds it, kill -9 too, so a dead holder never blocks the folder.
+
+    With `join`, a hold this process already has on the folder (`exclusive` around a library
+    call, a trainer's) is shared instead of refused; the flock goes with the last holder.
+    """
+
+    _hold: _Hold | None = None  # None: released (or never taken)
+
+    def __init__(self, folder: Path, what: str, *, join: bool = False) -> None:
+        self._key = os.path.realpath(folder)
+        hold = _HOLDS.get(self._key) if join else None
+        if hold is None:
+            hold = _Hold(_flock(folder, what))  # refused where held, by this process too
+            _HOLDS[self._key] = hold
+        else:
+            hold.holders += 1
+        self._hold = hold
+
+    @property
+    def held(self) -> bool:
+        return self._hold is not None
+
+    def release(self) -> None:
+        hold, self._hold = self._hold, None
+        if hold is None:
+            return
+        hold.holders -= 1
+        if hold.holders == 0:
+            hold.handle.truncate(0)  # still held: the holder's line goes, a free lock is empty
+            hold.handle.close()
+            if _HOLDS.get(self._key) is hold:
+                del _HOLDS[self._key]
+
+    def __enter__(self) -> RunLock:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+    __del__ = release  # a holder dropped without `release()` (a trainer never run) lets go
+
+
+@dataclass
+class _Hold:
+    handle: IO[str]  # the open `.lock`: closing it drops the flock
+    holders: int = 1
+
+
+_HOLDS: dict[str, _Hold] = {}  # this process's holds, by the folder's real path
+
+
+def _flock(folder: Path, what: str) -> IO[str]:
+    """`folder/.lock` open and flocked, naming its holder; held elsewhere: an InputError."""
     import fcntl
 
     folder.mkdir(parents=True, exist_ok=True)
-    with open(folder / ".lock", "a+") as handle:
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            handle.seek(0)
-            pid, _, doing = handle.read().strip().partition(" ")
-            holder = f"process {pid} is {doing}" if doing else "process is working"
-            raise InputError(
-                f"{folder}: another parts {holder} there, so this one cannot start "
-                f"{what} (wait for it, or stop it first)"
-            ) from None
+    handle = open(folder / ".lock", "a+")  # noqa: SIM115 - open for as long as the lock is held
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
         handle.seek(0)
-        handle.truncate()
-        handle.write(f"{os.getpid()} {what}\n")  # who holds it, for the refusal's message
-        handle.flush()
+        pid, _, doing = handle.read().strip().partition(" ")
+        handle.close()
+        holder = f"process {pid} is {doing}" if doing else "process is working"
+        raise InputError(
+            f"{folder}: another parts {holder} there, so this one cannot start "
+            f"{what} (wait for it, or stop it first)"
+        ) from None
+    handle.seek(0)
+    handle.truncate()
+    handle.write(f"{os.getpid()} {what}\n")  # who holds it, for the refusal's message
+    handle.flush()
+    return handle
+
+
+@contextlib.contextmanager
+def exclusive(folder: Path, what: str) -> Iterator[None]:
+    """Hold `folder/.lock` for the block (a `RunLock`; refused where any other holder has it)."""
+    with RunLock(folder, what):
         yield
 
 

@@ -248,3 +248,56 @@ def test_baseline_flag_rejects_an_unknown_kind_and_several_contracts(tmp_path: P
     )  # fmt: skip
     assert two.exit_code == 2
     assert not any(tmp_path.iterdir())  # nothing written for bad input
+
+
+def test_a_resumed_run_replots_its_held_out_curve(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from eval_fakes import progress_session, trained_run
+
+    from parts_cli.evaluation.local_curve import local_curve, run_checkpoints
+    from parts_cli.learner import online
+
+    run = trained_run(tmp_path, budget_s=15.0)
+    saved = local_curve(run, run_checkpoints(run), 4, session_factory=progress_session)
+    plotted = []
+    replot = online.plot_learning_curve
+
+    def spy(run_dir: Path, records: list, curve: list | None = None) -> Path:
+        plotted.append(curve)
+        return replot(run_dir, records, curve=curve)
+
+    monkeypatch.setattr(online, "plot_learning_curve", spy)
+    resume_run(run.parent, run.name, 25.0, progress_session).run()
+
+    def points(curve: list | None) -> list:
+        return [
+            (p.checkpoint.name, p.checkpoint.budget_spent_s, p.checkpoint.retrained,
+             {name: (r.successes, r.attempts, r.seeds) for name, r in p.results.items()})
+            for p in curve or []
+        ]  # fmt: skip
+
+    assert len(saved) >= 2 and points(plotted[-1]) == points(saved)  # the PNG keeps it
+
+
+def test_a_damaged_held_out_curve_is_refused_before_anything_is_written(tmp_path: Path) -> None:
+    from eval_fakes import progress_session, trained_run
+
+    run = trained_run(tmp_path, budget_s=8.0)
+    (run / "local_curve.json").write_text('{"points": [{"checkpoint": "base"}]}')
+    before = (run / "state.json").read_bytes(), (run / "config.json").read_bytes()
+    with pytest.raises(InputError, match="local_curve.json"):
+        resume_run(run.parent, run.name, 20.0, progress_session)
+    assert ((run / "state.json").read_bytes(), (run / "config.json").read_bytes()) == before
+
+
+def test_resume_leaves_the_temporaries_of_processes_it_does_not_lock_out(tmp_path: Path) -> None:
+    new_run(tmp_path, budget_s=4.0).run()
+    run = tmp_path / "runs" / "r1"
+    (run / "eval").mkdir()
+    (run / "eval" / ".lock").touch()  # `parts eval` holds a lock of its own there
+    live = [run / "eval" / ".tmp-report.md-ab12", run / ".tmp-local_curve.json-cd34"]
+    for path in live:  # being written by a `parts eval` (--local) beside the run
+        path.write_text("partial")
+    resume_run(tmp_path / "runs", "r1", None, fake_session_factory)
+    assert all(path.exists() for path in live)

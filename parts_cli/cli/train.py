@@ -96,10 +96,10 @@ def run_trainer(trainer: OnlineTrainer, quiet: bool) -> TrainStatus:
     previous = signal.signal(signal.SIGINT, stop.handle)
     try:
         if quiet:
-            return trainer.run()
+            return trainer.run(release=False)  # the command holds the run's lock to its end
         with Live(status_table(trainer.status), console=console, refresh_per_second=4) as live:
             trainer.on_progress = lambda status: live.update(status_table(status))
-            status = trainer.run()
+            status = trainer.run(release=False)
             live.update(status_table(status))
             return status
     finally:
@@ -313,30 +313,31 @@ def register(app: typer.Typer) -> None:
                 trainer = _start_baseline(baseline, contract, config, runs_dir, run)
             else:
                 trainer = start_run(config, runs_dir, run)
-        status = run_trainer(trainer, quiet)
-        console.print(
-            f"[bold]{status.end_reason}[/]: {status.attempts} attempts, local success with exploration "
-            f"noise {status.success_rate:.0%} (recent {status.recent_rate:.0%}), {status.updates} updates, "
-            f"run folder {trainer.run_dir}"
-        )
-        if status.left_out:
-            err_console.print(
-                f"[yellow]warning:[/] {status.left_out} attempts held NaN or infinite values "
-                "(base chunk, features or observation): recorded in the replay, not learned from"
-            )
-        if baseline is None:
+        with trainer.lock:  # the run's, held from its making (or resuming) to the end
+            status = run_trainer(trainer, quiet)
             console.print(
-                f"[dim]without the noise, every checkpoint on held-out seeds: "
-                f"parts eval --local --run {trainer.run_dir}[/]"
+                f"[bold]{status.end_reason}[/]: {status.attempts} attempts, local success with exploration "
+                f"noise {status.success_rate:.0%} (recent {status.recent_rate:.0%}), {status.updates} updates, "
+                f"run folder {trainer.run_dir}"
             )
-        if eval_attempts:
-            report = held_out_report(trainer, eval_attempts)
-            for name, row in report.items():
-                console.print(
-                    f"held-out local success of {name}: base {row['base']['success_rate']:.0%} -> "
-                    f"trained {row['trained']['success_rate']:.0%} ({row['trained']['attempts']} attempts)"
-                    + group_split(row["base"]["groups"], row["trained"]["groups"])
+            if status.left_out:
+                err_console.print(
+                    f"[yellow]warning:[/] {status.left_out} attempts held NaN or infinite values "
+                    "(base chunk, features or observation): recorded in the replay, not learned from"
                 )
+            if baseline is None:
+                console.print(
+                    f"[dim]without the noise, every checkpoint on held-out seeds: "
+                    f"parts eval --local --run {trainer.run_dir}[/]"
+                )
+            if eval_attempts:
+                report = held_out_report(trainer, eval_attempts)
+                for name, row in report.items():
+                    console.print(
+                        f"held-out local success of {name}: base {row['base']['success_rate']:.0%} -> "
+                        f"trained {row['trained']['success_rate']:.0%} ({row['trained']['attempts']} attempts)"
+                        + group_split(row["base"]["groups"], row["trained"]["groups"])
+                    )
 
     @app.command("dry-run")
     @handle_errors

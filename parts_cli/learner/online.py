@@ -15,12 +15,14 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from parts_cli.checkpoints import current_checkpoint, load_networks, read_config, save_checkpoint
+from parts_cli.errors import InputError, damaged_file
 from parts_cli.learner.metrics import MetricsLog, plot_learning_curve
 from parts_cli.learner.networks import make_networks
 from parts_cli.learner.td3bc import Networks, td3bc_update
@@ -31,10 +33,14 @@ from parts_cli.rollout.session import Session
 from parts_cli.runs import (
     MAX_DURATION_S,
     BudgetLedger,
+    RunLock,
     append_history,
-    exclusive,
     read_history,
+    read_run_json,
 )
+
+if TYPE_CHECKING:
+    from parts_cli.evaluation.local_curve import CurvePoint
 
 
 class TrainConfig(BaseModel):
@@ -119,8 +125,15 @@ class OnlineTrainer:
     """One online phase of a run folder (new or resumed)."""
 
     def __init__(
-        self, run_dir: Path, config: TrainConfig, session: Session, ledger: BudgetLedger
+        self,
+        run_dir: Path,
+        config: TrainConfig,
+        session: Session,
+        ledger: BudgetLedger,
+        lock: RunLock | None = None,
     ) -> None:
+        # The run's lock before anything is read: loading the replay removes leftover temporaries.
+        self.lock = lock if lock is not None else RunLock(run_dir, "training", join=True)
         torch.set_num_threads(config.torch_threads)
         self.run_dir, self.config, self.session, self.ledger = run_dir, config, session, ledger
         self.contracts = {contract.name: contract for contract in session.contracts}
@@ -138,6 +151,7 @@ class OnlineTrainer:
         successes = sum(record.success for records in recorded.values() for record in records)
         self.status = TrainStatus(run_dir, ledger.total_s, ledger.spent_s, attempts, successes)
         self.status.updates = sum(nets.updates for nets in self.networks.values())
+        self.held_out = saved_local_curve(run_dir)  # checked now: a damaged one changes nothing
         self.stop_requested: Callable[[], bool] = lambda: False
         self.on_progress: Callable[[TrainStatus], None] = lambda status: None
 
@@ -154,11 +168,18 @@ class OnlineTrainer:
                 networks[name] = make_networks(dims[name], contract.learner, seed=self.config.seed)
         return networks, dims
 
-    def run(self) -> TrainStatus:
-        """Roll out and learn until the budget is spent or a stop is requested (one process at
-        a time in a run folder: a second `parts train --resume` of it is refused)."""
-        with exclusive(self.run_dir, "training"):
+    def run(self, release: bool = True) -> TrainStatus:
+        """Roll out and learn until the budget is spent or a stop is requested. One process at a
+        time in a run folder: the trainer holds the run's lock from its making (a second `parts
+        train --resume` or `parts retrain` of the run is refused) until the end of the run, or
+        with `release=False` until `self.lock.release()` (the CLI: the end of the command)."""
+        if not self.lock.held:  # run again after a release
+            self.lock = RunLock(self.run_dir, "training", join=True)
+        try:
             return self._run()
+        finally:
+            if release:
+                self.lock.release()
 
     def _run(self) -> TrainStatus:
         start_wall, start_spent = time.perf_counter(), self.ledger.spent_s
@@ -203,7 +224,7 @@ class OnlineTrainer:
             attempts=self.status.attempts, updates=self.status.updates, wall_s=self._wall()
         )
         append_history(self.run_dir, phase)
-        plot_learning_curve(self.run_dir, self.all_records())
+        plot_learning_curve(self.run_dir, self.all_records(), curve=self._held_out_curve())
         self.metrics.close()
         self.status.end_reason = reason
         return self.status
@@ -270,8 +291,45 @@ class OnlineTrainer:
                 return False
         return True
 
+    def _held_out_curve(self) -> list[CurvePoint]:
+        """The held-out points `parts eval --local` saved, read again (one may have run beside
+        this phase); the ones checked at the start where the file is now unreadable."""
+        try:
+            return saved_local_curve(self.run_dir)
+        except InputError:
+            return self.held_out
+
     def all_records(self) -> list[AttemptRecord]:
         """Every online attempt of the run (all phases), in budget order."""
         from parts_cli.learner.curation import read_run_replay
 
         return read_run_replay(self.run_dir, list(self.contracts))
+
+
+def saved_local_curve(run_dir: Path) -> list[CurvePoint]:
+    """The held-out curve `parts eval --local` wrote (local_curve.json), so that a re-plotted
+    learning_curve.png keeps it; none before one ran. A damaged file is an input error naming it."""
+    from parts_cli.evaluation.local_curve import CheckpointInfo, CurvePoint
+    from parts_cli.rollout.local_eval import LocalResult
+
+    path = run_dir / "local_curve.json"
+    if not path.exists():
+        return []
+    saved = read_run_json(path, "the run's held-out curve", shape=dict)
+    try:
+        points = []
+        for point in saved["points"]:
+            attempts = point.get("attempts_trained")
+            checkpoint = CheckpointInfo(
+                str(point["checkpoint"]), float(point["budget_spent_s"]),
+                None if attempts is None else int(attempts), bool(point.get("retrained", False)),
+            )  # fmt: skip
+            rows = point["contracts"].items()
+            points.append(
+                CurvePoint(checkpoint, {str(n): LocalResult.from_json(r) for n, r in rows})
+            )
+        return points
+    except (KeyError, TypeError, ValueError, AttributeError) as error:
+        found = ValueError(f"missing {error}") if isinstance(error, KeyError) else error
+        hint = "delete it (`parts eval --local` writes it again)"
+        raise damaged_file(path, found, "the run's held-out curve is damaged", hint) from None

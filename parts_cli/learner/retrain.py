@@ -7,9 +7,14 @@ online replay D_k (read only) -> curate: D~_k = D_k^+ U Sample_rho(D_k^-)   (see
      from the task's natural entry states (robot time charged to the run's budget)
   -> selection (operator prompt, or `best`: the highest Wilson lower bound of local
      success where scored, then the lowest held-out critic loss)
-  -> the chosen candidate becomes `checkpoints/current`; history.json gets a
-     `retrain` phase; the next `parts train --resume` learns online from it and from
-     D~_k plus whatever is recorded after it (`redeploy_records`)
+  -> the choice is recorded in retrain.json (one atomic write: the decision), then applied:
+     the chosen candidate becomes `checkpoints/current`, history.json gets a `retrain`
+     phase (`apply_selection`; a choice killed before it is applied is finished first by the
+     next `parts train --resume` or `parts retrain`, `complete_selections`); the next
+     `parts train --resume` learns online from it and from D~_k plus whatever is recorded
+     after it (`redeploy_records`)
+
+The run's lock is held throughout (joining the CLI's), so neither runs beside `parts train`.
 
 runs/NAME/retrain/r<k>/curated/<contract>/attempt_*.npz   D~_k (a replay of its own)
                        checkpoints/c<j>/<contract>/...     the candidates
@@ -33,7 +38,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from parts_cli.checkpoints import current_checkpoint, load_networks, read_config, save_checkpoint
 from parts_cli.contract.models import Contract
-from parts_cli.errors import InputError, Problem, damaged_file
+from parts_cli.errors import InputError, PartsRuntimeError, Problem, damaged_file
 from parts_cli.evaluation.stats import wilson_interval
 from parts_cli.learner.curation import (
     CuratedSet,
@@ -45,17 +50,18 @@ from parts_cli.learner.curation import (
 from parts_cli.learner.networks import make_networks
 from parts_cli.learner.td3bc import Networks, critic_loss, td3bc_update, td_target
 from parts_cli.policy.residual import ResidualDims
-from parts_cli.replay import AttemptRecord, ReplayBuffer
+from parts_cli.replay import AttemptRecord, ReplayBuffer, attempt_files
 from parts_cli.runs import (
     RUN_FILE_HINT,
     BudgetLedger,
+    RunLock,
     append_history,
     read_history,
     read_run_json,
     read_run_model,
     run_contract_names,
 )
-from parts_cli.writes import write_json
+from parts_cli.writes import write_atomic, write_json
 
 SELECTION_RULE = (
     "best = highest 95% Wilson lower bound of local success (where a local evaluation ran), "
@@ -306,10 +312,22 @@ def retrain(
     local_scorer: LocalScorer | None = None,
     on_stage: Callable[[str], None] = lambda text: None,
 ) -> RetrainResult:
-    """Curate, train and score candidates into a new `retrain/r<k>`; nothing else changes."""
+    """Curate, train and score candidates into a new `retrain/r<k>`; nothing else changes (but
+    an earlier retraining's choice that a kill left recorded and unapplied is completed first)."""
+    check_rho(config.rho)
+    with RunLock(run_dir, "retraining", join=True):
+        complete_selections(run_dir)
+        return _retrain(run_dir, config, local_scorer, on_stage)
+
+
+def _retrain(
+    run_dir: Path,
+    config: RetrainConfig,
+    local_scorer: LocalScorer | None,
+    on_stage: Callable[[str], None],
+) -> RetrainResult:
     from parts_cli.learner.online import TrainConfig
 
-    check_rho(config.rho)
     started = time.perf_counter()
     contracts = run_contracts(run_dir)
     train_config = read_run_model(run_dir / "config.json", TrainConfig)
@@ -356,6 +374,7 @@ def retrain(
                 candidate.local, charged = local_scorer(nets, config.local_eval)
                 result.local_charged_s += charged
         result.wall_s = time.perf_counter() - started
+        _check_staged(temp, curated, candidates)
         write_json(temp / "retrain.json", result.to_json())
         os.replace(temp, final)
     except BaseException:
@@ -366,67 +385,158 @@ def retrain(
     return result
 
 
+def _check_staged(temp: Path, curated: dict[str, CuratedSet], candidates: list[Candidate]) -> None:
+    """Every curated attempt and candidate is in the staging folder before it is renamed into
+    place: one emptied under the retraining fails it, never commits a `retrain/r<k>` in part."""
+    missing = [
+        f"curated/{name}"
+        for name, curated_set in curated.items()
+        if len(attempt_files(temp / "curated" / name)) != len(curated_set.records)
+    ]
+    missing += [
+        f"checkpoints/{candidate.folder.name}/{name}"
+        for candidate in candidates
+        for name in curated
+        if not (candidate.folder / name / "config.json").is_file()
+    ]
+    if missing:
+        raise PartsRuntimeError(
+            f"{temp}: {', '.join(missing)} went missing while retraining; nothing was committed"
+        )
+
+
 def _by_name(contracts: list[Contract]) -> dict[str, Contract]:
     return {contract.name: contract for contract in contracts}
 
 
 def select_candidate(result: RetrainResult, index: int) -> Path:
-    """Make candidate `index` the run's current checkpoint and record the retrain phase."""
+    """Make candidate `index` the run's current checkpoint and record the retrain phase.
+
+    One decision, rolled forward: the choice, with the checkpoint it becomes and the phase it
+    adds, is written into retrain.json first (atomically); `apply_selection` then does the rest,
+    each step where not yet done. Killed before the choice is written, the run is as it was;
+    after, the next `parts train --resume` or `parts retrain` finishes it before anything else.
+    """
     if index not in [candidate.index for candidate in result.candidates]:
         known = ", ".join(str(c.index) for c in result.candidates)
         raise InputError(
             f"candidate {index} does not exist",
             [Problem(what=f"choose one of {known}", where="selection")],
         )
-    candidate = next(c for c in result.candidates if c.index == index)
     run_dir = result.run_dir
+    with RunLock(run_dir, "retraining", join=True):
+        complete_selections(run_dir)
+        recorded = _retrain_record(result.folder)
+        if recorded.get("selection") is not None:
+            raise InputError(
+                f"{result.folder}: candidate {recorded.get('selected')} of this retraining is "
+                "already selected (retrain again to choose anew)"
+            )
+        _, spent_s = run_phases(run_dir)  # read and checked before anything is written
+        current = current_checkpoint(run_dir)
+        label = _free_label(run_dir, f"retrain{result.retrain_id}_c{index}")
+        phase = {
+            "kind": "retrain", "retrain": result.retrain_id, "rho": result.config.rho,
+            "selected": index, "best": result.best(), "rule": SELECTION_RULE, "checkpoint": label,
+            "curated_replay": f"retrain/r{result.retrain_id}/curated",
+            "online_last_attempt_ids": result.online_last_ids,
+            "composition": {n: {k: v for k, v in c.composition().items() if not k.endswith("_ids")} for n, c in result.curated.items()},
+            "budget_spent_s": spent_s, "local_eval_charged_s": result.local_charged_s,
+            "wall_s": round(result.wall_s, 1), "ended": time.time(),
+        }  # fmt: skip
+        carried_from = None if current is None else current.name
+        selection = {"checkpoint": label, "candidate": index, "carried_from": carried_from,
+                     "phase": phase}  # fmt: skip
+        _selected_networks(run_dir, result.folder, {**recorded, "selection": selection})  # checked
+        result.selected = index
+        write_json(result.folder / "retrain.json", {**result.to_json(), "selection": selection})
+        return apply_selection(run_dir, result.folder)
+
+
+def apply_selection(run_dir: Path, folder: Path) -> Path:
+    """Carry out the choice recorded in `folder`/retrain.json: the candidate (with the networks
+    of bottlenecks not retrained) saved as a checkpoint of the run, `current` pointed at it, the
+    `retrain` phase added to history.json last. Each step only where not yet done, so it can
+    run again after a kill -9 at any point of it; a choice already applied changes nothing."""
+    record = _retrain_record(folder)
+    history = read_history(run_dir)
+    try:
+        selection = record["selection"]
+        label, retrain_id = str(selection["checkpoint"]), int(record["retrain"])
+        phase = dict(selection["phase"])
+    except (KeyError, TypeError, ValueError) as error:
+        path = folder / "retrain.json"
+        raise damaged_file(path, error, "a retraining's record is damaged", RUN_FILE_HINT) from None
+    target = run_dir / "checkpoints" / label
+    if any(p.get("kind") == "retrain" and p.get("retrain") == retrain_id for p in history):
+        return target
+    if not target.is_dir():  # a kill inside it leaves a `.tmp-*` folder only
+        networks, dims = _selected_networks(run_dir, folder, record)
+        info = {"retrain": retrain_id, "candidate": selection["candidate"],
+                "task": run_contracts(run_dir)[0].task}  # fmt: skip
+        save_checkpoint(run_dir, label, networks, dims, info)
+    current = current_checkpoint(run_dir)
+    if current is None or current.name != label:  # killed between the folder and `current`
+        write_atomic(run_dir / "checkpoints" / "current", (label + "\n").encode())
+    append_history(run_dir, {"id": len(history) + 1, **phase})
+    return target
+
+
+def complete_selections(run_dir: Path) -> None:
+    """Apply every retraining's choice that is recorded but was not applied (a kill -9 between
+    the two): before anything else reads the run's checkpoint or history."""
+    applied = {p.get("retrain") for p in read_history(run_dir) if p.get("kind") == "retrain"}
+    folders = [p for p in (run_dir / "retrain").glob("r*") if p.name[1:].isdigit()]
+    for folder in sorted(folders, key=lambda p: int(p.name[1:])):
+        if int(folder.name[1:]) in applied or not (folder / "retrain.json").is_file():
+            continue
+        if _retrain_record(folder).get("selection") is not None:
+            apply_selection(run_dir, folder)
+
+
+def _retrain_record(folder: Path) -> dict[str, Any]:
+    record: dict[str, Any] = read_run_json(
+        folder / "retrain.json", "a retraining's record", shape=dict
+    )
+    return record
+
+
+def _free_label(run_dir: Path, label: str) -> str:
+    """`label`, or `label.2`, `.3` ... where a checkpoint of that name exists (nothing replaced)."""
+    name, copy = label, 1
+    while (run_dir / "checkpoints" / name).exists():
+        copy += 1
+        name = f"{label}.{copy}"
+    return name
+
+
+def _selected_networks(
+    run_dir: Path, folder: Path, record: dict[str, Any]
+) -> tuple[dict[str, Networks], dict[str, ResidualDims]]:
+    """The chosen candidate's networks for the retrained bottlenecks, the checkpoint current at
+    the choice's for the others (read and checked: a damaged one is refused by name)."""
     contracts = _by_name(run_contracts(run_dir))
-    history, spent_s = run_phases(run_dir)  # read and checked before anything is written
-    networks: dict[str, Networks] = {}
-    for name in result.dims:
-        networks[name], _ = load_networks(
-            result.folder, name, contracts[name].learner, candidate.folder
-        )
-    carried = _carry_unretrained(run_dir, contracts, networks, result)
-    label = f"retrain{result.retrain_id}_c{index}"
-    info = {
-        "retrain": result.retrain_id,
-        "candidate": index,
-        "task": next(iter(contracts.values())).task,
-    }
-    label = save_checkpoint(run_dir, label, networks, {**result.dims, **carried}, info).name
-    result.selected = index
-    write_json(result.folder / "retrain.json", result.to_json())
-    phase = {
-        "id": len(history) + 1, "kind": "retrain", "retrain": result.retrain_id, "rho": result.config.rho,
-        "selected": index, "best": result.best(), "rule": SELECTION_RULE, "checkpoint": label,
-        "curated_replay": f"retrain/r{result.retrain_id}/curated",
-        "online_last_attempt_ids": result.online_last_ids,
-        "composition": {n: {k: v for k, v in c.composition().items() if not k.endswith("_ids")} for n, c in result.curated.items()},
-        "budget_spent_s": spent_s, "local_eval_charged_s": result.local_charged_s,
-        "wall_s": round(result.wall_s, 1), "ended": time.time(),
-    }  # fmt: skip
-    append_history(run_dir, phase)
-    return run_dir / "checkpoints" / label
+    selection = record["selection"]
+    try:
+        candidate = folder / "checkpoints" / f"c{int(selection['candidate'])}"
+        retrained = set(record["composition"])
+        carried_from = selection["carried_from"]
+    except (KeyError, TypeError, ValueError) as error:
+        path = folder / "retrain.json"
+        raise damaged_file(path, error, "a retraining's record is damaged", RUN_FILE_HINT) from None
+    networks, dims = {}, {}
+    for name, contract in contracts.items():
+        if name in retrained:
+            networks[name], dims[name] = load_networks(folder, name, contract.learner, candidate)
+        elif carried_from is not None:  # not retrained (no success): its current networks
+            source = run_dir / "checkpoints" / str(carried_from)
+            networks[name], dims[name] = load_networks(run_dir, name, contract.learner, source)
+    return networks, dims
 
 
 def run_phases(run_dir: Path) -> tuple[list[dict[str, Any]], float]:
     """The run's history and the budget it has spent (history.json, state.json), both checked."""
     return read_history(run_dir), BudgetLedger.load(run_dir / "state.json").spent_s
-
-
-def _carry_unretrained(
-    run_dir: Path,
-    contracts: dict[str, Contract],
-    networks: dict[str, Networks],
-    result: RetrainResult,
-) -> dict[str, ResidualDims]:
-    """Bottlenecks without a success keep their current networks in the new checkpoint."""
-    carried = {}
-    for name, contract in contracts.items():
-        if name not in networks and current_checkpoint(run_dir) is not None:
-            networks[name], carried[name] = load_networks(run_dir, name, contract.learner)
-    return carried
 
 
 def redeploy_records(run_dir: Path, contract: str) -> list[AttemptRecord] | None:

@@ -14,11 +14,13 @@ from collections.abc import Callable
 from pathlib import Path
 
 from parts_cli.errors import InputError, Problem
+from parts_cli.learner.curation import read_online_replay
 from parts_cli.learner.online import OnlineTrainer, TrainConfig
-from parts_cli.replay import ReplayStore
+from parts_cli.learner.retrain import complete_selections
 from parts_cli.rollout.session import Session, open_session
 from parts_cli.runs import (
     BudgetLedger,
+    RunLock,
     check_new_run,
     create_run,
     read_run_model,
@@ -36,12 +38,25 @@ def start_run(
     name: str | None,
     session_factory: SessionFactory = open_session,
 ) -> OnlineTrainer:
-    """A new run folder and its trainer (nothing is written before the inputs are checked)."""
+    """A new run folder and its trainer (nothing is written before the inputs are checked). The
+    trainer holds the run's lock from the folder's making (see `OnlineTrainer.run`)."""
     name = check_new_run(runs_root, name)
     session = session_factory(
         [Path(p) for p in config.contracts], config.backend, config.base_policy, config.seed
     )
     run_dir = create_run(runs_root, name)
+    lock = RunLock(run_dir, "training", join=True)
+    try:
+        ledger = _set_up(run_dir, config, session)
+        return OnlineTrainer(run_dir, config, session, ledger, lock)
+    except BaseException:
+        lock.release()
+        raise
+
+
+def _set_up(run_dir: Path, config: TrainConfig, session: Session) -> BudgetLedger:
+    """The new run's contracts, programs, ledger and, last, config.json (a folder without it,
+    killed while being set up, is not a run)."""
     for path, contract in zip(config.contracts, session.contracts, strict=True):
         (run_dir / "contracts").mkdir(exist_ok=True)
         shutil.copyfile(path, run_dir / "contracts" / f"{contract.name}.yaml")
@@ -56,9 +71,8 @@ def start_run(
         copy_to(run_dir)
     ledger = BudgetLedger(run_dir / "state.json", config.budget_s)
     ledger.save()
-    # config.json last: a folder without it (killed while being set up) is not a run.
     write_json(run_dir / "config.json", config.model_dump(mode="json"))
-    return OnlineTrainer(run_dir, config, session, ledger)
+    return ledger
 
 
 def resume_run(
@@ -67,8 +81,24 @@ def resume_run(
     budget_s: float | None,
     session_factory: SessionFactory = open_session,
 ) -> OnlineTrainer:
-    """The trainer of an existing run, continuing where it stopped (or was killed)."""
+    """The trainer of an existing run, continuing where it stopped (or was killed).
+
+    The run's lock is taken first, before anything is read, cleaned or rewritten: a second
+    process in the folder is refused having touched nothing. The trainer keeps it.
+    """
     run_dir = resolve_run(runs_root, run)
+    lock = RunLock(run_dir, "training", join=True)
+    try:
+        complete_selections(run_dir)  # a retraining's choice recorded, then killed: applied
+        return _resumed(run_dir, budget_s, session_factory, lock)
+    except BaseException:
+        lock.release()
+        raise
+
+
+def _resumed(
+    run_dir: Path, budget_s: float | None, session_factory: SessionFactory, lock: RunLock
+) -> OnlineTrainer:
     # Every file of the run read and checked before anything is written into it.
     config = read_run_model(run_dir / "config.json", TrainConfig)
     names = run_contract_names(run_dir)
@@ -94,7 +124,7 @@ def resume_run(
     )
     # Built first: it reads and checks every attempt, the history and the current checkpoint (a
     # damaged one is refused, never replaced by fresh networks), so bad input changes nothing.
-    trainer = OnlineTrainer(run_dir, config, session, ledger)
+    trainer = OnlineTrainer(run_dir, config, session, ledger, lock)
     if budget_s is not None:
         write_json(run_dir / "config.json", config.model_dump(mode="json"))
     ledger.save()
@@ -107,14 +137,29 @@ def budget_spent(run_dir: Path) -> float:
     attempt where a kill -9 left the ledger behind."""
     names = run_contract_names(run_dir)
     spent = BudgetLedger.load(run_dir / "state.json").spent_s
-    for name in names:
-        for record in ReplayStore(run_dir / "replay" / name).load():
+    for name in names:  # read only: a live process's next attempt may be in flight
+        for record in read_online_replay(run_dir / "replay" / name):
             spent = max(spent, float(record.meta.get("budget_spent_s", 0.0)))
     return spent
 
 
 def _remove_partial_writes(run_dir: Path) -> None:
-    """Drop what a kill -9 left half-written anywhere in the run folder (checkpoints, state.json,
+    """Drop what a kill -9 left half-written in the run folder (checkpoints, state.json,
     history, a retraining): every atomic writer stages into a `.tmp-*` sibling first."""
     for temp in sorted(run_dir.rglob(".tmp-*"), reverse=True):
+        if _written_elsewhere(run_dir, temp):
+            continue
         shutil.rmtree(temp, ignore_errors=True) if temp.is_dir() else temp.unlink(missing_ok=True)
+
+
+# Written beside a live run without its lock (`parts eval --local` only reads the run).
+_UNLOCKED_WRITES = (".tmp-local_curve.json-", ".tmp-learning_curve.png-")
+
+
+def _written_elsewhere(run_dir: Path, temp: Path) -> bool:
+    """Whether `temp` may belong to a live process the run's lock does not keep out: `parts eval
+    --local`'s files, or anything in a folder with a lock of its own (`eval/`)."""
+    if temp.parent == run_dir and temp.name.startswith(_UNLOCKED_WRITES):
+        return True
+    inner = list(temp.relative_to(run_dir).parents)[:-1]  # eval/journal, eval (not the run)
+    return any((run_dir / folder / ".lock").exists() for folder in inner)
