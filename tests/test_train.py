@@ -301,3 +301,24 @@ def test_resume_leaves_the_temporaries_of_processes_it_does_not_lock_out(tmp_pat
         path.write_text("partial")
     resume_run(tmp_path / "runs", "r1", None, fake_session_factory)
     assert all(path.exists() for path in live)
+
+
+def test_a_log_file_gets_the_final_table_once_with_the_whole_budget(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import io
+
+    from rich.console import Console
+
+    import parts_cli.cli.train as train_cli
+
+    log = io.StringIO()
+    monkeypatch.setattr(train_cli, "console", Console(file=log, force_terminal=False, width=100))
+    trainer = new_run(tmp_path, budget_s=8.0)
+    status = train_cli.run_trainer(trainer, quiet=False)
+    trainer.lock.release()
+    spent = json.loads((tmp_path / "runs" / "r1" / "state.json").read_text())["spent_s"]
+    assert status.budget_spent_s == pytest.approx(spent)  # not the time at the last attempt
+    text = log.getvalue()
+    assert text.count("parts train") == 1 and text.endswith("\n")
+    assert f"{train_cli._minutes(spent)} used / 0:08" in text

@@ -97,6 +97,10 @@ def run_trainer(trainer: OnlineTrainer, quiet: bool) -> TrainStatus:
     try:
         if quiet:
             return trainer.run(release=False)  # the command holds the run's lock to its end
+        if not console.is_terminal:  # a log file: the final table once, not a live one
+            status = trainer.run(release=False)
+            console.print(status_table(status))
+            return status
         with Live(status_table(trainer.status), console=console, refresh_per_second=4) as live:
             trainer.on_progress = lambda status: live.update(status_table(status))
             status = trainer.run(release=False)

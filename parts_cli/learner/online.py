@@ -227,6 +227,11 @@ class OnlineTrainer:
         plot_learning_curve(self.run_dir, self.all_records(), curve=self._held_out_curve())
         self.metrics.close()
         self.status.end_reason = reason
+        self.status.budget_spent_s = (
+            self.ledger.spent_s
+        )  # the episode's time after its last attempt too
+        self.status.phase_spent_s = self.ledger.spent_s - start_spent
+        self.status.wall_s = self._wall()
         return self.status
 
     def _on_attempt(self, summary: AttemptSummary, record: AttemptRecord | None) -> None:
