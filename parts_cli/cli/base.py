@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import signal
 from pathlib import Path
-from types import FrameType
 from typing import Annotated, Any, cast
 
 import typer
@@ -13,7 +12,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 from rich.table import Table
 
 from parts_cli.backends.protocol import Backend, TaskReport
-from parts_cli.cli.common import console, handle_errors
+from parts_cli.cli.common import StopFlag, console, handle_errors
 from parts_cli.cli.evaluate import MAX_SEED
 from parts_cli.errors import InputError, Problem
 from parts_cli.writes import check_output, write_output
@@ -25,23 +24,6 @@ base_app = typer.Typer(
 )
 
 TaskOption = Annotated[str, typer.Option("--task", help="Task name.")]
-
-
-class StopAfterStep:
-    """First Ctrl-C: stop after the current training step and save the checkpoint, as
-    `--max-minutes` does. Second: stop now, saving nothing (as `parts train`'s Ctrl-C)."""
-
-    def __init__(self) -> None:
-        self.requested = False
-
-    def __call__(self) -> bool:
-        return self.requested
-
-    def handle(self, signum: int, frame: FrameType | None) -> None:
-        if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
-        console.print("[yellow]stopping after the current step (Ctrl-C again to stop now)[/]")
 
 
 @base_app.command("demos")
@@ -161,7 +143,7 @@ def train_command(
         TimeElapsedColumn(),
         TimeRemainingColumn(),
     )
-    stop = StopAfterStep()
+    stop = StopFlag("step")
     previous = signal.signal(signal.SIGINT, stop.handle)
     try:
         with Progress(*columns, console=console, transient=False) as progress:

@@ -7,6 +7,7 @@ import functools
 import json
 import sys
 from collections.abc import Callable, Iterator
+from types import FrameType
 from typing import Any, TypeVar
 
 import typer
@@ -73,3 +74,23 @@ def resume_hint(text: str) -> Iterator[None]:
     except KeyboardInterrupt:
         err_console.print(f"[yellow]{text}[/]", highlight=False)
         raise
+
+
+class StopFlag:
+    """A SIGINT handler for long work: the first Ctrl-C asks it to stop after the current
+    `unit` (an attempt, a training step) with everything saved; the second stops it now."""
+
+    def __init__(self, unit: str) -> None:
+        self.unit = unit
+        self.requested = False
+
+    def __call__(self) -> bool:
+        return self.requested
+
+    def handle(self, signum: int, frame: FrameType | None) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        console.print(
+            f"[yellow]stopping after the current {self.unit} (Ctrl-C again to stop now)[/]"
+        )

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import signal
 from pathlib import Path
-from types import FrameType
 from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.live import Live
 from rich.table import Table
 
-from parts_cli.cli.common import console, err_console, handle_errors
+from parts_cli.cli.common import StopFlag, console, err_console, handle_errors
 from parts_cli.cli.evaluate import unique_coordinates
 from parts_cli.errors import InputError
 from parts_cli.runs import parse_duration
@@ -41,22 +40,6 @@ BasePolicyOption = Annotated[
         help="Checkpoint folder, or `ws://HOST:PORT` (openpi server); default: the shipped one.",
     ),
 ]
-
-
-class StopFlag:
-    """First Ctrl-C: stop after the current attempt, everything saved. Second: stop now."""
-
-    def __init__(self) -> None:
-        self.requested = False
-
-    def __call__(self) -> bool:
-        return self.requested
-
-    def handle(self, signum: int, frame: FrameType | None) -> None:
-        if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
-        console.print("[yellow]stopping after the current attempt (Ctrl-C again to stop now)[/]")
 
 
 def _minutes(seconds: float | None) -> str:
@@ -91,7 +74,7 @@ def status_table(status: TrainStatus) -> Table:
 
 def run_trainer(trainer: OnlineTrainer, quiet: bool) -> TrainStatus:
     """Run with the live display and the Ctrl-C handler installed."""
-    stop = StopFlag()
+    stop = StopFlag("attempt")
     trainer.stop_requested = stop
     previous = signal.signal(signal.SIGINT, stop.handle)
     try:
