@@ -283,29 +283,25 @@ def local_curve_table(
     """A row per checkpoint of the curve, then one per `extra` (label, contract -> result)."""
     from parts_cli.evaluation.stats import wilson_interval
 
-    table = Table(title=f"{run_dir.name}: held-out local success per checkpoint")
-    table.add_column("checkpoint", no_wrap=True)
-    table.add_column("budget", justify="right")
-    table.add_column("attempts", justify="right")
     contracts = sorted({name for point in curve for name in point.results})
+    header = ["checkpoint", "budget", "attempts"]
     for name in contracts:
-        table.add_column(name, justify="right", no_wrap=True)
-        table.add_column("95% CI", justify="right", no_wrap=True)
-        table.add_column("truth", justify="right")
+        header += [name, "95% CI", "truth"]
     rows = []
     for point in curve:
         info = point.checkpoint
         attempts = "-" if info.attempts is None else str(info.attempts)
         rows.append(([info.name, f"{info.budget_spent_s / 60:.1f} min", attempts], point.results))
     rows += [([label, "-", "-"], results) for label, results in extra or []]
+    cells = []
     for row, results in rows:
         for name in contracts:
             result = results[name]
             low, high = wilson_interval(result.successes, result.attempts)
             row.append(f"{result.success_rate:.1%} {result.successes}/{result.attempts}")
             row += [f"{low:.2f}-{high:.2f}", f"{result.true_success_rate:.0%}"]
-        table.add_row(*row)
-    return table
+        cells.append(row)
+    return fitted_table(f"{run_dir.name}: held-out local success per checkpoint", header, cells)
 
 
 def local_group_table(
@@ -318,21 +314,20 @@ def local_group_table(
     )
     if not columns:
         return None
-    table = Table(title="by group (the verifier's labels; ground truth in local_curve.json)")
-    table.add_column("checkpoint", no_wrap=True)
-    for name, group in columns:
-        table.add_column(f"{name} {group}", justify="right", no_wrap=True)
+    header = ["checkpoint"] + [f"{name} {group}" for name, group in columns]
+    cells = []
     for label, results in rows:
-        cells = [label]
+        row = [label]
         for name, group in columns:
             counts = results[name].groups.get(group) if name in results else None
-            cells.append(
+            row.append(
                 f"{counts.successes / counts.attempts:.0%} {counts.successes}/{counts.attempts}"
                 if counts and counts.attempts
                 else "-"
             )
-        table.add_row(*cells)
-    return table
+        cells.append(row)
+    title = "by group (the verifier's labels; ground truth in local_curve.json)"
+    return fitted_table(title, header, cells)
 
 
 def evaluation_table(evaluation: object) -> Table:
@@ -345,16 +340,21 @@ def evaluation_table(evaluation: object) -> Table:
     )
 
 
+MAX_SIDEWAYS_ITEMS = 4  # more items than this stay rows (a column each would not fit either)
+
+
 def fitted_table(title: str, header: list[str], rows: list[list[str]]) -> Table:
-    """One row per item where that fits the terminal; else turned on its side (one column per
-    item, one row per figure), so that a narrow terminal never breaks a number in two."""
+    """One row per item where that fits the terminal; else, for a few items, turned on its side
+    (one column per item, one row per figure), so that a narrow terminal does not break a
+    number in two; many items stay rows, their cells wrapped at spaces."""
     from rich.cells import cell_len
 
     widths = [max(cell_len(text) for text in column) for column in zip(header, *rows, strict=True)]
-    if sum(widths) + 3 * len(widths) + 1 <= console.width:  # cells, their padding and rules
+    fits = sum(widths) + 3 * len(widths) + 1 <= console.width  # cells, their padding and rules
+    if fits or len(rows) > MAX_SIDEWAYS_ITEMS:
         wide = Table(title=title)
         for column in header:
-            wide.add_column(column, no_wrap=True)
+            wide.add_column(column, no_wrap=fits)
         for row in rows:
             wide.add_row(*row)
         return wide
@@ -374,12 +374,7 @@ def group_table(evaluation: object) -> Table | None:
     header, rows = group_rows(evaluation)
     if not header:
         return None
-    table = Table(title="stages by group (ground truth, 95% CI)")
-    for column in header:
-        table.add_column(column)
-    for row in rows:
-        table.add_row(*row)
-    return table
+    return fitted_table("stages by group (ground truth, 95% CI)", header, rows)
 
 
 @handle_errors
