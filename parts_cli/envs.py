@@ -44,6 +44,9 @@ class LegoSortEnv(gymnasium.Env[dict[str, np.ndarray], np.ndarray]):
         width: int = 320,
         height: int = 240,
     ) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            modes = ", ".join(self.metadata["render_modes"])
+            raise ValueError(f"render_mode {render_mode!r} is not one of this env's ({modes})")
         self.backend = SimBackend("lego_sort", SimConfig(brick_size=brick_size, evidence=evidence))  # type: ignore[arg-type]
         self.render_mode = render_mode
         self.size = (width, height)

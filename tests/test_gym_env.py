@@ -36,3 +36,12 @@ def test_steps_and_renders_rgb_array() -> None:
     assert isinstance(frame, np.ndarray)
     assert frame.shape == (64, 96, 3) and frame.dtype == np.uint8 and frame.std() > 5
     env.close()
+
+
+def test_an_unknown_render_mode_is_refused_as_gymnasium_envs_do() -> None:
+    import pytest
+
+    from parts_cli.envs import LegoSortEnv
+
+    with pytest.raises(ValueError, match="render_mode 'bogus' is not one of this env's"):
+        LegoSortEnv(render_mode="bogus")

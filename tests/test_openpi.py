@@ -108,7 +108,7 @@ def test_wire_matches_openpi_encoding_and_is_bit_exact() -> None:
 def test_wire_refuses_forged_arrays(forged: dict) -> None:
     with pytest.raises(WireError):
         unpack(msgpack.packb({"x": forged}, use_bin_type=True))
-    with pytest.raises(WireError):
+    with pytest.raises(WireError, match="not a msgpack frame: FormatError"):  # never an empty why
         unpack(b"\xc1\xff garbage")
 
 
@@ -400,3 +400,39 @@ def test_a_malformed_observation_field_is_a_bad_request_not_a_policy_error(
         assert remote.infer(observation()).actions.shape == (4, 5)  # still serving
         remote.close()
     assert not [record for record in caplog.records if record.exc_info]  # no traceback logged
+
+
+class _VanishingConnection:
+    """A client that sends a bad frame and is gone before the reply: its socket has no peer
+    any more, and sending to it fails."""
+
+    def __init__(self) -> None:
+        self.frames = [b"\xc1\xff garbage"]
+        self.peer_reads = 0
+
+    @property
+    def remote_address(self) -> tuple[str, int]:
+        self.peer_reads += 1
+        if self.peer_reads > 1:
+            raise OSError(9, "Bad file descriptor")
+        return ("127.0.0.1", 50000)
+
+    def recv(self) -> bytes:
+        return self.frames.pop()
+
+    def send(self, message: object) -> None:
+        if not isinstance(message, bytes):  # the metadata goes out; the error finds it gone
+            raise OSError(9, "Bad file descriptor")
+
+    def close(self, code: int = 1000, reason: str = "") -> None:
+        raise AssertionError("not reached: the send failed first")
+
+
+def test_a_client_gone_mid_request_costs_one_log_line(caplog: pytest.LogCaptureFixture) -> None:
+    from parts_cli.serve.policy_server import PolicyService
+
+    service = PolicyService(EchoPolicy())
+    with caplog.at_level("INFO", logger="parts.policy_server"):
+        service.handle(_VanishingConnection())  # type: ignore[arg-type]
+    assert all(record.exc_info is None for record in caplog.records)
+    assert any("bad request from ('127.0.0.1', 50000)" in r.getMessage() for r in caplog.records)

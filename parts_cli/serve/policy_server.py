@@ -80,6 +80,10 @@ class PolicyService:
 
     def handle(self, conn: ServerConnection) -> None:
         """One client: metadata, then request/reply until it leaves or a query fails."""
+        try:
+            peer = conn.remote_address  # read now: a socket the client has closed has no peer
+        except OSError:
+            return
         conn.send(pack(self.metadata))
         previous_total_ms: float | None = None
         while True:
@@ -96,11 +100,14 @@ class PolicyService:
                 bad_request = isinstance(error, WireError | InputError)
                 kind = "bad request" if bad_request else "policy error"
                 if bad_request:  # the client's to fix: one line in the log, no traceback
-                    log.warning("%s from %s: %s", kind, conn.remote_address, error)
+                    log.warning("%s from %s: %s", kind, peer, error)
                 else:
                     log.exception("policy query failed")
-                conn.send(f"{kind}: {type(error).__name__}: {error}")
-                conn.close(code=1011, reason=f"{kind}; message in the previous frame")
+                try:
+                    conn.send(f"{kind}: {type(error).__name__}: {error}")
+                    conn.close(code=1011, reason=f"{kind}; message in the previous frame")
+                except (websockets.ConnectionClosed, OSError):  # the client left meanwhile
+                    log.info("client %s left before the error reached it", peer)
                 return
             if previous_total_ms is not None:
                 reply["server_timing"]["prev_total_ms"] = previous_total_ms

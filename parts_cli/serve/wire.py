@@ -113,7 +113,7 @@ def unpack(frame: bytes) -> Any:
         ValueError,
         TypeError,
     ) as error:
-        raise WireError(f"not a msgpack frame: {error}") from error
+        raise WireError(f"not a msgpack frame: {str(error) or type(error).__name__}") from error
     except Exception as error:  # msgpack raises a few undocumented types on garbage
         raise WireError(f"not a msgpack frame: {type(error).__name__}: {error}") from error
 
