@@ -159,6 +159,10 @@ def test_schema_and_docs_are_written_and_checked(tmp_path: Path) -> None:
     schema, docs = tmp_path / "s" / "contract.schema.json", tmp_path / "d" / "reference.md"
     assert invoke("schema", "--out", str(schema)).exit_code == 0
     assert json.loads(schema.read_text())["title"] == "Contract"
+    assert json.loads(schema.read_text())["properties"]["task"]["enum"] == [
+        "cable_insert",
+        "lego_sort",
+    ]
     assert invoke("schema", "--out", str(schema), "--check").exit_code == 0
     assert invoke("docs", "--out", str(docs)).exit_code == 0
     assert "`hold_s`" in docs.read_text()

@@ -30,10 +30,13 @@ REFERENCE_PATH = Path("docs/contract-reference.md")
 
 def contract_schema() -> str:
     """The JSON Schema of a contract file, as text."""
+    from parts_cli.tasks import TASKS
+
     schema = {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
         **Contract.model_json_schema(),
     }
+    schema["properties"]["task"]["enum"] = sorted(TASKS)  # an editor offers the registered ones
     return json.dumps(schema, indent=2) + "\n"
 
 
