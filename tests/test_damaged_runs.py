@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from eval_fakes import progress_session, trained_run
 from typer.testing import CliRunner
 
@@ -26,12 +25,6 @@ from parts_cli.writes import check_output
 
 runner = CliRunner()
 NOT_UTF8 = b"\xff\xfe{\n"
-
-
-@pytest.fixture(scope="module")
-def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    torch.set_num_threads(1)
-    return trained_run(tmp_path_factory.mktemp("runs"), budget_s=25.0)
 
 
 @pytest.fixture

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from eval_fakes import progress_session, trained_run
+from eval_fakes import progress_session
 from typer.testing import CliRunner
 
 from parts_cli.checkpoints import current_checkpoint, load_actor
@@ -47,12 +47,6 @@ trainer.on_progress = lambda status: print("recorded", status.attempts, flush=Tr
 trainer.run()
 print("finished", flush=True)
 """
-
-
-@pytest.fixture(scope="module")
-def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    torch.set_num_threads(1)
-    return trained_run(tmp_path_factory.mktemp("runs"), budget_s=25.0)
 
 
 @pytest.fixture
