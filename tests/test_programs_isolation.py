@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 import sys
 from pathlib import Path
@@ -17,6 +18,7 @@ from parts_cli.contract.models import Contract
 from parts_cli.programs import loader
 from parts_cli.programs.agent import run_agent
 from parts_cli.programs.check import check_programs, scrubbed_environment
+from parts_cli.programs.child_process import TAIL_BYTES, run_with_timeout
 from parts_cli.programs.generate import program_texts
 from parts_cli.programs.loader import load_programs
 from parts_cli.tasks import get_task_spec
@@ -135,3 +137,17 @@ def test_loader_imports_the_checked_bytes_not_a_later_write(
     source = programs.sources["lego_grasp/verifier.py"]
     assert source.text == checked
     assert source.sha256 == hashlib.sha256(checked.encode()).hexdigest()
+
+
+def test_checker_output_that_is_not_utf8_is_reported(task: tuple[Contract, TaskSpec]) -> None:
+    source = "import os\nos.write(2, b'\\xff\\xfe bad bytes\\n')\nos._exit(3)\n"
+    problems = check_programs({"verifier.py": source.encode()}, *task)
+    assert len(problems) == 1 and "exited with 3" in problems[0]
+    assert "\ufffd\ufffd bad bytes" in problems[0]
+
+
+def test_child_output_is_kept_as_a_bounded_tail(tmp_path: Path) -> None:
+    flood = "head -c 3000000 /dev/zero | tr '\\0' x; echo; echo last line; echo err >&2"
+    finished = run_with_timeout(["sh", "-c", flood], tmp_path, 30, env=os.environ)
+    assert finished.returncode == 0 and len(finished.stdout) <= TAIL_BYTES
+    assert finished.stdout.endswith("last line\n") and finished.stderr == "err\n"

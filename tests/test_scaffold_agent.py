@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import pytest
@@ -42,6 +44,21 @@ def agent_script(tmp_path: Path, body: str) -> str:
     return f"{sys.executable} {script}"
 
 
+def shell_agent(tmp_path: Path, body: str) -> str:
+    """An agent command: a /bin/sh script given `prompt_file output_dir`."""
+    script = tmp_path / "agent.sh"
+    script.write_text("#!/bin/sh\n" + textwrap.dedent(body))
+    script.chmod(0o755)
+    return str(script)
+
+
+COPY_SELECTOR = 'cp "$(dirname "$1")/generated/selector.py" "$2/selector.py"\n'
+
+
+def folder_digests(folder: Path) -> dict[str, str]:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir())}
+
+
 def scaffold(contract_file: Path, agent: str, *extra: str):  # type: ignore[no-untyped-def]
     return runner.invoke(app, ["scaffold", str(contract_file), "--agent", agent, *extra])
 
@@ -68,6 +85,7 @@ def test_agent_gets_prompt_and_working_folder(contract_file: Path, tmp_path: Pat
     import json, os
     text = prompt.read_text()
     json.dump({{"cwd": os.getcwd(), "files": sorted(os.listdir(".")), "prompt": text}}, open({str(seen)!r}, "w"))
+    shutil.copy(pathlib.Path("generated") / "selector.py", out / "selector.py")
     """
     assert scaffold(contract_file, agent_script(tmp_path, body)).exit_code == 0
     info = json.loads(seen.read_text())
@@ -92,11 +110,9 @@ def test_agent_gets_prompt_and_working_folder(contract_file: Path, tmp_path: Pat
 
 def test_agent_writing_nothing_keeps_generated(contract_file: Path, tmp_path: Path) -> None:
     result = scaffold(contract_file, agent_script(tmp_path, "pass\n"))
-    assert (
-        result.exit_code == 0
-        and said(result, "agent wrote none of")
-        and generated_kept(contract_file)
-    )
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    assert said(result, "error: the agent's programs were rejected (agent wrote none of")
+    assert generated_kept(contract_file)
 
 
 def test_syntax_error_is_rejected(contract_file: Path, tmp_path: Path) -> None:
@@ -106,7 +122,7 @@ def test_syntax_error_is_rejected(contract_file: Path, tmp_path: Path) -> None:
     (out / "selector.py").write_text("def broken(:\\n")
     """
     result = scaffold(contract_file, agent_script(tmp_path, body))
-    assert result.exit_code == 0
+    assert result.exit_code == 1
     assert said(result, "rejected", "selector.py:1: does not parse") and generated_kept(
         contract_file
     )
@@ -149,9 +165,12 @@ def test_timeout_kills_the_agent(contract_file: Path, tmp_path: Path) -> None:
     result = scaffold(
         contract_file, agent_script(tmp_path, "time.sleep(60)\n"), "--agent-timeout", "1"
     )
-    assert result.exit_code == 0
+    assert result.exit_code == 1
     assert said(result, "agent did not finish within 1 s (killed)") and generated_kept(
         contract_file
+    )
+    assert said(
+        result, "error: the agent was killed at the timeout; the generated programs are kept"
     )
 
 
@@ -164,10 +183,62 @@ def test_parts_agent_environment_variable(
     contract_file: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     ran = tmp_path / "ran"
-    command = agent_script(tmp_path, f"pathlib.Path({str(ran)!r}).touch()\n")
+    body = f"""
+    pathlib.Path({str(ran)!r}).touch()
+    shutil.copy(pathlib.Path("generated") / "selector.py", out / "selector.py")
+    """
+    command = agent_script(tmp_path, body)
     monkeypatch.delenv("PARTS_AGENT", raising=False)
     assert runner.invoke(app, ["scaffold", str(contract_file)]).exit_code == 0
     assert not ran.exists()  # no agent unless asked
     monkeypatch.setenv("PARTS_AGENT", command)
     assert runner.invoke(app, ["scaffold", str(contract_file)]).exit_code == 0
     assert ran.exists()
+
+
+def test_agent_output_that_is_not_utf8_is_shown_leniently(
+    contract_file: Path, tmp_path: Path
+) -> None:
+    agent = shell_agent(tmp_path, "printf '\\377\\376 not utf8\\n'; echo 'no quota' >&2; exit 3\n")
+    result = scaffold(contract_file, agent)
+    assert result.exit_code == 1 and isinstance(result.exception, SystemExit)  # no traceback
+    assert said(result, "\ufffd\ufffd not utf8", "no quota", "the agent exited with status 3")
+
+
+def test_an_agent_leaving_a_detached_child_does_not_hang(
+    contract_file: Path, tmp_path: Path
+) -> None:
+    pid_file = tmp_path / "straggler.pid"
+    agent = shell_agent(tmp_path, COPY_SELECTOR + f"setsid sleep 30 & echo $! > {pid_file}\n")
+    start = time.monotonic()
+    result = scaffold(contract_file, agent, "--agent-timeout", "5")
+    assert time.monotonic() - start < 10, "waited on the detached child"
+    assert result.exit_code == 0 and said(result, "agent accepted: selector.py")
+    assert said(result, "note: the agent left processes running outside its process group")
+    pid = pid_file.read_text().strip()
+    status = Path(f"/proc/{pid}/stat")
+    assert not status.exists() or status.read_text().split(")")[-1].split()[0] in "ZX"
+
+
+def test_an_agent_editing_the_contract_is_refused(contract_file: Path, tmp_path: Path) -> None:
+    assert runner.invoke(app, ["scaffold", str(contract_file)]).exit_code == 0
+    folder = contract_file.parent / "lego_grasp"
+    before = folder_digests(folder)
+    agent = shell_agent(
+        tmp_path, COPY_SELECTOR + f"sed -i 's/max_s: 8.0/max_s: 3.0/' {contract_file}\n"
+    )
+    result = scaffold(contract_file, agent)
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    assert said(result, f"error: {contract_file} changed while the agent ran")
+    assert folder_digests(folder) == before  # the programs of the old contract stay as they were
+
+
+def test_an_agent_editing_the_programs_folder_is_refused(
+    contract_file: Path, tmp_path: Path
+) -> None:
+    assert runner.invoke(app, ["scaffold", str(contract_file)]).exit_code == 0
+    verifier = contract_file.parent / "lego_grasp" / "verifier.py"
+    agent = shell_agent(tmp_path, COPY_SELECTOR + f"echo '# tampered' >> {verifier}\n")
+    result = scaffold(contract_file, agent)
+    assert result.exit_code == 1 and said(result, f"error: {verifier} changed while the agent ran")
+    assert verifier.read_text().endswith("# tampered\n")  # nothing written over it either

@@ -10,7 +10,7 @@ import typer
 
 from parts_cli.cli.common import console, err_console, handle_errors
 from parts_cli.errors import InputError, PartsRuntimeError, Problem
-from parts_cli.programs.agent import AGENT_ENV, agent_command
+from parts_cli.programs.agent import AGENT_ENV, AgentOutcome, agent_command
 from parts_cli.programs.scaffold import ScaffoldResult, scaffold
 from parts_cli.writes import check_output
 
@@ -61,7 +61,13 @@ def scaffold_command(
         typer.Option("--episodes", help="Recorded episodes to show the agent (repeatable)."),
     ] = None,
 ) -> None:
-    """Write selector.py, verifier.py and reset.py for CONTRACT, with a manifest of their hashes."""
+    """Write selector.py, verifier.py and reset.py for CONTRACT, with a manifest of their hashes.
+
+    With --agent, the agent's files replace the generated ones only if every file it wrote
+    passes every check (parse, import in a subprocess, interfaces, smoke test). Exit 0 only
+    then; exit 1 if the agent failed, was killed at the timeout, wrote nothing, wrote
+    anything rejected, or changed the contract (the generated programs are kept).
+    """
     if out is not None:
         check_output(out, "--out", folder=True)
     missing = [path for path in episodes or [] if not path.exists()]
@@ -80,11 +86,19 @@ def scaffold_command(
         episodes=episodes or [],
     )
     _render(result)
-    if result.agent is not None and result.agent.exit_status not in (None, 0):
-        raise PartsRuntimeError(
-            f"the agent exited with status {result.agent.exit_status}; "
-            "the generated programs are kept"
-        )
+    if result.agent is not None and not result.agent.accepted:
+        raise PartsRuntimeError(f"{_why_rejected(result.agent)}; the generated programs are kept")
+
+
+def _why_rejected(outcome: AgentOutcome) -> str:
+    """The one-line reason none of the agent's programs were accepted."""
+    if outcome.exit_status is None:
+        return "the agent was killed at the timeout"
+    if outcome.exit_status != 0:
+        return f"the agent exited with status {outcome.exit_status}"
+    first = outcome.problems[0] if outcome.problems else "no reason given"
+    more = f" and {len(outcome.problems) - 1} more" if len(outcome.problems) > 1 else ""
+    return f"the agent's programs were rejected ({first}{more})"
 
 
 def _render(result: ScaffoldResult) -> None:
@@ -95,6 +109,8 @@ def _render(result: ScaffoldResult) -> None:
     outcome = result.agent
     if outcome is None:
         return
+    for note in outcome.notes:
+        err_console.print(f"[yellow]note:[/] {note}", highlight=False)
     if outcome.accepted:
         console.print(f"[green]agent accepted:[/] {', '.join(outcome.accepted)}", highlight=False)
         return

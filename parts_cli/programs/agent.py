@@ -18,7 +18,9 @@ Calling convention (also in the prompt the agent receives):
   implements its interface and passes the smoke test; otherwise the generated
   programs are kept and the reasons are reported. Files it does not write stay
   as generated. What is checked and accepted is each file's bytes as read once after
-  the agent exits (and whatever it left running is killed first).
+  the agent exits (and whatever it left running is killed first; a process that left
+  its process group is killed too and reported). Only the last lines of its output are
+  kept, any bytes decoded leniently.
 """
 
 from __future__ import annotations
@@ -36,12 +38,8 @@ from parts_cli.catalogue import TaskSpec
 from parts_cli.contract.models import Contract
 from parts_cli.errors import InputError, PartsRuntimeError, Problem
 from parts_cli.programs import interfaces
-from parts_cli.programs.check import (
-    check_programs,
-    read_programs,
-    run_with_timeout,
-    scrubbed_environment,
-)
+from parts_cli.programs.check import check_programs, read_programs, scrubbed_environment
+from parts_cli.programs.child_process import Finished, run_with_timeout
 from parts_cli.programs.generate import PROGRAM_FILES
 from parts_cli.programs.manifest import write_atomic
 from parts_cli.programs.prompt import agent_prompt
@@ -56,6 +54,7 @@ class AgentOutcome:
     command: str
     accepted: dict[str, str] = field(default_factory=dict)  # file name -> text
     problems: list[str] = field(default_factory=list)  # why nothing was accepted
+    notes: list[str] = field(default_factory=list)  # worth saying either way
     log_tail: str = ""  # the end of the agent's stdout and stderr
     exit_status: int | None = None  # None: killed at the timeout
 
@@ -101,6 +100,7 @@ def run_agent(
             raise _start_failure(argv[0], error) from None
         outcome.exit_status = finished.returncode
         outcome.log_tail = "\n".join((finished.stdout + finished.stderr).strip().splitlines()[-20:])
+        outcome.notes.extend(_escape_notes(finished))
         if finished.returncode is None:
             outcome.problems.append(f"agent did not finish within {timeout_s:g} s (killed)")
         elif finished.returncode != 0:
@@ -118,6 +118,16 @@ def run_agent(
         if not outcome.problems:  # the checked bytes, not the files again
             outcome.accepted = {name: source.decode("utf-8") for name, source in sources.items()}
     return outcome
+
+
+def _escape_notes(finished: Finished) -> list[str]:
+    """What to say about processes the agent left running outside its process group."""
+    if not finished.escaped:
+        return []
+    if not finished.escaped_killed:
+        return ["the agent left processes running outside its process group (not found to kill)"]
+    pids = ", ".join(map(str, finished.escaped_killed))
+    return [f"the agent left processes running outside its process group; killed pid {pids}"]
 
 
 def _agent_argv(command: str) -> list[str]:

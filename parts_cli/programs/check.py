@@ -13,41 +13,30 @@ child can, including finding the pipe and the nonce and forging a verdict. The c
 a behavioural gate that catches broken, confused or lazily forging programs; the real
 isolation is that nothing of them runs in the main process before the gate passes. The
 child (and the agent, see `parts_cli.programs.agent`) runs without the secrets of the
-environment (`scrubbed_environment`).
+environment (`scrubbed_environment`), under the deadline and output bound of
+`parts_cli.programs.child_process`.
 """
 
 from __future__ import annotations
 
 import ast
-import contextlib
 import hashlib
 import json
 import os
 import secrets
-import signal
-import subprocess
 import sys
 import tempfile
-from collections.abc import Collection, Mapping
-from dataclasses import dataclass
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, BinaryIO
 
 from parts_cli.catalogue import TaskSpec
 from parts_cli.contract.models import Contract
+from parts_cli.programs.child_process import run_with_timeout
 
 SECRET_SUFFIXES = ("_TOKEN", "_SECRET", "_KEY", "_PASSWORD")
 MAX_PROBLEMS = 20  # a verdict stays well below a pipe's buffer (64 KiB): the child never blocks
 MAX_PROBLEM_CHARS = 500
-
-
-@dataclass
-class Finished:
-    """How a child process ended."""
-
-    returncode: int | None  # None: killed at the timeout
-    stdout: str
-    stderr: str
 
 
 def is_secret(name: str) -> bool:
@@ -63,39 +52,6 @@ def scrubbed_environment(*, keep_foreign_secrets: bool = False) -> dict[str, str
         for name, value in os.environ.items()
         if not is_secret(name) or (keep_foreign_secrets and not name.upper().startswith("PARTS_"))
     }
-
-
-def run_with_timeout(
-    argv: list[str],
-    cwd: Path,
-    timeout_s: float,
-    *,
-    env: Mapping[str, str],
-    pass_fds: Collection[int] = (),
-) -> Finished:
-    """Run `argv` in its own process group; at the timeout kill the whole group, and after
-    a normal exit whatever the child left running in it."""
-    process = subprocess.Popen(
-        argv,
-        cwd=cwd,
-        env=dict(env),
-        stdin=subprocess.DEVNULL,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
-        pass_fds=tuple(pass_fds),
-    )
-    try:
-        stdout, stderr = process.communicate(timeout=timeout_s)
-        returncode: int | None = process.returncode
-    except subprocess.TimeoutExpired:
-        os.killpg(process.pid, signal.SIGKILL)
-        stdout, stderr = process.communicate()
-        returncode = None
-    with contextlib.suppress(ProcessLookupError, PermissionError):  # none left: nothing to do
-        os.killpg(process.pid, signal.SIGKILL)
-    return Finished(returncode, stdout, stderr)
 
 
 def read_programs(folder: Path, files: list[str]) -> tuple[dict[str, bytes], list[str]]:

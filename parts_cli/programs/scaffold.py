@@ -5,10 +5,16 @@ Files go to `<contract folder>/<contract name>/` (or `--out`): `selector.py`,
 and the contract's content hash). A file edited since it was generated (its hash
 differs from the manifest), or one the manifest does not know, is never
 overwritten unless `force`; nothing is written at all then.
+
+With an agent, the files scaffold reads (the contract, and the programs and manifest
+already in the folder) are hashed before the agent runs and again after: if the agent
+changed any of them, its programs would describe inputs that no longer hold, so they
+are refused (`PartsRuntimeError`) and nothing is written.
 """
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,7 +22,7 @@ from pathlib import Path
 from parts_cli import __version__
 from parts_cli.catalogue import TaskSpec
 from parts_cli.contract.load import load_contract
-from parts_cli.errors import InputError, Problem
+from parts_cli.errors import InputError, PartsRuntimeError, Problem
 from parts_cli.programs.agent import AgentOutcome, run_agent
 from parts_cli.programs.generate import PROGRAM_FILES, contract_hash, program_texts, sha256_text
 from parts_cli.programs.manifest import MANIFEST, Manifest, read_manifest, write_atomic
@@ -45,6 +51,7 @@ def scaffold(
     spec: TaskSpec | None = None,
 ) -> ScaffoldResult:
     """Write the programs of the contract at `contract_path`; bad input raises `InputError`."""
+    contract_before = file_digests([contract_path])  # before it is read: any later edit shows
     contract = load_contract(contract_path, spec)
     spec = spec or get_task_spec(contract.task)
     folder = out if out is not None else contract_path.parent / contract.name
@@ -58,6 +65,8 @@ def scaffold(
         refuse_edited(folder, texts)
     result = ScaffoldResult(folder, origins=dict.fromkeys(texts, "generated"))
     if agent:
+        inputs = [folder / name for name in (*PROGRAM_FILES, MANIFEST)]
+        before = {**contract_before, **file_digests(inputs)}
         contract_text = contract_path.read_text(encoding="utf-8")
         result.agent = run_agent(
             agent,
@@ -68,6 +77,7 @@ def scaffold(
             timeout_s=agent_timeout_s,
             episodes=episodes,
         )
+        refuse_changed_inputs(before, file_digests([contract_path, *inputs]))
         texts.update(result.agent.accepted)
         result.origins.update(dict.fromkeys(result.agent.accepted, f"agent: {agent}"))
     for name, text in texts.items():
@@ -89,6 +99,35 @@ def scaffold(
     )
     write_atomic(folder / MANIFEST, manifest.to_json())
     return result
+
+
+def file_digests(paths: Sequence[Path]) -> dict[Path, str | None]:
+    """The sha256 of each file's bytes; None for one that is missing or unreadable."""
+    digests: dict[Path, str | None] = {}
+    for path in paths:
+        try:
+            digests[path] = hashlib.sha256(path.read_bytes()).hexdigest()
+        except OSError:
+            digests[path] = None
+    return digests
+
+
+def refuse_changed_inputs(before: dict[Path, str | None], after: dict[Path, str | None]) -> None:
+    """Raise `PartsRuntimeError` naming every input file the agent changed while it ran."""
+    changed = [path for path in before if after.get(path) != before[path]]
+    if changed:
+        raise PartsRuntimeError(
+            f"{changed[0]} changed while the agent ran; its programs are refused "
+            "and nothing was written",
+            [
+                Problem(
+                    what="changed while the agent ran (its sha256 differs)",
+                    where=str(path),
+                    hint="the agent must write only into its output folder",
+                )
+                for path in changed
+            ],
+        )
 
 
 def refuse_edited(folder: Path, texts: dict[str, str]) -> None:
