@@ -46,12 +46,8 @@ def save_checkpoint(
     """Write every bottleneck's networks under checkpoints/<label>/ and make it current; the
     folder written (`<label>.2`, `.3` ... where `<label>` exists: nothing saved is replaced)."""
     root = run_dir / "checkpoints"
+    label = free_label(run_dir, label)
     final = root / label
-    copy = 1
-    while final.exists():
-        copy += 1
-        final = root / f"{label}.{copy}"
-    label = final.name
     temp = root / f".tmp-{label}-{os.getpid()}"
     shutil.rmtree(temp, ignore_errors=True)
     for name, nets in networks.items():
@@ -110,6 +106,15 @@ def _unflatten_optimiser(
     if not isinstance(param_groups, list):
         raise TypeError(f"param groups of {name!r} are not a list")
     return {"state": state, "param_groups": param_groups}
+
+
+def free_label(run_dir: Path, label: str) -> str:
+    """`label`, or `label.2`, `.3` ... where a checkpoint of that name exists (none replaced)."""
+    name, copy = label, 1
+    while (run_dir / "checkpoints" / name).exists():
+        copy += 1
+        name = f"{label}.{copy}"
+    return name
 
 
 def _fsync_tree(folder: Path) -> None:

@@ -12,6 +12,7 @@ from typing import Any, TypeVar
 
 import typer
 from rich.console import Console
+from rich.table import Table
 
 from parts_cli.errors import PartsError, PartsRuntimeError
 
@@ -94,3 +95,30 @@ class StopFlag:
         console.print(
             f"[yellow]stopping after the current {self.unit} (Ctrl-C again to stop now)[/]"
         )
+
+
+MAX_SIDEWAYS_ITEMS = 4  # more items than this stay rows (a column each would not fit either)
+
+
+def fitted_table(title: str, header: list[str], rows: list[list[str]]) -> Table:
+    """One row per item where that fits the terminal; else, for a few items, turned on its side
+    (one column per item, one row per figure), so that a narrow terminal does not break a
+    number in two; many items stay rows, their cells wrapped at spaces."""
+    from rich.cells import cell_len
+
+    widths = [max(cell_len(text) for text in column) for column in zip(header, *rows, strict=True)]
+    fits = sum(widths) + 3 * len(widths) + 1 <= console.width  # cells, their padding and rules
+    if fits or len(rows) > MAX_SIDEWAYS_ITEMS:
+        wide = Table(title=title)
+        for column in header:
+            wide.add_column(column, no_wrap=fits)
+        for row in rows:
+            wide.add_row(*row)
+        return wide
+    tall = Table(title=title)
+    tall.add_column(header[0], no_wrap=True)
+    for row in rows:
+        tall.add_column(row[0], justify="right")  # wraps at the spaces between figures
+    for index, figure in enumerate(header[1:], start=1):
+        tall.add_row(figure, *(row[index] for row in rows))
+    return tall

@@ -31,7 +31,13 @@ from parts_cli.evaluation.stats import wilson_interval
 from parts_cli.evaluation.targets import SessionFactory, run_kind, run_target
 from parts_cli.rollout.local_eval import HELD_OUT_SEED_BASE, LocalResult, evaluate_local
 from parts_cli.rollout.session import Session
-from parts_cli.runs import RUN_FILE_HINT, read_history, read_run_model, run_contract_names
+from parts_cli.runs import (
+    RUN_FILE_HINT,
+    read_history,
+    read_run_json,
+    read_run_model,
+    run_contract_names,
+)
 from parts_cli.writes import write_json
 
 BASE = "base"  # the zero residual's point (budget 0)
@@ -67,6 +73,32 @@ class CurvePoint:
             "retrained": self.checkpoint.retrained,
             "contracts": contracts,
         }
+
+    @classmethod
+    def from_json(cls, point: dict[str, Any]) -> CurvePoint:
+        """The point `to_json` wrote (KeyError, TypeError, ValueError where it is not one)."""
+        attempts = point.get("attempts_trained")
+        checkpoint = CheckpointInfo(
+            str(point["checkpoint"]), float(point["budget_spent_s"]),
+            None if attempts is None else int(attempts), bool(point.get("retrained", False)),
+        )  # fmt: skip
+        rows = point["contracts"].items()
+        return cls(checkpoint, {str(name): LocalResult.from_json(row) for name, row in rows})
+
+
+def read_local_curve(run_dir: Path) -> list[CurvePoint]:
+    """The held-out curve `local_curve` wrote into the run (none before one ran), so that a
+    re-plotted learning_curve.png keeps it. A damaged file is an input error naming it."""
+    path = run_dir / "local_curve.json"
+    if not path.exists():
+        return []
+    saved = read_run_json(path, "the run's held-out curve", shape=dict)
+    try:
+        return [CurvePoint.from_json(point) for point in saved["points"]]
+    except (KeyError, TypeError, ValueError, AttributeError) as error:
+        found = ValueError(f"missing {error}") if isinstance(error, KeyError) else error
+        hint = "delete it (`parts eval --local` writes it again)"
+        raise damaged_file(path, found, "the run's held-out curve is damaged", hint) from None
 
 
 @dataclass

@@ -15,14 +15,14 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from parts_cli.checkpoints import current_checkpoint, load_networks, read_config, save_checkpoint
-from parts_cli.errors import InputError, damaged_file
+from parts_cli.errors import InputError
+from parts_cli.evaluation.local_curve import CurvePoint, read_local_curve
 from parts_cli.learner.metrics import MetricsLog, plot_learning_curve
 from parts_cli.learner.networks import make_networks
 from parts_cli.learner.td3bc import Networks, td3bc_update
@@ -36,11 +36,7 @@ from parts_cli.runs import (
     RunLock,
     append_history,
     read_history,
-    read_run_json,
 )
-
-if TYPE_CHECKING:
-    from parts_cli.evaluation.local_curve import CurvePoint
 
 
 class TrainConfig(BaseModel):
@@ -151,7 +147,7 @@ class OnlineTrainer:
         successes = sum(record.success for records in recorded.values() for record in records)
         self.status = TrainStatus(run_dir, ledger.total_s, ledger.spent_s, attempts, successes)
         self.status.updates = sum(nets.updates for nets in self.networks.values())
-        self.held_out = saved_local_curve(run_dir)  # checked now: a damaged one changes nothing
+        self.held_out = read_local_curve(run_dir)  # checked now: a damaged one changes nothing
         self.stop_requested: Callable[[], bool] = lambda: False
         self.on_progress: Callable[[TrainStatus], None] = lambda status: None
 
@@ -227,9 +223,8 @@ class OnlineTrainer:
         plot_learning_curve(self.run_dir, self.all_records(), curve=self._held_out_curve())
         self.metrics.close()
         self.status.end_reason = reason
-        self.status.budget_spent_s = (
-            self.ledger.spent_s
-        )  # the episode's time after its last attempt too
+        # the ledger's figures, with the time the episode ran on after its last attempt
+        self.status.budget_spent_s = self.ledger.spent_s
         self.status.phase_spent_s = self.ledger.spent_s - start_spent
         self.status.wall_s = self._wall()
         return self.status
@@ -300,7 +295,7 @@ class OnlineTrainer:
         """The held-out points `parts eval --local` saved, read again (one may have run beside
         this phase); the ones checked at the start where the file is now unreadable."""
         try:
-            return saved_local_curve(self.run_dir)
+            return read_local_curve(self.run_dir)
         except InputError:
             return self.held_out
 
@@ -309,32 +304,3 @@ class OnlineTrainer:
         from parts_cli.learner.curation import read_run_replay
 
         return read_run_replay(self.run_dir, list(self.contracts))
-
-
-def saved_local_curve(run_dir: Path) -> list[CurvePoint]:
-    """The held-out curve `parts eval --local` wrote (local_curve.json), so that a re-plotted
-    learning_curve.png keeps it; none before one ran. A damaged file is an input error naming it."""
-    from parts_cli.evaluation.local_curve import CheckpointInfo, CurvePoint
-    from parts_cli.rollout.local_eval import LocalResult
-
-    path = run_dir / "local_curve.json"
-    if not path.exists():
-        return []
-    saved = read_run_json(path, "the run's held-out curve", shape=dict)
-    try:
-        points = []
-        for point in saved["points"]:
-            attempts = point.get("attempts_trained")
-            checkpoint = CheckpointInfo(
-                str(point["checkpoint"]), float(point["budget_spent_s"]),
-                None if attempts is None else int(attempts), bool(point.get("retrained", False)),
-            )  # fmt: skip
-            rows = point["contracts"].items()
-            points.append(
-                CurvePoint(checkpoint, {str(n): LocalResult.from_json(r) for n, r in rows})
-            )
-        return points
-    except (KeyError, TypeError, ValueError, AttributeError) as error:
-        found = ValueError(f"missing {error}") if isinstance(error, KeyError) else error
-        hint = "delete it (`parts eval --local` writes it again)"
-        raise damaged_file(path, found, "the run's held-out curve is damaged", hint) from None

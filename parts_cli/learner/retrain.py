@@ -36,7 +36,13 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from parts_cli.checkpoints import current_checkpoint, load_networks, read_config, save_checkpoint
+from parts_cli.checkpoints import (
+    current_checkpoint,
+    free_label,
+    load_networks,
+    read_config,
+    save_checkpoint,
+)
 from parts_cli.contract.models import Contract
 from parts_cli.errors import InputError, PartsRuntimeError, Problem, damaged_file
 from parts_cli.evaluation.stats import wilson_interval
@@ -434,7 +440,7 @@ def select_candidate(result: RetrainResult, index: int) -> Path:
             )
         _, spent_s = run_phases(run_dir)  # read and checked before anything is written
         current = current_checkpoint(run_dir)
-        label = _free_label(run_dir, f"retrain{result.retrain_id}_c{index}")
+        label = free_label(run_dir, f"retrain{result.retrain_id}_c{index}")
         phase = {
             "kind": "retrain", "retrain": result.retrain_id, "rho": result.config.rho,
             "selected": index, "best": result.best(), "rule": SELECTION_RULE, "checkpoint": label,
@@ -499,15 +505,6 @@ def _retrain_record(folder: Path) -> dict[str, Any]:
         folder / "retrain.json", "a retraining's record", shape=dict
     )
     return record
-
-
-def _free_label(run_dir: Path, label: str) -> str:
-    """`label`, or `label.2`, `.3` ... where a checkpoint of that name exists (nothing replaced)."""
-    name, copy = label, 1
-    while (run_dir / "checkpoints" / name).exists():
-        copy += 1
-        name = f"{label}.{copy}"
-    return name
 
 
 def _selected_networks(
