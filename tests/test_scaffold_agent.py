@@ -209,7 +209,11 @@ def test_an_agent_leaving_a_detached_child_does_not_hang(
     contract_file: Path, tmp_path: Path
 ) -> None:
     pid_file = tmp_path / "straggler.pid"
-    agent = shell_agent(tmp_path, COPY_SELECTOR + f"setsid sleep 30 & echo $! > {pid_file}\n")
+    # The straggler writes its pid only once it is in its own session, and the agent waits
+    # for that: otherwise the agent could exit first and the group's kill take the straggler.
+    detach = f"setsid sh -c 'echo $$ > {pid_file}; exec sleep 30' &\n"
+    wait = f"while [ ! -s {pid_file} ]; do sleep 0.01; done\n"
+    agent = shell_agent(tmp_path, COPY_SELECTOR + detach + wait)
     start = time.monotonic()
     result = scaffold(contract_file, agent, "--agent-timeout", "5")
     assert time.monotonic() - start < 10, "waited on the detached child"
