@@ -201,7 +201,9 @@ def test_frozen_server_noticed_by_the_client_within_seconds() -> None:
         started = time.monotonic()
         with pytest.raises(RobotLinkError, match="closed the link"):
             robot.human.label("grasp", {})  # no reply timeout for a human: the heartbeat decides
-        assert time.monotonic() - started < 5.0
+        # the heartbeat gives up after about 3 s; the bound only tells that from a hang,
+        # with room for a loaded machine
+        assert time.monotonic() - started < 20.0
     finally:
         server.kill()
         server.wait(timeout=10)

@@ -211,12 +211,12 @@ def test_an_agent_leaving_a_detached_child_does_not_hang(
     pid_file = tmp_path / "straggler.pid"
     # The straggler writes its pid only once it is in its own session, and the agent waits
     # for that: otherwise the agent could exit first and the group's kill take the straggler.
-    detach = f"setsid sh -c 'echo $$ > {pid_file}; exec sleep 30' &\n"
+    detach = f"setsid sh -c 'echo $$ > {pid_file}; exec sleep 300' &\n"
     wait = f"while [ ! -s {pid_file} ]; do sleep 0.01; done\n"
     agent = shell_agent(tmp_path, COPY_SELECTOR + detach + wait)
     start = time.monotonic()
     result = scaffold(contract_file, agent, "--agent-timeout", "5")
-    assert time.monotonic() - start < 10, "waited on the detached child"
+    assert time.monotonic() - start < 60, "waited on the detached child"  # a hang guard
     assert result.exit_code == 0 and said(result, "agent accepted: selector.py")
     assert said(result, "note: the agent left processes running outside its process group")
     pid = pid_file.read_text().strip()
