@@ -241,22 +241,54 @@ def test_base_only_names_an_unknown_task_before_looking_for_its_contracts(tmp_pa
     assert [path.name for path in task_contract_paths("lego_sort")] == ["lego_grasp.yaml"]
 
 
-def test_video_writer_writes_a_readable_mp4(tmp_path: Path) -> None:
-    import cv2
+def _frames_and_codec(path: Path) -> tuple[int, str]:
+    import av
+
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        return sum(1 for _ in container.decode(stream)), stream.codec_context.name
+
+
+def _write_clip(path: Path, frames: int = 10):
     import numpy as np
 
     from parts_cli.evaluation.video import VideoWriter
 
-    writer = VideoWriter(tmp_path / "clip.mp4", 64, 32)
-    for index in range(10):
+    writer = VideoWriter(path, 63, 32)  # an odd width: rounded up for yuv420p
+    for index in range(frames):
         writer.write(np.full((32, 64, 3), index * 20, dtype=np.uint8))
+    return writer
+
+
+def test_video_writer_writes_an_h264_mp4_that_browsers_play(tmp_path: Path) -> None:
+    import cv2
+
+    writer = _write_clip(tmp_path / "clip.mp4")
+    assert writer.codec == "h264"
     path = writer.close()
-    capture = cv2.VideoCapture(str(path))
-    frames = 0
-    while capture.read()[0]:
-        frames += 1
+    assert _frames_and_codec(path) == (10, "h264")
+    head = path.read_bytes()
+    assert head.index(b"moov") < head.index(b"mdat")  # faststart: playable while it streams
+    capture = cv2.VideoCapture(str(path))  # and OpenCV reads it back too
+    assert capture.read()[0]
     capture.release()
-    assert frames == 10 and not list(tmp_path.glob(".tmp-*"))
+    assert not list(tmp_path.glob(".tmp-*"))
+
+
+def test_video_writer_falls_back_to_mp4v_without_an_h264_encoder(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from parts_cli.evaluation import video
+
+    monkeypatch.setattr(video, "h264_available", lambda: False)
+    writer = _write_clip(tmp_path / "clip.mp4")
+    assert writer.codec == "mp4v"
+    assert _frames_and_codec(writer.close()) == (10, "mpeg4")
+
+
+def test_an_abandoned_video_leaves_no_file(tmp_path: Path) -> None:
+    _write_clip(tmp_path / "clip.mp4", frames=3).abandon()
+    assert list(tmp_path.iterdir()) == []
 
 
 @pytest.mark.slow
@@ -296,6 +328,13 @@ def test_cli_base_only_on_the_sim(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
     assert [sum(c[i] for c in by_size.values()) for i in (0, 1)] == episode["stages"]["grasp"]
     assert "grasp 2.3 cm" in (tmp_path / "eval" / "report.md").read_text()
     assert "grasp 2.6 cm" in result.output
-    assert (tmp_path / "eval" / "videos" / "base_seed1000.mp4").stat().st_size > 10_000
+    film = tmp_path / "eval" / "videos" / "base_seed1000.mp4"
+    assert film.stat().st_size > 10_000
+    import av
+
+    with av.open(str(film)) as container:  # the episode at 15 frames/s, three cameras wide
+        stream = container.streams.video[0]
+        assert stream.codec_context.name == "h264" and (stream.width, stream.height) == (720, 240)
+        assert stream.frames > 15 * 30
     bad = CliRunner().invoke(app, ["eval", "--base-only", "--task", "lego_sort", "--seeds", "5"])
     assert bad.exit_code == 2 and "evaluation range" in bad.output

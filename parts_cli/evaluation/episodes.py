@@ -157,7 +157,12 @@ def run_target(
             assert recorder is not None and video is not None
             recorder.start(video.folder / f"{target.name}_seed{seed}.mp4")
         start = time.perf_counter()
-        result = runtime.run_episode(seed)
+        try:
+            result = runtime.run_episode(seed)
+        except BaseException:  # Ctrl-C or a failure: no half-written film is left behind
+            if recorder is not None:
+                recorder.abandon()
+            raise
         outcome = EpisodeOutcome.from_result(result, wall_s=time.perf_counter() - start)
         if filming:
             assert recorder is not None and video is not None
