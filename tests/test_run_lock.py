@@ -202,3 +202,44 @@ def test_a_kill_during_the_choice_leaves_the_old_run_or_a_choice_resume_complete
     assert current_checkpoint(run) == run / "checkpoints" / f"retrain1_c{chosen}"
     resume_run(run.parent, run.name, None, session_factory=progress_session)
     assert len(read_history(run)) == 2  # applied once
+
+
+HOLD_CHILD = """
+import sys, time
+from pathlib import Path
+from parts_cli.runs import RunLock
+
+lock = RunLock(Path({run!r}), "retraining")
+print("held", flush=True)
+time.sleep(120)
+"""
+
+
+@pytest.mark.slow
+def test_eval_deploys_a_choice_a_killed_retraining_recorded_once_the_run_is_free(
+    run: Path,
+) -> None:
+    from parts_cli.evaluation.targets import run_target
+
+    before = _current_name(run)
+    child = _retrain_child(run, pause=0.3)
+    _wait_for(lambda: _selection(run) is not None, child, "the choice recorded")
+    os.kill(child.pid, signal.SIGKILL)
+    child.communicate()
+    chosen = json.loads((run / "retrain" / "r1" / "retrain.json").read_text())["selected"]
+    # Another process holds the run: eval reads what is deployed and touches nothing.
+    holder = _spawn([sys.executable, "-c", HOLD_CHILD.format(run=str(run))], run.parent, 0)
+    try:
+        assert holder.stdout is not None and holder.stdout.readline().strip() == "held"
+        history = read_history(run)
+        busy = run_target(run, progress_session)
+        assert busy.checkpoint == _current_name(run) and read_history(run) == history
+    finally:
+        holder.kill()
+        holder.communicate()
+    # Free: eval first applies the recorded choice, once, and evaluates it.
+    target = run_target(run, progress_session)
+    assert _current_name(run) == target.checkpoint == f"retrain1_c{chosen}" != before
+    assert [phase["kind"] for phase in read_history(run)] == ["online", "retrain"]
+    run_target(run, progress_session)
+    assert len(read_history(run)) == 2

@@ -66,7 +66,11 @@ def run_target(
             raise InputError(f"{run_dir}: not a run folder of this version (no {needed})")
     config = read_run_model(run_dir / "config.json", TrainConfig)
     names = run_contract_names(run_dir)
-    checkpoint = checkpoint if checkpoint is not None else current_checkpoint(run_dir)
+    if checkpoint is None:  # what a killed retraining chose is what this run deploys
+        from parts_cli.learner.retrain import complete_selections_if_free
+
+        complete_selections_if_free(run_dir, "parts eval completing a retraining's choice")
+        checkpoint = current_checkpoint(run_dir)
     if checkpoint is None:
         raise InputError(
             f"{run_dir}: no checkpoint to evaluate",

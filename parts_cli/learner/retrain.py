@@ -491,13 +491,39 @@ def apply_selection(run_dir: Path, folder: Path) -> Path:
 def complete_selections(run_dir: Path) -> None:
     """Apply every retraining's choice that is recorded but was not applied (a kill -9 between
     the two): before anything else reads the run's checkpoint or history."""
+    for folder in pending_selections(run_dir):
+        apply_selection(run_dir, folder)
+
+
+def pending_selections(run_dir: Path) -> list[Path]:
+    """The retraining folders whose choice is recorded but not yet applied, oldest first."""
     applied = {p.get("retrain") for p in read_history(run_dir) if p.get("kind") == "retrain"}
     folders = [p for p in (run_dir / "retrain").glob("r*") if p.name[1:].isdigit()]
-    for folder in sorted(folders, key=lambda p: int(p.name[1:])):
-        if int(folder.name[1:]) in applied or not (folder / "retrain.json").is_file():
-            continue
-        if _retrain_record(folder).get("selection") is not None:
+    return [
+        folder
+        for folder in sorted(folders, key=lambda p: int(p.name[1:]))
+        if int(folder.name[1:]) not in applied
+        and (folder / "retrain.json").is_file()
+        and _retrain_record(folder).get("selection") is not None
+    ]
+
+
+def complete_selections_if_free(run_dir: Path, what: str) -> list[Path]:
+    """For a reader of the run (`parts eval`): apply the choices a killed retraining recorded,
+    under the run's lock, so that it evaluates what was chosen. Where another process holds
+    the run (a retraining applying them now, a training that did at its start), nothing is
+    touched. The folders whose choice this applied."""
+    if not pending_selections(run_dir):
+        return []
+    try:
+        lock = RunLock(run_dir, what, join=True)
+    except InputError:  # busy: its holder completes them
+        return []
+    with lock:
+        pending = pending_selections(run_dir)  # again, now that nobody else can apply them
+        for folder in pending:
             apply_selection(run_dir, folder)
+    return pending
 
 
 def _retrain_record(folder: Path) -> dict[str, Any]:
