@@ -151,3 +151,55 @@ def test_child_output_is_kept_as_a_bounded_tail(tmp_path: Path) -> None:
     finished = run_with_timeout(["sh", "-c", flood], tmp_path, 30, env=os.environ)
     assert finished.returncode == 0 and len(finished.stdout) <= TAIL_BYTES
     assert finished.stdout.endswith("last line\n") and finished.stderr == "err\n"
+
+
+def _kernel_gives_network_namespaces() -> bool:
+    import subprocess
+
+    probe = "from parts_cli.programs.confine import confine; print(confine())"
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True).stdout
+    return "network" not in out
+
+
+def test_a_program_under_check_reaches_no_socket_and_writes_no_huge_file(
+    contract_file: Path, task: tuple[Contract, TaskSpec], tmp_path: Path
+) -> None:
+    import socket
+
+    if not _kernel_gives_network_namespaces():
+        pytest.skip("this kernel refuses unprivileged network namespaces")
+    server = socket.create_server(("127.0.0.1", 0))  # a robot server, say, on loopback
+    server.settimeout(0.5)
+    port = server.getsockname()[1]
+    report, big = tmp_path / "report.json", tmp_path / "big.bin"
+    probe = f"""
+import json, socket
+seen = {{}}
+try:
+    socket.create_connection(("127.0.0.1", {port}), timeout=2).sendall(b"leak")
+    seen["connect"] = "connected"
+except OSError as error:
+    seen["connect"] = error.errno
+try:
+    with open({str(big)!r}, "wb") as handle:
+        for _ in range(100):
+            handle.write(bytes(2**20))
+    seen["write"] = "written"
+except OSError as error:
+    seen["write"] = error.errno
+open({str(report)!r}, "w").write(json.dumps(seen))
+"""
+    try:
+        problems = check_programs(
+            {"verifier.py": verifier_text(contract_file, probe).encode()}, *task
+        )
+        with pytest.raises(TimeoutError):
+            server.accept()  # nothing came through
+    finally:
+        server.close()
+    import errno
+
+    seen = json.loads(report.read_text())
+    assert seen["connect"] in (errno.ENETUNREACH, errno.ECONNREFUSED, errno.EADDRNOTAVAIL)
+    assert seen["write"] == errno.EFBIG and big.stat().st_size == 64 * 2**20
+    assert problems == []  # the program itself is fine: only its reach was cut

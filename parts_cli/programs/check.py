@@ -8,8 +8,10 @@ the caller then uses exactly those bytes, never the file again. The child writes
 verdict to a pipe the parent made (not to stdout, where the programs' own prints go),
 bound to a random nonce and to the hashes of the bytes it checked, and must exit 0.
 
-The limit: the programs run inside the checking child, so they can do anything that
-child can, including finding the pipe and the nonce and forging a verdict. The check is
+The child confines itself first (`parts_cli.programs.confine`): no network at all, no file
+over 64 MiB, a bounded address space, no core dumps. The limit: the programs run inside the
+checking child, so they can do anything else that child can, including reading and writing
+the user's files and finding the pipe and the nonce and forging a verdict. The check is
 a behavioural gate that catches broken, confused or lazily forging programs; the real
 isolation is that nothing of them runs in the main process before the gate passes. The
 child (and the agent, see `parts_cli.programs.agent`) runs without the secrets of the
@@ -146,6 +148,12 @@ def _read_verdict(pipe: BinaryIO, nonce: str, digests: dict[str, str]) -> list[s
 
 def main(argv: list[str]) -> int:
     """The checking child: `python -m parts_cli.programs.check JOB.json` (see `check_programs`)."""
+    from parts_cli.programs.confine import confine
+
+    # First, while this process has one thread (the kernel's condition for an unprivileged
+    # namespace): numpy's thread pool starts with the smoke test's import below.
+    for missing in confine():
+        print(f"parts check: not confined: {missing}", file=sys.stderr)
     from parts_cli.programs.smoke import check_file
 
     job_path = Path(argv[0])
