@@ -277,6 +277,9 @@ def resolve_run(root: Path, name: str | None) -> Path:
     return path
 
 
+BUDGET_TOLERANCE_S = 1e-6  # robot seconds: sums of step times are not exact
+
+
 class BudgetLedger:
     """Total and spent rollout budget (seconds of robot time), persisted in state.json.
 
@@ -314,7 +317,7 @@ class BudgetLedger:
     @property
     def exhausted(self) -> bool:
         # Charged time is a sum of control periods: allow its rounding (a microsecond of robot time).
-        return self.spent_s >= self.total_s - 1e-6
+        return self.spent_s >= self.total_s - BUDGET_TOLERANCE_S
 
     def charge(self, seconds: float) -> None:
         self.spent_s += seconds

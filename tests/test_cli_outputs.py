@@ -112,6 +112,31 @@ def test_one_process_at_a_time_in_a_folder(tmp_path: Path) -> None:
         pass
 
 
+def test_an_eval_into_a_busy_folder_is_refused_before_it_announces_anything(
+    tmp_path: Path,
+) -> None:
+    import subprocess
+    import sys
+
+    folder = tmp_path / "eval"
+    hold = (
+        "import sys, time; from pathlib import Path; from parts_cli.runs import RunLock; "
+        f"lock = RunLock(Path({str(folder)!r}), 'evaluating'); print('held', flush=True); "
+        "time.sleep(120)"
+    )
+    holder = subprocess.Popen([sys.executable, "-c", hold], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout is not None and holder.stdout.readline().strip() == "held"
+        args = ["eval", "--base-only", "--task", "lego_sort", "--seeds", "1000", "--out"]
+        result = runner.invoke(app, [*args, str(folder)])
+    finally:
+        holder.kill()
+        holder.wait()
+    assert result.exit_code == 2 and "is evaluating there" in result.output
+    assert "evaluating base on" not in result.output
+    assert list(folder.iterdir()) == [folder / ".lock"]  # nothing of a second evaluation
+
+
 def test_a_json_through_a_symlink_keeps_the_link(tmp_path: Path) -> None:
     from parts_cli.writes import write_output
 

@@ -332,9 +332,9 @@ def test_cli_base_only_on_the_sim(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
     assert film.stat().st_size > 10_000
     import av
 
-    with av.open(str(film)) as container:  # the episode at 15 frames/s, three cameras wide
+    with av.open(str(film)) as container:  # the episode at 15 frames/s, head and wrist
         stream = container.streams.video[0]
-        assert stream.codec_context.name == "h264" and (stream.width, stream.height) == (720, 240)
+        assert stream.codec_context.name == "h264" and (stream.width, stream.height) == (480, 240)
         assert stream.frames > 15 * 30
     bad = CliRunner().invoke(app, ["eval", "--base-only", "--task", "lego_sort", "--seeds", "5"])
     assert bad.exit_code == 2 and "evaluation range" in bad.output

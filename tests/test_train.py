@@ -114,6 +114,20 @@ def test_resume_with_a_new_budget_sets_the_total(tmp_path: Path) -> None:
     assert state["spent_s"] == pytest.approx(10.0, abs=1e-6)
 
 
+def test_resume_with_the_budget_already_spent_is_not_refused_for_a_rounding(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from parts_cli.learner import train
+
+    new_run(tmp_path, budget_s=4.0).run()
+    # on the sim a sum of step times overshoots a 45 s budget by 1e-11 s
+    monkeypatch.setattr(train, "budget_spent", lambda run_dir: 4.0 + 1e-11)
+    trainer = resume_run(tmp_path / "runs", "r1", 4.0, fake_session_factory)
+    assert trainer.ledger.exhausted
+    with pytest.raises(InputError, match="below what the run has spent"):
+        resume_run(tmp_path / "runs", "r1", 3.9, fake_session_factory)
+
+
 def test_cli_rejects_bad_input_with_exit_2(tmp_path: Path) -> None:
     new_run(tmp_path, budget_s=4.0).run()
     runs = str(tmp_path / "runs")

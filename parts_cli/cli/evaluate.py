@@ -181,26 +181,34 @@ def eval_command(
         out,
         constant or [],
     )
+    from parts_cli.runs import RunLock
+
     total = len(plan.targets) * len(plan.seeds)
-    console.print(
-        f"evaluating {', '.join(t.name for t in plan.targets)} on {len(plan.seeds)} seeds ({total} episodes)"
-    )
-    with console.status("") as status, resume_hint("finished episodes are in "
-        f"{plan.folder / 'journal'}; the same command with --resume runs only the rest"):  # fmt: skip
-
-        def on_episode(name: str, seed: int, outcome: object) -> None:
-            status.update(f"{name}: seed {seed} progress {getattr(outcome, 'progress', 0):.2f}")
-
-        evaluation, paths = evaluate_targets(
-            plan.targets,
-            plan.seeds,
-            plan.folder,
-            json_path,
-            video_episodes if video else 0,
-            on_episode,
-            workers=workers or default_workers(),
-            resume=resume,
+    # The folder's lock first: a second evaluation into it is refused before it says anything.
+    with RunLock(plan.folder, "evaluating"):
+        seeds_said = f"{len(plan.seeds)} seed" + ("" if len(plan.seeds) == 1 else "s")
+        episodes_said = f"{total} episode" + ("" if total == 1 else "s")
+        names = ", ".join(t.name for t in plan.targets)
+        console.print(f"evaluating {names} on {seeds_said} ({episodes_said})")
+        hint = resume_hint(
+            f"finished episodes are in {plan.folder / 'journal'}; "
+            "the same command with --resume runs only the rest"
         )
+        with console.status("") as status, hint:
+
+            def on_episode(name: str, seed: int, outcome: object) -> None:
+                status.update(f"{name}: seed {seed} progress {getattr(outcome, 'progress', 0):.2f}")
+
+            evaluation, paths = evaluate_targets(
+                plan.targets,
+                plan.seeds,
+                plan.folder,
+                json_path,
+                video_episodes if video else 0,
+                on_episode,
+                workers=workers or default_workers(),
+                resume=resume,
+            )
     if evaluation.reused_episodes:
         console.print(
             f"{evaluation.reused_episodes} of {total} episodes taken from {plan.folder / 'journal'}"

@@ -15,7 +15,7 @@ from parts_cli.evaluation.journal import EpisodeJournal
 from parts_cli.evaluation.parallel import can_parallelise, run_targets_parallel
 from parts_cli.evaluation.report import Evaluation, write_outputs
 from parts_cli.evaluation.summary import EpisodeOutcome
-from parts_cli.runs import exclusive
+from parts_cli.runs import RunLock
 from parts_cli.writes import write_output
 
 
@@ -38,7 +38,7 @@ def evaluate_targets(
     With `workers` > 1 the episodes are shared out among that many processes when every
     target can be rebuilt there (see parts_cli.evaluation.parallel); the results are the same.
     """
-    with exclusive(folder, "evaluating"):  # one process at a time in `folder`
+    with RunLock(folder, "evaluating", join=True):  # one process at a time in `folder`
         started = time.perf_counter()
         video = VideoPlan(folder / "videos", video_episodes) if video_episodes > 0 else None
         journal = EpisodeJournal(folder / "journal", targets, max_episode_s, resume)

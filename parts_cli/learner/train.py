@@ -19,6 +19,7 @@ from parts_cli.learner.online import OnlineTrainer, TrainConfig
 from parts_cli.learner.retrain import complete_selections
 from parts_cli.rollout.session import Session, open_session
 from parts_cli.runs import (
+    BUDGET_TOLERANCE_S,
     BudgetLedger,
     RunLock,
     check_new_run,
@@ -106,7 +107,7 @@ def _resumed(
     ledger = BudgetLedger.load(run_dir / "state.json")
     ledger.spent_s = budget_spent(run_dir)
     if budget_s is not None:
-        if budget_s < ledger.spent_s:
+        if budget_s < ledger.spent_s - BUDGET_TOLERANCE_S:  # "45s" on a spent 45 s: no refusal
             problem = Problem(
                 what=f"{budget_s:g} s is less than the {ledger.spent_s:.1f} s already spent",
                 where="--budget",
