@@ -2,8 +2,8 @@
 
 Files are H.264 (yuv420p, `faststart`), encoded by PyAV's libx264, so browsers, notebooks
 and GitHub play them as well as desktop players. Where PyAV lacks an H.264 encoder, OpenCV's
-MPEG-4 Part 2 (`mp4v`) is the fallback; desktop players read that, browsers do not, and the
-writer says which codec it used.
+MPEG-4 Part 2 (`mp4v`) is the fallback; desktop players read that, browsers do not
+(`VideoWriter.codec` tells which one a file got).
 
 A `FrameRecorder` wraps the backend the runtime drives (composition, not a runtime hook):
 after every `every`-th control step it renders the named cameras through the backend's
@@ -25,11 +25,8 @@ from parts_cli.backends.protocol import Observation
 from parts_cli.errors import PartsRuntimeError
 
 VIDEO_FPS = 15.0  # frames per second of the written file (every 2nd step of 30 Hz control)
-H264_OPTIONS = {
-    "crf": "23",
-    "preset": "veryfast",
-    "threads": "1",
-}  # one thread: workers run side by side
+# One encoder thread: evaluation workers already run one per core.
+H264_OPTIONS = {"crf": "23", "preset": "veryfast", "threads": "1"}
 
 
 def h264_available() -> bool:
