@@ -182,7 +182,9 @@ def test_workers_end_when_their_parent_is_killed(tmp_path: Path) -> None:
             status = Path(f"/proc/{pid}/stat")
             return not (status.exists() and status.read_text().split()[2] == "Z")
 
-        deadline = time.monotonic() + 15
+        # each worker checks its parent every 1 s; the bound only tells that from a worker
+        # left running, with room for a loaded machine
+        deadline = time.monotonic() + 60
         while any(alive(pid) for pid in workers) and time.monotonic() < deadline:
             time.sleep(0.2)
         assert not any(alive(pid) for pid in workers)  # no worker left running a dead job

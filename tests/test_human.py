@@ -84,7 +84,7 @@ def test_terminal_human_reads_the_process_input(monkeypatch: pytest.MonkeyPatch)
 
 def test_operator_keys_pause_stop_estop() -> None:
     keys = OperatorKeys(io.StringIO("p\nx\ne\np\nr\ns\n")).start()
-    keys._thread.join(timeout=2)
+    keys._thread.join(timeout=60)  # it ends at the input's end: the bound only guards a hang
     assert keys.poll() == ["pause", "estop", "pause", "release", "stop"]
     assert (keys.paused, keys.estop_engaged, keys.stop_requested) == (False, False, True)
 

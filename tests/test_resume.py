@@ -88,6 +88,30 @@ def run_until_killed(script: Path, mode: str, delay: float) -> int:
     return announced
 
 
+def in_flight(run: Path) -> bool:
+    """Whether a write is under way in `run` (os.walk, unlike rglob, skips a folder that a
+    live writer renames away while it is read)."""
+    return any(
+        name.startswith(".tmp-") for _, folders, files in os.walk(run) for name in folders + files
+    )
+
+
+def run_until_killed_inside_a_write(script: Path, run: Path) -> int:
+    """Resume, SIGKILL the child as soon as one of its writes is seen in flight; the last id it
+    announced."""
+    child = spawn(script, "resume")
+    deadline = time.monotonic() + 120
+    while not in_flight(run) and child.poll() is None:
+        assert time.monotonic() < deadline, "the resumed child wrote nothing within 120 s"
+        time.sleep(0.001)
+    if child.poll() is None:  # not reaped yet: its pid is still its own
+        os.kill(child.pid, signal.SIGKILL)
+    out, err = child.communicate()
+    announced = [int(line.split()[1]) for line in out.splitlines() if line.startswith("recorded")]
+    assert child.returncode in (-signal.SIGKILL, 0), err
+    return max(announced, default=0)
+
+
 @pytest.mark.slow
 def test_sigkill_inside_writes_loses_nothing_and_resumes(tmp_path: Path) -> None:
     root = tmp_path / "runs"
@@ -101,10 +125,15 @@ def test_sigkill_inside_writes_loses_nothing_and_resumes(tmp_path: Path) -> None
     seen: dict[str, str] = {}
     spent_before = 0.0
     leftovers = 0
-    for round_index in range(4):
-        announced = run_until_killed(
-            script, "start" if round_index == 0 else "resume", rng.uniform(0.2, 1.0)
-        )
+    for round_index in range(12):
+        if round_index < 4:  # killed at random moments: inside a write or between two
+            announced = run_until_killed(
+                script, "start" if round_index == 0 else "resume", rng.uniform(0.2, 1.0)
+            )
+        elif leftovers == 0:  # none of them landed inside a write (a slow machine): aim at one
+            announced = run_until_killed_inside_a_write(script, run)
+        else:
+            break
         leftovers += temporaries(run)
         files = attempt_files(run)
         # Every attempt announced as recorded is there; nothing seen earlier vanished or changed.

@@ -86,8 +86,14 @@ def test_a_refused_resume_or_retrain_leaves_the_live_run_untouched(run: Path) ->
     script.write_text(TRAIN_CHILD.format(tests=str(TESTS), root=str(run.parent), budget=60.0))
     child = _spawn([sys.executable, str(script)], run.parent.parent, 0.5)
     replay = run / "replay" / "toy_grasp"
-    _wait_for(lambda: any(replay.glob(".tmp-*")), child, "an attempt being written")
-    in_flight = next(replay.glob(".tmp-*")).name  # .tmp-<id>-<pid>.npz, the child's next attempt
+    seen: list[Path] = []  # kept from the look that found it: by a second one it may have landed
+
+    def attempt_being_written() -> bool:
+        seen.extend(replay.glob(".tmp-*"))
+        return bool(seen)
+
+    _wait_for(attempt_being_written, child, "an attempt being written")
+    in_flight = seen[0].name  # .tmp-<id>-<pid>.npz, the child's next attempt
     config = (run / "config.json").read_bytes()
     try:
         train = ["train", "--resume", "run1", "--runs-dir", str(run.parent), "--budget", "40m"]

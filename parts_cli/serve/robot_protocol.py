@@ -11,7 +11,8 @@
 Frames are binary msgpack-numpy (`parts_cli.serve.wire`); a text frame is always an error,
 its first word the kind (`auth`, `busy`, `bad_request`, `backend`). Both sides send
 websocket pings every PING_INTERVAL_S and drop a peer that misses PING_TIMEOUT_S, so a
-dead peer is noticed within about 3 s; the robot then holds still.
+frozen peer is dropped within about 4 s (the ping interval, the pong timeout, then the
+closing handshake's 1 s), a killed one at once; the robot then holds still.
 """
 
 from __future__ import annotations
