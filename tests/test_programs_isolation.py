@@ -74,15 +74,19 @@ def test_a_valid_verdict_with_a_failing_exit_status_is_rejected(
     assert len(problems) == 1 and "exited with 3" in problems[0]
 
 
-def test_checking_child_passes_a_good_program_without_the_secrets(
+def test_checking_child_runs_without_the_secrets(
     contract_file: Path, task: tuple[Contract, TaskSpec], tmp_path: Path, secrets_set: None
 ) -> None:
-    seen = tmp_path / "env.json"
-    dump = f"import json, os\njson.dump(dict(os.environ), open({str(seen)!r}, 'w'))\n"
-    assert check_programs({"verifier.py": verifier_text(contract_file, dump).encode()}, *task) == []
-    environment = json.loads(seen.read_text())
-    assert not set(SECRETS) & set(environment)
-    assert "OPENAI_API_KEY" not in environment and environment["HARMLESS"] == "1"
+    # The child can write nothing out (a read-only file system): what it sees decides its import.
+    probe = (
+        "import os\n"
+        f"leaked = sorted(set({sorted(SECRETS) + ['OPENAI_API_KEY']!r}) & set(os.environ))\n"
+        "raise RuntimeError(f'seen: leaked={leaked} harmless={os.environ.get(\"HARMLESS\")}')\n"
+    )
+    (problem,) = check_programs(
+        {"verifier.py": verifier_text(contract_file, probe).encode()}, *task
+    )
+    assert "seen: leaked=[] harmless=1" in problem
 
 
 def test_scrubbed_environment_rule(secrets_set: None, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -123,8 +127,8 @@ def test_loader_imports_the_checked_bytes_not_a_later_write(
     swapped = f"open({str(marker)!r}, 'w').close()\n" + verifier_text(contract_file)
     real_check = loader.check_programs
 
-    def check_then_swap(sources, contract, spec):  # type: ignore[no-untyped-def]
-        problems = real_check(sources, contract, spec)
+    def check_then_swap(sources, contract, spec, **options):  # type: ignore[no-untyped-def]
+        problems = real_check(sources, contract, spec, **options)
         (folder / "verifier.py").write_text(swapped)  # a write in the check-to-import window
         return problems
 
@@ -153,42 +157,51 @@ def test_child_output_is_kept_as_a_bounded_tail(tmp_path: Path) -> None:
     assert finished.stdout.endswith("last line\n") and finished.stderr == "err\n"
 
 
-def _kernel_gives_network_namespaces() -> bool:
+def _kernel_gives_namespaces() -> bool:
     import subprocess
 
     probe = "from parts_cli.programs.confine import confine; print(confine())"
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True).stdout
-    return "network" not in out
+    return out.strip() == "[]"
 
 
-def test_a_program_under_check_reaches_no_socket_and_writes_no_huge_file(
+def test_a_program_under_check_reaches_no_socket_and_changes_no_file(
     contract_file: Path, task: tuple[Contract, TaskSpec], tmp_path: Path
 ) -> None:
     import socket
 
-    if not _kernel_gives_network_namespaces():
-        pytest.skip("this kernel refuses unprivileged network namespaces")
+    if not _kernel_gives_namespaces():
+        pytest.skip("this kernel refuses the network or mount namespace")
     server = socket.create_server(("127.0.0.1", 0))  # a robot server, say, on loopback
     server.settimeout(0.5)
     port = server.getsockname()[1]
-    report, big = tmp_path / "report.json", tmp_path / "big.bin"
+    # The program can tell nobody what it saw but through the check's verdict: it fails its
+    # import unless every reach was refused for the reason confinement gives.
     probe = f"""
-import json, socket
+import errno, os, socket
 seen = {{}}
 try:
     socket.create_connection(("127.0.0.1", {port}), timeout=2).sendall(b"leak")
     seen["connect"] = "connected"
 except OSError as error:
-    seen["connect"] = error.errno
-try:
-    with open({str(big)!r}, "wb") as handle:
-        for _ in range(100):
-            handle.write(bytes(2**20))
-    seen["write"] = "written"
-except OSError as error:
-    seen["write"] = error.errno
-open({str(report)!r}, "w").write(json.dumps(seen))
+    seen["connect"] = errno.errorcode.get(error.errno, error.errno)
+for what, act in (
+    ("create", lambda: open({str(tmp_path / "new.txt")!r}, "w")),
+    ("change", lambda: open({str(contract_file)!r}, "a").write("# changed")),
+    ("delete", lambda: os.unlink({str(contract_file)!r})),
+):
+    try:
+        act()
+        seen[what] = "done"
+    except OSError as error:
+        seen[what] = errno.errorcode.get(error.errno, error.errno)
+with open("/dev/null", "w") as sink:  # device files stay usable
+    sink.write("ok")
+expected = {{"connect": "ENETUNREACH", "create": "EROFS", "change": "EROFS", "delete": "EROFS"}}
+if seen != expected:
+    raise RuntimeError(f"not confined: {{seen}}")
 """
+    before = contract_file.read_bytes()
     try:
         problems = check_programs(
             {"verifier.py": verifier_text(contract_file, probe).encode()}, *task
@@ -197,9 +210,50 @@ open({str(report)!r}, "w").write(json.dumps(seen))
             server.accept()  # nothing came through
     finally:
         server.close()
+    assert problems == []  # every reach refused as expected, and the program passed its check
+    assert contract_file.read_bytes() == before and not (tmp_path / "new.txt").exists()
+
+
+def test_the_checking_childs_limits_stop_a_huge_file(tmp_path: Path) -> None:
+    import subprocess
+
+    big = tmp_path / "big.bin"
+    probe = f"""
+from parts_cli.programs.confine import MAX_FILE_BYTES, _limits
+assert _limits() == []
+try:
+    with open({str(big)!r}, "wb") as handle:
+        for _ in range(MAX_FILE_BYTES // 2**20 + 8):
+            handle.write(bytes(2**20))
+    print("written")
+except OSError as error:
+    print(error.errno)
+"""
     import errno
 
-    seen = json.loads(report.read_text())
-    assert seen["connect"] in (errno.ENETUNREACH, errno.ECONNREFUSED, errno.EADDRNOTAVAIL)
-    assert seen["write"] == errno.EFBIG and big.stat().st_size == 64 * 2**20
-    assert problems == []  # the program itself is fine: only its reach was cut
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True)
+    assert out.stdout.strip() == str(errno.EFBIG), out.stderr
+    assert big.stat().st_size == 64 * 2**20
+
+
+def test_what_the_checking_child_lacks_reaches_the_callers_notes(
+    contract_file: Path, task: tuple[Contract, TaskSpec]
+) -> None:
+    import ast
+    import subprocess
+
+    from parts_cli.programs.check import UNCONFINED
+
+    probe = "from parts_cli.programs.confine import confine; print(repr(confine()))"
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True).stdout
+    gaps = ast.literal_eval(out.strip())  # on this machine: none, or what its kernel refuses
+    notes: list[str] = []
+    good = verifier_text(contract_file).encode()
+    assert check_programs({"verifier.py": good}, *task, notes=notes) == []
+    assert notes == [f"the programs were checked with {gap}" for gap in gaps]
+    # a gap is passed on in the caller's words (here one said as a refusing kernel's would be)
+    said = f"import sys\nprint({UNCONFINED + 'a writable file system (test)'!r}, file=sys.stderr)\n"
+    notes.clear()
+    saying = verifier_text(contract_file, said).encode()
+    assert check_programs({"verifier.py": saying}, *task, notes=notes) == []
+    assert notes[-1] == "the programs were checked with a writable file system (test)"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -151,17 +152,12 @@ def test_loader_rejects_a_broken_edit_without_importing_it(
     contract_file: Path, tmp_path: Path
 ) -> None:
     assert scaffold(str(contract_file)).exit_code == 0
-    marker = tmp_path / "imported"
     reset = contract_file.parent / "lego_grasp" / "reset.py"
-    reset.write_text(f"open({str(marker)!r}, 'w').close()\nraise RuntimeError('boom')\n")
+    reset.write_text("import os\nraise RuntimeError(f'boom in pid {os.getpid()}')\n")
     contract = load_contract(contract_file)
-    with pytest.raises(InputError) as caught:
-        load_programs([contract], get_task_spec(contract.task), [contract_file])
-    assert any(
-        "reset.py: import failed: RuntimeError: boom" in p.what for p in caught.value.problems
-    )
-    assert marker.exists()  # imported by the subprocess check ...
-    marker.unlink()
-    with pytest.raises(InputError):
-        load_programs([contract], get_task_spec(contract.task), [contract_file])
-    assert marker.exists()  # ... and only there (each check re-runs it in a child)
+    for _ in range(2):  # each check runs it again, in a child of its own, never in this process
+        with pytest.raises(InputError) as caught:  # imported here, it would raise RuntimeError
+            load_programs([contract], get_task_spec(contract.task), [contract_file])
+        (what,) = [p.what for p in caught.value.problems if "reset.py: import failed" in p.what]
+        pid = int(what.split("boom in pid ")[1].split()[0])
+        assert pid != os.getpid()

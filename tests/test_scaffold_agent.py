@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 import sys
 import textwrap
@@ -129,16 +130,16 @@ def test_syntax_error_is_rejected(contract_file: Path, tmp_path: Path) -> None:
 
 
 def test_raising_on_import_is_rejected(contract_file: Path, tmp_path: Path) -> None:
-    marker = tmp_path / "imported-here"
-    body = f"""
-    (out / "verifier.py").write_text("import pathlib\\npathlib.Path({str(marker)!r}).touch()\\nraise RuntimeError('agent bug')\\n")
+    body = """
+    (out / "verifier.py").write_text("import os\\nraise RuntimeError(f'agent bug in pid {os.getpid()}')\\n")
     """
     result = scaffold(contract_file, agent_script(tmp_path, body))
-    assert said(result, "verifier.py: import failed: RuntimeError: agent bug") and generated_kept(
-        contract_file
+    assert said(result, "verifier.py: import failed: RuntimeError: agent bug in pid") and (
+        generated_kept(contract_file)
     )
-    assert marker.exists()  # it ran, in the checking subprocess: this process never imported it
-    assert "imported-here" not in " ".join(sys.modules)
+    # it ran, in the checking subprocess: this process never imported it
+    pid = int(" ".join(result.output.split()).split("agent bug in pid ")[1].split()[0].strip("()"))
+    assert pid != os.getpid()
 
 
 def test_wrong_interface_is_rejected(contract_file: Path, tmp_path: Path) -> None:

@@ -114,7 +114,7 @@ def run_agent(
         if not outcome.problems:
             sources, outcome.problems = read_programs(output, written)
         if not outcome.problems:
-            outcome.problems = check_programs(sources, contract, spec)
+            outcome.problems = check_programs(sources, contract, spec, notes=outcome.notes)
         if not outcome.problems:  # the checked bytes, not the files again
             outcome.accepted = {name: source.decode("utf-8") for name, source in sources.items()}
     return outcome

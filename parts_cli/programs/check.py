@@ -8,10 +8,10 @@ the caller then uses exactly those bytes, never the file again. The child writes
 verdict to a pipe the parent made (not to stdout, where the programs' own prints go),
 bound to a random nonce and to the hashes of the bytes it checked, and must exit 0.
 
-The child confines itself first (`parts_cli.programs.confine`): no network at all, no file
-over 64 MiB, a bounded address space, no core dumps. The limit: the programs run inside the
-checking child, so they can do anything else that child can, including reading and writing
-the user's files and finding the pipe and the nonce and forging a verdict. The check is
+The child confines itself first (`parts_cli.programs.confine`): no network at all, a read-only
+file system, a bounded address space, no core dumps. The limit: the programs run inside the
+checking child, so they can do anything else that child can, including reading the user's
+files and finding the pipe and the nonce and forging a verdict. The check is
 a behavioural gate that catches broken, confused or lazily forging programs; the real
 isolation is that nothing of them runs in the main process before the gate passes. The
 child (and the agent, see `parts_cli.programs.agent`) runs without the secrets of the
@@ -39,6 +39,7 @@ from parts_cli.programs.child_process import run_with_timeout
 SECRET_SUFFIXES = ("_TOKEN", "_SECRET", "_KEY", "_PASSWORD")
 MAX_PROBLEMS = 20  # a verdict stays well below a pipe's buffer (64 KiB): the child never blocks
 MAX_PROBLEM_CHARS = 500
+UNCONFINED = "parts check: not confined: "  # the child's stderr lines the parent passes on
 
 
 def is_secret(name: str) -> bool:
@@ -82,10 +83,16 @@ def parse_problems(sources: Mapping[str, bytes]) -> list[str]:
 
 
 def check_programs(
-    sources: Mapping[str, bytes], contract: Contract, spec: TaskSpec, *, timeout_s: float = 60.0
+    sources: Mapping[str, bytes],
+    contract: Contract,
+    spec: TaskSpec,
+    *,
+    timeout_s: float = 60.0,
+    notes: list[str] | None = None,
 ) -> list[str]:
     """Problems with the programs `sources` (file name -> the exact bytes that will be used);
-    an empty list means those bytes may be imported in this process."""
+    an empty list means those bytes may be imported in this process. What the checking child
+    could not take from itself (`parts_cli.programs.confine`) is appended to `notes`."""
     problems = parse_problems(sources)
     if problems or not sources:
         return problems
@@ -116,6 +123,12 @@ def check_programs(
             finally:
                 os.close(write_end)
             verdict = _read_verdict(verdict_pipe, nonce, digests)
+    if notes is not None:
+        notes.extend(
+            "the programs were checked with " + line.removeprefix(UNCONFINED).strip()
+            for line in finished.stderr.splitlines()
+            if line.startswith(UNCONFINED)
+        )
     if finished.returncode is None:
         return [f"smoke test did not finish within {timeout_s:g} s (killed)"]
     if finished.returncode != 0 or verdict is None:
@@ -150,15 +163,16 @@ def main(argv: list[str]) -> int:
     """The checking child: `python -m parts_cli.programs.check JOB.json` (see `check_programs`)."""
     from parts_cli.programs.confine import confine
 
-    # First, while this process has one thread (the kernel's condition for an unprivileged
-    # namespace): numpy's thread pool starts with the smoke test's import below.
-    for missing in confine():
-        print(f"parts check: not confined: {missing}", file=sys.stderr)
-    from parts_cli.programs.smoke import check_file
-
     job_path = Path(argv[0])
     job: dict[str, Any] = json.loads(job_path.read_text(encoding="utf-8"))
     job_path.unlink()  # the nonce is not left on disk for the programs to read
+    # Then, while this process has one thread (the kernel's condition for an unprivileged
+    # namespace; numpy's thread pool starts with the smoke test's import below), the
+    # confinement: from here on no network and a read-only file system.
+    for missing in confine():
+        print(f"{UNCONFINED}{missing}", file=sys.stderr, flush=True)
+    from parts_cli.programs.smoke import check_file
+
     verdict_stream = os.fdopen(int(job["verdict_fd"]), "w", encoding="utf-8")
     contract = Contract.model_validate(job["contract"])
     spec = TaskSpec.model_validate(job["spec"])

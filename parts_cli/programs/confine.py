@@ -1,21 +1,22 @@
 """What the checking child takes from itself before it imports programs it does not trust.
 
-`confine()` is the first thing `python -m parts_cli.programs.check` does, before the
-programs' bytes are imported. On Linux it sets, for the child and whatever it starts:
+`confine()` runs in `python -m parts_cli.programs.check` before the programs' bytes are
+imported. On Linux it sets, for the child and whatever it starts:
 
-- no core dumps (`RLIMIT_CORE` 0);
-- no file written past `MAX_FILE_BYTES` (`RLIMIT_FSIZE`: the write fails, the disk stays free);
-- at most `MAX_ADDRESS_BYTES` of address space (`RLIMIT_AS`: a runaway allocation fails in the
-  child instead of swapping the machine);
-- an empty network namespace of its own (`unshare(CLONE_NEWNET)`, inside a new user namespace
-  where the user is unprivileged): no socket reaches anything, loopback included, so a program
-  cannot talk to a robot server, a policy server or the internet while it is being checked.
+- an empty network namespace of its own: no socket reaches anything, loopback included, so a
+  program cannot talk to a robot server, a policy server or the internet while it is checked;
+- a mount namespace of its own in which every mount is read-only: the program can read the
+  user's files but not create, change or delete one (the host's mounts are untouched);
+- no file written past `MAX_FILE_BYTES` (`RLIMIT_FSIZE`, where a file system is writable
+  after all), at most `MAX_ADDRESS_BYTES` of address space (`RLIMIT_AS`: a runaway allocation
+  fails in the child instead of swapping the machine), no core dumps.
 
-The limits are soft and hard at once, so an unprivileged program cannot raise them again.
-Where the kernel refuses the namespace (some containers), the child goes on with the limits
-alone and says so on stderr. This is a second wall, not a sandbox: the files the user can
-read and write stay readable and writable, which is why nothing of a program runs in the
-main process before the check passes.
+The namespaces come from `unshare`: directly for a privileged user (root in a container),
+inside a new user namespace for an unprivileged one, which the kernel grants only to a process
+of one thread. The limits are soft and hard at once. Where the kernel refuses a namespace
+(some containers' seccomp profiles), the child goes on with what it got and says what it
+lacks on stderr. Reading stays possible, so this is a second wall, not a sandbox: nothing of
+a program runs in the main process before the check passes.
 """
 
 from __future__ import annotations
@@ -26,17 +27,26 @@ import sys
 
 MAX_FILE_BYTES = 64 * 2**20
 MAX_ADDRESS_BYTES = 16 * 2**30  # torch and MuJoCo reserve a few GiB of address space at import
+CLONE_NEWNS = 0x00020000
 CLONE_NEWUSER = 0x10000000
 CLONE_NEWNET = 0x40000000
+MS_REC, MS_PRIVATE = 0x4000, 0x40000
+SYS_MOUNT_SETATTR = 442  # the same number on x86_64, aarch64 and the generic syscall table
+AT_FDCWD, AT_RECURSIVE, MOUNT_ATTR_RDONLY = -100, 0x8000, 0x1
 
 
 def confine() -> list[str]:
-    """Apply the limits and the network namespace to this process; what could not be done."""
+    """Apply the limits, the namespaces and the read-only file system to this process; what
+    it lacks after all, each said so as to follow "checked with". Call it while the process
+    has one thread."""
     if not sys.platform.startswith("linux"):
-        return ["not Linux: no limits and no network namespace"]
+        return ["no limits, no network namespace and a writable file system (not Linux)"]
     missing = _limits()
-    if not _own_network():
+    namespaces = _unshare()
+    if not namespaces & CLONE_NEWNET:
         missing.append("no network namespace (the kernel refused one)")
+    if not (namespaces & CLONE_NEWNS and _read_only_mounts()):
+        missing.append("a writable file system (no mount namespace, or no read-only remount)")
     return missing
 
 
@@ -56,25 +66,34 @@ def _limits() -> list[str]:
         try:
             resource.setrlimit(which, (value, value))
         except (ValueError, OSError):
-            missing.append(name)
+            missing.append(f"no {name} limit")
     return missing
 
 
-def _own_network() -> bool:
-    """Move this process into a new, empty network namespace."""
+def _libc() -> ctypes.CDLL | None:
     try:
-        libc = ctypes.CDLL(None, use_errno=True)
+        return ctypes.CDLL(None, use_errno=True)
     except OSError:
-        return False
-    if libc.unshare(CLONE_NEWNET) == 0:  # privileged (root in a container, CAP_SYS_ADMIN)
-        return True
+        return None
+
+
+def _unshare() -> int:
+    """Leave for new mount and network namespaces, the most of them the kernel grants; the
+    flags obtained (0: none)."""
+    libc = _libc()
+    if libc is None:
+        return 0
     uid, gid = os.getuid(), os.getgid()  # read before: unmapped, they read as "nobody" after
-    # Unprivileged: a user namespace of one's own gives the right to make the network one. The
-    # kernel allows that only to a process of one thread, which the child is at this point.
-    if libc.unshare(CLONE_NEWUSER | CLONE_NEWNET) == 0:
-        _map_self(uid, gid)
-        return True
-    return False
+    for flags in (CLONE_NEWNS | CLONE_NEWNET, CLONE_NEWNET):  # privileged (CAP_SYS_ADMIN)
+        if libc.unshare(flags) == 0:
+            return flags
+    # Unprivileged: a user namespace of one's own gives the right to make the others. The
+    # kernel allows that only to a process of one thread.
+    for flags in (CLONE_NEWNS | CLONE_NEWNET, CLONE_NEWNET):
+        if libc.unshare(CLONE_NEWUSER | flags) == 0:
+            _map_self(uid, gid)
+            return flags
+    return 0
 
 
 def _map_self(uid: int, gid: int) -> None:
@@ -88,3 +107,34 @@ def _map_self(uid: int, gid: int) -> None:
             handle.write(f"{gid} {gid} 1")
     except OSError:  # unmapped ids only change what `id` shows inside
         pass
+
+
+class _MountAttr(ctypes.Structure):
+    _fields_ = [
+        ("attr_set", ctypes.c_uint64),
+        ("attr_clr", ctypes.c_uint64),
+        ("propagation", ctypes.c_uint64),
+        ("userns_fd", ctypes.c_uint64),
+    ]
+
+
+def _read_only_mounts() -> bool:
+    """In this process's own mount namespace: stop sharing mount events with the parent's, then
+    make every mount read-only at once (mount_setattr, Linux 5.12+). Device files, pipes and
+    sockets already open keep working; nothing can be created, changed or removed."""
+    libc = _libc()
+    if libc is None:
+        return False
+    libc.syscall.restype = ctypes.c_long
+    if libc.mount(None, b"/", None, ctypes.c_ulong(MS_REC | MS_PRIVATE), None) != 0:
+        return False
+    attr = _MountAttr(attr_set=MOUNT_ATTR_RDONLY)
+    done = libc.syscall(
+        ctypes.c_long(SYS_MOUNT_SETATTR),
+        ctypes.c_int(AT_FDCWD),
+        b"/",
+        ctypes.c_uint(AT_RECURSIVE),
+        ctypes.byref(attr),
+        ctypes.c_size_t(ctypes.sizeof(attr)),
+    )
+    return bool(done == 0)

@@ -150,7 +150,7 @@ def _contract_programs(
             built[filename] = LIBRARY_CLASSES[filename](contract, spec)
     if edited and folder is not None:
         sources = {filename: on_disk[filename] for filename in edited}
-        _check_edited(contract, spec, folder, sources)
+        _check_edited(contract, spec, folder, sources, programs.notes)
         for filename, source in sources.items():
             cls = _import_class(folder / filename, source, contract.name)
             built[filename] = cls(contract, spec)
@@ -187,11 +187,11 @@ def _manifest_notes(
 
 
 def _check_edited(
-    contract: Contract, spec: TaskSpec, folder: Path, sources: dict[str, bytes]
+    contract: Contract, spec: TaskSpec, folder: Path, sources: dict[str, bytes], notes: list[str]
 ) -> None:
     """Edited files (`sources`: their bytes as read) must pass the subprocess checks before
     they are imported here."""
-    problems = check_programs(sources, contract, spec)
+    problems = check_programs(sources, contract, spec, notes=notes)
     if problems:
         raise InputError(
             f"edited programs of contract {contract.name} in {folder} failed the checks",
