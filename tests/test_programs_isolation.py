@@ -214,12 +214,12 @@ if seen != expected:
     assert contract_file.read_bytes() == before and not (tmp_path / "new.txt").exists()
 
 
-def test_the_checking_childs_limits_stop_a_huge_file(tmp_path: Path) -> None:
+def test_the_checking_childs_limits_stop_a_huge_file_and_a_huge_allocation(tmp_path: Path) -> None:
     import subprocess
 
     big = tmp_path / "big.bin"
     probe = f"""
-from parts_cli.programs.confine import MAX_FILE_BYTES, _limits
+from parts_cli.programs.confine import MAX_FILE_BYTES, _data_limit, _limits
 assert _limits() == []
 try:
     with open({str(big)!r}, "wb") as handle:
@@ -228,11 +228,16 @@ try:
     print("written")
 except OSError as error:
     print(error.errno)
+try:  # more private memory than the limit: refused at once, the machine never swaps
+    bytearray(_data_limit() + 2**30)
+    print("allocated")
+except MemoryError:
+    print("no memory")
 """
     import errno
 
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True)
-    assert out.stdout.strip() == str(errno.EFBIG), out.stderr
+    assert out.stdout.splitlines() == [str(errno.EFBIG), "no memory"], out.stderr
     assert big.stat().st_size == 64 * 2**20
 
 

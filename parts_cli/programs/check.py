@@ -9,7 +9,7 @@ verdict to a pipe the parent made (not to stdout, where the programs' own prints
 bound to a random nonce and to the hashes of the bytes it checked, and must exit 0.
 
 The child confines itself first (`parts_cli.programs.confine`): no network at all, a read-only
-file system, a bounded address space, no core dumps. The limit: the programs run inside the
+file system, bounded memory, no core dumps. The limit: the programs run inside the
 checking child, so they can do anything else that child can, including reading the user's
 files and finding the pipe and the nonce and forging a verdict. The check is
 a behavioural gate that catches broken, confused or lazily forging programs; the real

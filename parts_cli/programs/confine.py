@@ -8,8 +8,9 @@ imported. On Linux it sets, for the child and whatever it starts:
 - a mount namespace of its own in which every mount is read-only: the program can read the
   user's files but not create, change or delete one (the host's mounts are untouched);
 - no file written past `MAX_FILE_BYTES` (`RLIMIT_FSIZE`, where a file system is writable
-  after all), at most `MAX_ADDRESS_BYTES` of address space (`RLIMIT_AS`: a runaway allocation
-  fails in the child instead of swapping the machine), no core dumps.
+  after all), private data of at most `DATA_FRACTION` of the machine's memory (`RLIMIT_DATA`:
+  a runaway allocation fails in the child instead of swapping the machine; unlike an
+  address-space limit it leaves the large reservations of CUDA or a JIT alone), no core dumps.
 
 The namespaces come from `unshare`: directly for a privileged user (root in a container),
 inside a new user namespace for an unprivileged one, which the kernel grants only to a process
@@ -17,6 +18,10 @@ of one thread. The limits are soft and hard at once. Where the kernel refuses a 
 (some containers' seccomp profiles), the child goes on with what it got and says what it
 lacks on stderr. Reading stays possible, so this is a second wall, not a sandbox: nothing of
 a program runs in the main process before the check passes.
+
+Programs read the backend's signals; one that reaches the network itself during its smoke test
+(a VLM it queries directly, say) fails its check. Such evidence belongs in the backend's or
+robot server's signal catalogue, where the verifier reads it with its capture time.
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ import os
 import sys
 
 MAX_FILE_BYTES = 64 * 2**20
-MAX_ADDRESS_BYTES = 16 * 2**30  # torch and MuJoCo reserve a few GiB of address space at import
+DATA_FRACTION = 0.75  # of physical memory
 CLONE_NEWNS = 0x00020000
 CLONE_NEWUSER = 0x10000000
 CLONE_NEWNET = 0x40000000
@@ -57,7 +62,7 @@ def _limits() -> list[str]:
     for name, value in (
         ("RLIMIT_CORE", 0),
         ("RLIMIT_FSIZE", MAX_FILE_BYTES),
-        ("RLIMIT_AS", MAX_ADDRESS_BYTES),
+        ("RLIMIT_DATA", _data_limit()),
     ):
         which = getattr(resource, name)
         _, hard = resource.getrlimit(which)
@@ -68,6 +73,13 @@ def _limits() -> list[str]:
         except (ValueError, OSError):
             missing.append(f"no {name} limit")
     return missing
+
+
+def _data_limit() -> int:
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") * DATA_FRACTION)
+    except (ValueError, OSError):
+        return 2**62  # unknown: no practical limit
 
 
 def _libc() -> ctypes.CDLL | None:
