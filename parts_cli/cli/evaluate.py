@@ -219,6 +219,12 @@ def eval_command(
         console.print(groups)
     for key in ("report", "chart", "json"):
         console.print(f"{key}: {paths[key]}")
+    films = sorted((plan.folder / "videos").glob("*.mp4")) if video else []
+    if films:
+        from parts_cli.evaluation.video import h264_available
+
+        codec = "H.264" if h264_available() else "MPEG-4 Part 2: no H.264 encoder in PyAV here"
+        console.print(f"videos: {plan.folder / 'videos'} ({len(films)} MP4, {codec})")
     if json_path is not None:
         console.print(f"json: {json_path}")
 
