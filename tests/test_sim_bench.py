@@ -27,6 +27,17 @@ def test_bench_sim_prints_the_table_and_writes_json(tmp_path: Path) -> None:
                "evidence_ms_per_frame", "render_ms_per_frame"))  # fmt: skip
     ratio = figures["env_steps_per_s"] / figures["physics_control_steps_per_s"]
     assert figures["env_to_physics_ratio"] == pytest.approx(ratio)
+    # The PARTS runtime timed over one whole episode with the contract active: its own time is
+    # what is left of the wall time once the backend's and the base policy's are taken out.
+    runtime = figures["runtime"]
+    assert runtime["control_steps"] == 150 * 30 and runtime["attempts"] > 0
+    own_s = runtime["wall_s"] - runtime["backend_s"] - runtime["base_policy_s"]
+    assert runtime["runtime_us_per_step"] == pytest.approx(own_s / 4500 * 1e6)
+    assert "PARTS runtime per control step (1 episode," in result.output
+    quick = runner.invoke(
+        app, ["bench", "sim", "--steps", "60", "--repeats", "1", "--episodes", "0"]
+    )
+    assert quick.exit_code == 0 and "PARTS runtime" not in quick.output
 
 
 def test_bench_bad_input_exits_2_without_traceback() -> None:

@@ -25,9 +25,14 @@ def bench_sim(
     json_path: Path | None = typer.Option(
         None, "--json", help="Also write the figures to this JSON file."
     ),
+    episodes: int = typer.Option(
+        1, "--episodes", min=0, help="Full-task episodes timing the PARTS runtime (0: none)."
+    ),
 ) -> None:
-    """Bare mj_step rate, env control steps/s, their ratio, wrist-evidence cost per frame."""
+    """Bare mj_step rate, env control steps/s, their ratio, wrist-evidence cost per frame, the
+    PARTS runtime's own time per control step and the base policy's per chunk."""
     from parts_cli.backends.sim.bench import measure_sim
+    from parts_cli.rollout.overhead import measure_runtime_overhead
 
     if steps < 30:
         raise InputError(f"--steps: {steps} is too few (at least 30)")
@@ -36,6 +41,10 @@ def bench_sim(
     if json_path is not None:
         check_output(json_path, "--json")
     result = measure_sim(steps=steps, repeats=repeats)
+    with console.status(f"timing the PARTS runtime over {episodes} full-task episode(s)"):
+        overhead = (
+            measure_runtime_overhead(list(range(1000, 1000 + episodes))) if episodes else None
+        )
     table = Table(title=f"bench sim: lego_sort, {steps} steps, best of {repeats}")
     table.add_column("measure")
     table.add_column("value", justify="right")
@@ -52,11 +61,23 @@ def bench_sim(
         ("wrist render alone per frame", f"{result.render_ms_per_frame:.2f} ms"),
         ("env control steps/s, evidence at 10 Hz", f"{result.env_steps_per_s_with_evidence:,.0f}"),
     ]
+    if overhead is not None:
+        rows += [
+            (
+                f"PARTS runtime per control step ({overhead.episodes} episode"
+                f"{'' if overhead.episodes == 1 else 's'}, {overhead.attempts} attempts)",
+                f"{overhead.runtime_us_per_step:,.0f} us",
+            ),
+            ("base-policy inference per chunk", f"{overhead.base_ms_per_chunk:.2f} ms"),
+        ]
     for name, value in rows:
         table.add_row(name, value)
     console.print(table)
     if json_path is not None:
-        write_output(json_path, result.to_json())
+        figures: dict[str, object] = dict(result.to_json())
+        if overhead is not None:
+            figures["runtime"] = overhead.to_json()
+        write_output(json_path, figures)
 
 
 @bench_app.command("scripted")
