@@ -36,7 +36,8 @@ CLONE_NEWNS = 0x00020000
 CLONE_NEWUSER = 0x10000000
 CLONE_NEWNET = 0x40000000
 MS_REC, MS_PRIVATE = 0x4000, 0x40000
-SYS_MOUNT_SETATTR = 442  # the same number on x86_64, aarch64 and the generic syscall table
+SYS_MOUNT_SETATTR = 442  # on x86_64 and on the generic syscall table (aarch64, riscv64)
+MOUNT_SETATTR_MACHINES = ("x86_64", "aarch64", "arm64", "riscv64")
 AT_FDCWD, AT_RECURSIVE, MOUNT_ATTR_RDONLY = -100, 0x8000, 0x1
 
 
@@ -134,9 +135,11 @@ def _read_only_mounts() -> bool:
     """In this process's own mount namespace: stop sharing mount events with the parent's, then
     make every mount read-only at once (mount_setattr, Linux 5.12+). Device files, pipes and
     sockets already open keep working; nothing can be created, changed or removed."""
+    import platform
+
     libc = _libc()
-    if libc is None:
-        return False
+    if libc is None or platform.machine() not in MOUNT_SETATTR_MACHINES:
+        return False  # elsewhere the syscall has another number
     libc.syscall.restype = ctypes.c_long
     if libc.mount(None, b"/", None, ctypes.c_ulong(MS_REC | MS_PRIVATE), None) != 0:
         return False
