@@ -7,7 +7,7 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from parts_cli.cli.common import console, handle_errors
+from parts_cli.cli.common import console, counted, handle_errors
 from parts_cli.errors import InputError
 from parts_cli.writes import check_output, write_output
 
@@ -64,8 +64,8 @@ def bench_sim(
     if overhead is not None:
         rows += [
             (
-                f"PARTS runtime per control step ({overhead.episodes} episode"
-                f"{'' if overhead.episodes == 1 else 's'}, {overhead.attempts} attempts)",
+                f"PARTS runtime per control step ({counted(overhead.episodes, 'episode')}, "
+                f"{counted(overhead.attempts, 'attempt')})",
                 f"{overhead.runtime_us_per_step:,.0f} us",
             ),
             ("base-policy inference per chunk", f"{overhead.base_ms_per_chunk:.2f} ms"),

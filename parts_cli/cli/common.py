@@ -100,6 +100,11 @@ class StopFlag:
 MAX_SIDEWAYS_ITEMS = 4  # more items than this stay rows (a column each would not fit either)
 
 
+def counted(number: int, noun: str) -> str:
+    """'1 seed', '20 seeds': a count with its noun in the right number."""
+    return f"{number} {noun}" + ("" if number == 1 else "s")
+
+
 def fitted_table(title: str, header: list[str], rows: list[list[str]]) -> Table:
     """One row per item where that fits the terminal; else, for a few items, turned on its side
     (one column per item, one row per figure), so that a narrow terminal does not break a

@@ -8,7 +8,7 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
-from parts_cli.cli.common import console, fitted_table, handle_errors, resume_hint
+from parts_cli.cli.common import console, counted, fitted_table, handle_errors, resume_hint
 from parts_cli.errors import InputError
 
 RUNS_ROOT = Path("runs")
@@ -186,10 +186,9 @@ def eval_command(
     total = len(plan.targets) * len(plan.seeds)
     # The folder's lock first: a second evaluation into it is refused before it says anything.
     with RunLock(plan.folder, "evaluating"):
-        seeds_said = f"{len(plan.seeds)} seed" + ("" if len(plan.seeds) == 1 else "s")
-        episodes_said = f"{total} episode" + ("" if total == 1 else "s")
         names = ", ".join(t.name for t in plan.targets)
-        console.print(f"evaluating {names} on {seeds_said} ({episodes_said})")
+        on = f"{counted(len(plan.seeds), 'seed')} ({counted(total, 'episode')})"
+        console.print(f"evaluating {names} on {on}")
         hint = resume_hint(
             f"finished episodes are in {plan.folder / 'journal'}; "
             "the same command with --resume runs only the rest"

@@ -14,6 +14,7 @@ writes one frame. Nothing is recorded for a backend without `render`.
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 from fractions import Fraction
 from pathlib import Path
@@ -29,8 +30,9 @@ VIDEO_FPS = 15.0  # frames per second of the written file (every 2nd step of 30 
 H264_OPTIONS = {"crf": "23", "preset": "veryfast", "threads": "1"}
 
 
+@functools.cache
 def h264_available() -> bool:
-    """Whether PyAV can encode H.264 here."""
+    """Whether PyAV can encode H.264 here (found out once per process)."""
     try:
         import av
 
