@@ -51,9 +51,7 @@ class Episode:
 
 def record_episode(backend: Any, demonstrator: Any, seed: int) -> tuple[Episode, dict[str, Any]]:
     """Run the demonstrator for one episode of `seed`; return its arrays and its task report."""
-    from parts_cli.backends.sim.demonstrator import Phase
-
-    phases = list(Phase)
+    phases = list(type(demonstrator.phase).__members__.values())
     obs = backend.reset(seed)
     demonstrator.reset()
     deadline = backend.config.deadline_s
@@ -120,8 +118,12 @@ def demos(
     deadline_s: float | None = None,
     overwrite: bool = False,
     on_episode: Callable[[dict[str, Any]], None] | None = None,
+    task: str = "lego_sort",
 ) -> dict[str, Any]:
-    """Record demonstrations of `lego_sort` into `out`; returns the meta written to meta.json.
+    """Record demonstrations of `task` into `out`; returns the meta written to meta.json.
+
+    `cable_insert`: `brick_size` names the router model instead (`demo`: the port at its
+    case's centre; `test`: the shifted port), and only `perturb_rate` applies of the rest.
 
     `seeds` (demonstration range 0..999) overrides `episodes`. `brick_size` is `demo`
     (large bricks, what the SFT base is trained on) or `test` (for the control recipe).
@@ -131,10 +133,12 @@ def demos(
     `Demonstrator`); None sees it at the top of the lift.
     `deadline_s` shortens episodes (tests); `on_episode` receives each episode's summary.
     """
-    from parts_cli.backends.sim import SimBackend, SimConfig, policy_input
+    from parts_cli.backends.sim import SIM_TASKS, SimBackend, SimConfig, policy_input
     from parts_cli.backends.sim.demonstrator import DemoConfig, Demonstrator, Phase
     from parts_cli.backends.sim.seeds import SEED_RANGES
 
+    if task not in SIM_TASKS:
+        raise InputError(f"--task: {task!r} has no sim scene (sim tasks: {', '.join(SIM_TASKS)})")
     if brick_size not in ("demo", "test"):
         raise InputError(f"--brick-size: {brick_size!r} is not `demo` or `test`")
     if not 0.0 <= imperfect_rate <= 1.0:
@@ -150,6 +154,8 @@ def demos(
             f"{out}: exists and is not empty (choose another --out, or pass --overwrite)"
         )
     chosen = _resolve_seeds(episodes, seeds)
+    if task == "cable_insert":
+        return _cable_demos(out, chosen, brick_size, perturb_rate, deadline_s, on_episode)
     sim_config = SimConfig(brick_size=brick_size, evidence=False)  # type: ignore[arg-type]
     if deadline_s is not None:
         if not 0 < deadline_s <= sim_config.deadline_s:
@@ -189,6 +195,71 @@ def demos(
             "seed_ranges": {k: [r.start, r.stop - 1] for k, r in SEED_RANGES.items()},
             "demonstrator": config.model_dump(mode="json"),
             "phase_names": [p.value for p in Phase],
+            "episodes": records,
+        }
+        (staging / "meta.json").write_text(json.dumps(meta, indent=2))
+        replace_folder(staging, out)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    finally:
+        backend.close()
+    return meta
+
+
+def _cable_demos(
+    out: Path,
+    chosen: list[int],
+    router: str,
+    perturb_rate: float,
+    deadline_s: float | None,
+    on_episode: Callable[[dict[str, Any]], None] | None,
+) -> dict[str, Any]:
+    """`demos` for `cable_insert` (the same folder format; `router` instead of brick sizes)."""
+    from parts_cli.backends.sim.cable import POLICY_FIELDS, CableConfig, CableSimBackend
+    from parts_cli.backends.sim.cable_demonstrator import (
+        CableDemoConfig,
+        CableDemonstrator,
+        CablePhase,
+    )
+    from parts_cli.backends.sim.seeds import SEED_RANGES
+
+    sim_config = CableConfig(router=router, evidence=False)  # type: ignore[arg-type]
+    if deadline_s is not None:
+        if not 0 < deadline_s <= sim_config.deadline_s:
+            raise InputError(f"deadline {deadline_s} s is not in (0, {sim_config.deadline_s}]")
+        sim_config = sim_config.model_copy(update={"deadline_s": float(deadline_s)})
+    backend = CableSimBackend("cable_insert", sim_config)
+    config = CableDemoConfig(perturb_rate=perturb_rate)
+    arm = backend.spec.arms[0]
+    staging = staging_folder(out)
+    staging.chmod(0o755)
+    try:
+        records = []
+        for index, seed in enumerate(chosen):
+            demonstrator = CableDemonstrator(backend, config, seed=seed)
+            episode, summary = record_episode(backend, demonstrator, seed)
+            summary["file"] = f"episode_{index:04d}.npz"
+            _write_npz(staging / summary["file"], episode)
+            records.append(summary)
+            if on_episode is not None:
+                on_episode(summary)
+        meta = {
+            "format": FORMAT,
+            "task": "cable_insert",
+            "control_hz": backend.spec.control_hz,
+            "deadline_s": backend.config.deadline_s,
+            "action_names": backend.spec.action_names(),
+            "policy_input_layout": [f"{arm}.{name}" for name in POLICY_FIELDS],
+            "proprio_layout": [
+                f"{arm}.{n}"
+                for n in ("ee.x", "ee.y", "ee.z", "ee.yaw", "gripper.command", "gripper.gap")
+            ],
+            "router": router,
+            "seeds": chosen,
+            "seed_ranges": {k: [r.start, r.stop - 1] for k, r in SEED_RANGES.items()},
+            "demonstrator": config.model_dump(mode="json"),
+            "phase_names": [p.value for p in CablePhase],
             "episodes": records,
         }
         (staging / "meta.json").write_text(json.dumps(meta, indent=2))

@@ -1,4 +1,4 @@
-"""Gymnasium environments of the sim tasks: `parts/LegoSort-v0`.
+"""Gymnasium environments of the sim tasks: `parts/LegoSort-v0`, `parts/CableInsert-v0`.
 
     import gymnasium as gym
     import parts_cli.envs  # registers the ids
@@ -6,15 +6,24 @@
 
 Action: Box over the task's named coordinates (`right.x, right.y, right.z, right.yaw,
 right.gripper`: m, m, m, rad, openness). Observation: Dict with `policy_input` (the
-sim base policy's state, layout in `parts_cli.backends.sim.policy_input`) and `proprio`.
-Reward: bricks newly sorted this step. Terminated when all are sorted; truncated at the
-deadline (150 s = 4500 steps). Without a seed, reset draws one from the training range.
-`rgb_array` renders the head camera through MuJoCo's EGL backend.
+sim base policy's state) and `proprio`. Without a seed, reset draws one from the training
+range. `rgb_array` renders the head camera through MuJoCo's EGL backend.
+
+`parts/LegoSort-v0`: policy input laid out in `parts_cli.backends.sim.policy_input`; `brick_size`
+picks the bricks. Reward: bricks newly sorted this step. Terminated when all are sorted;
+truncated at the deadline (150 s = 4500 steps).
+
+`parts/CableInsert-v0`: policy input in `parts_cli.backends.sim.cable.POLICY_FIELDS` order;
+`router` picks the destination router (`demo`: the port at its case's centre, `test`: shifted).
+Reward: the task report's progress gained this step (thirds: unplug, transport, insert).
+Terminated when the task report says success (connector seated and let go); truncated at the
+deadline (60 s = 1800 steps).
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -28,26 +37,24 @@ from parts_cli.backends.sim import SimBackend, SimConfig  # noqa: E402
 from parts_cli.backends.sim.seeds import SEED_RANGES  # noqa: E402
 
 LEGO_SORT_ID = "parts/LegoSort-v0"
+CABLE_INSERT_ID = "parts/CableInsert-v0"
 OBS_BOUND = 10.0  # every entry is a position (m), an angle (rad) or a fraction: far inside this
 
 
-class LegoSortEnv(gymnasium.Env[dict[str, np.ndarray], np.ndarray]):
-    """`lego_sort` as a Gymnasium env over the real MuJoCo scene."""
+class _SimTaskEnv(gymnasium.Env[dict[str, np.ndarray], np.ndarray]):
+    """What the sim tasks' envs share: spaces, seeding, stepping, rendering. A task's env says
+    how its score is counted (`_score`, whose gain per step is the reward), when it is done
+    (`_done`) and what `info` carries (`_info`)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
 
     def __init__(
-        self,
-        render_mode: str | None = None,
-        brick_size: str = "test",
-        evidence: bool = False,
-        width: int = 320,
-        height: int = 240,
+        self, make_backend: Callable[[], Any], render_mode: str | None, width: int, height: int
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             modes = ", ".join(self.metadata["render_modes"])
             raise ValueError(f"render_mode {render_mode!r} is not one of this env's ({modes})")
-        self.backend = SimBackend("lego_sort", SimConfig(brick_size=brick_size, evidence=evidence))  # type: ignore[arg-type]
+        self.backend = make_backend()
         self.render_mode = render_mode
         self.size = (width, height)
         actions = self.backend.spec.actions
@@ -67,16 +74,18 @@ class LegoSortEnv(gymnasium.Env[dict[str, np.ndarray], np.ndarray]):
             }
         )
 
+    def _score(self) -> float:
+        raise NotImplementedError
+
+    def _done(self) -> bool:
+        raise NotImplementedError
+
+    def _info(self, obs: Observation) -> dict[str, Any]:
+        raise NotImplementedError
+
     def _observation(self, obs: Observation) -> dict[str, np.ndarray]:
         assert obs.policy_input is not None
         return {"policy_input": obs.policy_input, "proprio": obs.proprio}
-
-    def _info(self, obs: Observation) -> dict[str, Any]:
-        return {
-            "time": obs.time,
-            "sorted": int(self.backend.tracker.sorted_now.sum()),
-            "seed": self.backend.seed,
-        }
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -94,10 +103,10 @@ class LegoSortEnv(gymnasium.Env[dict[str, np.ndarray], np.ndarray]):
     def step(
         self, action: np.ndarray
     ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
-        before = int(self.backend.tracker.sorted_now.sum())
+        before = self._score()
         obs = self.backend.step(np.asarray(action, dtype=np.float64))
-        after = int(self.backend.tracker.sorted_now.sum())
-        terminated = self.backend.tracker.completion_s is not None
+        after = self._score()
+        terminated = self._done()
         truncated = self.backend.data.time >= self.backend.config.deadline_s - 1e-9
         return (
             self._observation(obs),
@@ -117,11 +126,81 @@ class LegoSortEnv(gymnasium.Env[dict[str, np.ndarray], np.ndarray]):
         self.backend.close()
 
 
+class LegoSortEnv(_SimTaskEnv):
+    """`lego_sort` as a Gymnasium env over the real MuJoCo scene."""
+
+    def __init__(
+        self,
+        render_mode: str | None = None,
+        brick_size: str = "test",
+        evidence: bool = False,
+        width: int = 320,
+        height: int = 240,
+    ) -> None:
+        def make() -> SimBackend:
+            config = SimConfig(brick_size=brick_size, evidence=evidence)  # type: ignore[arg-type]
+            return SimBackend("lego_sort", config)
+
+        super().__init__(make, render_mode, width, height)
+
+    def _score(self) -> float:
+        return int(self.backend.tracker.sorted_now.sum())
+
+    def _done(self) -> bool:
+        return self.backend.tracker.completion_s is not None
+
+    def _info(self, obs: Observation) -> dict[str, Any]:
+        return {
+            "time": obs.time,
+            "sorted": int(self.backend.tracker.sorted_now.sum()),
+            "seed": self.backend.seed,
+        }
+
+
+class CableInsertEnv(_SimTaskEnv):
+    """`cable_insert` as a Gymnasium env over the real MuJoCo scene."""
+
+    def __init__(
+        self,
+        render_mode: str | None = None,
+        router: str = "test",
+        evidence: bool = False,
+        width: int = 320,
+        height: int = 240,
+    ) -> None:
+        from parts_cli.backends.sim.cable import CableConfig, CableSimBackend
+
+        def make() -> CableSimBackend:
+            config = CableConfig(router=router, evidence=evidence)  # type: ignore[arg-type]
+            return CableSimBackend("cable_insert", config)
+
+        super().__init__(make, render_mode, width, height)
+
+    def _score(self) -> float:
+        return self.backend.task_report().progress
+
+    def _done(self) -> bool:
+        return bool(self.backend.task_report().success)
+
+    def _info(self, obs: Observation) -> dict[str, Any]:
+        report = self.backend.task_report()
+        return {
+            "time": obs.time,
+            "progress": report.progress,
+            "stages": dict(report.stages),
+            "seed": self.backend.seed,
+        }
+
+
 def register() -> None:
     """Register the sim tasks' ids with Gymnasium (idempotent)."""
     if LEGO_SORT_ID not in gymnasium.registry:
         gymnasium.register(
             id=LEGO_SORT_ID, entry_point="parts_cli.envs:LegoSortEnv", max_episode_steps=4500
+        )
+    if CABLE_INSERT_ID not in gymnasium.registry:
+        gymnasium.register(
+            id=CABLE_INSERT_ID, entry_point="parts_cli.envs:CableInsertEnv", max_episode_steps=1800
         )
 
 

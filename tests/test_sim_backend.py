@@ -71,8 +71,8 @@ def test_bad_input_is_an_input_error(backend: SimBackend) -> None:
             backend.reset(seed)  # type: ignore[arg-type]
     with pytest.raises(InputError, match="unknown task"):
         SimBackend("lego_sortt")
-    with pytest.raises(InputError, match="no sim scene"):
-        SimBackend("cable_insert")
+    with pytest.raises(InputError, match="make_sim_backend"):
+        SimBackend("cable_insert")  # a sim task, but not this backend's
     with pytest.raises(InputError, match="unknown arm"):
         backend.ground_truth("grasp", "left")
     with pytest.raises(InputError, match="unknown subtask"):

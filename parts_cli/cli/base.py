@@ -32,8 +32,14 @@ def demos_command(
     out: Annotated[Path, typer.Option("--out", help="Folder to write the demonstrations to.")],
     episodes: Annotated[int, typer.Option("--episodes", help="Episodes to record.")] = 32,
     brick_size: Annotated[
-        str, typer.Option("--brick-size", help="`demo` (large bricks) or `test` (the small ones).")
+        str,
+        typer.Option(
+            "--brick-size",
+            help="`demo` (large bricks) or `test` (the small ones); for cable_insert the router "
+            "model (`demo`: its port at the case's centre, `test`: the shifted port).",
+        ),
     ] = "demo",
+    task: TaskOption = "lego_sort",
     overwrite: Annotated[
         bool, typer.Option("--overwrite", help="Replace a non-empty --out.")
     ] = False,
@@ -56,7 +62,7 @@ def demos_command(
         ),
     ] = None,
 ) -> None:
-    """Record scripted lego_sort demonstrations in the sim (one .npz per episode + meta.json)."""
+    """Record scripted demonstrations in the sim (one .npz per episode + meta.json)."""
     from parts_cli.demos import demos
 
     check_output(out, "--out", folder=True)
@@ -76,6 +82,7 @@ def demos_command(
         notice_distance=notice_distance,
         overwrite=overwrite,
         on_episode=report,
+        task=task,
     )
     console.print(f"[green]wrote[/] {len(meta['episodes'])} episodes to {out}")
 
@@ -221,37 +228,46 @@ def eval_command(
         str, typer.Option("--seeds", help="Evaluation seeds, `A-B` or `A,B`.")
     ] = "1000-1019",
     brick_size: Annotated[
-        str, typer.Option("--brick-size", help="`test` or `demo` bricks.")
+        str, typer.Option("--brick-size", help="`test` or `demo` bricks (cable_insert: router).")
     ] = "test",
+    task: TaskOption = "lego_sort",
     json_path: Annotated[
         Path | None, typer.Option("--json", help="Write the summary as JSON.")
     ] = None,
 ) -> None:
     """Full-task episodes of the base policy alone in the sim, measured from ground truth."""
 
-    from parts_cli.backends.sim import SimBackend, SimConfig
+    from parts_cli.backends.sim import SIM_TASKS, SimConfig, make_sim_backend
+    from parts_cli.backends.sim.cable import CableConfig
     from parts_cli.evaluation.episodes import parse_seeds
     from parts_cli.policy.base import load_base_policy
     from parts_cli.policy.base_eval import evaluate_base
     from parts_cli.tasks import get_task_spec
 
+    if task not in SIM_TASKS:
+        raise InputError(f"--task: {task!r} has no sim scene (sim tasks: {', '.join(SIM_TASKS)})")
     if brick_size not in ("demo", "test"):
         raise InputError(f"--brick-size: {brick_size!r} is not `demo` or `test`")
-    seed_list = parse_seeds(seeds, 20, "lego_sort")
+    seed_list = parse_seeds(seeds, 20, task)
     if json_path is not None:
         check_output(json_path, "--json")
-    policy = load_base_policy(checkpoint, get_task_spec("lego_sort"))
-    config = SimConfig.model_validate({"brick_size": brick_size, "evidence": False})
+    policy = load_base_policy(checkpoint, get_task_spec(task))
+    config: Any = (
+        CableConfig(router=brick_size, evidence=False)  # type: ignore[arg-type]
+        if task == "cable_insert"
+        else SimConfig.model_validate({"brick_size": brick_size, "evidence": False})
+    )
 
     def report(seed: int, episode: TaskReport) -> None:
         stages = "  ".join(f"{k} {s}/{t}" for k, (s, t) in episode.stages.items())
         console.print(f"seed {seed}: progress {episode.progress:.2f}  {stages}", highlight=False)
 
     def make_backend() -> Backend:
-        return cast(Backend, SimBackend("lego_sort", config))
+        return cast(Backend, make_sim_backend(task, config))
 
     summary = evaluate_base(make_backend, policy, seed_list, report)
-    table = Table(title=f"base policy, {len(seed_list)} episodes, {brick_size} bricks")
+    what = f"{brick_size} router" if task == "cable_insert" else f"{brick_size} bricks"
+    table = Table(title=f"base policy, {task}, {len(seed_list)} episodes, {what}")
     table.add_column("measure")
     table.add_column("value", justify="right")
     table.add_row("progress", f"{summary.progress:.3f}")

@@ -39,15 +39,17 @@ def file_hash(path: Path) -> str | None:
     return digest.hexdigest()
 
 
-def base_checkpoint_hashes(base_policy: str) -> dict[str, str | None] | None:
+def base_checkpoint_hashes(
+    base_policy: str, task: str = "lego_sort"
+) -> dict[str, str | None] | None:
     """The hashes of a local base-policy checkpoint's files (config: normalisation, E, noise);
     None for a served policy, whose weights cannot be seen from here."""
-    from parts_cli.policy.base import CONFIG_FILE, SHIPPED_CHECKPOINT, WEIGHTS_FILE
+    from parts_cli.policy.base import CONFIG_FILE, SHIPPED_CHECKPOINTS, WEIGHTS_FILE
 
     if "://" in base_policy:
         return None
     shipped = base_policy in ("shipped", "bundled")
-    folder = SHIPPED_CHECKPOINT if shipped else Path(base_policy)
+    folder = SHIPPED_CHECKPOINTS.get(task, Path("-")) if shipped else Path(base_policy)
     return {name: file_hash(folder / name) for name in (CONFIG_FILE, WEIGHTS_FILE)}
 
 
@@ -56,7 +58,7 @@ def fingerprint(target: EvalTarget, max_episode_s: float | None) -> str | None:
     be known (a served base policy), and then nothing is taken from the journal."""
     from parts_cli import __version__
 
-    base = base_checkpoint_hashes(target.base_policy)
+    base = base_checkpoint_hashes(target.base_policy, target.session.spec.name)
     if base is None:
         return None
     digest = hashlib.sha256()

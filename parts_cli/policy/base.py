@@ -6,7 +6,8 @@
 A checkpoint is a folder with `config.json` (task, action names, C, E, control rate,
 observation layout, normalisation statistics, network sizes, how it was trained) and
 `weights.safetensors`; loading never unpickles anything. `load_base_policy()` with no
-path loads the checkpoint shipped in `parts_cli/assets/base_policy/`.
+path loads the checkpoint shipped for the task (`parts_cli/assets/base_policy/` for lego_sort,
+`parts_cli/assets/base_policy_cable_insert/` for cable_insert).
 """
 
 from __future__ import annotations
@@ -31,7 +32,12 @@ from parts_cli.policy.protocol import BaseChunk
 from parts_cli.runs import read_run_model
 from parts_cli.writes import replace_folder, settle_folder, staging_folder
 
-SHIPPED_CHECKPOINT = Path(__file__).resolve().parent.parent / "assets" / "base_policy"
+ASSETS = Path(__file__).resolve().parent.parent / "assets"
+SHIPPED_CHECKPOINT = ASSETS / "base_policy"  # lego_sort's
+SHIPPED_CHECKPOINTS = {
+    "lego_sort": SHIPPED_CHECKPOINT,
+    "cable_insert": ASSETS / "base_policy_cable_insert",
+}
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "weights.safetensors"
 FORMAT = "parts.base_policy.v1"
@@ -246,11 +252,20 @@ def check_action_space(config: BasePolicyConfig, spec: TaskSpec, where: str) -> 
         )
 
 
+def shipped_checkpoint(spec: TaskSpec | None) -> Path:
+    """The checkpoint shipped for `spec`'s task (lego_sort's without a spec)."""
+    task = "lego_sort" if spec is None else spec.name
+    if task not in SHIPPED_CHECKPOINTS:
+        raise InputError(f"no base policy is shipped for task {task!r}: pass a checkpoint")
+    return SHIPPED_CHECKPOINTS[task]
+
+
 def load_base_policy(
     path: Path | None = None, spec: TaskSpec | None = None, seed: int = 0
 ) -> FlowBasePolicy:
-    """Load a checkpoint folder (default: the shipped one), checked against `spec` if given."""
-    path = settle_folder(Path(path)) if path is not None else SHIPPED_CHECKPOINT
+    """Load a checkpoint folder (default: the one shipped for `spec`'s task), checked against
+    `spec` if given."""
+    path = settle_folder(Path(path)) if path is not None else shipped_checkpoint(spec)
     config = read_config(path)
     if spec is not None:
         check_action_space(config, spec, str(path))

@@ -66,9 +66,9 @@ def resolve_backend(
     as `parts robot serve` does with the robot configuration's limits).
     """
     if spec_str == "sim":
-        from parts_cli.backends.sim import SimBackend
+        from parts_cli.backends.sim import make_sim_backend
 
-        return cast(Backend, SimBackend(task, **kw))
+        return cast(Backend, make_sim_backend(task, **kw))
     if spec_str.startswith("remote://"):
         from parts_cli.serve.remote_backend import connect_remote
 

@@ -10,7 +10,22 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from typing import Any  # noqa: E402
+
 from parts_cli.backends.sim.backend import SimBackend, check_seed  # noqa: E402
 from parts_cli.backends.sim.config import SimConfig  # noqa: E402
 
-__all__ = ["SimBackend", "SimConfig", "check_seed"]
+SIM_TASKS = ("lego_sort", "cable_insert")  # the tasks with a MuJoCo scene
+
+
+def make_sim_backend(task: str, config: Any = None, **kw: Any) -> Any:
+    """The sim backend of `task`: `SimBackend` (lego_sort, `config` a `SimConfig`) or
+    `CableSimBackend` (cable_insert, `config` a `CableConfig`)."""
+    if task == "cable_insert":
+        from parts_cli.backends.sim.cable import CableSimBackend
+
+        return CableSimBackend(task, config, **kw)
+    return SimBackend(task, config, **kw)
+
+
+__all__ = ["SIM_TASKS", "SimBackend", "SimConfig", "check_seed", "make_sim_backend"]

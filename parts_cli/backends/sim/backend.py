@@ -66,8 +66,14 @@ class SimBackend:
     ) -> None:
         self.spec: TaskSpec = get_task_spec(task)
         if task not in SIM_TASKS:
+            from parts_cli.backends.sim import SIM_TASKS as ALL
+
+            known = ", ".join(ALL)
             raise InputError(
-                f"task {task!r} has no sim scene yet (sim tasks: {', '.join(SIM_TASKS)})"
+                f"task {task!r} is not lego_sort's: build sim backends with make_sim_backend "
+                f"(sim tasks: {known})"
+                if task in ALL
+                else f"task {task!r} has no sim scene yet (sim tasks: {known})"
             )
         self.config = (config or SimConfig()).model_copy(update={"arms": self.spec.arms})
         self.scene: Scene = build_scene(self.config)
@@ -242,6 +248,13 @@ class SimBackend:
 
     def task_report(self) -> TaskReport:
         return self.tracker.report()
+
+    def carried_geoms(self, k: int) -> set[int]:
+        """Arm `k`'s hand geoms and the bricks both its pads touch (what moves with the hand)."""
+        held = np.nonzero(held_by(self.state, k))[0]
+        return set(self.scene.arms[self.arms.names[k]].geoms.tolist()) | set(
+            self.scene.brick_geoms[held].tolist()
+        )
 
     def _new_tracker(self) -> LegoTracker:
         return LegoTracker(self.layout.colour, self.config.deadline_s, group=self._size_labels)

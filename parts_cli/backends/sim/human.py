@@ -11,6 +11,7 @@ from parts_cli.backends.sim.bricks import free_positions
 
 if TYPE_CHECKING:
     from parts_cli.backends.sim.backend import SimBackend
+    from parts_cli.backends.sim.cable import CableSimBackend
 
 
 class SimulatedHuman:
@@ -58,3 +59,34 @@ class SimulatedHuman:
         self.restores += 1
         loose = (backend.state.bin < 0) & ~backend.state.off_table & ~backend.tracker.sorted_now
         return bool(loose.any())
+
+
+class CableHuman:
+    """The simulated operator of `cable_insert`: ground-truth labels (flipped with `error_rate`),
+    and a connector put back into the gripper above the destination port."""
+
+    def __init__(self, backend: CableSimBackend, error_rate: float = 0.0, seed: int = 0) -> None:
+        if not 0.0 <= error_rate <= 1.0:
+            from parts_cli.errors import InputError
+
+            raise InputError(f"human error rate {error_rate} is not in [0, 1]")
+        self.backend = backend
+        self.error_rate = error_rate
+        self.rng = np.random.default_rng(seed)
+        self.labels = 0
+        self.restores = 0
+
+    def label(self, subtask: str, evidence: dict[str, Any]) -> bool:
+        """Whether the attempt succeeded: ground truth now (the connector seated and let go)."""
+        arm = str(evidence.get("arm", self.backend.arms.names[0]))
+        truth = bool(self.backend.ground_truth(subtask, arm))
+        self.labels += 1
+        if self.error_rate and self.rng.random() < self.error_rate:
+            return not truth
+        return truth
+
+    def restore_scene(self, subtask: str, reason: str) -> bool:
+        """Pull a stuck or seated connector out, put it back in the gripper over the port."""
+        self.backend.hold_plug_over_port(self.rng)
+        self.restores += 1
+        return True

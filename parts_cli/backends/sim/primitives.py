@@ -122,15 +122,13 @@ def lower_until_contact(
 
 
 def _in_contact_below(backend: SimBackend, k: int) -> bool:
-    """The hand, or a brick the pads hold, touches the table or another brick (a held brick
-    touching the hand's own fingers is not contact below)."""
+    """The hand, or what its pads hold, touches anything else (the table, a brick, a router;
+    a held object touching the hand's own fingers is not contact below)."""
     data, scene = backend.data, backend.scene
     if not data.ncon:
         return False
     pairs = data.contact.geom[: data.ncon]
-    hand = scene.arms[backend.arms.names[k]].geoms
-    held = np.nonzero(backend.state.touch[:, 2 * k] & backend.state.touch[:, 2 * k + 1])[0]
-    carried = set(hand.tolist()) | set(scene.brick_geoms[held].tolist())
+    carried = backend.carried_geoms(k)
     for a, b in pairs:
         for mine, other in ((a, b), (b, a)):
             if mine in carried and other not in carried and scene.geom_pad[other] < 0:
