@@ -28,8 +28,9 @@ success:
     - gripper.opening >= 0.8         # the gripper let go of the connector after insertion
   postcondition: plug.seated and not plug.held and plug.depth >= 5 mm
   hold_s: 0.5
-  # the plug dropped before it was seated, or the robot pushes too hard
-  failure: (not plug.held and not plug.seated) or abs(wrench.fz) >= 25 N
+  # the plug let go outside the socket (on the collar, or dropped), or the robot pushes too hard;
+  # one let go inside the mouth may still drop home, and the hold or the budget decides it
+  failure: (not plug.held and plug.depth < 2 mm) or abs(wrench.fz) >= 25 N
   # partly in but not latched: a person decides
   uncertain: plug.depth >= 2 mm and not plug.seated
 
@@ -52,6 +53,11 @@ evaluation:
 
 labels: review                       # a person reviews the verifier's labels
 
+# Learner: as for the LEGO grasp, one exploration draw held over the attempt (the correction that
+# seats the connector is one offset for the whole descent, and it is what the critic can then
+# tell apart), and the critic's value weighted 10 against BC.
 learner:
   exploration_noise: 0.2
   reference_dropout: 0.3
+  exploration_correlation_s: 10.0
+  lambda_q: 10.0

@@ -13,7 +13,8 @@ and a temp folder that the next recording to the same place removes):
                              time         (T,)   float64   robot time of the observation (s)
                              phase        (T,)   int8      demonstrator phase (index into phase_names)
 
-An episode ends when every brick is sorted or at the task's deadline.
+An episode ends when every brick is sorted or at the task's deadline (cable_insert: the
+connector seated and let go, then `CableSimBackend.demo_tail_s` of the retreat).
 """
 
 from __future__ import annotations
@@ -56,7 +57,15 @@ def record_episode(backend: Any, demonstrator: Any, seed: int) -> tuple[Episode,
     demonstrator.reset()
     deadline = backend.config.deadline_s
     rows: dict[str, list[Any]] = {name: [] for name in ARRAYS}
-    while backend.data.time < deadline - 1e-9 and backend.tracker.completion_s is None:
+    tail_s = getattr(backend, "demo_tail_s", 0.0)  # recorded past completion (cable: the retreat)
+
+    def going_on() -> bool:
+        done = backend.tracker.completion_s
+        return backend.data.time < deadline - 1e-9 and (
+            done is None or backend.data.time < done + tail_s - 1e-9
+        )
+
+    while going_on():
         action = demonstrator.act()
         rows["policy_input"].append(obs.policy_input)
         rows["actions"].append(action.astype(np.float32))

@@ -15,6 +15,7 @@ from parts_cli.backends.protocol import Backend, Human, TaskReport
 from parts_cli.backends.sim import SimBackend, SimConfig, make_sim_backend
 from parts_cli.backends.sim.arm import ACTION_HIGH, ACTION_LOW
 from parts_cli.backends.sim.cable import (
+    CARRY_Z,
     CLEARANCE,
     COLLAR_TOP,
     PERCEPTION_NOISE,
@@ -288,7 +289,9 @@ def test_restage_holds_the_connector_over_the_port_and_the_wrist_sees_it() -> No
         assert 0.0 < clock[-1] - clock[-2] <= 0.2  # robot time goes on without a jump
         state = sim.state
         assert state.held(0) and not state.seated and not state.in_source
-        assert COLLAR_TOP < state.bottom < COLLAR_TOP + 0.035
+        # at the base's carry height, where its entries first hold
+        assert abs(float(sim.reading.ee[0, 2]) - CARRY_Z) <= 0.006
+        assert state.bottom > COLLAR_TOP + 0.03
         assert np.hypot(*state.offset) < 0.01
         assert RESTAGE_CLOCK[0] * deadline <= obs.info["episode_time"]
         assert obs.info["episode_time"] <= RESTAGE_CLOCK[1] * deadline + 0.2

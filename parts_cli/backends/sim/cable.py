@@ -49,6 +49,7 @@ PLUG_HALF = (0.006, 0.008, 0.015)  # connector half extents: x, y (the gripper's
 CLEARANCE = 0.0025  # socket gap per side (m)
 CASE_HALF = (0.045, 0.035, 0.014)  # router case half extents
 COLLAR_WALL = 0.004  # collar wall thickness (m)
+CHAMFER = 0.002  # the mouth's lead-in: a 45-degree slope this wide (m) on every inner edge
 CASE_TOP = 2 * CASE_HALF[2]  # the case's top face above the table
 COLLAR_TOP = 0.040  # the socket's mouth above the table
 SOCKET_DEPTH = COLLAR_TOP - CASE_TOP
@@ -62,12 +63,14 @@ TEST_PORT_SHIFT = (0.001, 0.0055)  # the test port's offset along the case's x a
 PERCEPTION_NOISE = 0.0002  # std (m) of the perceived router centre
 CABLE_LENGTH = 0.6  # the cable's length (m): the tendon's upper limit
 PORT_RGB = (0.95, 0.78, 0.05)  # the collar's colour, what `wrist.port_visible` looks for
-PORT_PIXELS = 0.02  # collar-coloured fraction of a wrist frame that makes the port visible
+PORT_PIXELS = 0.04  # collar-coloured fraction of the wrist frame's centre: the port is in view
 # A connector jammed on the collar rocks in the closed pads, and MuJoCo drops a pad's contact
 # for a step or two while it does; a grip sensor bridges such gaps while the fingers stay shut.
 GRIP_HOLD_STEPS = 3
-RESTAGE_CLOCK = (0.1, 0.6)  # a restaged entry's episode clock, fractions of the deadline
+RESTAGE_CLOCK = (0.12, 0.25)  # a restaged entry's episode clock, fractions of the deadline
+CARRY_Z = 0.11  # fingertip height of the base's carry (the demonstrator's)
 RouterModel = Literal["demo", "test"]
+STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
 SIGNALS_PER_ARM = (
     "ee.x",
     "ee.y",
@@ -140,6 +143,16 @@ def _router_xml(name: str) -> str:
         out += f"""
       <geom name="{name}_collar{k}" type="box" pos="{x} {y} {CASE_TOP + h}" size="{sx} {sy} {h}"
             rgba="{rgba}" friction="0.3 0.005 0.0001"/>"""
+    # The mouth's lead-in: a square bar turned 45 degrees along each inner top edge, whose upper
+    # inner face is a CHAMFER-wide slope from the mouth down into the socket.
+    c, half = CHAMFER, CHAMFER / np.sqrt(2)
+    top = COLLAR_TOP - c
+    bars = ((0, iy + c, ix, "1 0 0"), (0, -iy - c, ix, "1 0 0"),
+            (ix + c, 0, iy, "0 1 0"), (-ix - c, 0, iy, "0 1 0"))  # fmt: skip
+    for k, (x, y, length, axis) in enumerate(bars):
+        out += f"""
+      <geom name="{name}_leadin{k}" type="box" pos="{x} {y} {top}" size="{length if axis == "1 0 0" else half} {half if axis == "1 0 0" else length} {half}"
+            axisangle="{axis} {np.pi / 4}" rgba="{rgba}" friction="0.3 0.005 0.0001"/>"""
     return out + "\n    </body>"
 
 
@@ -397,15 +410,22 @@ class CableTracker:
 
 # -- evidence ---------------------------------------------------------------------------------
 def port_pixels(rgb: np.ndarray) -> float:
-    """Fraction of a frame in the collar's colour (saturated yellow), with OpenCV."""
+    """Fraction of the frame's central region (the middle half in both directions, below the
+    fingers) in the collar's colour (saturated yellow), with OpenCV."""
     hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
-    mask = cv2.inRange(hsv, (18, 150, 120), (35, 255, 255))
+    height, width = hsv.shape[:2]
+    central = hsv[height // 4 : 3 * height // 4, width // 4 : 3 * width // 4]
+    mask = cv2.inRange(central, (18, 150, 120), (35, 255, 255))
     return float(np.count_nonzero(mask)) / mask.size
 
 
 # -- backend ----------------------------------------------------------------------------------
 class CableSimBackend:
     """The MuJoCo `cable_insert` robot and scene behind the backend protocol."""
+
+    # Demonstrations go on this long past completion, so that a policy fitted to them has seen
+    # the hand let go and rise away (without it, one re-closed on the seated connector).
+    demo_tail_s = 2.0
 
     def __init__(
         self,
@@ -438,6 +458,8 @@ class CableSimBackend:
         self._clock0 = 0.0
         self._steps = 0
         self._grip_lost = GRIP_HOLD_STEPS + 1
+        self._saved = np.empty(mujoco.mj_stateSize(self.model, STATE_SPEC))
+        self.instabilities = 0  # numerical blow-ups recovered from
         self.seed = 0
         self.layout = sample_cable_layout(0, self.config.router)
         self.tracker = CableTracker(self.config.deadline_s)
@@ -490,10 +512,22 @@ class CableSimBackend:
         if not np.all(np.isfinite(action)):
             action = self.arms.command.reshape(-1).copy()  # hold the last command
         self.arms.apply(self.data, action)
+        mujoco.mj_getState(self.model, self.data, self._saved, STATE_SPEC)
         mujoco.mj_step(self.model, self.data, nstep=SUBSTEPS)
+        if self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number:
+            self._recover_instability()
         self._steps += 1
         self.refresh_state()
         return self.observe()
+
+    def _recover_instability(self) -> None:
+        """MuJoCo reset the state after a numerical blow-up: go back one step, the connector at
+        rest, and step again."""
+        self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number = 0
+        mujoco.mj_setState(self.model, self.data, self._saved, STATE_SPEC)
+        self.data.qvel[self.scene.plug_qvel : self.scene.plug_qvel + 6] = 0.0
+        mujoco.mj_step(self.model, self.data, nstep=SUBSTEPS)
+        self.instabilities += 1
 
     def refresh_state(self) -> None:
         self.state = state = plug_state(self.scene, self.data, self.layout, self._hand_geoms)
@@ -572,9 +606,10 @@ class CableSimBackend:
         return run_primitive(self, name, arm, max_steps, params)  # type: ignore[arg-type]
 
     def restage(self, subtask: str, seed: int) -> Observation:
-        """`insert`: the connector in the closed gripper a few cm above the destination port,
-        where the base's carry ends (the hand at the router's yaw, off the perceived port by a
-        few mm), at an episode time within RESTAGE_CLOCK of the deadline."""
+        """`insert`: the connector in the closed gripper at carry height over the destination
+        port, where the base's carry ends and the contract's entry first holds (the hand at the
+        router's yaw, a few mm off the perceived port), at an episode time within RESTAGE_CLOCK of
+        the deadline (when the base gets there: 7-15 s into an episode)."""
         self._check_subtask(subtask)
         if subtask != "insert":
             raise InputError(f"restaging {subtask!r} is not supported (only insert)")
@@ -590,14 +625,14 @@ class CableSimBackend:
         return self.observe()
 
     def hold_plug_over_port(self, rng: np.random.Generator) -> None:
-        """Put the connector in the closed gripper 1.5-3 cm above the destination port, the hand
-        at the router's yaw and a few mm off the perceived port (what the simulated human does,
-        and what restaging starts from)."""
+        """Put the connector in the closed gripper at carry height over the destination port,
+        the hand at the router's yaw and a few mm off the perceived port (what the simulated
+        operator does, and what restaging starts from)."""
         yaw = float(self.layout.dest[2] + rng.normal(0.0, 0.02))
         xy = self.layout.perceived_dest + rng.normal(0.0, 0.002, 2)
-        plug_z = COLLAR_TOP + float(rng.uniform(0.015, 0.03)) + PLUG_HALF[2]
+        ee_z = CARRY_Z + float(rng.uniform(-0.005, 0.005))
+        plug_z = ee_z + GRASP_DEPTH - PLUG_HALF[2]
         self._seat_plug(xy, yaw, plug_z)
-        ee_z = plug_z + PLUG_HALF[2] - GRASP_DEPTH
         self.arms.place(self.data, 0, np.array([xy[0], xy[1], ee_z, yaw]), 0.0)
         handles = self.scene.arms[self.arms.names[0]]
         self.data.qpos[handles.finger_qpos] = PLUG_HALF[1]  # the pads on the connector's faces

@@ -4,8 +4,8 @@ It reads what `CableSimBackend.policy_input` exposes (the connector's pose and g
 perceived destination port) and runs one phase machine:
 
     hover -> descend -> close -> pull --held?--> carry -> lower -> insert -> release -> rise -> done
-      ^                            |  no           | dropped                  | stalled
-      +----------------------------+---------------+   reopen, re-approach    +-> back off, lower
+      ^                            |  no           | dropped               <-+ not aligned
+      +----------------------------+---------------+   reopen, re-approach    (back off, align)
 
 It aims at the port the perception reports (the demonstration router's port is where its case
 is), so on the test router it misses exactly as a policy fitted to it does. DART perturbations
@@ -21,6 +21,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from parts_cli.backends.sim.cable import (
+    CARRY_Z,
     COLLAR_TOP,
     GRASP_DEPTH,
     PLUG_HALF,
@@ -47,7 +48,8 @@ class CablePhase(str, enum.Enum):
     REOPEN = "reopen"
 
 
-MOVING = (CablePhase.HOVER, CablePhase.CARRY)  # where perturbations run (never near contact)
+MOVING = (CablePhase.HOVER, CablePhase.CARRY)  # where the large perturbations run
+ALIGNING = (CablePhase.LOWER,)  # over the port, not yet going in: millimetre perturbations
 
 
 class CableDemoConfig(BaseModel):
@@ -56,22 +58,26 @@ class CableDemoConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     hover_z: float = Field(default=0.1, description="Fingertip height above the connector (m).")
-    carry_z: float = Field(default=0.11, description="Transport height (m).")
+    carry_z: float = Field(default=CARRY_Z, description="Transport height (m).")
     lower_gap: float = Field(
         default=0.006, description="Connector bottom above the mouth before inserting (m)."
     )
     insert_speed: float = Field(default=0.025, description="Insertion speed (m/s).")
     push: float = Field(default=0.003, description="Target this far below seated (m).")
-    align_tol: float = Field(default=0.0006, description="Planar alignment before going down (m).")
+    align_tol: float = Field(default=0.0015, description="Planar alignment before going down (m).")
     close_s: float = Field(default=0.6, description="Time given to the fingers to close (s).")
     release_s: float = Field(default=0.5, description="Time given to the fingers to open (s).")
-    stall_s: float = Field(
-        default=0.8, description="Inserting this long without seating: back off."
-    )
     aim_noise: float = Field(default=0.0003, description="Std of the per-attempt planar aim (m).")
     perturb_rate: float = Field(default=0.0, ge=0.0, description="DART perturbations per second.")
     perturb_s: tuple[float, float] = Field(default=(0.3, 0.8), description="Their duration (s).")
     perturb_xy: float = Field(default=0.03, ge=0.0, description="Their planar radius (m).")
+    perturb_fine_xy: float = Field(
+        default=0.004,
+        ge=0.0,
+        description="Planar radius (m) of the perturbations over the port (aligning, at five times "
+        "`perturb_rate`), so the demonstrations show millimetre corrections where insertion "
+        "needs them.",
+    )
     perturb_z: float = Field(default=0.02, ge=0.0, description="Their largest upward offset (m).")
 
 
@@ -90,7 +96,6 @@ class CableDemonstrator:
         self.phase = CablePhase.HOVER
         self.phase_steps = 0
         self.aim = np.zeros(2)
-        self.insert_z = 0.0
         self.perturb_steps = 0
         self.perturb_offset = np.zeros(3)
 
@@ -103,20 +108,19 @@ class CableDemonstrator:
     def perturb(self, action: np.ndarray) -> np.ndarray:
         """The executed action: `action` plus the current DART perturbation, if any."""
         config, hz = self.config, self.backend.spec.control_hz
-        if self.phase not in MOVING:
+        fine = self.phase in ALIGNING
+        if self.phase not in MOVING and not fine:
             self.perturb_steps = 0  # going down to contact: no perturbation
-        idle = self.perturb_steps <= 0 and config.perturb_rate > 0 and self.phase in MOVING
-        if idle and self.rng.random() < config.perturb_rate / hz:
+        rate = 5 * config.perturb_rate if fine else config.perturb_rate  # the aligning is short
+        idle = self.perturb_steps <= 0 and rate > 0
+        if idle and (fine or self.phase in MOVING) and self.rng.random() < rate / hz:
             self.perturb_steps = int(self.rng.uniform(*config.perturb_s) * hz)
-            radius = config.perturb_xy * np.sqrt(self.rng.random())
-            angle = self.rng.uniform(-np.pi, np.pi)
-            self.perturb_offset = np.array(
-                [
-                    radius * np.cos(angle),
-                    radius * np.sin(angle),
-                    self.rng.uniform(0, config.perturb_z),
-                ]
+            radius = (config.perturb_fine_xy if fine else config.perturb_xy) * np.sqrt(
+                self.rng.random()
             )
+            angle = self.rng.uniform(-np.pi, np.pi)
+            rise = 0.0 if fine else self.rng.uniform(0, config.perturb_z)
+            self.perturb_offset = np.array([radius * np.cos(angle), radius * np.sin(angle), rise])
         if self.perturb_steps <= 0:
             return action
         self.perturb_steps -= 1
@@ -173,21 +177,8 @@ class CableDemonstrator:
             if np.linalg.norm(state.tip[:2] - port) <= 0.004:
                 self._set(CablePhase.LOWER)
             return self._action([*self._ee_over(port), config.carry_z], port_yaw, 0.0)
-        if phase == CablePhase.LOWER:
-            z = hold_z + config.lower_gap
-            aligned = np.linalg.norm(state.tip[:2] - port) <= config.align_tol
-            if aligned and abs(ee[2] - z) < 0.002:
-                self._set(CablePhase.INSERT)
-                self.insert_z = float(ee[2])
-            return self._action([*self._ee_over(port), z], port_yaw, 0.0)
-        if phase == CablePhase.INSERT:
-            seated_z = hold_z - SEATED_DEPTH - 0.004
-            self.insert_z = max(seated_z - config.push, self.insert_z - config.insert_speed / hz)
-            if state.seated and steps > 0.3 * hz:
-                self._set(CablePhase.RELEASE)
-            elif steps > config.stall_s * hz + (0.02 / config.insert_speed) * hz:
-                self._set(CablePhase.LOWER)  # stalled on the collar: back off and aim again
-            return self._action([*self._ee_over(port), self.insert_z], port_yaw, 0.0)
+        if phase in (CablePhase.LOWER, CablePhase.INSERT):
+            return self._insert_action(ee, hold_z, port, port_yaw)
         if phase == CablePhase.RELEASE:
             if steps >= config.release_s * hz:
                 self._set(CablePhase.RISE)
@@ -198,6 +189,29 @@ class CableDemonstrator:
             return self._action([ee[0], ee[1], config.carry_z], ee_yaw, 1.0)
         home = ARM_HOME[backend.arms.names[0]]
         return self._action(list(home), ee_yaw, 1.0)
+
+    def _insert_action(
+        self, ee: np.ndarray, hold_z: float, port: np.ndarray, port_yaw: float
+    ) -> np.ndarray:
+        """Lower and insert as a funnel, every choice read from the observation: over the port
+        and aligned within `align_tol`, go down; not aligned, come up to `lower_gap` above the
+        mouth (a connector stalled on the collar backs off the same way) and align; seated
+        deeper than SEATED_DEPTH, let go."""
+        config, state = self.config, self.backend.state
+        error = float(np.linalg.norm(state.tip[:2] - port))
+        depth = COLLAR_TOP - state.bottom
+        if depth >= SEATED_DEPTH + 0.002:
+            self._set(CablePhase.RELEASE)
+            return self._action(list(ee), float(self.backend.reading.yaw[0]), 1.0)
+        xy = self._ee_over(port)
+        if error <= config.align_tol or (depth > 0.001 and error <= 2 * config.align_tol):
+            self.phase = CablePhase.INSERT
+            step = config.insert_speed / self.backend.spec.control_hz
+            z = max(hold_z - SEATED_DEPTH - config.push, ee[2] - 4 * step)
+        else:
+            self.phase = CablePhase.LOWER
+            z = hold_z + config.lower_gap
+        return self._action([*xy, z], port_yaw, 0.0)
 
     def _ee_over(self, port: np.ndarray) -> np.ndarray:
         """The fingertip position that puts the connector's tip over `port` (the grip's planar
