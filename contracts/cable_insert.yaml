@@ -1,6 +1,9 @@
 # yaml-language-server: $schema=../schema/contract.schema.json
 # Cable insertion: the residual corrects end-effector translation (not the gripper), a
-# different mask from the LEGO grasp, with an event gate on releasing the plug.
+# different mask from the LEGO grasp, with an event gate on releasing the plug. The mask is the
+# planar translation: the miss is planar (the test router's port sits off its case's centre),
+# and with z in the mask the same budget learned less (57% against 74% of held-out attempts,
+# README, "The sim: cable_insert").
 name: cable_insert
 task: cable_insert
 subtask: insert
@@ -8,7 +11,7 @@ arm: right
 description: >
   Insert the held connector into the destination port. The base policy unplugs the cable
   and carries the connector to the port; the residual corrects the right end effector's
-  x, y and z by up to 1 cm to align and push it home.
+  x and y by up to 1 cm to align it over the socket.
 
 entry:
   # the connector is in the gripper, the port is in view and within a centimetre
@@ -18,9 +21,9 @@ entry:
   frames: 5
 
 action:
-  mask: [right.x, right.y, right.z]
-  bounds: {right.x: 0.01, right.y: 0.01, right.z: 0.01}   # metres
-  clip: {right.z: [0.01, 0.6]}                            # never below 1 cm above the table
+  mask: [right.x, right.y]
+  bounds: {right.x: 0.01, right.y: 0.01}   # metres
+  clip: {right.x: [-0.3, 0.3], right.y: [-0.25, 0.25]}   # over the table
   smoothing: 0.5
 
 success:

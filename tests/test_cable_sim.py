@@ -21,7 +21,8 @@ from parts_cli.backends.sim.cable import (
     PERCEPTION_NOISE,
     POLICY_FIELDS,
     PORT_RGB,
-    RESTAGE_CLOCK,
+    RESTAGE_HANDOVER,
+    RESTAGE_SCRIPT_S,
     SEATED_DEPTH,
     TEST_PORT_SHIFT,
     CableConfig,
@@ -57,6 +58,12 @@ def sim(sims: dict[str, CableSimBackend]) -> CableSimBackend:
 
 
 # -- driving the hand -------------------------------------------------------------------------
+def _grip_over_port(sim: CableSimBackend, seed: int) -> None:
+    """The episode of `seed` with the connector put in the closed gripper over the port."""
+    sim.reset(seed)
+    sim.hold_plug_over_port(np.random.default_rng(seed))
+
+
 def _router_x(sim: CableSimBackend) -> np.ndarray:
     yaw = float(sim.layout.dest[2])
     return np.array([np.cos(yaw), np.sin(yaw)])
@@ -65,12 +72,12 @@ def _router_x(sim: CableSimBackend) -> np.ndarray:
 def _carry_and_push(
     sim: CableSimBackend, seed: int, off: float
 ) -> tuple[list[PlugState], list[float]]:
-    """From the restaged grip over the port, carry the connector so that its bottom centre is
+    """From the operator's grip over the port (`hold_plug_over_port`), carry the connector so that its bottom centre is
     `off` along the router's own x axis from the true port, 5 mm above the mouth, turned to the
     router's yaw; then lower the hand at the demonstrator's insertion speed to a target 7 mm
     past seated. Absolute ee targets through `step`: (the states, `right.wrench.fz`) while
     pushing."""
-    sim.restage("insert", seed)
+    _grip_over_port(sim, seed)
     goal = sim.layout.port("dest") + off * _router_x(sim)
     ee_yaw = float(sim.reading.yaw[0])
     yaw = ee_yaw + half_turn(float(sim.layout.dest[2]) - ee_yaw)
@@ -142,7 +149,7 @@ def test_lower_until_contact_stops_on_the_collar_with_the_held_connector(
     sim: CableSimBackend,
 ) -> None:
     """The held connector touching the router is contact below; its own pads are not."""
-    sim.restage("insert", 2004)
+    _grip_over_port(sim, 2004)
     goal = sim.layout.port("dest") + MISS * _router_x(sim)
     ee = sim.reading.ee[0]
     x, y = goal + ee[:2] - sim.state.tip[:2]
@@ -277,34 +284,33 @@ def test_the_test_routers_port_is_off_the_case_centre_along_its_yaw(
 
 
 # -- restaging --------------------------------------------------------------------------------
-def test_restage_holds_the_connector_over_the_port_and_the_wrist_sees_it() -> None:
+def test_restage_hands_over_a_carry_short_of_the_port_and_the_wrist_sees_it() -> None:
     sim = CableSimBackend("cable_insert", CableConfig(router="test", evidence=True))
     obs = sim.reset(1000)
     assert obs.signals["wrist.port_visible"] == 0.0  # from home the collar is out of view
     deadline = sim.config.deadline_s
     clock = [sim.robot_time()]
-    for seed in (2001, 2002):  # the second restage's episode clock is 9 s earlier
+    for seed in (2001, 2002):
         obs = sim.restage("insert", seed)
         clock.append(sim.robot_time())
-        assert 0.0 < clock[-1] - clock[-2] <= 0.2  # robot time goes on without a jump
+        # the scripted carry ran on the robot clock: it goes on, by about a carry's time
+        assert 2.0 < clock[-1] - clock[-2] < RESTAGE_SCRIPT_S
         state = sim.state
         assert state.held(0) and not state.seated and not state.in_source
-        # at the base's carry height, where its entries first hold
-        assert abs(float(sim.reading.ee[0, 2]) - CARRY_Z) <= 0.006
+        # still carrying, at the carry's height, a little short of the perceived port
+        assert -0.006 <= float(sim.reading.ee[0, 2]) - CARRY_Z <= 0.025  # (perturbed upward)
         assert state.bottom > COLLAR_TOP + 0.03
-        assert np.hypot(*state.offset) < 0.01
-        assert RESTAGE_CLOCK[0] * deadline <= obs.info["episode_time"]
-        assert obs.info["episode_time"] <= RESTAGE_CLOCK[1] * deadline + 0.2
+        short = float(np.hypot(*(state.tip[:2] - sim.layout.perceived_dest)))
+        assert short <= RESTAGE_HANDOVER[1] + 1e-9
+        assert float(np.hypot(*sim.data.qvel[sim.scene.plug_qvel : sim.scene.plug_qvel + 2])) > 0.01
+        assert 2.0 < obs.info["episode_time"] < RESTAGE_SCRIPT_S
         assert obs.policy_input is not None
         left = obs.policy_input[POLICY_FIELDS.index("time.left")]
         assert left == pytest.approx(1.0 - obs.info["episode_time"] / deadline, abs=1e-6)
         assert obs.policy_input[POLICY_FIELDS.index("plug.held")] == 1.0
         assert obs.policy_input[POLICY_FIELDS.index("plug.unplugged")] == 1.0
-        assert sim.task_report().stages == {
-            "unplug": (1, 1),
-            "transport": (1, 1),
-            "insert": (0, 1),
-        }
+        stages = sim.task_report().stages
+        assert stages["unplug"] == (1, 1) and stages["transport"][1] == 1  # unplugged, carrying
         for _ in range(4):
             obs = sim.step(sim.hold_command())
             clock.append(sim.robot_time())
@@ -355,7 +361,7 @@ def test_wrench_fz_is_zero_at_rest_and_grows_on_the_collar(sim: CableSimBackend)
     sim.reset(1002)
     at_rest = [sim.step(sim.hold_command()).signals["right.wrench.fz"] for _ in range(10)]
     assert max(abs(f) for f in at_rest) < 1e-6
-    sim.restage("insert", 2005)
+    _grip_over_port(sim, 2005)
     in_air = [sim.step(sim.hold_command()).signals["right.wrench.fz"] for _ in range(10)]
     assert max(abs(f) for f in in_air) < 0.05  # the connector's own weight is in the grip
     states, fz = _carry_and_push(sim, 2005, MISS)
@@ -517,3 +523,14 @@ def test_demos_records_cable_insert_episodes(tmp_path: Path) -> None:
         assert episode.actions.shape == (steps, 5) and episode.proprio.shape == (steps, 6)
         assert episode.phase.shape == (steps,) and np.all(np.diff(episode.time) > 0)
         assert record["success"] and record["progress"] == 1.0  # the demo router is solved
+
+
+def test_a_base_policy_of_the_other_task_is_refused() -> None:
+    """Both tasks name the same five actions; the checkpoint's task tells them apart."""
+    from parts_cli.policy.base import SHIPPED_CHECKPOINTS, load_base_policy
+
+    spec = get_task_spec("cable_insert")
+    with pytest.raises(InputError, match="trained for task 'lego_sort', not 'cable_insert'"):
+        load_base_policy(SHIPPED_CHECKPOINTS["lego_sort"], spec)
+    policy = load_base_policy(None, spec)  # the shipped one of the task
+    assert policy.config.task == "cable_insert"

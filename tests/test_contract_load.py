@@ -87,7 +87,7 @@ def test_lego_grasp_signals_are_in_the_lego_sort_catalogue() -> None:
 
 def test_cable_insert_uses_a_translation_mask() -> None:
     contract = load_contract(CONTRACTS / "cable_insert.yaml")
-    assert contract.action.mask == ["right.x", "right.y", "right.z"]
+    assert contract.action.mask == ["right.x", "right.y"]
     assert all(bound == pytest.approx(0.01) for bound in contract.action.bounds.values())
     assert contract.success.gates and "gripper.opening" in contract.success.gates[0]
 

@@ -135,6 +135,13 @@ def _methods(methods: str, contract: Path, rho: float) -> list[str]:
         raise InputError(f"--methods: unknown {unknown} (known: {', '.join(POLICIES[1:])})")
     if not contract.is_file():
         raise InputError(f"--contract: {contract} does not exist")
+    from parts_cli.contract.load import load_contract
+
+    task = load_contract(contract).task
+    if task != "lego_sort":
+        raise InputError(
+            f"--contract: {contract} is a contract of {task}, and the bench runs lego_sort"
+        )
     return chosen
 
 

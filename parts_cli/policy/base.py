@@ -236,7 +236,20 @@ def read_config(path: Path) -> BasePolicyConfig:
 
 
 def check_action_space(config: BasePolicyConfig, spec: TaskSpec, where: str) -> None:
-    """A checkpoint whose action coordinates differ from the task's is bad input."""
+    """A checkpoint of another task, or whose action coordinates differ from the task's, is bad
+    input (two tasks with the same arm share their action names, not their observations)."""
+    if config.task != spec.name:
+        raise InputError(
+            f"base policy {where} was trained for task {config.task!r}, not {spec.name!r}",
+            [
+                Problem(
+                    what=f"checkpoint task {config.task!r}",
+                    where=where,
+                    field="task",
+                    hint=f"train one for {spec.name!r} with `parts base train --task {spec.name}`",
+                )
+            ],
+        )
     expected = spec.action_names()
     if config.action_names != expected:
         raise InputError(

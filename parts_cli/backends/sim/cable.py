@@ -67,7 +67,8 @@ PORT_PIXELS = 0.04  # collar-coloured fraction of the wrist frame's centre: the 
 # A connector jammed on the collar rocks in the closed pads, and MuJoCo drops a pad's contact
 # for a step or two while it does; a grip sensor bridges such gaps while the fingers stay shut.
 GRIP_HOLD_STEPS = 3
-RESTAGE_CLOCK = (0.12, 0.25)  # a restaged entry's episode clock, fractions of the deadline
+RESTAGE_HANDOVER = (0.01, 0.04)  # restaging hands over this far (m) short of the perceived port
+RESTAGE_SCRIPT_S = 25.0  # the scripted carry that restages gives up after this long
 CARRY_Z = 0.11  # fingertip height of the base's carry (the demonstrator's)
 RouterModel = Literal["demo", "test"]
 STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
@@ -606,10 +607,20 @@ class CableSimBackend:
         return run_primitive(self, name, arm, max_steps, params)  # type: ignore[arg-type]
 
     def restage(self, subtask: str, seed: int) -> Observation:
-        """`insert`: the connector in the closed gripper at carry height over the destination
-        port, where the base's carry ends and the contract's entry first holds (the hand at the
-        router's yaw, a few mm off the perceived port), at an episode time within RESTAGE_CLOCK of
-        the deadline (when the base gets there: 7-15 s into an episode)."""
+        """`insert`: the state in which the base's carry meets the contract's entry. The sim runs
+        the scripted demonstrator from the initial state of `seed` (unplug, carry) and hands
+        over while it is still carrying, 1-4 cm short of the perceived port: the connector as a
+        real grasp holds it, the hand moving as a carry moves, at the episode time a carry
+        takes. Entries restaged at rest over the port did not carry over to the full task. If
+        the script loses the connector, the operator's placement (`hold_plug_over_port`) is
+        used instead. The robot clock runs on through it (none of it is charged: no policy
+        commands the robot)."""
+        from parts_cli.backends.sim.cable_demonstrator import (
+            CableDemoConfig,
+            CableDemonstrator,
+            CablePhase,
+        )
+
         self._check_subtask(subtask)
         if subtask != "insert":
             raise InputError(f"restaging {subtask!r} is not supported (only insert)")
@@ -618,16 +629,26 @@ class CableSimBackend:
         self.seed = seed
         self._start_episode(seed)
         rng = np.random.default_rng(seed + 7919)
-        self.data.time = float(rng.uniform(*RESTAGE_CLOCK) * self.config.deadline_s)
-        self._clock0 -= self.data.time
-        self.tracker.unplugged_s = self.tracker.transported_s = float(self.data.time)
+        handover = float(rng.uniform(*RESTAGE_HANDOVER))
+        script = CableDemonstrator(self, CableDemoConfig(perturb_rate=0.3), seed=seed + 7919)
+        for _ in range(int(RESTAGE_SCRIPT_S * CONTROL_HZ)):
+            self.step(script.perturb(script.act()))
+            near = np.linalg.norm(self.state.tip[:2] - self.layout.perceived_dest) <= handover
+            if script.phase == CablePhase.CARRY and near and self.state.held(0):
+                return self.observe()
         self.hold_plug_over_port(rng)
         return self.observe()
 
     def hold_plug_over_port(self, rng: np.random.Generator) -> None:
         """Put the connector in the closed gripper at carry height over the destination port,
         the hand at the router's yaw and a few mm off the perceived port (what the simulated
-        operator does, and what restaging starts from)."""
+        operator does, and what restaging falls back on). The episode's stages then count the
+        connector as unplugged and carried over."""
+        now = float(self.data.time)
+        if self.tracker.unplugged_s is None:
+            self.tracker.unplugged_s = now
+        if self.tracker.transported_s is None:
+            self.tracker.transported_s = now
         yaw = float(self.layout.dest[2] + rng.normal(0.0, 0.02))
         xy = self.layout.perceived_dest + rng.normal(0.0, 0.002, 2)
         ee_z = CARRY_Z + float(rng.uniform(-0.005, 0.005))
