@@ -144,7 +144,6 @@ def demos(
     """
     from parts_cli.backends.sim import SIM_TASKS, SimBackend, SimConfig, policy_input
     from parts_cli.backends.sim.demonstrator import DemoConfig, Demonstrator, Phase
-    from parts_cli.backends.sim.seeds import SEED_RANGES
 
     if task not in SIM_TASKS:
         raise InputError(f"--task: {task!r} has no sim scene (sim tasks: {', '.join(SIM_TASKS)})")
@@ -174,46 +173,22 @@ def demos(
     config = DemoConfig(
         imperfect_rate=imperfect_rate, perturb_rate=perturb_rate, notice_distance=notice_distance
     )
-    staging = staging_folder(out)  # and the stale ones of a killed `parts base demos` go
-    staging.chmod(0o755)
-    try:
-        records = []
-        for index, seed in enumerate(chosen):
-            demonstrator = Demonstrator(backend, config, seed=seed)
-            episode, summary = record_episode(backend, demonstrator, seed)
-            summary["file"] = f"episode_{index:04d}.npz"
-            _write_npz(staging / summary["file"], episode)
-            records.append(summary)
-            if on_episode is not None:
-                on_episode(summary)
-        meta = {
-            "format": FORMAT,
-            "task": "lego_sort",
-            "control_hz": backend.spec.control_hz,
-            "deadline_s": backend.config.deadline_s,
-            "action_names": backend.spec.action_names(),
-            "policy_input_layout": policy_input.layout(backend.spec.arms),
-            "proprio_layout": [
-                f"{a}.{n}"
-                for a in backend.spec.arms
-                for n in ("ee.x", "ee.y", "ee.z", "ee.yaw", "gripper.command", "gripper.gap")
-            ],
-            "brick_size": brick_size,
-            "brick_widths": list(backend.config.brick_widths()),
-            "seeds": chosen,
-            "seed_ranges": {k: [r.start, r.stop - 1] for k, r in SEED_RANGES.items()},
-            "demonstrator": config.model_dump(mode="json"),
-            "phase_names": [p.value for p in Phase],
-            "episodes": records,
-        }
-        (staging / "meta.json").write_text(json.dumps(meta, indent=2))
-        replace_folder(staging, out)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
-    finally:
-        backend.close()
-    return meta
+    meta = {
+        "task": "lego_sort",
+        "policy_input_layout": policy_input.layout(backend.spec.arms),
+        "brick_size": brick_size,
+        "brick_widths": list(backend.config.brick_widths()),
+        "demonstrator": config.model_dump(mode="json"),
+        "phase_names": [p.value for p in Phase],
+    }
+    return _record_folder(
+        out,
+        backend,
+        lambda seed: Demonstrator(backend, config, seed=seed),
+        chosen,
+        meta,
+        on_episode,
+    )
 
 
 def _cable_demos(
@@ -231,7 +206,6 @@ def _cable_demos(
         CableDemonstrator,
         CablePhase,
     )
-    from parts_cli.backends.sim.seeds import SEED_RANGES
 
     sim_config = CableConfig(router=router, evidence=False)  # type: ignore[arg-type]
     if deadline_s is not None:
@@ -241,34 +215,62 @@ def _cable_demos(
     backend = CableSimBackend("cable_insert", sim_config)
     config = CableDemoConfig(perturb_rate=perturb_rate)
     arm = backend.spec.arms[0]
-    staging = staging_folder(out)
+    meta = {
+        "task": "cable_insert",
+        "policy_input_layout": [f"{arm}.{name}" for name in POLICY_FIELDS],
+        "router": router,
+        "demonstrator": config.model_dump(mode="json"),
+        "phase_names": [p.value for p in CablePhase],
+    }
+    return _record_folder(
+        out,
+        backend,
+        lambda seed: CableDemonstrator(backend, config, seed=seed),
+        chosen,
+        meta,
+        on_episode,
+    )
+
+
+def _record_folder(
+    out: Path,
+    backend: Any,
+    demonstrator_for: Callable[[int], Any],
+    chosen: list[int],
+    task_meta: dict[str, Any],
+    on_episode: Callable[[dict[str, Any]], None] | None,
+) -> dict[str, Any]:
+    """Record one episode per seed into a staging folder, write meta.json (the common fields,
+    then `task_meta`), put the folder in place atomically and close the backend."""
+    from parts_cli.backends.sim.seeds import SEED_RANGES
+
+    staging = staging_folder(out)  # and the stale ones of a killed `parts base demos` go
     staging.chmod(0o755)
     try:
         records = []
         for index, seed in enumerate(chosen):
-            demonstrator = CableDemonstrator(backend, config, seed=seed)
-            episode, summary = record_episode(backend, demonstrator, seed)
+            episode, summary = record_episode(backend, demonstrator_for(seed), seed)
             summary["file"] = f"episode_{index:04d}.npz"
             _write_npz(staging / summary["file"], episode)
             records.append(summary)
             if on_episode is not None:
                 on_episode(summary)
+        arms = backend.spec.arms
         meta = {
             "format": FORMAT,
-            "task": "cable_insert",
+            "task": task_meta["task"],
             "control_hz": backend.spec.control_hz,
             "deadline_s": backend.config.deadline_s,
             "action_names": backend.spec.action_names(),
-            "policy_input_layout": [f"{arm}.{name}" for name in POLICY_FIELDS],
+            "policy_input_layout": task_meta["policy_input_layout"],
             "proprio_layout": [
-                f"{arm}.{n}"
+                f"{a}.{n}"
+                for a in arms
                 for n in ("ee.x", "ee.y", "ee.z", "ee.yaw", "gripper.command", "gripper.gap")
             ],
-            "router": router,
+            **{k: v for k, v in task_meta.items() if k not in ("task", "policy_input_layout")},
             "seeds": chosen,
             "seed_ranges": {k: [r.start, r.stop - 1] for k, r in SEED_RANGES.items()},
-            "demonstrator": config.model_dump(mode="json"),
-            "phase_names": [p.value for p in CablePhase],
             "episodes": records,
         }
         (staging / "meta.json").write_text(json.dumps(meta, indent=2))

@@ -8,14 +8,12 @@ every `evidence_every` steps when `evidence=True`, recomputes the wrist-camera s
 
 from __future__ import annotations
 
-from typing import Any
-
 import mujoco
 import numpy as np
 
 from parts_cli.backends.protocol import MotionResult, Observation, TaskReport
 from parts_cli.backends.sim import policy_input
-from parts_cli.backends.sim.arm import ACTION_PER_ARM, ArmController, proprio, wrap_angle
+from parts_cli.backends.sim.arm import ArmController, proprio, wrap_angle
 from parts_cli.backends.sim.bricks import (
     HELD_LIFT,
     BrickState,
@@ -25,9 +23,10 @@ from parts_cli.backends.sim.bricks import (
     held_by,
     sample_layout,
 )
-from parts_cli.backends.sim.config import APPROACH_GAP, CONTROL_HZ, SUBSTEPS, SimConfig
-from parts_cli.backends.sim.evidence import WristCamera, make_renderer
+from parts_cli.backends.sim.config import APPROACH_GAP, SUBSTEPS, SimConfig
+from parts_cli.backends.sim.evidence import WristCamera
 from parts_cli.backends.sim.human import SimulatedHuman
+from parts_cli.backends.sim.robot import SimRobot
 from parts_cli.backends.sim.scene import Scene, build_scene
 from parts_cli.backends.sim.signals import publish_signals
 from parts_cli.backends.sim.tracker import LegoTracker
@@ -53,7 +52,7 @@ def check_seed(seed: object, where: str = "seed") -> int:
     return int(seed)
 
 
-class SimBackend:
+class SimBackend(SimRobot):
     """The sim robot and scene of one task (see the module docstring)."""
 
     def __init__(
@@ -226,9 +225,6 @@ class SimBackend:
         self.refresh_state()
         return self.observe()
 
-    def robot_time(self) -> float:
-        return self._clock0 + float(self.data.time)
-
     def ground_truth(self, subtask: str, arm: str) -> bool | None:
         """`grasp`: a brick is held by both pads of `arm` and lifted >= 3 cm above the table."""
         self._check_subtask(subtask)
@@ -266,44 +262,3 @@ class SimBackend:
         for renderer in self._renderers.values():
             renderer.close()
         self._renderers.clear()
-
-    # -- helpers ----------------------------------------------------------------------------
-    def arm_index(self, arm: str) -> int:
-        if arm not in self.arms.names:
-            raise InputError(
-                f"unknown arm {arm!r} (arms of {self.spec.name}: {', '.join(self.arms.names)})"
-            )
-        return self.arms.names.index(arm)
-
-    def _check_subtask(self, subtask: str) -> None:
-        if subtask not in self.spec.subtasks:
-            known = ", ".join(self.spec.subtasks)
-            raise InputError(f"unknown subtask {subtask!r} for {self.spec.name} (known: {known})")
-
-    def render(self, camera: str = "head", width: int = 320, height: int = 240) -> np.ndarray:
-        """(height, width, 3) uint8 image of a named camera (`head` or `<arm>_wrist`)."""
-        cam = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
-        if cam < 0:
-            raise InputError(f"unknown camera {camera!r}")
-        key = (width, height)
-        if key not in self._renderers:
-            self._renderers[key] = make_renderer(self.model, height, width)
-        renderer = self._renderers[key]
-        renderer.update_scene(self.data, camera=cam)
-        return renderer.render()
-
-    def hold_command(self) -> np.ndarray:
-        """(A,) the last command of every arm (what `step` repeats to keep on course: an arm
-        still on its way to a far command goes on toward it)."""
-        return self.arms.command.reshape(-1).copy()
-
-    def still_command(self) -> np.ndarray:
-        """(A,) the command that stops every arm where it is now: its current target pose
-        (which the hand is on, up to the weld's lag) and its last gripper command, so that a
-        held brick stays held. What an e-stop holds."""
-        still = self.arms.command.copy()
-        still[:, :4] = self.arms.target
-        return still.reshape(-1)
-
-    def info(self) -> dict[str, Any]:
-        return {"control_hz": CONTROL_HZ, "substeps": SUBSTEPS, "action_per_arm": ACTION_PER_ARM}

@@ -29,7 +29,7 @@ full-task success is the connector seated and released.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Literal
 
 import cv2
 import mujoco
@@ -37,9 +37,10 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from parts_cli.backends.protocol import MotionResult, Observation, TaskReport
-from parts_cli.backends.sim.arm import ACTION_PER_ARM, ArmController, proprio, wrap_angle
+from parts_cli.backends.sim.arm import ArmController, proprio, wrap_angle
 from parts_cli.backends.sim.config import CONTROL_HZ, SUBSTEPS, TIMESTEP, GripperConfig
 from parts_cli.backends.sim.evidence import make_renderer
+from parts_cli.backends.sim.robot import SimRobot
 from parts_cli.backends.sim.scene import TABLE_HALF, ArmHandles, _arm_handles, _arm_xml
 from parts_cli.catalogue import TaskSpec
 from parts_cli.errors import InputError
@@ -421,7 +422,7 @@ def port_pixels(rgb: np.ndarray) -> float:
 
 
 # -- backend ----------------------------------------------------------------------------------
-class CableSimBackend:
+class CableSimBackend(SimRobot):
     """The MuJoCo `cable_insert` robot and scene behind the backend protocol."""
 
     # Demonstrations go on this long past completion, so that a policy fitted to them has seen
@@ -662,9 +663,6 @@ class CableSimBackend:
             mujoco.mj_step(self.model, self.data, nstep=SUBSTEPS)
         self.refresh_state()
 
-    def robot_time(self) -> float:
-        return self._clock0 + float(self.data.time)
-
     def ground_truth(self, subtask: str, arm: str) -> bool | None:
         """`insert`: seated and let go; `unplug`: out of the source socket and held."""
         self._check_subtask(subtask)
@@ -689,41 +687,6 @@ class CableSimBackend:
             renderer.close()
         self._renderers.clear()
         self._wrist = None
-
-    # -- helpers ----------------------------------------------------------------------------
-    def arm_index(self, arm: str) -> int:
-        if arm not in self.arms.names:
-            raise InputError(
-                f"unknown arm {arm!r} (arms of {self.spec.name}: {', '.join(self.arms.names)})"
-            )
-        return self.arms.names.index(arm)
-
-    def _check_subtask(self, subtask: str) -> None:
-        if subtask not in self.spec.subtasks:
-            known = ", ".join(self.spec.subtasks)
-            raise InputError(f"unknown subtask {subtask!r} for {self.spec.name} (known: {known})")
-
-    def render(self, camera: str = "head", width: int = 320, height: int = 240) -> np.ndarray:
-        cam = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
-        if cam < 0:
-            raise InputError(f"unknown camera {camera!r}")
-        key = (width, height)
-        if key not in self._renderers:
-            self._renderers[key] = make_renderer(self.model, height, width)
-        renderer = self._renderers[key]
-        renderer.update_scene(self.data, camera=cam)
-        return renderer.render()
-
-    def hold_command(self) -> np.ndarray:
-        return self.arms.command.reshape(-1).copy()
-
-    def still_command(self) -> np.ndarray:
-        still = self.arms.command.copy()
-        still[:, :4] = self.arms.target
-        return still.reshape(-1)
-
-    def info(self) -> dict[str, Any]:
-        return {"control_hz": CONTROL_HZ, "substeps": SUBSTEPS, "action_per_arm": ACTION_PER_ARM}
 
 
 def half_turn(angle: float) -> float:

@@ -14,10 +14,10 @@ if TYPE_CHECKING:
     from parts_cli.backends.sim.cable import CableSimBackend
 
 
-class SimulatedHuman:
+class _GroundTruthLabeller:
     """Stands in for a person: `label` reads the simulator's truth, flipped with `error_rate`."""
 
-    def __init__(self, backend: SimBackend, error_rate: float = 0.0, seed: int = 0) -> None:
+    def __init__(self, backend: Any, error_rate: float = 0.0, seed: int = 0) -> None:
         if not 0.0 <= error_rate <= 1.0:
             from parts_cli.errors import InputError
 
@@ -29,13 +29,20 @@ class SimulatedHuman:
         self.restores = 0
 
     def label(self, subtask: str, evidence: dict[str, Any]) -> bool:
-        """Whether the attempt succeeded: ground truth now (a brick lifted and held)."""
+        """Whether the attempt succeeded: ground truth now (the backend's: a brick lifted and
+        held, a connector seated and let go)."""
         arm = str(evidence.get("arm", self.backend.arms.names[0]))
         truth = bool(self.backend.ground_truth(subtask, arm))
         self.labels += 1
         if self.error_rate and self.rng.random() < self.error_rate:
             return not truth
         return truth
+
+
+class SimulatedHuman(_GroundTruthLabeller):
+    """The simulated person of `lego_sort`: ground-truth labels, and bricks put back."""
+
+    backend: SimBackend
 
     def restore_scene(self, subtask: str, reason: str) -> bool:
         """Put bricks that left the table (or lie in a wrong bin) back on it; True if any is loose."""
@@ -61,29 +68,11 @@ class SimulatedHuman:
         return bool(loose.any())
 
 
-class CableHuman:
-    """The simulated operator of `cable_insert`: ground-truth labels (flipped with `error_rate`),
-    and a connector put back into the gripper above the destination port."""
+class CableHuman(_GroundTruthLabeller):
+    """The simulated operator of `cable_insert`: ground-truth labels (the connector seated and
+    let go), and a connector put back in the gripper."""
 
-    def __init__(self, backend: CableSimBackend, error_rate: float = 0.0, seed: int = 0) -> None:
-        if not 0.0 <= error_rate <= 1.0:
-            from parts_cli.errors import InputError
-
-            raise InputError(f"human error rate {error_rate} is not in [0, 1]")
-        self.backend = backend
-        self.error_rate = error_rate
-        self.rng = np.random.default_rng(seed)
-        self.labels = 0
-        self.restores = 0
-
-    def label(self, subtask: str, evidence: dict[str, Any]) -> bool:
-        """Whether the attempt succeeded: ground truth now (the connector seated and let go)."""
-        arm = str(evidence.get("arm", self.backend.arms.names[0]))
-        truth = bool(self.backend.ground_truth(subtask, arm))
-        self.labels += 1
-        if self.error_rate and self.rng.random() < self.error_rate:
-            return not truth
-        return truth
+    backend: CableSimBackend
 
     def restore_scene(self, subtask: str, reason: str) -> bool:
         """Pull a stuck or seated connector out, put it back in the gripper over the port."""

@@ -1,0 +1,69 @@
+"""What both sim backends share: arm names, subtask checks, cameras, held commands, clock."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from parts_cli.backends.sim.arm import ACTION_PER_ARM, ArmController
+from parts_cli.backends.sim.config import CONTROL_HZ, SUBSTEPS
+from parts_cli.backends.sim.evidence import make_renderer
+from parts_cli.catalogue import TaskSpec
+from parts_cli.errors import InputError
+
+
+class SimRobot:
+    """A mixin of `SimBackend` and `CableSimBackend`: the parts of the backend protocol (and its
+    optional extras) that depend only on the hand, the model and the task's catalogue."""
+
+    spec: TaskSpec
+    arms: ArmController
+    model: mujoco.MjModel
+    data: mujoco.MjData
+    _renderers: dict[tuple[int, int], mujoco.Renderer]
+    _clock0: float
+
+    def robot_time(self) -> float:
+        return self._clock0 + float(self.data.time)
+
+    def arm_index(self, arm: str) -> int:
+        if arm not in self.arms.names:
+            raise InputError(
+                f"unknown arm {arm!r} (arms of {self.spec.name}: {', '.join(self.arms.names)})"
+            )
+        return self.arms.names.index(arm)
+
+    def _check_subtask(self, subtask: str) -> None:
+        if subtask not in self.spec.subtasks:
+            known = ", ".join(self.spec.subtasks)
+            raise InputError(f"unknown subtask {subtask!r} for {self.spec.name} (known: {known})")
+
+    def render(self, camera: str = "head", width: int = 320, height: int = 240) -> np.ndarray:
+        """(height, width, 3) uint8 image of a named camera (`head` or `<arm>_wrist`)."""
+        cam = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        if cam < 0:
+            raise InputError(f"unknown camera {camera!r}")
+        key = (width, height)
+        if key not in self._renderers:
+            self._renderers[key] = make_renderer(self.model, height, width)
+        renderer = self._renderers[key]
+        renderer.update_scene(self.data, camera=cam)
+        return renderer.render()
+
+    def hold_command(self) -> np.ndarray:
+        """(A,) the last command of every arm (what `step` repeats to keep on course: an arm
+        still on its way to a far command goes on toward it)."""
+        return self.arms.command.reshape(-1).copy()
+
+    def still_command(self) -> np.ndarray:
+        """(A,) the command that stops every arm where it is now: its current target pose
+        (which the hand is on, up to the weld's lag) and its last gripper command, so that a
+        held brick or connector stays held. What an e-stop holds."""
+        still = self.arms.command.copy()
+        still[:, :4] = self.arms.target
+        return still.reshape(-1)
+
+    def info(self) -> dict[str, Any]:
+        return {"control_hz": CONTROL_HZ, "substeps": SUBSTEPS, "action_per_arm": ACTION_PER_ARM}
