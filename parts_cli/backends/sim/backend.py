@@ -23,10 +23,10 @@ from parts_cli.backends.sim.bricks import (
     held_by,
     sample_layout,
 )
-from parts_cli.backends.sim.config import APPROACH_GAP, SUBSTEPS, SimConfig
+from parts_cli.backends.sim.config import APPROACH_GAP, SimConfig
 from parts_cli.backends.sim.evidence import WristCamera
 from parts_cli.backends.sim.human import SimulatedHuman
-from parts_cli.backends.sim.robot import SimRobot
+from parts_cli.backends.sim.robot import STATE_SPEC, SimRobot
 from parts_cli.backends.sim.scene import Scene, build_scene
 from parts_cli.backends.sim.signals import publish_signals
 from parts_cli.backends.sim.tracker import LegoTracker
@@ -36,7 +36,6 @@ from parts_cli.tasks import get_task_spec
 
 SIM_TASKS = ("lego_sort",)
 MAX_SEED = 2**31 - 1
-STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
 RESTAGE_CLOCK = (0.03, 0.93)  # a restaged entry's episode clock, in fractions of the deadline
 GROUP_RADIUS = 0.03  # m: a brick this close to the fingertips is the one an attempt starts on
 
@@ -120,32 +119,9 @@ class SimBackend(SimRobot):
             self.camera.clear()
         self.refresh_state()
 
-    def step(self, action: np.ndarray) -> Observation:
-        """One control period with `action` (A,) in the task's action order."""
-        action = np.asarray(action, dtype=np.float64)
-        if action.shape != (self.action_dim,):
-            raise InputError(
-                f"action has shape {action.shape}, the task expects ({self.action_dim},)"
-            )
-        if not np.all(np.isfinite(action)):
-            action = self.arms.command.reshape(-1).copy()  # hold the last command
-        self.arms.apply(self.data, action)
-        mujoco.mj_getState(self.model, self.data, self._saved, STATE_SPEC)
-        mujoco.mj_step(self.model, self.data, nstep=SUBSTEPS)
-        if self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number:
-            self._recover_instability()
-        self._steps += 1
-        self.refresh_state()
-        return self.observe()
-
-    def _recover_instability(self) -> None:
-        """MuJoCo reset the state after a numerical blow-up: go back one step, bricks at rest."""
-        self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number = 0
-        mujoco.mj_setState(self.model, self.data, self._saved, STATE_SPEC)
-        for address in self.scene.brick_qvel:
-            self.data.qvel[address : address + 6] = 0.0
-        mujoco.mj_step(self.model, self.data, nstep=SUBSTEPS)
-        self.instabilities += 1
+    def _free_velocities(self) -> list[int]:
+        """The bricks' velocity addresses: what a recovered blow-up puts at rest."""
+        return [int(address) for address in self.scene.brick_qvel]
 
     def refresh_state(self) -> None:
         """Recompute ground truth, task bookkeeping and (every few steps) wrist evidence."""

@@ -40,7 +40,7 @@ from parts_cli.backends.protocol import MotionResult, Observation, TaskReport
 from parts_cli.backends.sim.arm import ArmController, proprio, wrap_angle
 from parts_cli.backends.sim.config import CONTROL_HZ, SUBSTEPS, TIMESTEP, GripperConfig
 from parts_cli.backends.sim.evidence import make_renderer
-from parts_cli.backends.sim.robot import SimRobot
+from parts_cli.backends.sim.robot import STATE_SPEC, SimRobot
 from parts_cli.backends.sim.scene import TABLE_HALF, ArmHandles, _arm_handles, _arm_xml
 from parts_cli.catalogue import TaskSpec
 from parts_cli.errors import InputError
@@ -72,7 +72,6 @@ RESTAGE_HANDOVER = (0.01, 0.04)  # restaging hands over this far (m) short of th
 RESTAGE_SCRIPT_S = 25.0  # the scripted carry that restages gives up after this long
 CARRY_Z = 0.11  # fingertip height of the base's carry (the demonstrator's)
 RouterModel = Literal["demo", "test"]
-STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
 SIGNALS_PER_ARM = (
     "ee.x",
     "ee.y",
@@ -505,31 +504,9 @@ class CableSimBackend(SimRobot):
         self.data.qpos[address + 3 : address + 7] = _yaw_quat(yaw)
         self.data.qvel[self.scene.plug_qvel : self.scene.plug_qvel + 6] = 0.0
 
-    def step(self, action: np.ndarray) -> Observation:
-        action = np.asarray(action, dtype=np.float64)
-        if action.shape != (self.action_dim,):
-            raise InputError(
-                f"action has shape {action.shape}, the task expects ({self.action_dim},)"
-            )
-        if not np.all(np.isfinite(action)):
-            action = self.arms.command.reshape(-1).copy()  # hold the last command
-        self.arms.apply(self.data, action)
-        mujoco.mj_getState(self.model, self.data, self._saved, STATE_SPEC)
-        mujoco.mj_step(self.model, self.data, nstep=SUBSTEPS)
-        if self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number:
-            self._recover_instability()
-        self._steps += 1
-        self.refresh_state()
-        return self.observe()
-
-    def _recover_instability(self) -> None:
-        """MuJoCo reset the state after a numerical blow-up: go back one step, the connector at
-        rest, and step again."""
-        self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number = 0
-        mujoco.mj_setState(self.model, self.data, self._saved, STATE_SPEC)
-        self.data.qvel[self.scene.plug_qvel : self.scene.plug_qvel + 6] = 0.0
-        mujoco.mj_step(self.model, self.data, nstep=SUBSTEPS)
-        self.instabilities += 1
+    def _free_velocities(self) -> list[int]:
+        """The connector's velocity address: what a recovered blow-up puts at rest."""
+        return [self.scene.plug_qvel]
 
     def refresh_state(self) -> None:
         self.state = state = plug_state(self.scene, self.data, self.layout, self._hand_geoms)

@@ -7,11 +7,14 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from parts_cli.backends.protocol import Observation
 from parts_cli.backends.sim.arm import ACTION_PER_ARM, ArmController
 from parts_cli.backends.sim.config import CONTROL_HZ, SUBSTEPS
 from parts_cli.backends.sim.evidence import make_renderer
 from parts_cli.catalogue import TaskSpec
 from parts_cli.errors import InputError
+
+STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION  # what a step saves to undo a blow-up
 
 
 class SimRobot:
@@ -24,6 +27,48 @@ class SimRobot:
     data: mujoco.MjData
     _renderers: dict[tuple[int, int], mujoco.Renderer]
     _clock0: float
+    _saved: np.ndarray  # the state before the last step (mj_getState, STATE_SPEC)
+    _steps: int
+    action_dim: int
+    instabilities: int
+
+    def refresh_state(self) -> None:
+        raise NotImplementedError  # each backend reads its own ground truth
+
+    def observe(self) -> Observation:
+        raise NotImplementedError
+
+    def _free_velocities(self) -> list[int]:
+        """Velocity addresses of the free bodies (6 each) put at rest after a blow-up."""
+        return []
+
+    def step(self, action: np.ndarray) -> Observation:
+        """One control period with `action` (A,) in the task's action order."""
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (self.action_dim,):
+            raise InputError(
+                f"action has shape {action.shape}, the task expects ({self.action_dim},)"
+            )
+        if not np.all(np.isfinite(action)):
+            action = self.arms.command.reshape(-1).copy()  # hold the last command
+        self.arms.apply(self.data, action)
+        mujoco.mj_getState(self.model, self.data, self._saved, STATE_SPEC)
+        mujoco.mj_step(self.model, self.data, nstep=SUBSTEPS)
+        if self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number:
+            self._recover_instability()
+        self._steps += 1
+        self.refresh_state()
+        return self.observe()
+
+    def _recover_instability(self) -> None:
+        """MuJoCo reset the state after a numerical blow-up: go back one step, the free bodies
+        at rest, and step again."""
+        self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number = 0
+        mujoco.mj_setState(self.model, self.data, self._saved, STATE_SPEC)
+        for address in self._free_velocities():
+            self.data.qvel[address : address + 6] = 0.0
+        mujoco.mj_step(self.model, self.data, nstep=SUBSTEPS)
+        self.instabilities += 1
 
     def robot_time(self) -> float:
         return self._clock0 + float(self.data.time)
