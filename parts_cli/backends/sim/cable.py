@@ -1,6 +1,6 @@
 """`cable_insert` in MuJoCo: unplug a connector from one router, plug it into another.
 
-The scene: the table of `lego_sort`, the same mocap-driven parallel-jaw hand (`scene._arm_xml`),
+The scene: the table of `lego_sort`, the same mocap-driven parallel-jaw hand (`scene.arm_xml`),
 two routers and a connector on a cable. Each router is a mocap body (so every episode can
 place it anew) whose case carries a raised collar around a socket open at the top; the
 connector (a free box) starts seated in the source router's socket, and a spatial tendon
@@ -41,7 +41,7 @@ from parts_cli.backends.sim.arm import ArmController, proprio, wrap_angle
 from parts_cli.backends.sim.config import CONTROL_HZ, SUBSTEPS, TIMESTEP, GripperConfig
 from parts_cli.backends.sim.evidence import make_renderer
 from parts_cli.backends.sim.robot import STATE_SPEC, SimRobot
-from parts_cli.backends.sim.scene import TABLE_HALF, ArmHandles, _arm_handles, _arm_xml
+from parts_cli.backends.sim.scene import TABLE_HALF, ArmHandles, arm_handles, arm_xml
 from parts_cli.catalogue import TaskSpec
 from parts_cli.errors import InputError
 from parts_cli.tasks import get_task_spec
@@ -159,7 +159,7 @@ def _router_xml(name: str) -> str:
 
 def scene_xml(config: CableConfig) -> str:
     """The MJCF text of the `cable_insert` scene."""
-    parts = [_arm_xml(arm, config) for arm in config.arms]  # type: ignore[arg-type]
+    parts = [arm_xml(arm, config.gripper) for arm in config.arms]
     tx, ty = TABLE_HALF
     px, py, pz = PLUG_HALF
     return f"""<mujoco model="parts_cable_insert">
@@ -224,7 +224,7 @@ class CableScene:
 
 def build_cable_scene(config: CableConfig) -> CableScene:
     model = mujoco.MjModel.from_xml_string(scene_xml(config))
-    arms = {arm: _arm_handles(model, arm) for arm in config.arms}
+    arms = {arm: arm_handles(model, arm) for arm in config.arms}
 
     def body(name: str) -> int:
         return int(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name))

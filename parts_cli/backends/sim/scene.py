@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from parts_cli.backends.sim.config import TIMESTEP, SimConfig
+from parts_cli.backends.sim.config import TIMESTEP, GripperConfig, SimConfig
 
 TABLE_HALF = (0.36, 0.30)
 BIN_COLOURS: tuple[str, ...] = ("red", "green", "blue")
@@ -43,9 +43,8 @@ WRIST_FOVY = 62.0
 HARD_FINGER_STOP = f'solreflimit="{2 * TIMESTEP} 1" solimplimit="0.99 0.999 0.001"'
 
 
-def _arm_xml(arm: str, config: SimConfig) -> tuple[str, str, str, str]:
+def arm_xml(arm: str, gripper: GripperConfig) -> tuple[str, str, str, str]:
     """(worldbody xml, actuator xml, equality xml, contact-exclude xml) for one arm."""
-    gripper = config.gripper
     hx, hy, hz = ARM_HOME.get(arm, (0.0, -0.06, 0.14))
     half_gap = gripper.max_gap / 2
     px, py, pz = PAD_HALF
@@ -137,7 +136,7 @@ def _bricks_xml(config: SimConfig) -> str:
 
 def scene_xml(config: SimConfig) -> str:
     """The MJCF text of the scene for `config`."""
-    arm_parts = [_arm_xml(arm, config) for arm in config.arms]
+    arm_parts = [arm_xml(arm, config.gripper) for arm in config.arms]
     tx, ty = TABLE_HALF
     return f"""<mujoco model="parts_lego_sort">
   <compiler angle="radian" autolimits="true"/>
@@ -206,7 +205,7 @@ class Scene:
     table_geom: int
 
 
-def _arm_handles(model: mujoco.MjModel, arm: str) -> ArmHandles:
+def arm_handles(model: mujoco.MjModel, arm: str) -> ArmHandles:
     def jid(name: str) -> int:
         return int(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name))
 
@@ -238,7 +237,7 @@ def _arm_handles(model: mujoco.MjModel, arm: str) -> ArmHandles:
 def build_scene(config: SimConfig) -> Scene:
     """Compile the scene of `config` and collect the indices the backend needs."""
     model = mujoco.MjModel.from_xml_string(scene_xml(config))
-    arms = {arm: _arm_handles(model, arm) for arm in config.arms}
+    arms = {arm: arm_handles(model, arm) for arm in config.arms}
     count = config.bricks.count
     bodies = np.array(
         [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"brick{i}") for i in range(count)]
