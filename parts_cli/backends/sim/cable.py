@@ -38,10 +38,10 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from parts_cli.backends.protocol import MotionResult, Observation, TaskReport
 from parts_cli.backends.sim.arm import ArmController, proprio, wrap_angle
-from parts_cli.backends.sim.config import CONTROL_HZ, SUBSTEPS, TIMESTEP, GripperConfig
+from parts_cli.backends.sim.config import CONTROL_HZ, SUBSTEPS, GripperConfig
 from parts_cli.backends.sim.evidence import make_renderer
 from parts_cli.backends.sim.robot import STATE_SPEC, SimRobot
-from parts_cli.backends.sim.scene import TABLE_HALF, ArmHandles, arm_handles, arm_xml
+from parts_cli.backends.sim.scene import ArmHandles, arm_handles, table_scene_xml
 from parts_cli.catalogue import TaskSpec
 from parts_cli.errors import InputError
 from parts_cli.tasks import get_task_spec
@@ -70,6 +70,7 @@ PORT_PIXELS = 0.04  # collar-coloured fraction of the wrist frame's centre: the 
 GRIP_HOLD_STEPS = 3
 RESTAGE_HANDOVER = (0.01, 0.04)  # restaging hands over this far (m) short of the perceived port
 RESTAGE_SCRIPT_S = 25.0  # the scripted carry that restages gives up after this long
+FRAME_REACH = 0.02  # m: more than the connector travels between two wrist frames
 CARRY_Z = 0.11  # fingertip height of the base's carry (the demonstrator's)
 RouterModel = Literal["demo", "test"]
 SIGNALS_PER_ARM = (
@@ -159,50 +160,26 @@ def _router_xml(name: str) -> str:
 
 def scene_xml(config: CableConfig) -> str:
     """The MJCF text of the `cable_insert` scene."""
-    parts = [arm_xml(arm, config.gripper) for arm in config.arms]
-    tx, ty = TABLE_HALF
     px, py, pz = PLUG_HALF
-    return f"""<mujoco model="parts_cable_insert">
-  <compiler angle="radian" autolimits="true"/>
-  <default>
-    <geom solref="0.005 1"/>
-  </default>
-  <option timestep="{TIMESTEP}" integrator="Euler" cone="elliptic" impratio="10"/>
-  <visual>
-    <quality shadowsize="0" offsamples="0"/>
-    <global offwidth="640" offheight="480"/>
-    <headlight ambient="0.45 0.45 0.45" diffuse="0.5 0.5 0.5" specular="0 0 0"/>
-  </visual>
-  <worldbody>
-    <light pos="0 -0.3 1.2" dir="0 0.25 -1" castshadow="false" diffuse="0.4 0.4 0.4"/>
-    <geom name="floor" type="plane" pos="0 0 -0.75" size="2 2 0.1" rgba="0.3 0.3 0.3 1"/>
-    <geom name="table" type="box" pos="0 0 -0.02" size="{tx} {ty} 0.02"
-          rgba="0.72 0.68 0.6 1" friction="0.3 0.005 0.0001"/>
-    <camera name="head" pos="0 -0.62 0.55" xyaxes="1 0 0 0 0.66 0.75" fovy="55"/>
-    {_router_xml("source")}
+    objects = f"""{_router_xml("source")}
     {_router_xml("dest")}
     <body name="plug" pos="0 0 {CASE_TOP + pz}">
       <freejoint name="plug_free"/>
       <geom name="plug" type="box" size="{px} {py} {pz}" mass="0.01" rgba="0.92 0.92 0.9 1"
             friction="0.8 0.03 0.0001" condim="4"/>
       <site name="plug_top" pos="{-px} 0 {pz}" size="0.002"/>
-    </body>
-    {"".join(part[0] for part in parts)}
-  </worldbody>
+    </body>"""
+    tendons = f"""
   <tendon>
     <spatial name="cable" limited="true" range="0 {CABLE_LENGTH}" width="0.002"
              rgba="0.1 0.1 0.1 1">
       <site site="plug_top"/>
       <site site="source_anchor"/>
     </spatial>
-  </tendon>
-  <actuator>{"".join(part[1] for part in parts)}
-  </actuator>
-  <equality>{"".join(part[2] for part in parts)}
-  </equality>
-  <contact>{"".join(part[3] for part in parts)}
-  </contact>
-</mujoco>"""
+  </tendon>"""
+    return table_scene_xml(
+        "parts_cable_insert", config.gripper, config.arms, objects, sleep=False, tendons=tendons
+    )
 
 
 @dataclass
@@ -459,6 +436,7 @@ class CableSimBackend(SimRobot):
         self._clock0 = 0.0
         self._steps = 0
         self._grip_lost = GRIP_HOLD_STEPS + 1
+        self._frames_unseen = False  # restaging's scripted carry, where no one sees a frame
         self._saved = np.empty(mujoco.mj_stateSize(self.model, STATE_SPEC))
         self.instabilities = 0  # numerical blow-ups recovered from
         self.seed = 0
@@ -516,7 +494,8 @@ class CableSimBackend(SimRobot):
         shut = reading.command[0, 4] < 0.5 and reading.opening[0] < 0.5
         state.grip = contact or (self._grip_lost <= GRIP_HOLD_STEPS and shut)
         self.tracker.update(float(self.data.time), self.state)
-        if self._wrist is not None and self._steps % self.config.evidence_every == 0:
+        due = self._steps % self.config.evidence_every == 0 and not self._frames_unseen
+        if self._wrist is not None and due:
             self._wrist.update_scene(self.data, camera=self._camera)
             fraction = port_pixels(self._wrist.render())
             self.port_visible = (float(fraction >= PORT_PIXELS), self.robot_time())
@@ -609,11 +588,21 @@ class CableSimBackend(SimRobot):
         rng = np.random.default_rng(seed + 7919)
         handover = float(rng.uniform(*RESTAGE_HANDOVER))
         script = CableDemonstrator(self, CableDemoConfig(perturb_rate=0.3), seed=seed + 7919)
-        for _ in range(int(RESTAGE_SCRIPT_S * CONTROL_HZ)):
-            self.step(script.perturb(script.act()))
-            near = np.linalg.norm(self.state.tip[:2] - self.layout.perceived_dest) <= handover
-            if script.phase == CablePhase.CARRY and near and self.state.held(0):
-                return self.observe()
+        steps, every = int(RESTAGE_SCRIPT_S * CONTROL_HZ), self.config.evidence_every
+        try:
+            for index in range(steps):
+                # A wrist frame is rendered only where it can still be the one the handover
+                # reports: within FRAME_REACH of the handover distance, or in the script's last
+                # frames. Farther out the next frame replaces it unseen (the carry moves under
+                # 1 cm between two frames), and most of the carry renders nothing.
+                distance = float(np.linalg.norm(self.state.tip[:2] - self.layout.perceived_dest))
+                self._frames_unseen = index < steps - every and distance > handover + FRAME_REACH
+                self.step(script.perturb(script.act()))
+                near = np.linalg.norm(self.state.tip[:2] - self.layout.perceived_dest) <= handover
+                if script.phase == CablePhase.CARRY and near and self.state.held(0):
+                    return self.observe()
+        finally:
+            self._frames_unseen = False
         self.hold_plug_over_port(rng)
         return self.observe()
 

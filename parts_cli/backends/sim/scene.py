@@ -134,19 +134,29 @@ def _bricks_xml(config: SimConfig) -> str:
     return out
 
 
-def scene_xml(config: SimConfig) -> str:
-    """The MJCF text of the scene for `config`."""
-    arm_parts = [arm_xml(arm, config.gripper) for arm in config.arms]
+def table_scene_xml(
+    model: str,
+    gripper: GripperConfig,
+    arms: tuple[str, ...],
+    objects: str,
+    *,
+    sleep: bool,
+    tendons: str = "",
+) -> str:
+    """The MJCF text of a scene on this table: timing, lighting, table, head camera and the
+    hands of `arms`, around a task's `objects` (worldbody XML) and `tendons` (a tendon block).
+    `sleep`: resting bodies sleep (MuJoCo's island sleeping)."""
+    arm_parts = [arm_xml(arm, gripper) for arm in arms]
     tx, ty = TABLE_HALF
-    return f"""<mujoco model="parts_lego_sort">
+    option = f'<option timestep="{TIMESTEP}" integrator="Euler" cone="elliptic" impratio="10"'
+    option += '>\n    <flag sleep="enable"/>\n  </option>' if sleep else "/>"
+    return f"""<mujoco model="{model}">
   <compiler angle="radian" autolimits="true"/>
   <default>
     <!-- stiff contacts (time constant 5 ms, >= 2 timesteps): light bricks would sink otherwise -->
     <geom solref="0.005 1"/>
   </default>
-  <option timestep="{TIMESTEP}" integrator="Euler" cone="elliptic" impratio="10">
-    <flag sleep="enable"/>
-  </option>
+  {option}
   <visual>
     <quality shadowsize="0" offsamples="0"/>
     <global offwidth="640" offheight="480"/>
@@ -158,10 +168,9 @@ def scene_xml(config: SimConfig) -> str:
     <geom name="table" type="box" pos="0 0 -0.02" size="{tx} {ty} 0.02"
           rgba="0.72 0.68 0.6 1" friction="0.3 0.005 0.0001"/>
     <camera name="head" pos="0 -0.62 0.55" xyaxes="1 0 0 0 0.66 0.75" fovy="55"/>
-    {_bins_xml()}
-    {_bricks_xml(config)}
+    {objects}
     {"".join(part[0] for part in arm_parts)}
-  </worldbody>
+  </worldbody>{tendons}
   <actuator>{"".join(part[1] for part in arm_parts)}
   </actuator>
   <equality>{"".join(part[2] for part in arm_parts)}
@@ -169,6 +178,12 @@ def scene_xml(config: SimConfig) -> str:
   <contact>{"".join(part[3] for part in arm_parts)}
   </contact>
 </mujoco>"""
+
+
+def scene_xml(config: SimConfig) -> str:
+    """The MJCF text of the `lego_sort` scene for `config`."""
+    objects = f"{_bins_xml()}\n    {_bricks_xml(config)}"
+    return table_scene_xml("parts_lego_sort", config.gripper, config.arms, objects, sleep=True)
 
 
 @dataclass
