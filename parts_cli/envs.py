@@ -15,7 +15,7 @@ truncated at the deadline (150 s = 4500 steps).
 
 `parts/CableInsert-v0`: policy input in `parts_cli.backends.sim.cable.POLICY_FIELDS` order;
 `router` picks the destination router (`demo`: the port at its case's centre, `test`: shifted).
-Reward: the task report's progress gained this step (thirds: unplug, transport, insert).
+Reward: the task report's progress gained this step (halves: unplug, insert).
 Terminated when the task report says success (connector seated and let go); truncated at the
 deadline (60 s = 1800 steps).
 """

@@ -184,7 +184,7 @@ def _run(sim: CableSimBackend, seeds: range) -> Episodes:
             assert stages["unplug"][1] == 1
             assert stages["transport"][1] == stages["unplug"][0]
             assert stages["insert"][1] == stages["transport"][0]
-            assert report.progress == pytest.approx(sum(s for s, _ in stages.values()) / 3)
+            assert report.progress == (stages["unplug"][0] + stages["insert"][0]) / 2
             assert report.success == (stages["insert"][0] == 1)
             out.stages.add(tuple(stages.values()))
             if demonstrator.phase == CablePhase.INSERT and seed not in out.aims:
@@ -244,7 +244,7 @@ def test_stages_are_conditional_and_progress_is_their_fraction(
         ((1, 1), (1, 1), (1, 1)),
     } <= seen
     failed = [r for r in episodes["test"].reports.values() if not r.success]
-    assert failed and all(r.progress == pytest.approx(2 / 3) for r in failed)
+    assert failed and all(r.progress == 0.5 for r in failed)  # unplugged, not inserted
 
 
 # -- the routers ------------------------------------------------------------------------------
@@ -495,7 +495,7 @@ def test_the_gym_env_rewards_progress_and_ends_at_success_or_the_deadline() -> N
         rewards.append(reward)
     assert terminated and not truncated and info["progress"] == 1.0
     assert sum(rewards) == pytest.approx(1.0)
-    assert sorted(r for r in rewards if r) == pytest.approx([1 / 3] * 3)
+    assert sorted(r for r in rewards if r) == pytest.approx([1 / 2] * 2)
     env.reset(seed=1)
     hold = backend.hold_command().astype(np.float32)
     steps = int(round(backend.config.deadline_s * CONTROL_HZ))

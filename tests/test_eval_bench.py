@@ -1,4 +1,4 @@
-"""`bench lego`'s pipeline on the fake task: every method trained, evaluated, aggregated."""
+"""`bench lego|cable`'s pipeline on the fake task: every method trained, evaluated, aggregated."""
 
 from __future__ import annotations
 
@@ -38,8 +38,11 @@ def test_bench_trains_evaluates_and_aggregates(
     stages: list[str] = []
     result = run_bench(tmp_path / "bench", config, stages.append, factory=progress_session)
     assert list(result["policies"]) == list(POLICIES)
+    assert result["stage"] == "grasp"  # the contract's subtask, a stage of the task's report
     for name, policy in result["policies"].items():
         assert set(policy["per_seed"]) == {"0", "1"}
+        rates = [policy["per_seed"][s]["per_stage"]["grasp"] for s in ("0", "1")]
+        assert policy["stage_mean_spread"][0] == pytest.approx(sum(rates) / 2), name
         mean, spread = policy["progress_mean_spread"]
         values = [policy["per_seed"][s]["progress"] for s in ("0", "1")]
         assert mean == pytest.approx(sum(values) / 2) and spread >= 0.0, name
@@ -207,3 +210,32 @@ def test_bench_lego_resume_takes_the_recorded_settings(tmp_path: Path) -> None:
     result = runner.invoke(app, ["bench", "lego", "--resume", "--out", str(empty)])
     assert result.exit_code == 2 and "is a finished bench" in " ".join(result.output.split())
     assert (empty / "bench.json").read_text() == "{}"
+
+
+def test_each_bench_runs_its_own_task_only(tmp_path: Path) -> None:
+    """`bench cable` refuses LEGO's contract and `bench lego` the cable's, new or resumed, and
+    names the bench that runs it; nothing is written."""
+    from typer.testing import CliRunner
+
+    from parts_cli.cli.app import app
+
+    runner = CliRunner()
+    for bench, contract, other in (
+        ("cable", "contracts/lego_grasp.yaml", "lego"),
+        ("lego", "contracts/cable_insert.yaml", "cable"),
+    ):
+        out = tmp_path / f"new-{bench}"
+        result = runner.invoke(app, ["bench", bench, "--contract", contract, "--out", str(out)])
+        assert result.exit_code == 2, result.output
+        assert f"that is `parts bench {other}`" in " ".join(result.output.split())
+        assert not out.exists()
+    # a recorded LEGO bench is not continued by `bench cable`
+    folder = tmp_path / "lego-bench"
+    folder.mkdir()
+    config = BenchConfig(contract="contracts/lego_grasp.yaml")
+    recorded = config.model_copy(update={"inputs": bench_inputs(config)})
+    (folder / "bench_config.json").write_text(recorded.model_dump_json())
+    result = runner.invoke(app, ["bench", "cable", "--resume", "--out", str(folder)])
+    assert result.exit_code == 2, result.output
+    assert "runs lego_sort, and this bench runs cable_insert" in " ".join(result.output.split())
+    assert list(folder.iterdir()) == [folder / "bench_config.json"]

@@ -40,8 +40,24 @@ def test_bench_sim_prints_the_table_and_writes_json(tmp_path: Path) -> None:
     assert quick.exit_code == 0 and "PARTS runtime" not in quick.output
 
 
+def test_bench_sim_times_the_cable_scene_and_its_runtime(tmp_path: Path) -> None:
+    out = tmp_path / "bench.json"
+    args = ["bench", "sim", "--task", "cable_insert", "--steps", "60", "--repeats", "1"]
+    result = runner.invoke(app, [*args, "--json", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "bench sim: cable_insert" in result.output
+    figures = json.loads(out.read_text())
+    assert figures["task"] == "cable_insert" and figures["steps"] == 60
+    assert all(figures[key] > 0 for key in ("physics_steps_per_s", "env_steps_per_s",
+               "evidence_ms_per_frame", "render_ms_per_frame"))  # fmt: skip
+    # one whole episode with the cable contract: up to its 60 s deadline, the insert attempted
+    runtime = figures["runtime"]
+    assert 0 < runtime["control_steps"] <= 60 * 30 and runtime["attempts"] >= 1
+
+
 def test_bench_bad_input_exits_2_without_traceback() -> None:
     for args in (["bench", "sim", "--steps", "5"], ["bench", "scripted", "--offset", "-0.7"],
+                 ["bench", "sim", "--task", "lego"], ["bench", "sim", "--task", "earbud_case"],
                  ["bench", "scripted", "--first-seed", "5"],
                  ["bench", "scripted", "--pad-compliance", "0"],
                  ["bench", "scripted", "--offset", "-0.2", "--offset", "0.6"]):  # fmt: skip

@@ -28,11 +28,18 @@ def bench_sim(
     episodes: int = typer.Option(
         1, "--episodes", min=0, help="Full-task episodes timing the PARTS runtime (0: none)."
     ),
+    task: str = typer.Option("lego_sort", "--task", help="The sim task whose scene is timed."),
 ) -> None:
     """Bare mj_step rate, env control steps/s, their ratio, wrist-evidence cost per frame, the
     PARTS runtime's own time per control step and the base policy's per chunk."""
+    from parts_cli.backends.sim import SIM_TASKS
     from parts_cli.backends.sim.bench import measure_sim
     from parts_cli.rollout.overhead import measure_runtime_overhead
+    from parts_cli.tasks import get_task_spec
+
+    get_task_spec(task)  # an unknown task, with suggestions
+    if task not in SIM_TASKS:
+        raise InputError(f"--task: {task} has no sim scene (sim tasks: {', '.join(SIM_TASKS)})")
 
     if steps < 30:
         raise InputError(f"--steps: {steps} is too few (at least 30)")
@@ -40,12 +47,12 @@ def bench_sim(
         raise InputError(f"--repeats: {repeats} must be >= 1")
     if json_path is not None:
         check_output(json_path, "--json")
-    result = measure_sim(steps=steps, repeats=repeats)
+    result = measure_sim(steps=steps, repeats=repeats, task=task)
     with console.status(f"timing the PARTS runtime over {episodes} full-task episode(s)"):
         overhead = (
-            measure_runtime_overhead(list(range(1000, 1000 + episodes))) if episodes else None
+            measure_runtime_overhead(list(range(1000, 1000 + episodes)), task) if episodes else None
         )
-    table = Table(title=f"bench sim: lego_sort, {steps} steps, best of {repeats}")
+    table = Table(title=f"bench sim: {task}, {steps} steps, best of {repeats}")
     table.add_column("measure")
     table.add_column("value", justify="right")
     rows = [
@@ -149,7 +156,7 @@ def bench_scripted(
 
 def register(app: typer.Typer) -> None:
     """Add `parts bench` to the `parts` app."""
-    from parts_cli.cli.bench_lego import register_lego  # `parts bench lego` (issue 5's comparison)
+    from parts_cli.cli.bench_compare import register_benches  # `parts bench lego`, `cable`
 
-    register_lego(bench_app)
+    register_benches(bench_app)
     app.add_typer(bench_app, name="bench")

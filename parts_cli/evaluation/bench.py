@@ -1,4 +1,4 @@
-"""`parts bench lego`: the paper's comparison in one command, at a matched rollout budget.
+"""`parts bench lego|cable`: the paper's comparison in one command, at a matched rollout budget.
 
     for each training seed s (0, 1, ...):
       parts             online for half the budget -> retrain (rho, `best`) -> redeploy: online
@@ -218,20 +218,22 @@ def aggregate(
     """Mean and spread across training seeds, beside every seed's own figures and intervals."""
     order = (POLICIES[0], CONSTANT_POLICY, *POLICIES[1:])  # the fixed correction beside the base
     names = [name for name in order if all(name in e.policies for e in per_seed.values())]
+    stage = bottleneck_stage(config)
     policies: dict[str, Any] = {}
     for name in names:
         progress = [e.policies[name].progress for e in per_seed.values()]
         success = [e.policies[name].full_task_success.value or 0.0 for e in per_seed.values()]
-        grasp = [_stage_rate(e, name, "grasp") for e in per_seed.values()]
+        rates = [r for e in per_seed.values() if (r := _stage_rate(e, name, stage)) is not None]
         policies[name] = {
             "progress_mean_spread": list(mean_and_spread(progress)),
             "full_task_success_mean_spread": list(mean_and_spread(success)),
-            "grasp_stage_mean_spread": list(mean_and_spread([g for g in grasp if g is not None])) if any(g is not None for g in grasp) else None,
+            "stage_mean_spread": list(mean_and_spread(rates)) if rates else None,
             "per_seed": {str(seed): e.policies[name].to_json() for seed, e in per_seed.items()},
-        }  # fmt: skip
+        }
     task = next(iter(per_seed.values())).task
     return {
         "task": task,
+        "stage": stage,
         "config": config.model_dump(),
         "train_seeds": list(per_seed),
         "eval_seeds": config.eval_seeds,
@@ -239,6 +241,14 @@ def aggregate(
         "timings_s": {key: round(value, 1) for key, value in timings.items()},
         "wall_s": round(wall_s, 1),
     }
+
+
+def bottleneck_stage(config: BenchConfig) -> str:
+    """The task stage of the contract's subtask (lego_sort: grasp, cable_insert: insert): the
+    bench's third column, beside progress and full-task success."""
+    from parts_cli.contract.load import load_contract
+
+    return load_contract(Path(config.contract)).subtask
 
 
 def _stage_rate(evaluation: Evaluation, name: str, stage: str) -> float | None:
@@ -258,16 +268,16 @@ def render_bench(result: dict[str, Any]) -> str:
         + (" (of the invocation that resumed it)." if result.get("resumed") else "."),
         "Mean +- standard deviation across training seeds; per seed: progress [95% bootstrap CI].",
         "",
-        "| policy | progress | full-task success | grasp stage | "
+        f"| policy | progress | full-task success | {result['stage']} stage | "
         + " | ".join(f"seed {s}" for s in seeds)
         + " |",
         "|---|---|---|---|" + "---|" * len(seeds),
     ]
     for name, policy in result["policies"].items():
         progress, success = policy["progress_mean_spread"], policy["full_task_success_mean_spread"]
-        grasp = policy["grasp_stage_mean_spread"]
+        rate = policy["stage_mean_spread"]
         cells = [f"{progress[0]:.3f} +- {progress[1]:.3f}", f"{success[0]:.2f} +- {success[1]:.2f}"]
-        cells.append("n/a" if grasp is None else f"{grasp[0]:.2f} +- {grasp[1]:.2f}")
+        cells.append("n/a" if rate is None else f"{rate[0]:.2f} +- {rate[1]:.2f}")
         for seed in seeds:
             entry = policy["per_seed"][str(seed)]
             low, high = entry["progress_ci95"]

@@ -59,13 +59,13 @@ class RuntimeOverhead:
         return asdict(self)
 
 
-def measure_runtime_overhead(seeds: list[int]) -> RuntimeOverhead:
-    """Full-task sim episodes on `seeds`, the shipped base policy and the task's contracts."""
+def measure_runtime_overhead(seeds: list[int], task: str = "lego_sort") -> RuntimeOverhead:
+    """Full-task sim episodes of `task` on `seeds`, its shipped base policy and its contracts."""
     from parts_cli.evaluation.targets import task_contract_paths
     from parts_cli.policy.residual import ResidualActor
     from parts_cli.rollout.session import open_session
 
-    session = open_session(task_contract_paths("lego_sort"), "sim", None, 0)
+    session = open_session(task_contract_paths(task), "sim", None, 0)
     backend, base = _Timed(session.backend), _Timed(session.base_policy)
     actors = {
         contract.name: ResidualActor(session.residual_dims(contract)).eval()

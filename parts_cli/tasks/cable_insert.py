@@ -1,7 +1,6 @@
 """The `cable_insert` task's catalogue: unplug a cable from one router, plug it into another.
 
-Catalogue only for now (the contract language is checked against it); its MuJoCo
-scene is a later task module.
+Contracts are checked against it; the sim publishes it (`parts_cli.backends.sim.cable`).
 """
 
 from __future__ import annotations

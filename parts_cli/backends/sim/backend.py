@@ -138,7 +138,17 @@ class SimBackend(SimRobot):
             float(reading.command[0, 4]),
         )
         if self.camera is not None and self._steps % self.config.evidence_every == 0:
-            self.camera.capture(self.data, self.robot_time())
+            self.capture_evidence()
+
+    def wrist_frame(self) -> np.ndarray:
+        """(S, S, 3) uint8 image of the first arm's wrist camera (evidence on)."""
+        assert self.camera is not None, "the wrist camera renders only with evidence on"
+        return self.camera.frame(self.data, self.arms.names[0])
+
+    def capture_evidence(self) -> None:
+        """Render every wrist camera now and recompute the image-derived signals from them."""
+        assert self.camera is not None, "the wrist camera renders only with evidence on"
+        self.camera.capture(self.data, self.robot_time())
 
     def observe(self) -> Observation:
         now = self.robot_time()

@@ -1,11 +1,11 @@
 """`parts bench sim`: how fast the sim runs, measured on one scene and one trajectory.
 
-A scripted demonstrator drives `lego_sort` for `steps` control steps (so bricks are
-grasped and carried: the contacts are realistic); its actions are then replayed
+The task's scripted demonstrator drives its scene for `steps` control steps (so bricks, or the
+connector, are grasped and carried: the contacts are realistic); its actions are then replayed
 open loop from the same seed, timing (best of `repeats`, because the machine may be shared):
 
 - bare physics: `mj_step(nstep=16)` alone, in physics steps/s and control-step equivalents;
-- env control steps/s without rendering (`SimBackend.step`: actions, physics, ground
+- env control steps/s without rendering (the backend's `step`: actions, physics, ground
   truth, every signal, the policy input), and its ratio to bare physics;
 - the backend's own overhead per control step (env step minus physics);
 - wrist-camera evidence per frame (render + OpenCV), and env steps/s with evidence on.
@@ -15,17 +15,18 @@ from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import mujoco
 import numpy as np
 
-from parts_cli.backends.sim.backend import SimBackend
-from parts_cli.backends.sim.config import SUBSTEPS, SimConfig
-from parts_cli.backends.sim.demonstrator import Demonstrator
+from parts_cli.backends.sim import make_sim_backend
+from parts_cli.backends.sim.config import SUBSTEPS
 
 
 @dataclass
 class SimBenchResult:
+    task: str
     steps: int
     physics_steps_per_s: float  # bare mj_step, physics steps per second
     physics_control_steps_per_s: float  # the same, in control periods (16 physics steps)
@@ -36,13 +37,33 @@ class SimBenchResult:
     render_ms_per_frame: float  # render alone
     env_steps_per_s_with_evidence: float  # evidence every 3rd step (10 Hz)
 
-    def to_json(self) -> dict[str, float]:
+    def to_json(self) -> dict[str, float | int | str]:
         return asdict(self)
 
 
-def _trajectory(backend: SimBackend, seed: int, steps: int) -> list[np.ndarray]:
+def _backend(task: str, evidence: bool) -> Any:
+    if task == "cable_insert":
+        from parts_cli.backends.sim.cable import CableConfig
+
+        return make_sim_backend(task, CableConfig(evidence=evidence))
+    from parts_cli.backends.sim.config import SimConfig
+
+    return make_sim_backend(task, SimConfig(evidence=evidence))
+
+
+def _demonstrator(backend: Any, seed: int) -> Any:
+    if backend.spec.name == "cable_insert":
+        from parts_cli.backends.sim.cable_demonstrator import CableDemonstrator
+
+        return CableDemonstrator(backend, seed=seed)
+    from parts_cli.backends.sim.demonstrator import Demonstrator
+
+    return Demonstrator(backend, seed=seed)
+
+
+def _trajectory(backend: Any, seed: int, steps: int) -> list[np.ndarray]:
     backend.reset(seed)
-    demonstrator = Demonstrator(backend, seed=seed)
+    demonstrator = _demonstrator(backend, seed)
     actions = []
     for _ in range(steps):
         action = demonstrator.act()
@@ -51,7 +72,7 @@ def _trajectory(backend: SimBackend, seed: int, steps: int) -> list[np.ndarray]:
     return actions
 
 
-def _time_env(backend: SimBackend, seed: int, actions: list[np.ndarray]) -> float:
+def _time_env(backend: Any, seed: int, actions: list[np.ndarray]) -> float:
     backend.reset(seed)
     start = time.perf_counter()
     for action in actions:
@@ -59,7 +80,7 @@ def _time_env(backend: SimBackend, seed: int, actions: list[np.ndarray]) -> floa
     return time.perf_counter() - start
 
 
-def _time_physics(backend: SimBackend, seed: int, actions: list[np.ndarray]) -> float:
+def _time_physics(backend: Any, seed: int, actions: list[np.ndarray]) -> float:
     backend.reset(seed)
     model, data = backend.model, backend.data
     total = 0.0
@@ -71,26 +92,26 @@ def _time_physics(backend: SimBackend, seed: int, actions: list[np.ndarray]) -> 
     return total
 
 
-def _time_evidence(backend: SimBackend, frames: int) -> tuple[float, float]:
+def _time_evidence(backend: Any, frames: int) -> tuple[float, float]:
     """(ms per evidence frame, ms per bare render)."""
-    camera = backend.camera
-    assert camera is not None
-    camera.capture(backend.data, 0.0)  # warm up the GL context
+    backend.capture_evidence()  # warm up the GL context
     start = time.perf_counter()
     for _ in range(frames):
-        camera.capture(backend.data, 0.0)
+        backend.capture_evidence()
     evidence = (time.perf_counter() - start) / frames
     start = time.perf_counter()
     for _ in range(frames):
-        camera.frame(backend.data, backend.arms.names[0])
+        backend.wrist_frame()
     render = (time.perf_counter() - start) / frames
     return evidence * 1e3, render * 1e3
 
 
-def measure_sim(steps: int = 1500, repeats: int = 3, seed: int = 1000) -> SimBenchResult:
-    """Run the benchmark described in the module docstring."""
-    bare = SimBackend("lego_sort", SimConfig(evidence=False))
-    seen = SimBackend("lego_sort", SimConfig(evidence=True))
+def measure_sim(
+    steps: int = 1500, repeats: int = 3, seed: int = 1000, task: str = "lego_sort"
+) -> SimBenchResult:
+    """Run the benchmark described in the module docstring on `task`'s scene."""
+    bare = _backend(task, evidence=False)
+    seen = _backend(task, evidence=True)
     try:
         actions = _trajectory(bare, seed, steps)
         env_s = min(_time_env(bare, seed, actions) for _ in range(repeats))
@@ -103,6 +124,7 @@ def measure_sim(steps: int = 1500, repeats: int = 3, seed: int = 1000) -> SimBen
     physics_control = steps / physics_s
     env_rate = steps / env_s
     return SimBenchResult(
+        task=task,
         steps=steps,
         physics_steps_per_s=steps * SUBSTEPS / physics_s,
         physics_control_steps_per_s=physics_control,

@@ -22,8 +22,9 @@ Per-episode stages (ground truth), each conditional on the one before:
     transport  held within PORT_NEAR of the destination port          / unplugs
     insert     seated in the destination socket and let go            / transports
 
-Progress is the fraction of the three reached by the deadline (insert: seated then);
-full-task success is the connector seated and released.
+Progress is the paper's (Sec. IV-A): one half for the unplug, one half for the insert, as reached
+by the deadline (insert: seated then); full-task success is the connector seated and released.
+Transport is a stage of the report, not of the progress.
 """
 
 from __future__ import annotations
@@ -372,7 +373,7 @@ class CableTracker:
         unplugged = self.unplugged_s is not None
         transported = self.transported_s is not None
         inserted = transported and self.released_now
-        progress = (int(unplugged) + int(transported) + int(inserted)) / 3
+        progress = (int(unplugged) + int(inserted)) / 2  # the paper's: one half per stage
         return TaskReport(
             progress=progress,
             success=inserted,
@@ -496,9 +497,18 @@ class CableSimBackend(SimRobot):
         self.tracker.update(float(self.data.time), self.state)
         due = self._steps % self.config.evidence_every == 0 and not self._frames_unseen
         if self._wrist is not None and due:
-            self._wrist.update_scene(self.data, camera=self._camera)
-            fraction = port_pixels(self._wrist.render())
-            self.port_visible = (float(fraction >= PORT_PIXELS), self.robot_time())
+            self.capture_evidence()
+
+    def wrist_frame(self) -> np.ndarray:
+        """(S, S, 3) uint8 image of the wrist camera (evidence on)."""
+        assert self._wrist is not None, "the wrist camera renders only with evidence on"
+        self._wrist.update_scene(self.data, camera=self._camera)
+        return self._wrist.render()
+
+    def capture_evidence(self) -> None:
+        """Render the wrist camera now and recompute `wrist.port_visible` from it."""
+        fraction = port_pixels(self.wrist_frame())
+        self.port_visible = (float(fraction >= PORT_PIXELS), self.robot_time())
 
     def observe(self) -> Observation:
         now = self.robot_time()
