@@ -178,9 +178,12 @@ def scene_xml(config: CableConfig) -> str:
       <site site="source_anchor"/>
     </spatial>
   </tendon>"""
+    # The cable, a cylinder across the wrist camera's view, took 1.7 of its 2 ms per frame with
+    # 28 facets; with 16, `wrist.port_visible` was the same on every step of 12 demonstrations.
     return table_scene_xml(
-        "parts_cable_insert", config.gripper, config.arms, objects, sleep=False, tendons=tendons
-    )
+        "parts_cable_insert", config.gripper, config.arms, objects, sleep=False, tendons=tendons,
+        slices=16,
+    )  # fmt: skip
 
 
 @dataclass

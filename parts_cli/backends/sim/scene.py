@@ -142,10 +142,12 @@ def table_scene_xml(
     *,
     sleep: bool,
     tendons: str = "",
+    slices: int = 28,
 ) -> str:
     """The MJCF text of a scene on this table: timing, lighting, table, head camera and the
     hands of `arms`, around a task's `objects` (worldbody XML) and `tendons` (a tendon block).
-    `sleep`: resting bodies sleep (MuJoCo's island sleeping)."""
+    `sleep`: resting bodies sleep (MuJoCo's island sleeping). `slices`: the facets around a
+    rendered cylinder or capsule (MuJoCo's default 28); llvmpipe's time goes into them."""
     arm_parts = [arm_xml(arm, gripper) for arm in arms]
     tx, ty = TABLE_HALF
     option = f'<option timestep="{TIMESTEP}" integrator="Euler" cone="elliptic" impratio="10"'
@@ -158,7 +160,7 @@ def table_scene_xml(
   </default>
   {option}
   <visual>
-    <quality shadowsize="0" offsamples="0"/>
+    <quality shadowsize="0" offsamples="0" numslices="{slices}"/>
     <global offwidth="640" offheight="480"/>
     <headlight ambient="0.45 0.45 0.45" diffuse="0.5 0.5 0.5" specular="0 0 0"/>
   </visual>
