@@ -404,6 +404,29 @@ def test_restore_scene_puts_the_connector_back_in_the_gripper(sim: CableSimBacke
     assert sim.hold_command()[4] == 0.0
 
 
+def test_the_operators_placements_depend_on_the_episode_not_on_earlier_ones(
+    sim: CableSimBackend,
+) -> None:
+    """The same episode gives the same placement whatever the operator did before it: held-out
+    attempts after a training run are those of a fresh session."""
+
+    def placed(backend: CableSimBackend, seed: int, restaged: bool) -> np.ndarray:
+        backend.restage("insert", seed) if restaged else backend.reset(seed)
+        backend.human.restore_scene("insert", "failed")
+        return np.concatenate([backend.state.tip, [backend.state.yaw]])
+
+    fresh = CableSimBackend("cable_insert", CableConfig(evidence=False))
+    try:
+        for restaged in (False, True):
+            alone = placed(fresh, 3001, restaged)
+            for seed in (3002, 3003):  # an operator who has already placed it on other episodes
+                placed(sim, seed, restaged)
+            np.testing.assert_array_equal(placed(sim, 3001, restaged), alone)
+        assert not np.array_equal(placed(sim, 3001, False), placed(sim, 3002, False))
+    finally:
+        fresh.close()
+
+
 # -- input guards -----------------------------------------------------------------------------
 def test_nan_actions_hold_the_last_command_and_bad_shapes_are_input_errors(
     sim: CableSimBackend,

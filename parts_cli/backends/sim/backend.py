@@ -103,6 +103,7 @@ class SimBackend(SimRobot):
         self.seed = check_seed(seed)
         self._clock0 = 0.0
         self._start_episode(self.seed)
+        self.human.begin_episode(self.seed)
         return self.observe()
 
     def _start_episode(self, seed: int) -> None:
@@ -192,6 +193,7 @@ class SimBackend(SimRobot):
         self._clock0 = self.robot_time()  # robot time stays monotonic across restaging
         self.seed = seed
         self._start_episode(seed)
+        self.human.begin_episode(seed, restaged=True)
         rng = np.random.default_rng(seed + 7919)
         brick = int(rng.integers(len(self.layout.colour)))
         xy = self.layout.xy[brick] + rng.normal(0.0, 0.002, 2)

@@ -455,6 +455,7 @@ class CableSimBackend(SimRobot):
         self.seed = self._check_seed(seed)
         self._clock0 = 0.0
         self._start_episode(self.seed)
+        self.human.begin_episode(self.seed)
         return self.observe()
 
     def _start_episode(self, seed: int) -> None:
@@ -598,6 +599,7 @@ class CableSimBackend(SimRobot):
         self._clock0 = self.robot_time()
         self.seed = seed
         self._start_episode(seed)
+        self.human.begin_episode(seed, restaged=True)
         rng = np.random.default_rng(seed + 7919)
         handover = float(rng.uniform(*RESTAGE_HANDOVER))
         script = CableDemonstrator(self, CableDemoConfig(perturb_rate=0.3), seed=seed + 7919)

@@ -24,9 +24,17 @@ class _GroundTruthLabeller:
             raise InputError(f"human error rate {error_rate} is not in [0, 1]")
         self.backend = backend
         self.error_rate = error_rate
+        self.seed = seed
         self.rng = np.random.default_rng(seed)
         self.labels = 0
         self.restores = 0
+
+    def begin_episode(self, episode_seed: int, restaged: bool = False) -> None:
+        """The backend started the episode of `episode_seed` (or restaged an entry from it): from
+        here on the person's draws (restorations, label errors) are a function of that episode,
+        not of what came before it, so held-out episodes after a training run are the episodes
+        of a fresh session."""
+        self.rng = np.random.default_rng((self.seed, episode_seed, int(restaged)))
 
     def label(self, subtask: str, evidence: dict[str, Any]) -> bool:
         """Whether the attempt succeeded: ground truth now (the backend's: a brick lifted and
