@@ -11,7 +11,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from parts_cli.backends.protocol import MotionResult, Observation, TaskReport
+from parts_cli.backends.protocol import Human, MotionResult, Observation, TaskReport
 from parts_cli.backends.sim import policy_input
 from parts_cli.backends.sim.arm import ArmController, proprio, wrap_angle
 from parts_cli.backends.sim.bricks import (
@@ -95,7 +95,10 @@ class SimBackend(SimRobot):
         self.tracker = self._new_tracker()
         self.state: BrickState = brick_state(self.scene, self.data, self.config.bricks.height, 2)
         self.reading = self.arms.read(self.data)
-        self.human = SimulatedHuman(self, error_rate=human_error_rate, seed=human_seed)
+        # `human` is whoever answers for the robot (`parts robot serve --human terminal` puts a
+        # person there); the simulated one is kept apart, its draws begun with every episode.
+        self.simulated_human = SimulatedHuman(self, error_rate=human_error_rate, seed=human_seed)
+        self.human: Human = self.simulated_human
 
     # -- protocol ---------------------------------------------------------------------------
     def reset(self, seed: int) -> Observation:
@@ -103,7 +106,7 @@ class SimBackend(SimRobot):
         self.seed = check_seed(seed)
         self._clock0 = 0.0
         self._start_episode(self.seed)
-        self.human.begin_episode(self.seed)
+        self.simulated_human.begin_episode(self.seed)
         return self.observe()
 
     def _start_episode(self, seed: int) -> None:
@@ -193,7 +196,7 @@ class SimBackend(SimRobot):
         self._clock0 = self.robot_time()  # robot time stays monotonic across restaging
         self.seed = seed
         self._start_episode(seed)
-        self.human.begin_episode(seed, restaged=True)
+        self.simulated_human.begin_episode(seed, restaged=True)
         rng = np.random.default_rng(seed + 7919)
         brick = int(rng.integers(len(self.layout.colour)))
         xy = self.layout.xy[brick] + rng.normal(0.0, 0.002, 2)

@@ -37,7 +37,7 @@ import mujoco
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from parts_cli.backends.protocol import MotionResult, Observation, TaskReport
+from parts_cli.backends.protocol import Human, MotionResult, Observation, TaskReport
 from parts_cli.backends.sim.arm import ArmController, proprio, wrap_angle
 from parts_cli.backends.sim.config import CONTROL_HZ, SUBSTEPS, GripperConfig
 from parts_cli.backends.sim.evidence import make_renderer
@@ -447,7 +447,8 @@ class CableSimBackend(SimRobot):
         self.layout = sample_cable_layout(0, self.config.router)
         self.tracker = CableTracker(self.config.deadline_s)
         self._start_episode(0)
-        self.human = CableHuman(self, error_rate=human_error_rate, seed=human_seed)
+        self.simulated_human = CableHuman(self, error_rate=human_error_rate, seed=human_seed)
+        self.human: Human = self.simulated_human  # as in SimBackend: a person may answer instead
 
     # -- protocol ---------------------------------------------------------------------------
     def reset(self, seed: int) -> Observation:
@@ -455,7 +456,7 @@ class CableSimBackend(SimRobot):
         self.seed = self._check_seed(seed)
         self._clock0 = 0.0
         self._start_episode(self.seed)
-        self.human.begin_episode(self.seed)
+        self.simulated_human.begin_episode(self.seed)
         return self.observe()
 
     def _start_episode(self, seed: int) -> None:
@@ -599,7 +600,7 @@ class CableSimBackend(SimRobot):
         self._clock0 = self.robot_time()
         self.seed = seed
         self._start_episode(seed)
-        self.human.begin_episode(seed, restaged=True)
+        self.simulated_human.begin_episode(seed, restaged=True)
         rng = np.random.default_rng(seed + 7919)
         handover = float(rng.uniform(*RESTAGE_HANDOVER))
         script = CableDemonstrator(self, CableDemoConfig(perturb_rate=0.3), seed=seed + 7919)
