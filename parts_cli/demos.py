@@ -148,7 +148,7 @@ def demos(
     if task not in SIM_TASKS:
         raise InputError(f"--task: {task!r} has no sim scene (sim tasks: {', '.join(SIM_TASKS)})")
     if brick_size not in ("demo", "test"):
-        raise InputError(f"--brick-size: {brick_size!r} is not `demo` or `test`")
+        raise InputError(f"--brick-size/--router: {brick_size!r} is not `demo` or `test`")
     if not 0.0 <= imperfect_rate <= 1.0:
         raise InputError(f"imperfect rate {imperfect_rate} is not in [0, 1]")
     if not 0.0 <= perturb_rate <= 10.0:

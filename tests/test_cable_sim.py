@@ -557,3 +557,26 @@ def test_a_base_policy_of_the_other_task_is_refused() -> None:
         load_base_policy(SHIPPED_CHECKPOINTS["lego_sort"], spec)
     policy = load_base_policy(None, spec)  # the shipped one of the task
     assert policy.config.task == "cable_insert"
+
+
+def test_base_eval_names_the_router_with_router_or_brick_size(tmp_path: Path) -> None:
+    """`--router` is `--brick-size` under the cable task's own word; both give the same episode."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from parts_cli.cli.app import app
+
+    runner = CliRunner()
+    figures = []
+    for flag in ("--router", "--brick-size"):
+        out = tmp_path / f"{flag.strip('-')}.json"
+        args = ["base", "eval", "--task", "cable_insert", flag, "demo", "--seeds", "1000"]
+        result = runner.invoke(app, [*args, "--json", str(out)])
+        assert result.exit_code == 0, result.output
+        assert "demo router" in " ".join(result.output.split())
+        timings = ("wall_s", "infer_ms_median")  # the rest is a function of the seed
+        figures.append({k: v for k, v in json.loads(out.read_text()).items() if k not in timings})
+    assert figures[0] == figures[1]
+    bad = runner.invoke(app, ["base", "eval", "--task", "cable_insert", "--router", "shifted"])
+    assert bad.exit_code == 2 and "--brick-size/--router: 'shifted'" in bad.output

@@ -35,8 +35,10 @@ def demos_command(
         str,
         typer.Option(
             "--brick-size",
+            "--router",
             help="`demo` (large bricks) or `test` (the small ones); for cable_insert the router "
-            "model (`demo`: its port at the case's centre, `test`: the shifted port).",
+            "model (`demo`: its port at the case's centre, `test`: the shifted port). `--router` "
+            "is the same option.",
         ),
     ] = "demo",
     task: TaskOption = "lego_sort",
@@ -228,7 +230,12 @@ def eval_command(
         str, typer.Option("--seeds", help="Evaluation seeds, `A-B` or `A,B`.")
     ] = "1000-1019",
     brick_size: Annotated[
-        str, typer.Option("--brick-size", help="`test` or `demo` bricks (cable_insert: router).")
+        str,
+        typer.Option(
+            "--brick-size",
+            "--router",
+            help="`test` or `demo` bricks; for cable_insert the router (`--router` is the same).",
+        ),
     ] = "test",
     task: TaskOption = "lego_sort",
     json_path: Annotated[
@@ -247,7 +254,7 @@ def eval_command(
     if task not in SIM_TASKS:
         raise InputError(f"--task: {task!r} has no sim scene (sim tasks: {', '.join(SIM_TASKS)})")
     if brick_size not in ("demo", "test"):
-        raise InputError(f"--brick-size: {brick_size!r} is not `demo` or `test`")
+        raise InputError(f"--brick-size/--router: {brick_size!r} is not `demo` or `test`")
     seed_list = parse_seeds(seeds, 20, task)
     if json_path is not None:
         check_output(json_path, "--json")
