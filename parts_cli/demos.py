@@ -24,13 +24,19 @@ import shutil
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
 from parts_cli.errors import InputError, damaged_file
 from parts_cli.runs import NPZ_READ_ERRORS
 from parts_cli.writes import replace_folder, settle_folder, staging_folder
+
+if TYPE_CHECKING:
+    from parts_cli.backends.sim.cable import CableConfig
+    from parts_cli.backends.sim.config import SimConfig
+
+ConfigT = TypeVar("ConfigT", "SimConfig", "CableConfig")
 
 FORMAT = "parts-demos/1"
 ARRAYS = ("policy_input", "actions", "proprio", "time", "phase")
@@ -164,11 +170,8 @@ def demos(
     chosen = _resolve_seeds(episodes, seeds)
     if task == "cable_insert":
         return _cable_demos(out, chosen, brick_size, perturb_rate, deadline_s, on_episode)
-    sim_config = SimConfig(brick_size=brick_size, evidence=False)  # type: ignore[arg-type]
-    if deadline_s is not None:
-        if not 0 < deadline_s <= sim_config.deadline_s:
-            raise InputError(f"deadline {deadline_s} s is not in (0, {sim_config.deadline_s}]")
-        sim_config = sim_config.model_copy(update={"deadline_s": float(deadline_s)})
+    full = SimConfig(brick_size=brick_size, evidence=False)  # type: ignore[arg-type]
+    sim_config = _shortened(full, deadline_s)
     backend = SimBackend("lego_sort", sim_config)
     config = DemoConfig(
         imperfect_rate=imperfect_rate, perturb_rate=perturb_rate, notice_distance=notice_distance
@@ -207,11 +210,8 @@ def _cable_demos(
         CablePhase,
     )
 
-    sim_config = CableConfig(router=router, evidence=False)  # type: ignore[arg-type]
-    if deadline_s is not None:
-        if not 0 < deadline_s <= sim_config.deadline_s:
-            raise InputError(f"deadline {deadline_s} s is not in (0, {sim_config.deadline_s}]")
-        sim_config = sim_config.model_copy(update={"deadline_s": float(deadline_s)})
+    full_cable = CableConfig(router=router, evidence=False)  # type: ignore[arg-type]
+    sim_config = _shortened(full_cable, deadline_s)
     backend = CableSimBackend("cable_insert", sim_config)
     config = CableDemoConfig(perturb_rate=perturb_rate)
     arm = backend.spec.arms[0]
@@ -230,6 +230,15 @@ def _cable_demos(
         meta,
         on_episode,
     )
+
+
+def _shortened(config: ConfigT, deadline_s: float | None) -> ConfigT:
+    """`config` with episodes cut at `deadline_s` (at most the task's own deadline)."""
+    if deadline_s is None:
+        return config
+    if not 0 < deadline_s <= config.deadline_s:
+        raise InputError(f"deadline {deadline_s} s is not in (0, {config.deadline_s}]")
+    return config.model_copy(update={"deadline_s": float(deadline_s)})
 
 
 def _record_folder(
