@@ -122,6 +122,18 @@ def test_a_coordinate_given_twice_to_constant_is_refused() -> None:
     needle = "right.gripper is given twice"
     refused(["dry-run", "--contract", CONTRACT, "--episodes", "1", *twice], needle)
     refused(["eval", "--base-only", "--task", "lego_sort", *twice], needle)
+    twice = ["--offset", "right.gripper=-0.1", "--offset", "right.gripper=-0.2"]
+    refused(["eval", "--base-only", "--task", "lego_sort", *twice], needle)
+
+
+def test_offset_is_checked_before_anything_runs(tmp_path: Path) -> None:
+    out = tmp_path / "eval"
+    base_only = ["eval", "--base-only", "--task", "lego_sort", "--episodes", "1", "--out", str(out)]
+    refused([*base_only, "--offset", "right.gripper"], "expected COORDINATE=VALUE")
+    refused([*base_only, "--offset", "left.gripper=0.1"], "no action coordinate left.gripper")
+    refused([*base_only, "--offset", "right.gripper=-1"], "as wide as right.gripper's whole range")
+    refused(["eval", "--local", "--offset", "right.gripper=-0.1"], "--offset apply to full-task")
+    assert nothing_in(out)
 
 
 def test_task_contract_and_base_policy_go_with_base_only(tmp_path: Path) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 from eval_fakes import constant_actor, progress_session, trained_run
 
@@ -213,6 +214,99 @@ def test_constant_policy_is_planned_after_the_base_on_the_sim() -> None:
     assert rebuilt.name == "constant" and rebuilt.actors is not None
     with pytest.raises(InputError, match="right.x is in no contract's action mask"):
         plan("right.x=0.1")
+
+
+def test_an_offset_target_shifts_the_base_everywhere_and_a_zero_offset_is_the_base() -> None:
+    from parts_cli.evaluation.targets import offset_target
+
+    def shifted(value: float) -> PolicySummary:
+        target = offset_target(progress_session(), {"right.gripper": value})
+        assert target.name == "offset" and f"right.gripper {value:+g}" in target.notes[0]
+        return run_target(target, SEEDS[:3])
+
+    def episodes(summary: PolicySummary) -> list[dict[str, object]]:
+        return [{k: v for k, v in e.to_json().items() if k != "wall_s"} for e in summary.episodes]
+
+    base = run_target(_target("base", None), SEEDS[:3])
+    assert episodes(shifted(0.0)) == episodes(base)
+    held_open = shifted(0.9)  # the gripper never closes enough: nothing is ever held
+    assert (
+        held_open.bottlenecks()["toy_grasp"].successes
+        == 0
+        < base.bottlenecks()["toy_grasp"].successes
+    )
+
+
+def test_offset_policy_shifts_every_row_within_the_action_space_on_the_sim() -> None:
+    from parts_cli.evaluation.parallel import build_target
+    from parts_cli.evaluation.plan import plan_evaluation
+    from parts_cli.policy.base import SHIPPED_CHECKPOINT
+    from parts_cli.policy.offset import OffsetPolicy
+
+    if not (SHIPPED_CHECKPOINT / "config.json").is_file():
+        pytest.skip("no shipped base policy yet")
+    repo = Path(__file__).resolve().parent.parent
+    contract = [repo / "contracts" / "lego_grasp.yaml"]
+
+    def plan(*offsets: str):  # type: ignore[no-untyped-def]
+        return plan_evaluation(
+            repo / "runs", [], 2, None, True, "lego_sort", contract, "sim", None, None, (), offsets
+        )
+
+    base, shifted = plan("right.gripper=-0.25", "right.z=0.01").targets
+    assert (base.name, shifted.name) == ("base", "offset") and shifted.actors is None
+    assert shifted.recipe is not None
+    assert shifted.recipe.offsets == (("right.gripper", -0.25), ("right.z", 0.01))
+    rebuilt = build_target(shifted.recipe)  # what a worker process evaluates
+    assert rebuilt.name == "offset" and isinstance(rebuilt.session.base_policy, OffsetPolicy)
+    assert rebuilt.notes == shifted.notes
+    assert base.session.base_policy is not shifted.session.base_policy
+
+    # The real base on a real observation, with the same initial noise: every row shifted,
+    # then clipped into the coordinate's range.
+    spec = base.session.spec
+    obs = base.session.backend.reset(1000)
+    inner, policy = base.session.base_policy, shifted.session.base_policy
+    noise = np.random.default_rng(0).normal(size=(inner.chunk_size, inner.action_dim))
+    nominal = inner.infer(obs, noise.astype(np.float32)).actions
+    moved = policy.infer(obs, noise.astype(np.float32)).actions
+    g, z = spec.action_index("right.gripper"), spec.action_index("right.z")
+    low, high = spec.coordinate("right.gripper").low, spec.coordinate("right.gripper").high
+    assert np.allclose(moved[:, g], np.clip(nominal[:, g] - 0.25, low, high), atol=1e-6)
+    assert np.allclose(moved[:, z], nominal[:, z] + 0.01, atol=1e-6)
+    others = [i for i in range(inner.action_dim) if i not in (g, z)]
+    assert np.array_equal(moved[:, others], nominal[:, others])
+
+    for bad, needle in [
+        ("right.wrist=0.1", "lego_sort has no action coordinate right.wrist"),
+        ("right.gripper=1.5", "as wide as right.gripper's whole range"),
+        ("right.gripper=nan", "expected COORDINATE=VALUE"),
+    ]:
+        with pytest.raises(InputError, match=needle):
+            plan(bad)
+
+
+def test_offset_policy_keeps_a_nan_for_the_guard() -> None:
+    from parts_cli.backends.protocol import Observation
+    from parts_cli.policy.offset import OffsetPolicy
+    from parts_cli.policy.protocol import BaseChunk
+
+    session = progress_session()
+    spec = session.spec
+
+    class Broken:
+        chunk_size, execute_steps, feature_dim, action_dim = 2, 1, 3, len(spec.actions)
+
+        def reset(self) -> None: ...
+
+        def infer(self, obs: Observation, noise: np.ndarray | None = None) -> BaseChunk:
+            actions = np.zeros((2, self.action_dim), dtype=np.float32)
+            actions[1, 0] = np.nan
+            return BaseChunk(actions=actions, features=np.zeros(3, dtype=np.float32))
+
+    policy = OffsetPolicy(Broken(), spec, {spec.action_names()[0]: 0.01})
+    actions = policy.infer(session.backend.reset(0)).actions
+    assert np.isnan(actions[1, 0]) and np.isfinite(actions[0]).all()
 
 
 def test_trained_run_is_evaluated_with_its_checkpoint(tmp_path: Path) -> None:

@@ -16,7 +16,7 @@ MAX_SEED = 2**32 - 1  # what numpy's and torch's generators take (derived seeds 
 
 
 def unique_coordinates(specs: list[str] | None) -> list[str] | None:
-    """`--constant` checks: a coordinate given twice would silently keep the last value."""
+    """`--constant` and `--offset` checks: a coordinate given twice would silently keep the last one."""
     seen: set[str] = set()
     for spec in specs or []:
         name = spec.partition("=")[0].strip()
@@ -132,6 +132,16 @@ def eval_command(
             "the contract's bound; repeat for several coordinates.",
         ),
     ] = None,
+    offset: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--offset",
+            callback=unique_coordinates,
+            help="COORD=VALUE: also the base with this fixed offset on its action at every step "
+            "(an `offset` policy; the correction of a calibration error, against --constant's "
+            "bottleneck-only one). Action units; repeat for several coordinates.",
+        ),
+    ] = None,
 ) -> None:
     """Full-task episodes of the base policy and of each run's residuals, on the same seeds."""
     from parts_cli.evaluation.evaluate import evaluate_targets
@@ -159,6 +169,7 @@ def eval_command(
         )
     if local:
         full_task_only = {"--base-only": base_only, "--video": video, "--seeds": seeds is not None}
+        full_task_only["--offset"] = bool(offset)
         full_task_only.update({"--resume": resume, "--out": out is not None})
         clashing = [flag for flag, given in full_task_only.items() if given]
         if clashing:
@@ -180,6 +191,7 @@ def eval_command(
         base_policy,
         out,
         constant or [],
+        offset or [],
     )
     from parts_cli.runs import RunLock
 

@@ -44,6 +44,8 @@ class TargetRecipe:
     base_policy: str | None = None  # as the base target records it
     # with `session`: a fixed residual instead of the zero one, (contract, coordinate, value)
     constants: tuple[tuple[str, str, float], ...] = ()
+    # with `session`: the base with these offsets on its actions everywhere, (coordinate, value)
+    offsets: tuple[tuple[str, float], ...] = ()
 
 
 def default_workers() -> int:
@@ -179,6 +181,8 @@ def build_target(recipe: TargetRecipe) -> EvalTarget:
     session = open_session(
         [Path(p) for p in args.contract_paths], "sim", args.base_policy, args.seed, programs
     )
+    if recipe.offsets:
+        return targets.offset_target(session, dict(recipe.offsets), recipe.base_policy)
     if recipe.constants:
         residual: dict[str, dict[str, float]] = {}
         for contract, coordinate, value in recipe.constants:

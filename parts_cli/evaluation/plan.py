@@ -32,11 +32,14 @@ def plan_evaluation(
     base_policy: str | None,
     out: Path | None,
     constants: Sequence[str] = (),
+    offsets: Sequence[str] = (),
 ) -> EvalPlan:
     """Check every argument first (nothing runs or is written on bad input).
 
     `constants` (`COORD=VALUE`): also the base with that fixed residual, named `constant`,
     right after the base: the correction that needs no learning, on the same seeds.
+    `offsets` (`COORD=VALUE`): also the base with its actions offset at every step, named
+    `offset` (`policy.offset`), after it.
     """
     if base_only:
         if runs:
@@ -58,7 +61,8 @@ def plan_evaluation(
         seed_list = parse_seeds(seeds, episodes, session.spec.name)
         folder = out or runs_root / f"eval-base-{session.spec.name}"
         base = base_target(session, base_policy=base_policy)
-        return EvalPlan([base, *_constant(base, constants)], seed_list, folder)
+        fixed = [*_constant(base, constants), *_offset(base, offsets)]
+        return EvalPlan([base, *fixed], seed_list, folder)
     run_dirs = (
         [resolve_run(runs_root, name) for name in runs] if runs else [resolve_run(runs_root, None)]
     )
@@ -83,7 +87,7 @@ def plan_evaluation(
         policy = _policy_option(targets[0])
         session = open_session(task_contract_paths(tasks[0]), "sim", policy, 0)
         base = base_target(session, base_policy=policy)
-    fixed = _constant(base, constants)
+    fixed = [*_constant(base, constants), *_offset(base, offsets)]
     return EvalPlan([base, *fixed, *targets], seed_list, out or run_dirs[0] / "eval")
 
 
@@ -96,6 +100,17 @@ def _constant(base: EvalTarget, constants: Sequence[str]) -> list[EvalTarget]:
 
     residual = constant_residuals(base.session, list(constants))
     return [constant_target(base.session, residual, _policy_option(base))]
+
+
+def _offset(base: EvalTarget, offsets: Sequence[str]) -> list[EvalTarget]:
+    """The `offset` target on the base's session, or none without `--offset`."""
+    if not offsets:
+        return []
+    from parts_cli.evaluation.targets import offset_target
+    from parts_cli.policy.offset import parse_offsets
+
+    values = parse_offsets(base.session.spec, offsets)
+    return [offset_target(base.session, values, _policy_option(base))]
 
 
 def _policy_option(target: EvalTarget) -> str | None:

@@ -198,6 +198,31 @@ def constant_target(
     )
 
 
+def offset_target(
+    session: Session, offsets: dict[str, float], base_policy: str | None = None
+) -> EvalTarget:
+    """The base with fixed `offsets` on its actions at every step (`policy.offset`), the
+    contracts passive: the correction that ignores what the policy is doing."""
+    import dataclasses
+
+    from parts_cli.policy.offset import OFFSET_POLICY, OffsetPolicy, describe_offsets
+
+    shifted = dataclasses.replace(
+        session, base_policy=OffsetPolicy(session.base_policy, session.spec, offsets)
+    )
+    recipe = _session_recipe(session, base_policy)
+    return EvalTarget(
+        OFFSET_POLICY,
+        shifted,
+        None,
+        notes=[f"the base's actions offset at every step: {describe_offsets(offsets)}"],
+        base_policy=base_policy or "shipped",
+        recipe=None
+        if recipe is None
+        else dataclasses.replace(recipe, offsets=tuple(offsets.items())),
+    )
+
+
 def base_target(
     session: Session, notes: list[str] | None = None, base_policy: str | None = None
 ) -> EvalTarget:
