@@ -11,6 +11,25 @@ from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+
+def coordinate_value(text: str, flag: str, example: str) -> tuple[str, float]:
+    """`COORD=VALUE` (a command-line flag's argument) -> (coordinate, finite value); an
+    InputError naming the flag and `example` for anything else."""
+    import math
+
+    from parts_cli.errors import InputError
+
+    name, sep, number = text.partition("=")
+    name = name.strip()
+    try:
+        value = float(number)
+    except ValueError:
+        value = math.nan
+    if not sep or not name or not math.isfinite(value):
+        raise InputError(f"{flag} {text!r}: expected COORDINATE=VALUE, e.g. {example}")
+    return name, value
+
+
 MAX_EPISODE_S = 600.0  # the longest episode a task may declare (a full-task attempt is one)
 
 # Units a signal or coordinate may carry. Literals in predicates are converted to

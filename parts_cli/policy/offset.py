@@ -16,13 +16,12 @@ and does, which is what PARTS corrects.
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Sequence
 
 import numpy as np
 
 from parts_cli.backends.protocol import Observation
-from parts_cli.catalogue import TaskSpec
+from parts_cli.catalogue import TaskSpec, coordinate_value
 from parts_cli.errors import InputError
 from parts_cli.policy.protocol import BaseChunk, BasePolicy
 
@@ -34,16 +33,7 @@ def parse_offsets(spec: TaskSpec, texts: Sequence[str]) -> dict[str, float]:
     a coordinate the task does not have, or a value as wide as the coordinate's range."""
     offsets: dict[str, float] = {}
     for text in texts:
-        name, sep, number = text.partition("=")
-        name = name.strip()
-        try:
-            value = float(number)
-        except ValueError:
-            value = math.nan
-        if not sep or not name or not math.isfinite(value):
-            raise InputError(
-                f"--offset {text!r}: expected COORDINATE=VALUE, e.g. right.gripper=-0.05"
-            )
+        name, value = coordinate_value(text, "--offset", "right.gripper=-0.05")
         coordinate = spec.coordinate(name)
         if coordinate is None:
             known = ", ".join(spec.action_names())

@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from parts_cli.catalogue import coordinate_value
 from parts_cli.errors import InputError
 from parts_cli.policy.residual import ResidualActor
 from parts_cli.rollout.composition import action_layout
@@ -219,16 +220,7 @@ def constant_residuals(session: Session, specs: list[str]) -> dict[str, dict[str
     contract corrects, or a value beyond a contract's bound."""
     result: dict[str, dict[str, float]] = {}
     for spec in specs:
-        name, sep, text = spec.partition("=")
-        name = name.strip()
-        try:
-            value = float(text)
-        except ValueError:
-            value = float("nan")
-        if not sep or not name or not np.isfinite(value):
-            raise InputError(
-                f"--constant {spec!r}: expected COORDINATE=VALUE, e.g. right.gripper=-0.25"
-            )
+        name, value = coordinate_value(spec, "--constant", "right.gripper=-0.25")
         holders = [c for c in session.contracts if name in c.action.mask]
         if not holders:
             masks = "; ".join(f"{c.name}: {', '.join(c.action.mask)}" for c in session.contracts)
