@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 import torch
 from eval_fakes import trained_run
+
+# pytest-xdist's workers inherit COLUMNS=80 and LINES=24, which would fix the width of the CLI's
+# rich console when it is made at import; without them it follows each test's own COLUMNS, as
+# in a plain pytest run.
+for _name in ("COLUMNS", "LINES"):
+    os.environ.pop(_name, None)
 
 
 @pytest.fixture(scope="module")

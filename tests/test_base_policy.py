@@ -337,6 +337,6 @@ def test_ctrl_c_stops_training_and_saves_the_checkpoint(tmp_path: Path) -> None:
     assert training["stopped_early"] == "interrupted"
     assert 0 < training["steps"] < training["total_steps"]
     assert f"stopped by Ctrl-C after {training['steps']} of {training['total_steps']}" in output
-    assert f"saved {out.resolve()}" in " ".join(output.split())  # rich may wrap the path
+    assert f"saved{out.resolve()}" in "".join(output.split())  # rich may fold the path anywhere
     load_base_policy(out)  # a complete checkpoint
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt", "demos"]  # no staging left

@@ -57,7 +57,8 @@ def test_an_unwritable_output_exits_2_before_any_work(
     fill = {"folder": str(folder), "file": str(plain)}
     result = runner.invoke(app, [arg.format(**fill) for arg in args])
     assert result.exit_code == 2, result.output
-    assert fragment.format(**fill) in " ".join(result.output.split())
+    # rich may fold a path anywhere: compare without whitespace
+    assert "".join(fragment.format(**fill).split()) in "".join(result.output.split())
     assert "Traceback" not in result.output
     # nothing was written: the folder is still empty and the file untouched
     assert list(folder.iterdir()) == []
@@ -91,8 +92,8 @@ def test_a_file_system_failure_is_one_line_and_exit_1(tmp_path: Path) -> None:
     result = runner.invoke(probe, [])
     assert result.exit_code == 1
     assert "Traceback" not in result.output
-    message = " ".join(result.output.split())
-    assert f"error: No space left on device: {tmp_path / 'state.json'}" in message
+    message = "".join(result.output.split())  # rich may fold the path anywhere
+    assert f"error:Nospaceleftondevice:{tmp_path / 'state.json'}" in message
 
 
 def test_one_process_at_a_time_in_a_folder(tmp_path: Path) -> None:

@@ -124,8 +124,11 @@ def test_mutated_contracts_are_valid_or_clean_errors_naming_the_field(data: st.D
     report = json.loads(result.stdout)
     assert report["ok"] == (result.exit_code == 0)
     if result.exit_code == 2:
-        fields = [problem["field"] for problem in report["files"][0]["problems"]]
-        assert any(related(field, touched) for field in fields), (touched, fields)
+        problems = report["files"][0]["problems"]
+        fields = [problem["field"] for problem in problems]
+        # A check across two fields (hold_s against the budget) names one and points at the other.
+        pointed = [f for p in problems for f in touched if f in f"{p['what']} {p.get('hint', '')}"]
+        assert any(related(field, touched) for field in fields) or pointed, (touched, problems)
         for problem in report["files"][0]["problems"]:
             assert problem["where"].startswith(f"{path}:"), problem
 

@@ -76,7 +76,7 @@ def _damage(run: Path, how: str) -> str:
 def _assert_clean_exit_2(output: str, exit_code: int, named: str) -> None:
     assert exit_code == 2, output
     assert "Traceback" not in output
-    assert named in " ".join(output.split())
+    assert "".join(named.split()) in "".join(output.split())  # rich may fold a path anywhere
 
 
 @pytest.mark.parametrize(

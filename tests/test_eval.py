@@ -423,7 +423,8 @@ def test_cli_base_only_on_the_sim(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
     assert "grasp 2.3 cm" in (tmp_path / "eval" / "report.md").read_text()
     assert "grasp 2.6 cm" in result.output
     film = tmp_path / "eval" / "videos" / "base_seed1000.mp4"
-    assert f"videos: {film.parent} (1 MP4, H.264)" in " ".join(result.output.split())
+    # rich folds a long path wherever the line ends: compare without any whitespace
+    assert f"videos:{film.parent}(1MP4,H.264)" in "".join(result.output.split())
     assert film.stat().st_size > 10_000
     import av
 

@@ -309,7 +309,7 @@ def check_hold_within_budget(
     checker.add(
         ("success", "hold_s"),
         f"hold_s {hold:g} s is longer than the motion budget ({given}): success can never happen",
-        "shorten hold_s or raise budget.max_s",
+        f"shorten hold_s or raise budget.{'max_s' if max_s is not None else 'max_steps'}",
     )
 
 
