@@ -6,19 +6,18 @@ Contracts are checked against a `TaskSpec`; the runtime lays out actions in
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from parts_cli.errors import InputError
+
 
 def coordinate_value(text: str, flag: str, example: str) -> tuple[str, float]:
     """`COORD=VALUE` (a command-line flag's argument) -> (coordinate, finite value); an
     InputError naming the flag and `example` for anything else."""
-    import math
-
-    from parts_cli.errors import InputError
-
     name, sep, number = text.partition("=")
     name = name.strip()
     try:

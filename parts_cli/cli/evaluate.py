@@ -169,8 +169,9 @@ def eval_command(
         )
     if local:
         full_task_only = {"--base-only": base_only, "--video": video, "--seeds": seeds is not None}
-        full_task_only["--offset"] = bool(offset)
-        full_task_only.update({"--resume": resume, "--out": out is not None})
+        full_task_only.update(
+            {"--resume": resume, "--out": out is not None, "--offset": bool(offset)}
+        )
         clashing = [flag for flag, given in full_task_only.items() if given]
         if clashing:
             raise InputError(f"--local: {', '.join(clashing)} apply to full-task evaluation only")

@@ -9,6 +9,7 @@ run (or the task's own contracts), passively: a zero residual, attempts counted.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -203,8 +204,6 @@ def offset_target(
 ) -> EvalTarget:
     """The base with fixed `offsets` on its actions at every step (`policy.offset`), the
     contracts passive: the correction that ignores what the policy is doing."""
-    import dataclasses
-
     from parts_cli.policy.offset import OFFSET_POLICY, OffsetPolicy, describe_offsets
 
     shifted = dataclasses.replace(

@@ -30,7 +30,8 @@ OFFSET_POLICY = "offset"  # its name in the results
 
 def parse_offsets(spec: TaskSpec, texts: Sequence[str]) -> dict[str, float]:
     """`COORD=VALUE` -> coordinate -> value; InputError naming the text for a malformed one,
-    a coordinate the task does not have, or a value as wide as the coordinate's range."""
+    a coordinate the task does not have, or a value as wide as the coordinate's range (a
+    coordinate given twice is refused by the CLI's `unique_coordinates`)."""
     offsets: dict[str, float] = {}
     for text in texts:
         name, value = coordinate_value(text, "--offset", "right.gripper=-0.05")
@@ -46,8 +47,6 @@ def parse_offsets(spec: TaskSpec, texts: Sequence[str]) -> dict[str, float]:
                 f"--offset {text}: {value:g} is as wide as {name}'s whole range "
                 f"[{coordinate.low:g}, {coordinate.high:g}]"
             )
-        if name in offsets:
-            raise InputError(f"--offset: {name} is given twice; give each coordinate once")
         offsets[name] = value
     return offsets
 
@@ -57,16 +56,11 @@ def describe_offsets(offsets: dict[str, float]) -> str:
 
 
 class OffsetPolicy:
-    """A BasePolicy whose every chunk carries `offsets` (clipped to the action space)."""
+    """A BasePolicy whose every chunk carries `offsets` (clipped to the action space); the
+    session has already checked `inner` against the task's action space."""
 
     def __init__(self, inner: BasePolicy, spec: TaskSpec, offsets: dict[str, float]) -> None:
-        if inner.action_dim != len(spec.actions):
-            raise InputError(
-                f"--offset: the base policy acts on {inner.action_dim} coordinates, "
-                f"{spec.name} has {len(spec.actions)}"
-            )
         self.inner = inner
-        self.offsets = dict(offsets)
         self.chunk_size = inner.chunk_size
         self.execute_steps = inner.execute_steps
         self.feature_dim = inner.feature_dim
