@@ -19,8 +19,20 @@ label (on LEGO the progress score). Here they are PARTS's own machinery with a s
                updates per episode as PARTS makes per budget (updates_per_attempt), and
                lambda_- = 2.5: failed episodes anchor the residual at zero (the base)
 
+`dsrl` is DSRL (Wagenmaker et al., 2025), the paper's noise-steering baseline: the same
+whole-episode bottleneck, but the actor's chunk U in [-1, 1]^(C x A) is not added to the
+base's actions; it is the base's initial noise x_0 = NOISE_BOUND * U, and the robot executes
+the chunk the frozen flow head generates from it, so every action is one the base policy can
+produce. Its state is the base's z and the proprioception at the query (the base is queried
+once with its own noise for z, then again from the chosen x_0). Its learner is the other
+baselines' TD3+BC (DSRL itself uses SAC) with lambda_Q = 0.1: on lego_sort at 20 min of budget
+(one seed each) lambda_Q 1 without the BC terms, as DSRL has none, reached progress 0.01,
+lambda_Q 1, 0.3 and 0.1 with them 0.475, 0.54 and 0.69, against the base's 0.705; the untrained
+actor (x_0 = 0 for every chunk) measures 0.795, so the less its critic moves it, the better
+(docs/learner-experiments.md, "DSRL").
+
 The budget is charged exactly as for PARTS (every policy step). A baseline run folder
-has `baseline.json`; `parts eval` names it `full_task_rl` / `full_task_rl_masked`.
+has `baseline.json`; `parts eval` names it `full_task_rl`, `full_task_rl_masked` or `dsrl`.
 """
 
 from __future__ import annotations
@@ -44,7 +56,11 @@ from parts_cli.replay import AttemptRecord, ReplayStore
 from parts_cli.rollout.session import Session, open_session
 from parts_cli.writes import write_atomic, write_json
 
-BASELINES = {"full-task": "full_task_rl", "full-task-masked": "full_task_rl_masked"}
+BASELINES = {
+    "full-task": "full_task_rl",
+    "full-task-masked": "full_task_rl_masked",
+    "dsrl": "dsrl",
+}
 SUCCESS_PROGRESS = 0.7  # a terminal progress at least this counts as a success (BC's B+)
 FULL_BOUNDS = {"m": 0.02, "rad": 0.3}  # full-task residual bounds per unit; gripper: the contract's
 # Updates per episode so that the total matches PARTS's (~175 attempts x 32 per 20 min);
@@ -52,6 +68,10 @@ FULL_BOUNDS = {"m": 0.02, "rad": 0.3}  # full-task residual bounds per unit; gri
 # and with the default 0.1 the normalised Q term alone drifted the residual away from the base
 # (measured: progress 0.0 against the base's 0.08 on lego_sort, bench of 2026-12-13).
 BASELINE_LEARNER = {"updates_per_attempt": 600, "warmup_attempts": 1, "lambda_minus": 2.5}
+# DSRL: x_0 = NOISE_BOUND * U, as its "action magnitude" bounds the latent action (the base
+# itself draws x_0 ~ N(0, 1), 99.9% of it inside +-3.3).
+NOISE_BOUND = 1.5
+DSRL_LEARNER = {"lambda_q": 0.1}  # measured best of 1 (without BC), 1, 0.3 and 0.1 (above)
 BASELINE_FILE = "baseline.json"
 
 
@@ -67,8 +87,10 @@ def baseline_contract(kind: str, contract: Contract, spec: TaskSpec) -> Contract
     deadline = float(spec.deadline_s or 150.0)
     steps = deadline * spec.control_hz
     data = contract.model_dump(mode="json")
-    if kind == "full-task":
-        coordinates = [c for c in spec.actions if c.name.split(".")[0] in spec.arms]
+    if kind in ("full-task", "dsrl"):
+        coordinates = [
+            c for c in spec.actions if kind == "dsrl" or c.name.split(".")[0] in spec.arms
+        ]  # DSRL's U is the base's noise: every coordinate of its action, in the task's order
         bounds = {
             c.name: contract.action.bounds.get(c.name, FULL_BOUNDS.get(c.unit, 0.5))
             for c in coordinates
@@ -76,6 +98,8 @@ def baseline_contract(kind: str, contract: Contract, spec: TaskSpec) -> Contract
         data["action"] = {"mask": list(bounds), "bounds": bounds, "clip": {}, "smoothing": 0.0}
     # The learner's defaults, not the contract's own tuning (that is for its local attempts).
     learner = {**LearnerConfig().model_dump(), **BASELINE_LEARNER, "gamma": 1.0 - 1.0 / steps}
+    if kind == "dsrl":
+        learner.update(DSRL_LEARNER)
     data.update(
         name=name,
         description=f"{name}: the residual over the whole episode, terminal reward = progress",
@@ -162,13 +186,32 @@ def with_baseline_programs(session: Session) -> Session:
     (contract,) = session.contracts
     max_steps = round(float(contract.budget.max_s or 150.0) * session.spec.control_hz)
     verifier = TerminalProgressVerifier(session.backend, max_steps)
+    steering = {}
+    if contract.name == BASELINES["dsrl"]:
+        steering[contract.name] = NOISE_BOUND
+        check_steerable(session, contract)
     return dataclasses.replace(
         session,
         selector=EpisodeStartSelector(contract.name),  # type: ignore[arg-type]
         verifiers={contract.name: verifier},
         resets={contract.name: NoReset()},
         programs=None,
+        noise_steering=steering,
     )
+
+
+def check_steerable(session: Session, contract: Contract) -> None:
+    """DSRL's U must be the base's whole noise: one column per coordinate of its action."""
+    if contract.action.mask != session.spec.action_names():
+        raise InputError(
+            f"{contract.name}: the noise-steering mask must be every action coordinate of "
+            f"{session.spec.name} in order ({', '.join(session.spec.action_names())})"
+        )
+    if session.base_policy.action_dim != len(contract.action.mask):
+        raise InputError(
+            f"--baseline dsrl: the base policy's actions have {session.base_policy.action_dim} "
+            f"coordinates, the task {len(contract.action.mask)}; its noise cannot be steered"
+        )
 
 
 class ProgressRewardStore:
@@ -242,8 +285,11 @@ def start_baseline_run(
     config = config.model_copy(update={"contracts": [str(path)]})
     factory = session_factory or baseline_session
     trainer = start_run(config, runs_root, name, session_factory=factory)
+    overrides = {**BASELINE_LEARNER, **(DSRL_LEARNER if kind == "dsrl" else {})}
     record = {"kind": kind, "name": BASELINES[kind], "source_contract": str(contract_path),
-              "success_progress": SUCCESS_PROGRESS, "learner_overrides": BASELINE_LEARNER}  # fmt: skip
+              "success_progress": SUCCESS_PROGRESS, "learner_overrides": overrides}  # fmt: skip
+    if kind == "dsrl":
+        record["noise_bound"] = NOISE_BOUND
     write_json(trainer.run_dir / BASELINE_FILE, record)
     return attach_progress_reward(trainer)
 

@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 import torch
 from eval_fakes import constant_actor, progress_session, write_contract
-from rollout_fakes import SPEC, make_contract
+from rollout_fakes import SPEC, FakeBase, make_contract
 
 from parts_cli import baselines
+from parts_cli.backends.protocol import Observation
 from parts_cli.baselines import (
     SUCCESS_PROGRESS,
     baseline_contract,
@@ -25,6 +26,7 @@ from parts_cli.evaluation.episodes import run_target
 from parts_cli.evaluation.targets import run_target as target_of_run
 from parts_cli.learner.curation import read_online_replay
 from parts_cli.learner.online import TrainConfig
+from parts_cli.policy.protocol import BaseChunk
 from parts_cli.rollout.session import Session
 
 
@@ -47,11 +49,15 @@ def test_synthetic_contracts() -> None:
     for synthetic in (full, masked):
         assert synthetic.budget.max_s == SPEC.deadline_s
         assert synthetic.learner.gamma == pytest.approx(1 - 1 / steps)
+    dsrl = baseline_contract("dsrl", contract, SPEC)
+    assert dsrl.name == "dsrl" and dsrl.action.mask == SPEC.action_names()  # the whole noise
+    assert dsrl.learner.lambda_q == baselines.DSRL_LEARNER["lambda_q"]
+    assert dsrl.learner.lambda_minus == baselines.BASELINE_LEARNER["lambda_minus"]
     with pytest.raises(InputError):
-        baseline_contract("dsrl", contract, SPEC)
+        baseline_contract("rlt", contract, SPEC)
 
 
-@pytest.mark.parametrize("kind", ["full-task", "full-task-masked"])
+@pytest.mark.parametrize("kind", ["full-task", "full-task-masked", "dsrl"])
 def test_baseline_trains_on_whole_episodes_with_the_progress_reward(
     tmp_path: Path, kind: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -102,3 +108,53 @@ def test_full_task_residual_is_active_over_the_whole_episode() -> None:
     assert np.all(
         commands[:, 0] == pytest.approx(0.1 + 0.5 * 0.02)
     )  # x: base 0.1 + B * u on every step
+
+
+class NoiseBase(FakeBase):
+    """The fake base, its x offset the mean of its initial noise (a fresh draw when none)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.noises: list[np.ndarray | None] = []
+        self.rng = np.random.default_rng(0)
+
+    def infer(self, obs: Observation, noise: np.ndarray | None = None) -> BaseChunk:
+        self.noises.append(None if noise is None else noise.copy())
+        chunk = super().infer(obs)
+        drawn = self.rng.standard_normal((self.chunk_size, self.action_dim))
+        x_0 = drawn if noise is None else noise
+        chunk.actions[:, 0] += 0.01 * x_0[:, 0].astype(np.float32)
+        return chunk
+
+
+def dsrl_session(base: FakeBase) -> Session:
+    contract = baseline_contract("dsrl", make_contract(), SPEC)
+    session = progress_session()
+    return with_baseline_programs(
+        Session(session.spec, session.backend, base, [contract], session.selector, {}, {})
+    )
+
+
+def test_dsrl_runs_the_chunk_the_base_generates_from_the_chosen_noise() -> None:
+    base = NoiseBase()
+    session = dsrl_session(base)
+    from parts_cli.evaluation.episodes import EvalTarget
+    from parts_cli.policy.residual import ResidualActor
+
+    actor = constant_actor(ResidualActor(session.residual_dims(session.contracts[0])), 0.5)
+    run_target(EvalTarget("dsrl", session, {"dsrl": actor}), [1000])
+    commands = np.array(session.backend.commands)  # type: ignore[attr-defined]
+    # Each chunk: one query with the base's own noise (for z), one from x_0 = 1.5 * U.
+    assert base.noises[0::2] == [None] * (len(base.noises) // 2)
+    steered = base.noises[1::2]
+    assert len(steered) == len(commands) // base.execute_steps > 0
+    assert all(np.allclose(n, baselines.NOISE_BOUND * 0.5) for n in steered)  # type: ignore[arg-type]
+    # What runs is the base's own action from that noise: x = 0.1 + 0.01 * 0.75, nothing added.
+    assert np.allclose(commands[:, 0], 0.1 + 0.01 * baselines.NOISE_BOUND * 0.5)
+
+
+def test_dsrl_refuses_a_base_whose_action_is_not_the_task_s() -> None:
+    base = NoiseBase()
+    base.action_dim = 4
+    with pytest.raises(InputError, match="noise cannot be steered"):
+        dsrl_session(base)

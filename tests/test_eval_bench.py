@@ -12,7 +12,13 @@ from eval_fakes import progress_session, write_contract
 from rollout_fakes import SPEC
 
 from parts_cli import baselines
-from parts_cli.evaluation.bench import POLICIES, BenchConfig, bench_inputs, run_bench
+from parts_cli.evaluation.bench import (
+    DEFAULT_METHODS,
+    POLICIES,
+    BenchConfig,
+    bench_inputs,
+    run_bench,
+)
 from parts_cli.tasks import TASKS
 
 
@@ -35,6 +41,8 @@ def test_bench_trains_evaluates_and_aggregates(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     config = _toy_bench(tmp_path, monkeypatch, train_seeds=2)
+    assert config.methods == list(DEFAULT_METHODS) and "dsrl" not in config.methods
+    config = config.model_copy(update={"methods": list(POLICIES[1:])})  # DSRL too, by name
     stages: list[str] = []
     result = run_bench(tmp_path / "bench", config, stages.append, factory=progress_session)
     assert list(result["policies"]) == list(POLICIES)
@@ -63,8 +71,9 @@ def test_bench_trains_evaluates_and_aggregates(
     ablation = json.loads((folder / "parts_no_retrain_s0" / "history.json").read_text())
     assert [phase["kind"] for phase in ablation] == ["online", "online"]
     assert history[0]["attempts"] == ablation[0]["attempts"]  # forked at the retraining point
-    state = json.loads((folder / "full_task_rl_s1" / "state.json").read_text())
-    assert state["spent_s"] == pytest.approx(20.0, abs=0.1)  # the same budget as PARTS
+    for baseline in ("full_task_rl_s1", "dsrl_s1"):
+        state = json.loads((folder / baseline / "state.json").read_text())
+        assert state["spent_s"] == pytest.approx(20.0, abs=0.1)  # the same budget as PARTS
     assert "| parts |" in (folder / "bench.md").read_text()
 
 
@@ -106,7 +115,7 @@ def test_bench_lego_cli_refuses_bad_input(tmp_path: Path) -> None:
     (taken / "bench.json").write_text("{}")
     for args in (
         ["--rho", "2"],
-        ["--methods", "dsrl"],
+        ["--methods", "rlt"],
         ["--seeds", "5"],
         ["--out", str(taken)],
         ["--budget", "0m"],
@@ -161,7 +170,8 @@ def test_a_bench_killed_between_its_steps_resumes_to_the_same_figures(
 
     assert result["resumed"] and not straight["resumed"]
     assert "(of the invocation that resumed it)" in (folder / "bench.md").read_text()
-    for name in POLICIES:
+    assert list(result["policies"]) == ["base", *DEFAULT_METHODS]
+    for name in result["policies"]:
         assert result["policies"][name]["per_seed"] == straight["policies"][name]["per_seed"], name
     for name, attempts in trained.items():
         assert _attempts(folder / f"{name}_s0") == attempts, name  # kept, none lost or added

@@ -5,9 +5,11 @@ Both tests need the shipped base-policy checkpoint (parts_cli/assets/base_policy
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -66,3 +68,46 @@ def test_trained_residual_beats_the_base_grasp_on_held_out_seeds(tmp_path: Path)
         untrained.to_json(),
         trained.to_json(),
     )
+
+
+class _ZeroNoise:
+    """The shipped base drawing x_0 = 0 for every chunk (what an untrained DSRL actor picks)."""
+
+    def __init__(self, base: object) -> None:
+        self.base = base
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self.base, name)
+
+    def infer(self, obs, noise=None):  # type: ignore[no-untyped-def]
+        shape = (self.base.chunk_size, self.base.action_dim)  # type: ignore[attr-defined]
+        return self.base.infer(obs, noise=np.zeros(shape, dtype=np.float32))  # type: ignore[attr-defined]
+
+
+@needs_base
+@pytest.mark.slow
+def test_dsrl_steers_the_shipped_flow_head_on_the_sim(tmp_path: Path) -> None:
+    """The untrained DSRL actor (U = 0) runs exactly the base drawing x_0 = 0, on the real sim."""
+    from parts_cli.baselines import baseline_session, write_baseline_contract
+    from parts_cli.policy.residual import ResidualActor
+    from parts_cli.rollout.loop import RolloutMode, Runtime
+
+    synthetic = write_baseline_contract("dsrl", CONTRACT, tmp_path)
+    trajectories = []
+    for steered in (True, False):
+        session = baseline_session([synthetic])
+        (contract,) = session.contracts
+        actors = {contract.name: ResidualActor(session.residual_dims(contract))} if steered else {}
+        base = session.base_policy if steered else _ZeroNoise(session.base_policy)
+        # unsteered: the same whole-episode bottleneck, passive (zero residual, the base's chunk)
+        passive = dataclasses.replace(session, noise_steering={})
+        bottlenecks = session.bottlenecks(actors) if steered else passive.bottlenecks()
+        runtime = Runtime(
+            session.backend, base, session.selector, bottlenecks, RolloutMode.eval,  # type: ignore[arg-type]
+            max_episode_s=8.0,
+        )  # fmt: skip
+        result = runtime.run_episode(1000)
+        trajectories.append(np.asarray(session.backend.observe().proprio))
+        assert result.steps == 8 * 30
+        session.backend.close()  # type: ignore[attr-defined]
+    assert np.array_equal(trajectories[0], trajectories[1])

@@ -72,7 +72,10 @@ def make_bench_command(name: str) -> Any:
             Path, typer.Option("--contract", help=f"The PARTS contract (of {task}).")
         ] = Path(default_contract),
         methods: Annotated[
-            str, typer.Option("--methods", help="Comma-separated trained methods.")
+            str,
+            typer.Option(
+                "--methods", help="Comma-separated trained methods (dsrl too, when named)."
+            ),
         ] = "parts,parts_no_retrain,full_task_rl,full_task_rl_masked",
         base_policy: Annotated[
             str | None,

@@ -265,7 +265,8 @@ def register(app: typer.Typer) -> None:
             str | None,
             typer.Option(
                 "--baseline",
-                help="`full-task` or `full-task-masked`: full-task RL from the contract, same budget.",
+                help="`full-task`, `full-task-masked` (full-task RL from the contract) or `dsrl`"
+                " (steer the base's noise), same budget.",
             ),
         ] = None,
     ) -> None:

@@ -6,6 +6,7 @@
       parts_no_retrain  the same run forked at the retraining point (identical first half),
                         online to the full budget without retraining (the paired ablation)
       full_task_rl, full_task_rl_masked   the whole budget on full-task episodes
+      dsrl              (with --methods ...,dsrl) the whole budget steering the base's noise
       evaluation        all of them and the base on the same held-out seeds
     -> bench.json (per seed, mean and spread across seeds), bench.md, bench.png
 
@@ -31,7 +32,9 @@ from parts_cli.evaluation.stats import mean_and_spread
 from parts_cli.runs import exclusive, read_run_json
 from parts_cli.writes import save_figure, write_atomic, write_json
 
-POLICIES = ("base", "parts", "parts_no_retrain", "full_task_rl", "full_task_rl_masked")
+POLICIES = ("base", "parts", "parts_no_retrain", "full_task_rl", "full_task_rl_masked", "dsrl")
+# What a new bench trains unless --methods says otherwise; `dsrl` is asked for by name.
+DEFAULT_METHODS = POLICIES[1:5]
 
 
 class BenchConfig(BaseModel):
@@ -69,7 +72,7 @@ class BenchConfig(BaseModel):
         "`constant` row: the correction that needs no learning); empty: none.",
     )
     methods: list[str] = Field(
-        default_factory=lambda: list(POLICIES[1:]), description="Trained methods to run."
+        default_factory=lambda: list(DEFAULT_METHODS), description="Trained methods to run."
     )
     workers: int = Field(
         default=1, ge=1, description="Training and evaluation processes (the same results, sooner)."

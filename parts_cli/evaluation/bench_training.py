@@ -162,6 +162,7 @@ TRAINING_JOBS = {
     "parts": None,
     "full_task_rl": "full-task",
     "full_task_rl_masked": "full-task-masked",
+    "dsrl": "dsrl",
 }
 
 

@@ -34,7 +34,7 @@ from parts_cli.rollout.session import Session
 # ranges (parts_cli.backends.sim.seeds); a task without them uses DEFAULT_EVAL_SEEDS.
 DEFAULT_EVAL_SEEDS = range(1000, 2000)
 
-POLICY_NAMES = ("base", "parts", "parts_no_retrain", "full_task_rl", "full_task_rl_masked")
+POLICY_NAMES = ("base", "parts", "parts_no_retrain", "full_task_rl", "full_task_rl_masked", "dsrl")
 CONSTANT_POLICY = "constant"  # the base with a fixed residual: no learning, no budget
 
 
@@ -102,7 +102,7 @@ def _seed_span(part: str) -> tuple[int, int]:
 class EvalTarget:
     """One policy to evaluate: a session (contracts, programs, backend) and its residual actors."""
 
-    name: str  # base, parts, parts_no_retrain, full_task_rl, full_task_rl_masked (+ suffix)
+    name: str  # base, parts, parts_no_retrain, full_task_rl, full_task_rl_masked, dsrl (+ suffix)
     session: Session
     actors: dict[str, ResidualActor] | None  # None: zero residuals (the base)
     run_dir: Path | None = None

@@ -28,7 +28,12 @@ from parts_cli.checkpoints import current_checkpoint, load_actor, read_config
 from parts_cli.errors import InputError, Problem, damaged_file
 from parts_cli.evaluation.parallel import map_in_processes
 from parts_cli.evaluation.stats import wilson_interval
-from parts_cli.evaluation.targets import SessionFactory, run_kind, run_target
+from parts_cli.evaluation.targets import (
+    BASELINE_FILE,
+    SessionFactory,
+    is_baseline_target,
+    run_target,
+)
 from parts_cli.rollout.local_eval import HELD_OUT_SEED_BASE, LocalResult, evaluate_local
 from parts_cli.rollout.session import Session
 from parts_cli.runs import (
@@ -188,7 +193,7 @@ def select_checkpoints(run_dir: Path, spec: str) -> list[CheckpointInfo]:
     from parts_cli.learner.online import TrainConfig
 
     read_run_model(run_dir / "config.json", TrainConfig)
-    if run_kind(run_dir).startswith("full_task_rl"):
+    if (run_dir / BASELINE_FILE).is_file():
         raise InputError(f"{run_dir}: {_BASELINE_RUN}")
     available = run_checkpoints(run_dir)
     if spec == "all":
@@ -228,7 +233,7 @@ def local_curve(
     from parts_cli.learner.metrics import plot_learning_curve
 
     target = run_target(run_dir, session_factory)  # checks the run folder and its checkpoints
-    if target.name.startswith("full_task_rl"):
+    if is_baseline_target(target):
         raise InputError(f"{run_dir}: {_BASELINE_RUN}")
     # Everything read and checked before any episode, so that nothing is written on bad input.
     # Read only: a run still training may be writing its next attempt's temporary file.

@@ -8,7 +8,13 @@ from pathlib import Path
 
 from parts_cli.errors import InputError, Problem
 from parts_cli.evaluation.episodes import EvalTarget, parse_seeds
-from parts_cli.evaluation.targets import base_target, run_target, task_contract_paths, unique_names
+from parts_cli.evaluation.targets import (
+    base_target,
+    is_baseline_target,
+    run_target,
+    task_contract_paths,
+    unique_names,
+)
 from parts_cli.rollout.session import open_session
 from parts_cli.runs import resolve_run
 
@@ -76,7 +82,7 @@ def plan_evaluation(
         )
     seed_list = parse_seeds(seeds, episodes, tasks[0])
     unique_names(targets)
-    parts_runs = [t for t in targets if not t.name.startswith("full_task_rl")]
+    parts_runs = [t for t in targets if not is_baseline_target(t)]
     if parts_runs:
         base = base_target(
             parts_runs[0].session,

@@ -37,6 +37,9 @@ class Bottleneck:
     actor: ResidualActor | None = None  # None: a zero residual (base-only, dry-run)
     exploration_std: float = 0.0  # Gaussian noise on U before clipping (training only)
     restage_seed: int = 0  # next seed the runtime passes to backend.restage
+    # Noise steering (DSRL): U picks the base's initial noise x_0 = noise_bound * U (C, A)
+    # instead of being added to the base's actions; None: a residual (PARTS).
+    noise_bound: float | None = None
 
     def seed_restages(self, seed: int) -> None:
         """Restages of this episode use seeds seed, seed + 1, ... (the reset program's too)."""
@@ -56,7 +59,7 @@ class Bottleneck:
     @property
     def passive(self) -> bool:
         """A zero residual without exploration: the attempt observes, the base acts unchanged."""
-        return self.actor is None and self.exploration_std == 0.0
+        return self.actor is None and self.exploration_std == 0.0 and self.noise_bound is None
 
     def max_steps(self, control_hz: float) -> int:
         """The attempt's motion budget in control steps."""
@@ -154,8 +157,17 @@ class Attempt:
             _Transition(state, chunk.actions.astype(np.float32), residual, rewards)
         )
 
+    def steering_noise(self) -> np.ndarray | None:
+        """x_0 (C, A) for the base's next query when this bottleneck steers its noise."""
+        bound = self.bottleneck.noise_bound
+        if bound is None:
+            return None
+        return (bound * self.transitions[-1].residual).astype(np.float32)
+
     def command(self, base_action: np.ndarray, row: int) -> np.ndarray | None:
         """The command for row `row` of the current chunk; None when it is not finite."""
+        if self.bottleneck.noise_bound is not None:  # the base's own action, from steered noise
+            return base_action if is_finite(base_action) else None
         residual_row = self.smoother(self.transitions[-1].residual[row])
         command = compose_command(base_action, residual_row, self.bottleneck.layout)
         return command if is_finite(command) else None

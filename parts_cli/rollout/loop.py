@@ -250,6 +250,9 @@ class Runtime:
         episode.cursor = 0
         if episode.attempt is not None:
             episode.attempt.new_chunk(episode.chunk, episode.obs)
+            noise = episode.attempt.steering_noise()
+            if noise is not None:  # DSRL: the chunk the base generates from the chosen x_0
+                episode.chunk = self.base.infer(episode.obs, noise=noise)
 
     def _step(self, episode: _Episode) -> None:
         assert episode.chunk is not None

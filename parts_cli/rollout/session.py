@@ -7,7 +7,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -56,6 +56,8 @@ class Session:
     resets: dict[str, ResetProgram]
     programs: object | None = None  # the ProgramSet (copy_to(run_dir)), when loaded from files
     opened_with: SessionArgs | None = None  # set by open_session; None for hand-built sessions
+    # Contracts whose actor steers the base's initial noise (the DSRL baseline), with the bound.
+    noise_steering: dict[str, float] = field(default_factory=dict)
 
     def bottlenecks(
         self, actors: dict[str, ResidualActor] | None = None, exploration: bool = False
@@ -79,6 +81,7 @@ class Session:
                 entry_holds=EntryPredicate(entry),
                 actor=actors.get(contract.name),
                 exploration_std=contract.learner.exploration_noise if exploration else 0.0,
+                noise_bound=self.noise_steering.get(contract.name),
             )
         return result
 
