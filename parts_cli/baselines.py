@@ -102,7 +102,8 @@ def baseline_contract(kind: str, contract: Contract, spec: TaskSpec) -> Contract
         learner.update(DSRL_LEARNER)
     data.update(
         name=name,
-        description=f"{name}: the residual over the whole episode, terminal reward = progress",
+        description=f"{name}: {'the base noise' if kind == 'dsrl' else 'the residual'} over the"
+        " whole episode, terminal reward = progress",
         entry={"when": "task.time >= 0 s", "frames": 1},
         budget={"max_s": deadline},
         compose={"recurs": False},
