@@ -31,8 +31,15 @@ lambda_Q 1, 0.3 and 0.1 with them 0.475, 0.54 and 0.69, against the base's 0.705
 actor (x_0 = 0 for every chunk) measures 0.795, so the less its critic moves it, the better
 (docs/learner-experiments.md, "DSRL").
 
+`rlt` is the paper's RLT protocol (Xu et al., 2026): one VLA-to-RL handoff per episode, at the
+contract's own entry (the human-selected handoff), after which the residual acts on every action
+coordinate (the full-task bounds) until the episode's deadline, with no handback to the base;
+the same terminal progress reward, no reset, no restaging (an episode whose base never reaches
+the handoff runs to its deadline on the base alone). A recurring bottleneck (the LEGO grasp)
+cannot be expressed with one handoff, and is refused: there the paper runs RLT as full-task RL.
+
 The budget is charged exactly as for PARTS (every policy step). A baseline run folder
-has `baseline.json`; `parts eval` names it `full_task_rl`, `full_task_rl_masked` or `dsrl`.
+has `baseline.json`; `parts eval` names it `full_task_rl`, `full_task_rl_masked`, `dsrl` or `rlt`.
 """
 
 from __future__ import annotations
@@ -60,6 +67,7 @@ BASELINES = {
     "full-task": "full_task_rl",
     "full-task-masked": "full_task_rl_masked",
     "dsrl": "dsrl",
+    "rlt": "rlt",
 }
 SUCCESS_PROGRESS = 0.7  # a terminal progress at least this counts as a success (BC's B+)
 FULL_BOUNDS = {"m": 0.02, "rad": 0.3}  # full-task residual bounds per unit; gripper: the contract's
@@ -84,10 +92,12 @@ def check_kind(kind: str) -> str:
 def baseline_contract(kind: str, contract: Contract, spec: TaskSpec) -> Contract:
     """The synthetic whole-episode contract of baseline `kind`, built from a PARTS contract."""
     name = check_kind(kind)
+    if kind == "rlt":
+        check_single_handoff(contract)
     deadline = float(spec.deadline_s or 150.0)
     steps = deadline * spec.control_hz
     data = contract.model_dump(mode="json")
-    if kind in ("full-task", "dsrl"):
+    if kind in ("full-task", "dsrl", "rlt"):
         coordinates = [
             c for c in spec.actions if kind == "dsrl" or c.name.split(".")[0] in spec.arms
         ]  # DSRL's U is the base's noise: every coordinate of its action, in the task's order
@@ -100,17 +110,70 @@ def baseline_contract(kind: str, contract: Contract, spec: TaskSpec) -> Contract
     learner = {**LearnerConfig().model_dump(), **BASELINE_LEARNER, "gamma": 1.0 - 1.0 / steps}
     if kind == "dsrl":
         learner.update(DSRL_LEARNER)
+    if kind != "rlt":  # RLT hands over at the contract's entry; the others at the first step
+        data["entry"] = {"when": "task.time >= 0 s", "frames": 1}
     data.update(
         name=name,
         description=f"{name}: {'the base noise' if kind == 'dsrl' else 'the residual'} over the"
         " whole episode, terminal reward = progress",
-        entry={"when": "task.time >= 0 s", "frames": 1},
         budget={"max_s": deadline},
         compose={"recurs": False},
         learner=learner,
         reset={"retry_in_place": False, "fallback": "restage"},
     )
     return Contract.model_validate(data)
+
+
+def check_single_handoff(contract: Contract) -> None:
+    """RLT has one handoff per episode: a bottleneck that recurs cannot be its handoff."""
+    if contract.compose.recurs:
+        raise InputError(
+            f"--baseline rlt: {contract.name} recurs (compose.recurs), and RLT hands over to RL"
+            " once per episode, for the rest of it; for a recurring bottleneck the paper runs"
+            " RLT as full-task RL: --baseline full-task"
+        )
+
+
+@dataclasses.dataclass
+class EpisodeClock:
+    """The robot time of the episode's first observation, as the selector saw it."""
+
+    start: float | None = None
+
+    def elapsed(self, obs: Observation) -> float:
+        return 0.0 if self.start is None else float(obs.time) - self.start
+
+
+class HandoffSelector:
+    """RLT's handoff: the contract's entry (its frames counted), once per episode."""
+
+    def __init__(self, contract: Contract, spec: TaskSpec, clock: EpisodeClock) -> None:
+        from parts_cli.programs.selector import ContractSelector
+
+        self.name = contract.name
+        self.entry = ContractSelector(contract, spec)
+        self.clock = clock
+        self.handed_over = False
+
+    def reset(self) -> None:
+        self.entry.reset()
+        self.clock.start = None
+        self.handed_over = False
+
+    def select(self, obs: Observation) -> str | None:
+        if self.clock.start is None:
+            self.clock.start = float(obs.time)
+        if self.handed_over:
+            return None
+        name = self.entry.select(obs)
+        self.handed_over = name is not None
+        return name
+
+    def attempt_ended(self, name: str, success: bool) -> None:
+        pass
+
+    def rearm(self, name: str) -> None:
+        pass  # no handback: one RL phase per episode
 
 
 class EpisodeStartSelector:
@@ -137,16 +200,32 @@ class EpisodeStartSelector:
 
 
 class TerminalProgressVerifier:
-    """Pending until the episode's last step or task completion; then the progress score."""
+    """Pending until the episode's last step or task completion; then the progress score.
 
-    def __init__(self, backend: Backend, max_steps: int, check_every: int = 30) -> None:
+    The attempt's last step is the deadline's: an attempt that begins late (RLT's handoff)
+    runs for what is left of the episode by the `clock` its selector keeps (none: the attempt
+    begins with the episode).
+    """
+
+    def __init__(
+        self,
+        backend: Backend,
+        deadline_s: float,
+        control_hz: float,
+        clock: EpisodeClock | None = None,
+        check_every: int = 30,
+    ) -> None:
         self.backend = backend
-        self.max_steps = max_steps
+        self.deadline_s, self.control_hz = deadline_s, control_hz
+        self.clock = clock
+        self.max_steps = max(1, round(deadline_s * control_hz))
         self.check_every = check_every
         self.last_progress = 0.0
 
     def start(self, obs: Observation) -> None:
         self.last_progress = 0.0
+        elapsed = self.clock.elapsed(obs) if self.clock is not None else 0.0
+        self.max_steps = max(1, round((self.deadline_s - elapsed) * self.control_hz))
 
     def verify(self, obs: Observation, steps: int) -> Judgement:
         complete = steps % self.check_every == 0 and self.backend.task_report().success
@@ -185,15 +264,21 @@ def baseline_session(
 def with_baseline_programs(session: Session) -> Session:
     """Replace a synthetic contract's generated programs with the baseline's own."""
     (contract,) = session.contracts
-    max_steps = round(float(contract.budget.max_s or 150.0) * session.spec.control_hz)
-    verifier = TerminalProgressVerifier(session.backend, max_steps)
+    deadline = float(contract.budget.max_s or 150.0)
     steering = {}
     if contract.name == BASELINES["dsrl"]:
         steering[contract.name] = NOISE_BOUND
         check_steerable(session, contract)
+    selector: Any = EpisodeStartSelector(contract.name)
+    clock = None
+    if contract.name == BASELINES["rlt"]:
+        clock = EpisodeClock()
+        selector = HandoffSelector(contract, session.spec, clock)
+    hz = session.spec.control_hz
+    verifier = TerminalProgressVerifier(session.backend, deadline, hz, clock)
     return dataclasses.replace(
         session,
-        selector=EpisodeStartSelector(contract.name),  # type: ignore[arg-type]
+        selector=selector,
         verifiers={contract.name: verifier},
         resets={contract.name: NoReset()},
         programs=None,
@@ -284,6 +369,8 @@ def start_baseline_run(
     staging = runs_root / ".baselines"
     path = write_baseline_contract(kind, contract_path, staging, spec)
     config = config.model_copy(update={"contracts": [str(path)]})
+    if kind == "rlt":  # full-task episodes only: never restaged to the handoff for practice
+        config = config.model_copy(update={"approach_timeout_s": None})
     factory = session_factory or baseline_session
     trainer = start_run(config, runs_root, name, session_factory=factory)
     overrides = {**BASELINE_LEARNER, **(DSRL_LEARNER if kind == "dsrl" else {})}

@@ -158,3 +158,53 @@ def test_dsrl_refuses_a_base_whose_action_is_not_the_task_s() -> None:
     base.action_dim = 4
     with pytest.raises(InputError, match="noise cannot be steered"):
         dsrl_session(base)
+
+
+def test_rlt_hands_over_once_at_the_entry_and_never_hands_back() -> None:
+    contract = baseline_contract("rlt", make_contract(compose={"recurs": False}), SPEC)
+    assert contract.entry == make_contract().entry  # the handoff is the contract's own entry
+    session = progress_session()
+    session = with_baseline_programs(
+        Session(
+            session.spec, session.backend, session.base_policy, [contract], session.selector, {}, {}
+        )
+    )
+    from parts_cli.evaluation.episodes import EvalTarget
+    from parts_cli.policy.residual import ResidualActor
+
+    actor = constant_actor(ResidualActor(session.residual_dims(contract)), 0.5)
+    summary = run_target(EvalTarget("rlt", session, {"rlt": actor}), [1000])
+    x = np.array(session.backend.commands)[:, 0]  # type: ignore[attr-defined]
+    corrected = np.flatnonzero(~np.isclose(x, 0.1))
+    handoff = int(corrected[0])
+    assert handoff > 0  # the base alone until the entry held
+    assert np.allclose(x[handoff:], 0.1 + 0.5 * 0.02)  # then RL on every step to the end
+    assert [a[0] for a in summary.episodes[0].attempts] == ["rlt"]  # one handoff, no handback
+
+
+def test_rlt_refuses_a_recurring_bottleneck() -> None:
+    with pytest.raises(InputError, match="recurs"):
+        baseline_contract("rlt", make_contract(), SPEC)
+
+
+def test_rlt_trains_from_the_handoff_to_the_deadline(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    torch.set_num_threads(1)
+    monkeypatch.setattr(
+        baselines, "BASELINE_LEARNER", {"updates_per_attempt": 4, "warmup_attempts": 1}
+    )
+    contract = write_contract(tmp_path, compose={"recurs": False})
+    config = TrainConfig(contracts=[str(contract)], budget_s=45.0, seed=0)
+    trainer = start_baseline_run(
+        "rlt", contract, config, tmp_path, "r1", session_factory=baseline_factory, spec=SPEC
+    )
+    assert trainer.config.approach_timeout_s is None  # full-task episodes, never restaged
+    trainer.run()
+    records = read_online_replay(tmp_path / "r1" / "replay" / "rlt")
+    assert records
+    for record in records:
+        steps = int(record.steps.sum())
+        handoff = 20 * 30 - steps  # the attempt ends with the episode, wherever it began
+        assert 0 < handoff < 20 * 30 or record.meta["progress"] == 1.0
+        assert record.rewards.sum() == pytest.approx(record.meta["progress"])

@@ -42,10 +42,11 @@ def test_bench_trains_evaluates_and_aggregates(
 ) -> None:
     config = _toy_bench(tmp_path, monkeypatch, train_seeds=2)
     assert config.methods == list(DEFAULT_METHODS) and "dsrl" not in config.methods
-    config = config.model_copy(update={"methods": list(POLICIES[1:])})  # DSRL too, by name
+    # DSRL too, by name (RLT cannot take the toy task's recurring grasp: tests/test_baselines.py)
+    config = config.model_copy(update={"methods": [m for m in POLICIES[1:] if m != "rlt"]})
     stages: list[str] = []
     result = run_bench(tmp_path / "bench", config, stages.append, factory=progress_session)
-    assert list(result["policies"]) == list(POLICIES)
+    assert list(result["policies"]) == [p for p in POLICIES if p != "rlt"]
     assert result["stage"] == "grasp"  # the contract's subtask, a stage of the task's report
     for name, policy in result["policies"].items():
         assert set(policy["per_seed"]) == {"0", "1"}
@@ -115,7 +116,8 @@ def test_bench_lego_cli_refuses_bad_input(tmp_path: Path) -> None:
     (taken / "bench.json").write_text("{}")
     for args in (
         ["--rho", "2"],
-        ["--methods", "rlt"],
+        ["--methods", "rlt"],  # not a method of a recurring bottleneck (the LEGO grasp)
+        ["--methods", "ppo"],
         ["--seeds", "5"],
         ["--out", str(taken)],
         ["--budget", "0m"],

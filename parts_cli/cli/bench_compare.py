@@ -74,7 +74,7 @@ def make_bench_command(name: str) -> Any:
         methods: Annotated[
             str,
             typer.Option(
-                "--methods", help="Comma-separated trained methods (dsrl too, when named)."
+                "--methods", help="Comma-separated trained methods (dsrl, rlt too, when named)."
             ),
         ] = "parts,parts_no_retrain,full_task_rl,full_task_rl_masked",
         base_policy: Annotated[
@@ -160,6 +160,11 @@ def _methods(methods: str, contract: Path, rho: float, task: str) -> list[str]:
     if not contract.is_file():
         raise InputError(f"--contract: {contract} does not exist")
     _check_task(contract, task, f"--contract: {contract}")
+    if "rlt" in chosen:  # refused now, not after the other methods have trained
+        from parts_cli.baselines import check_single_handoff
+        from parts_cli.contract.load import load_contract
+
+        check_single_handoff(load_contract(contract))
     return chosen
 
 

@@ -265,8 +265,9 @@ def register(app: typer.Typer) -> None:
             str | None,
             typer.Option(
                 "--baseline",
-                help="`full-task`, `full-task-masked` (full-task RL from the contract) or `dsrl`"
-                " (steer the base's noise), same budget.",
+                help="`full-task`, `full-task-masked` (full-task RL from the contract), `dsrl`"
+                " (steer the base's noise) or `rlt` (RL from the contract's entry to the deadline),"
+                " same budget.",
             ),
         ] = None,
     ) -> None:

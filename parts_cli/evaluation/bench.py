@@ -7,6 +7,8 @@
                         online to the full budget without retraining (the paired ablation)
       full_task_rl, full_task_rl_masked   the whole budget on full-task episodes
       dsrl              (with --methods ...,dsrl) the whole budget steering the base's noise
+      rlt               (with --methods ...,rlt) full-task episodes, RL from the contract's entry
+                        to the deadline (one handoff, no handback)
       evaluation        all of them and the base on the same held-out seeds
     -> bench.json (per seed, mean and spread across seeds), bench.md, bench.png
 
@@ -32,8 +34,10 @@ from parts_cli.evaluation.stats import mean_and_spread
 from parts_cli.runs import exclusive, read_run_json
 from parts_cli.writes import save_figure, write_atomic, write_json
 
-POLICIES = ("base", "parts", "parts_no_retrain", "full_task_rl", "full_task_rl_masked", "dsrl")
-# What a new bench trains unless --methods says otherwise; `dsrl` is asked for by name.
+POLICIES = (
+    "base", "parts", "parts_no_retrain", "full_task_rl", "full_task_rl_masked", "dsrl", "rlt"
+)  # fmt: skip
+# What a new bench trains unless --methods says otherwise; `dsrl` and `rlt` are asked for by name.
 DEFAULT_METHODS = POLICIES[1:5]
 
 

@@ -163,6 +163,7 @@ TRAINING_JOBS = {
     "full_task_rl": "full-task",
     "full_task_rl_masked": "full-task-masked",
     "dsrl": "dsrl",
+    "rlt": "rlt",
 }
 
 

@@ -34,7 +34,6 @@ from parts_cli.rollout.session import Session
 # ranges (parts_cli.backends.sim.seeds); a task without them uses DEFAULT_EVAL_SEEDS.
 DEFAULT_EVAL_SEEDS = range(1000, 2000)
 
-POLICY_NAMES = ("base", "parts", "parts_no_retrain", "full_task_rl", "full_task_rl_masked", "dsrl")
 CONSTANT_POLICY = "constant"  # the base with a fixed residual: no learning, no budget
 
 
