@@ -69,6 +69,12 @@ BASELINES = {
     "dsrl": "dsrl",
     "rlt": "rlt",
 }
+DESCRIPTIONS = {
+    "full-task": "the residual on every coordinate over the whole episode",
+    "full-task-masked": "the residual on the contract's mask over the whole episode",
+    "dsrl": "the base's noise steered over the whole episode",
+    "rlt": "the residual on every coordinate from the contract's entry to the deadline",
+}
 SUCCESS_PROGRESS = 0.7  # a terminal progress at least this counts as a success (BC's B+)
 FULL_BOUNDS = {"m": 0.02, "rad": 0.3}  # full-task residual bounds per unit; gripper: the contract's
 # Updates per episode so that the total matches PARTS's (~175 attempts x 32 per 20 min);
@@ -114,8 +120,7 @@ def baseline_contract(kind: str, contract: Contract, spec: TaskSpec) -> Contract
         data["entry"] = {"when": "task.time >= 0 s", "frames": 1}
     data.update(
         name=name,
-        description=f"{name}: {'the base noise' if kind == 'dsrl' else 'the residual'} over the"
-        " whole episode, terminal reward = progress",
+        description=f"{name}: {DESCRIPTIONS[kind]}, terminal reward = progress",
         budget={"max_s": deadline},
         compose={"recurs": False},
         learner=learner,
