@@ -261,6 +261,13 @@ def test_baseline_flag_rejects_an_unknown_kind_and_several_contracts(tmp_path: P
          "contracts/lego_grasp.yaml", "--runs-dir", str(tmp_path)],
     )  # fmt: skip
     assert two.exit_code == 2
+    recurring = runner.invoke(
+        app,
+        ["train", "--baseline", "rlt", "-c", "contracts/lego_grasp.yaml", "--runs-dir",
+         str(tmp_path)],
+    )  # fmt: skip
+    assert recurring.exit_code == 2 and "Traceback" not in recurring.output
+    assert "lego_grasprecurs" in "".join(recurring.output.split())  # rich folds long lines
     assert not any(tmp_path.iterdir())  # nothing written for bad input
 
 
