@@ -72,6 +72,10 @@ def test_bench_trains_evaluates_and_aggregates(
     ablation = json.loads((folder / "parts_no_retrain_s0" / "history.json").read_text())
     assert [phase["kind"] for phase in ablation] == ["online", "online"]
     assert history[0]["attempts"] == ablation[0]["attempts"]  # forked at the retraining point
+    evaluated = json.loads((folder / "eval_s0" / "evaluation.json").read_text())["policies"]
+    for baseline in ("full_task_rl", "full_task_rl_masked", "dsrl"):  # no synthetic bottleneck
+        assert evaluated[baseline]["bottlenecks"] == {}, baseline
+    assert set(evaluated["parts"]["bottlenecks"]) == {"toy_grasp"}
     for baseline in ("full_task_rl_s1", "dsrl_s1"):
         state = json.loads((folder / baseline / "state.json").read_text())
         assert state["spent_s"] == pytest.approx(20.0, abs=0.1)  # the same budget as PARTS

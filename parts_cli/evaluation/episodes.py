@@ -101,7 +101,7 @@ def _seed_span(part: str) -> tuple[int, int]:
 class EvalTarget:
     """One policy to evaluate: a session (contracts, programs, backend) and its residual actors."""
 
-    name: str  # base, parts, parts_no_retrain, full_task_rl, full_task_rl_masked, dsrl (+ suffix)
+    name: str  # base, parts, parts_no_retrain, or a baseline's name (+ suffix)
     session: Session
     actors: dict[str, ResidualActor] | None  # None: zero residuals (the base)
     run_dir: Path | None = None

@@ -15,6 +15,7 @@ from parts_cli.evaluation.journal import EpisodeJournal
 from parts_cli.evaluation.parallel import can_parallelise, run_targets_parallel
 from parts_cli.evaluation.report import Evaluation, write_outputs
 from parts_cli.evaluation.summary import EpisodeOutcome
+from parts_cli.evaluation.targets import is_baseline_target
 from parts_cli.runs import RunLock
 from parts_cli.writes import write_output
 
@@ -61,7 +62,7 @@ def evaluate_targets(
         for target, summary in zip(targets, ran, strict=True):
             # every episode is in the journal now, those run and those taken from it
             summary.episodes = [journal.done[(target.name, seed)] for seed in seeds]
-            if target.name.startswith("full_task_rl"):
+            if is_baseline_target(target):
                 summary.contracts = []  # its synthetic whole-episode contract is no bottleneck
             policies[target.name] = summary
         task = targets[0].session.spec.name

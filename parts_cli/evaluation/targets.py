@@ -1,7 +1,7 @@
 """What `parts eval` evaluates: the base once, and each run folder's current residuals.
 
 A run's name in the results follows what it is: a baseline run (its `baseline.json`)
-is `full_task_rl`, `full_task_rl_masked` or `dsrl`; a PARTS run whose history has a retraining is
+is `full_task_rl`, `full_task_rl_masked`, `dsrl` or `rlt`; a PARTS run whose history has a retraining is
 `parts`, one without is `parts_no_retrain` (the ablation). Two runs of the same kind get
 the run folder's name as a suffix. The base runs with the contracts of the first PARTS
 run (or the task's own contracts), passively: a zero residual, attempts counted.
@@ -46,7 +46,7 @@ def is_baseline_target(target: EvalTarget) -> bool:
 
 
 def run_kind(run_dir: Path) -> str:
-    """parts, parts_no_retrain, or a baseline's name (full_task_rl, full_task_rl_masked, dsrl)."""
+    """parts, parts_no_retrain, or a baseline's name (full_task_rl[_masked], dsrl, rlt)."""
     if (run_dir / BASELINE_FILE).is_file():
         return str(baseline_field(run_dir, "name"))
     history = read_history(run_dir)
