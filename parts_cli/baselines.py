@@ -113,9 +113,11 @@ def baseline_contract(kind: str, contract: Contract, spec: TaskSpec) -> Contract
         }
         data["action"] = {"mask": list(bounds), "bounds": bounds, "clip": {}, "smoothing": 0.0}
     # The learner's defaults, not the contract's own tuning (that is for its local attempts).
-    learner = {**LearnerConfig().model_dump(), **BASELINE_LEARNER, "gamma": 1.0 - 1.0 / steps}
-    if kind == "dsrl":
-        learner.update(DSRL_LEARNER)
+    learner = {
+        **LearnerConfig().model_dump(),
+        **learner_overrides(kind),
+        "gamma": 1.0 - 1.0 / steps,
+    }
     if kind != "rlt":  # RLT hands over at the contract's entry; the others at the first step
         data["entry"] = {"when": "task.time >= 0 s", "frames": 1}
     data.update(
@@ -127,6 +129,11 @@ def baseline_contract(kind: str, contract: Contract, spec: TaskSpec) -> Contract
         reset={"retry_in_place": False, "fallback": "restage"},
     )
     return Contract.model_validate(data)
+
+
+def learner_overrides(kind: str) -> dict[str, float]:
+    """What baseline `kind` changes of the learner's defaults (gamma aside)."""
+    return {**BASELINE_LEARNER, **(DSRL_LEARNER if kind == "dsrl" else {})}
 
 
 def check_single_handoff(contract: Contract) -> None:
@@ -378,9 +385,8 @@ def start_baseline_run(
         config = config.model_copy(update={"approach_timeout_s": None})
     factory = session_factory or baseline_session
     trainer = start_run(config, runs_root, name, session_factory=factory)
-    overrides = {**BASELINE_LEARNER, **(DSRL_LEARNER if kind == "dsrl" else {})}
     record = {"kind": kind, "name": BASELINES[kind], "source_contract": str(contract_path),
-              "success_progress": SUCCESS_PROGRESS, "learner_overrides": overrides}  # fmt: skip
+              "success_progress": SUCCESS_PROGRESS, "learner_overrides": learner_overrides(kind)}  # fmt: skip
     if kind == "dsrl":
         record["noise_bound"] = NOISE_BOUND
     write_json(trainer.run_dir / BASELINE_FILE, record)

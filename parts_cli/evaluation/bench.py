@@ -38,7 +38,7 @@ POLICIES = (
     "base", "parts", "parts_no_retrain", "full_task_rl", "full_task_rl_masked", "dsrl", "rlt"
 )  # fmt: skip
 # What a new bench trains unless --methods says otherwise; `dsrl` and `rlt` are asked for by name.
-DEFAULT_METHODS = POLICIES[1:5]
+DEFAULT_METHODS = ("parts", "parts_no_retrain", "full_task_rl", "full_task_rl_masked")
 
 
 class BenchConfig(BaseModel):

@@ -29,8 +29,8 @@ from parts_cli.errors import InputError, Problem, damaged_file
 from parts_cli.evaluation.parallel import map_in_processes
 from parts_cli.evaluation.stats import wilson_interval
 from parts_cli.evaluation.targets import (
-    BASELINE_FILE,
     SessionFactory,
+    is_baseline_dir,
     is_baseline_target,
     run_target,
 )
@@ -193,7 +193,7 @@ def select_checkpoints(run_dir: Path, spec: str) -> list[CheckpointInfo]:
     from parts_cli.learner.online import TrainConfig
 
     read_run_model(run_dir / "config.json", TrainConfig)
-    if (run_dir / BASELINE_FILE).is_file():
+    if is_baseline_dir(run_dir):
         raise InputError(f"{run_dir}: {_BASELINE_RUN}")
     available = run_checkpoints(run_dir)
     if spec == "all":

@@ -40,14 +40,19 @@ def baseline_field(run_dir: Path, key: str) -> object:
     return recorded[key]
 
 
+def is_baseline_dir(run_dir: Path) -> bool:
+    """A baseline run's folder (its `baseline.json`)."""
+    return (run_dir / BASELINE_FILE).is_file()
+
+
 def is_baseline_target(target: EvalTarget) -> bool:
     """A baseline run's target (its residual is not a bottleneck's: no passive base, no local)."""
-    return target.run_dir is not None and (target.run_dir / BASELINE_FILE).is_file()
+    return target.run_dir is not None and is_baseline_dir(target.run_dir)
 
 
 def run_kind(run_dir: Path) -> str:
     """parts, parts_no_retrain, or a baseline's name (full_task_rl[_masked], dsrl, rlt)."""
-    if (run_dir / BASELINE_FILE).is_file():
+    if is_baseline_dir(run_dir):
         return str(baseline_field(run_dir, "name"))
     history = read_history(run_dir)
     return (
