@@ -38,8 +38,14 @@ the same terminal progress reward, no reset, no restaging (an episode whose base
 the handoff runs to its deadline on the base alone). A recurring bottleneck (the LEGO grasp)
 cannot be expressed with one handoff, and is refused: there the paper runs RLT as full-task RL.
 
+`expo-ft` is EXPO-FT (Dong et al., 2026): the `full-task` residual as its edit policy, and the
+base policy's own network fine-tuned after every episode on the edited chunks the run recorded
+(flow matching, `parts_cli.learner.backbone`); its checkpoints carry the fine-tuned base, which
+`parts eval` deploys with the residual.
+
 The budget is charged exactly as for PARTS (every policy step). A baseline run folder
-has `baseline.json`; `parts eval` names it `full_task_rl`, `full_task_rl_masked`, `dsrl` or `rlt`.
+has `baseline.json`; `parts eval` names it `full_task_rl`, `full_task_rl_masked`, `dsrl`, `rlt`
+or `expo_ft`.
 """
 
 from __future__ import annotations
@@ -57,6 +63,7 @@ from parts_cli.contract.load import load_contracts
 from parts_cli.contract.models import Contract
 from parts_cli.contract.models import Learner as LearnerConfig
 from parts_cli.errors import InputError
+from parts_cli.learner.backbone import BackboneSettings, attach_backbone, tunable_policy
 from parts_cli.learner.online import OnlineTrainer, TrainConfig
 from parts_cli.programs.interfaces import Judgement, ResetResult, Verdict
 from parts_cli.replay import AttemptRecord, ReplayStore
@@ -68,12 +75,14 @@ BASELINES = {
     "full-task-masked": "full_task_rl_masked",
     "dsrl": "dsrl",
     "rlt": "rlt",
+    "expo-ft": "expo_ft",
 }
 DESCRIPTIONS = {
     "full-task": "the residual on every coordinate over the whole episode",
     "full-task-masked": "the residual on the contract's mask over the whole episode",
     "dsrl": "the base's noise steered over the whole episode",
     "rlt": "the residual on every coordinate from the contract's entry to the deadline",
+    "expo-ft": "the residual on every coordinate over the whole episode, the base fine-tuned",
 }
 SUCCESS_PROGRESS = 0.7  # a terminal progress at least this counts as a success (BC's B+)
 FULL_BOUNDS = {"m": 0.02, "rad": 0.3}  # full-task residual bounds per unit; gripper: the contract's
@@ -86,6 +95,7 @@ BASELINE_LEARNER = {"updates_per_attempt": 600, "warmup_attempts": 1, "lambda_mi
 # itself draws x_0 ~ N(0, 1), 99.9% of it inside +-3.3).
 NOISE_BOUND = 1.5
 DSRL_LEARNER = {"lambda_q": 0.1}  # measured best of 1 (without BC), 1, 0.3 and 0.1 (above)
+BACKBONE = BackboneSettings()  # EXPO-FT's fine-tuning of the base policy
 BASELINE_FILE = "baseline.json"
 
 
@@ -103,7 +113,7 @@ def baseline_contract(kind: str, contract: Contract, spec: TaskSpec) -> Contract
     deadline = float(spec.deadline_s or 150.0)
     steps = deadline * spec.control_hz
     data = contract.model_dump(mode="json")
-    if kind in ("full-task", "dsrl", "rlt"):
+    if kind in ("full-task", "dsrl", "rlt", "expo-ft"):
         coordinates = [
             c for c in spec.actions if kind == "dsrl" or c.name.split(".")[0] in spec.arms
         ]  # DSRL's U is the base's noise: every coordinate of its action, in the task's order
@@ -281,6 +291,8 @@ def with_baseline_programs(session: Session) -> Session:
     if contract.name == BASELINES["dsrl"]:
         steering[contract.name] = NOISE_BOUND
         check_steerable(session, contract)
+    if contract.name == BASELINES["expo-ft"]:
+        tunable_policy(session.base_policy)
     selector: Any = EpisodeStartSelector(contract.name)
     clock = None
     if contract.name == BASELINES["rlt"]:
@@ -337,8 +349,8 @@ def attach_progress_reward(trainer: OnlineTrainer) -> OnlineTrainer:
     """Make the trainer record the terminal progress reward (composition on its stores)."""
     for name, store in list(trainer.stores.items()):
         verifier = trainer.session.verifiers[name]
-        assert isinstance(verifier, TerminalProgressVerifier) and isinstance(store, ReplayStore)
-        trainer.stores[name] = ProgressRewardStore(store, verifier)  # type: ignore[assignment]
+        assert isinstance(verifier, TerminalProgressVerifier)
+        trainer.stores[name] = ProgressRewardStore(store, verifier)  # type: ignore[arg-type,assignment]
     return trainer
 
 
@@ -389,6 +401,9 @@ def start_baseline_run(
               "success_progress": SUCCESS_PROGRESS, "learner_overrides": learner_overrides(kind)}  # fmt: skip
     if kind == "dsrl":
         record["noise_bound"] = NOISE_BOUND
+    if kind == "expo-ft":
+        record["backbone"] = BACKBONE.to_json()
+        attach_backbone(trainer, BACKBONE)
     write_json(trainer.run_dir / BASELINE_FILE, record)
     return attach_progress_reward(trainer)
 
@@ -404,10 +419,13 @@ def resume_baseline_run(
     run_dir = resolve_run(runs_root, run)
     if not (run_dir / BASELINE_FILE).is_file():
         raise InputError(f"{run_dir} is not a baseline run (no {BASELINE_FILE})")
-    check_kind(str(baseline_field(run_dir, "kind")))
+    kind = str(baseline_field(run_dir, "kind"))
+    check_kind(kind)
     trainer = resume_run(
         runs_root, str(run_dir), budget_s, session_factory=session_factory or baseline_session
     )
+    if kind == "expo-ft":
+        attach_backbone(trainer, BACKBONE)
     return attach_progress_reward(trainer)
 
 

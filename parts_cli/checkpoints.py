@@ -30,7 +30,7 @@ from parts_cli.errors import InputError, damaged_file
 from parts_cli.learner.networks import make_networks
 from parts_cli.learner.td3bc import Networks
 from parts_cli.policy.residual import ResidualActor, ResidualDims
-from parts_cli.writes import fault_pause, write_atomic, write_json
+from parts_cli.writes import fault_pause, fsync_tree, write_atomic, write_json
 
 T = TypeVar("T")
 _MODULES = ("actor", "critic", "actor_target", "critic_target")
@@ -42,9 +42,12 @@ def save_checkpoint(
     networks: dict[str, Networks],
     dims: dict[str, ResidualDims],
     info: dict[str, Any],
+    extra: Callable[[Path], None] | None = None,
 ) -> Path:
     """Write every bottleneck's networks under checkpoints/<label>/ and make it current; the
-    folder written (`<label>.2`, `.3` ... where `<label>` exists: nothing saved is replaced)."""
+    folder written (`<label>.2`, `.3` ... where `<label>` exists: nothing saved is replaced).
+    `extra(folder)` writes more into the folder before it is made durable and renamed (EXPO-FT:
+    the fine-tuned base policy)."""
     root = run_dir / "checkpoints"
     label = free_label(run_dir, label)
     final = root / label
@@ -67,6 +70,9 @@ def save_checkpoint(
         write_json(folder / "config.json", config)
         fault_pause("checkpoint")
         _fsync_tree(folder)
+    if extra is not None:
+        extra(temp)
+        fsync_tree(temp)
     os.replace(temp, final)
     write_atomic(root / "current", (label + "\n").encode())
     return final

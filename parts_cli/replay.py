@@ -78,10 +78,15 @@ class ReplayStore:
     def __init__(self, directory: Path) -> None:
         self.directory = directory
         directory.mkdir(parents=True, exist_ok=True)
-        self._next_id = 1 + max((_attempt_id(path) for path in self._files()), default=-1)
+        self._next_id = 1 + max((attempt_id_of(path) for path in self._files()), default=-1)
 
     def _files(self) -> list[Path]:
         return attempt_files(self.directory)
+
+    @property
+    def next_id(self) -> int:
+        """The id the next `write` gives its attempt."""
+        return self._next_id
 
     def write(self, record: AttemptRecord) -> int:
         """Durably add one attempt; returns its id."""
@@ -131,7 +136,7 @@ def read_attempt(path: Path) -> AttemptRecord:
         success=success,
         source=source,
         meta=meta,
-        attempt_id=_attempt_id(path),
+        attempt_id=attempt_id_of(path),
         **arrays,
     )
 
@@ -144,10 +149,10 @@ def attempt_files(folder: Path) -> list[Path]:
     """The attempt files of a replay folder, in id order. Other files (`attempt_old.npz`,
     a copy, a backup) are not attempts: left where they are, never read or removed."""
     found = [path for path in folder.glob("attempt_*.npz") if _ATTEMPT_NAME.fullmatch(path.name)]
-    return sorted(found, key=_attempt_id)
+    return sorted(found, key=attempt_id_of)
 
 
-def _attempt_id(path: Path) -> int:
+def attempt_id_of(path: Path) -> int:
     match = _ATTEMPT_NAME.fullmatch(path.name)
     if match is None:
         raise ValueError(f"{path.name} is not named like an attempt file (attempt_000000.npz)")

@@ -74,7 +74,8 @@ def make_bench_command(name: str) -> Any:
         methods: Annotated[
             str,
             typer.Option(
-                "--methods", help="Comma-separated trained methods (dsrl, rlt too, when named)."
+                "--methods",
+                help="Comma-separated trained methods (dsrl, rlt, expo_ft too, when named).",
             ),
         ] = "parts,parts_no_retrain,full_task_rl,full_task_rl_masked",
         base_policy: Annotated[

@@ -266,8 +266,8 @@ def register(app: typer.Typer) -> None:
             typer.Option(
                 "--baseline",
                 help="`full-task`, `full-task-masked` (full-task RL from the contract), `dsrl`"
-                " (steer the base's noise) or `rlt` (RL from the contract's entry to the deadline),"
-                " same budget.",
+                " (steer the base's noise), `rlt` (RL from the contract's entry to the deadline)"
+                " or `expo-ft` (full-task RL that also fine-tunes the base), same budget.",
             ),
         ] = None,
     ) -> None:

@@ -9,6 +9,7 @@
       dsrl              (with --methods ...,dsrl) the whole budget steering the base's noise
       rlt               (with --methods ...,rlt) full-task episodes, RL from the contract's entry
                         to the deadline (one handoff, no handback)
+      expo_ft           (with --methods ...,expo_ft) full-task RL that also fine-tunes the base
       evaluation        all of them and the base on the same held-out seeds
     -> bench.json (per seed, mean and spread across seeds), bench.md, bench.png
 
@@ -35,9 +36,10 @@ from parts_cli.runs import exclusive, read_run_json
 from parts_cli.writes import save_figure, write_atomic, write_json
 
 POLICIES = (
-    "base", "parts", "parts_no_retrain", "full_task_rl", "full_task_rl_masked", "dsrl", "rlt"
+    "base", "parts", "parts_no_retrain", "full_task_rl", "full_task_rl_masked", "dsrl", "rlt",
+    "expo_ft",
 )  # fmt: skip
-# What a new bench trains unless --methods says otherwise; `dsrl` and `rlt` are asked for by name.
+# What a new bench trains unless --methods says otherwise; the others are asked for by name.
 DEFAULT_METHODS = ("parts", "parts_no_retrain", "full_task_rl", "full_task_rl_masked")
 
 

@@ -164,6 +164,7 @@ TRAINING_JOBS = {
     "full_task_rl_masked": "full-task-masked",
     "dsrl": "dsrl",
     "rlt": "rlt",
+    "expo_ft": "expo-ft",
 }
 
 

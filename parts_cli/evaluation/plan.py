@@ -11,6 +11,7 @@ from parts_cli.evaluation.episodes import EvalTarget, parse_seeds
 from parts_cli.evaluation.targets import (
     base_target,
     is_baseline_target,
+    run_base_policy,
     run_target,
     task_contract_paths,
     unique_names,
@@ -89,8 +90,8 @@ def plan_evaluation(
             [f"contracts of {parts_runs[0].name} run passively: zero residual"],
             parts_runs[0].base_policy,
         )
-    else:
-        policy = _policy_option(targets[0])
+    else:  # the base the runs started from (EXPO-FT's target runs the base it fine-tuned)
+        policy = run_base_policy(targets[0].run_dir) if targets[0].run_dir else None
         session = open_session(task_contract_paths(tasks[0]), "sim", policy, 0)
         base = base_target(session, base_policy=policy)
     fixed = [*_constant(base, constants), *_offset(base, offsets)]

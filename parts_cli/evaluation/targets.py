@@ -1,7 +1,8 @@
 """What `parts eval` evaluates: the base once, and each run folder's current residuals.
 
 A run's name in the results follows what it is: a baseline run (its `baseline.json`)
-is `full_task_rl`, `full_task_rl_masked`, `dsrl` or `rlt`; a PARTS run whose history has a retraining is
+is `full_task_rl`, `full_task_rl_masked`, `dsrl`, `rlt` or `expo_ft` (which deploys the base
+policy it fine-tuned, from its checkpoint); a PARTS run whose history has a retraining is
 `parts`, one without is `parts_no_retrain` (the ablation). Two runs of the same kind get
 the run folder's name as a suffix. The base runs with the contracts of the first PARTS
 run (or the task's own contracts), passively: a zero residual, attempts counted.
@@ -18,6 +19,7 @@ from parts_cli.contract.models import Contract
 from parts_cli.errors import InputError, Problem, damaged_file
 from parts_cli.evaluation.episodes import CONSTANT_POLICY, EvalTarget
 from parts_cli.evaluation.parallel import TargetRecipe
+from parts_cli.learner.backbone import TUNED_BASE, tuned_base_policy
 from parts_cli.rollout.session import Session, open_session
 from parts_cli.runs import (
     RUN_FILE_HINT,
@@ -51,7 +53,7 @@ def is_baseline_target(target: EvalTarget) -> bool:
 
 
 def run_kind(run_dir: Path) -> str:
-    """parts, parts_no_retrain, or a baseline's name (full_task_rl[_masked], dsrl, rlt)."""
+    """parts, parts_no_retrain, or a baseline's name (full_task_rl[_masked], dsrl, rlt, expo_ft)."""
     if is_baseline_dir(run_dir):
         return str(baseline_field(run_dir, "name"))
     history = read_history(run_dir)
@@ -103,6 +105,11 @@ def run_target(
     )
     _check_checkpoint(checkpoint, session.contracts)
     actors = {name: load_actor(run_dir, name, checkpoint) for name in names}
+    base_policy = config.base_policy or "shipped"
+    tuned = tuned_base_policy(checkpoint, session.spec, config.seed)
+    if tuned is not None:  # EXPO-FT deploys the base it fine-tuned with its residual
+        session = dataclasses.replace(session, base_policy=tuned)
+        base_policy = str(checkpoint / TUNED_BASE)
     rebuildable = session_factory in (None, open_session) and config.backend == "sim"
     return EvalTarget(
         run_kind(run_dir),
@@ -110,9 +117,16 @@ def run_target(
         actors,
         run_dir,
         checkpoint.name,
-        config.base_policy or "shipped",
+        base_policy,
         recipe=_run_recipe(run_dir, checkpoint) if rebuildable else None,
     )
+
+
+def run_base_policy(run_dir: Path) -> str | None:
+    """The base-policy checkpoint a run started from (None: the shipped one)."""
+    from parts_cli.learner.online import TrainConfig
+
+    return read_run_model(run_dir / "config.json", TrainConfig).base_policy
 
 
 def _run_recipe(run_dir: Path, checkpoint: Path) -> TargetRecipe:

@@ -150,6 +150,10 @@ class OnlineTrainer:
         self.held_out = read_local_curve(run_dir)  # checked now: a damaged one changes nothing
         self.stop_requested: Callable[[], bool] = lambda: False
         self.on_progress: Callable[[TrainStatus], None] = lambda status: None
+        # More learning after each attempt's TD3+BC updates, and more saved with each checkpoint
+        # (EXPO-FT fine-tunes the base policy: parts_cli.learner.backbone).
+        self.learn_hooks: list[Callable[[str], dict[str, float]]] = []
+        self.checkpoint_hooks: list[Callable[[Path], None]] = []
 
     def _networks(self) -> tuple[dict[str, Networks], dict[str, ResidualDims]]:
         networks, dims = {}, {}
@@ -238,6 +242,8 @@ class OnlineTrainer:
             self.status.left_out += 1
         self.ledger.save()
         losses = self._learn(name)
+        for hook in self.learn_hooks:
+            losses.update(hook(name))
         status = self.status
         status.attempts += 1
         status.successes += int(summary.success)
@@ -279,7 +285,15 @@ class OnlineTrainer:
             "phase": self.phase_id,
         }
         label = f"ckpt_{self.status.attempts:06d}"
-        save_checkpoint(self.run_dir, label, self.networks, self.dims, info)
+        hooks = self.checkpoint_hooks
+
+        def extra(folder: Path) -> None:
+            for hook in hooks:
+                hook(folder)
+
+        save_checkpoint(
+            self.run_dir, label, self.networks, self.dims, info, extra if hooks else None
+        )
 
     def _saved_in(self, checkpoint: Path) -> bool:
         for name, nets in self.networks.items():

@@ -136,16 +136,10 @@ class FlowBasePolicy:
         self._seed = seed
         self._rng = np.random.default_rng(seed)
 
-    def infer(self, obs: Observation, noise: np.ndarray | None = None) -> BaseChunk:
-        """The nominal chunk (C, A) and features z (Z,) for `obs`; `noise` (C, A) is x_0."""
-        start = time.perf_counter()
+    def network_input(self, obs: Observation) -> np.ndarray:
+        """The normalised network input (O',) for `obs`, as `infer` feeds it to the encoder."""
         if obs.policy_input is None:
             raise InputError("the observation carries no `policy_input` for the base policy")
-        shape = (self.chunk_size, self.action_dim)
-        if noise is None:
-            noise = self.noise_scale * self._rng.standard_normal(shape).astype(np.float32)
-        elif noise.shape != shape:
-            raise InputError(f"noise has shape {noise.shape}, the policy expects {shape}")
         if obs.policy_input.shape != (self.config.policy_input_dim,) or obs.proprio.shape != (
             self.config.proprio_dim,
         ):
@@ -156,7 +150,19 @@ class FlowBasePolicy:
         raw = observation_vector(
             obs.policy_input, obs.proprio, self.config.use_proprio, self.config.input_indices
         )
-        observation = torch.from_numpy(self.codec.encode_observation(raw))[None]
+        return self.codec.encode_observation(raw)
+
+    def infer(self, obs: Observation, noise: np.ndarray | None = None) -> BaseChunk:
+        """The nominal chunk (C, A) and features z (Z,) for `obs`; `noise` (C, A) is x_0."""
+        start = time.perf_counter()
+        if obs.policy_input is None:
+            raise InputError("the observation carries no `policy_input` for the base policy")
+        shape = (self.chunk_size, self.action_dim)
+        if noise is None:
+            noise = self.noise_scale * self._rng.standard_normal(shape).astype(np.float32)
+        elif noise.shape != shape:
+            raise InputError(f"noise has shape {noise.shape}, the policy expects {shape}")
+        observation = torch.from_numpy(self.network_input(obs))[None]
         with torch.inference_mode():
             chunk, features = self.net.sample(
                 observation, torch.as_tensor(noise, dtype=torch.float32)[None]
@@ -202,11 +208,7 @@ def save_checkpoint(config: BasePolicyConfig, net: FlowPolicyNet, out: Path) -> 
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = staging_folder(out)  # also removes those a killed training left
     try:
-        tensors = {
-            name: tensor.detach().contiguous().cpu() for name, tensor in net.state_dict().items()
-        }
-        save_file(tensors, str(staging / WEIGHTS_FILE), metadata={"format": FORMAT})
-        (staging / CONFIG_FILE).write_text(config.model_dump_json(indent=2) + "\n")
+        write_checkpoint_files(config, net, staging)
         staging.chmod(0o755)  # mkdtemp makes it private; a checkpoint is meant to be shared
         for path in staging.iterdir():
             path.chmod(0o644)
@@ -215,6 +217,15 @@ def save_checkpoint(config: BasePolicyConfig, net: FlowPolicyNet, out: Path) -> 
         if staging.exists():
             shutil.rmtree(staging, ignore_errors=True)
     return out
+
+
+def write_checkpoint_files(config: BasePolicyConfig, net: FlowPolicyNet, folder: Path) -> None:
+    """config.json and weights.safetensors into `folder` (the caller makes the folder atomic)."""
+    tensors = {
+        name: tensor.detach().contiguous().cpu() for name, tensor in net.state_dict().items()
+    }
+    save_file(tensors, str(folder / WEIGHTS_FILE), metadata={"format": FORMAT})
+    (folder / CONFIG_FILE).write_text(config.model_dump_json(indent=2) + "\n")
 
 
 def read_config(path: Path) -> BasePolicyConfig:
