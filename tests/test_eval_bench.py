@@ -42,11 +42,13 @@ def test_bench_trains_evaluates_and_aggregates(
 ) -> None:
     config = _toy_bench(tmp_path, monkeypatch, train_seeds=2)
     assert config.methods == list(DEFAULT_METHODS) and "dsrl" not in config.methods
-    # DSRL too, by name (RLT cannot take the toy task's recurring grasp: tests/test_baselines.py)
-    config = config.model_copy(update={"methods": [m for m in POLICIES[1:] if m != "rlt"]})
+    # DSRL too, by name (RLT cannot take the toy task's recurring grasp: tests/test_baselines.py;
+    # EXPO-FT fine-tunes a flow base policy, which the toy task has not: tests/test_train_sim.py)
+    toy = [m for m in POLICIES if m not in ("rlt", "expo_ft")]
+    config = config.model_copy(update={"methods": toy[1:]})
     stages: list[str] = []
     result = run_bench(tmp_path / "bench", config, stages.append, factory=progress_session)
-    assert list(result["policies"]) == [p for p in POLICIES if p != "rlt"]
+    assert list(result["policies"]) == toy
     assert result["stage"] == "grasp"  # the contract's subtask, a stage of the task's report
     for name, policy in result["policies"].items():
         assert set(policy["per_seed"]) == {"0", "1"}

@@ -111,3 +111,65 @@ def test_dsrl_steers_the_shipped_flow_head_on_the_sim(tmp_path: Path) -> None:
         assert result.steps == 8 * 30
         session.backend.close()  # type: ignore[attr-defined]
     assert np.array_equal(trajectories[0], trajectories[1])
+
+
+@needs_base
+@pytest.mark.slow
+def test_expo_ft_fine_tunes_the_shipped_base_resumes_it_and_deploys_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """EXPO-FT on the real sim: the base's weights move, a resumed run goes on from the
+    checkpoint's base with every attempt's queries, and `parts eval` deploys that base."""
+    from parts_cli import baselines
+    from parts_cli.baselines import resume_baseline_run, start_baseline_run
+    from parts_cli.checkpoints import current_checkpoint
+    from parts_cli.evaluation.targets import run_target
+    from parts_cli.learner.backbone import BackboneSettings, read_backbone_file
+    from parts_cli.policy.base import load_base_policy
+    from parts_cli.replay import ReplayStore
+
+    monkeypatch.setattr(baselines, "BACKBONE", BackboneSettings(updates_per_attempt=20))
+    learner = {"updates_per_attempt": 20, "warmup_attempts": 1, "lambda_minus": 2.5}
+    monkeypatch.setattr(baselines, "BASELINE_LEARNER", learner)
+    config = TrainConfig(contracts=[str(CONTRACT)], budget_s=150.0, seed=0)
+    trainer = start_baseline_run("expo-ft", CONTRACT, config, tmp_path, "expo")
+    trainer.run()
+    trainer.session.backend.close()  # type: ignore[attr-defined]
+    run = tmp_path / "expo"
+
+    def tuned_weights() -> dict[str, torch.Tensor]:
+        checkpoint = current_checkpoint(run)
+        assert checkpoint is not None
+        return load_base_policy(checkpoint / "base_policy").net.state_dict()
+
+    shipped = load_base_policy().net.state_dict()
+    first = tuned_weights()
+    assert any(not torch.equal(first[key], shipped[key]) for key in shipped)
+
+    trainer = resume_baseline_run(tmp_path, "expo", 300.0)
+    resumed = trainer.session.base_policy.net.state_dict()  # type: ignore[attr-defined]
+    assert all(torch.equal(resumed[key], first[key]) for key in first)  # from the checkpoint
+    trainer.run()
+    trainer.session.backend.close()  # type: ignore[attr-defined]
+    records = ReplayStore(run / "replay" / "expo_ft").load()
+    assert len(records) == 2  # one attempt per episode, none lost
+    for record in records:
+        arrays = read_backbone_file(
+            run / "backbone" / "expo_ft" / f"attempt_{record.attempt_id:06d}.npz"
+        )
+        assert np.array_equal(arrays["nominal"], record.nominal)  # every query of the attempt
+    checkpoint = current_checkpoint(run)
+    assert checkpoint is not None
+    assert json_updates(checkpoint) == 40  # 20 per episode, counted across the resume
+
+    target = run_target(run)
+    deployed = target.session.base_policy.net.state_dict()  # type: ignore[attr-defined]
+    assert all(torch.equal(deployed[key], tuned_weights()[key]) for key in deployed)
+    assert target.name == "expo_ft" and target.base_policy.endswith("base_policy")
+    target.session.backend.close()  # type: ignore[attr-defined]
+
+
+def json_updates(checkpoint: Path) -> int:
+    import json
+
+    return int(json.loads((checkpoint / "backbone.json").read_text())["updates"])

@@ -328,7 +328,7 @@ def attach_backbone(trainer: OnlineTrainer, settings: BackboneSettings) -> Backb
     return tuner
 
 
-def tuned_base_policy(checkpoint: Path, spec: TaskSpec, seed: int) -> FlowBasePolicy | None:
+def tuned_base_policy(checkpoint: Path, spec: TaskSpec | None, seed: int) -> FlowBasePolicy | None:
     """The fine-tuned base policy a checkpoint holds (EXPO-FT's), or None."""
     folder = checkpoint / TUNED_BASE
     return load_base_policy(folder, spec, seed=seed) if folder.is_dir() else None

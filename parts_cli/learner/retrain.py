@@ -321,9 +321,22 @@ def retrain(
     """Curate, train and score candidates into a new `retrain/r<k>`; nothing else changes (but
     an earlier retraining's choice that a kill left recorded and unapplied is completed first)."""
     check_rho(config.rho)
+    check_retrainable(run_dir)
     with RunLock(run_dir, "retraining", join=True):
         complete_selections(run_dir)
         return _retrain(run_dir, config, local_scorer, on_stage)
+
+
+def check_retrainable(run_dir: Path) -> None:
+    """An EXPO-FT run's residual edits the base it fine-tuned beside it: a retrained residual
+    alone would be deployed on a base it was not trained with."""
+    from parts_cli.learner.backbone import BACKBONE_DIR
+
+    if (run_dir / BACKBONE_DIR).is_dir():
+        raise InputError(
+            f"{run_dir}: an EXPO-FT run fine-tunes its base policy with its residual; "
+            "retraining is PARTS's step, not the baseline's (`parts train --resume` continues it)"
+        )
 
 
 def _retrain(

@@ -1,0 +1,198 @@
+"""EXPO-FT's backbone: the base policy's own network fine-tuned toward the edit policy's chunks."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from eval_fakes import constant_actor, progress_session
+from rollout_fakes import SPEC, make_contract
+
+from parts_cli.backends.protocol import Observation
+from parts_cli.baselines import baseline_contract, with_baseline_programs
+from parts_cli.errors import InputError
+from parts_cli.learner.backbone import (
+    BackboneSettings,
+    BackboneTuner,
+    QueryLog,
+    load_backbone_data,
+    read_backbone_file,
+    tuned_base_policy,
+    write_backbone_file,
+)
+from parts_cli.policy.base import BasePolicyConfig, FlowBasePolicy
+from parts_cli.policy.base_model import FlowPolicyConfig, FlowPolicyNet
+from parts_cli.policy.residual import ResidualActor, ResidualDims
+from parts_cli.replay import AttemptRecord
+from parts_cli.rollout.composition import ActionLayout
+
+CHUNK, ACTIONS, INPUTS = 4, 2, 3
+
+
+def tiny_policy(seed: int = 0) -> FlowBasePolicy:
+    """A real flow-matching base policy, small, with an identity normalisation."""
+    torch.manual_seed(seed)
+    network = FlowPolicyConfig(
+        observation_dim=INPUTS, action_dim=ACTIONS, chunk_size=CHUNK, feature_dim=8,
+        encoder_hidden=16, head_hidden=32, time_embedding=8, flow_steps=4,
+    )  # fmt: skip
+    config = BasePolicyConfig(
+        task="lego_sort", action_names=["right.x", "right.gripper"], action_low=[-5.0, -5.0],
+        action_high=[5.0, 5.0], control_hz=30.0, execute_steps=2, policy_input_dim=INPUTS,
+        proprio_dim=1, input_indices=[0, 1, 2], use_proprio=False, relative_axes=[],
+        observation_mean=[0.0] * INPUTS, observation_std=[1.0] * INPUTS, action_scale=[0.0, 0.0],
+        action_mean=[0.0, 0.0], action_std=[1.0, 1.0], network=network,
+    )  # fmt: skip
+    return FlowBasePolicy(config, FlowPolicyNet(network))
+
+
+def edit_layout() -> ActionLayout:
+    """The edit acts on coordinate 0 only, up to 1.0 either way."""
+    return ActionLayout(
+        mask_index=np.array([0]), bounds=np.array([1.0]), clip_low=np.array([-5.0]),
+        clip_high=np.array([5.0]), smoothing=0.0, action_dim=ACTIONS,
+    )  # fmt: skip
+
+
+def edit_actor(value: float) -> ResidualActor:
+    dims = ResidualDims(feature_dim=2, proprio_dim=0, chunk_size=CHUNK, action_dim=ACTIONS,
+                        residual_dim=1, hidden=16)  # fmt: skip
+    return constant_actor(ResidualActor(dims), value)
+
+
+def recorded_queries(count: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """Queries whose nominal chunk is zero everywhere (what the base ran before the edit)."""
+    return {
+        "inputs": rng.normal(size=(count, INPUTS)).astype(np.float32),
+        "offsets": np.zeros((count, ACTIONS), dtype=np.float32),
+        "states": rng.normal(size=(count, 2)).astype(np.float32),
+        "nominal": np.zeros((count, CHUNK, ACTIONS), dtype=np.float32),
+    }
+
+
+def mean_chunk(policy: FlowBasePolicy, inputs: np.ndarray, draws: int = 64) -> np.ndarray:
+    """The base's chunk averaged over its own noise, on normalised inputs (B, O')."""
+    observation = torch.from_numpy(np.repeat(inputs, draws, axis=0))
+    noise = torch.randn(
+        len(observation), CHUNK, ACTIONS, generator=torch.Generator().manual_seed(1)
+    )
+    with torch.no_grad():
+        chunk, _ = policy.net.sample(observation, noise)
+    return chunk.numpy().reshape(len(inputs), draws, CHUNK, ACTIONS).mean(axis=(0, 1, 2))
+
+
+def test_the_base_learns_the_edit_policy_s_chunks_and_nothing_else() -> None:
+    """Fine-tuned toward a +0.5 edit on coordinate 0, the base's own chunks move there; the
+    unedited coordinate stays at the nominal 0."""
+    torch.set_num_threads(1)
+    policy = tiny_policy()
+    settings = BackboneSettings(updates_per_attempt=400, batch_size=64, learning_rate=3e-3)
+    tuner = BackboneTuner(policy, edit_actor(0.5), edit_layout(), settings, seed=0)
+    rng = np.random.default_rng(0)
+    tuner.add(recorded_queries(256, rng))
+    held_out = rng.normal(size=(8, INPUTS)).astype(np.float32)
+    before = mean_chunk(policy, held_out)
+    for _ in range(3):
+        info = tuner.learn()
+    after = mean_chunk(policy, held_out)
+    assert tuner.updates == 1200 and info["backbone_flow_loss"] < 0.5
+    assert abs(after[0] - 0.5) < 0.1 and abs(after[1]) < 0.1
+    assert abs(before[0] - 0.5) > 0.2  # it was not there before
+
+
+def test_the_exploration_noise_of_the_replay_is_not_imitated() -> None:
+    """Targets are the actor's own edit: a zero actor keeps the base at its nominal chunks."""
+    policy = tiny_policy()
+    tuner = BackboneTuner(policy, edit_actor(0.0), edit_layout(), BackboneSettings(), seed=0)
+    queries = recorded_queries(16, np.random.default_rng(0))
+    batch = {name: torch.from_numpy(array) for name, array in queries.items()}
+    assert torch.allclose(tuner.targets(batch), torch.zeros(16, CHUNK, ACTIONS), atol=1e-6)
+    tuner.actor = edit_actor(0.9)  # bounded by the layout: +0.9 x 1.0 on coordinate 0 only
+    targets = tuner.targets(batch)
+    assert torch.allclose(targets[..., 0], torch.full((16, CHUNK), 0.9), atol=1e-5)
+    assert torch.equal(targets[..., 1], torch.zeros(16, CHUNK))
+
+
+def test_a_checkpoint_holds_the_tuned_base_and_its_optimiser(tmp_path: Path) -> None:
+    policy = tiny_policy()
+    settings = BackboneSettings(updates_per_attempt=5)
+    tuner = BackboneTuner(policy, edit_actor(0.5), edit_layout(), settings, seed=0)
+    tuner.add(recorded_queries(32, np.random.default_rng(0)))
+    tuner.learn()
+    tuner.save_into(tmp_path)
+    fresh = tiny_policy(seed=1)  # other weights: everything must come from the checkpoint
+    again = BackboneTuner(fresh, edit_actor(0.5), edit_layout(), settings, seed=0)
+    again.load_from(tmp_path)
+    for key, value in policy.net.state_dict().items():
+        assert torch.equal(fresh.net.state_dict()[key], value)
+    assert again.updates == 5
+    assert (
+        again.optimiser.state_dict()["state"].keys() == tuner.optimiser.state_dict()["state"].keys()
+    )
+    deployed = tuned_base_policy(tmp_path, None, seed=0)  # what `parts eval` deploys
+    assert deployed is not None and deployed.config.training["fine_tuned"]["updates"] == 5
+    for key, value in policy.net.state_dict().items():
+        assert torch.equal(deployed.net.state_dict()[key], value)
+    assert tuned_base_policy(tmp_path / "elsewhere", None, seed=0) is None
+
+
+def test_query_log_finds_the_attempt_s_queries_in_order() -> None:
+    policy = tiny_policy()
+    log = QueryLog(policy)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        observation = Observation(time=0.0, proprio=np.zeros(1, dtype=np.float32), signals={}, signal_times={},
+                                  policy_input=rng.normal(size=INPUTS).astype(np.float32))  # fmt: skip
+        log.infer(observation)
+    nominal = np.stack([query.actions for query in log.queries[2:]])
+    record = AttemptRecord(
+        contract="expo_ft", states=np.zeros((3, 2), np.float32), nominal=nominal,
+        residual=np.zeros((3, CHUNK, 1), np.float32), rewards=np.zeros((3, CHUNK), np.float32),
+        steps=np.full(3, 2, np.int32), done=np.array([0, 0, 1], np.float32),
+        next_states=np.zeros((3, 2), np.float32), next_nominal=nominal, success=False,
+        source="verifier",
+    )  # fmt: skip
+    found = log.matching(record)
+    assert found is not None and [q.inputs.tolist() for q in found] == [
+        q.inputs.tolist() for q in log.queries[2:]
+    ]
+    record.nominal = record.nominal + 1.0
+    assert log.matching(record) is None
+    assert log.execute_steps == 2 and log.chunk_size == CHUNK  # the base's own sizes
+
+
+def test_backbone_files_are_whole_and_read_back_by_attempt(tmp_path: Path) -> None:
+    arrays = recorded_queries(7, np.random.default_rng(0))
+    for attempt in (0, 1, 3):
+        write_backbone_file(tmp_path / "backbone" / "expo_ft", attempt, arrays)
+    assert np.array_equal(
+        read_backbone_file(tmp_path / "backbone" / "expo_ft" / "attempt_000001.npz")["inputs"],
+        arrays["inputs"],
+    )
+    assert len(load_backbone_data(tmp_path, "expo_ft", {0, 3})) == 2  # only the replay's ids
+    torn = tmp_path / "backbone" / "expo_ft" / "attempt_000003.npz"
+    torn.write_bytes(torn.read_bytes()[:100])
+    with pytest.raises(InputError, match="damaged backbone file"):
+        load_backbone_data(tmp_path, "expo_ft", {3})
+
+
+def test_expo_ft_refuses_a_base_it_cannot_fine_tune() -> None:
+    """A served (or any non-flow) base policy has no weights here to update: exit 2."""
+    contract = baseline_contract("expo-ft", make_contract(), SPEC)
+    assert contract.name == "expo_ft" and contract.action.mask == SPEC.action_names()
+    session = progress_session()
+    session.contracts = [contract]
+    with pytest.raises(InputError, match="local flow-matching checkpoint"):
+        with_baseline_programs(session)
+
+
+def test_an_expo_ft_run_is_not_retrained(tmp_path: Path) -> None:
+    """Its residual edits the base it fine-tuned: retraining the residual alone is refused."""
+    from parts_cli.learner.retrain import RetrainConfig, retrain
+
+    (tmp_path / "backbone" / "expo_ft").mkdir(parents=True)
+    with pytest.raises(InputError, match="EXPO-FT run"):
+        retrain(tmp_path, RetrainConfig(rho=0.2))
+    assert sorted(path.name for path in tmp_path.iterdir()) == ["backbone"]  # nothing written
