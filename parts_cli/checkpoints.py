@@ -61,7 +61,7 @@ def save_checkpoint(
                 key: value.contiguous() for key, value in getattr(nets, module).state_dict().items()
             }
             save_file(state, str(folder / f"{module}.safetensors"))
-        tensors, groups = _flatten_optimisers(
+        tensors, groups = flatten_optimisers(
             {"actor": nets.actor_optim, "critic": nets.critic_optim}
         )
         save_file(tensors, str(folder / OPTIM_TENSORS))
@@ -83,7 +83,7 @@ OPTIM_GROUPS = "optim.json"
 LEGACY_OPTIM = "optim.pt"  # written before optimiser states left pickle; not loaded
 
 
-def _flatten_optimisers(
+def flatten_optimisers(
     optimisers: dict[str, torch.optim.Optimizer],
 ) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
     """Optimiser state dicts as flat tensors (`<name>/<param index>/<key>`) plus their
@@ -99,10 +99,10 @@ def _flatten_optimisers(
     return tensors, groups
 
 
-def _unflatten_optimiser(
+def unflatten_optimiser(
     name: str, tensors: dict[str, torch.Tensor], groups: dict[str, Any]
 ) -> dict[str, Any]:
-    """The state dict `_flatten_optimisers` wrote for optimiser `name`."""
+    """The state dict `flatten_optimisers` wrote for optimiser `name`."""
     state: dict[int, dict[str, torch.Tensor]] = {}
     for key, value in tensors.items():
         owner, index, slot = key.split("/")
@@ -234,8 +234,8 @@ def _load_optimisers(folder: Path, nets: Networks) -> None:
         raise _damaged(path, error) from None
     groups = read_config(folder, OPTIM_GROUPS)
     try:
-        nets.actor_optim.load_state_dict(_unflatten_optimiser("actor", tensors, groups))
-        nets.critic_optim.load_state_dict(_unflatten_optimiser("critic", tensors, groups))
+        nets.actor_optim.load_state_dict(unflatten_optimiser("actor", tensors, groups))
+        nets.critic_optim.load_state_dict(unflatten_optimiser("critic", tensors, groups))
     except (KeyError, TypeError, ValueError, RuntimeError) as error:
         raise _damaged(path, error) from None
 

@@ -44,7 +44,7 @@ from safetensors.torch import load_file, save_file
 
 from parts_cli.backends.protocol import Observation
 from parts_cli.catalogue import TaskSpec
-from parts_cli.checkpoints import current_checkpoint
+from parts_cli.checkpoints import current_checkpoint, flatten_optimisers, unflatten_optimiser
 from parts_cli.errors import InputError, damaged_file
 from parts_cli.policy.base import FlowBasePolicy, load_base_policy, write_checkpoint_files
 from parts_cli.policy.base_data import action_offset
@@ -73,12 +73,7 @@ class BackboneSettings:
     max_grad_norm: float = 1.0
 
     def to_json(self) -> dict[str, float]:
-        return {
-            "updates_per_attempt": self.updates_per_attempt,
-            "batch_size": self.batch_size,
-            "learning_rate": self.learning_rate,
-            "max_grad_norm": self.max_grad_norm,
-        }
+        return dataclasses.asdict(self)
 
 
 FIELDS = ("inputs", "offsets", "states", "nominal")  # the arrays of a backbone file
@@ -227,15 +222,10 @@ class BackboneTuner:
         config = self.policy.config
         training = {**config.training, "fine_tuned": {"updates": self.updates, "pairs": self.pairs}}
         write_checkpoint_files(config.model_copy(update={"training": training}), self.net, folder)
-        state = self.optimiser.state_dict()
-        tensors = {
-            f"{index}/{key}": torch.as_tensor(value).detach().contiguous()
-            for index, slots in state["state"].items()
-            for key, value in slots.items()
-        }
+        tensors, groups = flatten_optimisers({"backbone": self.optimiser})
         save_file(tensors, str(checkpoint / BACKBONE_OPTIM))
-        meta = {"updates": self.updates, "param_groups": state["param_groups"]}
-        (checkpoint / BACKBONE_STATE).write_text(json.dumps(meta) + "\n")
+        state = {"updates": self.updates, "param_groups": groups}
+        (checkpoint / BACKBONE_STATE).write_text(json.dumps(state) + "\n")
 
     def load_from(self, checkpoint: Path) -> None:
         """The weights and optimiser a checkpoint's `save_into` wrote."""
@@ -243,15 +233,12 @@ class BackboneTuner:
         self.net.load_state_dict(tuned.net.state_dict())
         try:
             tensors = load_file(str(checkpoint / BACKBONE_OPTIM))
-            meta = json.loads((checkpoint / BACKBONE_STATE).read_text())
-        except (OSError, SafetensorError, ValueError) as error:
+            state = json.loads((checkpoint / BACKBONE_STATE).read_text())
+            optimiser = unflatten_optimiser("backbone", tensors, state["param_groups"])
+            self.optimiser.load_state_dict(optimiser)
+            self.updates = int(state["updates"])
+        except (OSError, SafetensorError, ValueError, KeyError, TypeError) as error:
             raise damaged_file(checkpoint, error, "a damaged backbone optimiser", _HINT) from None
-        slots: dict[int, dict[str, torch.Tensor]] = {}
-        for key, value in tensors.items():
-            index, slot = key.split("/")
-            slots.setdefault(int(index), {})[slot] = value
-        self.optimiser.load_state_dict({"state": slots, "param_groups": meta["param_groups"]})
-        self.updates = int(meta["updates"])
 
 
 def tunable_policy(policy: object) -> FlowBasePolicy:
