@@ -25,7 +25,8 @@ the id that file will get, so every recorded attempt has its backbone data (a ki
 two leaves a file the next attempt overwrites). The residual's state (z, p) keeps the z of the
 encoder that produced it: an updated encoder moves the states under the critic, which is part
 of what this baseline measures. Not modelled: EXPO's on-the-fly choice among several sampled
-and edited chunks by their Q-value.
+and edited chunks by their Q-value. This learner's critic is Q(s, U) over the residual alone (the
+nominal chunk is not its input), so it cannot rank the base's samples against one another.
 """
 
 from __future__ import annotations
