@@ -72,6 +72,23 @@ def recorded_queries(count: int, rng: np.random.Generator) -> dict[str, np.ndarr
     }
 
 
+def observation(rng: np.random.Generator) -> Observation:
+    return Observation(time=0.0, proprio=np.zeros(1, np.float32), signals={}, signal_times={},
+                       policy_input=rng.normal(size=INPUTS).astype(np.float32))  # fmt: skip
+
+
+def record_of(nominal: np.ndarray) -> AttemptRecord:
+    """An attempt of len(nominal) chunks with these nominal chunks (the rest zero)."""
+    n = len(nominal)
+    return AttemptRecord(
+        contract="expo_ft", states=np.zeros((n, 2), np.float32), nominal=nominal,
+        residual=np.zeros((n, CHUNK, 1), np.float32), rewards=np.zeros((n, CHUNK), np.float32),
+        steps=np.full(n, 2, np.int32), done=np.eye(1, n, n - 1, dtype=np.float32)[0],
+        next_states=np.zeros((n, 2), np.float32), next_nominal=nominal, success=False,
+        source="verifier",
+    )  # fmt: skip
+
+
 def mean_chunk(policy: FlowBasePolicy, inputs: np.ndarray, draws: int = 64) -> np.ndarray:
     """The base's chunk averaged over its own noise, on normalised inputs (B, O')."""
     observation = torch.from_numpy(np.repeat(inputs, draws, axis=0))
@@ -143,17 +160,9 @@ def test_query_log_finds_the_attempt_s_queries_in_order() -> None:
     log = QueryLog(policy)
     rng = np.random.default_rng(0)
     for _ in range(5):
-        observation = Observation(time=0.0, proprio=np.zeros(1, dtype=np.float32), signals={}, signal_times={},
-                                  policy_input=rng.normal(size=INPUTS).astype(np.float32))  # fmt: skip
-        log.infer(observation)
+        log.infer(observation(rng))
     nominal = np.stack([query.actions for query in log.queries[2:]])
-    record = AttemptRecord(
-        contract="expo_ft", states=np.zeros((3, 2), np.float32), nominal=nominal,
-        residual=np.zeros((3, CHUNK, 1), np.float32), rewards=np.zeros((3, CHUNK), np.float32),
-        steps=np.full(3, 2, np.int32), done=np.array([0, 0, 1], np.float32),
-        next_states=np.zeros((3, 2), np.float32), next_nominal=nominal, success=False,
-        source="verifier",
-    )  # fmt: skip
+    record = record_of(nominal)
     found = log.matching(record)
     assert found is not None and [q.inputs.tolist() for q in found] == [
         q.inputs.tolist() for q in log.queries[2:]
@@ -196,3 +205,26 @@ def test_an_expo_ft_run_is_not_retrained(tmp_path: Path) -> None:
     with pytest.raises(InputError, match="EXPO-FT run"):
         retrain(tmp_path, RetrainConfig(rho=0.2))
     assert sorted(path.name for path in tmp_path.iterdir()) == ["backbone"]  # nothing written
+
+
+def test_a_backbone_file_left_by_a_kill_is_replaced_by_the_next_attempt_s(tmp_path: Path) -> None:
+    """The backbone file is written before the replay file, under that file's id: a kill between
+    the two leaves a backbone file with no attempt, which the next recorded attempt overwrites."""
+    from parts_cli.learner.backbone import BackboneStore
+    from parts_cli.replay import ReplayStore
+
+    policy = tiny_policy()
+    log = QueryLog(policy)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        log.infer(observation(rng))
+    nominal = np.stack([query.actions for query in log.queries])
+    stale = recorded_queries(5, rng)  # what the killed attempt wrote before its replay file
+    write_backbone_file(tmp_path / "backbone" / "expo_ft", 0, stale)
+    tuner = BackboneTuner(policy, edit_actor(0.0), edit_layout(), BackboneSettings(), seed=0)
+    store = BackboneStore(ReplayStore(tmp_path / "replay" / "expo_ft"), log, tuner)
+    record = record_of(nominal)
+    assert store.write(record) == 0
+    (arrays,) = load_backbone_data(tmp_path, "expo_ft", {0})
+    assert np.array_equal(arrays["nominal"], nominal)  # the attempt's own queries, not the stale
+    assert tuner.pairs == 3 and store.unmatched == 0
