@@ -25,6 +25,7 @@ from parts_cli.errors import InputError
 from parts_cli.evaluation.episodes import run_target
 from parts_cli.evaluation.targets import run_target as target_of_run
 from parts_cli.learner.curation import read_online_replay
+from parts_cli.learner.metrics import terminal_progress
 from parts_cli.learner.online import TrainConfig
 from parts_cli.policy.protocol import BaseChunk
 from parts_cli.rollout.session import Session
@@ -82,6 +83,10 @@ def test_baseline_trains_on_whole_episodes_with_the_progress_reward(
         assert record.rewards.sum() == pytest.approx(record.meta["progress"])
         assert record.success == (record.meta["progress"] >= SUCCESS_PROGRESS)
     assert trainer.networks[name].updates > 0
+    # the learning curve shows each episode's reward, the terminal progress
+    progress = terminal_progress(records)
+    assert progress is not None and progress.tolist() == [r.meta["progress"] for r in records]
+    assert (run / "learning_curve.png").stat().st_size > 0
     target = target_of_run(run, baseline_factory)
     assert target.name == name
     resumed = resume_baseline_run(tmp_path, "b1", 70.0, session_factory=baseline_factory)

@@ -345,9 +345,10 @@ def plot_bench(path: Path, result: dict[str, Any]) -> Path:
     axis.set_xticks(x, names)
     axis.set_ylim(0, 1.1)
     bars_are = "95% CI" if len(seeds) == 1 else "spread across seeds"
-    axis.set_title(
-        f"{result['task']}: {len(result['eval_seeds'])} episodes x {len(seeds)} training seed(s), "
-        f"matched budget (bars: {bars_are})"
+    axis.set_title(  # two lines: one would overflow a figure of two or three policies
+        f"{result['task']}: {len(result['eval_seeds'])} episodes x {len(seeds)} training seed(s)\n"
+        f"matched budget (bars: {bars_are})",
+        fontsize=10,
     )
     axis.legend(fontsize=8, loc="upper left")
     figure.tight_layout()

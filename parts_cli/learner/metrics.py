@@ -77,6 +77,14 @@ def rolling_success(
     return spent, (cumulative[index] - cumulative[start]) / (index - start)
 
 
+def terminal_progress(records: list[AttemptRecord]) -> np.ndarray | None:
+    """Each attempt's terminal progress score, where every one has it (a full-task baseline's
+    episodes); None otherwise."""
+    if not records or any("progress" not in record.meta for record in records):
+        return None
+    return np.array([float(record.meta["progress"]) for record in records])
+
+
 def plot_learning_curve(
     run_dir: Path,
     records: list[AttemptRecord],
@@ -85,7 +93,8 @@ def plot_learning_curve(
     """learning_curve.png: local success against budget spent.
 
     The training attempts' rolling rate (with exploration noise) and the held-out points, without
-    noise, of `parts train --eval-attempts` or `parts eval --local` (95% Wilson intervals).
+    noise, of `parts train --eval-attempts` or `parts eval --local` (95% Wilson intervals); for a
+    full-task baseline also each training episode's terminal progress, its reward.
     """
     import matplotlib
 
@@ -99,6 +108,12 @@ def plot_learning_curve(
         mine = [record for record in records if record.contract == contract]
         spent, rate = rolling_success(mine)
         axis.plot(spent, rate, label=f"{contract}: training attempts, with exploration (last 20)")
+        progress = terminal_progress(mine)
+        if progress is not None:  # a full-task baseline: its reward is each episode's progress
+            axis.plot(
+                spent, progress, marker=".", linestyle=":",
+                label=f"{contract}: terminal progress of each training episode",
+            )  # fmt: skip
     curve = curve or []
     for contract in sorted({name for point in curve for name in point.results}):
         points = [point for point in curve if contract in point.results]
@@ -118,10 +133,10 @@ def plot_learning_curve(
                 label=f"{contract}: retrained candidate (deployed)",
             )  # fmt: skip
     axis.set_xlabel("rollout budget spent (min of robot time)")
-    axis.set_ylabel("local success rate")
+    axis.set_ylabel("local success rate (or progress)")
     axis.set_ylim(-0.02, 1.02)
     axis.grid(alpha=0.3)
     if records or curve:  # no attempts yet: an empty plot without a legend
-        axis.legend(loc="lower right", fontsize=8)
+        axis.legend(loc="best", fontsize=8)
     figure.tight_layout()
     return save_figure(figure, run_dir / "learning_curve.png")
