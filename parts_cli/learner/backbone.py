@@ -310,8 +310,16 @@ def attach_backbone(trainer: OnlineTrainer, settings: BackboneSettings) -> Backb
         tuner.add(arrays)
     log = QueryLog(policy)
     trainer.session = dataclasses.replace(session, base_policy=log)
-    trainer.stores[name] = BackboneStore(store, log, tuner)  # type: ignore[assignment]
-    trainer.learn_hooks.append(lambda contract: tuner.learn())
+    recording = BackboneStore(store, log, tuner)
+    trainer.stores[name] = recording  # type: ignore[assignment]
+
+    def learn(contract: str) -> dict[str, float]:
+        info = tuner.learn()
+        if recording.unmatched:  # in metrics.jsonl: attempts the base was not trained on
+            info["backbone_unmatched"] = float(recording.unmatched)
+        return info
+
+    trainer.learn_hooks.append(learn)
     trainer.checkpoint_hooks.append(tuner.save_into)
     return tuner
 
