@@ -272,6 +272,7 @@ def register(app: typer.Typer) -> None:
         ] = None,
     ) -> None:
         """Train a residual per bottleneck with TD3+BC until the rollout budget is spent."""
+        from parts_cli.baselines import is_baseline_run
         from parts_cli.learner.online import TrainConfig
         from parts_cli.learner.train import start_run
 
@@ -314,7 +315,11 @@ def register(app: typer.Typer) -> None:
                     f"[yellow]warning:[/] {status.left_out} attempts held NaN or infinite values "
                     "(base chunk, features or observation): recorded in the replay, not learned from"
                 )
-            if baseline is None:
+            if is_baseline_run(trainer.run_dir):  # started or resumed: no local attempts
+                console.print(
+                    f"[dim]the complete task against the base: parts eval --run {trainer.run_dir}[/]"
+                )
+            else:
                 console.print(
                     f"[dim]without the noise, every checkpoint on held-out seeds: "
                     f"parts eval --local --run {trainer.run_dir}[/]"
