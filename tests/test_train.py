@@ -268,6 +268,13 @@ def test_baseline_flag_rejects_an_unknown_kind_and_several_contracts(tmp_path: P
     )  # fmt: skip
     assert recurring.exit_code == 2 and "Traceback" not in recurring.output
     assert "lego_grasprecurs" in "".join(recurring.output.split())  # rich folds long lines
+    held_out = runner.invoke(
+        app,
+        ["train", "--baseline", "expo-ft", "-c", "contracts/lego_grasp.yaml", "--runs-dir",
+         str(tmp_path), "--eval-attempts", "4"],
+    )  # fmt: skip
+    assert held_out.exit_code == 2 and "Traceback" not in held_out.output
+    assert "parts eval --run" in " ".join(held_out.output.split())
     assert not any(tmp_path.iterdir())  # nothing written for bad input
 
 

@@ -216,6 +216,13 @@ def _resume_trainer(runs_dir: Path, run: str | None, budget_s: float | None) -> 
     return resume_run(runs_dir, run, budget_s)
 
 
+def _resumes_baseline(runs_dir: Path, run: str | None) -> bool:
+    from parts_cli.baselines import is_baseline_run
+    from parts_cli.runs import resolve_run
+
+    return is_baseline_run(resolve_run(runs_dir, run))
+
+
 def register(app: typer.Typer) -> None:
     """Add `train` and `dry-run` to the `parts` app."""
 
@@ -278,6 +285,11 @@ def register(app: typer.Typer) -> None:
 
         budget_s = parse_duration(budget) if budget is not None else None
         check_output(runs_dir, "--runs-dir", folder=True)
+        if eval_attempts and (baseline or (resume and _resumes_baseline(runs_dir, resume_run))):
+            raise InputError(
+                "--eval-attempts: a full-task baseline run has no bottleneck attempts to evaluate "
+                "locally; evaluate it on the complete task with `parts eval --run RUN`"
+            )
         if resume:
             if contract or baseline:
                 raise InputError(
