@@ -63,6 +63,7 @@ from parts_cli.contract.load import load_contracts
 from parts_cli.contract.models import Contract
 from parts_cli.contract.models import Learner as LearnerConfig
 from parts_cli.errors import InputError
+from parts_cli.evaluation.targets import BASELINE_FILE, is_baseline_dir
 from parts_cli.learner.backbone import BackboneSettings, attach_backbone, tunable_policy
 from parts_cli.learner.online import OnlineTrainer, TrainConfig
 from parts_cli.programs.interfaces import Judgement, ResetResult, Verdict
@@ -96,7 +97,6 @@ BASELINE_LEARNER = {"updates_per_attempt": 600, "warmup_attempts": 1, "lambda_mi
 NOISE_BOUND = 1.5
 DSRL_LEARNER = {"lambda_q": 0.1}  # measured best of 1 (without BC), 1, 0.3 and 0.1 (above)
 BACKBONE = BackboneSettings()  # EXPO-FT's fine-tuning of the base policy
-BASELINE_FILE = "baseline.json"
 
 
 def check_kind(kind: str) -> str:
@@ -417,7 +417,7 @@ def resume_baseline_run(
     from parts_cli.runs import resolve_run
 
     run_dir = resolve_run(runs_root, run)
-    if not (run_dir / BASELINE_FILE).is_file():
+    if not is_baseline_dir(run_dir):
         raise InputError(f"{run_dir} is not a baseline run (no {BASELINE_FILE})")
     kind = str(baseline_field(run_dir, "kind"))
     check_kind(kind)
@@ -427,7 +427,3 @@ def resume_baseline_run(
     if kind == "expo-ft":
         attach_backbone(trainer, BACKBONE)
     return attach_progress_reward(trainer)
-
-
-def is_baseline_run(run_dir: Path) -> bool:
-    return (run_dir / BASELINE_FILE).is_file()

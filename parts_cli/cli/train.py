@@ -207,20 +207,19 @@ def _start_baseline(
 
 def _resume_trainer(runs_dir: Path, run: str | None, budget_s: float | None) -> OnlineTrainer:
     """Resume a PARTS run or a baseline run, whichever the folder holds."""
-    from parts_cli.baselines import is_baseline_run, resume_baseline_run
+    from parts_cli.baselines import resume_baseline_run
     from parts_cli.learner.train import resume_run
-    from parts_cli.runs import resolve_run
 
-    if is_baseline_run(resolve_run(runs_dir, run)):
+    if _resumes_baseline(runs_dir, run):
         return resume_baseline_run(runs_dir, run, budget_s)
     return resume_run(runs_dir, run, budget_s)
 
 
 def _resumes_baseline(runs_dir: Path, run: str | None) -> bool:
-    from parts_cli.baselines import is_baseline_run
+    from parts_cli.evaluation.targets import is_baseline_dir
     from parts_cli.runs import resolve_run
 
-    return is_baseline_run(resolve_run(runs_dir, run))
+    return is_baseline_dir(resolve_run(runs_dir, run))
 
 
 def register(app: typer.Typer) -> None:
@@ -279,7 +278,7 @@ def register(app: typer.Typer) -> None:
         ] = None,
     ) -> None:
         """Train a residual per bottleneck with TD3+BC until the rollout budget is spent."""
-        from parts_cli.baselines import is_baseline_run
+        from parts_cli.evaluation.targets import is_baseline_dir
         from parts_cli.learner.online import TrainConfig
         from parts_cli.learner.train import start_run
 
@@ -327,7 +326,7 @@ def register(app: typer.Typer) -> None:
                     f"[yellow]warning:[/] {status.left_out} attempts held NaN or infinite values "
                     "(base chunk, features or observation): recorded in the replay, not learned from"
                 )
-            if is_baseline_run(trainer.run_dir):  # started or resumed: no local attempts
+            if is_baseline_dir(trainer.run_dir):  # started or resumed: no local attempts
                 console.print(
                     f"[dim]the complete task against the base: parts eval --run {trainer.run_dir}[/]"
                 )

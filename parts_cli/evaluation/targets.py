@@ -71,7 +71,6 @@ def run_target(
     Its recipe names that checkpoint folder, so that workers load exactly what this target
     reports and fingerprints, even when training moves `current` on meanwhile.
     """
-    from parts_cli import baselines
     from parts_cli.learner.online import TrainConfig
 
     for needed in ("config.json", "contracts/order.json"):
@@ -94,7 +93,7 @@ def run_target(
             ],
         )
     factory = session_factory or open_session
-    if baselines.is_baseline_run(run_dir):  # the whole-episode programs, not generated ones
+    if is_baseline_dir(run_dir):  # the whole-episode programs, not generated ones
         factory = _with_baseline_programs(session_factory or open_session)
     session = factory(
         [run_dir / "contracts" / f"{name}.yaml" for name in names],

@@ -51,7 +51,7 @@ from parts_cli.policy.base import FlowBasePolicy, load_base_policy, write_checkp
 from parts_cli.policy.base_data import action_offset
 from parts_cli.policy.protocol import BaseChunk
 from parts_cli.replay import AttemptRecord, ReplayStore, attempt_files, attempt_id_of
-from parts_cli.rollout.composition import ActionLayout, action_layout
+from parts_cli.rollout.composition import ActionLayout, action_layout, compose_command
 from parts_cli.runs import NPZ_READ_ERRORS
 from parts_cli.writes import write_atomic
 
@@ -183,13 +183,9 @@ class BackboneTuner:
 
     def targets(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """The normalised flow targets (B, C, A): the edit policy's chunk, relative to the pose."""
-        layout = self.layout
         with torch.no_grad():
             edit = self.actor(batch["states"], batch["nominal"]).numpy()  # (B, C, d) in [-1, 1]
-        nominal = batch["nominal"].numpy()
-        edited = nominal.copy()
-        corrected = nominal[..., layout.mask_index] + layout.bounds * edit
-        edited[..., layout.mask_index] = np.clip(corrected, layout.clip_low, layout.clip_high)
+        edited = compose_command(batch["nominal"].numpy(), edit, self.layout)
         relative = edited - batch["offsets"].numpy()[:, None, :]
         return torch.from_numpy(self.policy.codec.encode_chunk(relative))
 
@@ -244,8 +240,6 @@ class BackboneTuner:
 
 def tunable_policy(policy: object) -> FlowBasePolicy:
     """The in-process flow base policy EXPO-FT fine-tunes; a served one cannot be."""
-    if isinstance(policy, QueryLog):
-        policy = policy.policy
     if not isinstance(policy, FlowBasePolicy):
         raise InputError(
             "--baseline expo-ft: the base policy must be a local flow-matching checkpoint "
