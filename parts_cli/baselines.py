@@ -63,13 +63,13 @@ from parts_cli.contract.load import load_contracts
 from parts_cli.contract.models import Contract
 from parts_cli.contract.models import Learner as LearnerConfig
 from parts_cli.errors import InputError
-from parts_cli.evaluation.targets import BASELINE_FILE, is_baseline_dir
+from parts_cli.evaluation.targets import BASELINE_FILE, SOURCE_CONTRACT, is_baseline_dir
 from parts_cli.learner.backbone import BackboneSettings, attach_backbone, tunable_policy
 from parts_cli.learner.online import OnlineTrainer, TrainConfig
 from parts_cli.programs.interfaces import Judgement, ResetResult, Verdict
 from parts_cli.replay import AttemptRecord, ReplayStore
 from parts_cli.rollout.session import Session, open_session
-from parts_cli.writes import write_atomic, write_json
+from parts_cli.writes import write_atomic
 
 BASELINES = {
     "full-task": "full_task_rl",
@@ -395,16 +395,23 @@ def start_baseline_run(
     config = config.model_copy(update={"contracts": [str(path)]})
     if kind == "rlt":  # full-task episodes only: never restaged to the handoff for practice
         config = config.model_copy(update={"approach_timeout_s": None})
-    factory = session_factory or baseline_session
-    trainer = start_run(config, runs_root, name, session_factory=factory)
+    if "checkpoint_every" not in config.model_fields_set:  # one attempt is a whole episode
+        config = config.model_copy(update={"checkpoint_every": 1})
     record = {"kind": kind, "name": BASELINES[kind], "source_contract": str(contract_path),
               "success_progress": SUCCESS_PROGRESS, "learner_overrides": learner_overrides(kind)}  # fmt: skip
     if kind == "dsrl":
         record["noise_bound"] = NOISE_BOUND
     if kind == "expo-ft":
         record["backbone"] = BACKBONE.to_json()
+    # baseline.json is written before config.json: a folder killed while being set up is no
+    # run at all, never one that resumes as PARTS.
+    factory = session_factory or baseline_session
+    # The source contract travels with the run: `parts eval --run` of baselines alone runs the
+    # base passively on it (its attempts counted), wherever the command is run from.
+    files = {BASELINE_FILE: record, SOURCE_CONTRACT: Path(contract_path).read_text()}
+    trainer = start_run(config, runs_root, name, session_factory=factory, extra_files=files)
+    if kind == "expo-ft":
         attach_backbone(trainer, BACKBONE)
-    write_json(trainer.run_dir / BASELINE_FILE, record)
     return attach_progress_reward(trainer)
 
 

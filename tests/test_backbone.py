@@ -225,6 +225,35 @@ def test_a_backbone_file_left_by_a_kill_is_replaced_by_the_next_attempt_s(tmp_pa
     store = BackboneStore(ReplayStore(tmp_path / "replay" / "expo_ft"), log, tuner)
     record = record_of(nominal)
     assert store.write(record) == 0
-    (arrays,) = load_backbone_data(tmp_path, "expo_ft", {0})
+    ((_, arrays),) = load_backbone_data(tmp_path, "expo_ft", {0})
     assert np.array_equal(arrays["nominal"], nominal)  # the attempt's own queries, not the stale
     assert tuner.pairs == 3 and store.unmatched == 0
+    # an attempt whose queries were not logged leaves no file a kill left under its id
+    write_backbone_file(tmp_path / "backbone" / "expo_ft", 1, stale)
+    unlogged = record_of(nominal + 1.0)
+    assert store.write(unlogged) == 1 and store.unmatched == 1
+    assert load_backbone_data(tmp_path, "expo_ft", {0, 1})[-1][0].name == "attempt_000000.npz"
+
+
+def test_backbone_data_of_other_widths_and_a_checkpoint_without_its_base_are_named(
+    tmp_path: Path,
+) -> None:
+    """Files that are whole but not this run's (another base or residual) are refused by name,
+    never fed to the network; an EXPO-FT checkpoint without its tuned base is not silently
+    replaced by the untuned one."""
+    policy = tiny_policy()
+    tuner = BackboneTuner(policy, edit_actor(0.0), edit_layout(), BackboneSettings(), seed=0)
+    arrays = recorded_queries(4, np.random.default_rng(0))
+    arrays["inputs"] = np.zeros((4, INPUTS + 2), np.float32)
+    path = tmp_path / "attempt_000000.npz"
+    with pytest.raises(InputError, match="attempt_000000.npz") as error:
+        tuner.add(arrays, path)
+    assert "another base policy or residual" in error.value.message
+    assert tuner.pairs == 0
+    checkpoint = tmp_path / "ckpt_000001"
+    checkpoint.mkdir()
+    with pytest.raises(InputError, match="without its fine-tuned base policy"):
+        tuner.load_from(checkpoint)
+    assert tuned_base_policy(checkpoint, None, 0) is None  # a PARTS checkpoint has none
+    with pytest.raises(InputError, match="without its fine-tuned base policy"):
+        tuned_base_policy(checkpoint, None, 0, required=True)  # what `parts eval` asks of EXPO-FT

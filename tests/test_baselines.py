@@ -76,6 +76,9 @@ def test_baseline_trains_on_whole_episodes_with_the_progress_reward(
     name = json.loads((run / "baseline.json").read_text())["name"]
     records = read_online_replay(run / "replay" / name)
     assert len(records) >= 2  # one attempt per episode
+    # an attempt is a whole episode, so each one is checkpointed: a kill loses no learning
+    assert trainer.config.checkpoint_every == 1
+    assert (run / "checkpoints" / "ckpt_000001" / name).is_dir()
     for record in records:
         steps = int(record.steps.sum())
         # the residual was active for the whole episode: to the deadline, or to task completion
@@ -213,3 +216,38 @@ def test_rlt_trains_from_the_handoff_to_the_deadline(
         handoff = 20 * 30 - steps  # the attempt ends with the episode, wherever it began
         assert 0 < handoff < 20 * 30 or record.meta["progress"] == 1.0
         assert record.rewards.sum() == pytest.approx(record.meta["progress"])
+
+
+def test_a_baseline_run_killed_while_being_set_up_is_no_run(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """baseline.json is written before config.json: a kill between the two can never leave a
+    folder that resumes as a PARTS run of the synthetic contract."""
+    from parts_cli.learner import train
+
+    contract = write_contract(tmp_path)
+    written: list[str] = []
+    real_write = train.write_json
+
+    def killed_at_config(path: Path, content: object) -> None:
+        if path.name == "config.json":
+            raise KeyboardInterrupt  # the kill, as the last file is being written
+        written.append(path.name)
+        real_write(path, content)
+
+    monkeypatch.setattr(train, "write_json", killed_at_config)
+    config = TrainConfig(contracts=[str(contract)], budget_s=45.0, seed=0, checkpoint_every=5)
+    with pytest.raises(KeyboardInterrupt):
+        start_baseline_run(
+            "full-task", contract, config, tmp_path, "k1", baseline_factory, spec=SPEC
+        )
+    assert "baseline.json" in written
+    monkeypatch.undo()
+    with pytest.raises(InputError, match="config.json"):
+        resume_baseline_run(tmp_path, "k1", None, session_factory=baseline_factory)
+    # a cadence stated for a baseline is kept
+    trainer = start_baseline_run(
+        "full-task", contract, config, tmp_path, "k2", baseline_factory, spec=SPEC
+    )
+    trainer.lock.release()
+    assert trainer.config.checkpoint_every == 5

@@ -171,9 +171,10 @@ def test_a_bench_killed_between_its_steps_resumes_to_the_same_figures(
     with pytest.raises(Killed):
         run_bench(folder, config, _kill_at("full_task_rl_masked", stages), progress_session)
     trained = {name: _attempts(folder / f"{name}_s0") for name in POLICIES[1:4]}
-    # a half-made setup of the masked baseline (no baseline.json yet) is started again
+    # a half-made setup of the masked baseline (baseline.json, no config.json yet) is started
+    # again
     (folder / "full_task_rl_masked_s0").mkdir()
-    (folder / "full_task_rl_masked_s0" / "config.json").write_text("{}")
+    (folder / "full_task_rl_masked_s0" / "baseline.json").write_text("{}")
     result = run_bench(folder, config, stages.append, progress_session)
 
     assert result["resumed"] and not straight["resumed"]

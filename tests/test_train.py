@@ -105,6 +105,23 @@ def test_resume_removes_what_a_kill_left_half_written(tmp_path: Path) -> None:
     assert trainer.ledger.total_s == 4.0
 
 
+def test_resume_after_a_kill_before_the_ledger_was_saved_reruns_no_episode(
+    tmp_path: Path,
+) -> None:
+    """Killed between an attempt's replay file and the ledger's save: the budget and the episode
+    count come back from the recorded attempts, so the next episode is a new seed."""
+    new_run(tmp_path, budget_s=4.0).run()
+    run = tmp_path / "runs" / "r1"
+    records = ReplayStore(run / "replay" / "toy_grasp").load()
+    seeds = {record.meta["episode_seed"] for record in records}
+    (run / "state.json").write_text(json.dumps({"total_s": 4.0, "spent_s": 0.0, "episodes": 0}))
+    trainer = resume_run(tmp_path / "runs", "r1", 8.0, fake_session_factory)
+    assert trainer.ledger.spent_s == pytest.approx(records[-1].meta["budget_spent_s"])
+    trainer.run()
+    later = ReplayStore(run / "replay" / "toy_grasp").load()[len(records) :]
+    assert later and not seeds & {record.meta["episode_seed"] for record in later}
+
+
 def test_resume_with_a_new_budget_sets_the_total(tmp_path: Path) -> None:
     new_run(tmp_path, budget_s=4.0).run()
     trainer = resume_run(tmp_path / "runs", "r1", 10.0, fake_session_factory)
@@ -121,7 +138,7 @@ def test_resume_with_the_budget_already_spent_is_not_refused_for_a_rounding(
 
     new_run(tmp_path, budget_s=4.0).run()
     # on the sim a sum of step times overshoots a 45 s budget by 1e-11 s
-    monkeypatch.setattr(train, "budget_spent", lambda run_dir: 4.0 + 1e-11)
+    monkeypatch.setattr(train, "recorded_ledger", lambda run_dir, seed: (4.0 + 1e-11, 1))
     trainer = resume_run(tmp_path / "runs", "r1", 4.0, fake_session_factory)
     assert trainer.ledger.exhausted
     with pytest.raises(InputError, match="below what the run has spent"):

@@ -168,6 +168,20 @@ def test_expo_ft_fine_tunes_the_shipped_base_resumes_it_and_deploys_it(
     assert target.name == "expo_ft" and target.base_policy.endswith("base_policy")
     target.session.backend.close()  # type: ignore[attr-defined]
 
+    # evaluated alone, from a folder without the task's contracts: the base row is the base the
+    # run started from, running the contract the run was built from (copied into the run)
+    from parts_cli.evaluation.plan import plan_evaluation
+
+    monkeypatch.chdir(tmp_path)
+    plan = plan_evaluation(tmp_path, ["expo"], 2, None, False, None, [], "sim", None, None)
+    base = plan.targets[0]
+    assert base.name == "base" and base.base_policy in (None, "shipped")
+    assert [contract.name for contract in base.session.contracts] == ["lego_grasp"]
+    shipped_now = base.session.base_policy.net.state_dict()  # type: ignore[attr-defined]
+    assert all(torch.equal(shipped_now[key], shipped[key]) for key in shipped)
+    for target in plan.targets:
+        target.session.backend.close()  # type: ignore[attr-defined]
+
 
 def json_updates(checkpoint: Path) -> int:
     import json

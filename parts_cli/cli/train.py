@@ -256,8 +256,14 @@ def register(app: typer.Typer) -> None:
             Path, typer.Option("--runs-dir", help="Where run folders live.")
         ] = Path("runs"),
         checkpoint_every: Annotated[
-            int, typer.Option("--checkpoint-every", min=1, help="Attempts between checkpoints.")
-        ] = 25,
+            int | None,
+            typer.Option(
+                "--checkpoint-every",
+                min=1,
+                help="Attempts between checkpoints (default: 25; a full-task baseline: every "
+                "episode).",
+            ),
+        ] = None,
         eval_attempts: Annotated[
             int,
             typer.Option(
@@ -302,13 +308,14 @@ def register(app: typer.Typer) -> None:
                 raise InputError(
                     f"unexpected argument {resume_run!r} (a run name goes with --resume or --run)"
                 )
+            cadence = {} if checkpoint_every is None else {"checkpoint_every": checkpoint_every}
             config = TrainConfig(
                 contracts=[str(path) for path in contract],
                 backend=backend,
                 base_policy=base_policy,
                 seed=seed,
                 budget_s=budget_s if budget_s is not None else 1200.0,
-                checkpoint_every=checkpoint_every,
+                **cadence,
             )
             if baseline is not None:
                 trainer = _start_baseline(baseline, contract, config, runs_dir, run)

@@ -6,10 +6,10 @@
 
 Each step is skipped when a killed bench had finished it, judged from the run folders alone: a
 run with its budget spent is left as it is; one short of it resumes like `parts train --resume`;
-a folder killed while being set up (no config.json, or no baseline.json) is started again; the
-fork is copied under a temporary name and renamed whole; the retraining is over once the run's
-history has a `retrain` phase (or `retrain_skipped.json`). Killed between steps, a resumed bench
-trains exactly what an uninterrupted one does.
+a folder killed while being set up (no config.json, which is written last, or no baseline.json
+in a baseline's) is started again; the fork is copied under a temporary name and renamed whole;
+the retraining is over once the run's history has a `retrain` phase (or `retrain_skipped.json`).
+Killed between steps, a resumed bench trains exactly what an uninterrupted one does.
 """
 
 from __future__ import annotations
@@ -27,10 +27,12 @@ if TYPE_CHECKING:
     from parts_cli.learner.online import OnlineTrainer
 
 
-def _set_up(folder: Path, marker: str = "config.json") -> bool:
-    """Whether `folder` holds a run set up completely. One killed while being set up (no `marker`
-    yet, so no attempt recorded in it) is removed, to be started again."""
-    if folder.exists() and not (folder / marker).is_file():
+def _set_up(folder: Path, *markers: str) -> bool:
+    """Whether `folder` holds a run set up completely. One killed while being set up (without
+    config.json, written last, or another of `markers`, so no attempt recorded in it) is
+    removed, to be started again."""
+    whole = all((folder / marker).is_file() for marker in ("config.json", *markers))
+    if folder.exists() and not whole:
         shutil.rmtree(folder)
     return folder.exists()
 

@@ -10,6 +10,7 @@ from parts_cli.errors import InputError, Problem
 from parts_cli.evaluation.episodes import EvalTarget, parse_seeds
 from parts_cli.evaluation.targets import (
     base_target,
+    baseline_base_session,
     is_baseline_target,
     run_base_policy,
     run_target,
@@ -91,9 +92,9 @@ def plan_evaluation(
             parts_runs[0].base_policy,
         )
     else:  # the base the runs started from (EXPO-FT's target runs the base it fine-tuned)
-        policy = run_base_policy(targets[0].run_dir) if targets[0].run_dir else None
-        session = open_session(task_contract_paths(tasks[0]), "sim", policy, 0)
-        base = base_target(session, base_policy=policy)
+        assert targets[0].run_dir is not None
+        session = baseline_base_session(targets[0].run_dir, tasks[0])
+        base = base_target(session, base_policy=run_base_policy(targets[0].run_dir))
     fixed = [*_constant(base, constants), *_offset(base, offsets)]
     return EvalPlan([base, *fixed, *targets], seed_list, out or run_dirs[0] / "eval")
 

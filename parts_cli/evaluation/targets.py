@@ -31,6 +31,7 @@ from parts_cli.runs import (
 
 SessionFactory = Callable[..., Session]
 BASELINE_FILE = "baseline.json"  # written by parts_cli.baselines into a baseline run's folder
+SOURCE_CONTRACT = "source_contract.yaml"  # beside it: the PARTS contract it was built from
 
 
 def baseline_field(run_dir: Path, key: str) -> object:
@@ -105,13 +106,14 @@ def run_target(
     _check_checkpoint(checkpoint, session.contracts)
     actors = {name: load_actor(run_dir, name, checkpoint) for name in names}
     base_policy = config.base_policy or "shipped"
-    tuned = tuned_base_policy(checkpoint, session.spec, config.seed)
+    kind = run_kind(run_dir)
+    tuned = tuned_base_policy(checkpoint, session.spec, config.seed, required=kind == "expo_ft")
     if tuned is not None:  # EXPO-FT deploys the base it fine-tuned with its residual
         session = dataclasses.replace(session, base_policy=tuned)
         base_policy = str(checkpoint / TUNED_BASE)
     rebuildable = session_factory in (None, open_session) and config.backend == "sim"
     return EvalTarget(
-        run_kind(run_dir),
+        kind,
         session,
         actors,
         run_dir,
@@ -126,6 +128,17 @@ def run_base_policy(run_dir: Path) -> str | None:
     from parts_cli.learner.online import TrainConfig
 
     return read_run_model(run_dir / "config.json", TrainConfig).base_policy
+
+
+def baseline_base_session(run_dir: Path, task: str) -> Session:
+    """The base a baseline run is compared with: the policy it started from, on its backend,
+    running its source contract passively (a run without a copy of it: the task's contracts)."""
+    from parts_cli.learner.online import TrainConfig
+
+    config = read_run_model(run_dir / "config.json", TrainConfig)
+    source = run_dir / SOURCE_CONTRACT
+    paths = [source] if source.is_file() else task_contract_paths(task)
+    return open_session(paths, config.backend, config.base_policy, 0)
 
 
 def _run_recipe(run_dir: Path, checkpoint: Path) -> TargetRecipe:

@@ -50,6 +50,7 @@ from parts_cli.errors import InputError, damaged_file
 from parts_cli.policy.base import FlowBasePolicy, load_base_policy, write_checkpoint_files
 from parts_cli.policy.base_data import action_offset
 from parts_cli.policy.protocol import BaseChunk
+from parts_cli.policy.residual import ResidualActor
 from parts_cli.replay import AttemptRecord, ReplayStore, attempt_files, attempt_id_of
 from parts_cli.rollout.composition import ActionLayout, action_layout, compose_command
 from parts_cli.runs import NPZ_READ_ERRORS
@@ -139,8 +140,9 @@ def read_backbone_file(path: Path) -> dict[str, np.ndarray]:
             arrays = {name: np.array(data[name], dtype=np.float32) for name in FIELDS}
     except NPZ_READ_ERRORS as error:
         raise damaged_file(path, error, "a damaged backbone file", _HINT) from None
-    rows = {len(array) for array in arrays.values()}
-    if len(rows) != 1 or arrays["inputs"].ndim != 2 or arrays["nominal"].ndim != 3:
+    ranks = {"inputs": 2, "offsets": 2, "states": 2, "nominal": 3}
+    ranked = all(arrays[name].ndim == rank for name, rank in ranks.items())
+    if not ranked or len({len(array) for array in arrays.values()}) != 1:
         shapes = ValueError(", ".join(f"{k} {v.shape}" for k, v in arrays.items()))
         raise damaged_file(
             path, shapes, "a damaged backbone file (its arrays do not pair up)", _HINT
@@ -157,10 +159,11 @@ class BackboneTuner:
     recorded queries."""
 
     policy: FlowBasePolicy
-    actor: torch.nn.Module  # the edit policy: the residual actor, U = actor(s, a-bar)
+    actor: ResidualActor  # the edit policy: U = actor(s, a-bar)
     layout: ActionLayout
     settings: BackboneSettings
     seed: int
+    phase: int = 1  # the run's online phase: a resumed one draws other minibatches and noise
     recorded: list[dict[str, np.ndarray]] = field(default_factory=list)
     updates: int = 0
 
@@ -169,14 +172,35 @@ class BackboneTuner:
         self.optimiser = torch.optim.AdamW(
             self.net.parameters(), lr=self.settings.learning_rate, weight_decay=0.0
         )
-        self.generator = torch.Generator().manual_seed(self.seed * 7907 + 11)
+        self.generator = torch.Generator().manual_seed(
+            self.seed * 7907 + 11 + 104_729 * (self.phase - 1)
+        )
         self._tensors: dict[str, torch.Tensor] | None = None
 
     @property
     def pairs(self) -> int:
         return sum(len(arrays["inputs"]) for arrays in self.recorded)
 
-    def add(self, arrays: dict[str, np.ndarray]) -> None:
+    def add(self, arrays: dict[str, np.ndarray], source: Path | None = None) -> None:
+        """One attempt's queries (non-finite ones are left out); widths that are not this
+        policy's and this actor's are a damaged file, named by `source`."""
+        widths = {
+            "inputs": (self.net.config.observation_dim,),
+            "offsets": (self.policy.action_dim,),
+            "states": (self.actor.dims.state_dim,),
+            "nominal": (self.policy.chunk_size, self.policy.action_dim),
+        }
+        wrong = [name for name, shape in widths.items() if arrays[name].shape[1:] != shape]
+        if wrong:
+            found = ", ".join(
+                f"{name} {arrays[name].shape[1:]}, not {widths[name]}" for name in wrong
+            )
+            raise damaged_file(
+                source or "a backbone file",
+                ValueError(found),
+                "a backbone file of another base policy or residual",
+                _HINT,
+            )
         if all(np.isfinite(array).all() for array in arrays.values()):
             self.recorded.append(arrays)
             self._tensors = None
@@ -224,17 +248,23 @@ class BackboneTuner:
         state = {"updates": self.updates, "param_groups": groups}
         (checkpoint / BACKBONE_STATE).write_text(json.dumps(state) + "\n")
 
-    def load_from(self, checkpoint: Path) -> None:
+    def load_from(self, checkpoint: Path, spec: TaskSpec | None = None) -> None:
         """The weights and optimiser a checkpoint's `save_into` wrote."""
-        tuned = load_base_policy(checkpoint / TUNED_BASE)
-        self.net.load_state_dict(tuned.net.state_dict())
+        folder = checkpoint / TUNED_BASE
+        if not folder.is_dir():
+            raise _missing_tuned_base(checkpoint)
+        tuned = load_base_policy(folder, spec)
+        try:
+            self.net.load_state_dict(tuned.net.state_dict())
+        except RuntimeError as error:  # another architecture than the run's base
+            raise damaged_file(folder, error, "a fine-tuned base of another shape", _HINT) from None
         try:
             tensors = load_file(str(checkpoint / BACKBONE_OPTIM))
             state = json.loads((checkpoint / BACKBONE_STATE).read_text())
             optimiser = unflatten_optimiser("backbone", tensors, state["param_groups"])
             self.optimiser.load_state_dict(optimiser)
             self.updates = int(state["updates"])
-        except (OSError, SafetensorError, ValueError, KeyError, TypeError) as error:
+        except (OSError, SafetensorError, ValueError, KeyError, TypeError, RuntimeError) as error:
             raise damaged_file(checkpoint, error, "a damaged backbone optimiser", _HINT) from None
 
 
@@ -248,13 +278,17 @@ def tunable_policy(policy: object) -> FlowBasePolicy:
     return policy
 
 
-def load_backbone_data(run_dir: Path, contract: str, ids: set[int]) -> list[dict[str, np.ndarray]]:
-    """The recorded queries of the replay's attempts `ids`, in id order."""
+def load_backbone_data(
+    run_dir: Path, contract: str, ids: set[int]
+) -> list[tuple[Path, dict[str, np.ndarray]]]:
+    """The recorded queries of the replay's attempts `ids`, in id order, with their files."""
     folder = run_dir / BACKBONE_DIR / contract
     if not folder.is_dir():
         return []
     return [
-        read_backbone_file(path) for path in attempt_files(folder) if attempt_id_of(path) in ids
+        (path, read_backbone_file(path))
+        for path in attempt_files(folder)
+        if attempt_id_of(path) in ids
     ]
 
 
@@ -270,6 +304,8 @@ class BackboneStore:
         queries = self.log.matching(record)
         if queries is None:
             self.unmatched += 1
+            # a file a kill left under this id (before its replay file) is not this attempt's
+            (self.folder / f"attempt_{self.store.next_id:06d}.npz").unlink(missing_ok=True)
         else:
             arrays = backbone_arrays(record, queries)
             write_backbone_file(self.folder, self.store.next_id, arrays)
@@ -295,13 +331,13 @@ def attach_backbone(trainer: OnlineTrainer, settings: BackboneSettings) -> Backb
     policy = tunable_policy(session.base_policy)
     layout = action_layout(trainer.contracts[name], session.spec)
     actor = trainer.networks[name].actor
-    tuner = BackboneTuner(policy, actor, layout, settings, trainer.config.seed)
+    tuner = BackboneTuner(policy, actor, layout, settings, trainer.config.seed, trainer.phase_id)
     current = current_checkpoint(trainer.run_dir)
-    if current is not None and (current / TUNED_BASE).is_dir():
-        tuner.load_from(current)
+    if current is not None:  # every checkpoint of the run holds the base as it was then
+        tuner.load_from(current, session.spec)
     ids = {attempt_id_of(path) for path in attempt_files(store.directory)}
-    for arrays in load_backbone_data(trainer.run_dir, name, ids):
-        tuner.add(arrays)
+    for path, arrays in load_backbone_data(trainer.run_dir, name, ids):
+        tuner.add(arrays, path)
     log = QueryLog(policy)
     trainer.session = dataclasses.replace(session, base_policy=log)
     recording = BackboneStore(store, log, tuner)
@@ -318,7 +354,23 @@ def attach_backbone(trainer: OnlineTrainer, settings: BackboneSettings) -> Backb
     return tuner
 
 
-def tuned_base_policy(checkpoint: Path, spec: TaskSpec | None, seed: int) -> FlowBasePolicy | None:
-    """The fine-tuned base policy a checkpoint holds (EXPO-FT's), or None."""
+def tuned_base_policy(
+    checkpoint: Path, spec: TaskSpec | None, seed: int, required: bool = False
+) -> FlowBasePolicy | None:
+    """The fine-tuned base policy a checkpoint holds (EXPO-FT's), or None; `required` (an
+    EXPO-FT run's checkpoint): its absence is a damaged checkpoint, not the untuned base."""
     folder = checkpoint / TUNED_BASE
-    return load_base_policy(folder, spec, seed=seed) if folder.is_dir() else None
+    if folder.is_dir():
+        return load_base_policy(folder, spec, seed=seed)
+    if required:
+        raise _missing_tuned_base(checkpoint)
+    return None
+
+
+def _missing_tuned_base(checkpoint: Path) -> InputError:
+    return damaged_file(
+        checkpoint,
+        FileNotFoundError(f"no {TUNED_BASE}/"),
+        "an EXPO-FT checkpoint without its fine-tuned base policy",
+        _HINT,
+    )

@@ -330,9 +330,11 @@ def retrain(
 def check_retrainable(run_dir: Path) -> None:
     """An EXPO-FT run's residual edits the base it fine-tuned beside it: a retrained residual
     alone would be deployed on a base it was not trained with."""
+    from parts_cli.evaluation.targets import BASELINE_FILE, baseline_field
     from parts_cli.learner.backbone import BACKBONE_DIR
 
-    if (run_dir / BACKBONE_DIR).is_dir():
+    expo = (run_dir / BASELINE_FILE).is_file() and baseline_field(run_dir, "kind") == "expo-ft"
+    if expo or (run_dir / BACKBONE_DIR).is_dir():
         raise InputError(
             f"{run_dir}: an EXPO-FT run fine-tunes its base policy with its residual; "
             "retraining is PARTS's step, not the baseline's (`parts train --resume` continues it)"

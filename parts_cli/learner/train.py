@@ -10,7 +10,7 @@ new run:  runs/NAME/ with config.json, contracts/ (YAML + resolved JSON), progra
 from __future__ import annotations
 
 import shutil
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 from parts_cli.errors import InputError, Problem
@@ -28,7 +28,7 @@ from parts_cli.runs import (
     resolve_run,
     run_contract_names,
 )
-from parts_cli.writes import write_json
+from parts_cli.writes import write_atomic, write_json
 
 SessionFactory = Callable[..., Session]
 
@@ -38,9 +38,11 @@ def start_run(
     runs_root: Path,
     name: str | None,
     session_factory: SessionFactory = open_session,
+    extra_files: Mapping[str, object] | None = None,
 ) -> OnlineTrainer:
     """A new run folder and its trainer (nothing is written before the inputs are checked). The
-    trainer holds the run's lock from the folder's making (see `OnlineTrainer.run`)."""
+    trainer holds the run's lock from the folder's making (see `OnlineTrainer.run`).
+    `extra_files` (name -> text, or JSON) are written with the rest, before config.json."""
     name = check_new_run(runs_root, name)
     session = session_factory(
         [Path(p) for p in config.contracts], config.backend, config.base_policy, config.seed
@@ -48,16 +50,18 @@ def start_run(
     run_dir = create_run(runs_root, name)
     lock = RunLock(run_dir, "training", join=True)
     try:
-        ledger = _set_up(run_dir, config, session)
+        ledger = _set_up(run_dir, config, session, extra_files or {})
         return OnlineTrainer(run_dir, config, session, ledger, lock)
     except BaseException:
         lock.release()
         raise
 
 
-def _set_up(run_dir: Path, config: TrainConfig, session: Session) -> BudgetLedger:
-    """The new run's contracts, programs, ledger and, last, config.json (a folder without it,
-    killed while being set up, is not a run)."""
+def _set_up(
+    run_dir: Path, config: TrainConfig, session: Session, extra_files: Mapping[str, object]
+) -> BudgetLedger:
+    """The new run's contracts, programs, ledger, extra files and, last, config.json (a folder
+    without it, killed while being set up, is not a run)."""
     for path, contract in zip(config.contracts, session.contracts, strict=True):
         (run_dir / "contracts").mkdir(exist_ok=True)
         shutil.copyfile(path, run_dir / "contracts" / f"{contract.name}.yaml")
@@ -72,6 +76,11 @@ def _set_up(run_dir: Path, config: TrainConfig, session: Session) -> BudgetLedge
         copy_to(run_dir)
     ledger = BudgetLedger(run_dir / "state.json", config.budget_s)
     ledger.save()
+    for file_name, content in extra_files.items():
+        if isinstance(content, str):  # text as it is (a YAML file), anything else as JSON
+            write_atomic(run_dir / file_name, content)
+        else:
+            write_json(run_dir / file_name, content)
     write_json(run_dir / "config.json", config.model_dump(mode="json"))
     return ledger
 
@@ -105,7 +114,7 @@ def _resumed(
     names = run_contract_names(run_dir)
     contract_files = [run_dir / "contracts" / f"{name}.yaml" for name in names]
     ledger = BudgetLedger.load(run_dir / "state.json")
-    ledger.spent_s = budget_spent(run_dir)
+    ledger.spent_s, ledger.episodes = recorded_ledger(run_dir, config.seed)
     if budget_s is not None:
         if budget_s < ledger.spent_s - BUDGET_TOLERANCE_S:  # "45s" on a spent 45 s: no refusal
             problem = Problem(
@@ -134,14 +143,27 @@ def _resumed(
 
 
 def budget_spent(run_dir: Path) -> float:
-    """The rollout budget a run has spent: its ledger's figure, or the one recorded with its last
-    attempt where a kill -9 left the ledger behind."""
+    """The rollout budget a run has spent (see `recorded_ledger`)."""
+    return recorded_ledger(run_dir, 0)[0]
+
+
+def recorded_ledger(run_dir: Path, seed: int) -> tuple[float, int]:
+    """The rollout budget a run of training seed `seed` has spent and the training episodes it
+    has begun: its ledger's figures, or those recorded with its last attempt where a kill -9
+    left the ledger behind (so that no budget is spent twice and no episode seed runs twice)."""
+    from parts_cli.learner.online import EPISODE_SEED_BASE
+
     names = run_contract_names(run_dir)
-    spent = BudgetLedger.load(run_dir / "state.json").spent_s
+    ledger = BudgetLedger.load(run_dir / "state.json")
+    spent, episodes = ledger.spent_s, ledger.episodes
+    first_seed = EPISODE_SEED_BASE + 10_000 * seed
     for name in names:  # read only: a live process's next attempt may be in flight
         for record in read_online_replay(run_dir / "replay" / name):
             spent = max(spent, float(record.meta.get("budget_spent_s", 0.0)))
-    return spent
+            episode = int(record.meta.get("episode_seed", first_seed - 1)) - first_seed
+            if 0 <= episode < 10_000:
+                episodes = max(episodes, episode + 1)
+    return spent, episodes
 
 
 def _remove_partial_writes(run_dir: Path) -> None:
