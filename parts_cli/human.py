@@ -24,7 +24,9 @@ from dataclasses import dataclass
 from typing import Any, TextIO
 
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
+from rich.text import Text
 
 from parts_cli.errors import PartsRuntimeError
 
@@ -46,12 +48,12 @@ class HumanRecord:
 
 
 def _evidence_table(subtask: str, evidence: dict[str, Any]) -> Table:
-    table = Table(title=f"attempt at {subtask}: evidence", show_header=True)
+    table = Table(title=f"attempt at {escape(subtask)}: evidence", show_header=True)
     table.add_column("signal")
     table.add_column("value", justify="right")
     for name, value in evidence.items():
         shown = f"{value:.4g}" if isinstance(value, float) else str(value)
-        table.add_row(str(name), shown)
+        table.add_row(Text(str(name)), Text(shown))  # the robot's words, never markup
     return table
 
 
@@ -129,7 +131,7 @@ class TerminalHuman:
     def restore_scene(self, subtask: str, reason: str) -> bool:
         """Ask the operator to restore the scene for `subtask`; False if they cannot."""
         started = self.clock()
-        self.console.print(f"[bold]reset needed[/] for {subtask}: {reason}")
+        self.console.print(f"[bold]reset needed[/] for {escape(subtask)}: {escape(reason)}")
         answer = self._answer(
             "restore the scene, then Enter (n if it cannot be done): ", {"", "y", "n"}
         )
@@ -180,12 +182,17 @@ class OperatorKeys:
                 continue
             self._commands.put(command)
             if self.on_command is not None:
-                self.on_command(command)
+                try:
+                    self.on_command(command)
+                except Exception as error:  # the keys must keep being read (the e-stop's)
+                    self.console.print(
+                        f"{command} failed: {type(error).__name__}: {error}", markup=False
+                    )
         self._answers.put(None)
 
     def ask(self, prompt: str) -> str:
         """The next line that is not a key (`input()` for a `TerminalHuman`); EOFError at the end."""
-        self.console.print(prompt, end="")
+        self.console.print(prompt, end="", markup=False)
         answer = self._answers.get()
         if answer is None:
             self._answers.put(None)  # every later prompt ends too

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import difflib
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -301,11 +302,28 @@ class GuardedBackend:
 
     @property
     def human(self) -> Human:
-        return self.inner.human
+        """The robot's human, through whom a restored scene counts as the robot having moved."""
+        return _RestoringHuman(self.inner.human, self._moved)
 
     @human.setter
     def human(self, value: Human) -> None:
-        self.inner.human = value
+        self.inner.human = value.human if isinstance(value, _RestoringHuman) else value
+
+    def estop(self, source: str) -> None:
+        """Engage the e-stop for `source`: every command is held from now on, and a motion
+        primitive under way is interrupted where the robot can be (its optional `interrupt()`,
+        which may be called from another thread than the one running the primitive)."""
+        self.guard.estop(source)
+        self.interrupt()
+
+    def release(self, source: str) -> None:
+        self.guard.release(source)
+
+    def interrupt(self) -> None:
+        """Stop a motion primitive under way, where the robot can (see `estop`)."""
+        interrupt = getattr(self.inner, "interrupt", None)
+        if callable(interrupt):
+            interrupt()
 
     def _refuse_if_stopped(self, what: str) -> None:
         if self.guard.stopped:
@@ -341,7 +359,9 @@ class GuardedBackend:
 
     def step(self, action: np.ndarray) -> Observation:
         if self.guard.stopped:  # hold where the robot is now, not where it was heading
-            self.guard.reset(still_command(self.inner))
+            still = still_command(self.inner)
+            if still is not None:  # else the last command stays the step limit's reference
+                self.guard.reset(still)
         self.last = self.guard.check(action)
         if self.last.action is None:
             return self.inner.observe()
@@ -361,9 +381,10 @@ class GuardedBackend:
                     return MotionResult(
                         False, 0, f"{name}: {coordinate}={value:g} is outside [{low:g}, {high:g}]"
                     )
-        result = self.inner.primitive(name, arm, max_steps, **params)
-        self._moved(None)
-        return result
+        try:
+            return self.inner.primitive(name, arm, max_steps, **params)
+        finally:  # it may have moved the robot before failing
+            self._moved(None)
 
     def observe(self) -> Observation:
         return self.inner.observe()
@@ -387,6 +408,28 @@ class GuardedBackend:
 
     def close(self) -> None:
         self.inner.close()
+
+
+class _RestoringHuman:
+    """A `Human` whose scene restores tell the guard the robot moved (an operator, or the
+    sim's simulated one, may have moved the arm): the next step is limited from there."""
+
+    def __init__(self, human: Human, moved: Callable[[Observation | None], None]) -> None:
+        self.human, self.moved = human, moved
+
+    def label(self, subtask: str, evidence: dict[str, Any]) -> bool:
+        return self.human.label(subtask, evidence)
+
+    def restore_scene(self, subtask: str, reason: str) -> bool:
+        try:
+            return self.human.restore_scene(subtask, reason)
+        finally:
+            self.moved(None)
+
+    def __getattr__(self, name: str) -> Any:  # a terminal human's extras (review mode, ...)
+        if name == "human":
+            raise AttributeError(name)
+        return getattr(self.human, name)
 
 
 class ResetFailureLimit:

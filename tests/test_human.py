@@ -68,6 +68,17 @@ def test_reset_confirmed_or_refused_and_pause_not_charged_as_a_label() -> None:
     assert human.waited_s == 2.0 + 6.0
 
 
+def test_the_robot_s_words_are_shown_as_they_are_never_as_markup() -> None:
+    """A reason or evidence with brackets (a device path, a tag) is printed verbatim: rich
+    markup would fail on `[/dev/video0]` and swallow `[timeout]`."""
+    human = scripted("", "y")
+    assert human.restore_scene("grasp", "camera [/dev/video0] lost [timeout]") is True
+    assert human.label("grasp", {"status [bold]": "[red]stale[/]"}) is True
+    output = human.console.file.getvalue()  # type: ignore[attr-defined]
+    assert "camera [/dev/video0] lost [timeout]" in output
+    assert "status [bold]" in output and "[red]stale[/]" in output
+
+
 def test_stop_key_and_closed_input_stop_the_run() -> None:
     with pytest.raises(OperatorStop, match="stopped by the operator"):
         scripted("s").label("grasp", {})

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import socket
 import threading
+import time
 from pathlib import Path
 
 import msgpack
@@ -436,3 +437,35 @@ def test_a_client_gone_mid_request_costs_one_log_line(caplog: pytest.LogCaptureF
         service.handle(_VanishingConnection())  # type: ignore[arg-type]
     assert all(record.exc_info is None for record in caplog.records)
     assert any("bad request from ('127.0.0.1', 50000)" in r.getMessage() for r in caplog.records)
+
+
+def test_an_oversize_reply_or_a_bad_metadata_frame_closes_the_link(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Replies are capped (a runaway server cannot exhaust memory), and a link whose metadata
+    frame is not a map is closed, not left open for the next query to leak another."""
+    from parts_cli.serve import openpi_client
+
+    monkeypatch.setattr(openpi_client, "MAX_REPLY_BYTES", 4096)
+    links: list[ServerConnection] = []
+
+    def handler(conn: ServerConnection) -> None:
+        links.append(conn)
+        if len(links) == 1:
+            conn.send("not a metadata frame")  # a text frame: openpi's error form
+        else:
+            conn.send(pack({}))
+        for _ in conn:
+            conn.send(pack({"actions": np.zeros((64, 64), np.float32)}))  # 16 kB
+
+    with HostedServer(handler, "127.0.0.1", 0, max_frame_bytes=None) as server:
+        with pytest.raises(PolicyServerError):
+            OpenPIClient(server.url)
+        client = OpenPIClient(server.url)
+        with pytest.raises(PolicyServerError):
+            client.infer({"prompt": "x"}, timeout_s=5.0)
+        client.close()
+        deadline = time.monotonic() + 5.0  # the refused first link was closed by the client
+        while links[0].state.name != "CLOSED" and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert links[0].state.name == "CLOSED"

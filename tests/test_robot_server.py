@@ -227,6 +227,39 @@ def test_resolve_backend_forms() -> None:
     assert "remote://HOST:PORT" in error.value.problems[0].render()
     with pytest.raises(InputError, match="needs the robot server's token"):
         resolve_backend("remote://127.0.0.1:9", "lego_sort", token="")
+    # a class that cannot take task=... is the flag's mistake; one whose driver fails, the robot's
+    with pytest.raises(InputError, match=r"cannot be built as JSONDecoder\(task=...\)"):
+        resolve_backend("json:JSONDecoder", "lego_sort")
+    from parts_cli.errors import PartsRuntimeError
+
+    with pytest.raises(PartsRuntimeError, match="building the robot failed: OSError: no tty"):
+        resolve_backend(f"{__name__}:BrokenDriver", "lego_sort")
+
+
+class BrokenDriver:
+    """A robot class whose driver fails as it is built."""
+
+    def __init__(self, task: str | None = None) -> None:
+        raise OSError("no tty")
+
+
+def test_a_server_that_cannot_bind_releases_the_robot() -> None:
+    """The port is taken: the backend built for the server is closed, not left holding its
+    driver."""
+    closed = []
+
+    class Robot(SimBackend):
+        def close(self) -> None:
+            closed.append(True)
+            super().close()
+
+    taken, taken_service = host_robot(lambda: SimBackend("lego_sort"), TOKEN)
+    from parts_cli.errors import PartsRuntimeError
+
+    with taken, pytest.raises(PartsRuntimeError, match="cannot listen"):
+        host_robot(lambda: Robot("lego_sort"), TOKEN, port=taken.port)
+    taken_service.close()
+    assert closed == [True]
 
 
 def test_served_task_must_match(served, monkeypatch) -> None:
@@ -236,6 +269,28 @@ def test_served_task_must_match(served, monkeypatch) -> None:
     monkeypatch.setenv("PARTS_ROBOT_TOKEN", TOKEN)
     with pytest.raises(InputError, match="serves task 'lego_sort', not 'cable_insert'"):
         resolve_backend(url, "cable_insert")
+
+
+def test_a_reconnect_to_a_server_of_another_task_is_refused_every_time() -> None:
+    """The link is lost, and the port now serves another task: the reconnect is refused and
+    closed, so no later call goes through to the wrong robot."""
+    first, first_service = host_robot(lambda: SimBackend("lego_sort"), TOKEN)
+    first.start()
+    port = first.port
+    robot = RemoteBackend(f"remote://127.0.0.1:{port}", TOKEN)
+    first.stop()
+    first_service.close()
+    from parts_cli.backends.sim import make_sim_backend
+
+    other, other_service = host_robot(lambda: make_sim_backend("cable_insert"), TOKEN, port=port)
+    with other:
+        for _ in range(3):
+            with pytest.raises(RobotLinkError):
+                robot.observe()
+        with pytest.raises(RobotLinkError, match="now serves another task"):
+            robot.observe()
+    robot.close()
+    other_service.close()
 
 
 def test_the_operators_estop_holds_the_robot_and_only_the_operator_releases_it(served) -> None:
@@ -257,6 +312,33 @@ def test_the_operators_estop_holds_the_robot_and_only_the_operator_releases_it(s
     service.estop("operator", False)
     robot.step(moved)
     assert not robot.held and sim.hold_command()[2] == pytest.approx(moved[2])
+    robot.close()
+
+
+def test_the_estop_interrupts_a_primitive_under_way(served) -> None:
+    """Engaged while a long primitive runs on the robot thread, the e-stop ends it at the next
+    control step (the sim's `interrupt()`), not at the primitive's own end."""
+    import threading
+
+    url, service, sim = served
+    robot = RemoteBackend(url, TOKEN)
+    robot.reset(0)
+    results = []
+    long_hold = threading.Thread(
+        target=lambda: results.append(robot.primitive("hold", "right", 100_000, seconds=600.0))
+    )
+    long_hold.start()
+    wait_until(lambda: sim._steps > 10, 30.0)
+    service.estop("operator", True)
+    long_hold.join(30.0)
+    assert not long_hold.is_alive() and results
+    (result,) = results
+    assert not result.ok and "interrupted" in result.message and result.steps < 600 * 30
+    steps = sim._steps
+    time.sleep(0.2)
+    assert sim._steps == steps  # nothing moves while engaged
+    service.estop("operator", False)
+    assert robot.primitive("hold", "right", 30, seconds=0.2).ok  # the next one runs whole
     robot.close()
 
 

@@ -143,3 +143,60 @@ def test_consecutive_reset_failures_stop_the_run() -> None:
     assert any("2 reset failures in a row" in e.detail for e in result.events)
     limit = ResetFailureLimit(2)
     assert [limit.record(ok) for ok in (False, True, False, False)] == [False] * 3 + [True]
+
+
+class _MovedByHuman:
+    """A robot whose pose an operator changes by hand, reporting it as its hold command."""
+
+    def __init__(self) -> None:
+        self.spec = SPEC
+        self.pose = HOME.astype(np.float64)
+        self.sent: list[np.ndarray] = []
+        self.human = self
+        self.still: np.ndarray | None = None
+
+    def hold_command(self) -> np.ndarray:
+        return self.pose.copy()
+
+    def still_command(self) -> np.ndarray | None:
+        return self.still
+
+    def observe(self):  # type: ignore[no-untyped-def]
+        from parts_cli.backends.protocol import Observation
+
+        return Observation(time=0.0, proprio=np.zeros(1), signals={}, signal_times={})
+
+    def reset(self, seed: int):  # type: ignore[no-untyped-def]
+        return self.observe()
+
+    def step(self, action: np.ndarray):  # type: ignore[no-untyped-def]
+        self.sent.append(np.asarray(action, dtype=np.float64))
+        self.pose = self.sent[-1].copy()
+        return self.observe()
+
+    def label(self, subtask: str, evidence: dict) -> bool:
+        return True
+
+    def restore_scene(self, subtask: str, reason: str) -> bool:
+        self.pose = self.pose + 0.2  # the operator carried the arm 20 cm away
+        return True
+
+
+def test_step_limits_count_from_where_a_human_restore_or_an_estop_leaves_the_robot() -> None:
+    """After a scene restore by the human, the next step is limited from the restored pose, not
+    from the command before it; across an e-stop on a robot that cannot say where it stopped,
+    the limit keeps the last command as its reference instead of vanishing."""
+    from parts_cli.safety import GuardedBackend
+
+    robot = _MovedByHuman()
+    guarded = GuardedBackend(robot, SafetyConfig(max_step_change={"right.x": 0.01}))  # type: ignore[arg-type]
+    guarded.reset(0)
+    assert guarded.human.restore_scene("grasp", "dropped") is True
+    stay = robot.pose.copy()
+    guarded.step(stay)  # "stay where you are": no jump back toward the old command
+    assert robot.sent[-1][0] == pytest.approx(stay[0])
+    guarded.estop("operator")
+    guarded.step(stay + 0.2)
+    guarded.release("operator")
+    guarded.step(stay + 0.2)  # the first command after the release is limited
+    assert robot.sent[-1][0] == pytest.approx(stay[0] + 0.01)

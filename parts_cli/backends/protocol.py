@@ -81,7 +81,9 @@ class Backend(Protocol):
     """The robot, simulated or real, as the runtime drives it.
 
     Optional, outside the protocol, where a backend can tell: `safety` (the robot's limits),
-    `hold()` (keep still when the client goes away), `hold_command()` (A,) (the command it
+    `hold()` (keep still when the client goes away), `interrupt()` (stop a motion primitive
+    under way; called from another thread, by an e-stop or a client gone, so it should only set
+    a flag that the primitive's loop reads), `hold_command()` (A,) (the command it
     holds now, which step limits count from) and `still_command()` (A,) (the command that stops
     it where it is, which an e-stop sends; without one, the pose observed) and
     `ground_truth_group(subtask, arm) -> str | None`, read as an attempt starts, which labels

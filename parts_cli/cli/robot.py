@@ -105,6 +105,11 @@ def serve_command(
     keys.on_command = operator_key
     keys.start()
     _warn_if_exposed(host)
+    if not sys.stdin.isatty():  # systemd, nohup, docker without -i: no one types the keys
+        err_console.print(
+            "[yellow]warning:[/] standard input is not a terminal: the e-stop key may never be "
+            "read; use the robot's own stop (or a client's e-stop)"
+        )
     console.print(
         f"robot server for [bold]{task}[/] ({backend}) on remote://{host}:{server.port}; Ctrl-C stops",
         soft_wrap=True,

@@ -19,7 +19,7 @@ from typing import Any, cast
 
 from parts_cli.backends.protocol import Backend
 from parts_cli.catalogue import TaskSpec
-from parts_cli.errors import InputError, Problem
+from parts_cli.errors import InputError, PartsRuntimeError, Problem
 from parts_cli.policy.protocol import BasePolicy
 from parts_cli.safety import CommandGuard, GuardedBackend
 
@@ -80,7 +80,7 @@ def resolve_backend(
             )
         return backend
     if ":" in spec_str and "://" not in spec_str:
-        backend = _import_backend_class(spec_str)(task=task, **kw)
+        backend = _build_backend(spec_str, _import_backend_class(spec_str), task, kw)
         if not isinstance(backend, Backend):
             raise InputError(
                 f"--backend {spec_str}: the object does not implement the backend protocol"
@@ -90,6 +90,29 @@ def resolve_backend(
         f"unknown backend {spec_str!r}",
         [Problem(what=f"expected {BACKEND_FORMS}", where="--backend")],
     )
+
+
+def _build_backend(spec_str: str, cls: Any, task: str | None, kw: dict[str, Any]) -> Any:
+    """`cls(task=task, **kw)`: a constructor that does not take those is the flag's mistake
+    (exit 2), one that fails inside is the robot's (exit 1); neither shows a traceback."""
+    import inspect
+
+    try:
+        inspect.signature(cls).bind(task=task, **kw)
+    except TypeError as error:
+        raise InputError(
+            f"--backend {spec_str}: the class cannot be built as {cls.__name__}(task=...): {error}"
+        ) from None
+    except ValueError:  # no signature to read (a builtin): let the call say
+        pass
+    try:
+        return cls(task=task, **kw)
+    except (InputError, PartsRuntimeError):
+        raise
+    except Exception as error:
+        raise PartsRuntimeError(
+            f"--backend {spec_str}: building the robot failed: {type(error).__name__}: {error}"
+        ) from error
 
 
 def resolve_base_policy(

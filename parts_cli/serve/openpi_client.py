@@ -38,6 +38,9 @@ from parts_cli.serve.openpi_mapping import (
 )
 
 WHAT = "the openpi policy server"
+# A reply larger than this is refused (a chunk of 50 x 32 float32 actions is 6.4 kB; openpi's
+# replies carry a few arrays more): a runaway or hostile server cannot exhaust memory.
+MAX_REPLY_BYTES = 64 * 2**20
 
 
 class OpenPIClient:
@@ -71,11 +74,16 @@ class OpenPIClient:
             open_timeout_s=self.open_timeout_s,
             ping_interval_s=5.0,
             ping_timeout_s=self.ping_timeout_s,
+            max_frame_bytes=MAX_REPLY_BYTES,
             headers=self._headers,
         )
-        self.metadata = receive(
-            conn, timeout_s=self.open_timeout_s, error=PolicyServerError, what=WHAT
-        )
+        try:
+            self.metadata = receive(
+                conn, timeout_s=self.open_timeout_s, error=PolicyServerError, what=WHAT
+            )
+        except BaseException:  # a bad metadata frame: this link is not kept open
+            conn.close()
+            raise
         self._conn = conn
 
     def infer(self, request: dict[str, Any], timeout_s: float) -> dict[str, Any]:

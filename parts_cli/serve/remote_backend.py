@@ -182,21 +182,32 @@ class RemoteBackend:
         self.held = False
         self._last_robot_time: float | None = None  # robot time is monotonic between resets
 
-    def _connect(self) -> TaskSpec:
-        self._conn, self.hello = _authenticated(self.url, self._token, "control")
+    def _connect(self, expected: TaskSpec | None = None) -> TaskSpec:
+        """Link up and read the robot's hello; a link whose hello is refused is closed again
+        (never left for the next call to use), as is one to a robot serving another task than
+        `expected`."""
+        self._conn, hello = _authenticated(self.url, self._token, "control")
+        try:
+            try:  # the robot's limits, as its configuration states them (the runtime reads them)
+                safety = SafetyConfig.model_validate(hello.get("safety") or {})
+            except ValidationError as error:
+                raise RobotLinkError(
+                    f"{WHAT} at {self.url} sent bad safety limits: {error}"
+                ) from None
+            spec = _hello_spec(hello, self.url)
+            if expected is not None and spec != expected:
+                raise RobotLinkError(f"{WHAT} at {self.url} now serves another task ({spec.name})")
+        except BaseException:
+            self.close()
+            raise
+        self.hello, self.safety = hello, safety
         self.clock_restarts()
-        try:  # the robot's limits, as its configuration states them (the runtime reads them)
-            self.safety = SafetyConfig.model_validate(self.hello.get("safety") or {})
-        except ValidationError as error:
-            raise RobotLinkError(f"{WHAT} at {self.url} sent bad safety limits: {error}") from None
-        return _hello_spec(self.hello, self.url)
+        return spec
 
     def call(self, method: str, timeout_s: float | None, **args: Any) -> dict[str, Any]:
         """One request; reconnects first when the previous link was lost."""
         if self._conn is None:
-            spec = self._connect()
-            if spec != self.spec:
-                raise RobotLinkError(f"{WHAT} at {self.url} now serves another task ({spec.name})")
+            self._connect(expected=self.spec)
         assert self._conn is not None
         try:
             reply = exchange(

@@ -205,12 +205,12 @@ class RobotService:
     def estop(self, source: str, engaged: bool) -> None:
         """Engage or release the e-stop for `source` ("operator" at the robot, or "client")."""
         if engaged:
-            self.guard.estop(source)
+            self.backend.estop(source)
             self._note(f"e-stop engaged by the {source}")
             return
         if source not in self.guard.stopped_by:
             return
-        self.guard.release(source)
+        self.backend.release(source)
         others = ", ".join(sorted(self.guard.stopped_by))
         still = f"; still engaged by the {others}" if others else ": the robot may move again"
         self._note(f"e-stop released by the {source}{still}")
@@ -301,6 +301,7 @@ class RobotService:
             if self._controller is not conn:
                 return
             self._controller = None
+        self.backend.interrupt()  # a primitive it had started stops (the robot thread is in it)
         hold = getattr(self.backend, "hold", None)
         if callable(hold):
             try:
@@ -348,12 +349,16 @@ def host_robot(
 ) -> tuple[HostedServer, RobotService]:
     """A bound (not yet started) robot server and its service state."""
     service = RobotService(make_backend, token, config)
-    server = HostedServer(
-        service.handle,
-        host,
-        port,
-        max_frame_bytes=max_frame_bytes,
-        ping_interval_s=rp.PING_INTERVAL_S,
-        ping_timeout_s=rp.PING_TIMEOUT_S,
-    )
+    try:
+        server = HostedServer(
+            service.handle,
+            host,
+            port,
+            max_frame_bytes=max_frame_bytes,
+            ping_interval_s=rp.PING_INTERVAL_S,
+            ping_timeout_s=rp.PING_TIMEOUT_S,
+        )
+    except BaseException:  # the port is taken: the robot's driver is released all the same
+        service.close()
+        raise
     return server, service

@@ -161,4 +161,5 @@ def run_primitive(
     for key, value in params.items():
         if not np.isfinite(float(value)):
             return MotionResult(False, 0, f"parameter {key}={value} is not finite")
-    return PRIMITIVES[name](backend, k, max_steps, params)
+    motion = PRIMITIVES[name]
+    return backend.run_interruptibly(lambda: motion(backend, k, max_steps, params))

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import mujoco
 import numpy as np
 
-from parts_cli.backends.protocol import Observation
+from parts_cli.backends.protocol import MotionResult, Observation
 from parts_cli.backends.sim.arm import ACTION_PER_ARM, ArmController
 from parts_cli.backends.sim.config import CONTROL_HZ, SUBSTEPS
 from parts_cli.backends.sim.evidence import make_renderer
@@ -15,6 +16,10 @@ from parts_cli.catalogue import TaskSpec
 from parts_cli.errors import InputError
 
 STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION  # what a step saves to undo a blow-up
+
+
+class MotionInterrupted(Exception):
+    """A motion primitive under way was interrupted (`SimRobot.interrupt`)."""
 
 
 class SimRobot:
@@ -42,8 +47,29 @@ class SimRobot:
         """Velocity addresses of the free bodies (6 each) put at rest after a blow-up."""
         return []
 
+    _in_primitive = False
+    _interrupted = False
+
+    def interrupt(self) -> None:
+        """Stop a motion primitive under way before its next control step. Called from another
+        thread (the e-stop key, a client gone), so it only sets a flag."""
+        self._interrupted = True
+
+    def run_interruptibly(self, motion: Callable[[], MotionResult]) -> MotionResult:
+        """Run a primitive so that `interrupt()` ends it, the robot left where it got to."""
+        self._interrupted, self._in_primitive = False, True
+        steps = self._steps
+        try:
+            return motion()
+        except MotionInterrupted:
+            return MotionResult(False, self._steps - steps, "interrupted (e-stop)")
+        finally:
+            self._in_primitive = False
+
     def step(self, action: np.ndarray) -> Observation:
         """One control period with `action` (A,) in the task's action order."""
+        if self._in_primitive and self._interrupted:
+            raise MotionInterrupted
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (self.action_dim,):
             raise InputError(
