@@ -69,10 +69,9 @@ def save_checkpoint(
         config = {"contract": name, "dims": dims[name].to_json(), "updates": nets.updates, **info}
         write_json(folder / "config.json", config)
         fault_pause("checkpoint")
-        _fsync_tree(folder)
     if extra is not None:
         extra(temp)
-        fsync_tree(temp)
+    fsync_tree(temp)  # files and folder entries durable before the rename makes them the checkpoint
     os.replace(temp, final)
     write_atomic(root / "current", (label + "\n").encode())
     return final
@@ -121,12 +120,6 @@ def free_label(run_dir: Path, label: str) -> str:
         copy += 1
         name = f"{label}.{copy}"
     return name
-
-
-def _fsync_tree(folder: Path) -> None:
-    for path in folder.iterdir():
-        with open(path, "rb") as handle:
-            os.fsync(handle.fileno())
 
 
 def current_checkpoint(run_dir: Path) -> Path | None:
@@ -236,8 +229,8 @@ def _load_optimisers(folder: Path, nets: Networks) -> None:
     try:
         nets.actor_optim.load_state_dict(unflatten_optimiser("actor", tensors, groups))
         nets.critic_optim.load_state_dict(unflatten_optimiser("critic", tensors, groups))
-    except (KeyError, TypeError, ValueError, RuntimeError) as error:
-        raise _damaged(path, error) from None
+    except (KeyError, TypeError, ValueError, RuntimeError) as error:  # either file may be at fault
+        raise _damaged(folder / f"{OPTIM_TENSORS} with {OPTIM_GROUPS}", error) from None
 
 
 def _contract_folder(run_dir: Path, contract: str, checkpoint: Path | None) -> Path:

@@ -209,6 +209,14 @@ class ReplayBuffer:
         """A uniform minibatch (with replacement) of chunk transitions."""
         data = self._tensors()
         rows = torch.randint(0, data["states"].shape[0], (batch_size,), generator=generator)
+        return self._rows(rows)
+
+    def everything(self) -> ChunkBatch:
+        """Every chunk transition once, in attempt order (what candidates are scored on)."""
+        return self._rows(torch.arange(self.transitions))
+
+    def _rows(self, rows: torch.Tensor) -> ChunkBatch:
+        data = self._tensors()
         return ChunkBatch(
             state=data["states"][rows].float(),
             nominal=data["nominal"][rows].float(),

@@ -93,6 +93,27 @@ class Stopped(Exception):
     pass
 
 
+def test_a_damaged_journal_line_is_run_again_never_misread(tmp_path: Path) -> None:
+    """Whole lines with the right fingerprint but a wrong shape (a success written "false",
+    stages as a list) are not taken: their episodes run again, and the figures are the
+    uninterrupted ones."""
+    straight, _ = evaluate_targets([_target("base", None)], SEEDS[:3], tmp_path / "straight")
+    folder = tmp_path / "eval"
+    evaluate_targets([_target("base", None)], SEEDS[:3], folder)
+    journal = folder / "journal" / "base.jsonl"
+    lines = [json.loads(line) for line in journal.read_text().splitlines()]
+    lines[0]["outcome"]["success"] = "false"
+    lines[1]["outcome"]["stages"] = []
+    journal.write_text("".join(json.dumps(line) + "\n" for line in lines))
+    ran: list[int] = []
+    resumed, _ = evaluate_targets(
+        [_target("base", None)], SEEDS[:3], folder, on_episode=lambda n, s, o: ran.append(s),
+        resume=True,
+    )  # fmt: skip
+    assert sorted(ran) == sorted([lines[0]["seed"], lines[1]["seed"]])
+    assert resumed.to_json() == straight.to_json()
+
+
 def test_a_stopped_evaluation_resumes_from_its_journal(tmp_path: Path) -> None:
     closing = _actor(-0.3)  # the same weights in every evaluation below
 
@@ -434,3 +455,31 @@ def test_cli_base_only_on_the_sim(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
         assert stream.frames > 15 * 30
     bad = CliRunner().invoke(app, ["eval", "--base-only", "--task", "lego_sort", "--seeds", "5"])
     assert bad.exit_code == 2 and "evaluation range" in bad.output
+
+
+def test_runs_of_one_kind_in_folders_of_one_name_get_names_that_tell_them_apart(
+    tmp_path: Path,
+) -> None:
+    """Two benches' `parts_s0` evaluated together: each result keeps its own name (and so its
+    own journal and row), suffixed with as much of its path as tells them apart."""
+    from parts_cli.evaluation.episodes import EvalTarget
+    from parts_cli.evaluation.targets import unique_names
+
+    def target(name: str, folder: Path | None) -> EvalTarget:
+        return EvalTarget(name, None, None, run_dir=folder)  # type: ignore[arg-type]
+
+    targets = [
+        target("base", None),
+        target("parts", tmp_path / "benchA" / "parts_s0"),
+        target("parts", tmp_path / "benchB" / "parts_s0"),
+        target("parts", tmp_path / "benchB" / "parts_s1"),
+        target("full_task_rl", tmp_path / "benchA" / "full_task_rl_s0"),
+    ]
+    unique_names(targets)
+    assert [t.name for t in targets] == [
+        "base",
+        "parts_benchA_parts_s0",
+        "parts_benchB_parts_s0",
+        "parts_benchB_parts_s1",
+        "full_task_rl",
+    ]

@@ -90,6 +90,28 @@ def test_retrain_candidates_are_fresh_and_the_online_replay_is_untouched(
     assert result.best() in {1, 2, 3}
 
 
+def test_candidates_are_scored_on_the_same_held_out_transitions(run_dir: Path) -> None:
+    """The held-out score is over every held-out transition, not a fresh resample per call:
+    the same networks score the same, so `best` compares candidates, not draws."""
+    from parts_cli.learner.networks import make_networks
+    from parts_cli.learner.retrain import offline_scores
+    from parts_cli.policy.residual import ResidualDims
+    from parts_cli.replay import ReplayBuffer
+    from parts_cli.runs import read_run_json
+
+    records = read_online_replay(run_dir / "replay" / "toy_grasp")
+    test = ReplayBuffer()
+    for record in records:
+        test.add(record)
+    assert test.everything().state.shape[0] == test.transitions
+    contract = progress_session().contracts[0]
+    dims = ResidualDims.from_json(
+        read_run_json(current_checkpoint(run_dir) / "toy_grasp" / "config.json", "c")["dims"]  # type: ignore[operator]
+    )
+    nets = make_networks(dims, contract.learner, seed=3)
+    assert offline_scores(nets, test, contract) == offline_scores(nets, test, contract)
+
+
 def test_selected_checkpoint_round_trips_and_redeploys(run_dir: Path, tmp_path: Path) -> None:
     run = _copy(run_dir, tmp_path)
     result = retrain(run, RetrainConfig(rho=0.0, updates=20, candidates=2))

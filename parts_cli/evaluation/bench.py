@@ -215,9 +215,9 @@ def run_bench(
             per_seed[seed] = evaluation
         result = aggregate(per_seed, config, timings, time.perf_counter() - started)
         result["resumed"] = resumed  # then wall_s and the timings are of the last invocation only
-        write_json(folder / "bench.json", result)
         write_atomic(folder / "bench.md", render_bench(result).encode())
         plot_bench(folder / "bench.png", result)
+        write_json(folder / "bench.json", result)  # last: it marks the bench finished
         return result
 
 

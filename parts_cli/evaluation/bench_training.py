@@ -66,13 +66,21 @@ def train_parts(
     """PARTS (half online, retrain, redeploy) and, forked at the retrain point, the no-retrain
     ablation. Each step that a killed bench finished is kept; the one it was in continues."""
     from parts_cli.learner.online import TrainConfig
-    from parts_cli.learner.retrain import NoSuccessError, RetrainConfig, retrain, select_candidate
+    from parts_cli.learner.retrain import (
+        NoSuccessError,
+        RetrainConfig,
+        complete_selections_if_free,
+        retrain,
+        select_candidate,
+    )
     from parts_cli.learner.train import resume_run, start_run
 
     half = config.budget_s / 2
     parts = root / f"parts_s{seed}"
     with_ablation = "parts_no_retrain" in config.methods
     ablation = root / f"parts_no_retrain_s{seed}" if with_ablation else None
+    if (parts / "config.json").is_file():  # a choice a kill left recorded counts as retrained
+        complete_selections_if_free(parts, "a bench completing a retraining's choice")
     if not _retrained(parts):
         stage(f"seed {seed}: parts, online phase 1 ({half / 60:.1f} min of budget)")
         if _set_up(parts):

@@ -144,8 +144,8 @@ class EpisodeJournal:
                 entry = json.loads(line)
                 if self.fingerprints[name] is not None and entry["fingerprint"] == self.fingerprints[name]:  # fmt: skip
                     found[(name, int(entry["seed"]))] = EpisodeOutcome.from_json(entry["outcome"])
-            except (ValueError, KeyError, TypeError):
-                continue  # a line torn by a kill, or one of another version
+            except (ValueError, KeyError, TypeError, AttributeError):
+                continue  # torn by a kill, of another version, or damaged: the episode runs again
         return found
 
     def outcome(self, name: str, seed: int) -> EpisodeOutcome | None:

@@ -14,6 +14,7 @@ knows it, else by the run's label (verifier or human).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -46,7 +47,14 @@ class EpisodeOutcome:
             success=bool(report.success),
             completion_s=None if report.completion_s is None else float(report.completion_s),
             stages={name: (int(s), int(t)) for name, (s, t) in report.stages.items()},
-            attempts=[(a.contract, bool(a.success), a.ground_truth) for a in result.attempts],
+            attempts=[
+                (
+                    a.contract,
+                    bool(a.success),
+                    None if a.ground_truth is None else bool(a.ground_truth),
+                )
+                for a in result.attempts
+            ],
             end_reason=result.end_reason,
             wall_s=wall_s,
             stage_groups={
@@ -73,20 +81,70 @@ class EpisodeOutcome:
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> EpisodeOutcome:
+        """What `to_json` wrote; ValueError for anything else (a wrong type is never coerced:
+        "false" is not a success)."""
+        completion = data["completion_s"]
+        if completion is not None:
+            completion = _number(completion, "completion_s")
+        progress = _number(data["progress"], "progress")
+        if not 0.0 <= progress <= 1.0:
+            raise ValueError(f"progress {progress} outside [0, 1]")
         return cls(
-            seed=int(data["seed"]),
-            progress=float(data["progress"]),
-            success=bool(data["success"]),
-            completion_s=data["completion_s"],
-            stages={name: (int(c[0]), int(c[1])) for name, c in data["stages"].items()},
-            attempts=[(str(a[0]), bool(a[1]), a[2]) for a in data["attempts"]],
-            end_reason=str(data.get("end_reason", "")),
-            wall_s=float(data.get("wall_s", 0.0)),
+            seed=_count(data["seed"], "seed"),
+            progress=progress,
+            success=_flag(data["success"], "success"),
+            completion_s=completion,
+            stages=_counts(data["stages"], "stages"),
+            attempts=[_attempt(a) for a in _typed(data["attempts"], list, "attempts")],
+            end_reason=_typed(data.get("end_reason", ""), str, "end_reason"),
+            wall_s=_number(data.get("wall_s", 0.0), "wall_s"),
             stage_groups={
-                stage: {group: (int(c[0]), int(c[1])) for group, c in groups.items()}
-                for stage, groups in data.get("stage_groups", {}).items()
+                str(stage): _counts(groups, f"stage_groups.{stage}")
+                for stage, groups in _typed(
+                    data.get("stage_groups", {}), dict, "stage_groups"
+                ).items()
             },
         )
+
+
+def _typed(value: Any, kind: type, name: str) -> Any:
+    if not isinstance(value, kind):
+        raise ValueError(f"{name} is {type(value).__name__}, not {kind.__name__}")
+    return value
+
+
+def _flag(value: Any, name: str) -> bool:
+    return bool(_typed(value, bool, name))
+
+
+def _number(value: Any, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ValueError(f"{name} is {value!r}, not a finite number")
+    return float(value)
+
+
+def _count(value: Any, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise ValueError(f"{name} is {value!r}, not a count")
+    return value
+
+
+def _counts(value: Any, name: str) -> dict[str, tuple[int, int]]:
+    """{stage: (successes, trials)} with 0 <= successes <= trials."""
+    out = {}
+    for stage, pair in _typed(value, dict, name).items():
+        successes, trials = (_count(v, f"{name}.{stage}") for v in _typed(pair, list, name))
+        if successes > trials:
+            raise ValueError(f"{name}.{stage}: {successes} successes of {trials} trials")
+        out[str(stage)] = (successes, trials)
+    return out
+
+
+def _attempt(value: Any) -> tuple[str, bool, bool | None]:
+    contract, label, truth = _typed(value, list, "attempts")
+    if truth is not None:
+        truth = _flag(truth, "attempts.ground_truth")
+    return _typed(contract, str, "attempts.contract"), _flag(label, "attempts.label"), truth
 
 
 @dataclass

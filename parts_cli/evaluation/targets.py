@@ -180,11 +180,25 @@ def _check_checkpoint(checkpoint: Path, contracts: Sequence[Contract]) -> None:
 
 
 def unique_names(targets: list[EvalTarget]) -> None:
-    """Suffix the run folder's name where two runs have the same kind (in place)."""
+    """Where runs have the same kind, suffix each with the fewest trailing parts of its folder's
+    path that tell them apart (`parts_s0`, else `benchA_parts_s0`), in place: two results
+    under one name would share a journal and overwrite each other in the report."""
     kinds = [target.name for target in targets]
-    for target in targets:
-        if kinds.count(target.name) > 1 and target.run_dir is not None:
-            target.name = f"{target.name}_{target.run_dir.name}"
+    for kind in set(kinds):
+        group = [t for t in targets if t.name == kind and t.run_dir is not None]
+        if len(group) < 2:
+            continue
+        paths = [t.run_dir.resolve().parts for t in group if t.run_dir is not None]
+        for depth in range(1, max(len(parts) for parts in paths) + 1):
+            names = [f"{kind}_{'_'.join(parts[-depth:])}" for parts in paths]
+            if len(set(names)) == len(names):
+                break
+        for target, name in zip(group, names, strict=True):
+            target.name = name
+    names = [target.name for target in targets]
+    clash = sorted({name for name in names if names.count(name) > 1})
+    if clash:
+        raise InputError(f"--run: two results would be named {clash[0]!r}; give each run once")
 
 
 def task_contract_paths(task: str, folder: Path = Path("contracts")) -> list[Path]:

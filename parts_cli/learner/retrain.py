@@ -67,7 +67,7 @@ from parts_cli.runs import (
     read_run_model,
     run_contract_names,
 )
-from parts_cli.writes import write_atomic, write_json
+from parts_cli.writes import fsync_folder, fsync_tree, write_atomic, write_json
 
 SELECTION_RULE = (
     "best = highest 95% Wilson lower bound of local success (where a local evaluation ran), "
@@ -244,11 +244,11 @@ def _split(
     return train, test
 
 
-def offline_scores(
-    nets: Networks, test: ReplayBuffer, contract: Contract, generator: torch.Generator
-) -> dict[str, float]:
-    """Held-out critic loss, BC error to successful residuals, mean Q (no gradients)."""
-    batch = test.sample(min(1024, max(test.transitions, 1)), generator)
+def offline_scores(nets: Networks, test: ReplayBuffer, contract: Contract) -> dict[str, float]:
+    """Held-out critic loss, BC error to successful residuals, mean Q (no gradients), over
+    every held-out transition: each candidate is scored on the same data, so the rule that
+    ranks them by it compares networks, not resamples."""
+    batch = test.everything()
     with torch.no_grad():
         zero_noise = torch.zeros_like(batch.residual)
         target = td_target(
@@ -296,7 +296,7 @@ def train_candidates(
             index=index, updates=mark, folder=folder / "checkpoints" / f"c{index}"
         )
         for name, (_, test) in splits.items():
-            candidate.scores[name] = offline_scores(nets[name], test, contracts[name], generator)
+            candidate.scores[name] = offline_scores(nets[name], test, contracts[name])
         info = {
             "retrain_candidate": index,
             "offline_updates": mark,
@@ -397,7 +397,9 @@ def _retrain(
         result.wall_s = time.perf_counter() - started
         _check_staged(temp, curated, candidates)
         write_json(temp / "retrain.json", result.to_json())
+        fsync_tree(temp)  # durable before history can name it
         os.replace(temp, final)
+        fsync_folder(final.parent)
     except BaseException:
         shutil.rmtree(temp, ignore_errors=True)
         raise
