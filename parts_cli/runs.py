@@ -259,19 +259,22 @@ def resolve_run(root: Path, name: str | None) -> Path:
     """The run folder named `name` (a name under `root` or a path), or the latest run."""
     if name:
         candidate = Path(name)
-        path = (
-            candidate
-            if candidate.is_dir() and (candidate / "config.json").exists()
-            else root / name
-        )
+        under_root = root / name
+        # a path given as such (`runs/foo`, `/data/foo`) is that path, never root/runs/foo
+        path = under_root if under_root.is_dir() or len(candidate.parts) == 1 else candidate
+        if candidate.is_dir() and (candidate / "config.json").exists():
+            path = candidate
     elif (root / "latest").exists():
         path = (root / "latest").resolve()
     elif (root / "latest.txt").exists():
         path = root / (root / "latest.txt").read_bytes().decode(errors="replace").strip()
     else:
         raise InputError(
-            f"no run to resume: {root}/latest does not exist (start one with `parts train`)"
+            f"no run yet: {root}/latest does not exist (start one with `parts train`, or name "
+            "a run folder)"
         )
+    if not path.is_dir():
+        raise InputError(f"{path}: no such run folder")
     if not (path / "config.json").exists():
         raise InputError(f"{path} is not a run folder (no config.json)")
     return path

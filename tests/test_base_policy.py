@@ -209,6 +209,21 @@ def test_train_rejects_missing_or_malformed_demos(tmp_path: Path) -> None:
     result = runner.invoke(app, ["base", "train", "--demos", str(bad), "--out", str(out)])
     assert result.exit_code == 2 and "policy_input" in result.output
     assert not out.exists() and list(tmp_path.glob(".ckpt*")) == []
+    # another task's demonstrations, a rate that is not a number, E > C: refused before a step
+    for change, expected in (
+        ({"task": "cable_insert"}, "demonstrations of task 'cable_insert', not 'lego_sort'"),
+        ({"control_hz": "fast"}, "control_hz is 'fast', not a rate in Hz"),
+    ):
+        demos = write_synthetic_demos(tmp_path / f"d{len(change)}{expected[:4]}", episodes=1)
+        meta = json.loads((demos / "meta.json").read_text())
+        (demos / "meta.json").write_text(json.dumps({**meta, **change}))
+        refused = runner.invoke(app, ["base", "train", "--demos", str(demos), "--out", str(out)])
+        assert refused.exit_code == 2 and expected in refused.output, refused.output
+        assert "steps" not in refused.output and not out.exists()
+    long = runner.invoke(
+        app, ["base", "train", "--demos", str(bad), "--out", str(out), "--execute-steps", "40"]
+    )
+    assert long.exit_code == 2 and "execute_steps E=40 exceeds chunk_size C=16" in long.output
 
 
 def test_deliberate_misaligned_approaches_are_not_imitated() -> None:

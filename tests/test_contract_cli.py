@@ -167,4 +167,7 @@ def test_schema_and_docs_are_written_and_checked(tmp_path: Path) -> None:
     assert invoke("docs", "--out", str(docs)).exit_code == 0
     assert "`hold_s`" in docs.read_text()
     docs.write_text("stale")
-    assert invoke("docs", "--out", str(docs), "--check").exit_code == 1
+    stale = invoke("docs", "--out", str(docs), "--check")
+    assert stale.exit_code == 1 and f"parts contract docs --out {docs}" in stale.output
+    missing = invoke("schema", "--out", str(tmp_path / "none.json"), "--check")
+    assert missing.exit_code == 2 and "does not exist" in missing.output

@@ -208,9 +208,10 @@ def test_cli_retrain_best_and_bad_rho(
     assert spent.exit_code == 2 and "whole rollout budget" in spent.output, spent.output
     assert not (run / "retrain").exists()
     args = ["retrain", "--rho", "0.2", "--run", run.name, "--candidates", "2", "--updates", "10"]
-    prompted = runner.invoke(app, args, input="1\n")
+    prompted = runner.invoke(app, args, input="9\n1\n")  # a mistyped choice is asked again
     assert prompted.exit_code == 0, prompted.output
     assert "selected candidate 1" in prompted.output and "held-out critic loss" in prompted.output
+    assert "no candidate 9: one of 1, 2" in prompted.output
     history = json.loads((run / "history.json").read_text())
     assert history[-1]["kind"] == "retrain" and history[-1]["selected"] == 1
     again = runner.invoke(app, [*args, "--select", "best"])

@@ -160,6 +160,17 @@ def test_cli_rejects_bad_input_with_exit_2(tmp_path: Path) -> None:
     assert both.exit_code == 2
     missing = runner.invoke(app, ["train", "--resume", "--runs-dir", str(tmp_path / "none")])
     assert missing.exit_code == 2 and "Traceback" not in missing.output
+    # a resumed run keeps its own settings: flags that would change them are refused, not ignored
+    for flag, value in (("--seed", "3"), ("--backend", "remote://1.2.3.4:5"), ("--seed", "0")):
+        ignored = runner.invoke(app, ["train", "--resume", "r1", "--runs-dir", runs, flag, value])
+        assert ignored.exit_code == 2 and f"drop {flag}" in ignored.output, ignored.output
+    # `--resume --run NAME` is the run NAME (not runs/latest), and two names are refused
+    two = runner.invoke(app, ["train", "--resume", "r1", "--run", "r2", "--runs-dir", runs])
+    assert two.exit_code == 2 and "two runs" in two.output
+    named = runner.invoke(app, ["train", "--resume", "--run", "nosuch", "--runs-dir", runs])
+    assert named.exit_code == 2 and "nosuch" in named.output
+    twice = runner.invoke(app, ["train", "-c", "c.yaml", "-c", "./c.yaml", "--runs-dir", runs])
+    assert twice.exit_code == 2 and "given twice" in twice.output, twice.output
 
 
 def test_durations() -> None:

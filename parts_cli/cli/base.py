@@ -119,7 +119,12 @@ def train_command(
     """Fine-tune the flow-matching base policy on demonstrations (reproduces the shipped one)."""
     from parts_cli.policy.base import check_checkpoint_out, save_checkpoint
     from parts_cli.policy.base_data import load_demos
-    from parts_cli.policy.base_train import BaseTrainConfig, TrainProgress, train_base_policy
+    from parts_cli.policy.base_train import (
+        BaseTrainConfig,
+        TrainProgress,
+        check_demos,
+        train_base_policy,
+    )
     from parts_cli.tasks import get_task_spec
 
     spec = get_task_spec(task)
@@ -136,13 +141,19 @@ def train_command(
         )
     except ValidationError as error:
         problems = [
-            Problem(what=e["msg"], where="--" + str(e["loc"][0]).replace("_", "-"))
+            Problem(
+                what=e["msg"],
+                where="--" + str(e["loc"][0]).replace("_", "-")
+                if e["loc"]
+                else "--execute-steps, --chunk-size",
+            )
             for e in error.errors()
         ]
         raise InputError("invalid training options", problems) from None
     check_output(out, "--out", folder=True)
     check_checkpoint_out(out, overwrite=overwrite)  # before the demos are read or a step trained
     demo_set = load_demos(demos)
+    check_demos(demo_set, spec)  # their task, rate and actions: before the first step
     console.print(f"{len(demo_set.episodes)} episodes, {demo_set.steps} steps from {demos}")
     columns = (
         TextColumn("[bold]training"),
@@ -185,14 +196,19 @@ def info_command(
     checkpoint: Annotated[
         Path | None, typer.Argument(help="Checkpoint folder (default: the shipped one).")
     ] = None,
-    task: TaskOption = "lego_sort",
+    task: Annotated[
+        str | None,
+        typer.Option("--task", help="Check it against this task (default: the checkpoint's own)."),
+    ] = None,
 ) -> None:
     """Show a base-policy checkpoint: task, action space, C, E, rate, sizes, training, inference time."""
     from parts_cli.policy.base import load_base_policy
     from parts_cli.policy.base_eval import time_inference
     from parts_cli.tasks import get_task_spec
 
-    policy = load_base_policy(checkpoint, get_task_spec(task))
+    if task is None and checkpoint is None:
+        task = "lego_sort"  # the shipped default's
+    policy = load_base_policy(checkpoint, get_task_spec(task) if task else None)
     config = policy.config
     training = config.training
     table = Table(title="base policy", show_header=False)
@@ -205,8 +221,7 @@ def info_command(
         "features z": str(policy.feature_dim),
         "flow steps K": str(config.network.flow_steps),
         "parameters": f"{sum(p.numel() for p in policy.net.parameters()):,}",
-        "demonstrations": f"{training.get('demo_episodes')} episodes, {training.get('demo_brick_size')} "
-        f"bricks of {sorted(set(training.get('demo_brick_widths') or []))} m",
+        "demonstrations": _demonstrations(training),
         "trained": f"{training.get('steps')} steps, {training.get('train_seconds')} s"
         + (
             f" (stopped early: {training['stopped_early']})"
@@ -218,6 +233,16 @@ def info_command(
     for key, value in rows.items():
         table.add_row(key, str(value))
     console.print(table)
+
+
+def _demonstrations(training: dict[str, Any]) -> str:
+    """What the checkpoint was trained on, as far as its training record says."""
+    shown = f"{training.get('demo_episodes', '?')} episodes"
+    widths = training.get("demo_brick_widths")
+    if widths:
+        sizes = ", ".join(f"{100 * w:g} cm" for w in sorted(set(widths)))
+        shown += f", {training.get('demo_brick_size')} bricks of {sizes}"
+    return shown
 
 
 @base_app.command("eval")

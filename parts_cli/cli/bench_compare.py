@@ -155,9 +155,15 @@ def _methods(methods: str, contract: Path, rho: float, task: str) -> list[str]:
 
     check_rho(rho)
     chosen = [name.strip() for name in methods.split(",") if name.strip()]
+    if not chosen:
+        raise InputError(f"--methods: no method given (known: {', '.join(POLICIES[1:])})")
     unknown = [name for name in chosen if name not in POLICIES[1:]]
-    if unknown or not chosen:
-        raise InputError(f"--methods: unknown {unknown} (known: {', '.join(POLICIES[1:])})")
+    if unknown:
+        raise InputError(
+            f"--methods: unknown {', '.join(unknown)} (known: {', '.join(POLICIES[1:])})"
+        )
+    if contract.is_dir():
+        raise InputError(f"--contract: {contract} is a folder; give one contract file")
     if not contract.is_file():
         raise InputError(f"--contract: {contract} does not exist")
     _check_task(contract, task, f"--contract: {contract}")

@@ -20,7 +20,7 @@ from parts_cli.contract.reference import (
     contract_schema,
     write_atomically,
 )
-from parts_cli.errors import PartsRuntimeError
+from parts_cli.errors import InputError, PartsRuntimeError
 from parts_cli.writes import check_output
 
 contract_app = typer.Typer(
@@ -112,11 +112,13 @@ def _unit(unit: str) -> str:
     return "(normalised)" if unit == "1" else unit
 
 
-def _write_or_check(path: Path, text: str, check: bool, what: str) -> None:
+def _write_or_check(path: Path, text: str, check: bool, what: str, default: Path) -> None:
     if check:
-        current = path.read_text(encoding="utf-8") if path.is_file() else None
-        if current != text:
-            raise PartsRuntimeError(f"{path} is out of date; run `parts contract {what}`")
+        again = f"parts contract {what}" + ("" if path == default else f" --out {path}")
+        if not path.is_file():
+            raise InputError(f"--out: {path} does not exist (write it with `{again}`)")
+        if path.read_text(encoding="utf-8") != text:
+            raise PartsRuntimeError(f"{path} is out of date; run `{again}`")
         console.print(f"[green]{path} is up to date[/]")
         return
     check_output(path, "--out")
@@ -135,7 +137,7 @@ def schema_command(
     ] = False,
 ) -> None:
     """Write the contract JSON Schema generated from the pydantic models (for YAML editors)."""
-    _write_or_check(out, contract_schema(), check, "schema")
+    _write_or_check(out, contract_schema(), check, "schema", SCHEMA_PATH)
 
 
 @contract_app.command("docs")
@@ -149,7 +151,7 @@ def docs_command(
     ] = False,
 ) -> None:
     """Write the contract field reference (Markdown) generated from the model docstrings."""
-    _write_or_check(out, contract_reference(), check, "docs")
+    _write_or_check(out, contract_reference(), check, "docs", REFERENCE_PATH)
 
 
 def register(app: typer.Typer) -> None:

@@ -8,7 +8,14 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
-from parts_cli.cli.common import console, counted, fitted_table, handle_errors, resume_hint
+from parts_cli.cli.common import (
+    console,
+    counted,
+    err_console,
+    fitted_table,
+    handle_errors,
+    resume_hint,
+)
 from parts_cli.errors import InputError
 
 RUNS_ROOT = Path("runs")
@@ -446,15 +453,21 @@ def retrain_command(
         console.print(candidate_table(result))
         console.print(f"rule: {SELECTION_RULE}")
         best = result.best()
-        choice = (
-            best
-            if select == "best"
-            else typer.prompt("candidate to redeploy", default=best, type=int)
-        )
+        choice = best if select == "best" else _ask_candidate(result, best)
         path = select_candidate(result, choice)
         console.print(
             f"[green]selected candidate {choice}[/] -> {path} (current); `parts train --resume` redeploys it"
         )
+
+
+def _ask_candidate(result: Any, best: int) -> int:
+    """The operator's pick; a mistyped answer is asked again, the retraining's work kept."""
+    indices = [candidate.index for candidate in result.candidates]
+    while True:
+        choice = typer.prompt("candidate to redeploy", default=best, type=int)
+        if choice in indices:
+            return int(choice)
+        err_console.print(f"no candidate {choice}: one of {', '.join(map(str, indices))}")
 
 
 def candidate_table(result: object) -> Table:

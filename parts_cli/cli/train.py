@@ -228,6 +228,7 @@ def register(app: typer.Typer) -> None:
     @app.command("train")
     @handle_errors
     def train(
+        ctx: typer.Context,
         contract: ContractOption = None,
         resume_run: Annotated[
             str | None, typer.Argument(help="With --resume: the run (default: runs/latest).")
@@ -300,6 +301,19 @@ def register(app: typer.Typer) -> None:
                 raise InputError(
                     "--resume continues a run with its own contracts; drop --contract/--baseline"
                 )
+            given = [
+                "--" + name.replace("_", "-")
+                for name in ("seed", "backend", "base_policy", "checkpoint_every")
+                if getattr(ctx.get_parameter_source(name), "name", None) == "COMMANDLINE"
+            ]
+            if given:
+                raise InputError(
+                    f"--resume continues a run with its own settings; drop {', '.join(given)}"
+                )
+            if run is not None:  # `--resume --run NAME` names the run as `--resume NAME` does
+                if resume_run is not None and resume_run != run:
+                    raise InputError(f"--resume {resume_run} --run {run}: two runs; give one")
+                resume_run = run
             trainer = _resume_trainer(runs_dir, resume_run, budget_s)
         else:
             if not contract:

@@ -52,7 +52,12 @@ def parse_seeds(text: str | None, episodes: int, task: str) -> list[int]:
     Every range's ends are checked against the evaluation range before the range is
     listed, so `1000-99999999999999` is an input error, not a list of 10^14 seeds."""
     allowed = evaluation_seed_range(task)
-    if text is None or not text.strip():
+    if text is not None and not text.strip():
+        raise InputError(
+            "--seeds is empty",
+            [Problem(what="no seed given", where="--seeds", hint="e.g. --seeds 1000-1019")],
+        )
+    if text is None:
         if episodes > len(allowed):
             what = f"{episodes} episodes need more seeds than {allowed.start}..{allowed.stop - 1}"
             raise InputError(

@@ -186,14 +186,7 @@ def run_contracts(run_dir: Path) -> list[Contract]:
     contracts = []
     for name in run_contract_names(run_dir):
         path = run_dir / "contracts" / f"{name}.json"
-        data = read_run_json(path, "a resolved contract of the run", shape=dict)
-        try:
-            contracts.append(Contract.model_validate(data))
-        except ValueError as error:
-            raise InputError(
-                f"{path}: not a resolved contract of this version",
-                [Problem(what=str(error)[:200], where=str(path))],
-            ) from None
+        contracts.append(read_run_model(path, Contract, "a resolved contract of the run"))
     return contracts
 
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from parts_cli.catalogue import TaskSpec
 from parts_cli.errors import InputError, Problem
@@ -25,6 +25,14 @@ class BaseTrainConfig(BaseModel):
     """How `parts base train` fits the base policy."""
 
     model_config = ConfigDict(extra="forbid")
+
+    @model_validator(mode="after")
+    def _executes_within_the_chunk(self) -> BaseTrainConfig:
+        if self.execute_steps > self.chunk_size:
+            raise ValueError(
+                f"execute_steps E={self.execute_steps} exceeds chunk_size C={self.chunk_size}"
+            )
+        return self
 
     chunk_size: int = Field(default=16, ge=1, description="C: actions per chunk.")
     execute_steps: int = Field(
@@ -91,7 +99,22 @@ def relative_axes_for(spec: TaskSpec, relative_position: bool) -> list[tuple[int
     return pairs
 
 
-def _check_demos(demos: DemoSet, spec: TaskSpec) -> None:
+def check_demos(demos: DemoSet, spec: TaskSpec) -> None:
+    """The demonstrations are of `spec`'s task, with its action space and a usable rate."""
+    meta = demos.folder / "meta.json"
+    task = demos.meta.get("task")
+    if task is not None and task != spec.name:
+        raise InputError(
+            f"{demos.folder}: demonstrations of task {task!r}, not {spec.name!r}",
+            [Problem(what=f"recorded task {task!r}", where=str(meta), field="task",
+                     hint=f"pass --task {task}, or demonstrations of {spec.name}")],
+        )  # fmt: skip
+    rate = demos.meta.get("control_hz", spec.control_hz)
+    if isinstance(rate, bool) or not isinstance(rate, int | float) or not 0 < rate < 10_000:
+        raise InputError(
+            f"{meta}: control_hz is {rate!r}, not a rate in Hz",
+            [Problem(what="not a positive number", where=str(meta), field="control_hz")],
+        )
     if demos.action_names != spec.action_names():
         raise InputError(
             f"{demos.folder}: demonstrations do not match task {spec.name!r}'s action space",
@@ -133,11 +156,7 @@ def train_base_policy(
     `config.max_minutes` have passed; `training` in the config records the steps done, the
     steps planned and why it stopped (`stopped_early`: None, `max_minutes` or `interrupted`).
     """
-    _check_demos(demos, spec)
-    if config.execute_steps > config.chunk_size:
-        raise InputError(
-            f"--execute-steps {config.execute_steps} exceeds --chunk-size {config.chunk_size}"
-        )
+    check_demos(demos, spec)
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
     relative_axes = relative_axes_for(spec, config.relative_position)

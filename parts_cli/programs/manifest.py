@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from parts_cli import writes
-from parts_cli.errors import InputError
+from parts_cli.errors import InputError, Problem
 
 MANIFEST = "manifest.json"
 
@@ -60,6 +60,19 @@ def read_manifest(folder: Path) -> Manifest | None:
             parts_version=str(data.get("parts_version", "")),
         )
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as error:
+        if isinstance(error, KeyError):
+            what = f"no {error.args[0]!r} field"
+        elif isinstance(error, OSError | json.JSONDecodeError | UnicodeDecodeError):
+            what = str(error).splitlines()[0][:200]
+        else:
+            what = "not the map of contract, hashes and files that `parts scaffold` writes"
         raise InputError(
-            f"{path}: unreadable manifest ({type(error).__name__}: {error})",
+            f"{path}: a damaged program manifest ({what})",
+            [
+                Problem(
+                    what=what,
+                    where=str(path),
+                    hint="`parts scaffold CONTRACT --force` writes the programs and it again",
+                )
+            ],
         ) from None

@@ -123,6 +123,10 @@ def open_session(
     from parts_cli.tasks import get_task_spec
 
     paths = [Path(path) for path in contract_paths]
+    resolved = [path.resolve() for path in paths]
+    twice = next((p for p, r in zip(paths, resolved, strict=True) if resolved.count(r) > 1), None)
+    if twice is not None:  # one bottleneck, trained or reviewed as two
+        raise InputError(f"--contract: {twice} is given twice")
     contracts = load_contracts(paths)
     tasks = sorted({contract.task for contract in contracts})
     if len(tasks) != 1:

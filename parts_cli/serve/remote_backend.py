@@ -310,6 +310,6 @@ class RemoteBackend:
 def connect_remote(url: str, token: str | None, **kw: Any) -> RemoteBackend:
     if not token:
         raise InputError(
-            f"connecting to {url} needs the robot server's token (--token or PARTS_ROBOT_TOKEN)"
+            f"connecting to {url} needs the robot server's token: set $PARTS_ROBOT_TOKEN"
         )
     return RemoteBackend(url, token, **kw)
