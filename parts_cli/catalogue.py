@@ -248,19 +248,22 @@ def load_task_spec(path: Path) -> TaskSpec:
             for item in error.errors()
         ]
         raise InputError(f"{path}: not a valid task catalogue", problems) from None
-    unknown = [s.name for s in spec.signals if s.unit not in UNITS]
-    unknown += [c.name for c in spec.actions if c.unit not in UNITS or not c.low < c.high]
+    # A catalogue's values are SI: predicates convert their literals ("2 cm" -> 0.02 m), never
+    # the signals, so a signal published in cm would compare 100 times wrong.
+    si = [unit for unit, (base, factor) in UNITS.items() if unit == base and factor == 1.0]
+    unknown = [s.name for s in spec.signals if s.unit not in si]
+    unknown += [c.name for c in spec.actions if c.unit not in si or not c.low < c.high]
     unknown += [
         f"{primitive.name}({param.name})"
         for primitive in spec.primitives
         for param in primitive.params
-        if param.unit not in UNITS
+        if param.unit not in si
     ]
     if unknown:
         problem = Problem(
-            what=f"entries with an unknown unit or an empty range: {', '.join(unknown)}",
+            what=f"entries with a unit that is not SI or an empty range: {', '.join(unknown)}",
             where=str(path),
-            hint=f"units: {', '.join(UNITS)}",
+            hint=f"publish values in {', '.join(si)} (e.g. m, not cm)",
         )
         raise InputError(f"{path}: not a valid task catalogue", [problem])
     return spec

@@ -41,6 +41,9 @@ CABLE_INSERT_ID = "parts/CableInsert-v0"
 OBS_BOUND = 10.0  # every entry is a position (m), an angle (rad) or a fraction: far inside this
 
 
+MAX_RENDER = (640, 480)  # the scenes' offscreen framebuffer (scene.py's <global offwidth>)
+
+
 class _SimTaskEnv(gymnasium.Env[dict[str, np.ndarray], np.ndarray]):
     """What the sim tasks' envs share: spaces, seeding, stepping, rendering. A task's env says
     how its score is counted (`_score`, whose gain per step is the reward), when it is done
@@ -55,6 +58,11 @@ class _SimTaskEnv(gymnasium.Env[dict[str, np.ndarray], np.ndarray]):
             modes = ", ".join(self.metadata["render_modes"])
             raise ValueError(f"render_mode {render_mode!r} is not one of this env's ({modes})")
         self.backend = make_backend()
+        if not (0 < width <= MAX_RENDER[0] and 0 < height <= MAX_RENDER[1]):
+            raise ValueError(
+                f"render size {width}x{height}: the scenes render at most "
+                f"{MAX_RENDER[0]}x{MAX_RENDER[1]} (their offscreen framebuffer)"
+            )
         self.render_mode = render_mode
         self.size = (width, height)
         actions = self.backend.spec.actions
@@ -92,8 +100,8 @@ class _SimTaskEnv(gymnasium.Env[dict[str, np.ndarray], np.ndarray]):
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         super().reset(seed=seed)
         training = SEED_RANGES["training"]
-        episode_seed = (
-            seed
+        episode_seed = (  # any Gymnasium seed; the sim's are 31-bit
+            seed % 2**31
             if seed is not None
             else int(self.np_random.integers(training.start, training.stop))
         )

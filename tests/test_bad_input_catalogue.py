@@ -67,6 +67,15 @@ def test_a_primitive_parameter_of_unknown_unit_is_refused(tmp_path: Path) -> Non
     assert "move_ee_to(x)" in caught.value.problems[0].what
 
 
+def test_a_signal_published_in_a_non_si_unit_is_refused(tmp_path: Path) -> None:
+    """Predicates convert their literals to SI, never a signal's values: a signal in cm would
+    compare a hundred times wrong, so the catalogue must publish metres."""
+    path = edited(tmp_path, lambda d: d["signals"][0].update(unit="cm"))
+    with pytest.raises(InputError, match="not a valid task catalogue") as caught:
+        load_task_spec(path)
+    assert "not SI" in caught.value.problems[0].what
+
+
 def test_through_the_cli_exit_2_and_one_line_per_problem(tmp_path: Path) -> None:
     path = edited(tmp_path, lambda d: d.update(control_hz=0))
     result = runner.invoke(app, ["contract", "validate", str(LEGO), "--catalogue", str(path)])

@@ -115,8 +115,9 @@ def test_numbers_written_with_an_exponent_are_numbers(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("old", "new", "given"),
     [
-        ("hold_s: 1.0", "hold_s: 100.0", "8 s"),
-        ("max_s: 8.0", "max_steps: 15", "15 steps = 0.5 s"),
+        ("hold_s: 1.0", "hold_s: 100.0", "longer than the motion budget (8 s)"),
+        ("max_s: 8.0", "max_steps: 15", "longer than the motion budget (15 steps = 0.5 s)"),
+        ("hold_s: 1.0", "hold_s: 8.0", "as long as the motion budget (8 s)"),  # the hold lags
     ],
 )
 def test_a_hold_longer_than_the_budget_is_a_problem(
@@ -125,7 +126,9 @@ def test_a_hold_longer_than_the_budget_is_a_problem(
     path = variant(tmp_path, old, new)
     (problem,) = problems(path)
     assert problem.startswith(position_of(path, "hold_s:")) and "success.hold_s" in problem
-    assert f"longer than the motion budget ({given}): success can never happen" in problem
+    assert (
+        f"{given}: the hold starts after the attempt does, so success can never happen" in problem
+    )
 
 
 def test_every_shipped_contract_is_still_valid() -> None:
@@ -169,3 +172,35 @@ def test_a_file_over_1_mib_is_refused_naming_the_limit(tmp_path: Path) -> None:
     result = runner.invoke(app, ["contract", "validate", str(path)])
     assert result.exit_code == 2 and "Traceback" not in result.output
     assert f"{path}: larger than 1 MiB, the most a YAML file here may hold" in result.output
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "needle", "message"),
+    [
+        (  # nothing is snapshotted before the entry fires
+            "gripper.command <= 0.75",
+            "gripper.command <= 0.75 and ee.z >= at_entry(ee.z)",
+            "when:",
+            "`at_entry(...)` is the value at the attempt's entry",
+        ),
+        (  # an expression there would leave the evidence's freshness unchecked
+            "signals: [wrist.brick_held]",
+            'signals: ["wrist.brick_held == true"]',
+            "signals:",
+            "is not one signal name",
+        ),
+        (  # `z: 4` would be 4 m
+            "args: {z: 0.4 cm}",
+            "args: {z: 4}",
+            "args: {z: 4}",
+            "`4` has no unit; `z` is in m",
+        ),
+    ],
+)
+def test_contract_mistakes_that_used_to_pass_are_located(
+    tmp_path: Path, old: str, new: str, needle: str, message: str
+) -> None:
+    path = variant(tmp_path, old, new)
+    found = problems(path)
+    assert found and message in found[0], found
+    assert found[0].startswith(position_of(path, needle)), found

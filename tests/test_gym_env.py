@@ -45,3 +45,17 @@ def test_an_unknown_render_mode_is_refused_as_gymnasium_envs_do() -> None:
 
     with pytest.raises(ValueError, match="render_mode 'bogus' is not one of this env's"):
         LegoSortEnv(render_mode="bogus")
+
+
+def test_any_gymnasium_seed_resets_and_a_render_size_too_large_is_refused_at_once() -> None:
+    env = gym.make(LEGO_SORT_ID)
+    try:
+        first, _ = env.reset(seed=2**31 + 5)  # a legal Gymnasium seed beyond the sim's 31 bits
+        again, _ = env.reset(seed=5)
+        assert np.array_equal(first["policy_input"], again["policy_input"])
+    finally:
+        env.close()
+    import pytest
+
+    with pytest.raises(ValueError, match="at most 640x480"):
+        gym.make(LEGO_SORT_ID, render_mode="rgb_array", width=1024, height=768)

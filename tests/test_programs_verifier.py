@@ -182,3 +182,29 @@ def test_postcondition_is_split_at_top_level_and_only() -> None:
     ]
     assert split_conjuncts("ready or held and other") == ["ready or held and other"]
     assert split_conjuncts("brick.in_band and android") == ["brick.in_band", "android"]
+
+
+def test_a_time_budget_ends_at_the_runtime_s_step_count_even_if_the_clock_lags() -> None:
+    """A clock that adds up a little short (MuJoCo's) still ends a `max_s` attempt at the step
+    count the runtime ends it at, so `uncertain` is asked there, not skipped."""
+    unsure = make_contract(budget={"max_s": 2.0}, success={"uncertain": "unsure"})
+    verifier = ContractVerifier(unsure, SPEC)
+    verifier.start(observation(0.0))
+    steps = round(2.0 * HZ)
+    for step in range(1, steps + 1):
+        lagging = step / HZ - 1e-9  # never quite 2.0 s by the clock
+        judgement = verifier.verify(observation(lagging, unsure=1.0), step)
+    assert judgement.verdict is Verdict.UNCERTAIN and judgement.evidence["steps"] == steps
+
+
+def test_evidence_from_the_future_is_rejected_not_kept() -> None:
+    """One sample stamped later than its observation (a clock fault) is refused; it neither
+    counts toward the hold nor makes every later, honest sample look out of order."""
+    contract = make_contract()
+    fault = {1.0}
+
+    def capture(time: float) -> float:
+        return 100.0 if round(time, 6) in fault else camera_10hz(time)
+
+    verdict, _ = finished_at(attempt(contract, 6.0, capture=capture))
+    assert verdict is Verdict.SUCCESS

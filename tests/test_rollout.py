@@ -175,6 +175,22 @@ def test_training_resets_retry_then_restage_and_are_not_charged() -> None:
     assert result.charged_s == backend.steps / HZ  # type: ignore[attr-defined]
 
 
+def test_a_failed_reset_follows_the_contract_s_fallback() -> None:
+    """`fallback: restage` restages at once; `fallback: human` asks the person first."""
+    from parts_cli.backends.protocol import MotionResult
+
+    asked = {}
+    for fallback in ("restage", "human"):
+        contract = make_contract(reset={**CONTRACT["reset"], "fallback": fallback})
+        session = fake_session(contract)
+        backend = session.backend
+        backend.primitive = lambda *a, **k: MotionResult(False, 1, "jammed")  # type: ignore[method-assign]
+        run(session, seconds=6.0)
+        asked[fallback] = backend.human.restores  # type: ignore[attr-defined]
+        assert backend.restages > 0  # type: ignore[attr-defined]
+    assert asked["restage"] == 0 and asked["human"] > 0
+
+
 def test_eval_mode_hands_back_to_the_base_without_resets() -> None:
     session = fake_session()
     result, collector = run(session, RolloutMode.eval, seconds=6.0)
@@ -182,6 +198,20 @@ def test_eval_mode_hands_back_to_the_base_without_resets() -> None:
     assert collector.summaries  # the grasp was attempted
     assert backend.primitives == [] and backend.restages == 0  # type: ignore[attr-defined]
     assert "reset" not in [e.kind for e in result.events]
+
+
+def test_eval_mode_ends_the_episode_where_the_contract_says_stop() -> None:
+    """`evaluation: {handoff: stop}` ends the episode at the first verified success,
+    `on_failure: stop` at the first failure; by default the base goes on."""
+    ended = {}
+    for rule in ({"handoff": "stop", "on_failure": "stop"}, {}):
+        session = fake_session(make_contract(evaluation=rule))
+        result, collector = run(session, RolloutMode.eval, seconds=20.0)
+        assert collector.summaries
+        ended[bool(rule)] = (result.end_reason, len(collector.summaries))
+    first = collector.summaries[0].success
+    assert ended[True] == ("handoff_stop" if first else "failure_stop", 1)
+    assert ended[False][0] != ended[True][0] and ended[False][1] >= 1
 
 
 def test_records_hold_chunk_transitions_with_rewards_summing_to_the_label() -> None:

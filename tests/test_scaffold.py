@@ -87,6 +87,27 @@ def test_refuses_to_overwrite_an_edited_file_without_force(contract_file: Path) 
     assert forced.exit_code == 0 and "# my tuning" not in verifier.read_text()
 
 
+def test_an_edit_that_is_not_utf8_or_hides_code_behind_the_docstring_is_an_edit(
+    contract_file: Path,
+) -> None:
+    """A program file that no longer decodes is refused like any edit (no traceback), and
+    code on the line the header docstring closes on makes the file an edited one: it is never
+    taken for the library's program while its own code is silently dropped."""
+    from parts_cli.programs.generate import is_generated_code
+
+    assert scaffold(str(contract_file)).exit_code == 0
+    verifier = contract_file.parent / "lego_grasp" / "verifier.py"
+    text = verifier.read_text()
+    assert is_generated_code("verifier.py", text)
+    closing = text.index('"""', text.index('"""') + 3) + 3
+    hidden = text[:closing] + "; import os" + text[closing:]
+    assert not is_generated_code("verifier.py", hidden)
+    verifier.write_bytes(text.encode() + b"\xff")
+    refused = scaffold(str(contract_file))
+    assert refused.exit_code == 2 and "Traceback" not in refused.output
+    assert said(refused, "lego_grasp/verifier.py: edited since it was generated", "--force")
+
+
 def test_refuses_a_file_the_manifest_does_not_know(contract_file: Path) -> None:
     folder = contract_file.parent / "lego_grasp"
     folder.mkdir()

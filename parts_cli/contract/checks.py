@@ -9,6 +9,7 @@ arguments, and `compose.requires` against the other contracts.
 from __future__ import annotations
 
 import difflib
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -88,7 +89,14 @@ def check_sections(
     if checker.spec is not None and "subtask" in sections:
         _check_subtask(checker, checker.spec, sections["subtask"])
     if "entry" in sections and hasattr(sections["entry"], "when"):
-        checker.expression(("entry", "when"), sections["entry"].when, "bool")
+        entry = checker.expression(("entry", "when"), sections["entry"].when, "bool")
+        if entry is not None and entry.snapshots:  # nothing is snapshotted before the entry
+            checker.add(
+                ("entry", "when"),
+                "`at_entry(...)` is the value at the attempt's entry, which the entry itself "
+                "decides: it has no value yet",
+                "compare the signal itself, e.g. `ee.z <= 6 cm`",
+            )
     if "action" in sections and checker.spec is not None:
         check_action(checker, checker.spec, sections["action"])
     if "success" in sections:
@@ -269,7 +277,8 @@ def check_success(checker: Checker, success: Success) -> None:
     evidence = getattr(success, "evidence", None)
     for index, signal in enumerate(getattr(evidence, "signals", [])):
         compiled = checker.expression(("success", "evidence", "signals", index), signal, None)
-        if compiled is not None and len(compiled.signals) != 1:
+        bare = isinstance(signal, str) and re.fullmatch(r"[A-Za-z_][\w.]*", signal.strip())
+        if compiled is not None and (len(compiled.signals) != 1 or not bare):
             checker.add(
                 ("success", "evidence", "signals", index),
                 f"`{signal}` is not one signal name",
@@ -303,12 +312,14 @@ def check_hold_within_budget(
     seconds = max_s
     if seconds is None and max_steps is not None:
         seconds = max_steps / spec.control_hz
-    if hold is None or seconds is None or hold <= seconds:
+    if hold is None or seconds is None or hold < seconds:
         return
     given = f"{max_s:g} s" if max_s is not None else f"{max_steps} steps = {seconds:g} s"
+    longer = "as long as" if hold == seconds else "longer than"
     checker.add(
         ("success", "hold_s"),
-        f"hold_s {hold:g} s is longer than the motion budget ({given}): success can never happen",
+        f"hold_s {hold:g} s is {longer} the motion budget ({given}): the hold starts after the "
+        "attempt does, so success can never happen",
         f"shorten hold_s or raise budget.{'max_s' if max_s is not None else 'max_steps'}",
     )
 
@@ -342,6 +353,19 @@ def check_reset(checker: Checker, spec: TaskSpec, reset: Reset) -> None:
                     )
                 elif isinstance(value, str):
                     checker.expression((*loc, "args", arg), value, params[arg].unit)
+                elif (
+                    isinstance(value, int | float)
+                    and not isinstance(value, bool)
+                    and value != 0
+                    and params[arg].unit not in ("1", "bool")
+                ):  # `z: 4` would be 4 m: a plain number is read as SI, so say which unit
+                    checker.add(
+                        (*loc, "args", arg),
+                        f"`{value:g}` has no unit; `{arg}` is in {params[arg].unit}",
+                        f"write it with its unit, e.g. `{arg}: {value:g} cm`"
+                        if params[arg].unit == "m"
+                        else f"write it with its unit ({params[arg].unit})",
+                    )
             for param in primitive.params:
                 if param.required and param.name not in step.args:
                     checker.add(

@@ -52,7 +52,12 @@ def split_docstring(text: str) -> tuple[str, str]:
     if not isinstance(first.value.value, str) or first.end_lineno is None:
         return "", text
     lines = text.splitlines(keepends=True)
-    return str(first.value.value), "".join(lines[first.end_lineno :])
+    # What follows the closing quotes on their own line is code too (`"""; x = 1`): kept, so
+    # that such a file never passes for the library's program.
+    tail = lines[first.end_lineno - 1].encode("utf-8")[first.end_col_offset or 0 :].decode()
+    return str(first.value.value), (tail if tail.strip() else "") + "".join(
+        lines[first.end_lineno :]
+    )
 
 
 def program_body(filename: str) -> str:

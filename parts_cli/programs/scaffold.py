@@ -82,7 +82,7 @@ def scaffold(
         result.origins.update(dict.fromkeys(result.agent.accepted, f"agent: {agent}"))
     for name, text in texts.items():
         path = folder / name
-        if path.is_file() and path.read_text(encoding="utf-8") == text:
+        if path.is_file() and path.read_bytes() == text.encode("utf-8"):
             result.unchanged.append(name)
         else:
             write_atomic(path, text)
@@ -138,11 +138,11 @@ def refuse_edited(folder: Path, texts: dict[str, str]) -> None:
         path = folder / name
         if not path.is_file():
             continue
-        current = path.read_text(encoding="utf-8")
+        current = path.read_bytes()  # bytes: a file that is not UTF-8 any more was edited too
         recorded = manifest.recorded_hash(name) if manifest else None
-        if recorded is not None and sha256_text(current) != recorded:
+        if recorded is not None and hashlib.sha256(current).hexdigest() != recorded:
             what = f"edited since it was generated (its sha256 differs from {MANIFEST})"
-        elif recorded is None and current != texts[name]:
+        elif recorded is None and current != texts[name].encode("utf-8"):
             what = f"exists but {MANIFEST} has no record of it"
         else:
             continue

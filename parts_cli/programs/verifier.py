@@ -30,6 +30,8 @@ from parts_cli.contract.predicate import CompiledExpression, compile_expression
 from parts_cli.programs.expressions import resolve_signal, split_conjuncts, take_snapshot
 from parts_cli.programs.interfaces import Judgement, Verdict
 
+_CLOCK_SLACK_S = 1e-6  # a capture this far past the observation is still its own
+
 
 class ContractVerifier:
     """Verifier of one bottleneck: gates, persistence on capture times, failure, budget."""
@@ -59,6 +61,8 @@ class ContractVerifier:
         self.max_age_s = success.evidence.max_age_s
         self.max_s = contract.budget.max_s
         self.max_steps = contract.budget.max_steps if contract.budget.max_s is None else None
+        if self.max_s is not None:  # the runtime's count of the same budget (Bottleneck.max_steps)
+            self.max_steps = max(1, round(self.max_s * spec.control_hz))
         self.expressions = [
             *self.gates,
             *conjuncts,
@@ -74,7 +78,9 @@ class ContractVerifier:
         self.positive_first: float | None = None  # capture time of the interval's first positive
         self.positive_last: float | None = None  # capture time of its latest positive
         self.last_capture: float | None = None  # latest accepted capture time
-        self.rejected = {"stale": 0, "out_of_order": 0, "missing": 0, "before_hold": 0}
+        self.rejected = {
+            "stale": 0, "out_of_order": 0, "missing": 0, "before_hold": 0, "future": 0
+        }  # fmt: skip
         self.negatives = 0
         self.final: Judgement | None = None
 
@@ -140,6 +146,9 @@ class ContractVerifier:
         if capture == -math.inf:
             self.rejected["missing"] += 1
             return
+        if capture > obs.time + _CLOCK_SLACK_S:  # from the future: a clock fault, never kept
+            self.rejected["future"] += 1
+            return
         if obs.time - capture > self.max_age_s:
             self.rejected["stale"] += 1
             return
@@ -159,9 +168,11 @@ class ContractVerifier:
         self.positive_last = capture
 
     def _budget_spent(self, obs: Observation, steps: int) -> bool:
-        if self.max_s is not None:
-            return obs.time - self.start_time >= self.max_s
-        return self.max_steps is not None and steps >= self.max_steps
+        """Spent by the clock or by the step count, whichever comes first: the runtime ends the
+        attempt at the step count, so the verifier judges it (and asks about `uncertain`) there
+        too, never leaving it to the runtime's plain budget failure."""
+        by_clock = self.max_s is not None and obs.time - self.start_time >= self.max_s
+        return by_clock or (self.max_steps is not None and steps >= self.max_steps)
 
     def _evidence(self, obs: Observation, steps: int) -> dict[str, Any]:
         """What the verifier saw, for human review and dry-run timelines."""

@@ -335,6 +335,10 @@ class Runtime:
         )
         if self.hooks.on_attempt is not None:
             self.hooks.on_attempt(summary, record)
+        if self.mode == RolloutMode.eval:  # the contract's evaluation section: hand back, or end
+            rule = bottleneck.contract.evaluation
+            if (rule.handoff if label.success else rule.on_failure) == "stop":
+                episode.ended = "handoff_stop" if label.success else "failure_stop"
         if self.mode == RolloutMode.train:
             outcome = training_reset(
                 self.backend,

@@ -82,10 +82,15 @@ def measure_runtime_overhead(seeds: list[int], task: str = "lego_sort") -> Runti
     )
     steps = attempts = 0
     start = time.perf_counter()
-    for seed in seeds:
-        result = runtime.run_episode(seed)
-        steps += result.steps
-        attempts += len(result.attempts)
+    try:
+        for seed in seeds:
+            result = runtime.run_episode(seed)
+            steps += result.steps
+            attempts += len(result.attempts)
+    finally:  # the sim's GL context (its wrist camera) goes with it
+        close = getattr(session.backend, "close", None)
+        if close is not None:
+            close()
     wall_s = time.perf_counter() - start
     chunks = max(base.calls.get("infer", 0), 1)
     own_s = wall_s - backend.spent_s - base.spent_s
