@@ -355,3 +355,29 @@ def test_ctrl_c_stops_training_and_saves_the_checkpoint(tmp_path: Path) -> None:
     assert f"saved{out.resolve()}" in "".join(output.split())  # rich may fold the path anywhere
     load_base_policy(out)  # a complete checkpoint
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt", "demos"]  # no staging left
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("action_low", [0.0], "action_low has 1 entries, not 5"),
+        ("input_indices", [0, 999], "input_indices must lie in"),
+        ("observation_mean", [0.0, 0.0], "observation_mean and observation_std differ"),
+        ("relative_axes", [[0, 99]], "relative_axes pair an action and a proprio entry"),
+    ],
+)
+def test_a_config_whose_sizes_disagree_is_refused_as_it_loads(
+    tmp_path: Path, field: str, value: object, message: str
+) -> None:
+    """Never broadcast (a one-value action_low floors every coordinate) nor an IndexError at
+    the first query: exit 2 naming the file."""
+    from parts_cli.policy.base import SHIPPED_CHECKPOINT
+
+    damaged = tmp_path / "damaged"
+    shutil.copytree(SHIPPED_CHECKPOINT, damaged)
+    config = json.loads((damaged / "config.json").read_text())
+    config[field] = value
+    (damaged / "config.json").write_text(json.dumps(config))
+    with pytest.raises(InputError, match="configuration is damaged") as caught:
+        load_base_policy(damaged)
+    assert message in " ".join(problem.render() for problem in caught.value.problems)

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
@@ -93,6 +93,27 @@ class BasePolicyConfig(BaseModel):
     training: dict[str, Any] = Field(
         default_factory=dict, description="How the checkpoint was made."
     )
+
+    @model_validator(mode="after")
+    def _sizes_agree(self) -> BasePolicyConfig:
+        """A damaged config is refused as it loads, not at the first query (or silently
+        broadcast: a one-value `action_low` would floor every coordinate)."""
+        actions = self.network.action_dim
+        per_action = ("action_names", "action_low", "action_high", "action_scale",
+                      "action_mean", "action_std")  # fmt: skip
+        for name in per_action:
+            if len(getattr(self, name)) != actions:
+                raise ValueError(f"{name} has {len(getattr(self, name))} entries, not {actions}")
+        if len(self.observation_mean) != len(self.observation_std):
+            raise ValueError("observation_mean and observation_std differ in length")
+        inputs = self.policy_input_dim + (self.proprio_dim if self.use_proprio else 0)
+        if any(not 0 <= index < inputs for index in self.input_indices):
+            raise ValueError(f"input_indices must lie in 0..{inputs - 1}")
+        if any(not (0 <= a < actions and 0 <= p < self.proprio_dim) for a, p in self.relative_axes):
+            raise ValueError("relative_axes pair an action and a proprio entry that do not exist")
+        if any(low > high for low, high in zip(self.action_low, self.action_high, strict=True)):
+            raise ValueError("an action_low is above its action_high")
+        return self
 
 
 def codec_of(config: BasePolicyConfig) -> ChunkCodec:
