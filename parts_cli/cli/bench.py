@@ -112,6 +112,8 @@ def bench_scripted(
 
     if not 1 <= episodes <= 1000:
         raise InputError(f"--episodes: {episodes} is not in 1..1000")
+    if len(set(offset)) != len(offset):
+        raise InputError("--offset: a value is given twice")
     for value in offset:
         if not -0.5 <= value <= 0.5:
             raise InputError(f"--offset: {value} is outside the residual's bound of 0.5")

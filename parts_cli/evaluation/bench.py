@@ -25,9 +25,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from parts_cli.errors import InputError
+from parts_cli.errors import InputError, Problem
 from parts_cli.evaluation.episodes import CONSTANT_POLICY, EvalTarget
 from parts_cli.evaluation.evaluate import evaluate_targets
 from parts_cli.evaluation.report import Evaluation
@@ -111,9 +111,12 @@ def recorded_config(folder: Path, workers: int) -> BenchConfig:
     data = read_run_json(path, "the bench's configuration", shape=dict, hint=hint)
     try:
         config = BenchConfig.model_validate(data)
-    except ValueError as error:  # a ValidationError
-        first = str(error).splitlines()[0]
-        raise InputError(f"{path}: not a bench configuration ({first})") from None
+    except ValidationError as error:
+        problems = [
+            Problem(what=item["msg"], where=str(path), field=".".join(map(str, item["loc"])))
+            for item in error.errors()
+        ]
+        raise InputError(f"{path}: not a bench configuration", problems) from None
     if (folder / "bench.json").is_file():
         raise InputError(
             f"--resume: {folder} is a finished bench (bench.json); nothing to continue"
