@@ -163,10 +163,16 @@ def demos(
         raise InputError(f"--notice-distance: {notice_distance} m is not in (0, 0.5]")
     out = Path(out)
     existing = settle_folder(out)  # the old demonstrations too, where a kill left them aside
-    if existing.exists() and (not existing.is_dir() or any(existing.iterdir())) and not overwrite:
-        raise InputError(
-            f"{out}: exists and is not empty (choose another --out, or pass --overwrite)"
-        )
+    if existing.exists() and (not existing.is_dir() or any(existing.iterdir())):
+        if not overwrite:
+            raise InputError(
+                f"{out}: exists and is not empty (choose another --out, or pass --overwrite)"
+            )
+        if not _is_demo_folder(existing):  # --overwrite replaces demonstrations, nothing else
+            raise InputError(
+                f"{out}: exists and is not a demonstration folder (no {FORMAT} meta.json); "
+                "--overwrite replaces only demonstrations: choose another --out"
+            )
     chosen = _resolve_seeds(episodes, seeds)
     if task == "cable_insert":
         return _cable_demos(out, chosen, brick_size, perturb_rate, deadline_s, on_episode)
@@ -293,6 +299,20 @@ def _record_folder(
 
 
 _REDO = "record the demonstrations again with `parts base demos`"
+
+
+def _is_demo_folder(folder: Path) -> bool:
+    """A folder that `parts base demos` wrote (its meta.json says so), and nothing foreign."""
+    try:
+        meta = json.loads((folder / "meta.json").read_bytes().decode("utf-8"))
+    except (OSError, ValueError):
+        return False
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        return False
+    return all(
+        path.name == "meta.json" or (path.suffix == ".npz" and path.is_file())
+        for path in folder.iterdir()
+    )
 
 
 def read_meta(folder: Path) -> dict[str, Any]:

@@ -125,6 +125,8 @@ def read_attempt(path: Path) -> AttemptRecord:
         with np.load(path, allow_pickle=False) as data:
             arrays = {name: np.array(data[name]) for name in _ARRAYS}
             meta = json.loads(str(data["meta"]))
+        if not isinstance(meta, dict):
+            raise ValueError(f"its meta is {type(meta).__name__}, not a map")
         contract = meta.pop("contract")
         success = bool(meta.pop("success"))
         source = str(meta.pop("source"))

@@ -210,11 +210,14 @@ def test_train_rejects_missing_or_malformed_demos(tmp_path: Path) -> None:
     assert result.exit_code == 2 and "policy_input" in result.output
     assert not out.exists() and list(tmp_path.glob(".ckpt*")) == []
     # another task's demonstrations, a rate that is not a number, E > C: refused before a step
-    for change, expected in (
-        ({"task": "cable_insert"}, "demonstrations of task 'cable_insert', not 'lego_sort'"),
-        ({"control_hz": "fast"}, "control_hz is 'fast', not a rate in Hz"),
+    for index, (change, expected) in enumerate(
+        (
+            ({"task": "cable_insert"}, "demonstrations of task 'cable_insert', not 'lego_sort'"),
+            ({"control_hz": "fast"}, "control_hz is 'fast', not a rate in Hz"),
+            ({"control_hz": 10.0}, "demonstrations at 10 Hz, and lego_sort runs at 30 Hz"),
+        )
     ):
-        demos = write_synthetic_demos(tmp_path / f"d{len(change)}{expected[:4]}", episodes=1)
+        demos = write_synthetic_demos(tmp_path / f"changed{index}", episodes=1)
         meta = json.loads((demos / "meta.json").read_text())
         (demos / "meta.json").write_text(json.dumps({**meta, **change}))
         refused = runner.invoke(app, ["base", "train", "--demos", str(demos), "--out", str(out)])
@@ -224,6 +227,10 @@ def test_train_rejects_missing_or_malformed_demos(tmp_path: Path) -> None:
         app, ["base", "train", "--demos", str(bad), "--out", str(out), "--execute-steps", "40"]
     )
     assert long.exit_code == 2 and "execute_steps E=40 exceeds chunk_size C=16" in long.output
+    endless = runner.invoke(
+        app, ["base", "train", "--demos", str(bad), "--out", str(out), "--epochs", "inf"]
+    )
+    assert endless.exit_code == 2 and "--epochs" in endless.output, endless.output
 
 
 def test_deliberate_misaligned_approaches_are_not_imitated() -> None:
@@ -361,8 +368,9 @@ def test_ctrl_c_stops_training_and_saves_the_checkpoint(tmp_path: Path) -> None:
     ("field", "value", "message"),
     [
         ("action_low", [0.0], "action_low has 1 entries, not 5"),
-        ("input_indices", [0, 999], "input_indices must lie in"),
-        ("observation_mean", [0.0, 0.0], "observation_mean and observation_std differ"),
+        ("input_indices", [*range(15), 999], "input_indices must lie in"),
+        ("observation_mean", [0.0, 0.0], "must have one entry per input"),
+        ("input_indices", list(range(15)), "must have one entry per input"),
         ("relative_axes", [[0, 99]], "relative_axes pair an action and a proprio entry"),
     ],
 )

@@ -47,6 +47,9 @@ def test_bad_input_writes_nothing(tmp_path: Path) -> None:
     (out / "keep.txt").write_text("x")
     with pytest.raises(InputError, match="not empty"):
         demos(out, episodes=1)
+    with pytest.raises(InputError, match="is not a demonstration folder"):  # never deleted
+        demos(out, episodes=1, overwrite=True)
+    assert (out / "keep.txt").read_text() == "x"
     with pytest.raises(InputError, match="no such demonstration folder"):
         read_meta(tmp_path / "missing")
     with pytest.raises(InputError, match="no meta.json"):

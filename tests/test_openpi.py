@@ -469,3 +469,19 @@ def test_an_oversize_reply_or_a_bad_metadata_frame_closes_the_link(
         while links[0].state.name != "CLOSED" and time.monotonic() < deadline:
             time.sleep(0.02)
         assert links[0].state.name == "CLOSED"
+
+
+def test_a_served_base_policy_of_another_task_is_refused() -> None:
+    """`parts base serve` announces its policy's task: a run of another task does not drive it
+    (as a local checkpoint of another task is refused)."""
+
+    def handler(conn: ServerConnection) -> None:
+        conn.send(pack({"task": "cable_insert", "chunk_size": 16, "feature_dim": 8}))
+        for _ in conn:
+            pass
+
+    with (
+        HostedServer(handler, "127.0.0.1", 0, max_frame_bytes=None) as server,
+        pytest.raises(InputError, match="serves a base policy of task 'cable_insert'"),
+    ):
+        connect_openpi_policy(server.url, SPEC, load_mapping(None))

@@ -378,3 +378,17 @@ def test_a_log_file_gets_the_final_table_once_with_the_whole_budget(
     text = log.getvalue()
     assert text.count("parts train") == 1 and text.endswith("\n")
     assert f"{train_cli._minutes(spent)} used / 0:08" in text
+
+
+def test_a_metrics_line_cut_by_a_kill_costs_only_itself(tmp_path: Path) -> None:
+    """The resumed run's first row starts on a line of its own, so it is read back."""
+    new_run(tmp_path, budget_s=4.0).run()
+    run = tmp_path / "runs" / "r1"
+    before = read_metrics(run)
+    with open(run / "metrics.jsonl", "a") as stream:
+        stream.write('{"attempt": 99, "contr')  # torn by a kill -9
+    trainer = resume_run(tmp_path / "runs", "r1", 8.0, fake_session_factory)
+    trainer.run()
+    after = read_metrics(run)
+    assert len(after) == trainer.status.attempts and after[: len(before)] == before
+    assert any("actor_loss" in row for row in after)  # the actor's losses are logged too

@@ -24,8 +24,9 @@ import numpy as np
 
 from parts_cli.backends.protocol import Observation
 from parts_cli.errors import PartsRuntimeError
+from parts_cli.writes import fsync_folder
 
-VIDEO_FPS = 15.0  # frames per second of the written file (every 2nd step of 30 Hz control)
+VIDEO_FPS = 15.0  # default frames per second (every 2nd step of 30 Hz control)
 # One encoder thread: evaluation workers already run one per core.
 H264_OPTIONS = {"crf": "23", "preset": "veryfast", "threads": "1"}
 
@@ -104,14 +105,22 @@ class VideoWriter:
         self.frames += 1
 
     def close(self) -> Path:
-        """Finish the file and move it into place; its path."""
-        if self.codec == "h264":
-            for packet in self._stream.encode():  # flush the encoder's delayed frames
-                self._container.mux(packet)
-            self._container.close()
-        else:
-            self._writer.release()
-        os.replace(self.temp, self.path)
+        """Finish the file, make it durable and move it into place; its path. A file that
+        cannot be finished leaves nothing behind, not even its temporary."""
+        try:
+            if self.codec == "h264":
+                for packet in self._stream.encode():  # flush the encoder's delayed frames
+                    self._container.mux(packet)
+                self._container.close()
+            else:
+                self._writer.release()
+            with open(self.temp, "rb") as handle:
+                os.fsync(handle.fileno())
+            os.replace(self.temp, self.path)
+        except BaseException:
+            self.temp.unlink(missing_ok=True)
+            raise
+        fsync_folder(self.path.parent)
         return self.path
 
     def abandon(self) -> None:
@@ -150,7 +159,9 @@ class FrameRecorder:
 
     def start(self, path: Path) -> None:
         """Record the next frames into `path` (call before the episode's reset)."""
-        self.writer = VideoWriter(path, self.side * len(self.cameras), self.side)
+        # the file plays in robot time: one frame per `every` control steps of the backend's rate
+        fps = float(self._backend.spec.control_hz) / self.every
+        self.writer = VideoWriter(path, self.side * len(self.cameras), self.side, fps)
         self._steps = 0
 
     def finish(self) -> Path | None:

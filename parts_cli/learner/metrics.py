@@ -24,7 +24,14 @@ class MetricsLog:
         from torch.utils.tensorboard import SummaryWriter
 
         self.path = run_dir / "metrics.jsonl"
+        torn = self.path.is_file() and self.path.stat().st_size > 0
+        if torn:
+            with open(self.path, "rb") as existing:
+                existing.seek(-1, 2)
+                torn = existing.read(1) != b"\n"
         self.handle = open(self.path, "a", encoding="utf-8")  # noqa: SIM115 - open for the run
+        if torn:  # a line cut by a kill: the next row starts on a line of its own
+            self.handle.write("\n")
         self.writer = SummaryWriter(log_dir=str(run_dir / "tb"))
 
     def attempt(

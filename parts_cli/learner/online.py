@@ -182,6 +182,8 @@ class OnlineTrainer:
                 self.lock.release()
 
     def _run(self) -> TrainStatus:
+        if self.metrics.handle.closed:  # run again after an earlier run closed it
+            self.metrics = MetricsLog(self.run_dir)
         start_wall, start_spent = time.perf_counter(), self.ledger.spent_s
         actors = {name: nets.actor for name, nets in self.networks.items()}
         hooks = RolloutHooks(
@@ -265,11 +267,13 @@ class OnlineTrainer:
             return {}
         info: dict[str, float] = {}
         for _ in range(learner.updates_per_attempt):
-            info = td3bc_update(
-                self.networks[name],
-                buffer.sample(learner.batch_size, self.generator),
-                learner,
-                self.generator,
+            info.update(  # the latest of each: the actor's are logged even when its delay
+                td3bc_update(  # does not divide the updates
+                    self.networks[name],
+                    buffer.sample(learner.batch_size, self.generator),
+                    learner,
+                    self.generator,
+                )
             )
         return info
 

@@ -104,8 +104,17 @@ class BasePolicyConfig(BaseModel):
         for name in per_action:
             if len(getattr(self, name)) != actions:
                 raise ValueError(f"{name} has {len(getattr(self, name))} entries, not {actions}")
-        if len(self.observation_mean) != len(self.observation_std):
-            raise ValueError("observation_mean and observation_std differ in length")
+        read = len(self.input_indices)
+        if not len(self.observation_mean) == len(self.observation_std) == read:
+            raise ValueError(
+                f"observation_mean and observation_std must have one entry per input ({read})"
+            )
+        channels = 2 if self.observation_fine_gain > 0 else 1  # the symlog fine channel doubles
+        if self.network.observation_dim != read * channels:
+            raise ValueError(
+                f"the network reads {self.network.observation_dim} inputs, the config gives "
+                f"{read * channels}"
+            )
         inputs = self.policy_input_dim + (self.proprio_dim if self.use_proprio else 0)
         if any(not 0 <= index < inputs for index in self.input_indices):
             raise ValueError(f"input_indices must lie in 0..{inputs - 1}")
@@ -294,6 +303,12 @@ def check_action_space(config: BasePolicyConfig, spec: TaskSpec, where: str) -> 
                     hint=f"task {spec.name!r} has {expected}",
                 )
             ],
+        )
+    if abs(config.control_hz - spec.control_hz) > 1e-9:  # its C and E count steps of that rate
+        raise InputError(
+            f"base policy {where} runs at {config.control_hz:g} Hz, task {spec.name!r} at "
+            f"{spec.control_hz:g} Hz",
+            [Problem(what=f"control_hz {config.control_hz:g}", where=where, field="control_hz")],
         )
 
 

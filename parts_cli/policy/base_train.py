@@ -43,7 +43,11 @@ class BaseTrainConfig(BaseModel):
     head_hidden: int = Field(default=256, ge=8, description="Velocity network width.")
     flow_steps: int = Field(default=8, ge=1, description="K: Euler steps at inference.")
     epochs: float = Field(
-        default=20.0, gt=0, description="Passes over all (observation, chunk) pairs."
+        default=20.0,
+        gt=0,
+        le=1e7,  # hours of steps at most (a test runs until Ctrl-C with 1e6)
+        allow_inf_nan=False,
+        description="Passes over all (observation, chunk) pairs.",
     )
     batch_size: int = Field(default=256, ge=1, description="Pairs per gradient step.")
     learning_rate: float = Field(
@@ -115,6 +119,12 @@ def check_demos(demos: DemoSet, spec: TaskSpec) -> None:
             f"{meta}: control_hz is {rate!r}, not a rate in Hz",
             [Problem(what="not a positive number", where=str(meta), field="control_hz")],
         )
+    if abs(rate - spec.control_hz) > 1e-9:  # C and E count control steps of the task's rate
+        raise InputError(
+            f"{meta}: demonstrations at {rate:g} Hz, and {spec.name} runs at {spec.control_hz:g} Hz",
+            [Problem(what=f"control_hz {rate:g}", where=str(meta), field="control_hz",
+                     hint=f"record them at {spec.control_hz:g} Hz")],
+        )  # fmt: skip
     if demos.action_names != spec.action_names():
         raise InputError(
             f"{demos.folder}: demonstrations do not match task {spec.name!r}'s action space",
@@ -165,6 +175,13 @@ def train_base_policy(
     observations, chunks = chunk_pairs(
         demos, config.chunk_size, config.use_proprio, relative_axes, keep
     )
+    if len(observations) < 2:  # every pair dropped (deliberate misses), or episodes too short
+        raise InputError(
+            f"{demos.folder}: the demonstrations leave {len(observations)} (observation, chunk) "
+            f"pairs of C={config.chunk_size} to train on",
+            [Problem(what="no usable pairs", where=str(demos.folder / "meta.json"),
+                     hint="record more or longer episodes, or with a lower --imperfect-rate")],
+        )  # fmt: skip
     codec = fit_codec(observations, chunks, relative_axes, config.fine_gain, config.fine_fraction)
     obs_tensor = torch.from_numpy(codec.encode_observation(observations))  # (N, O_net)
     chunk_tensor = torch.from_numpy(codec.encode_chunk(chunks))  # (N, C, A)

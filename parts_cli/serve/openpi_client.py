@@ -26,7 +26,7 @@ from websockets.sync.client import ClientConnection
 
 from parts_cli.backends.protocol import Observation
 from parts_cli.catalogue import TaskSpec
-from parts_cli.errors import Problem
+from parts_cli.errors import InputError, Problem
 from parts_cli.policy.protocol import BaseChunk
 from parts_cli.serve.errors import PolicyServerError
 from parts_cli.serve.link import open_link, receive, send
@@ -126,6 +126,14 @@ class OpenPIBasePolicy:
         self.last_client_overhead_ms = 0.0
         self._first_query = True
         meta = client.metadata
+        announced = meta.get("task")
+        if isinstance(announced, str) and announced and announced != spec.name:
+            # `parts base serve` says which task its policy is for; a local checkpoint of
+            # another task is refused too
+            raise InputError(
+                f"{WHAT} at {client.url} serves a base policy of task {announced!r}, "
+                f"not {spec.name!r}"
+            )
         if all(isinstance(meta.get(key), int) for key in ("chunk_size", "feature_dim")):
             self.chunk_size = _announced(
                 meta, "chunk_size", client.url
