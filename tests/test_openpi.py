@@ -335,10 +335,24 @@ def test_bad_numbers_in_a_query_are_bad_requests() -> None:
 
 
 @pytest.mark.parametrize(
-    "metadata",
-    [{"chunk_size": 0, "feature_dim": 3}, {"chunk_size": 4, "feature_dim": 3, "execute_steps": -3}],
+    ("metadata", "error", "message"),
+    [
+        ({"chunk_size": 0, "feature_dim": 3}, PolicyServerError, "expected a positive integer"),
+        (
+            {"chunk_size": 4, "feature_dim": 3, "execute_steps": -3},
+            PolicyServerError,
+            "expected a positive integer",
+        ),
+        (  # `parts base serve` announces its policy's task, and another task's is not driven
+            {"task": "cable_insert", "chunk_size": 16, "feature_dim": 8},
+            InputError,
+            "serves a base policy of task 'cable_insert'",
+        ),
+    ],
 )
-def test_a_server_announcing_impossible_sizes_is_refused(metadata: dict) -> None:
+def test_a_server_announcing_impossible_sizes_or_another_task_is_refused(
+    metadata: dict, error: type[Exception], message: str
+) -> None:
     def handler(conn: ServerConnection) -> None:
         conn.send(pack(metadata))
         for _ in conn:
@@ -346,7 +360,7 @@ def test_a_server_announcing_impossible_sizes_is_refused(metadata: dict) -> None
 
     with (
         HostedServer(handler, "127.0.0.1", 0, max_frame_bytes=None) as server,
-        pytest.raises(PolicyServerError, match="expected a positive integer"),
+        pytest.raises(error, match=message),
     ):
         connect_openpi_policy(server.url, SPEC, load_mapping(None))
 
@@ -469,19 +483,3 @@ def test_an_oversize_reply_or_a_bad_metadata_frame_closes_the_link(
         while links[0].state.name != "CLOSED" and time.monotonic() < deadline:
             time.sleep(0.02)
         assert links[0].state.name == "CLOSED"
-
-
-def test_a_served_base_policy_of_another_task_is_refused() -> None:
-    """`parts base serve` announces its policy's task: a run of another task does not drive it
-    (as a local checkpoint of another task is refused)."""
-
-    def handler(conn: ServerConnection) -> None:
-        conn.send(pack({"task": "cable_insert", "chunk_size": 16, "feature_dim": 8}))
-        for _ in conn:
-            pass
-
-    with (
-        HostedServer(handler, "127.0.0.1", 0, max_frame_bytes=None) as server,
-        pytest.raises(InputError, match="serves a base policy of task 'cable_insert'"),
-    ):
-        connect_openpi_policy(server.url, SPEC, load_mapping(None))
