@@ -123,6 +123,20 @@ def test_primitives_succeed_and_report_failure(backend: SimBackend) -> None:
         backend.primitive("teleport", "right", 5)
     with pytest.raises(InputError, match="needs parameter"):
         backend.primitive("move_ee_to", "right", 5, x=0.0)
+    # a typo is not ignored, a negative hold is no success, lowering never raises the hand
+    with pytest.raises(InputError, match="takes no parameter"):
+        backend.primitive("move_ee_to", "right", 5, x=0.0, y=0.0, z=0.1, yaww=1.0)
+    negative = backend.primitive("hold", "right", 5, seconds=-2.0)
+    assert not negative.ok and negative.steps == 0
+    z = backend.observe().signals["right.ee.z"]
+    up = backend.primitive("lower_until_contact", "right", 50, z=z + 0.2)
+    assert not up.ok and "above the hand" in up.message
+    assert backend.observe().signals["right.ee.z"] < z + 0.01
+    # a yaw beyond pi is reached the short way round, and held there
+    assert backend.primitive("move_ee_to", "right", 150, x=0.05, y=0.0, z=0.12, yaw=4.0).ok
+    assert backend.primitive("hold", "right", 15, seconds=0.3).ok
+    yaw = backend.observe().signals["right.ee.yaw"]
+    assert abs((yaw - (4.0 - 2 * np.pi) + np.pi) % (2 * np.pi) - np.pi) < 0.05
 
 
 def test_task_report_stages_follow_one_pick_and_place(backend: SimBackend) -> None:

@@ -116,10 +116,14 @@ class CableConfig(BaseModel):
         "was shown); `test`: the port off centre by TEST_PORT_SHIFT along the case's x axis.",
     )
     gripper: GripperConfig = Field(default_factory=lambda: GripperConfig())
-    deadline_s: float = Field(default=60.0, description="Episode deadline (s of simulated time).")
+    deadline_s: float = Field(
+        default=60.0, gt=0, description="Episode deadline (s of simulated time)."
+    )
     evidence: bool = Field(default=True, description="Render the wrist camera for its signal.")
     wrist_size: int = Field(default=64, description="Wrist-camera image side (px).")
-    evidence_every: int = Field(default=3, description="Render the wrist camera every N steps.")
+    evidence_every: int = Field(
+        default=3, ge=1, description="Render the wrist camera every N steps."
+    )
     images: tuple[str, ...] = Field(default=(), description="Cameras rendered into observations.")
     image_size: tuple[int, int] = Field(
         default=(320, 240), description="Width, height of `images`."

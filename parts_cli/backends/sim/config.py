@@ -92,13 +92,15 @@ class SimConfig(BaseModel):
         default_factory=lambda: GripperConfig(), description="The gripper."
     )
     bricks: BrickConfig = Field(default_factory=lambda: BrickConfig(), description="The bricks.")
-    deadline_s: float = Field(default=150.0, description="Episode deadline (s of simulated time).")
+    deadline_s: float = Field(
+        default=150.0, gt=0, description="Episode deadline (s of simulated time)."
+    )
     evidence: bool = Field(
         default=True, description="Render the wrist camera for image-derived signals."
     )
     wrist_size: int = Field(default=64, description="Wrist-camera image side (px).")
     evidence_every: int = Field(
-        default=3, description="Render the wrist camera every N control steps."
+        default=3, ge=1, description="Render the wrist camera every N control steps."
     )
     images: tuple[str, ...] = Field(
         default=(), description="Cameras (`head`, `<arm>_wrist`) rendered into every observation."

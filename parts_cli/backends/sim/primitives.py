@@ -50,7 +50,9 @@ def move_ee_to(
         return MotionResult(
             False, 0, f"target ({x:.3f}, {y:.3f}, {z:.3f}) m is outside the workspace"
         )
-    yaw = float(params.get("yaw", backend.arms.command[k, 3]))
+    yaw = float(backend.arms.command[k, 3])  # where it points now, untouched
+    if "yaw" in params:  # a requested yaw the short way round (4.0 is -2.28, not a clip to pi)
+        yaw = float(wrap_angle(float(params["yaw"])))
     action = _command(backend, k, x=x, y=y, z=z, yaw=yaw)
     for step in range(1, max_steps + 1):
         backend.step(action)
@@ -90,7 +92,10 @@ def close_gripper(
 
 
 def hold(backend: SimBackend, k: int, max_steps: int, params: dict[str, float]) -> MotionResult:
-    steps = int(round(float(params["seconds"]) * backend.spec.control_hz))
+    seconds = float(params["seconds"])
+    if seconds < 0:
+        return MotionResult(False, 0, f"cannot hold for {seconds:g} s")
+    steps = int(round(seconds * backend.spec.control_hz))
     action = backend.hold_command()
     for _ in range(min(steps, max_steps)):
         backend.step(action)
@@ -109,6 +114,8 @@ def lower_until_contact(
         return MotionResult(False, 0, f"height {z:.3f} m is below the table")
     speed = backend.config.gripper.max_speed / backend.spec.control_hz
     target = float(backend.arms.target[k, 2])  # where the arm is headed now, not a stale command
+    if z > target + REACH_TOL:  # lowering never raises the hand
+        return MotionResult(False, 0, f"height {z:.3f} m is above the hand ({target:.3f} m)")
     for step in range(1, max_steps + 1):
         target = max(z, target - speed)
         backend.step(_command(backend, k, z=target))
@@ -156,10 +163,17 @@ def run_primitive(
     missing = [p.name for p in declared.params if p.required and p.name not in params]
     if missing:
         raise InputError(f"primitive {name!r} needs parameter(s) {', '.join(missing)}")
+    unknown = sorted(set(params) - {p.name for p in declared.params})
+    if unknown:  # a typo (`yaww`) would be ignored, the primitive run without it
+        raise InputError(f"primitive {name!r} takes no parameter(s) {', '.join(unknown)}")
     if max_steps < 1:
         raise InputError(f"primitive {name!r}: max_steps must be >= 1, got {max_steps}")
     for key, value in params.items():
-        if not np.isfinite(float(value)):
+        try:
+            number = float(value)
+        except (TypeError, ValueError):
+            raise InputError(f"primitive {name!r}: {key}={value!r} is not a number") from None
+        if not np.isfinite(number):
             return MotionResult(False, 0, f"parameter {key}={value} is not finite")
     motion = PRIMITIVES[name]
     return backend.run_interruptibly(lambda: motion(backend, k, max_steps, params))

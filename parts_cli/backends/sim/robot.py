@@ -116,6 +116,11 @@ class SimRobot:
         cam = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
         if cam < 0:
             raise InputError(f"unknown camera {camera!r}")
+        most = (self.model.vis.global_.offwidth, self.model.vis.global_.offheight)
+        if not (0 < width <= most[0] and 0 < height <= most[1]):
+            raise InputError(
+                f"image size {width}x{height}: the scene renders at most {most[0]}x{most[1]}"
+            )
         key = (width, height)
         if key not in self._renderers:
             self._renderers[key] = make_renderer(self.model, height, width)
