@@ -175,8 +175,9 @@ def test_training_resets_retry_then_restage_and_are_not_charged() -> None:
     assert result.charged_s == backend.steps / HZ  # type: ignore[attr-defined]
 
 
-def test_a_failed_reset_follows_the_contract_s_fallback() -> None:
-    """`fallback: restage` restages at once; `fallback: human` asks the person first."""
+def test_a_failed_reset_calls_the_human_then_restages() -> None:
+    """Issue 4's rule, whatever the fallback (`restage` or `human`): a reset program that fails
+    calls the human; here the fake human restages the scene."""
     from parts_cli.backends.protocol import MotionResult
 
     asked = {}
@@ -188,7 +189,7 @@ def test_a_failed_reset_follows_the_contract_s_fallback() -> None:
         run(session, seconds=6.0)
         asked[fallback] = backend.human.restores  # type: ignore[attr-defined]
         assert backend.restages > 0  # type: ignore[attr-defined]
-    assert asked["restage"] == 0 and asked["human"] > 0
+    assert asked["restage"] > 0 and asked["human"] > 0
 
 
 def test_eval_mode_hands_back_to_the_base_without_resets() -> None:

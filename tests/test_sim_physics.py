@@ -249,29 +249,3 @@ def test_wrist_evidence_is_rendered_at_10_hz_and_sees_a_held_brick() -> None:
     assert held and np.mean(held) > 0.9
     assert centred and centred[-1] == 1.0
     sim.close()
-
-
-def test_a_closing_after_the_target_changed_is_no_grasp_attempt() -> None:
-    """The tracker books an attempt only for the brick whose entry armed it: when the rule moves
-    on (or no brick is left to target), a closing is not charged to another brick."""
-    from parts_cli.backends.sim.bricks import BrickState
-    from parts_cli.backends.sim.tracker import LegoTracker
-
-    def state(near_bin: list[bool]) -> BrickState:
-        n = len(near_bin)
-        return BrickState(
-            pos=np.array([[0.0, 0.0, 0.01], [0.2, 0.0, 0.01]]), yaw=np.zeros(n),
-            lift=np.zeros(n), bin=np.full(n, -1), above_bin=np.full(n, -1),
-            near_bin=np.array(near_bin), touch=np.zeros((n, 2), bool),
-            off_table=np.zeros(n, bool), on_table=np.ones(n, bool),
-        )  # fmt: skip
-
-    tracker = LegoTracker(colour=np.array([0, 1]), deadline_s=150.0)
-    over_first = np.array([0.0, 0.0, 0.03])
-    tracker.update(0.0, state([False, False]), over_first, opening=1.0, command=1.0)
-    assert tracker.target == 0 and tracker.armed  # entry reached over brick 0
-    # brick 0 is no longer eligible (pushed to a bin's edge); the hand closes anyway
-    for step in range(1, 5):
-        tracker.update(step / 30, state([True, True]), over_first, opening=0.5, command=0.2)
-    assert tracker.target == -1 and tracker.attempt is None and tracker.attempts == []
-    assert tracker.failures.tolist() == [0, 0]

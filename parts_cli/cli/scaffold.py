@@ -70,16 +70,16 @@ def scaffold_command(
     """
     if out is not None:
         check_output(out, "--out", folder=True)
-    command = agent_command(agent)
-    if episodes and command is None:
-        raise InputError(
-            f"--episodes: recorded episodes are shown to an agent; give --agent CMD (or ${AGENT_ENV})"
-        )
     missing = [path for path in episodes or [] if not path.exists()]
     if missing:
         raise InputError(
             f"--episodes: {missing[0]} does not exist",
             [Problem(what="no such file or folder", where=str(path)) for path in missing],
+        )
+    command = agent_command(agent)
+    if episodes and command is None:
+        raise InputError(
+            f"--episodes: recorded episodes are shown to an agent; give --agent CMD (or ${AGENT_ENV})"
         )
     result = scaffold(
         contract,

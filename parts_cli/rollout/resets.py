@@ -56,10 +56,9 @@ def training_reset(
         outcome.end_reason = "reset_failed"
         return outcome
     retries[name] = 0
-    # `fallback: human` asks a person first (unless the program already did), then restages;
-    # `fallback: restage` restages at once, as the contract says
-    ask = contract.reset.fallback == Fallback.human and result.action != "human"
-    if ask and backend.human.restore_scene(contract.subtask, result.message):
+    # Issue 4's rule: a reset program that fails calls the human (unless it already asked);
+    # only when they cannot restore the scene does the fallback restage
+    if result.action != "human" and backend.human.restore_scene(contract.subtask, result.message):
         outcome.events.append(("human", "scene restored"))
         outcome.obs = backend.observe()
         base_policy.reset()

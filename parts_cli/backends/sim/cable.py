@@ -356,8 +356,6 @@ class CableTracker:
     _held: bool = field(default=False, repr=False)
 
     def update(self, time: float, state: PlugState) -> None:
-        if time > self.deadline_s + 1e-9:  # what the episode reached by its deadline (training
-            return  # runs an attempt on past it; nothing after counts)
         self.time = time
         held = state.held(0)
         if self._held and not held and not state.seated:

@@ -128,10 +128,9 @@ class LegoTracker:
 
     def _progress(self, t: float) -> None:
         count = len(self.colour)
-        if self.completion_s is None and self.sorted_now.all() and t <= self.deadline_s + 1e-9:
+        if self.completion_s is None and self.sorted_now.all() and t <= self.deadline_s:
             self.completion_s = t
-        # MuJoCo's clock sums 1/480 s steps: after 4500 control steps it reads 149.9999999999
-        if self.progress_at_deadline is None and t >= self.deadline_s - 1e-9:
+        if self.progress_at_deadline is None and t >= self.deadline_s:
             self.progress_at_deadline = float(self.sorted_now.sum()) / count
 
     def _retarget(self, t: float, state: BrickState, ee: np.ndarray, held: np.ndarray) -> None:
@@ -141,7 +140,6 @@ class LegoTracker:
             self.abandoned.add(previous)  # targeted and left before its entry: a failed approach
         if self.target != previous:
             self.engaged_at = t
-            self.armed = False  # the entry was the old target's: a closing now is no attempt
         if self.target >= 0:
             self.targeted.add(self.target)
 
@@ -158,7 +156,7 @@ class LegoTracker:
 
     def _grasp(self, t: float, state: BrickState, held: np.ndarray, command: float) -> None:
         if self.attempt is None:
-            if self.armed and command < CLOSE_BELOW and self.carrying < 0 and self.target >= 0:
+            if self.armed and command < CLOSE_BELOW and self.carrying < 0:
                 self.attempt = Attempt(brick=self.target, start=t)
                 self.armed = False
             return
