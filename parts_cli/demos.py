@@ -304,10 +304,8 @@ _REDO = "record the demonstrations again with `parts base demos`"
 def _is_demo_folder(folder: Path) -> bool:
     """A folder that `parts base demos` wrote (its meta.json says so), and nothing foreign."""
     try:
-        meta = json.loads((folder / "meta.json").read_bytes().decode("utf-8"))
-    except (OSError, ValueError):
-        return False
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        read_meta(folder)
+    except InputError:
         return False
     return all(
         path.name == "meta.json" or (path.suffix == ".npz" and path.is_file())

@@ -41,9 +41,6 @@ CABLE_INSERT_ID = "parts/CableInsert-v0"
 OBS_BOUND = 10.0  # every entry is a position (m), an angle (rad) or a fraction: far inside this
 
 
-MAX_RENDER = (640, 480)  # the scenes' offscreen framebuffer (scene.py's <global offwidth>)
-
-
 class _SimTaskEnv(gymnasium.Env[dict[str, np.ndarray], np.ndarray]):
     """What the sim tasks' envs share: spaces, seeding, stepping, rendering. A task's env says
     how its score is counted (`_score`, whose gain per step is the reward), when it is done
@@ -58,10 +55,10 @@ class _SimTaskEnv(gymnasium.Env[dict[str, np.ndarray], np.ndarray]):
             modes = ", ".join(self.metadata["render_modes"])
             raise ValueError(f"render_mode {render_mode!r} is not one of this env's ({modes})")
         self.backend = make_backend()
-        if not (0 < width <= MAX_RENDER[0] and 0 < height <= MAX_RENDER[1]):
+        most = self.backend.render_limit  # the scene's offscreen framebuffer
+        if not (0 < width <= most[0] and 0 < height <= most[1]):
             raise ValueError(
-                f"render size {width}x{height}: the scenes render at most "
-                f"{MAX_RENDER[0]}x{MAX_RENDER[1]} (their offscreen framebuffer)"
+                f"render size {width}x{height}: the scene renders at most {most[0]}x{most[1]}"
             )
         self.render_mode = render_mode
         self.size = (width, height)

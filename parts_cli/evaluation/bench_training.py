@@ -47,9 +47,12 @@ def _train_to(folder: Path, budget_s: float, resume: Callable[[], OnlineTrainer]
 
 
 def _retrained(run_dir: Path) -> bool:
-    """Whether the run's retraining is over: a `retrain` phase in its history, or skipped."""
+    """Whether the run's retraining is over: a `retrain` phase in its history, a choice a kill
+    left recorded and not yet applied (the next resume applies it), or skipped."""
+    from parts_cli.learner.retrain import pending_selections
+
     done = any(phase.get("kind") == "retrain" for phase in read_history(run_dir))
-    return done or (run_dir / "retrain_skipped.json").exists()
+    return done or bool(pending_selections(run_dir)) or (run_dir / "retrain_skipped.json").exists()
 
 
 def _fork(source: Path, target: Path) -> None:
@@ -69,7 +72,6 @@ def train_parts(
     from parts_cli.learner.retrain import (
         NoSuccessError,
         RetrainConfig,
-        complete_selections_if_free,
         retrain,
         select_candidate,
     )
@@ -79,8 +81,6 @@ def train_parts(
     parts = root / f"parts_s{seed}"
     with_ablation = "parts_no_retrain" in config.methods
     ablation = root / f"parts_no_retrain_s{seed}" if with_ablation else None
-    if (parts / "config.json").is_file():  # a choice a kill left recorded counts as retrained
-        complete_selections_if_free(parts, "a bench completing a retraining's choice")
     if not _retrained(parts):
         stage(f"seed {seed}: parts, online phase 1 ({half / 60:.1f} min of budget)")
         if _set_up(parts):

@@ -250,10 +250,9 @@ class BackboneTuner:
 
     def load_from(self, checkpoint: Path, spec: TaskSpec | None = None) -> None:
         """The weights and optimiser a checkpoint's `save_into` wrote."""
+        tuned = tuned_base_policy(checkpoint, spec, self.seed, required=True)
+        assert tuned is not None  # required: its absence is raised
         folder = checkpoint / TUNED_BASE
-        if not folder.is_dir():
-            raise _missing_tuned_base(checkpoint)
-        tuned = load_base_policy(folder, spec)
         try:
             self.net.load_state_dict(tuned.net.state_dict())
         except RuntimeError as error:  # another architecture than the run's base

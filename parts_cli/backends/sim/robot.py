@@ -111,12 +111,17 @@ class SimRobot:
             known = ", ".join(self.spec.subtasks)
             raise InputError(f"unknown subtask {subtask!r} for {self.spec.name} (known: {known})")
 
+    @property
+    def render_limit(self) -> tuple[int, int]:
+        """(width, height): the largest image the scene's offscreen framebuffer renders."""
+        return int(self.model.vis.global_.offwidth), int(self.model.vis.global_.offheight)
+
     def render(self, camera: str = "head", width: int = 320, height: int = 240) -> np.ndarray:
         """(height, width, 3) uint8 image of a named camera (`head` or `<arm>_wrist`)."""
         cam = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
         if cam < 0:
             raise InputError(f"unknown camera {camera!r}")
-        most = (self.model.vis.global_.offwidth, self.model.vis.global_.offheight)
+        most = self.render_limit
         if not (0 < width <= most[0] and 0 < height <= most[1]):
             raise InputError(
                 f"image size {width}x{height}: the scene renders at most {most[0]}x{most[1]}"
