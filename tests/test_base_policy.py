@@ -233,6 +233,32 @@ def test_train_rejects_missing_or_malformed_demos(tmp_path: Path) -> None:
     assert endless.exit_code == 2 and "--epochs" in endless.output, endless.output
 
 
+def test_training_reads_the_episodes_meta_json_lists_and_nothing_else(tmp_path: Path) -> None:
+    demos = write_synthetic_demos(tmp_path / "demos", episodes=3)
+    meta = json.loads((demos / "meta.json").read_text())
+    listed = {**meta, "episodes": [{"file": "episode_002.npz"}, {"file": "episode_000.npz"}]}
+    (demos / "meta.json").write_text(json.dumps(listed))
+    (demos / "episode_001.npz").rename(tmp_path / "aside.npz")
+    demo_set = load_demos(demos)
+    assert [episode.name for episode in demo_set.episodes] == ["episode_002", "episode_000"]
+    # an episode the list leaves out, one it names that is gone, a name that leaves the folder
+    (tmp_path / "aside.npz").rename(demos / "episode_001.npz")
+    runner = CliRunner()
+    out = tmp_path / "ckpt"
+    for episodes, expected in (
+        (listed["episodes"], "episode_001.npz: not listed in meta.json"),
+        (
+            [*listed["episodes"], {"file": "episode_001.npz"}, {"file": "episode_009.npz"}],
+            "episode_009.npz: listed in meta.json but missing",
+        ),
+        ([{"file": "../aside.npz"}], "`episodes` is not a list of {file: NAME.npz} records"),
+    ):
+        (demos / "meta.json").write_text(json.dumps({**meta, "episodes": episodes}))
+        refused = runner.invoke(app, ["base", "train", "--demos", str(demos), "--out", str(out)])
+        assert refused.exit_code == 2 and expected in refused.output, refused.output
+        assert not out.exists()
+
+
 def test_deliberate_misaligned_approaches_are_not_imitated() -> None:
     layout = [
         "right.ee.x",

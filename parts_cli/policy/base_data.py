@@ -88,6 +88,45 @@ def _read_meta(folder: Path) -> dict[str, Any]:
     return meta
 
 
+def _episode_paths(folder: Path, meta: dict[str, Any]) -> list[Path]:
+    """The episodes to train on: those meta.json lists (as `parts base demos` writes it), in
+    its order; every `*.npz` only where the metadata lists none. A listed file that is missing,
+    or an episode file that the list leaves out, is an input error: the checkpoint records the
+    metadata's seeds, so it must be trained on exactly those episodes."""
+    on_disk = sorted(folder.glob("*.npz"))
+    records = meta.get("episodes")
+    if records is None:
+        return on_disk
+    where = str(folder / "meta.json")
+    if not isinstance(records, list) or not all(
+        isinstance(record, dict)
+        and isinstance(record.get("file"), str)
+        and Path(record["file"]).name == record["file"]  # a name in the folder, not a path
+        for record in records
+    ):
+        raise InputError(
+            f"{where}: `episodes` is not a list of {{file: NAME.npz}} records",
+            [Problem(what="malformed episode list", where=where, field="episodes")],
+        )
+    listed = [folder / record["file"] for record in records]
+    problems = [
+        Problem(what="listed in meta.json but missing", where=str(path))
+        for path in listed
+        if not path.is_file()
+    ]
+    problems += [
+        Problem(
+            what="not listed in meta.json",
+            where=str(path),
+            hint="move it aside, or record the demonstrations again",
+        )
+        for path in sorted(set(on_disk) - set(listed))
+    ]
+    if problems:
+        raise InputError(f"{folder}: episode files disagree with meta.json", problems)
+    return listed
+
+
 def _read_episode(path: Path, action_dim: int) -> DemoEpisode:
     try:
         with np.load(path, allow_pickle=False) as data:
@@ -197,7 +236,7 @@ def load_demos(folder: Path) -> DemoSet:
             ],
         )
     meta = _read_meta(folder)
-    paths = sorted(folder.glob("*.npz"))
+    paths = _episode_paths(folder, meta)
     if not paths:
         raise InputError(
             f"{folder}: no episodes", [Problem(what="no .npz episode files", where=str(folder))]
