@@ -302,6 +302,29 @@ def test_duplicate_yaml_keys_are_reported(tmp_path: Path) -> None:
     assert problem.field == "labels" and "duplicate key" in problem.what
 
 
+def test_keys_are_names_as_written_and_merge_keys_are_refused(tmp_path: Path) -> None:
+    shipped = (CONTRACTS / "lego_grasp.yaml").read_text()
+    lines = len(shipped.splitlines())
+    cases = (
+        # a number as a key is the name "1", reported at its own line, not the document's start
+        (shipped + "1: x\n", f":{lines + 1}:1: 1: unknown field"),
+        (shipped.replace("  max_s: 8.0", "  max_s: 8.0\n  yes: 3"), "budget.yes: unknown field"),
+        (shipped + "? [a, b]\n: 3\n", "a key must be a name, not a list"),
+        (
+            shipped.replace("budget:\n", "budget: &b\n").replace(
+                "evaluation:\n", "evaluation:\n  <<: *b\n"
+            ),
+            "merge keys (`<<`) are not supported",
+        ),
+    )
+    for index, (text, expected) in enumerate(cases):
+        path = tmp_path / f"k{index}.yaml"
+        path.write_text(text)
+        report = check_contract_files([path])
+        rendered = [problem.render() for problem in report.problems]
+        assert len(rendered) == 1 and expected in rendered[0], rendered
+
+
 def test_a_catalogue_file_replaces_the_registry(tmp_path: Path) -> None:
     spec = get_task_spec("lego_sort")
     data = json.loads(spec.model_dump_json())

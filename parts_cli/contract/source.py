@@ -38,6 +38,30 @@ class Loader(_BaseLoader):  # type: ignore[misc, valid-type]
                 None, None, f"cannot read `{shown}`: {reason}", node.start_mark
             ) from None
 
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[str, Any]:
+        """Keys are names, read as written: `1:` or `yes:` is the name "1" or "yes", never a
+        number or a boolean. A key that is a list or a mapping, and YAML 1.1's merge key
+        (`<<: *anchor`, which would move every merged field's position to the anchor), are
+        errors at their position: a contract spells its fields out."""
+        if not isinstance(node, yaml.MappingNode):
+            return dict(super().construct_mapping(node, deep=deep))
+        mapping: dict[str, Any] = {}
+        for key_node, value_node in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":
+                raise yaml.constructor.ConstructorError(
+                    None,
+                    None,
+                    "merge keys (`<<`) are not supported: write the fields out",
+                    key_node.start_mark,
+                )
+            if not isinstance(key_node, yaml.ScalarNode):
+                shape = "list" if isinstance(key_node, yaml.SequenceNode) else "mapping"
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"a key must be a name, not a {shape}", key_node.start_mark
+                )
+            mapping[str(key_node.value)] = self.construct_object(value_node, deep=deep)
+        return mapping
+
 
 Loader.add_implicit_resolver(
     "tag:yaml.org,2002:float",
