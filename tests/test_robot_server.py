@@ -262,6 +262,25 @@ def test_a_server_that_cannot_bind_releases_the_robot() -> None:
     assert closed == [True]
 
 
+def test_a_host_that_is_not_this_machines_is_bad_input_and_releases_the_robot() -> None:
+    """`--host 999.1.1.1` (no such address) or one no interface has: exit 2 with the flag
+    named, and the backend built for the server closed."""
+    from parts_cli.errors import InputError
+
+    closed = []
+
+    class Robot(SimBackend):
+        def close(self) -> None:
+            closed.append(True)
+            super().close()
+
+    for host, why in (("999.1.1.1", "999.1.1.1: not an address"), ("192.0.2.1", "no interface")):
+        with pytest.raises(InputError, match=why) as caught:
+            host_robot(lambda: Robot("lego_sort"), TOKEN, host=host, port=0)
+        assert caught.value.problems[0].where == "--host"
+    assert closed == [True, True]
+
+
 def test_served_task_must_match(served, monkeypatch) -> None:
     from parts_cli.errors import InputError
 

@@ -8,15 +8,17 @@ client sends) is answered 401 before any frame.
 
 from __future__ import annotations
 
+import errno
 import hmac
 import http
+import socket
 import threading
 from collections.abc import Callable
 
 from websockets.http11 import Request, Response
 from websockets.sync.server import Server, ServerConnection, serve
 
-from parts_cli.errors import PartsRuntimeError
+from parts_cli.errors import InputError, PartsRuntimeError, Problem
 from parts_cli.serve.link import low_latency_threads
 
 Handler = Callable[[ServerConnection], None]
@@ -37,6 +39,19 @@ def _gate(api_key: str | None) -> Callable[[ServerConnection, Request], Response
     return process_request
 
 
+def _not_here(host: str, why: str) -> InputError:
+    return InputError(
+        f"--host {host}: not an address this machine can listen on ({why})",
+        [
+            Problem(
+                what=why,
+                where="--host",
+                hint="127.0.0.1 (the default), or one of this machine's addresses",
+            )
+        ],
+    )
+
+
 class HostedServer:
     """A bound websocket server; `start()` serves in a daemon thread, `serve_forever()` here."""
 
@@ -53,6 +68,11 @@ class HostedServer:
     ) -> None:
         low_latency_threads()
         try:
+            socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+        except (socket.gaierror, UnicodeError) as error:  # 999.1.1.1, a mistyped name
+            why = error.strerror if isinstance(error, OSError) else error
+            raise _not_here(host, str(why)) from None
+        try:
             self._server: Server = serve(
                 handler,
                 host,
@@ -66,6 +86,8 @@ class HostedServer:
                 server_header=None,
             )
         except OSError as error:
+            if error.errno == errno.EADDRNOTAVAIL:
+                raise _not_here(host, "no interface of this machine has it") from None
             raise PartsRuntimeError(
                 f"cannot listen on {host}:{port}: {error.strerror or error}"
             ) from None
