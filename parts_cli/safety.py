@@ -74,8 +74,10 @@ ROBOT_CONFIG_FILE = YamlFile(
 )
 
 
-def load_robot_config(path: Path, spec: TaskSpec) -> RobotConfig:
-    """Read and check a robot configuration against the task's action coordinates.
+def load_robot_config(path: Path, spec: TaskSpec | None = None) -> RobotConfig:
+    """Read a robot configuration, and check it against `spec`'s action coordinates if given
+    (`parts robot serve` reads the file before it builds anything, and checks it against the
+    catalogue of the backend it built: a driver's coordinates are its own).
 
     Read like a contract (`parts_cli.contract.source`): a duplicate key, which would drop a
     safety box, an empty file, which would mean no limits, and bad YAML are input errors
@@ -93,7 +95,8 @@ def load_robot_config(path: Path, spec: TaskSpec) -> RobotConfig:
             for item in error.errors()
         ]
         raise InputError(f"invalid robot configuration {path}", problems) from None
-    check_safety(config.safety, spec, where=str(path))
+    if spec is not None:
+        check_safety(config.safety, spec, where=str(path))
     return config
 
 

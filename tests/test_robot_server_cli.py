@@ -84,3 +84,63 @@ def test_a_contract_checked_against_a_robot_servers_catalogue(tmp_path) -> None:
     result = runner.invoke(app, ["contract", "validate", contract, "--catalogue", str(catalogue)])
     assert result.exit_code == 0, result.output
     assert "1 contract(s) valid" in result.output
+
+
+DRIVER = '''
+from parts_cli.backends.sim import SimBackend
+
+CLOSED = []
+
+
+class NarrowGripper(SimBackend):
+    """A robot whose gripper opens half as far as the sim's, and that has a wrist roll."""
+
+    def __init__(self, task):
+        super().__init__(task)
+        actions = [
+            a.model_copy(update={"high": 0.5}) if a.name == "right.gripper" else a
+            for a in self.spec.actions
+        ]
+        roll = actions[0].model_copy(update={"name": "right.wrist_roll", "unit": "rad"})
+        self.spec = self.spec.model_copy(update={"actions": [*actions, roll]})
+
+    def close(self):
+        CLOSED.append(True)
+        super().close()
+'''
+
+
+def test_robot_config_is_checked_against_the_served_drivers_catalogue(tmp_path, monkeypatch):
+    """`--robot-config` names the coordinates of the robot served, not of the sim's task: a
+    box outside the driver's own range is exit 2 naming the file, with the driver released;
+    a limit on a coordinate only the driver has is accepted."""
+    (tmp_path / "narrow_driver.py").write_text(DRIVER)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    import narrow_driver
+
+    from parts_cli.safety import load_robot_config
+    from parts_cli.serve import resolve_backend
+
+    config = tmp_path / "robot.yaml"
+    config.write_text("safety:\n  workspace: {right.gripper: [0.8, 1.0]}\n")  # fits the sim's
+    result = runner.invoke(
+        app,
+        ["robot", "serve", "--token", "t", "--port", "0", "--backend",
+         "narrow_driver:NarrowGripper", "--robot-config", str(config)],
+    )  # fmt: skip
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output
+    assert "outside the coordinate's range [0, 0.5]" in result.output
+    assert str(config) in result.output.replace("\n", "")
+    assert narrow_driver.CLOSED == [True]
+
+    config.write_text("safety:\n  max_step_change: {right.wrist_roll: 0.05}\n")
+    loaded = load_robot_config(config)  # the file alone, before any driver is built
+    server, service = host_robot(
+        lambda: resolve_backend("narrow_driver:NarrowGripper", "lego_sort", guarded=False),
+        "tok",
+        config=loaded,
+    )
+    assert service.guard.max_change[service.guard.names.index("right.wrist_roll")] == 0.05
+    service.close()
+    assert narrow_driver.CLOSED == [True, True]

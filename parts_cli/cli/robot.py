@@ -72,10 +72,9 @@ def serve_command(
     or restage reaches the robot) and `r` + Enter releases it; a client cannot release it.
     """
     from parts_cli.human import OperatorKeys, TerminalHuman
-    from parts_cli.safety import load_robot_config
+    from parts_cli.safety import check_safety, load_robot_config
     from parts_cli.serve import resolve_backend
     from parts_cli.serve.robot_server import host_robot
-    from parts_cli.tasks import get_task_spec
 
     if not token:
         raise InputError(f"--token: the robot server needs a token (or set ${TOKEN_ENV})")
@@ -85,12 +84,18 @@ def serve_command(
         )
     if human not in ("backend", "terminal"):
         raise InputError(f"--human: expected `backend` or `terminal`, got {human!r}")
-    config = load_robot_config(robot_config, get_task_spec(task)) if robot_config else None
+    config = load_robot_config(robot_config) if robot_config else None  # before anything is built
 
     keys = OperatorKeys(keys={"e": "estop", "r": "release"}, console=err_console)
 
     def make_backend():  # runs on the server's robot thread
         made = resolve_backend(backend, task, guarded=False)  # the server guards it
+        if config is not None:  # the limits name the coordinates of the robot served
+            try:
+                check_safety(config.safety, made.spec, where=str(robot_config))
+            except BaseException:
+                made.close()
+                raise
         if human == "terminal":
             made.human = TerminalHuman(ask=keys.ask, console=err_console)
         return made

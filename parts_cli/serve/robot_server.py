@@ -137,7 +137,17 @@ class RobotService:
         # contexts (the sim's cameras) belong to the thread that made them.
         self._worker = RobotThread()
         self.config = config or RobotConfig()
-        self.backend = GuardedBackend(self._on_robot_thread(make_backend), self.config.safety)
+        try:
+            built = self._on_robot_thread(make_backend)
+        except BaseException:
+            self._worker.stop()
+            raise
+        try:
+            self.backend = GuardedBackend(built, self.config.safety)
+        except BaseException:  # limits that do not fit its catalogue: release the driver
+            self._worker.run(built.close)
+            self._worker.stop()
+            raise
         self.guard = self.backend.guard
         self.events: deque[str] = deque(maxlen=1000)  # connections, refusals, holds: the recent log
         self._token = token.encode()
