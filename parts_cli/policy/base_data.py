@@ -2,7 +2,9 @@
 
 A demonstration folder (written by `parts base demos`, see `parts_cli.demos`) holds
 `meta.json` and one `.npz` per episode with `policy_input` (T, O), `actions` (T, A),
-`proprio` (T, P) and `time` (T,). Each step t gives one training pair:
+`proprio` (T, P) and `time` (T,). Training reads the episodes meta.json lists under
+`episodes` (a folder of other origin, whose meta.json lists none: every `.npz` in it).
+Each step t gives one training pair:
 
     o_t = [policy_input_t (, proprio_t)]            the observation at the query
     chunk_t = actions[t : t + C] - offset(o_t)      C actions, the last one repeated past the end
