@@ -27,6 +27,7 @@ from parts_cli.backends.sim.cable import (
     TEST_PORT_SHIFT,
     CableConfig,
     CableSimBackend,
+    CableTracker,
     PlugState,
     half_turn,
     port_pixels,
@@ -580,3 +581,32 @@ def test_base_eval_names_the_router_with_router_or_brick_size(tmp_path: Path) ->
     assert figures[0] == figures[1]
     bad = runner.invoke(app, ["base", "eval", "--task", "cable_insert", "--router", "shifted"])
     assert bad.exit_code == 2 and "--brick-size/--router: 'shifted'" in bad.output
+
+
+def test_the_stages_stay_as_the_deadline_found_them() -> None:
+    """A training attempt may run past the deadline: a connector seated and let go after it
+    earns nothing, and the deadline's own step (its clock a hair under) still counts."""
+
+    @dataclass
+    class Plug:
+        holding: bool
+        in_source: bool = False
+        bottom: float = COLLAR_TOP + 0.02
+        offset: tuple[float, float] = (0.0, 0.0)
+        seated: bool = False
+
+        def held(self, arm: int) -> bool:
+            return self.holding
+
+    carried = Plug(holding=True)
+    inserted = Plug(holding=False, seated=True)
+    tracker = CableTracker(deadline_s=1.0)
+    tracker.update(0.5, carried)  # unplugged, and near the port
+    tracker.update(0.9999999999999971, carried)
+    tracker.update(1.0 + 1 / 30, inserted)
+    report = tracker.report()
+    assert report.progress == 0.5 and not report.success and report.stages["insert"] == (0, 1)
+    on_time = CableTracker(deadline_s=1.0)
+    on_time.update(0.5, carried)
+    on_time.update(0.9999999999999971, inserted)
+    assert on_time.report().success and on_time.report().progress == 1.0

@@ -136,3 +136,16 @@ def test_restaged_hands_meet_the_brick_at_all_four_yaws(backend: SimBackend) -> 
         assert obs.policy_input is not None
         quarters.add(int(np.floor(obs.policy_input[yaw] / (np.pi / 2))) % 4)
     assert quarters == {0, 1, 2, 3}
+
+
+def test_the_deadline_freezes_progress_on_its_own_step() -> None:
+    """MuJoCo's clock sums the timestep, so the deadline's own step can read 0.9999999999999971
+    s: the progress is taken there, not one step later (a training attempt runs on past it)."""
+    sim = SimBackend("lego_sort", SimConfig(evidence=False, deadline_s=1.0))
+    sim.reset(1000)
+    hold = sim.hold_command()
+    for _ in range(30):
+        sim.step(hold)
+    assert sim.data.time < 1.0
+    assert sim.task_report().details["deadline_reached"]
+    sim.close()

@@ -353,6 +353,7 @@ class CableTracker:
     released_now: bool = False
     drops: int = 0
     time: float = 0.0
+    at_deadline: TaskReport | None = None
     _held: bool = field(default=False, repr=False)
 
     def update(self, time: float, state: PlugState) -> None:
@@ -375,8 +376,15 @@ class CableTracker:
         self.released_now = state.seated and not held
         if self.transported_s is not None and self.completion_s is None and self.released_now:
             self.completion_s = time
+        if self.at_deadline is None and time >= self.deadline_s - 1e-9:  # a hair under: its step
+            self.at_deadline = self._report_now()
 
     def report(self) -> TaskReport:
+        """The stages now or, once the deadline has passed (a training attempt may run on past
+        it), as its step found them."""
+        return self.at_deadline or self._report_now()
+
+    def _report_now(self) -> TaskReport:
         unplugged = self.unplugged_s is not None
         transported = self.transported_s is not None
         inserted = transported and self.released_now

@@ -128,9 +128,10 @@ class LegoTracker:
 
     def _progress(self, t: float) -> None:
         count = len(self.colour)
-        if self.completion_s is None and self.sorted_now.all() and t <= self.deadline_s:
+        # MuJoCo's clock sums the timestep: the deadline's own step reads 149.9999999999
+        if self.completion_s is None and self.sorted_now.all() and t <= self.deadline_s + 1e-9:
             self.completion_s = t
-        if self.progress_at_deadline is None and t >= self.deadline_s:
+        if self.progress_at_deadline is None and t >= self.deadline_s - 1e-9:
             self.progress_at_deadline = float(self.sorted_now.sum()) / count
 
     def _retarget(self, t: float, state: BrickState, ee: np.ndarray, held: np.ndarray) -> None:
