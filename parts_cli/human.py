@@ -68,7 +68,7 @@ class TerminalHuman:
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.ask = ask  # one line of the operator's input (tests pass a scripted reader)
-        self.console = console or Console(stderr=True)
+        self.console = console or Console(stderr=True, emoji=False)
         self.clock = clock
         self.records: list[HumanRecord] = []
         self.waited_s = 0.0  # total time with the operator: not charged to the rollout budget
@@ -162,7 +162,7 @@ class OperatorKeys:
         self.stream = stream or sys.stdin
         self.keys = dict(self.KEYS if keys is None else keys)
         self.on_command = on_command
-        self.console = console or Console(stderr=True)
+        self.console = console or Console(stderr=True, emoji=False)
         self.paused = False
         self.stop_requested = False
         self.estop_engaged = False

@@ -241,3 +241,16 @@ def test_base_info_names_each_bad_field_of_a_malformed_config(tmp_path: Path) ->
     assert f"{config}: network: Field required" in lines
     assert all(line.startswith(f"{config}: ") for line in lines)
     assert "errors.pydantic.dev" not in output and "input_value" not in output
+
+
+def test_names_in_messages_print_as_written(tmp_path: Path) -> None:
+    """A flag's value is quoted verbatim: `mod:X:` is no emoji code, and brackets in a
+    folder name are no markup (`[/x]` used to crash the error message itself)."""
+    result = runner.invoke(app, ["robot", "serve", "--token", "t", "--backend", "nosuchmod:X"])
+    assert result.exit_code == 2 and "--backend nosuchmod:X: cannot import" in result.output
+    result = runner.invoke(app, ["eval", "--run", str(tmp_path / "[/x]")])
+    assert result.exit_code == 2, result.output
+    assert "[/x]:nosuchrunfolder" in flat(result.output) and "Traceback" not in result.output
+    out = tmp_path / "schema[bold]:warning:.json"
+    result = runner.invoke(app, ["contract", "schema", "--out", str(out)])
+    assert result.exit_code == 0 and out.name in flat(result.output)

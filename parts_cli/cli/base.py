@@ -8,6 +8,7 @@ from typing import Annotated, Any, cast
 
 import typer
 from pydantic import ValidationError
+from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -86,7 +87,7 @@ def demos_command(
         on_episode=report,
         task=task,
     )
-    console.print(f"[green]wrote[/] {len(meta['episodes'])} episodes to {out}")
+    console.print(f"[green]wrote[/] {len(meta['episodes'])} episodes to {escape(str(out))}")
 
 
 @base_app.command("train")
@@ -154,7 +155,9 @@ def train_command(
     check_checkpoint_out(out, overwrite=overwrite)  # before the demos are read or a step trained
     demo_set = load_demos(demos)
     check_demos(demo_set, spec)  # their task, rate and actions: before the first step
-    console.print(f"{len(demo_set.episodes)} episodes, {demo_set.steps} steps from {demos}")
+    console.print(
+        f"{len(demo_set.episodes)} episodes, {demo_set.steps} steps from {demos}", markup=False
+    )
     columns = (
         TextColumn("[bold]training"),
         BarColumn(),
@@ -185,7 +188,7 @@ def train_command(
             f"[yellow]stopped {why}[/] after {training['steps']} of {training['total_steps']} steps"
         )
     console.print(
-        f"[green]saved[/] {path} ({training['steps']} steps, {training['train_seconds']} s, "
+        f"[green]saved[/] {escape(str(path))} ({training['steps']} steps, {training['train_seconds']} s, "
         f"flow loss {training['final_flow_loss']:.4f})"
     )
 

@@ -12,12 +12,14 @@ from typing import Any, TypeVar
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from parts_cli.errors import PartsError, PartsRuntimeError
 
-console = Console()
-err_console = Console(stderr=True, soft_wrap=True)
+# No emoji codes: a message quoting `mod:x:` or a path with `:warning:` prints as written.
+console = Console(emoji=False)
+err_console = Console(stderr=True, soft_wrap=True, emoji=False)
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -32,7 +34,7 @@ def render_error(error: PartsError, *, as_json: bool = False) -> None:
         }
         sys.stdout.write(json.dumps(payload, indent=2) + "\n")
         return
-    err_console.print(f"[bold red]error:[/] {error.message}", highlight=False)
+    err_console.print(f"[bold red]error:[/] {escape(error.message)}", highlight=False)
     for problem in error.problems:
         err_console.print(f"  {problem.render()}", highlight=False, markup=False)
 
@@ -73,7 +75,7 @@ def resume_hint(text: str) -> Iterator[None]:
     try:
         yield
     except KeyboardInterrupt:
-        err_console.print(f"[yellow]{text}[/]", highlight=False)
+        err_console.print(f"[yellow]{escape(text)}[/]", highlight=False)
         raise
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
+from rich.markup import escape
 from rich.table import Table
 from rich.text import Text
 
@@ -119,11 +120,11 @@ def _write_or_check(path: Path, text: str, check: bool, what: str, default: Path
             raise InputError(f"--out: {path} does not exist (write it with `{again}`)")
         if path.read_text(encoding="utf-8") != text:
             raise PartsRuntimeError(f"{path} is out of date; run `{again}`")
-        console.print(f"[green]{path} is up to date[/]")
+        console.print(f"[green]{escape(str(path))} is up to date[/]")
         return
     check_output(path, "--out")
     write_atomically(path, text)
-    console.print(f"[green]wrote[/] {path}")
+    console.print(f"[green]wrote[/] {escape(str(path))}")
 
 
 @contract_app.command("schema")

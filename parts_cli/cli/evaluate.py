@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
+from rich.markup import escape
 from rich.table import Table
 
 from parts_cli.cli.common import (
@@ -208,7 +209,7 @@ def eval_command(
     with RunLock(plan.folder, "evaluating"):
         names = ", ".join(t.name for t in plan.targets)
         on = f"{counted(len(plan.seeds), 'seed')} ({counted(total, 'episode')})"
-        console.print(f"evaluating {names} on {on}")
+        console.print(f"evaluating {names} on {on}", markup=False)
         hint = resume_hint(
             f"finished episodes are in {plan.folder / 'journal'}; "
             "the same command with --resume runs only the rest"
@@ -230,20 +231,21 @@ def eval_command(
             )
     if evaluation.reused_episodes:
         console.print(
-            f"{evaluation.reused_episodes} of {total} episodes taken from {plan.folder / 'journal'}"
+            f"{evaluation.reused_episodes} of {total} episodes taken from {plan.folder / 'journal'}",
+            markup=False,
         )
     console.print(evaluation_table(evaluation))
     groups = group_table(evaluation)
     if groups is not None:
         console.print(groups)
     for key in ("report", "chart", "json"):
-        console.print(f"{key}: {paths[key]}")
+        console.print(f"{key}: {paths[key]}", markup=False)
     films = sorted((plan.folder / "videos").glob("*.mp4")) if video else []
     if films:
         from parts_cli.evaluation.video import h264_available
 
         codec = "H.264" if h264_available() else "MPEG-4 Part 2: no H.264 encoder in PyAV here"
-        console.print(f"videos: {plan.folder / 'videos'} ({len(films)} MP4, {codec})")
+        console.print(f"videos: {plan.folder / 'videos'} ({len(films)} MP4, {codec})", markup=False)
     if json_path is not None:
         console.print(f"json: {json_path}")
 
@@ -299,8 +301,8 @@ def eval_local(
         groups = local_group_table(curve, extra)
         if groups is not None:
             console.print(groups)
-        console.print(f"json: {run_dir / 'local_curve.json'}")
-        console.print(f"chart: {run_dir / 'learning_curve.png'}")
+        console.print(f"json: {run_dir / 'local_curve.json'}", markup=False)
+        console.print(f"chart: {run_dir / 'learning_curve.png'}", markup=False)
         payload[str(run_dir)] = [point.to_json() for point in curve]
     if json_path is not None:
         data: dict[str, Any] = {"attempts": attempts, "runs": payload}
@@ -456,7 +458,7 @@ def retrain_command(
         choice = best if select == "best" else _ask_candidate(result, best)
         path = select_candidate(result, choice)
         console.print(
-            f"[green]selected candidate {choice}[/] -> {path} (current); `parts train --resume` redeploys it"
+            f"[green]selected candidate {choice}[/] -> {escape(str(path))} (current); `parts train --resume` redeploys it"
         )
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from rich.markup import escape
 from rich.table import Table
 
 from parts_cli.cli.common import console, err_console, handle_errors
@@ -40,7 +41,9 @@ def _warn_if_exposed(host: str) -> None:
     except ValueError:
         loopback = host == "localhost"
     if not loopback:
-        err_console.print(f"[yellow]warning:[/] listening on {host}: reachable from other machines")
+        err_console.print(
+            f"[yellow]warning:[/] listening on {escape(host)}: reachable from other machines"
+        )
 
 
 @robot_app.command("serve")
@@ -116,7 +119,8 @@ def serve_command(
             "read; use the robot's own stop (or a client's e-stop)"
         )
     console.print(
-        f"robot server for [bold]{task}[/] ({backend}) on remote://{host}:{server.port}; Ctrl-C stops",
+        f"robot server for [bold]{escape(task)}[/] ({escape(backend)}) on "
+        f"remote://{escape(host)}:{server.port}; Ctrl-C stops",
         soft_wrap=True,
     )
     console.print("e + Enter: e-stop (nothing moves until r + Enter)")
@@ -225,7 +229,7 @@ def bench_command(
         )
     console.print(table)
     for note in {row.note for row in rows if row.note}:
-        console.print(f"note: {note}")
+        console.print(f"note: {note}", markup=False)
 
 
 def base_serve_command(
@@ -259,7 +263,8 @@ def base_serve_command(
     server = host_policy(policy, host=host, port=port, task=task, token=token)
     _warn_if_exposed(host)
     console.print(
-        f"base policy for [bold]{task}[/] on ws://{host}:{server.port} (openpi protocol); Ctrl-C stops",
+        f"base policy for [bold]{escape(task)}[/] on ws://{escape(host)}:{server.port} "
+        "(openpi protocol); Ctrl-C stops",
         soft_wrap=True,
     )
     try:

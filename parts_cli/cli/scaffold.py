@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from rich.markup import escape
 
 from parts_cli.cli.common import console, err_console, handle_errors
 from parts_cli.errors import InputError, PartsRuntimeError, Problem
@@ -106,7 +107,7 @@ def _why_rejected(outcome: AgentOutcome) -> str:
 
 
 def _render(result: ScaffoldResult) -> None:
-    console.print(f"[bold]programs in[/] {result.folder}", highlight=False)
+    console.print(f"[bold]programs in[/] {escape(str(result.folder))}", highlight=False)
     for name, origin in result.origins.items():
         state = "written" if name in result.written else "unchanged"
         console.print(f"  {name:<12} {state:<10} {origin}", highlight=False, markup=False)
@@ -114,9 +115,11 @@ def _render(result: ScaffoldResult) -> None:
     if outcome is None:
         return
     for note in outcome.notes:
-        err_console.print(f"[yellow]note:[/] {note}", highlight=False)
+        err_console.print(f"[yellow]note:[/] {escape(note)}", highlight=False)
     if outcome.accepted:
-        console.print(f"[green]agent accepted:[/] {', '.join(outcome.accepted)}", highlight=False)
+        console.print(
+            f"[green]agent accepted:[/] {escape(', '.join(outcome.accepted))}", highlight=False
+        )
         return
     err_console.print("[yellow]agent's programs rejected; the generated programs are kept:[/]")
     for problem in outcome.problems:

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.live import Live
+from rich.markup import escape
 from rich.table import Table
 
 from parts_cli.cli.common import StopFlag, console, err_console, handle_errors
@@ -156,7 +157,7 @@ def render_dry_run(report: DryRunReport) -> None:
     if report.explored is not None or report.constant is not None:
         console.print(local_success_table(report))
     for flag in report.flags:
-        console.print(f"[bold yellow]flag:[/] {flag}")
+        console.print(f"[bold yellow]flag:[/] {escape(flag)}")
     if not report.flags:
         console.print(
             "[green]no flags: every entry fired and the verifier agreed with ground truth[/]"
@@ -340,7 +341,7 @@ def register(app: typer.Typer) -> None:
             console.print(
                 f"[bold]{status.end_reason}[/]: {status.attempts} attempts, local success with exploration "
                 f"noise {status.success_rate:.0%} (recent {status.recent_rate:.0%}), {status.updates} updates, "
-                f"run folder {trainer.run_dir}"
+                f"run folder {escape(str(trainer.run_dir))}"
             )
             if status.left_out:
                 err_console.print(
@@ -349,12 +350,13 @@ def register(app: typer.Typer) -> None:
                 )
             if is_baseline_dir(trainer.run_dir):  # started or resumed: no local attempts
                 console.print(
-                    f"[dim]the complete task against the base: parts eval --run {trainer.run_dir}[/]"
+                    f"[dim]the complete task against the base: parts eval --run "
+                    f"{escape(str(trainer.run_dir))}[/]"
                 )
             else:
                 console.print(
                     f"[dim]without the noise, every checkpoint on held-out seeds: "
-                    f"parts eval --local --run {trainer.run_dir}[/]"
+                    f"parts eval --local --run {escape(str(trainer.run_dir))}[/]"
                 )
             if eval_attempts:
                 report = held_out_report(trainer, eval_attempts)
