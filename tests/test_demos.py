@@ -60,7 +60,23 @@ def test_seed_ranges_are_disjoint() -> None:
     check_disjoint()
     with pytest.raises(ValueError, match="overlap"):
         check_disjoint({"a": range(0, 10), "b": range(5, 20)})
-    assert 1000 in SEED_RANGES["evaluation"] and 2000 in SEED_RANGES["training"]
+    assert 1000 in SEED_RANGES["evaluation"] and 100_000 in SEED_RANGES["training"]
+
+
+def test_the_recorded_ranges_are_the_seeds_the_commands_use() -> None:
+    """meta.json records SEED_RANGES: the training episodes of every allowed --seed, and the
+    review's, held-out and selection episodes, lie in the ranges it names."""
+    from parts_cli.cli.train import MAX_TRAIN_SEED
+    from parts_cli.evaluation.local import LOCAL_SELECTION_SEED_BASE
+    from parts_cli.learner.online import EPISODE_SEED_BASE
+    from parts_cli.rollout.dry_run import DRY_RUN_SEED_BASE
+    from parts_cli.rollout.local_eval import HELD_OUT_SEED_BASE
+
+    training = SEED_RANGES["training"]
+    assert EPISODE_SEED_BASE in training
+    assert EPISODE_SEED_BASE + 10_000 * MAX_TRAIN_SEED + 9_999 in training
+    for base in (DRY_RUN_SEED_BASE, HELD_OUT_SEED_BASE, LOCAL_SELECTION_SEED_BASE):
+        assert base in SEED_RANGES["held_out"]
 
 
 def test_staging_left_by_a_killed_recording_is_removed_by_the_next(tmp_path: Path) -> None:

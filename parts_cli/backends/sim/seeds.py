@@ -1,8 +1,15 @@
 """Disjoint seed ranges of the sim tasks (recorded so no evaluation seed is ever trained on).
 
-demonstrations   0 .. 999      scripted demonstrations for the SFT base policy
-evaluation    1000 .. 1999     full-task evaluation episodes
-training      2000 .. 8999     restaging and RL rollouts
+demonstrations       0 .. 999        scripted demonstrations for the SFT base policy
+evaluation        1000 .. 1999       full-task evaluation episodes
+training        100000 .. 799999     RL episodes: 100000 + 10000 * --seed + i (--seed <= 69);
+                                     the Gymnasium envs' unseeded resets draw from it too
+held out        800000 .. 999999     the program review (`parts dry-run`, 800000 + i), held-out
+                                     local success (900000 + i) and retraining's candidate
+                                     selection (950000 + i)
+
+An episode's restages take seeds derived from its own (1000 x the episode's seed + k), so
+they stay apart as the episodes do.
 """
 
 from __future__ import annotations
@@ -12,7 +19,8 @@ from parts_cli.errors import InputError
 SEED_RANGES: dict[str, range] = {
     "demonstrations": range(0, 1000),
     "evaluation": range(1000, 2000),
-    "training": range(2000, 9000),
+    "training": range(100_000, 800_000),
+    "held_out": range(800_000, 1_000_000),
 }
 
 
