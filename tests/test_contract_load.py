@@ -363,3 +363,19 @@ def test_requires_cycles_and_equal_priorities_are_errors(tmp_path: Path) -> None
     cycle = next(p for p in report.problems if p.field == "compose.requires")
     assert "lego_grasp -> lego_lift -> lego_grasp" in cycle.what
     assert cycle.where.split(":")[-2].isdigit()  # file:line:col
+
+
+def test_a_comment_folded_into_an_expression_is_refused_at_its_line(tmp_path: Path) -> None:
+    """`# ...` on a line of a `>` block is part of the folded text, and would silently drop
+    every clause after it: exit 2 at the expression, not an entry that fires everywhere."""
+    text = (CONTRACTS / "lego_grasp.yaml").read_text()
+    old = "    gripper.command <= 0.75 and ee.height <= 6 cm"
+    assert old in text
+    path = tmp_path / "commented.yaml"
+    path.write_text(
+        text.replace(old, "    gripper.command <= 0.75  # closing\n    and ee.height <= 6 cm")
+    )
+    with pytest.raises(InputError) as caught:
+        load_contract(path)
+    rendered = caught.value.problems[0].render()
+    assert rendered.startswith(f"{path}:") and "comment inside the expression" in rendered

@@ -166,6 +166,8 @@ def test_unknown_arm_prefix_is_an_unknown_signal() -> None:
         ("ee.z ** 2 > 0", "`**`"),
         ("ee.z % 2 > 0", "`%`"),
         ("ee.z in ee", "`in`"),
+        # a YAML `>` block folds a comment's line into the text: what follows it would vanish
+        ("ee.z > 1 cm  # lifted and wrist.brick_held", "comment inside the expression"),
     ],
 )
 def test_errors(text: str, fragment: str) -> None:

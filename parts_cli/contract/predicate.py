@@ -142,6 +142,11 @@ def _rewrite_unit_literals(source: str) -> str:
         raise ExpressionError(f"does not parse ({error.args[0]})") from None
     edits: list[tuple[int, int, str]] = []  # (start column, end column, replacement)
     for index, token in enumerate(tokens):
+        if token.type == tokenize.COMMENT:  # a `# ...` inside a folded (`>`) block joins the text
+            raise ExpressionError(
+                "a `#` comment inside the expression (everything after it would be ignored)",
+                "in a `>` block a `#` is part of the text: comment on the lines above it",
+            )
         if token.type == tokenize.NAME and token.string.startswith("_"):
             raise ExpressionError(
                 f"name `{token.string}` is not allowed", "names starting with `_` are reserved"
