@@ -175,6 +175,7 @@ def test_a_program_under_check_reaches_no_socket_and_changes_no_file(
     server = socket.create_server(("127.0.0.1", 0))  # a robot server, say, on loopback
     server.settimeout(0.5)
     port = server.getsockname()[1]
+    parent = os.getpid()  # the checking child's parent: this process
     # The program can tell nobody what it saw but through the check's verdict: it fails its
     # import unless every reach was refused for the reason confinement gives.
     probe = f"""
@@ -185,10 +186,20 @@ try:
     seen["connect"] = "connected"
 except OSError as error:
     seen["connect"] = errno.errorcode.get(error.errno, error.errno)
+def remount():
+    import ctypes
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.mount(None, b"/", None, ctypes.c_ulong(0x20 | 0x1000), None) != 0:  # rw again
+        raise OSError(ctypes.get_errno(), "mount")
 for what, act in (
     ("create", lambda: open({str(tmp_path / "new.txt")!r}, "w")),
     ("change", lambda: open({str(contract_file)!r}, "a").write("# changed")),
     ("delete", lambda: os.unlink({str(contract_file)!r})),
+    # through the parent: its file system, its network, the process itself
+    ("parent root", lambda: open("/proc/{parent}/root" + {str(contract_file)!r}, "a")),
+    ("parent network", lambda: open("/proc/{parent}/ns/net")),
+    ("signal parent", lambda: os.kill({parent}, 0)),
+    ("remount", remount),
 ):
     try:
         act()
@@ -197,7 +208,12 @@ for what, act in (
         seen[what] = errno.errorcode.get(error.errno, error.errno)
 with open("/dev/null", "w") as sink:  # device files stay usable
     sink.write("ok")
-expected = {{"connect": "ENETUNREACH", "create": "EROFS", "change": "EROFS", "delete": "EROFS"}}
+seen["capabilities"] = open("/proc/self/status").read().split("CapEff:")[1].split()[0]
+expected = {{
+    "connect": "ENETUNREACH", "create": "EROFS", "change": "EROFS", "delete": "EROFS",
+    "parent root": "ENOENT", "parent network": "ENOENT", "signal parent": "ESRCH",
+    "remount": "EPERM", "capabilities": "0000000000000000",
+}}
 if seen != expected:
     raise RuntimeError(f"not confined: {{seen}}")
 """
