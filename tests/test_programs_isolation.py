@@ -136,7 +136,7 @@ def test_loader_imports_the_checked_bytes_not_a_later_write(
     contract = load_contract(contract_file)
     programs = load_programs([contract], get_task_spec(contract.task), [contract_file])
     used = programs.verifiers["lego_grasp"]
-    assert type(used).verify.__globals__.get("CHECKED") is True  # the module of the checked bytes
+    assert type(used.inner).verify.__globals__.get("CHECKED") is True  # the checked bytes
     assert not marker.exists()  # the swapped-in code never ran, here or in a child
     source = programs.sources["lego_grasp/verifier.py"]
     assert source.text == checked

@@ -15,6 +15,7 @@ from parts_cli.cli.app import app
 from parts_cli.contract.load import load_contract
 from parts_cli.errors import InputError
 from parts_cli.programs.generate import PROGRAM_FILES, contract_hash, program_body
+from parts_cli.programs.guard import GuardedProgram
 from parts_cli.programs.loader import load_programs
 from parts_cli.programs.reset import ContractReset
 from parts_cli.programs.selector import ContractSelector
@@ -164,9 +165,59 @@ def test_loader_uses_an_edited_file_after_checking_it(contract_file: Path) -> No
     contract = load_contract(contract_file)
     programs = load_programs([contract], get_task_spec(contract.task), [contract_file])
     used = programs.verifiers["lego_grasp"]
-    assert type(used) is not ContractVerifier and type(used).__name__ == "ContractVerifier"
+    assert isinstance(used, GuardedProgram)  # an edited program runs behind a guard
+    inner = used.inner
+    assert type(inner) is not ContractVerifier and type(inner).__name__ == "ContractVerifier"
     assert any("verifier.py: edited since it was generated" in note for note in programs.notes)
     assert "(edited, checked)" in programs.origins["lego_grasp/verifier.py"]
+
+
+@pytest.mark.parametrize(
+    ("edit", "says"),
+    [
+        ("raise RuntimeError('boom')", "verify() raised RuntimeError: boom"),
+        ("return 'success'", "verify() returned 'success', not a Judgement"),
+        (
+            "return Judgement(Verdict.PENDING, reason=object())",
+            "verify() returned the reason <object object",
+        ),
+        (
+            "return Judgement('won', reason='x')",
+            "verify() returned the verdict 'won', not one of pending, success",
+        ),
+    ],
+)
+def test_an_edited_program_that_misbehaves_in_a_run_is_named_not_a_traceback(
+    contract_file: Path, tmp_path: Path, edit: str, says: str
+) -> None:
+    """What the smoke test never met (here: a file that appears after the check): an
+    exception, or a value of the wrong kind, from an edited verifier is a runtime error
+    (exit 1) that names the file and the method."""
+    from parts_cli.backends.sim import SimBackend, SimConfig
+    from parts_cli.programs.guard import ProgramError
+
+    assert scaffold(str(contract_file)).exit_code == 0
+    verifier = contract_file.parent / "lego_grasp" / "verifier.py"
+    text = verifier.read_text()
+    head = "    def verify(self, obs: Observation, steps: int) -> Judgement:\n"
+    start = text.index(head) + len(head)
+    body = text.index("\n", start) + 1  # after the method's one-line docstring
+    assert text[start:body].strip().startswith('"""')
+    marker = tmp_path / "misbehave"
+    edit = f"        if __import__('os').path.exists({str(marker)!r}):\n            {edit}\n"
+    verifier.write_text(text[:body] + edit + text[body:])
+    contract = load_contract(contract_file)
+    used = load_programs([contract], get_task_spec(contract.task), [contract_file]).verifiers
+    sim = SimBackend("lego_sort", SimConfig(evidence=False))
+    obs = sim.restage("grasp", 2500)
+    sim.close()
+    used["lego_grasp"].start(obs)
+    used["lego_grasp"].verify(obs, 1)  # as checked
+    marker.touch()
+    with pytest.raises(ProgramError) as caught:
+        used["lego_grasp"].verify(obs, 2)
+    assert str(caught.value).startswith(f"{verifier}: ") and says in str(caught.value)
+    assert caught.value.exit_code == 1
 
 
 def test_loader_rejects_a_broken_edit_without_importing_it(

@@ -38,6 +38,7 @@ from parts_cli.programs.generate import (
     program_texts,
     sha256_text,
 )
+from parts_cli.programs.guard import ProgramError, build_guarded
 from parts_cli.programs.interfaces import ResetProgram, Selector, Verifier
 from parts_cli.programs.manifest import read_manifest, write_atomic
 from parts_cli.programs.reset import ContractReset
@@ -153,7 +154,7 @@ def _contract_programs(
         _check_edited(contract, spec, folder, sources, programs.notes)
         for filename, source in sources.items():
             cls = _import_class(folder / filename, source, contract.name)
-            built[filename] = cls(contract, spec)
+            built[filename] = build_guarded(cls, folder / filename, contract, spec)
             programs.origins[f"{contract.name}/{filename}"] += " (edited, checked)"
     return built
 
@@ -215,7 +216,10 @@ def _import_class(path: Path, source: bytes, contract_name: str) -> type:
     code = compile(source, str(path), "exec", dont_inherit=True)
     lines = source.decode("utf-8").splitlines(keepends=True)
     linecache.cache[str(path)] = (len(source), None, lines, str(path))  # tracebacks quote these
-    exec(code, module.__dict__)
+    try:
+        exec(code, module.__dict__)
+    except Exception as error:  # it passed the same import in the checking child
+        raise ProgramError(f"{path}: importing it raised {type(error).__name__}: {error}") from None
     cls = getattr(module, PROGRAM_CLASSES[path.name])
     assert isinstance(cls, type)
     return cls
