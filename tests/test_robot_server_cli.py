@@ -31,6 +31,9 @@ def test_serve_refuses_without_a_token_or_with_a_remote_backend(monkeypatch) -> 
         app, ["robot", "serve", "--token", "t", "--backend", "nosuchmodule:Robot"]
     )
     assert result.exit_code == 2 and "cannot import module 'nosuchmodule'" in result.output
+    for odd in (":Robot", ".relative:Robot"):  # no module name; a relative one
+        result = runner.invoke(app, ["robot", "serve", "--token", "t", "--backend", odd])
+        assert result.exit_code == 2 and "cannot import module" in result.output, result.output
     monkeypatch.delenv("PARTS_POLICY_TOKEN", raising=False)
     result = runner.invoke(app, ["base", "serve"])
     assert result.exit_code == 2 and "the policy server needs a token" in result.output

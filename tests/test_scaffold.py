@@ -233,3 +233,67 @@ def test_loader_rejects_a_broken_edit_without_importing_it(
         (what,) = [p.what for p in caught.value.problems if "reset.py: import failed" in p.what]
         pid = int(what.split("boom in pid ")[1].split()[0])
         assert pid != os.getpid()
+
+
+def test_a_program_nested_past_the_parser_is_a_parse_problem_not_a_crash() -> None:
+    from parts_cli.programs.check import parse_problems
+    from parts_cli.programs.generate import is_generated_code
+
+    deep = ("_deep = " + "-" * 100_000 + "1\n").encode()
+    (problem,) = parse_problems({"verifier.py": deep})
+    assert problem == "verifier.py: does not parse (nested too deeply for the parser)"
+    assert not is_generated_code("verifier.py", deep.decode())
+
+
+def test_form_feeds_and_line_separators_in_a_contract_leave_the_files_generated(
+    contract_file: Path,
+) -> None:
+    """str.splitlines cuts at \\f and U+2028, which Python's parser does not count as lines:
+    an untouched file must still read as the generated one."""
+    from parts_cli.programs.generate import is_generated_code
+
+    text = contract_file.read_text()
+    start = text.index("  when: >")
+    end = text.index("  frames:", start)
+    when = " ".join(text[start + len("  when: >") : end].split())
+    quoted = when.replace(" and wrist", r"\f and\Lwrist")  # YAML's escapes: \f, U+2028
+    assert quoted != when
+    contract_file.write_text(text[:start] + f'  when: "{quoted}"\n' + text[end:])
+    assert scaffold(str(contract_file)).exit_code == 0
+    for name in PROGRAM_FILES:
+        written = (contract_file.parent / "lego_grasp" / name).read_text()
+        assert is_generated_code(name, written), name
+
+
+def test_a_contract_path_that_is_not_utf8_is_scaffolded(contract_file: Path) -> None:
+    odd = contract_file.with_name("lego\udcff.yaml")  # the byte 0xff in the file name
+    contract_file.rename(odd)
+    assert scaffold(str(odd)).exit_code == 0
+    header = (odd.parent / "lego_grasp" / "selector.py").read_text()
+    assert "udcff.yaml" in header  # the byte escaped
+
+
+def test_a_program_entry_that_is_no_file_is_refused_not_replaced(contract_file: Path) -> None:
+    """A dangling link, or a folder, where a program should be: exit 2, not the generated
+    program used in its place without a word."""
+    assert scaffold(str(contract_file)).exit_code == 0
+    folder = contract_file.parent / "lego_grasp"
+    contract = load_contract(contract_file)
+    (folder / "selector.py").unlink()
+    (folder / "selector.py").symlink_to(folder / "nowhere.py")
+    with pytest.raises(InputError, match="a link to nothing"):
+        load_programs([contract], get_task_spec(contract.task), [contract_file])
+    (folder / "selector.py").unlink()
+    (folder / "selector.py").mkdir()
+    with pytest.raises(InputError, match="not a file"):
+        load_programs([contract], get_task_spec(contract.task), [contract_file])
+
+
+def test_a_blank_agent_command_is_bad_input(
+    contract_file: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("PARTS_AGENT", "true")  # a blank --agent does not fall back to it
+    for blank in ("", "   "):
+        result = scaffold(str(contract_file), "--agent", blank)
+        assert result.exit_code == 2 and said(result, "--agent: the command is empty")
+    assert not (contract_file.parent / "lego_grasp").exists()

@@ -61,8 +61,11 @@ class AgentOutcome:
 
 def agent_command(option: str | None) -> str | None:
     """`--agent CMD`, else the `PARTS_AGENT` environment variable, else None (no agent)."""
-    value = option if option else os.environ.get(AGENT_ENV, "")
-    return value.strip() or None
+    if option is not None:  # given, even blank: it is the command (never $PARTS_AGENT)
+        if not option.strip():
+            raise InputError("--agent: the command is empty (leave the flag out to run no agent)")
+        return option.strip()
+    return os.environ.get(AGENT_ENV, "").strip() or None
 
 
 def command_argv(command: str, base: Path) -> list[str]:

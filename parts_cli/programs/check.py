@@ -79,6 +79,8 @@ def parse_problems(sources: Mapping[str, bytes]) -> list[str]:
             line = f":{error.lineno}" if isinstance(error, SyntaxError) and error.lineno else ""
             what = error.msg if isinstance(error, SyntaxError) else str(error)
             problems.append(f"{name}{line}: does not parse ({what})")
+        except (RecursionError, MemoryError):
+            problems.append(f"{name}: does not parse (nested too deeply for the parser)")
     return problems
 
 

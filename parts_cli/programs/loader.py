@@ -129,6 +129,19 @@ def _contract_programs(
     for filename in PROGRAM_FILES:
         file = folder / filename if folder is not None else None
         key = f"{contract.name}/{filename}"
+        if file is not None and not file.is_file() and (file.is_symlink() or file.exists()):
+            what = "a link to nothing" if file.is_symlink() and not file.exists() else "not a file"
+            raise InputError(
+                f"{file}: {what}",
+                [
+                    Problem(
+                        what=f"the {filename.removesuffix('.py')} program is {what}",
+                        where=str(file),
+                        hint="put the program file back, or remove the entry to use the "
+                        "generated program",
+                    )
+                ],
+            )
         if file is not None and file.is_file():
             on_disk[filename] = file.read_bytes()
             texts[filename] = on_disk[filename].decode("utf-8", errors="replace")

@@ -34,7 +34,7 @@ def _import_backend_class(spec_str: str) -> type:
     module_name, _, class_name = spec_str.partition(":")
     try:
         module = importlib.import_module(module_name)
-    except ImportError as error:
+    except (ImportError, ValueError, TypeError) as error:  # ":X" (no module), ".mod" (relative)
         raise InputError(
             f"--backend {spec_str}: cannot import module {module_name!r} ({error})"
         ) from None
