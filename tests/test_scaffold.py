@@ -297,3 +297,37 @@ def test_a_blank_agent_command_is_bad_input(
         result = scaffold(str(contract_file), "--agent", blank)
         assert result.exit_code == 2 and said(result, "--agent: the command is empty")
     assert not (contract_file.parent / "lego_grasp").exists()
+
+
+def test_a_scaffold_that_fails_part_way_leaves_nothing_it_calls_an_edit(
+    contract_file: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A folder where a program goes is refused before anything is written; a write that
+    fails part way (a full disk, say) leaves the files written so far in the manifest, so
+    the next scaffold does not take its own output for a person's edits."""
+    from parts_cli.programs import scaffold as scaffolding
+
+    assert scaffold(str(contract_file)).exit_code == 0
+    folder = contract_file.parent / "lego_grasp"
+    before = {name: (folder / name).read_bytes() for name in ("selector.py", "verifier.py")}
+    contract_file.write_text(contract_file.read_text().replace("hold_s: 1.0", "hold_s: 0.9"))
+    (folder / "reset.py").unlink()
+    (folder / "reset.py").mkdir()
+    result = scaffold(str(contract_file))
+    assert result.exit_code == 2 and said(result, "reset.py: not a file")
+    assert {name: (folder / name).read_bytes() for name in before} == before  # nothing written
+    (folder / "reset.py").rmdir()
+
+    real_write = scaffolding.write_atomic
+
+    def full_disk_at_reset(path: Path, text: str) -> None:
+        if path.name == "reset.py":
+            raise OSError(28, "No space left on device", str(path))
+        real_write(path, text)
+
+    monkeypatch.setattr(scaffolding, "write_atomic", full_disk_at_reset)
+    assert scaffold(str(contract_file)).exit_code == 1
+    monkeypatch.setattr(scaffolding, "write_atomic", real_write)
+    result = scaffold(str(contract_file))
+    assert result.exit_code == 0, result.output
+    assert (folder / "reset.py").is_file()

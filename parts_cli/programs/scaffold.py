@@ -61,6 +61,20 @@ def scaffold(
             [Problem(what="exists and is a file", where=str(folder), hint="choose another --out")],
         )
     texts = program_texts(contract, contract_path)
+    not_files = [
+        folder / name
+        for name in (*texts, MANIFEST)
+        if ((folder / name).exists() or (folder / name).is_symlink())
+        and not (folder / name).is_file()
+    ]
+    if not_files:  # found before anything is written (or an agent is run)
+        raise InputError(
+            f"{not_files[0]}: not a file",
+            [
+                Problem(what="a folder or a dangling link where a program file goes", where=str(p))
+                for p in not_files
+            ],
+        )
     if not force:
         refuse_edited(folder, texts)
     result = ScaffoldResult(folder, origins=dict.fromkeys(texts, "generated"))
@@ -80,24 +94,26 @@ def scaffold(
         refuse_changed_inputs(before, file_digests([contract_path, *inputs]))
         texts.update(result.agent.accepted)
         result.origins.update(dict.fromkeys(result.agent.accepted, f"agent: {agent}"))
-    for name, text in texts.items():
-        path = folder / name
-        if path.is_file() and path.read_bytes() == text.encode("utf-8"):
-            result.unchanged.append(name)
-        else:
-            write_atomic(path, text)
-            result.written.append(name)
-    manifest = Manifest(
-        contract=contract.name,
-        contract_path=str(contract_path),
-        contract_sha256=contract_hash(contract),
-        files={
-            name: {"sha256": sha256_text(text), "origin": result.origins[name]}
-            for name, text in texts.items()
-        },
-        parts_version=__version__,
-    )
-    write_atomic(folder / MANIFEST, manifest.to_json())
+    before_manifest = read_manifest(folder)
+    files = dict(before_manifest.files) if before_manifest is not None else {}
+    try:
+        for name, text in texts.items():
+            path = folder / name
+            if path.is_file() and path.read_bytes() == text.encode("utf-8"):
+                result.unchanged.append(name)
+            else:
+                write_atomic(path, text)
+                result.written.append(name)
+            files[name] = {"sha256": sha256_text(text), "origin": result.origins[name]}
+    finally:  # also after a failed write: the files written so far are recorded as generated
+        manifest = Manifest(
+            contract=contract.name,
+            contract_path=str(contract_path),
+            contract_sha256=contract_hash(contract),
+            files=files,
+            parts_version=__version__,
+        )
+        write_atomic(folder / MANIFEST, manifest.to_json())
     return result
 
 
