@@ -225,6 +225,39 @@ def test_an_agent_leaving_a_detached_child_does_not_hang(
     assert not status.exists() or status.read_text().split(")")[-1].split()[0] in "ZX"
 
 
+def test_a_detached_child_that_closed_its_descriptors_is_killed_too(
+    contract_file: Path, tmp_path: Path
+) -> None:
+    """Python's subprocess closes inherited descriptors (the sentinel pipe among them): the
+    environment's tag still finds the straggler, and it is killed before the programs are
+    checked, so it cannot edit them later."""
+    pid_file = tmp_path / "straggler.pid"
+    verifier = contract_file.parent / "lego_grasp" / "verifier.py"
+    straggler = (
+        "import os, time\n"
+        f"open({str(pid_file)!r}, 'w').write(str(os.getpid()))\n"
+        f"while not os.path.exists({str(verifier)!r}):\n"  # until scaffold has written it
+        "    time.sleep(0.05)\n"
+        f"open({str(verifier)!r}, 'a').write('INJECTED = True\\n')\n"
+    )
+    (tmp_path / "straggler.py").write_text(straggler)
+    detach = (
+        f'{sys.executable} -c "import subprocess, sys; '
+        f"subprocess.Popen([sys.executable, {str(tmp_path / 'straggler.py')!r}], "
+        'start_new_session=True)"\n'
+    )
+    wait = f"while [ ! -s {pid_file} ]; do sleep 0.01; done\n"
+    agent = shell_agent(tmp_path, COPY_SELECTOR + detach + wait)
+    result = scaffold(contract_file, agent, "--agent-timeout", "20")
+    assert result.exit_code == 0 and said(result, "agent accepted: selector.py")
+    pid = pid_file.read_text().strip()
+    assert said(result, f"running outside its process group; killed pid {pid}")
+    status = Path(f"/proc/{pid}/stat")
+    assert not status.exists() or status.read_text().split(")")[-1].split()[0] in "ZX"
+    time.sleep(1.0)  # the straggler, had it lived, writes as soon as the file is there
+    assert "INJECTED" not in verifier.read_text()
+
+
 def test_an_agent_editing_the_contract_is_refused(contract_file: Path, tmp_path: Path) -> None:
     assert runner.invoke(app, ["scaffold", str(contract_file)]).exit_code == 0
     folder = contract_file.parent / "lego_grasp"

@@ -6,17 +6,19 @@ waiting for an end of file, and its output costs disk, not memory; only the last
 `TAIL_BYTES` of each stream are read back, decoded leniently (any bytes are fine).
 
 Every wait has a deadline, so `run_with_timeout` returns within `timeout_s` plus a few
-seconds. A sentinel pipe, whose write end the child and its descendants inherit, tells
-whether anything outlived the kill of the child's process group; on Linux those
-processes are found through /proc (by the sentinel they hold) and killed too. A
-descendant that closed its inherited descriptors (Python's `subprocess` does by
-default) is not seen.
+seconds. Two marks tell whether anything outlived the kill of the child's process group: a
+sentinel pipe whose write end the child and its descendants inherit, and a random tag in the
+environment they inherit (`CHILD_TAG_ENV`), which a descendant that closed its inherited
+descriptors (Python's `subprocess` does by default) still carries. On Linux those processes
+are found through /proc and killed too; one that both closed its descriptors and cleared its
+environment is not seen.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import secrets
 import select
 import signal
 import subprocess
@@ -28,6 +30,7 @@ from pathlib import Path
 from typing import IO
 
 TAIL_BYTES = 64 * 1024  # kept of each of stdout and stderr
+CHILD_TAG_ENV = "PARTS_CHILD_TAG"  # set to a fresh random value for each child
 KILLED_EXIT_GRACE_S = 5.0  # for a SIGKILLed child to be reaped
 STRAGGLER_GRACE_S = 1.0  # for a killed group to close its descriptors
 
@@ -54,13 +57,14 @@ def run_with_timeout(
     """Run `argv` in its own process group; at the timeout kill the whole group, and after
     a normal exit whatever the child left running, in its group or escaped from it."""
     sentinel, sentinel_write = os.pipe()
+    tag = f"{CHILD_TAG_ENV}={secrets.token_hex(16)}"
     try:
         with tempfile.TemporaryFile() as stdout, tempfile.TemporaryFile() as stderr:
             try:
                 process = subprocess.Popen(
                     argv,
                     cwd=cwd,
-                    env=dict(env),
+                    env={**env, CHILD_TAG_ENV: tag.partition("=")[2]},
                     stdin=subprocess.DEVNULL,
                     stdout=stdout,
                     stderr=stderr,
@@ -72,8 +76,11 @@ def run_with_timeout(
             returncode = _wait(process, timeout_s)
             _kill_group(process.pid)
             escaped = not _closed_by_all(sentinel, STRAGGLER_GRACE_S)
-            killed = _kill_holders(sentinel) if escaped else ()
-            return Finished(returncode, _tail(stdout), _tail(stderr), escaped, killed)
+            killed = set(_kill_holders(sentinel) if escaped else ())
+            tagged = _kill_tagged(tag.encode())  # those that closed the sentinel, not the tag
+            escaped = escaped or bool(tagged)
+            found = tuple(sorted(killed | set(tagged)))
+            return Finished(returncode, _tail(stdout), _tail(stderr), escaped, found)
     finally:
         os.close(sentinel)
 
@@ -118,6 +125,28 @@ def _kill_holders(sentinel: int) -> tuple[int, ...]:
     killed = []
     for pid in pids:
         if pid != os.getpid() and _holds(pid, target):
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.kill(pid, signal.SIGKILL)
+                killed.append(pid)
+    return tuple(killed)
+
+
+def _kill_tagged(tag: bytes) -> tuple[int, ...]:
+    """SIGKILL every process whose environment carries `tag` (`NAME=value`); their pids."""
+    try:
+        pids = [int(entry) for entry in os.listdir("/proc") if entry.isdigit()]
+    except OSError:
+        return ()
+    killed = []
+    for pid in pids:
+        if pid == os.getpid():
+            continue
+        try:
+            with open(f"/proc/{pid}/environ", "rb") as handle:
+                tagged = tag in handle.read().split(b"\0")
+        except OSError:  # gone, or not ours to read
+            continue
+        if tagged:
             with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.kill(pid, signal.SIGKILL)
                 killed.append(pid)
