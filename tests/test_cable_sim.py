@@ -34,6 +34,7 @@ from parts_cli.backends.sim.cable import (
 )
 from parts_cli.backends.sim.cable_demonstrator import CableDemoConfig, CableDemonstrator, CablePhase
 from parts_cli.backends.sim.config import CONTROL_HZ
+from parts_cli.backends.sim.seeds import SEED_RANGES
 from parts_cli.errors import InputError
 from parts_cli.tasks import get_task_spec
 
@@ -497,7 +498,7 @@ def test_the_gym_env_passes_check_env_and_renders() -> None:
     env = gym.make(CABLE_INSERT_ID, render_mode="rgb_array", width=96, height=64, router="demo")
     assert env.unwrapped.backend.config.router == "demo"  # type: ignore[attr-defined]
     obs, info = env.reset()
-    assert info["seed"] in range(2000, 9000) and env.observation_space.contains(obs)
+    assert info["seed"] in SEED_RANGES["training"] and env.observation_space.contains(obs)
     frame = env.render()
     assert isinstance(frame, np.ndarray)
     assert frame.shape == (64, 96, 3) and frame.dtype == np.uint8 and frame.std() > 5
