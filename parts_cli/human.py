@@ -42,7 +42,7 @@ class HumanRecord:
     kind: str  # "label", "restore", "pause"
     subtask: str
     value: bool | None  # the label, or whether the scene was restored
-    source: str  # "human" (asked), "verifier" (kept the verifier's verdict), "override"
+    source: str  # "human" (asked), "reviewed" (kept the verifier's verdict), "override"
     waited_s: float  # seconds spent waiting for the answer
     at: float  # wall-clock time of the answer (time.time())
 
@@ -120,7 +120,7 @@ class TerminalHuman:
             kept = verdict == "success"
             success = kept if answer == "" else not kept
             self._record(
-                "label", subtask, success, "verifier" if answer == "" else "override", started
+                "label", subtask, success, "reviewed" if answer == "" else "override", started
             )
             return success
         answer = self._answer(f"did the {subtask} attempt succeed? [y/n] ", {"y", "n", "yes", "no"})

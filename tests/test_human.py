@@ -53,7 +53,7 @@ def test_override_of_the_verifier_recorded() -> None:
     assert human.label("grasp", {"verdict": "failure"}) is False
     assert [(r.value, r.source) for r in human.records] == [
         (False, "override"),
-        (False, "verifier"),
+        (False, "reviewed"),
     ]
 
 

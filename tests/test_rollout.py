@@ -164,6 +164,16 @@ def test_review_mode_asks_the_human_about_every_label_and_records_overrides() ->
         assert summary.success == (summary.verdict != "success")
 
 
+def test_review_mode_records_a_confirmed_label_as_reviewed_not_as_the_verifiers() -> None:
+    """Every human label is recorded with its source: one the reviewer kept is `reviewed`."""
+    backend = FakeBackend()
+    session = fake_session(make_contract(labels="review"), backend)
+    _, collector = run(session, seconds=4.0)
+    assert collector.summaries and backend.human.labels == len(collector.summaries)
+    assert {s.source for s in collector.summaries if s.verdict != "budget"} == {"reviewed"}
+    assert {r.source for r in collector.records if r is not None} <= {"reviewed", "budget"}
+
+
 def test_training_resets_retry_then_restage_and_are_not_charged() -> None:
     session = fake_session()
     result, collector = run(session, seconds=6.0)

@@ -1,7 +1,8 @@
 """How an attempt's verdict becomes its label, and where the label came from.
 
 Sources: `verifier` (its verdict stands), `human` (an uncertain verdict, labelled by a
-person), `override` (labels mode `review`: the person disagreed with the verifier),
+person), `reviewed` (labels mode `review`: the person confirmed the verifier's verdict),
+`override` (labels mode `review`: the person disagreed with the verifier),
 `budget` (the motion budget ran out: failure), `guard` (a non-finite command: failure),
 `deadline` (evaluation only: the task's deadline cut the attempt short: failure).
 """
@@ -34,7 +35,7 @@ def resolve_label(judgement: Judgement, contract: Contract, human: Human) -> Lab
     success = verdict == Verdict.SUCCESS
     if contract.labels == LabelsMode.review:
         reviewed = bool(human.label(contract.subtask, dict(judgement.evidence)))
-        source = "verifier" if reviewed == success else "override"
+        source = "reviewed" if reviewed == success else "override"
         return Label(reviewed, source, verdict.value, judgement.reason)
     return Label(success, "verifier", verdict.value, judgement.reason)
 
