@@ -25,8 +25,9 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from parts_cli.contract.models import Contract
 from parts_cli.contract.models import Learner as LearnerConfig
-from parts_cli.errors import InputError, damaged_file
+from parts_cli.errors import InputError, Problem, damaged_file
 from parts_cli.learner.networks import make_networks
 from parts_cli.learner.td3bc import Networks
 from parts_cli.policy.residual import ResidualActor, ResidualDims
@@ -231,6 +232,22 @@ def _load_optimisers(folder: Path, nets: Networks) -> None:
         nets.critic_optim.load_state_dict(unflatten_optimiser("critic", tensors, groups))
     except (KeyError, TypeError, ValueError, RuntimeError) as error:  # either file may be at fault
         raise _damaged(folder / f"{OPTIM_TENSORS} with {OPTIM_GROUPS}", error) from None
+
+
+def check_owner(folder: Path, contract: Contract) -> None:
+    """The checkpoint in `folder` (`ckpt_N/<name>`) must be `contract`'s, of its task."""
+    saved = read_config(folder)
+    if saved.get("contract") != contract.name or saved.get("task", contract.task) != contract.task:
+        raise InputError(
+            "a checkpoint belongs to another contract or task",
+            [
+                Problem(
+                    what=f"{saved.get('contract')!r} of {saved.get('task', '?')}",
+                    where=str(folder / "config.json"),
+                    hint=f"expected {contract.name!r} of {contract.task}",
+                )
+            ],
+        )
 
 
 def _contract_folder(run_dir: Path, contract: str, checkpoint: Path | None) -> Path:

@@ -125,6 +125,19 @@ def test_resume_refuses_a_current_checkpoint_without_the_contract(run: Path) -> 
     assert _tree(run) == before
 
 
+def test_resume_refuses_a_checkpoint_of_another_contract_or_task(run: Path) -> None:
+    """As `parts eval` and `parts retrain` do: exit 2, nothing written, nothing trained."""
+    checkpoint = run / "checkpoints" / (run / "checkpoints" / "current").read_text().strip()
+    config = checkpoint / "toy_grasp" / "config.json"
+    saved = json.loads(config.read_text())
+    for forged in ({"contract": "cable_insert"}, {"task": "cable_insert"}):
+        config.write_text(json.dumps({**saved, **forged}))
+        before = _tree(run)
+        with pytest.raises(InputError, match="belongs to another contract or task"):
+            resume_run(run.parent, run.name, 60.0, session_factory=progress_session)
+        assert _tree(run) == before
+
+
 def test_resume_of_a_run_without_any_checkpoint_starts_its_networks(run: Path) -> None:
     shutil.rmtree(run / "checkpoints")  # killed before its first checkpoint: no `current` at all
     trainer = resume_run(run.parent, run.name, None, session_factory=progress_session)

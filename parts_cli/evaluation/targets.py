@@ -14,7 +14,7 @@ import dataclasses
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from parts_cli.checkpoints import current_checkpoint, load_actor, read_config
+from parts_cli.checkpoints import check_owner, current_checkpoint, load_actor
 from parts_cli.contract.models import Contract
 from parts_cli.errors import InputError, Problem, damaged_file
 from parts_cli.evaluation.episodes import CONSTANT_POLICY, EvalTarget
@@ -162,21 +162,7 @@ def _check_checkpoint(checkpoint: Path, contracts: Sequence[Contract]) -> None:
         folder = checkpoint / contract.name
         if not (folder / "config.json").is_file():
             raise InputError(f"{checkpoint}: no checkpoint of contract {contract.name!r}")
-        saved = read_config(folder)
-        if (
-            saved.get("contract") != contract.name
-            or saved.get("task", contract.task) != contract.task
-        ):
-            raise InputError(
-                "a checkpoint belongs to another contract or task",
-                [
-                    Problem(
-                        what=f"{saved.get('contract')!r} of {saved.get('task', '?')}",
-                        where=str(folder),
-                        hint=f"expected {contract.name!r} of {contract.task}",
-                    )
-                ],
-            )
+        check_owner(folder, contract)
 
 
 def unique_names(targets: list[EvalTarget]) -> None:

@@ -20,7 +20,13 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from parts_cli.checkpoints import current_checkpoint, load_networks, read_config, save_checkpoint
+from parts_cli.checkpoints import (
+    check_owner,
+    current_checkpoint,
+    load_networks,
+    read_config,
+    save_checkpoint,
+)
 from parts_cli.errors import InputError
 from parts_cli.evaluation.local_curve import CurvePoint, read_local_curve
 from parts_cli.learner.metrics import MetricsLog, plot_learning_curve
@@ -163,6 +169,7 @@ class OnlineTrainer:
                 networks[name], dims[name] = load_networks(
                     self.run_dir, name, contract.learner, checkpoint
                 )
+                check_owner(checkpoint / name, contract)  # and one of another contract or task
             else:
                 dims[name] = self.session.residual_dims(contract)
                 networks[name] = make_networks(dims[name], contract.learner, seed=self.config.seed)

@@ -37,6 +37,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from parts_cli.checkpoints import (
+    check_owner,
     current_checkpoint,
     free_label,
     load_networks,
@@ -197,14 +198,9 @@ def checked_dims(run_dir: Path, contract: Contract, records: list[AttemptRecord]
         raise InputError(
             f"{run_dir}: no checkpoint of contract {contract.name!r} to take the network sizes from"
         )
+    check_owner(checkpoint / contract.name, contract)
     saved = read_config(checkpoint / contract.name)
     where = str(checkpoint / contract.name / "config.json")
-    if saved.get("contract") != contract.name or saved.get("task", contract.task) != contract.task:
-        raise InputError(
-            "the run's checkpoint belongs to another contract or task",
-            [Problem(what=f"checkpoint of {saved.get('contract')!r} ({saved.get('task', '?')}), "
-                     f"the run's contract is {contract.name!r} ({contract.task})", where=where)],
-        )  # fmt: skip
     try:
         dims = ResidualDims.from_json(saved.get("dims"))
     except ValueError as error:
