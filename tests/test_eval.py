@@ -65,7 +65,7 @@ def test_json_and_report_contain_every_field(tmp_path: Path) -> None:
     for policy in data["policies"].values():
         assert set(policy) == {
             "full_task_success", "full_task_success_ci95", "progress", "progress_ci95",
-            "per_stage", "mean_completion_s", "bottlenecks",
+            "per_stage", "mean_completion_s", "mean_completion_s_ci95", "bottlenecks",
         }  # fmt: skip
         assert set(policy["per_stage"]) == {"grasp", "grasp_ci95"}
         assert set(policy["bottlenecks"]["toy_grasp"]) == {
@@ -171,7 +171,10 @@ def test_mean_completion_only_over_successes_and_null_without() -> None:
         [episode(1, True, 10.0), episode(2, False, None), episode(3, True, 20.0)], []
     )
     assert summary.mean_completion_s == 15.0
-    assert PolicySummary([episode(1, False, None)], []).to_json()["mean_completion_s"] is None
+    low, high = summary.to_json()["mean_completion_s_ci95"]
+    assert 10.0 <= low < 15.0 < high <= 20.0  # the bootstrap over the two successes
+    failed = PolicySummary([episode(1, False, None)], []).to_json()
+    assert failed["mean_completion_s"] is None and failed["mean_completion_s_ci95"] is None
 
 
 def test_stage_groups_pool_over_episodes_and_survive_the_episode_json() -> None:

@@ -92,7 +92,7 @@ def summary_rows(evaluation: Evaluation) -> tuple[list[str], list[list[str]]]:
     first = next(iter(evaluation.policies.values()))
     stages = list(first.stages())
     contracts = list(first.contracts)
-    header = ["policy", "progress [95% CI]", "full-task success", "mean completion (s)"]
+    header = ["policy", "progress [95% CI]", "full-task success", "mean completion (s) [95% CI]"]
     header += [f"stage {stage}" for stage in stages] + [f"bottleneck {name}" for name in contracts]
     rows = []
     for name, summary in evaluation.policies.items():
@@ -103,7 +103,12 @@ def summary_rows(evaluation: Evaluation) -> tuple[list[str], list[list[str]]]:
             f"{summary.progress:.3f} [{low:.2f}-{high:.2f}]",
             fmt_counted(summary.full_task_success),
         ]
-        row.append("n/a" if completion is None else f"{completion:.1f}")
+        interval = summary.mean_completion_s_ci95
+        row.append(
+            "n/a"
+            if completion is None or interval is None
+            else f"{completion:.1f} [{interval[0]:.0f}-{interval[1]:.0f}]"
+        )
         stage_rates = summary.stages()
         row += [fmt_counted(stage_rates.get(stage, Rate(0, 0))) for stage in stages]
         bottlenecks = summary.bottlenecks()

@@ -237,9 +237,20 @@ class PolicySummary:
         return result
 
     @property
+    def completion_times(self) -> list[float]:
+        """When each successful episode completed the task (s)."""
+        return [e.completion_s for e in self.episodes if e.success and e.completion_s is not None]
+
+    @property
     def mean_completion_s(self) -> float | None:
-        times = [e.completion_s for e in self.episodes if e.success and e.completion_s is not None]
+        times = self.completion_times
         return float(np.mean(times)) if times else None
+
+    @property
+    def mean_completion_s_ci95(self) -> list[float] | None:
+        """Bootstrap interval of the mean completion time; None without a successful episode."""
+        times = self.completion_times
+        return list(bootstrap_mean_interval(times)) if times else None
 
     def to_json(self) -> dict[str, Any]:
         """The policy's entry in the evaluation JSON (field names fixed by the sim issue)."""
@@ -251,6 +262,7 @@ class PolicySummary:
             "progress_ci95": self.progress_ci95,
             "per_stage": _rates_json(self.stages()),
             "mean_completion_s": self.mean_completion_s,
+            "mean_completion_s_ci95": self.mean_completion_s_ci95,
             "bottlenecks": {
                 name: {
                     "attempts": rate.trials,
