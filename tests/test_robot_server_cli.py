@@ -89,6 +89,26 @@ def test_a_contract_checked_against_a_robot_servers_catalogue(tmp_path) -> None:
     assert "1 contract(s) valid" in result.output
 
 
+def test_a_contract_checked_against_a_running_robot_server() -> None:
+    """`--backend remote://...` reads the catalogue from the server itself: the LEGO contract
+    fits the LEGO robot, the cable one does not, and a wrong token is refused (exit 2)."""
+    root = Path(__file__).resolve().parent.parent
+    lego, cable = (str(root / "contracts" / f"{n}.yaml") for n in ("lego_grasp", "cable_insert"))
+    server, service = host_robot(lambda: SimBackend("lego_sort"), "tok")
+    with server:
+        url = f"remote://127.0.0.1:{server.port}"
+        check = ["contract", "validate", "--backend", url, "--token"]
+        result = runner.invoke(app, [*check, "tok", lego])
+        assert result.exit_code == 0 and "1 contract(s) valid" in result.output, result.output
+        result = runner.invoke(app, [*check, "tok", cable])
+        assert result.exit_code == 2 and "lego_sort" in result.output, result.output
+        result = runner.invoke(app, [*check, "bad", lego])
+        assert result.exit_code == 2 and "refused the token" in result.output
+    service.close()
+    result = runner.invoke(app, ["contract", "validate", "--backend", "sim", lego])
+    assert result.exit_code == 2 and "remote://HOST:PORT" in result.output
+
+
 DRIVER = '''
 from parts_cli.backends.sim import SimBackend
 

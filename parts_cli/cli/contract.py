@@ -43,13 +43,38 @@ def validate_command(
     paths: Annotated[list[Path], typer.Argument(help="Contract files (YAML).", show_default=False)],
     json_output: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
     catalogue: CatalogueOption = None,
+    backend: Annotated[
+        str | None,
+        typer.Option(
+            "--backend",
+            help="Check against the catalogue a robot server publishes (remote://HOST:PORT).",
+        ),
+    ] = None,
+    token: Annotated[
+        str | None,
+        typer.Option("--token", envvar="PARTS_ROBOT_TOKEN", help="The robot server's token."),
+    ] = None,
 ) -> None:
-    """Check contracts: exit 0 when all are valid, 2 with one line per problem otherwise."""
+    """Check contracts: exit 0 when all are valid, 2 with one line per problem otherwise.
+
+    Against the task registry by default, a saved catalogue (`--catalogue FILE`, as `parts
+    robot catalogue URL --json` writes it), or a running robot server's (`--backend URL`)."""
     spec = None
+    if catalogue is not None and backend is not None:
+        raise InputError("--catalogue and --backend both name a catalogue: give one")
     if catalogue is not None:
         from parts_cli.catalogue import load_task_spec
 
         spec = load_task_spec(catalogue)
+    if backend is not None:
+        if not backend.startswith("remote://"):
+            raise InputError(
+                f"--backend {backend}: contracts are checked against a robot server's catalogue "
+                "(remote://HOST:PORT); the sim's is the default"
+            )
+        from parts_cli.serve import fetch_catalogue
+
+        spec = fetch_catalogue(backend, token)
     report = check_contract_files(list(paths), spec)
     if json_output:
         sys.stdout.write(json.dumps(report.to_json(), indent=2) + "\n")
