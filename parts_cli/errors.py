@@ -52,6 +52,12 @@ class PartsRuntimeError(PartsError):
     exit_code = 1
 
 
+class RobotFault(PartsRuntimeError):
+    """The robot failed under the runtime: its driver raised, or the link to it (or to the
+    base policy's server) was lost. The runtime records the attempt in progress as a failure
+    (never a success), and the command ends here: exit 1, the run resumable."""
+
+
 def damaged_file(path: object, error: BaseException, what: str, hint: str) -> InputError:
     """`path` could not be read back (truncated, torn, not what it should hold): an input error
     naming the file and the reader's first line of complaint."""

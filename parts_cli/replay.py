@@ -26,7 +26,9 @@ from parts_cli.learner.td3bc import ChunkBatch
 from parts_cli.runs import NPZ_READ_ERRORS
 from parts_cli.writes import fault_pause
 
-LABEL_SOURCES = ("verifier", "human", "reviewed", "override", "budget", "guard", "deadline")
+LABEL_SOURCES = (
+    "verifier", "human", "reviewed", "override", "budget", "guard", "deadline", "link",
+)  # fmt: skip
 
 
 @dataclass

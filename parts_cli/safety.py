@@ -24,9 +24,10 @@ counts from where it is now, and a robot that cannot say where it is may not hav
 
 from __future__ import annotations
 
+import contextlib
 import difflib
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -37,7 +38,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from parts_cli.backends.protocol import Backend, Human, MotionResult, Observation, TaskReport
 from parts_cli.catalogue import TaskSpec
 from parts_cli.contract.source import YamlFile, read_yaml_mapping
-from parts_cli.errors import InputError, PartsRuntimeError, ProblemList
+from parts_cli.errors import InputError, PartsError, PartsRuntimeError, ProblemList, RobotFault
 
 _REPORT_TOLERANCE = 1e-6  # changes smaller than float32 rounding are applied, not reported
 
@@ -293,6 +294,20 @@ def observed_command(spec: TaskSpec, obs: Observation | None) -> np.ndarray | No
     return np.asarray(values, dtype=np.float64)
 
 
+@contextlib.contextmanager
+def _driver(call: str) -> Iterator[None]:
+    """A fault the robot's driver raises in `call` (anything but our own errors) is a
+    `RobotFault`: the attempt in progress is recorded failed, the command ends with exit 1."""
+    try:
+        yield
+    except PartsError:
+        raise
+    except Exception as error:
+        raise RobotFault(
+            f"the robot's driver failed in {call}: {type(error).__name__}: {error}"
+        ) from error
+
+
 class GuardedBackend:
     """`backend` behind a `CommandGuard` (see the module docstring); the rest passes through."""
 
@@ -350,13 +365,15 @@ class GuardedBackend:
 
     def reset(self, seed: int) -> Observation:
         self._refuse_if_stopped("reset")
-        obs = self.inner.reset(seed)
+        with _driver("reset"):
+            obs = self.inner.reset(seed)
         self._moved(obs)
         return obs
 
     def restage(self, subtask: str, seed: int) -> Observation:
         self._refuse_if_stopped("restage")
-        obs = self.inner.restage(subtask, seed)
+        with _driver("restage"):
+            obs = self.inner.restage(subtask, seed)
         self._moved(obs)
         return obs
 
@@ -366,9 +383,10 @@ class GuardedBackend:
             if still is not None:  # else the last command stays the step limit's reference
                 self.guard.reset(still)
         self.last = self.guard.check(action)
-        if self.last.action is None:
-            return self.inner.observe()
-        return self.inner.step(self.last.action)
+        with _driver("step"):
+            if self.last.action is None:
+                return self.inner.observe()
+            return self.inner.step(self.last.action)
 
     def primitive(self, name: str, arm: str, max_steps: int, **params: float) -> MotionResult:
         """Run a primitive whose targets are finite and inside the box; else report why not."""
@@ -385,21 +403,26 @@ class GuardedBackend:
                         False, 0, f"{name}: {coordinate}={value:g} is outside [{low:g}, {high:g}]"
                     )
         try:
-            return self.inner.primitive(name, arm, max_steps, **params)
+            with _driver(f"primitive {name}"):
+                return self.inner.primitive(name, arm, max_steps, **params)
         finally:  # it may have moved the robot before failing
             self._moved(None)
 
     def observe(self) -> Observation:
-        return self.inner.observe()
+        with _driver("observe"):
+            return self.inner.observe()
 
     def robot_time(self) -> float:
-        return self.inner.robot_time()
+        with _driver("robot_time"):
+            return self.inner.robot_time()
 
     def ground_truth(self, subtask: str, arm: str) -> bool | None:
-        return self.inner.ground_truth(subtask, arm)
+        with _driver("ground_truth"):
+            return self.inner.ground_truth(subtask, arm)
 
     def task_report(self) -> TaskReport:
-        return self.inner.task_report()
+        with _driver("task_report"):
+            return self.inner.task_report()
 
     def hold_command(self) -> np.ndarray | None:
         return None if self.guard.previous is None else self.guard.previous.copy()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 from rollout_fakes import CONTRACT, GRIPPER, HZ, FakeBackend, FakeBase, fake_session, make_contract
 
@@ -327,3 +328,47 @@ def test_training_restages_when_the_base_does_not_reach_an_entry() -> None:
         approach_timeout_s=1.0,
     )
     assert not [e for e in eval_result.events if e.kind == "restage"]  # evaluation never restages
+
+
+@pytest.mark.parametrize("fault", ["link", "driver"])
+def test_a_robot_failing_during_an_attempt_records_it_failed_then_stops(fault: str) -> None:
+    """The robot server goes away mid-attempt, or an in-process driver raises: the attempt is
+    recorded as a failure (source `link`, never a success, its transitions kept), and the
+    error (a RobotFault: exit 1, no traceback) ends the episode."""
+    from parts_cli.errors import RobotFault
+    from parts_cli.safety import GuardedBackend
+    from parts_cli.serve.errors import RobotLinkError
+
+    class Dies(FakeBackend):
+        attempt_steps = 0
+
+        def step(self, action: np.ndarray):  # type: ignore[no-untyped-def]
+            if self.opening < 0.95 or self.attempt_steps:  # closing: inside an attempt
+                self.attempt_steps += 1
+                if self.attempt_steps == 3 and fault == "link":
+                    raise RobotLinkError("remote://127.0.0.1:1: the robot server closed the link")
+                if self.attempt_steps == 3:
+                    raise RuntimeError("joint 4 over temperature")
+            return super().step(action)
+
+    driver = Dies()
+    session = fake_session(backend=driver if fault == "link" else GuardedBackend(driver))
+    collector = Collector()
+    runtime = Runtime(
+        session.backend,
+        session.base_policy,
+        session.selector,
+        session.bottlenecks(),
+        RolloutMode.train,
+        RolloutHooks(on_attempt=collector, record=True),
+        np.random.default_rng(0),
+        max_episode_s=6.0,
+    )
+    said = "closed the link" if fault == "link" else "failed in step: RuntimeError: joint 4"
+    with pytest.raises(RobotFault, match=said):
+        runtime.run_episode(7)
+    assert collector.summaries, "the attempt in progress was dropped"
+    last = collector.summaries[-1]
+    assert (last.success, last.source, last.ground_truth) == (False, "link", None)
+    record = collector.records[-1]
+    assert record.source == "link" and not record.success and record.steps.sum() >= 1

@@ -4,7 +4,9 @@ Sources: `verifier` (its verdict stands), `human` (an uncertain verdict, labelle
 person), `reviewed` (labels mode `review`: the person confirmed the verifier's verdict),
 `override` (labels mode `review`: the person disagreed with the verifier),
 `budget` (the motion budget ran out: failure), `guard` (a non-finite command: failure),
-`deadline` (evaluation only: the task's deadline cut the attempt short: failure).
+`deadline` (evaluation only: the task's deadline cut the attempt short: failure), `link`
+(the robot's driver raised, or the link to the robot's or the policy's server failed, during
+the attempt: failure).
 """
 
 from __future__ import annotations
@@ -51,3 +53,8 @@ GUARD_LABEL = Label(False, "guard", "guard", "non-finite command held; attempt f
 DEADLINE_LABEL = Label(
     False, "deadline", "deadline", "the task's deadline ended the attempt (evaluation)"
 )
+
+
+def link_label(error: Exception) -> Label:
+    """The attempt in progress when the robot or a link failed: a failure, never a success."""
+    return Label(False, "link", "link", f"the robot failed during the attempt: {error}")

@@ -22,13 +22,20 @@ from typing import Any, Protocol
 import numpy as np
 
 from parts_cli.backends.protocol import Backend, Observation, TaskReport
-from parts_cli.errors import PartsRuntimeError
+from parts_cli.errors import PartsRuntimeError, RobotFault
 from parts_cli.policy.protocol import BaseChunk, BasePolicy
 from parts_cli.programs.interfaces import Selector, Verdict
 from parts_cli.replay import AttemptRecord
 from parts_cli.rollout.attempt import Attempt, Bottleneck
 from parts_cli.rollout.composition import is_finite
-from parts_cli.rollout.labels import DEADLINE_LABEL, GUARD_LABEL, Label, budget_label, resolve_label
+from parts_cli.rollout.labels import (
+    DEADLINE_LABEL,
+    GUARD_LABEL,
+    Label,
+    budget_label,
+    link_label,
+    resolve_label,
+)
 from parts_cli.rollout.resets import restage, training_reset
 from parts_cli.safety import ResetFailureLimit, current_command
 
@@ -162,19 +169,24 @@ class Runtime:
         self.selector.reset()
         for index, bottleneck in enumerate(self.bottlenecks.values()):
             bottleneck.seed_restages(seed * 1000 + index * 200)
-        while (reason := self._end_reason(episode)) is None:
-            if episode.attempt is None:
-                name = self.selector.select(episode.obs)
-                if name is not None:
-                    self._begin_attempt(episode, name)
-                elif self._approach_timed_out(episode):
-                    self._restage(episode)
-                    continue
-            if episode.chunk is None or episode.cursor >= self.base.execute_steps:
-                self._query(episode)
-            self._step(episode)
-            if episode.attempt is not None:
-                self._judge(episode)
+        try:
+            while (reason := self._end_reason(episode)) is None:
+                if episode.attempt is None:
+                    name = self.selector.select(episode.obs)
+                    if name is not None:
+                        self._begin_attempt(episode, name)
+                    elif self._approach_timed_out(episode):
+                        self._restage(episode)
+                        continue
+                if episode.chunk is None or episode.cursor >= self.base.execute_steps:
+                    self._query(episode)
+                self._step(episode)
+                if episode.attempt is not None:
+                    self._judge(episode)
+        except RobotFault as error:  # a driver's fault, a lost link: nothing more reaches it
+            if episode.attempt is not None:  # failed, never a success; recorded, then the error
+                self._finish_attempt(episode, link_label(error), link_lost=True)
+            raise
         episode.event("end", detail=reason)
         return EpisodeResult(
             seed=seed,
@@ -300,11 +312,13 @@ class Runtime:
                 return
         self._finish_attempt(episode, label)
 
-    def _finish_attempt(self, episode: _Episode, label: Label) -> None:
+    def _finish_attempt(self, episode: _Episode, label: Label, link_lost: bool = False) -> None:
+        """Record the attempt's verdict; then (not after a lost link) hand back or reset."""
         attempt = episode.attempt
         assert attempt is not None
         bottleneck = attempt.bottleneck
-        truth = self.backend.ground_truth(bottleneck.contract.subtask, bottleneck.contract.arm)
+        contract = bottleneck.contract
+        truth = None if link_lost else self.backend.ground_truth(contract.subtask, contract.arm)
         self.selector.attempt_ended(bottleneck.name, label.success)
         summary = AttemptSummary(
             contract=bottleneck.name,
@@ -335,6 +349,8 @@ class Runtime:
         )
         if self.hooks.on_attempt is not None:
             self.hooks.on_attempt(summary, record)
+        if link_lost:
+            return
         if self.mode == RolloutMode.eval:  # the contract's evaluation section: hand back, or end
             rule = bottleneck.contract.evaluation
             if (rule.handoff if label.success else rule.on_failure) == "stop":

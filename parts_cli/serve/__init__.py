@@ -5,8 +5,8 @@ The runtime names its backend and base policy with one string each and calls:
 - `resolve_backend("sim" | "remote://HOST:PORT" | "module:Class", task)`
 - `resolve_base_policy(None | "bundled" | "ws://HOST:PORT" | CHECKPOINT, task_spec)`
 
-Link failures raise `parts_cli.serve.errors.LinkError` (a `PartsRuntimeError`): the
-runtime marks the attempt in progress as failed, never as a success.
+Link failures raise `parts_cli.serve.errors.LinkError` (a `RobotFault`): the runtime
+records the attempt in progress as failed, never as a success, and the command ends (exit 1).
 """
 
 from __future__ import annotations

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from parts_cli.errors import PartsRuntimeError
+from parts_cli.errors import RobotFault
 
 
-class LinkError(PartsRuntimeError):
+class LinkError(RobotFault):
     """A server is unreachable, stopped answering, closed the link or sent a bad frame."""
 
 
