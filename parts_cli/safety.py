@@ -16,8 +16,9 @@ sends nothing; otherwise a hold re-sends the previous command. Every change is r
 
 `GuardedBackend` puts the guard in front of any backend (what `parts robot serve` and an
 in-process `--backend module:Class` robot run behind): commands pass `check`; motion
-primitives get only finite targets inside the box; while the e-stop is engaged nothing
-moves (no step, primitive, reset or restage, and a step holds the robot where it is, not
+primitives get only finite targets inside the box (`open` and `close` target the ends of
+the gripper's range); while the e-stop is engaged nothing moves (no step, primitive, reset,
+restage or scene restore, and a step holds the robot where it is, not
 where its last command was taking it); after anything that moved the robot the step limit
 counts from where it is now, and a robot that cannot say where it is may not have one.
 """
@@ -294,6 +295,11 @@ def observed_command(spec: TaskSpec, obs: Observation | None) -> np.ndarray | No
     return np.asarray(values, dtype=np.float64)
 
 
+# The backend protocol's `open` and `close` drive the gripper to its range's high and low end:
+# targets the workspace box must allow, like any primitive's explicit ones.
+IMPLIED_GRIPPER_TARGETS = {"open": 1, "close": 0}
+
+
 @contextlib.contextmanager
 def _driver(call: str) -> Iterator[None]:
     """A fault the robot's driver raises in `call` (anything but our own errors) is a
@@ -321,7 +327,7 @@ class GuardedBackend:
     @property
     def human(self) -> Human:
         """The robot's human, through whom a restored scene counts as the robot having moved."""
-        return _RestoringHuman(self.inner.human, self._moved)
+        return _RestoringHuman(self.inner.human, self._moved, self._refuse_if_stopped)
 
     @human.setter
     def human(self, value: Human) -> None:
@@ -392,7 +398,13 @@ class GuardedBackend:
         """Run a primitive whose targets are finite and inside the box; else report why not."""
         if self.guard.stopped:
             return MotionResult(False, 0, f"{name}: the e-stop is engaged")
-        for key, value in params.items():
+        targets = dict(params)
+        gripper = f"{arm}.gripper"
+        if name in IMPLIED_GRIPPER_TARGETS and gripper in self.guard.names:  # the protocol's
+            index = self.guard.names.index(gripper)  # open and close: the range's ends
+            ends = (self.guard.low[index], self.guard.high[index])
+            targets["gripper"] = float(ends[IMPLIED_GRIPPER_TARGETS[name]])
+        for key, value in targets.items():
             if not np.isfinite(value):
                 return MotionResult(False, 0, f"{name}: parameter {key}={value} is not finite")
             coordinate = f"{arm}.{key}"
@@ -440,13 +452,19 @@ class _RestoringHuman:
     """A `Human` whose scene restores tell the guard the robot moved (an operator, or the
     sim's simulated one, may have moved the arm): the next step is limited from there."""
 
-    def __init__(self, human: Human, moved: Callable[[Observation | None], None]) -> None:
-        self.human, self.moved = human, moved
+    def __init__(
+        self,
+        human: Human,
+        moved: Callable[[Observation | None], None],
+        refuse_if_stopped: Callable[[str], None],
+    ) -> None:
+        self.human, self.moved, self.refuse_if_stopped = human, moved, refuse_if_stopped
 
     def label(self, subtask: str, evidence: dict[str, Any]) -> bool:
         return self.human.label(subtask, evidence)
 
     def restore_scene(self, subtask: str, reason: str) -> bool:
+        self.refuse_if_stopped("a scene restore")  # it moves the robot (the sim's does)
         try:
             return self.human.restore_scene(subtask, reason)
         finally:

@@ -123,6 +123,20 @@ def test_the_estop_stops_steps_primitives_resets_and_restages_until_released() -
     assert driver.primitives == [("move_ee_to", {"x": 0.05, "y": 0.0, "z": 0.1})]
 
 
+def test_open_and_close_are_refused_when_the_box_excludes_the_gripper_range_ends() -> None:
+    """`open` drives the gripper to its range's high end, `close` to its low one: targets the
+    workspace box must allow, like a primitive's explicit ones."""
+    robot, driver = guarded(workspace={"right.gripper": (0.0, 0.5)})
+    robot.reset(0)
+    result = robot.primitive("open", "right", 30)
+    assert not result.ok and "right.gripper=1 is outside [0, 0.5]" in result.message
+    assert driver.primitives == []
+    assert robot.primitive("close", "right", 30).ok  # 0 lies inside the box
+    robot, driver = guarded(workspace={"right.gripper": (0.2, 1.0)})
+    robot.reset(0)
+    assert not robot.primitive("close", "right", 30).ok and robot.primitive("open", "right", 30).ok
+
+
 def test_the_estop_stops_an_arm_on_its_way_to_a_far_command_where_it_is() -> None:
     driver = RateLimitedDriver()
     robot = GuardedBackend(driver)  # type: ignore[arg-type]

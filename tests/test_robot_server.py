@@ -334,6 +334,45 @@ def test_the_operators_estop_holds_the_robot_and_only_the_operator_releases_it(s
     robot.close()
 
 
+def test_a_scene_restore_is_refused_while_the_estop_is_engaged(served) -> None:
+    """The operator's restore moves the robot (the sim teleports the hand and the parts): under
+    the e-stop it is refused like a reset, and nothing moves."""
+    url, service, sim = served
+    robot = RemoteBackend(url, TOKEN)
+    robot.reset(0)
+    before = sim.hold_command().copy()
+    service.estop("operator", True)
+    with pytest.raises(RobotLinkError, match="scene restore refused: the e-stop is engaged"):
+        robot.human.restore_scene("grasp", "brick off the table")
+    assert sim.hold_command().tolist() == pytest.approx(before.tolist())
+    service.estop("operator", False)
+    robot.close()
+
+
+def test_a_clients_estop_outlives_the_client_until_the_operator_releases_it(served) -> None:
+    """Another client cannot release an e-stop the previous one engaged and left with; the
+    operator's release (r + Enter) releases every stop."""
+    url, service, _ = served
+    first = RemoteBackend(url, TOKEN)
+    first.reset(0)
+    first.estop(True)
+    first.close()
+    wait_until(lambda: not service.controlled, 10.0)
+    second = RemoteBackend(url, TOKEN)
+    with pytest.raises(RobotLinkError, match="engaged by another client"):
+        second.estop(False)
+    assert service.guard.stopped_by == {"client"}
+    with pytest.raises(RobotLinkError, match="e-stop is engaged"):
+        second.reset(1)
+    service.estop("operator", False)
+    assert not service.guard.stopped
+    second.reset(1)
+    second.estop(True)
+    second.estop(False)  # its own: released
+    assert not service.guard.stopped
+    second.close()
+
+
 def test_the_estop_interrupts_a_primitive_under_way(served) -> None:
     """Engaged while a long primitive runs on the robot thread, the e-stop ends it at the next
     control step (the sim's `interrupt()`), not at the primitive's own end."""

@@ -153,6 +153,7 @@ class RobotService:
         self._token = token.encode()
         self._control_lock = threading.Lock()  # who controls the robot
         self._controller: ServerConnection | None = None
+        self._client_stop_by: ServerConnection | None = None  # who engaged the client's e-stop
         self._handlers: dict[str, Callable[[dict[str, Any]], Any]] = {
             "reset": lambda a: observation_to_wire(self.backend.reset(a["seed"])),
             "observe": lambda a: observation_to_wire(self.backend.observe()),
@@ -208,19 +209,32 @@ class RobotService:
         return {"obs": observation_to_wire(obs), "corrections": corrections, "held": guarded.held}
 
     def _estop(self, args: dict[str, Any]) -> bool:
-        """The client's e-stop: it engages it, and releases only its own."""
-        self.estop("client", bool(args["engaged"]))
+        """The client's e-stop: it engages it, and releases only its own: one a client that has
+        since left engaged stays until the operator releases it."""
+        engaged = bool(args["engaged"])
+        if engaged:
+            self._client_stop_by = self._controller
+        elif "client" in self.guard.stopped_by and self._client_stop_by is not self._controller:
+            raise BadRequest(
+                "estop: engaged by another client, which has left; the operator releases it "
+                "(r + Enter at the robot)"
+            )
+        self.estop("client", engaged)
         return self.guard.stopped
 
     def estop(self, source: str, engaged: bool) -> None:
-        """Engage or release the e-stop for `source` ("operator" at the robot, or "client")."""
+        """Engage or release the e-stop for `source` ("operator" at the robot, or "client").
+        The operator's release is the robot's: it releases every stop, a client's too."""
         if engaged:
             self.backend.estop(source)
             self._note(f"e-stop engaged by the {source}")
             return
-        if source not in self.guard.stopped_by:
+        sources = sorted(self.guard.stopped_by) if source == "operator" else [source]
+        sources = [name for name in sources if name in self.guard.stopped_by]
+        if not sources:
             return
-        self.backend.release(source)
+        for name in sources:
+            self.backend.release(name)
         others = ", ".join(sorted(self.guard.stopped_by))
         still = f"; still engaged by the {others}" if others else ": the robot may move again"
         self._note(f"e-stop released by the {source}{still}")
