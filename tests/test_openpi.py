@@ -365,6 +365,23 @@ def test_a_server_announcing_impossible_sizes_or_another_task_is_refused(
         connect_openpi_policy(server.url, SPEC, load_mapping(None))
 
 
+def test_ragged_actions_in_the_probe_reply_are_refused() -> None:
+    with (
+        openpi_style_server([[1.0, 2.0], [3.0]]) as server,  # type: ignore[arg-type]
+        pytest.raises(PolicyServerError, match="is not a \\(C, A\\) array"),
+    ):
+        connect_openpi_policy(server.url, SPEC, droid_like_mapping())
+
+
+def test_a_repeated_token_header_is_refused_like_a_wrong_one() -> None:
+    from websockets.exceptions import InvalidStatus
+
+    with host_policy(EchoPolicy(), token="k3y") as server:
+        twice = [("Authorization", "Api-Key k3y"), ("Authorization", "Api-Key k3y")]
+        with pytest.raises(InvalidStatus, match="401"):
+            connect(server.url, additional_headers=twice, compression=None)
+
+
 def test_actions_that_are_not_numbers_are_refused() -> None:
     with (
         openpi_style_server(np.array([["a"] * 5] * 5)) as server,

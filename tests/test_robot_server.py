@@ -529,6 +529,10 @@ _CORRECTION = {"coordinate": "x", "reason": "workspace", "requested": 1.0, "sent
         ("task_report", {"progress": 0.0, "success": False, "stages": {}, "completion_s": "x"},
          {}, "'completion_s'"),
         ("observe", [], {}, "observe: value is []"),
+        ("observe", {**_observation_frame(), "images": {"wrist": np.zeros((0, 0, 3), np.uint8)}},
+         {}, "image 'wrist' is (0, 0, 3)"),
+        ("task_report", {"progress": 0.0, "success": False, "stages": {"grasp": [np.inf, 1]},
+                         "completion_s": None}, {}, "field 'stages'"),
     ],
 )  # fmt: skip
 def test_a_malformed_reply_from_the_robot_server_is_a_link_error_naming_call_and_field(

@@ -87,6 +87,8 @@ def observation_from_wire(message: dict[str, Any]) -> Observation:
     for camera, image in images.items():
         if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3:
             raise WireError(f"image {camera!r} must be an (H, W, 3) uint8 array")
+        if image.shape[0] < 1 or image.shape[1] < 1 or image.shape[2] != 3:
+            raise WireError(f"image {camera!r} is {image.shape}, not (H, W, 3) with H, W >= 1")
     policy_input = (
         _numbers(message, "policy_input") if message.get("policy_input") is not None else None
     )
@@ -136,7 +138,7 @@ def report_from_wire(message: dict[str, Any]) -> TaskReport:
         raise WireError(f"field 'completion_s' is {completion!r}, not a number of seconds or nil")
     try:
         parsed = {str(name): (int(pair[0]), int(pair[1])) for name, pair in stages.items()}
-    except (TypeError, ValueError, IndexError, KeyError) as error:
+    except (TypeError, ValueError, IndexError, KeyError, OverflowError) as error:  # inf counts
         raise WireError("field 'stages' must map names to [successes, trials]") from error
     return TaskReport(
         progress=float(_field(message, "progress", (int, float))),

@@ -31,8 +31,8 @@ def _gate(api_key: str | None) -> Callable[[ServerConnection, Request], Response
         if request.path == "/healthz":
             return connection.respond(http.HTTPStatus.OK, "OK\n")
         if expected is not None:
-            given = request.headers.get("Authorization", "").encode()
-            if not hmac.compare_digest(given, expected):
+            given = request.headers.get_all("Authorization")  # exactly one, and the right one
+            if len(given) != 1 or not hmac.compare_digest(given[0].encode(), expected):
                 return connection.respond(http.HTTPStatus.UNAUTHORIZED, "missing or wrong token\n")
         return None
 

@@ -8,6 +8,7 @@ server's error message), or a frame that does not decode.
 from __future__ import annotations
 
 import inspect
+import logging
 import socket
 import sys
 from typing import Any
@@ -18,6 +19,12 @@ from websockets.sync.client import ClientConnection, connect
 from parts_cli.errors import InputError, Problem
 from parts_cli.serve.errors import LinkError
 from parts_cli.serve.wire import WireError, pack, unpack_map
+
+# The client connection's own log (a keepalive that timed out, with its traceback): the
+# `LinkError` the caller raises already says what happened, once and without one.
+_QUIET = logging.getLogger("parts_cli.serve.link.websockets")
+_QUIET.addHandler(logging.NullHandler())
+_QUIET.propagate = False
 
 # websockets >= 16 warns unless a direct (non-`with`) connection is asked for explicitly.
 _DIRECT = {"legacy": True} if "legacy" in inspect.signature(connect).parameters else {}
@@ -73,6 +80,7 @@ def open_link(
             ping_timeout=ping_timeout_s,
             close_timeout=1.0,
             proxy=None,
+            logger=_QUIET,
             **_DIRECT,
         )
     except ConnectionRefusedError:

@@ -165,7 +165,10 @@ class OpenPIBasePolicy:
         obs = blank_observation(self.mapping, proprio_dim=6 * len(self.spec.arms))
         reply = self.client.infer(build_request(obs, self.mapping), self.mapping.first_timeout_s)
         self._first_query = False
-        raw = np.asarray(reply.get(self.mapping.actions_key))
+        try:
+            raw = np.asarray(reply.get(self.mapping.actions_key))
+        except (ValueError, TypeError):  # ragged lists: no array at all
+            raw = np.zeros(0)
         if raw.ndim != 2:
             raise PolicyServerError(
                 f"{WHAT}: reply key {self.mapping.actions_key!r} is not a (C, A) array"
@@ -204,7 +207,12 @@ class OpenPIBasePolicy:
     def _features(self, obs: Observation, reply: dict[str, Any], chunk: np.ndarray) -> np.ndarray:
         key = self.mapping.embedding_key
         if key is not None and isinstance(reply.get(key), np.ndarray):
-            return np.asarray(reply[key], dtype=np.float32).ravel()
+            try:
+                return np.asarray(reply[key], dtype=np.float32).ravel()
+            except (ValueError, TypeError):
+                raise PolicyServerError(
+                    f"{WHAT}: reply key {key!r} of dtype {reply[key].dtype} is not numbers"
+                ) from None
         return fallback_features(obs, self.mapping, chunk)
 
     def reset(self) -> None:
