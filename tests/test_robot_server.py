@@ -400,6 +400,50 @@ def test_the_estop_interrupts_a_primitive_under_way(served) -> None:
     robot.close()
 
 
+def test_a_clients_estop_sent_during_a_primitive_interrupts_it(served) -> None:
+    """The client's frames are read while a primitive runs: its e-stop engages at once and
+    interrupts the primitive; both replies then come in the order the requests were sent."""
+    url, service, sim = served
+    with raw_client(url) as conn:
+        conn.send(pack({"auth": TOKEN}))
+        conn.recv(timeout=10)  # hello
+        conn.send(pack({"call": "reset", "args": {"seed": 0}}))
+        conn.recv(timeout=30)
+        long_hold = {
+            "name": "hold",
+            "arm": "right",
+            "max_steps": 100_000,
+            "params": {"seconds": 600.0},
+        }
+        conn.send(pack({"call": "primitive", "args": long_hold}))
+        wait_until(lambda: sim._steps > 10, 30.0)
+        conn.send(pack({"call": "estop", "args": {"engaged": True}}))
+        motion = unpack(conn.recv(timeout=30))["value"]
+        assert not motion["ok"] and "interrupted" in motion["message"]
+        assert motion["steps"] < 600 * 30
+        assert unpack(conn.recv(timeout=30)) == {"value": True}  # the e-stop's own reply, next
+        assert service.guard.stopped_by == {"client"}
+        conn.send(pack({"call": "estop", "args": {"engaged": False}}))
+        assert unpack(conn.recv(timeout=30)) == {"value": False}
+
+
+def test_a_client_gone_during_a_primitive_interrupts_it(served) -> None:
+    url, service, sim = served
+    with raw_client(url) as conn:
+        conn.send(pack({"auth": TOKEN}))
+        conn.recv(timeout=10)
+        conn.send(pack({"call": "reset", "args": {"seed": 0}}))
+        conn.recv(timeout=30)
+        hold = {"name": "hold", "arm": "right", "max_steps": 100_000, "params": {"seconds": 600.0}}
+        conn.send(pack({"call": "primitive", "args": hold}))
+        wait_until(lambda: sim._steps > 10, 30.0)
+    wait_until(lambda: not service.controlled, 30.0)
+    steps = sim._steps
+    assert steps < 600 * 30  # stopped when the client left, not at the primitive's end
+    time.sleep(0.2)
+    assert sim._steps == steps
+
+
 def test_a_client_gone_before_its_hello_does_not_keep_the_robot_busy(served) -> None:
     url, service, _ = served
 

@@ -21,6 +21,7 @@ PROTOCOL = 1
 PING_INTERVAL_S = 1.0
 PING_TIMEOUT_S = 2.0
 AUTH_TIMEOUT_S = 5.0
+WATCH_POLL_S = 0.05  # while a primitive runs, how often the link is looked at for an e-stop
 MAX_REQUEST_BYTES = 1 << 20  # requests are small: an action, a primitive's parameters, evidence
 MAX_REPLY_BYTES = 64 << 20  # replies may carry camera images
 

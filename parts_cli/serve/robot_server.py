@@ -305,11 +305,17 @@ class RobotService:
             self._let_go(conn, address)
 
     def _serve(self, conn: ServerConnection) -> None:
-        for frame in conn:  # ends when the link closes or the heartbeat times out
+        pending: deque[str | bytes] = deque()  # frames read while a primitive ran
+        while True:  # conn.recv raises ConnectionClosed when the link ends
+            frame = pending.popleft() if pending else conn.recv()
             try:
                 if isinstance(frame, str):
                     raise BadRequest("expected a binary frame")
-                reply = self.call(unpack_map(frame))
+                request = unpack_map(frame)
+                if request.get("call") == "primitive":  # long: the link is watched meanwhile
+                    reply = self._watched(conn, pending, request)
+                else:
+                    reply = self.call(request)
                 conn.send(pack(reply))
             except (BadRequest, WireError, InputError) as error:  # the client's to fix
                 problems = [p.render() for p in getattr(error, "problems", [])]
@@ -319,6 +325,36 @@ class RobotService:
             except Exception as error:  # a backend failure is the client's to handle
                 log.exception("backend call failed")
                 conn.send(f"backend: {type(error).__name__}: {error}")
+
+    def _watched(
+        self, conn: ServerConnection, pending: deque[str | bytes], request: dict[str, Any]
+    ) -> dict[str, Any]:
+        """`request` (a primitive, on this robot thread) while another thread reads the link: a
+        client's e-stop engages at once (and interrupts the primitive), a client gone
+        interrupts it; every frame read is answered afterwards, in order."""
+        done = threading.Event()
+
+        def watch() -> None:
+            while not done.is_set():
+                try:
+                    frame = conn.recv(timeout=rp.WATCH_POLL_S)
+                except TimeoutError:
+                    continue
+                except websockets.ConnectionClosed:
+                    self.backend.interrupt()
+                    return
+                pending.append(frame)
+                if _engages_estop(frame):
+                    self._client_stop_by = self._controller
+                    self.estop("client", True)
+
+        watcher = threading.Thread(target=watch, name="parts-link-watch", daemon=True)
+        watcher.start()
+        try:
+            return self.call(request)
+        finally:
+            done.set()
+            watcher.join()
 
     def _let_go(self, conn: ServerConnection, address: Any) -> None:
         with self._control_lock:
@@ -341,6 +377,18 @@ class RobotService:
         except TimeoutError:
             log.warning("the backend did not close within %.0f s", timeout_s)
         self._worker.stop()
+
+
+def _engages_estop(frame: str | bytes) -> bool:
+    """Whether `frame` is a well-formed request to engage the e-stop."""
+    if not isinstance(frame, bytes):
+        return False
+    try:
+        request = unpack_map(frame)
+    except WireError:
+        return False
+    args = request.get("args")
+    return request.get("call") == "estop" and isinstance(args, dict) and args.get("engaged") is True
 
 
 def _floats(params: dict[str, Any]) -> dict[str, float]:
