@@ -156,11 +156,12 @@ def demos(
     if brick_size not in ("demo", "test"):
         raise InputError(f"--brick-size/--router: {brick_size!r} is not `demo` or `test`")
     if not 0.0 <= imperfect_rate <= 1.0:
-        raise InputError(f"imperfect rate {imperfect_rate} is not in [0, 1]")
+        raise InputError(f"--imperfect-rate: {imperfect_rate} is not in [0, 1]")
     if not 0.0 <= perturb_rate <= 10.0:
-        raise InputError(f"perturbation rate {perturb_rate} is not in [0, 10] per second")
+        raise InputError(f"--perturb-rate: {perturb_rate} is not in [0, 10] per second")
     if notice_distance is not None and not 0.0 < notice_distance <= 0.5:
         raise InputError(f"--notice-distance: {notice_distance} m is not in (0, 0.5]")
+
     out = Path(out)
     existing = settle_folder(out)  # the old demonstrations too, where a kill left them aside
     if existing.exists() and (not existing.is_dir() or any(existing.iterdir())):
@@ -327,7 +328,7 @@ def read_meta(folder: Path) -> dict[str, Any]:
         raise InputError(
             f"{path}:{error.lineno}:{error.colno}: invalid JSON ({error.msg})"
         ) from None
-    except (OSError, ValueError) as error:  # ValueError: not UTF-8 text
+    except (OSError, ValueError, RecursionError) as error:  # not UTF-8 text, nested too deep
         raise damaged_file(path, error, "unreadable metadata", _REDO) from None
     if not isinstance(meta, dict):
         raise InputError(f"{path}: expected a JSON object, found {type(meta).__name__}")

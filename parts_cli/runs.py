@@ -168,7 +168,7 @@ def read_run_json(
         data = json.loads(path.read_bytes().decode("utf-8"))
     except FileNotFoundError:
         raise damaged_file(path, ValueError("no such file"), f"{what} is missing", hint) from None
-    except (OSError, ValueError) as error:  # ValueError: UnicodeDecodeError, JSONDecodeError
+    except (OSError, ValueError, RecursionError) as error:  # not UTF-8, not JSON, nested deep
         raise damaged_file(path, error, f"{what} is damaged", hint) from None
     if shape is not None and not isinstance(data, shape):
         expected = _SHAPES.get(shape, shape.__name__)

@@ -259,6 +259,47 @@ def test_training_reads_the_episodes_meta_json_lists_and_nothing_else(tmp_path: 
         assert not out.exists()
 
 
+def test_metadata_that_lies_about_its_episodes_is_refused(tmp_path: Path) -> None:
+    """A layout that names fewer (or other) columns than the episodes have would train a
+    policy on the wrong inputs; an episode listed twice would count twice; widths that are not
+    numbers would poison the checkpoint; JSON nested past the parser: all exit 2."""
+    demos = write_synthetic_demos(tmp_path / "demos", episodes=2)
+    meta = json.loads((demos / "meta.json").read_text())
+    runner = CliRunner()
+    out = tmp_path / "ckpt"
+    two = [{"file": "episode_000.npz"}, {"file": "episode_001.npz"}]
+    for change, expected in (
+        ({"policy_input_layout": ["a", "b", "c"]}, "names 3 columns, the episodes have 8"),
+        ({"policy_input_layout": "abc"}, "policy_input_layout: not a list of names"),
+        ({"proprio_layout": [1, 2, 3, 4, 5, 6]}, "proprio_layout: not a list of names"),
+        ({"brick_widths": ["big"]}, "brick_widths: not a list of widths in metres"),
+        ({"episodes": [two[0], two[0], two[1]]}, "listed twice in meta.json"),
+        ({"action_names": "right.x"}, "metadata lacks `action_names`"),
+    ):
+        (demos / "meta.json").write_text(json.dumps({**meta, **change}))
+        refused = runner.invoke(app, ["base", "train", "--demos", str(demos), "--out", str(out)])
+        assert refused.exit_code == 2 and expected in refused.output, refused.output
+        assert "Traceback" not in refused.output and not out.exists()
+    (demos / "meta.json").write_text("[" * 100_000 + "]" * 100_000)
+    refused = runner.invoke(app, ["base", "train", "--demos", str(demos), "--out", str(out)])
+    assert refused.exit_code == 2 and "unreadable metadata" in refused.output
+    (demos / "meta.json").write_text(json.dumps(meta))
+    np.savez(demos / "episode_000.npz", policy_input=np.zeros(()), actions=np.zeros(()),
+             proprio=np.zeros(()), time=np.zeros(()))  # fmt: skip
+    refused = runner.invoke(app, ["base", "train", "--demos", str(demos), "--out", str(out)])
+    assert refused.exit_code == 2 and "malformed episode" in refused.output, refused.output
+
+
+def test_the_cable_demonstrator_refuses_the_lego_demonstrators_options(tmp_path: Path) -> None:
+    result = CliRunner().invoke(
+        app,
+        ["base", "demos", "--out", str(tmp_path / "d"), "--task", "cable_insert",
+         "--notice-distance", "0.1", "--episodes", "1"],
+    )  # fmt: skip
+    assert result.exit_code == 2 and "--notice-distance: options of the LEGO" in result.output
+    assert not (tmp_path / "d").exists()
+
+
 def test_deliberate_misaligned_approaches_are_not_imitated() -> None:
     layout = [
         "right.ee.x",
@@ -398,6 +439,11 @@ def test_ctrl_c_stops_training_and_saves_the_checkpoint(tmp_path: Path) -> None:
         ("observation_mean", [0.0, 0.0], "must have one entry per input"),
         ("input_indices", list(range(15)), "must have one entry per input"),
         ("relative_axes", [[0, 99]], "relative_axes pair an action and a proprio entry"),
+        ("control_hz", float("nan"), "control_hz"),
+        ("action_low", [float("nan")] * 5, "action_low"),
+        ("network", {"time_embedding": 5}, "multiple of 2"),
+        ("network", {"flow_steps": 10**9}, "less than or equal to 1000"),
+        ("network", {"encoder_hidden": 10**10}, "less than or equal to 8192"),
     ],
 )
 def test_a_config_whose_sizes_disagree_is_refused_as_it_loads(
@@ -410,8 +456,8 @@ def test_a_config_whose_sizes_disagree_is_refused_as_it_loads(
     damaged = tmp_path / "damaged"
     shutil.copytree(SHIPPED_CHECKPOINT, damaged)
     config = json.loads((damaged / "config.json").read_text())
-    config[field] = value
-    (damaged / "config.json").write_text(json.dumps(config))
+    config[field] = {**config[field], **value} if isinstance(value, dict) else value
+    (damaged / "config.json").write_text(json.dumps(config))  # NaN as JSON's NaN literal
     with pytest.raises(InputError, match="configuration is damaged") as caught:
         load_base_policy(damaged)
     assert message in " ".join(problem.render() for problem in caught.value.problems)

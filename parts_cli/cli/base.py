@@ -13,7 +13,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 from rich.table import Table
 
 from parts_cli.backends.protocol import Backend, TaskReport
-from parts_cli.cli.common import StopFlag, console, handle_errors
+from parts_cli.cli.common import StopFlag, console, handle_errors, on_command_line
 from parts_cli.cli.evaluate import MAX_SEED
 from parts_cli.errors import InputError, Problem
 from parts_cli.writes import check_output, write_output
@@ -30,6 +30,7 @@ TaskOption = Annotated[str, typer.Option("--task", help="Task name.")]
 @base_app.command("demos")
 @handle_errors
 def demos_command(
+    ctx: typer.Context,
     out: Annotated[Path, typer.Option("--out", help="Folder to write the demonstrations to.")],
     episodes: Annotated[int, typer.Option("--episodes", help="Episodes to record.")] = 32,
     brick_size: Annotated[
@@ -68,6 +69,13 @@ def demos_command(
     """Record scripted demonstrations in the sim (one .npz per episode + meta.json)."""
     from parts_cli.demos import demos
 
+    lego_only = {"imperfect_rate": "--imperfect-rate", "notice_distance": "--notice-distance"}
+    given = [flag for name, flag in lego_only.items() if on_command_line(ctx, name)]
+    if task == "cable_insert" and given:
+        raise InputError(
+            f"{' and '.join(given)}: options of the LEGO demonstrator; cable_insert's takes "
+            "--perturb-rate"
+        )
     check_output(out, "--out", folder=True)
 
     def report(summary: dict[str, Any]) -> None:
@@ -220,7 +228,8 @@ def info_command(
         "actions": ", ".join(config.action_names),
         "chunk C / execute E": f"{policy.chunk_size} / {policy.execute_steps}",
         "control rate": f"{config.control_hz:g} Hz",
-        "observation": f"{config.network.observation_dim} inputs (proprio appended: {config.use_proprio})",
+        "observation": f"{len(config.input_indices)} of its {config.policy_input_dim} inputs"
+        + (f" and {config.proprio_dim} proprio" if config.use_proprio else ""),
         "features z": str(policy.feature_dim),
         "flow steps K": str(config.network.flow_steps),
         "parameters": f"{sum(p.numel() for p in policy.net.parameters()):,}",
@@ -242,9 +251,12 @@ def _demonstrations(training: dict[str, Any]) -> str:
     """What the checkpoint was trained on, as far as its training record says."""
     shown = f"{training.get('demo_episodes', '?')} episodes"
     widths = training.get("demo_brick_widths")
-    if widths:
+    numbers = isinstance(widths, list) and all(isinstance(w, int | float) for w in widths)
+    if widths and numbers:
         sizes = ", ".join(f"{100 * w:g} cm" for w in sorted(set(widths)))
         shown += f", {training.get('demo_brick_size')} bricks of {sizes}"
+    elif widths:
+        shown += f", brick widths recorded as {widths!r}"
     return shown
 
 

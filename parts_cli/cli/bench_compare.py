@@ -14,7 +14,7 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
-from parts_cli.cli.common import console, handle_errors, resume_hint
+from parts_cli.cli.common import console, handle_errors, on_command_line, resume_hint
 from parts_cli.cli.train import MAX_TRAIN_SEED
 from parts_cli.errors import InputError
 
@@ -204,7 +204,7 @@ def _resumed_folder(ctx: typer.Context, out: Path | None) -> Path:
     """The folder --resume continues; the settings it recorded are not given again."""
     if out is None:
         raise InputError("--resume: name the bench folder to continue with --out")
-    given = [name for name in RECORDED if _typed(ctx, name)]
+    given = [name for name in RECORDED if on_command_line(ctx, name)]
     if given:
         flags = ", ".join("--" + name.replace("_", "-") for name in given)
         raise InputError(f"--resume continues with the settings the bench recorded; drop {flags}")
@@ -226,11 +226,6 @@ def _bench_table(name: str, result: dict[str, Any], train_seeds: int, episodes: 
             "n/a" if stage is None else "{:.2f} +- {:.2f}".format(*stage),
         )
     return table
-
-
-def _typed(ctx: typer.Context, name: str) -> bool:
-    """Whether the option `name` was given on the command line (not left at its default)."""
-    return getattr(ctx.get_parameter_source(name), "name", "") == "COMMANDLINE"
 
 
 def register_benches(bench_app: typer.Typer) -> None:

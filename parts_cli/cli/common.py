@@ -24,6 +24,11 @@ err_console = Console(stderr=True, soft_wrap=True, emoji=False)
 F = TypeVar("F", bound=Callable[..., Any])
 
 
+def on_command_line(ctx: typer.Context, name: str) -> bool:
+    """Whether the option `name` was given on the command line (not left at its default)."""
+    return getattr(ctx.get_parameter_source(name), "name", "") == "COMMANDLINE"
+
+
 def render_error(error: PartsError, *, as_json: bool = False) -> None:
     """Print an error: one line per problem, where first, then what and the hint."""
     if as_json:

@@ -11,7 +11,7 @@ from rich.live import Live
 from rich.markup import escape
 from rich.table import Table
 
-from parts_cli.cli.common import StopFlag, console, err_console, handle_errors
+from parts_cli.cli.common import StopFlag, console, err_console, handle_errors, on_command_line
 from parts_cli.cli.evaluate import unique_coordinates
 from parts_cli.errors import InputError
 from parts_cli.runs import parse_duration
@@ -305,7 +305,7 @@ def register(app: typer.Typer) -> None:
             given = [
                 "--" + name.replace("_", "-")
                 for name in ("seed", "backend", "base_policy", "checkpoint_every")
-                if getattr(ctx.get_parameter_source(name), "name", None) == "COMMANDLINE"
+                if on_command_line(ctx, name)
             ]
             if given:
                 raise InputError(

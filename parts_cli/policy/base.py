@@ -46,7 +46,7 @@ FORMAT = "parts.base_policy.v1"
 class BasePolicyConfig(BaseModel):
     """Everything needed to run a base-policy checkpoint, besides its weights."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     format: str = Field(default=FORMAT, description="Checkpoint format tag.")
     task: str = Field(description="Task the policy was trained for, e.g. `lego_sort`.")
@@ -55,7 +55,9 @@ class BasePolicyConfig(BaseModel):
         description="Lowest commandable value per coordinate (chunks are clipped)."
     )
     action_high: list[float] = Field(description="Highest commandable value per coordinate.")
-    control_hz: float = Field(description="Control rate the demonstrations were recorded at.")
+    control_hz: float = Field(
+        gt=0, le=1000, description="Control rate the demonstrations were recorded at."
+    )
     execute_steps: int = Field(
         ge=1, description="E: actions executed from each chunk before re-querying."
     )

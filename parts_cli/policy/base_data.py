@@ -72,11 +72,14 @@ def _read_meta(folder: Path) -> dict[str, Any]:
         )
     try:
         meta = json.loads(meta_path.read_bytes().decode("utf-8"))
-    except (OSError, ValueError) as error:  # ValueError: not UTF-8, not JSON
+    except (OSError, ValueError, RecursionError) as error:  # not UTF-8, not JSON, nested deep
         raise InputError(
             f"{meta_path}: unreadable metadata", [Problem(what=str(error), where=str(meta_path))]
         ) from None
-    if not isinstance(meta, dict) or not meta.get("action_names"):
+    names = meta.get("action_names") if isinstance(meta, dict) else None
+    if isinstance(names, list) and not all(isinstance(name, str) for name in names):
+        names = None
+    if not isinstance(meta, dict) or not isinstance(names, list) or not names:
         raise InputError(
             f"{meta_path}: metadata lacks `action_names`",
             [
@@ -111,6 +114,12 @@ def _episode_paths(folder: Path, meta: dict[str, Any]) -> list[Path]:
             [Problem(what="malformed episode list", where=where, field="episodes")],
         )
     listed = [folder / record["file"] for record in records]
+    twice = sorted({str(path) for path in listed if listed.count(path) > 1})
+    if twice:
+        raise InputError(
+            f"{where}: an episode is listed twice",
+            [Problem(what="listed twice in meta.json", where=path) for path in twice],
+        )
     problems = [
         Problem(what="listed in meta.json but missing", where=str(path))
         for path in listed
@@ -143,7 +152,7 @@ def _read_episode(path: Path, action_dim: int) -> DemoEpisode:
             f"{path}: episode lacks {', '.join(missing)}",
             [Problem(what=f"missing array {key!r}", where=str(path), field=key) for key in missing],
         )
-    length = len(arrays["actions"])
+    length = len(arrays["actions"]) if arrays["actions"].ndim else 0  # 0-d: refused below
     problems = [
         Problem(
             what=f"expected (T, ...) with T = {length}, got {arrays[key].shape}",
@@ -255,7 +264,44 @@ def load_demos(folder: Path) -> DemoSet:
                 )
             ],
         )
+    _check_layouts(folder / "meta.json", meta, episodes)
     return DemoSet(folder=folder, meta=meta, episodes=episodes)
+
+
+def _check_layouts(where: Path, meta: dict[str, Any], episodes: list[DemoEpisode]) -> None:
+    """What meta.json says of the arrays must be true of them: a layout names every column of
+    its array (the policy reads its inputs by those names), the brick widths are numbers."""
+    problems = []
+    for name, width in (
+        ("policy_input_layout", episodes[0].policy_input.shape[1]),
+        ("proprio_layout", episodes[0].proprio.shape[1]),
+    ):
+        layout = meta.get(name)
+        if layout is None:
+            continue
+        if not isinstance(layout, list) or not all(isinstance(name, str) for name in layout):
+            problems.append(Problem(what="not a list of names", where=str(where), field=name))
+        elif len(layout) != width:
+            problems.append(
+                Problem(
+                    what=f"names {len(layout)} columns, the episodes have {width}",
+                    where=str(where),
+                    field=name,
+                )
+            )
+    widths = meta.get("brick_widths")
+    if widths is not None and not (
+        isinstance(widths, list)
+        and all(
+            isinstance(w, int | float) and not isinstance(w, bool) and np.isfinite(w)
+            for w in widths
+        )
+    ):
+        problems.append(
+            Problem(what="not a list of widths in metres", where=str(where), field="brick_widths")
+        )
+    if problems:
+        raise InputError(f"{where}: the metadata does not describe its episodes", problems)
 
 
 def observation_vector(

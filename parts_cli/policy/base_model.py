@@ -24,20 +24,30 @@ class FlowPolicyConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    observation_dim: int = Field(description="O: length of the (normalised) observation vector.")
-    action_dim: int = Field(description="A: number of action coordinates.")
-    chunk_size: int = Field(default=16, ge=1, description="C: actions per predicted chunk.")
-    feature_dim: int = Field(default=128, ge=1, description="Z: size of the feature vector z.")
+    observation_dim: int = Field(
+        ge=1, le=100_000, description="O: length of the (normalised) observation vector."
+    )
+    action_dim: int = Field(ge=1, le=1000, description="A: number of action coordinates.")
+    chunk_size: int = Field(
+        default=16, ge=1, le=1024, description="C: actions per predicted chunk."
+    )
+    feature_dim: int = Field(
+        default=128, ge=1, le=8192, description="Z: size of the feature vector z."
+    )
     encoder_hidden: int = Field(
-        default=256, ge=8, description="Width of the encoder's hidden layers."
+        default=256, ge=8, le=8192, description="Width of the encoder's hidden layers."
     )
     head_hidden: int = Field(
-        default=384, ge=8, description="Width of the velocity network's layers."
+        default=384, ge=8, le=8192, description="Width of the velocity network's layers."
     )
     time_embedding: int = Field(
-        default=32, ge=4, description="Size of the sinusoidal tau embedding."
+        default=32,
+        ge=4,
+        le=1024,
+        multiple_of=2,
+        description="Size of the sinusoidal tau embedding (even: a sine and a cosine each).",
     )
-    flow_steps: int = Field(default=8, ge=1, description="K: Euler steps at inference.")
+    flow_steps: int = Field(default=8, ge=1, le=1000, description="K: Euler steps at inference.")
 
 
 def _mlp(sizes: list[int]) -> nn.Sequential:
