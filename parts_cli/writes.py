@@ -92,8 +92,10 @@ def fsync_tree(folder: Path) -> None:
 
 def aside_path(out: Path) -> Path:
     """Where `replace_folder` keeps the old `out` while the new one is renamed in. Not a
-    `.tmp-*` name: after a kill between the two renames it is the only complete copy."""
-    return out.parent / f".old-{out.name}"
+    `.tmp-*` name: after a kill between the two renames it is the only complete copy. A name
+    of its own (`.old-<name>.parts-aside`), so that nothing a person called `.old-<name>` is
+    ever taken for it, renamed into `out` or removed."""
+    return out.parent / f".old-{out.name}.parts-aside"
 
 
 def replace_folder(staging: Path, out: Path) -> None:
@@ -181,9 +183,11 @@ def _remove(path: Path) -> None:
         path.unlink(missing_ok=True)
 
 
-def check_output(path: Path, flag: str, *, folder: bool = False) -> Path:
+def check_output(path: Path, flag: str, *, folder: bool = False, replaced: bool = False) -> Path:
     """Refuse an output path that cannot be written before any work starts (exit 2): a file
-    where a folder is wanted or the other way round, or a place that cannot be created."""
+    where a folder is wanted or the other way round, or a place that cannot be created. A
+    folder `replaced` whole (`replace_folder`: built beside it, renamed in) needs its parent
+    writable, not itself."""
     if not folder and path.exists() and not path.is_dir() and not path.is_file():
         if not os.access(path, os.W_OK):  # a device or a pipe (/dev/stdout): written through
             raise InputError(f"{flag}: {path} is not writable")
@@ -192,7 +196,7 @@ def check_output(path: Path, flag: str, *, folder: bool = False) -> Path:
         raise InputError(f"{flag}: {path} is a file, not a folder")
     if not folder and path.is_dir():
         raise InputError(f"{flag}: {path} is a folder; give a file name")
-    existing = path if folder and path.exists() else path.parent
+    existing = path if folder and not replaced and path.exists() else path.parent
     while not existing.exists() and existing != existing.parent:
         existing = existing.parent
     if not existing.is_dir():

@@ -131,3 +131,15 @@ def test_only_staging_of_the_same_folder_with_a_dead_owner_is_stale(tmp_path: Pa
     assert not made["d1"].exists()
     assert made["d1-2"].is_dir() and live.is_dir() and unnamed.is_dir()  # not d1's, or not stale
     assert writes.remove_stale_staging(tmp_path / "d1-2") == [made["d1-2"]]
+
+
+def test_a_persons_old_folder_beside_the_output_is_left_alone(tmp_path: Path) -> None:
+    """`.old-results` is a name a person may use: neither settling `results` nor replacing it
+    renames that folder in or removes it; only the writer's own aside copy is taken."""
+    out = tmp_path / "results"
+    mine = folder_with(tmp_path / ".old-results", "notes")
+    assert settle_folder(out) == out and not out.exists()
+    replace_folder(folder_with(tmp_path / "staging", "new"), out)
+    replace_folder(folder_with(tmp_path / "staging2", "newer"), out)
+    assert (out / "data.txt").read_text() == "newer"
+    assert (mine / "data.txt").read_text() == "notes"

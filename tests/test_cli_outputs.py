@@ -81,6 +81,30 @@ def test_check_output_accepts_new_paths_and_refuses_read_only_folders(tmp_path: 
         locked.chmod(0o700)
 
 
+def test_a_folder_replaced_whole_is_checked_where_it_is_built(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`base demos` and `base train` build their folder beside `--out` and rename it in: the
+    parent must be writable (an immutable one lost a whole training at save time), and the probe
+    never lands inside the old folder (a kill there left a file that blocked every --overwrite)."""
+    from parts_cli import writes
+
+    out = tmp_path / "ckpt"
+    out.mkdir()
+    probed: list[Path] = []
+    real = writes._new_temp_file
+
+    def recorded(path: Path) -> tuple[Path, int]:
+        probed.append(path.parent)
+        return real(path)
+
+    monkeypatch.setattr(writes, "_new_temp_file", recorded)
+    check_output(out, "--out", folder=True, replaced=True)
+    check_output(out, "--out", folder=True)  # a folder written into: probed inside
+    assert probed == [tmp_path, out]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"] and not any(out.iterdir())
+
+
 def test_a_file_system_failure_is_one_line_and_exit_1(tmp_path: Path) -> None:
     probe = typer.Typer()
 

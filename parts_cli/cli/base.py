@@ -76,7 +76,7 @@ def demos_command(
             f"{' and '.join(given)}: options of the LEGO demonstrator; cable_insert's takes "
             "--perturb-rate"
         )
-    check_output(out, "--out", folder=True)
+    check_output(out, "--out", folder=True, replaced=True)
 
     def report(summary: dict[str, Any]) -> None:
         console.print(
@@ -159,7 +159,7 @@ def train_command(
             for e in error.errors()
         ]
         raise InputError("invalid training options", problems) from None
-    check_output(out, "--out", folder=True)
+    check_output(out, "--out", folder=True, replaced=True)
     check_checkpoint_out(out, overwrite=overwrite)  # before the demos are read or a step trained
     demo_set = load_demos(demos)
     check_demos(demo_set, spec)  # their task, rate and actions: before the first step
