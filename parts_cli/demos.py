@@ -291,6 +291,11 @@ def _record_folder(
         }
         (staging / "meta.json").write_text(json.dumps(meta, indent=2))
         replace_folder(staging, out)
+    except OSError as error:  # a full disk: say where (numpy's own error names no file)
+        shutil.rmtree(staging, ignore_errors=True)
+        if error.filename is None:
+            raise OSError(error.errno, error.strerror or str(error), str(out)) from error
+        raise
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise

@@ -110,3 +110,24 @@ def test_staging_left_by_a_killed_recording_is_removed_by_the_next(tmp_path: Pat
     assert not any(path.exists() for path in killed)  # the dead writer's: removed
     assert ours.is_dir() and other.is_dir()  # a live writer's, another folder's: left
     assert sorted(p.name for p in out.iterdir()) == ["episode_0000.npz", "meta.json"]
+
+
+def test_a_full_disk_while_recording_names_the_folder_and_leaves_nothing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from typer.testing import CliRunner
+
+    from parts_cli import demos as recording
+    from parts_cli.cli.app import app
+
+    def full(path: Path, episode: object) -> None:
+        raise OSError(28, "No space left on device")  # as numpy raises it: no file named
+
+    monkeypatch.setattr(recording, "_write_npz", full)
+    out = tmp_path / "d1"
+    result = CliRunner().invoke(app, ["base", "demos", "--out", str(out), "--episodes", "1"])
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    assert f"No space left on device: {out}" in "".join(result.output.split("\n"))
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # no staging folder left
+    result = CliRunner().invoke(app, ["base", "train", "--demos", __file__, "--out", str(out)])
+    assert result.exit_code == 2 and "is a file, not a demonstration folder" in result.output

@@ -235,6 +235,15 @@ def deliberate_misses(
 def load_demos(folder: Path) -> DemoSet:
     """Read and check a demonstration folder; any problem is an `InputError` (exit 2)."""
     folder = settle_folder(folder)  # a kill while re-recording them left the old ones aside
+    if folder.exists() and not folder.is_dir():
+        raise InputError(
+            f"--demos: {folder} is a file, not a demonstration folder",
+            [
+                Problem(
+                    what="a file", where="--demos", hint="give the folder `parts base demos` wrote"
+                )
+            ],
+        )
     if not folder.is_dir():
         raise InputError(
             f"demonstration folder {folder} does not exist",
