@@ -97,11 +97,12 @@ class _SimTaskEnv(gymnasium.Env[dict[str, np.ndarray], np.ndarray]):
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         super().reset(seed=seed)
         training = SEED_RANGES["training"]
-        episode_seed = (  # any Gymnasium seed; the sim's are 31-bit
-            seed % 2**31
-            if seed is not None
-            else int(self.np_random.integers(training.start, training.stop))
-        )
+        if seed is None:
+            episode_seed = int(self.np_random.integers(training.start, training.stop))
+        elif 0 <= seed < 2**31:  # the sim's own seeds
+            episode_seed = seed
+        else:  # any other Gymnasium seed, hashed into 31 bits (not wrapped: 2**31 + 5 is not 5)
+            episode_seed = int(np.random.SeedSequence(seed).generate_state(1)[0]) >> 1
         obs = self.backend.reset(episode_seed)
         return self._observation(obs), self._info(obs)
 

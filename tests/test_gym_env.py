@@ -50,9 +50,12 @@ def test_an_unknown_render_mode_is_refused_as_gymnasium_envs_do() -> None:
 def test_any_gymnasium_seed_resets_and_a_render_size_too_large_is_refused_at_once() -> None:
     env = gym.make(LEGO_SORT_ID)
     try:
-        first, _ = env.reset(seed=2**31 + 5)  # a legal Gymnasium seed beyond the sim's 31 bits
-        again, _ = env.reset(seed=5)
-        assert np.array_equal(first["policy_input"], again["policy_input"])
+        first, info = env.reset(seed=2**31 + 5)  # a legal Gymnasium seed beyond the sim's 31 bits
+        again, _ = env.reset(seed=2**31 + 5)
+        assert np.array_equal(first["policy_input"], again["policy_input"])  # deterministic
+        assert 0 <= info["seed"] < 2**31
+        other, _ = env.reset(seed=5)  # and not the episode of seed 5 (no wrap-around)
+        assert not np.array_equal(first["policy_input"], other["policy_input"])
     finally:
         env.close()
     import pytest
