@@ -107,7 +107,7 @@ def summary_rows(evaluation: Evaluation) -> tuple[list[str], list[list[str]]]:
         row.append(
             "n/a"
             if completion is None or interval is None
-            else f"{completion:.1f} [{interval[0]:.0f}-{interval[1]:.0f}]"
+            else f"{completion:.1f} [{interval[0]:.1f}-{interval[1]:.1f}]"
         )
         stage_rates = summary.stages()
         row += [fmt_counted(stage_rates.get(stage, Rate(0, 0))) for stage in stages]
