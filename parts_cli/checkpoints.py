@@ -234,8 +234,9 @@ def _load_optimisers(folder: Path, nets: Networks) -> None:
         raise _damaged(folder / f"{OPTIM_TENSORS} with {OPTIM_GROUPS}", error) from None
 
 
-def check_owner(folder: Path, contract: Contract) -> None:
-    """The checkpoint in `folder` (`ckpt_N/<name>`) must be `contract`'s, of its task."""
+def check_owner(folder: Path, contract: Contract) -> dict[str, Any]:
+    """The config of the checkpoint in `folder` (`ckpt_N/<name>`), which must be `contract`'s,
+    of its task."""
     saved = read_config(folder)
     if saved.get("contract") != contract.name or saved.get("task", contract.task) != contract.task:
         raise InputError(
@@ -248,6 +249,7 @@ def check_owner(folder: Path, contract: Contract) -> None:
                 )
             ],
         )
+    return saved
 
 
 def _contract_folder(run_dir: Path, contract: str, checkpoint: Path | None) -> Path:

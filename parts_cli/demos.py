@@ -161,7 +161,6 @@ def demos(
         raise InputError(f"--perturb-rate: {perturb_rate} is not in [0, 10] per second")
     if notice_distance is not None and not 0.0 < notice_distance <= 0.5:
         raise InputError(f"--notice-distance: {notice_distance} m is not in (0, 0.5]")
-
     out = Path(out)
     existing = settle_folder(out)  # the old demonstrations too, where a kill left them aside
     if existing.exists() and (not existing.is_dir() or any(existing.iterdir())):
@@ -291,13 +290,10 @@ def _record_folder(
         }
         (staging / "meta.json").write_text(json.dumps(meta, indent=2))
         replace_folder(staging, out)
-    except OSError as error:  # a full disk: say where (numpy's own error names no file)
+    except BaseException as error:
         shutil.rmtree(staging, ignore_errors=True)
-        if error.filename is None:
+        if isinstance(error, OSError) and error.filename is None:  # numpy's names no file
             raise OSError(error.errno, error.strerror or str(error), str(out)) from error
-        raise
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
         raise
     finally:
         backend.close()

@@ -28,13 +28,13 @@ from __future__ import annotations
 import contextlib
 import difflib
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError
 
 from parts_cli.backends.protocol import Backend, Human, MotionResult, Observation, TaskReport
 from parts_cli.catalogue import TaskSpec
@@ -66,6 +66,12 @@ class RobotConfig(BaseModel):
     """A name for logs and reports."""
     safety: SafetyConfig = Field(default_factory=SafetyConfig)
     """The command guard's limits."""
+    _source: str = PrivateAttr(default="")  # the file it was read from, for messages
+
+    @property
+    def source(self) -> str:
+        """The file `load_robot_config` read it from ("" when built in code)."""
+        return self._source
 
 
 ROBOT_CONFIG_FILE = YamlFile(
@@ -78,8 +84,9 @@ ROBOT_CONFIG_FILE = YamlFile(
 
 def load_robot_config(path: Path, spec: TaskSpec | None = None) -> RobotConfig:
     """Read a robot configuration, and check it against `spec`'s action coordinates if given
-    (`parts robot serve` reads the file before it builds anything, and checks it against the
-    catalogue of the backend it built: a driver's coordinates are its own).
+    (`parts robot serve` reads the file before it builds anything; its guard then checks the
+    limits against the catalogue of the backend it built, naming the file: a driver's
+    coordinates are its own).
 
     Read like a contract (`parts_cli.contract.source`): a duplicate key, which would drop a
     safety box, an empty file, which would mean no limits, and bad YAML are input errors
@@ -97,6 +104,7 @@ def load_robot_config(path: Path, spec: TaskSpec | None = None) -> RobotConfig:
             for item in error.errors()
         ]
         raise InputError(f"invalid robot configuration {path}", problems) from None
+    config._source = str(path)
     if spec is not None:
         check_safety(config.safety, spec, where=str(path))
     return config
@@ -160,9 +168,10 @@ class GuardedCommand:
 class CommandGuard:
     """Checks each final command (A,) against the catalogue and the robot's safety limits."""
 
-    def __init__(self, spec: TaskSpec, safety: SafetyConfig | None = None) -> None:
+    def __init__(self, spec: TaskSpec, safety: SafetyConfig | None = None, where: str = "") -> None:
+        """`where`: the file the limits came from, named when they do not fit `spec`."""
         safety = safety or SafetyConfig()
-        check_safety(safety, spec)
+        check_safety(safety, spec, where=where)
         self.names = spec.action_names()
         self.low = np.array([c.low for c in spec.actions], dtype=np.float64)
         self.high = np.array([c.high for c in spec.actions], dtype=np.float64)
@@ -317,17 +326,19 @@ def _driver(call: str) -> Iterator[None]:
 class GuardedBackend:
     """`backend` behind a `CommandGuard` (see the module docstring); the rest passes through."""
 
-    def __init__(self, backend: Backend, safety: SafetyConfig | None = None) -> None:
+    def __init__(
+        self, backend: Backend, safety: SafetyConfig | None = None, where: str = ""
+    ) -> None:
         self.inner = backend
         self.spec: TaskSpec = backend.spec
         self.safety = safety or SafetyConfig()  # the runtime reads its reset-failure limit
-        self.guard = CommandGuard(backend.spec, self.safety)
+        self.guard = CommandGuard(backend.spec, self.safety, where)
         self.last: GuardedCommand | None = None  # the guard's verdict on the last step
 
     @property
     def human(self) -> Human:
         """The robot's human, through whom a restored scene counts as the robot having moved."""
-        return _RestoringHuman(self.inner.human, self._moved, self._refuse_if_stopped)
+        return _RestoringHuman(self.inner.human, self)
 
     @human.setter
     def human(self, value: Human) -> None:
@@ -452,26 +463,21 @@ class _RestoringHuman:
     """A `Human` whose scene restores tell the guard the robot moved (an operator, or the
     sim's simulated one, may have moved the arm): the next step is limited from there."""
 
-    def __init__(
-        self,
-        human: Human,
-        moved: Callable[[Observation | None], None],
-        refuse_if_stopped: Callable[[str], None],
-    ) -> None:
-        self.human, self.moved, self.refuse_if_stopped = human, moved, refuse_if_stopped
+    def __init__(self, human: Human, robot: GuardedBackend) -> None:
+        self.human, self.robot = human, robot
 
     def label(self, subtask: str, evidence: dict[str, Any]) -> bool:
         return self.human.label(subtask, evidence)
 
     def restore_scene(self, subtask: str, reason: str) -> bool:
-        self.refuse_if_stopped("a scene restore")  # it moves the robot (the sim's does)
+        self.robot._refuse_if_stopped("a scene restore")  # it moves the robot (the sim's does)
         try:
             return self.human.restore_scene(subtask, reason)
         finally:
-            self.moved(None)
+            self.robot._moved(None)
 
     def __getattr__(self, name: str) -> Any:  # a terminal human's extras (review mode, ...)
-        if name == "human":
+        if name in ("human", "robot"):
             raise AttributeError(name)
         return getattr(self.human, name)
 

@@ -75,7 +75,7 @@ def serve_command(
     or restage reaches the robot) and `r` + Enter releases it; a client cannot release it.
     """
     from parts_cli.human import OperatorKeys, TerminalHuman
-    from parts_cli.safety import check_safety, load_robot_config
+    from parts_cli.safety import load_robot_config
     from parts_cli.serve import resolve_backend
     from parts_cli.serve.robot_server import host_robot
 
@@ -93,12 +93,6 @@ def serve_command(
 
     def make_backend():  # runs on the server's robot thread
         made = resolve_backend(backend, task, guarded=False)  # the server guards it
-        if config is not None:  # the limits name the coordinates of the robot served
-            try:
-                check_safety(config.safety, made.spec, where=str(robot_config))
-            except BaseException:
-                made.close()
-                raise
         if human == "terminal":
             made.human = TerminalHuman(ask=keys.ask, console=err_console)
         return made

@@ -41,7 +41,6 @@ from parts_cli.checkpoints import (
     current_checkpoint,
     free_label,
     load_networks,
-    read_config,
     save_checkpoint,
 )
 from parts_cli.contract.models import Contract
@@ -198,8 +197,7 @@ def checked_dims(run_dir: Path, contract: Contract, records: list[AttemptRecord]
         raise InputError(
             f"{run_dir}: no checkpoint of contract {contract.name!r} to take the network sizes from"
         )
-    check_owner(checkpoint / contract.name, contract)
-    saved = read_config(checkpoint / contract.name)
+    saved = check_owner(checkpoint / contract.name, contract)
     where = str(checkpoint / contract.name / "config.json")
     try:
         dims = ResidualDims.from_json(saved.get("dims"))

@@ -44,6 +44,8 @@ def _judgement_problem(result: Any) -> str | None:
         isinstance(key, str) for key in result.evidence
     ):
         return f"the evidence {_quoted(result.evidence)}, not a mapping of names"
+    if result.verdict == Verdict.PENDING:  # only a verdict's evidence is recorded (every step
+        return None  # of an attempt is pending: no JSON round on the control loop's path)
     try:
         json.dumps(result.evidence)
     except (TypeError, ValueError):
@@ -90,7 +92,7 @@ class GuardedProgram:
             "reset": _reset_problem if file.name == "reset.py" else _no_value,
         }
 
-    def __getattr__(self, name: str) -> Any:
+    def __getattr__(self, name: str) -> Any:  # once per method: the wrapper is kept
         attribute = getattr(self.inner, name)
         if not callable(attribute) or name.startswith("__"):
             return attribute
@@ -108,6 +110,7 @@ class GuardedProgram:
                 raise ProgramError(f"{self._file}: {name}() returned {problem}")
             return result
 
+        self.__dict__[name] = call  # found as an attribute from now on, __getattr__ not asked
         return call
 
 

@@ -143,7 +143,7 @@ class RobotService:
             self._worker.stop()
             raise
         try:
-            self.backend = GuardedBackend(built, self.config.safety)
+            self.backend = GuardedBackend(built, self.config.safety, self.config.source)
         except BaseException:  # limits that do not fit its catalogue: release the driver
             self._worker.run(built.close)
             self._worker.stop()
