@@ -102,7 +102,7 @@ def test_a_passive_contract_in_evaluation_leaves_the_base_alone() -> None:
         assert command.astype(np.float32).tobytes() == planned[step].tobytes()
 
 
-def test_residual_moves_only_the_masked_coordinate_by_its_bound_and_starts_at_a_query() -> None:
+def test_residual_moves_only_the_masked_coordinate_by_its_bound_from_its_entry() -> None:
     session = fake_session()
     base = session.base_policy = LoggingBase(session.backend)  # type: ignore[assignment,arg-type]
     _, collector = run(session, actors={"toy_grasp": constant_actor(-0.5)})
@@ -119,11 +119,67 @@ def test_residual_moves_only_the_masked_coordinate_by_its_bound_and_starts_at_a_
                 or command[GRIPPER] == 0.0
             )
     assert moved > 0
-    for summary in collector.summaries:
-        assert round(summary.start_s * HZ) in query_steps  # every attempt began with a base query
+    commands = session.backend.commands  # type: ignore[attr-defined]
+    for summary in collector.summaries:  # the correction starts at the entry's own step
+        entry = round(summary.start_s * HZ)
+        assert abs(commands[entry][GRIPPER] - planned[entry][GRIPPER]) > 1e-6 or (
+            commands[entry][GRIPPER] == 0.0
+        )
     for record in collector.records:
         assert record.residual.shape[1:] == (4, 1)
         assert np.allclose(record.residual, -0.5, atol=1e-6)
+
+
+def test_a_zero_residual_keeps_the_base_s_query_schedule_in_evaluation() -> None:
+    """A deployed actor that outputs zero: attempts are entered inside a chunk, yet the base
+    is queried every E steps as if no contract ran, and every command is the base's own."""
+    session = fake_session()
+    base = session.base_policy = LoggingBase(session.backend)  # type: ignore[assignment,arg-type]
+    base.execute_steps = 3  # entries then fall inside a chunk
+    _, collector = run(session, mode=RolloutMode.eval, actors={"toy_grasp": constant_actor(0.0)})
+    assert collector.summaries
+    assert any(round(s.start_s * HZ) % base.execute_steps for s in collector.summaries)
+    assert [step for step, _ in base.chunks] == list(
+        range(0, len(session.backend.commands), base.execute_steps)  # type: ignore[attr-defined]
+    )
+    planned = executed_base_rows(base)
+    for step, command in enumerate(session.backend.commands):  # type: ignore[attr-defined]
+        assert command.astype(np.float32).tobytes() == planned[step].tobytes()
+
+
+def test_an_entry_inside_a_chunk_corrects_its_remaining_rows() -> None:
+    """The residual acts from the entry's step, not from the next base query."""
+    session = fake_session()
+    base = session.base_policy = LoggingBase(session.backend)  # type: ignore[assignment,arg-type]
+    base.execute_steps = 3
+    _, collector = run(session, mode=RolloutMode.eval, actors={"toy_grasp": constant_actor(-0.5)})
+    planned = executed_base_rows(base)
+    commands = session.backend.commands  # type: ignore[attr-defined]
+    inside = [s for s in collector.summaries if round(s.start_s * HZ) % base.execute_steps]
+    assert inside
+    for summary in inside:
+        entry = round(summary.start_s * HZ)
+        assert commands[entry][GRIPPER] < planned[entry][GRIPPER] or commands[entry][GRIPPER] == 0.0
+
+
+def test_the_base_replans_after_a_corrected_attempt_in_evaluation() -> None:
+    """Handed back after a correction, the base is queried at once (its chunk in flight was
+    planned for the uncorrected motion); after an attempt that sent only the base's actions
+    it keeps its schedule."""
+    for value, replans in ((-0.5, True), (0.0, False)):
+        session = fake_session()
+        base = session.base_policy = LoggingBase(session.backend)  # type: ignore[assignment,arg-type]
+        base.execute_steps = 4  # C: verdicts then fall inside a chunk
+        _, collector = run(
+            session,
+            mode=RolloutMode.eval,
+            actors={"toy_grasp": constant_actor(value)},
+            seconds=20.0,
+        )
+        query_steps = {step for step, _ in base.chunks}
+        ends = [round(s.end_s * HZ) for s in collector.summaries]
+        assert ends and any(end % base.execute_steps for end in ends)
+        assert all(end in query_steps for end in ends) is replans
 
 
 def test_nan_from_the_actor_never_reaches_the_backend_and_fails_the_attempt() -> None:
@@ -238,7 +294,9 @@ def test_records_hold_chunk_transitions_with_rewards_summing_to_the_label() -> N
         assert record.local_reward == float(record.success)
         assert record.done.tolist() == [0.0] * (n - 1) + [1.0]
         assert np.array_equal(record.next_states[:-1], record.states[1:])
-        assert record.steps[:-1].tolist() == [2] * (n - 1)  # E = 2 rows ran per chunk
+        # E = 2 rows run per chunk; the first chunk is the one in flight at the entry
+        assert 1 <= record.steps[0] <= 2 and record.steps[1:-1].tolist() == [2] * max(n - 2, 0)
+        assert record.steps[-1] >= 1
         assert np.all(np.abs(record.residual) <= 1.0)
 
 

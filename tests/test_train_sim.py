@@ -115,6 +115,35 @@ def test_dsrl_steers_the_shipped_flow_head_on_the_sim(tmp_path: Path) -> None:
 
 @needs_base
 @pytest.mark.slow
+def test_a_deployed_zero_residual_is_the_shipped_base_step_for_step() -> None:
+    """Issue 5: a run whose residual outputs zero equals the base. On the real sim with the
+    shipped flow base (its noise reseeded per episode), the untrained actor's entries fall
+    inside the base's chunks, and the episode is the base's own, attempt for attempt."""
+    from parts_cli.policy.residual import ResidualActor
+    from parts_cli.rollout.loop import RolloutMode, Runtime
+
+    outcomes = []
+    for deployed in (True, False):
+        session = open_session([CONTRACT])
+        (contract,) = session.contracts
+        actors = (
+            {contract.name: ResidualActor(session.residual_dims(contract))} if deployed else None
+        )
+        runtime = Runtime(
+            session.backend, session.base_policy, session.selector, session.bottlenecks(actors),
+            RolloutMode.eval, max_episode_s=30.0,
+        )  # fmt: skip
+        result = runtime.run_episode(1000)
+        starts = [(a.start_s, a.steps, a.success) for a in result.attempts]
+        outcomes.append((np.asarray(session.backend.observe().proprio), starts))
+        session.backend.close()  # type: ignore[attr-defined]
+    (deployed_proprio, deployed_attempts), (base_proprio, base_attempts) = outcomes
+    assert base_attempts and deployed_attempts == base_attempts
+    assert np.array_equal(deployed_proprio, base_proprio)
+
+
+@needs_base
+@pytest.mark.slow
 def test_expo_ft_fine_tunes_the_shipped_base_resumes_it_and_deploys_it(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -1,10 +1,14 @@
 """One attempt of one bottleneck: residual chunks, the executed commands, the chunk transitions.
 
-    entry (selector fires) -> re-query the base -> residual chunk U at this query
-    |<-- E executed rows of A-bar + B*M*u -->| query -> next U | ... verdict or motion budget
+    entry (selector fires) -> residual chunk U for the base's chunk in flight
+    |<-- its remaining rows of A-bar + B*M*u -->| query -> next U | ... verdict or motion budget
 
-An attempt always begins at a base query (the runtime re-queries when the selector fires),
-so every chunk transition starts at a query with state s = (z, p) of that query.
+The base keeps its own query schedule: at the entry the residual is computed for the chunk
+already running (state s = (z of that chunk's query, p at the entry)) and corrects it from
+its current row on, so the attempt's first transition may hold fewer than E steps; every
+later one starts at a base query with s = (z, p) of that query. A zero residual therefore
+sends the base's own actions, step for step (noise steering is the exception: it needs a
+fresh query to choose that query's x_0).
 """
 
 from __future__ import annotations
@@ -138,6 +142,7 @@ class Attempt:
     steps: int = 0
     transitions: list[_Transition] = field(default_factory=list)
     failed_by_guard: bool = False
+    corrected: bool = False  # some command sent differed from the base's own action
 
     def __post_init__(self) -> None:
         layout = self.bottleneck.layout
@@ -170,7 +175,10 @@ class Attempt:
             return base_action if is_finite(base_action) else None
         residual_row = self.smoother(self.transitions[-1].residual[row])
         command = compose_command(base_action, residual_row, self.bottleneck.layout)
-        return command if is_finite(command) else None
+        if not is_finite(command):
+            return None
+        self.corrected = self.corrected or not np.array_equal(command, base_action)
+        return command
 
     def executed(self) -> None:
         """One control step of the attempt ran."""

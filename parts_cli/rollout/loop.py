@@ -250,11 +250,14 @@ class Runtime:
             rng=self.rng,
             chunk_s=self.base.execute_steps * self.dt,
         )
-        if bottleneck.passive and episode.chunk is not None:
-            # Nothing to correct: the base's chunk runs on untouched (the base alone, counted).
-            episode.attempt.new_chunk(episode.chunk, episode.obs)
-        else:
-            episode.chunk = None  # re-query: the residual starts at a fresh base chunk
+        in_flight = episode.chunk is not None and episode.cursor < self.base.execute_steps
+        if in_flight and bottleneck.noise_bound is None:
+            # The residual corrects the chunk in flight from its current row on (paper eq. 1:
+            # the nominal action plus the active bottleneck's residual); the base keeps its own
+            # query schedule, so a zero residual is the base alone, action for action.
+            episode.attempt.new_chunk(episode.chunk, episode.obs)  # type: ignore[arg-type]
+        else:  # the schedule's query is due now, or noise steering picks a fresh query's x_0
+            episode.chunk = None
         episode.event("entry", name)
 
     def _query(self, episode: _Episode) -> None:
@@ -340,8 +343,15 @@ class Runtime:
             meta["ground_truth_group"] = episode.attempt_group
         record = attempt.record(label.success, label.source, meta) if self.hooks.record else None
         episode.attempt = None
-        if not bottleneck.passive or self.mode == RolloutMode.train:
-            episode.chunk = None  # the base continues from a fresh query (resets move the robot)
+        if (
+            self.mode == RolloutMode.train
+            or attempt.corrected
+            or bottleneck.noise_bound is not None
+        ):
+            # Resets move the robot, a corrected attempt left it off the path the chunk in
+            # flight was planned for, and a steered chunk is not the base's own: the base
+            # re-plans from here. An attempt that sent only the base's actions changes nothing.
+            episode.chunk = None
         episode.idle_since, episode.last_bottleneck = episode.elapsed, bottleneck.name
         episode.result_attempts.append(summary)
         episode.event(
