@@ -277,9 +277,10 @@ def baseline_session(
     base_policy: str | None = None,
     seed: int = 0,
     program_paths: Any = None,
+    robot_config: Path | None = None,
 ) -> Session:
     """A session over a baseline's synthetic contract file, with the baseline's programs."""
-    session = open_session(list(paths), backend, base_policy, seed)
+    session = open_session(list(paths), backend, base_policy, seed, robot_config=robot_config)
     return with_baseline_programs(session)
 
 

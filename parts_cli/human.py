@@ -10,7 +10,9 @@ the seconds spent waiting (`waited_s`) are not robot rollout time.
 
 `OperatorKeys` reads keys typed while the robot runs (`p` pause/resume, `s` stop,
 `e` e-stop, `r` release the e-stop), one per line, from a background thread; `parts robot
-serve` reads `e` and `r` that way and passes every other line to the operator's prompts.
+serve` (and an in-process robot run with `--robot-config`) reads them that way and passes
+every other line to the operator's prompts. `OperatorPause` is what `p` toggles: while it is
+on, a call that would move the robot waits (`GuardedBackend`).
 """
 
 from __future__ import annotations
@@ -138,6 +140,39 @@ class TerminalHuman:
         restored = answer != "n"
         self._record("restore", subtask, restored, "human", started)
         return restored
+
+
+class OperatorPause:
+    """The operator's pause (`p` + Enter, and again to resume): while it is on, nothing moves;
+    a call that would move the robot waits in `hold` until the resume."""
+
+    POLL_S = 0.1  # how often a waiting call asks whether it is still wanted
+
+    def __init__(self) -> None:
+        self._resumed = threading.Event()
+        self._resumed.set()
+
+    @property
+    def paused(self) -> bool:
+        return not self._resumed.is_set()
+
+    def toggle(self) -> bool:
+        """Pause, or resume a pause; whether it is paused now."""
+        if self._resumed.is_set():
+            self._resumed.clear()
+        else:
+            self._resumed.set()
+        return self.paused
+
+    def hold(self, still_wanted: Callable[[], bool] | None = None) -> float:
+        """Wait while paused; the seconds waited. `still_wanted()` is asked as the wait begins
+        and every POLL_S: False ends the wait early (the robot server's client has left)."""
+        started = time.monotonic()
+        while self.paused:
+            if still_wanted is not None and not still_wanted():
+                break
+            self._resumed.wait(self.POLL_S)
+        return time.monotonic() - started
 
 
 class OperatorKeys:

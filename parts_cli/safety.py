@@ -21,6 +21,11 @@ the gripper's range); while the e-stop is engaged nothing moves (no step, primit
 restage or scene restore, and a step holds the robot where it is, not
 where its last command was taking it); after anything that moved the robot the step limit
 counts from where it is now, and a robot that cannot say where it is may not have one.
+While the operator's pause (`pause`, the `p` key) is on, a call that would move the robot
+(a step, primitive, reset, restage or scene restore) waits for the resume, the robot holding
+still (its optional `hold()`); robot time that passes meanwhile is left out of `robot_time()`,
+so the wait is never charged to the rollout budget. `stop_requested` (the `s` key) asks the
+run to stop at its next safe point (`parts_cli.backends.protocol.operator_stop_requested`).
 """
 
 from __future__ import annotations
@@ -28,7 +33,7 @@ from __future__ import annotations
 import contextlib
 import difflib
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -40,6 +45,7 @@ from parts_cli.backends.protocol import Backend, Human, MotionResult, Observatio
 from parts_cli.catalogue import TaskSpec
 from parts_cli.contract.source import YamlFile, read_yaml_mapping
 from parts_cli.errors import InputError, PartsError, PartsRuntimeError, ProblemList, RobotFault
+from parts_cli.human import OperatorPause
 
 _REPORT_TOLERANCE = 1e-6  # changes smaller than float32 rounding are applied, not reported
 
@@ -58,7 +64,8 @@ class SafetyConfig(BaseModel):
 
 
 class RobotConfig(BaseModel):
-    """A robot's configuration as `parts robot serve --robot-config FILE` reads it."""
+    """A robot's configuration as `--robot-config FILE` gives it (`parts robot serve`, and
+    `parts train`, `dry-run` and `eval --base-only` for an in-process robot)."""
 
     model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True)
 
@@ -334,6 +341,12 @@ class GuardedBackend:
         self.safety = safety or SafetyConfig()  # the runtime reads its reset-failure limit
         self.guard = CommandGuard(backend.spec, self.safety, where)
         self.last: GuardedCommand | None = None  # the guard's verdict on the last step
+        self.pause = OperatorPause()  # the operator's `p`: calls that move the robot wait
+        # Asked while a call waits on the pause: False gives the call up (the server's client left).
+        self.on_pause: Callable[[], bool] | None = None
+        self.last_paused_s = 0.0  # seconds the last call that moves the robot waited on the pause
+        self.stop_requested = False  # the operator's `s`: the run stops at its next safe point
+        self._paused_robot_s = 0.0  # robot time that passed while paused, since the last reset
 
     @property
     def human(self) -> Human:
@@ -360,6 +373,24 @@ class GuardedBackend:
         if callable(interrupt):
             interrupt()
 
+    def _wait_while_paused(self, what: str) -> None:
+        """Hold `what` (a call that moves the robot) while the operator's pause is on; the robot
+        time that passes meanwhile is left out of `robot_time()`."""
+        self.last_paused_s = 0.0
+        if not self.pause.paused:
+            return
+        with _driver("robot_time"):
+            before = self.inner.robot_time()
+        hold = getattr(self.inner, "hold", None)
+        if callable(hold):
+            with _driver("hold"):
+                hold()
+        self.last_paused_s = self.pause.hold(self.on_pause)
+        with _driver("robot_time"):
+            self._paused_robot_s += max(self.inner.robot_time() - before, 0.0)
+        if self.pause.paused:
+            raise PartsRuntimeError(f"{what} given up: the robot is paused and its client left")
+
     def _refuse_if_stopped(self, what: str) -> None:
         if self.guard.stopped:
             by = " and ".join(sorted(self.guard.stopped_by))
@@ -381,20 +412,25 @@ class GuardedBackend:
         self.guard.reset(held)
 
     def reset(self, seed: int) -> Observation:
+        self._wait_while_paused("reset")
         self._refuse_if_stopped("reset")
         with _driver("reset"):
             obs = self.inner.reset(seed)
+        self._paused_robot_s = 0.0  # robot time counts from the reset again
         self._moved(obs)
         return obs
 
     def restage(self, subtask: str, seed: int) -> Observation:
+        self._wait_while_paused("restage")
         self._refuse_if_stopped("restage")
         with _driver("restage"):
             obs = self.inner.restage(subtask, seed)
+        self._paused_robot_s = 0.0
         self._moved(obs)
         return obs
 
     def step(self, action: np.ndarray) -> Observation:
+        self._wait_while_paused("step")
         if self.guard.stopped:  # hold where the robot is now, not where it was heading
             still = still_command(self.inner)
             if still is not None:  # else the last command stays the step limit's reference
@@ -406,7 +442,9 @@ class GuardedBackend:
             return self.inner.step(self.last.action)
 
     def primitive(self, name: str, arm: str, max_steps: int, **params: float) -> MotionResult:
-        """Run a primitive whose targets are finite and inside the box; else report why not."""
+        """Run a primitive whose targets are finite and inside the box; else report why not.
+        The pause holds it before it starts; one under way runs on (the e-stop interrupts it)."""
+        self._wait_while_paused(f"primitive {name}")
         if self.guard.stopped:
             return MotionResult(False, 0, f"{name}: the e-stop is engaged")
         targets = dict(params)
@@ -436,8 +474,9 @@ class GuardedBackend:
             return self.inner.observe()
 
     def robot_time(self) -> float:
+        """The robot's time, less what passed while a call waited on the pause."""
         with _driver("robot_time"):
-            return self.inner.robot_time()
+            return self.inner.robot_time() - self._paused_robot_s
 
     def ground_truth(self, subtask: str, arm: str) -> bool | None:
         with _driver("ground_truth"):
@@ -470,6 +509,7 @@ class _RestoringHuman:
         return self.human.label(subtask, evidence)
 
     def restore_scene(self, subtask: str, reason: str) -> bool:
+        self.robot._wait_while_paused("a scene restore")
         self.robot._refuse_if_stopped("a scene restore")  # it moves the robot (the sim's does)
         try:
             return self.human.restore_scene(subtask, reason)

@@ -148,3 +148,30 @@ def test_parts_train_cli_over_the_network(
     assert result.exit_code == 0, result.output
     assert policy.queries > 0 and robot.backend.robot_time() > 0.0
     assert (tmp_path / "cli" / "config.json").is_file()
+
+
+def test_the_operators_stop_ends_the_run_cleanly_with_everything_saved(
+    servers, tmp_path: Path
+) -> None:
+    """`s` at the robot server (its `request_stop`) ends the client's run as a first Ctrl-C
+    does: the attempt in progress runs to its verdict and is recorded, then the run stops
+    (`stopped`), the budget left unspent, the checkpoint and history written."""
+    from parts_cli.checkpoints import current_checkpoint
+    from parts_cli.runs import read_history
+
+    robot_url, policy_url, robot, _ = servers
+    config = TrainConfig(
+        contracts=[str(CONTRACT)], backend=robot_url, base_policy=policy_url, budget_s=600.0
+    )
+    trainer = start_run(config, tmp_path, "stopped")
+    deadline = time.monotonic() + 240.0
+    trainer.stop_requested = lambda: time.monotonic() > deadline  # a guard against a hang only
+    trainer.on_progress = lambda status: robot.request_stop() if status.attempts == 1 else None
+    status = trainer.run()
+    run = tmp_path / "stopped"
+    assert status.end_reason == "stopped" and time.monotonic() < deadline
+    assert status.attempts == 1 == len(attempts_on_disk(run))
+    assert status.budget_spent_s < 600.0
+    checkpoint = current_checkpoint(run)
+    assert checkpoint is not None and checkpoint.name == "ckpt_000001"
+    assert read_history(run)[-1]["end_reason"] == "stopped"

@@ -87,7 +87,9 @@ class Backend(Protocol):
     holds now, which step limits count from) and `still_command()` (A,) (the command that stops
     it where it is, which an e-stop sends; without one, the pose observed) and
     `ground_truth_group(subtask, arm) -> str | None`, read as an attempt starts, which labels
-    what the attempt acts on (the sim: the brick's width) so that local success is split by it.
+    what the attempt acts on (the sim: the brick's width) so that local success is split by it,
+    and `stop_requested` (bool: the robot's operator asked the run to stop; see
+    `operator_stop_requested`).
     """
 
     spec: TaskSpec
@@ -122,3 +124,10 @@ class Backend(Protocol):
         ...
 
     def close(self) -> None: ...
+
+
+def operator_stop_requested(backend: object) -> bool:
+    """Whether the robot's operator asked the run to stop (`s` + Enter at the robot server's
+    terminal, or at an in-process robot's): the run then stops at its next safe point, as
+    after a first Ctrl-C."""
+    return getattr(backend, "stop_requested", False) is True

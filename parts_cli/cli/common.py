@@ -6,9 +6,10 @@ import contextlib
 import functools
 import json
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
 from types import FrameType
-from typing import Any, TypeVar
+from typing import Annotated, Any, TextIO, TypeVar
 
 import typer
 from rich.console import Console
@@ -16,6 +17,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from parts_cli.errors import PartsError, PartsRuntimeError
+from parts_cli.human import OperatorKeys
 
 # No emoji codes: a message quoting `mod:x:` or a path with `:warning:` prints as written.
 console = Console(emoji=False)
@@ -102,6 +104,53 @@ class StopFlag:
         console.print(
             f"[yellow]stopping after the current {self.unit} (Ctrl-C again to stop now)[/]"
         )
+
+
+def watch_operator_keys(
+    backends: Sequence[object], stream: TextIO | None = None
+) -> OperatorKeys | None:
+    """For robots driven in-process (`--backend module:Class`, each behind its
+    `GuardedBackend`), read the operator's keys from `stream` (standard input), each + Enter,
+    as `parts robot serve` does: `e` e-stop, `r` release, `p` pause/resume, `s` stop the run
+    at its next safe point. None (nothing read) where there is none: the sim, or a served
+    robot (its server reads them)."""
+    from parts_cli.safety import GuardedBackend
+
+    robots = [backend for backend in backends if isinstance(backend, GuardedBackend)]
+    if not robots:
+        return None
+
+    def on_key(command: str) -> None:
+        for robot in robots:
+            if command == "pause":
+                robot.pause.toggle()
+            elif command == "stop":
+                robot.stop_requested = True
+            elif command == "estop":
+                robot.estop("operator")
+            else:
+                robot.release("operator")
+        err_console.print(
+            {
+                "pause": "[bold yellow]PAUSED[/]: the robot holds still (p + Enter resumes)"
+                if robots[0].pause.paused
+                else "resumed",
+                "stop": "stop requested: the run stops at its next safe point, everything saved",
+                "estop": "e-stop [bold red]ENGAGED[/]: nothing moves until r + Enter",
+                "release": "e-stop released",
+            }[command]
+        )
+
+    return OperatorKeys(stream, on_command=on_key, console=err_console).start()
+
+
+RobotConfigOption = Annotated[
+    Path | None,
+    typer.Option(
+        "--robot-config",
+        help="YAML robot configuration (safety limits) for a `module:Class` robot run in-process.",
+    ),
+]
 
 
 MAX_SIDEWAYS_ITEMS = 4  # more items than this stay rows (a column each would not fit either)

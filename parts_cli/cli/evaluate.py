@@ -10,14 +10,17 @@ from rich.markup import escape
 from rich.table import Table
 
 from parts_cli.cli.common import (
+    RobotConfigOption,
     console,
     counted,
     err_console,
     fitted_table,
     handle_errors,
     resume_hint,
+    watch_operator_keys,
 )
 from parts_cli.errors import InputError
+from parts_cli.human import OperatorStop
 
 RUNS_ROOT = Path("runs")
 MAX_SEED = 2**32 - 1  # what numpy's and torch's generators take (derived seeds stay below 2**64)
@@ -93,6 +96,7 @@ def eval_command(
     backend: Annotated[
         str, typer.Option("--backend", help="--base-only: `sim` or module:Class.")
     ] = "sim",
+    robot_config: RobotConfigOption = None,
     base_policy: Annotated[
         str | None,
         typer.Option(
@@ -167,13 +171,14 @@ def eval_command(
         "--task": task is not None,
         "--contract": bool(contract),
         "--base-policy": base_policy is not None,
+        "--robot-config": robot_config is not None,  # a run's robot runs with its own
     }
     misplaced = [flag for flag, given in base_only_flags.items() if given]
     if misplaced and not base_only:
         verb = "goes" if len(misplaced) == 1 else "go"
         raise InputError(
             f"{', '.join(misplaced)} {verb} with --base-only: a run is evaluated with its own "
-            "task, contracts and base policy (add --base-only, or drop them)"
+            "task, contracts, base policy and robot configuration (add --base-only, or drop them)"
         )
     if local:
         full_task_only = {"--base-only": base_only, "--video": video, "--seeds": seeds is not None}
@@ -201,11 +206,13 @@ def eval_command(
         out,
         constant or [],
         offset or [],
+        robot_config,
     )
     from parts_cli.runs import RunLock
 
     total = len(plan.targets) * len(plan.seeds)
     # The folder's lock first: a second evaluation into it is refused before it says anything.
+    watch_operator_keys([target.session.backend for target in plan.targets])
     with RunLock(plan.folder, "evaluating"):
         names = ", ".join(t.name for t in plan.targets)
         on = f"{counted(len(plan.seeds), 'seed')} ({counted(total, 'episode')})"
@@ -219,16 +226,20 @@ def eval_command(
             def on_episode(name: str, seed: int, outcome: object) -> None:
                 status.update(f"{name}: seed {seed} progress {getattr(outcome, 'progress', 0):.2f}")
 
-            evaluation, paths = evaluate_targets(
-                plan.targets,
-                plan.seeds,
-                plan.folder,
-                json_path,
-                video_episodes if video else 0,
-                on_episode,
-                workers=workers or default_workers(),
-                resume=resume,
-            )
+            try:
+                evaluation, paths = evaluate_targets(
+                    plan.targets,
+                    plan.seeds,
+                    plan.folder,
+                    json_path,
+                    video_episodes if video else 0,
+                    on_episode,
+                    workers=workers or default_workers(),
+                    resume=resume,
+                )
+            except OperatorStop as stop:  # `s` at the robot: ends like a Ctrl-C, at a safe point
+                err_console.print(f"[yellow]{escape(stop.message)}[/]", highlight=False)
+                raise KeyboardInterrupt from None  # the resume hint, then exit 130
     if evaluation.reused_episodes:
         console.print(
             f"{evaluation.reused_episodes} of {total} episodes taken from {plan.folder / 'journal'}",

@@ -71,8 +71,11 @@ def serve_command(
 ) -> None:
     """Expose a backend over the network for `--backend remote://HOST:PORT`.
 
-    At the server's terminal, `e` + Enter engages the e-stop (no command, primitive, reset
-    or restage reaches the robot) and `r` + Enter releases it; a client cannot release it.
+    Keys at the server's terminal, each + Enter: `e` engages the e-stop (no command,
+    primitive, reset or restage reaches the robot) and `r` releases it (a client cannot);
+    `p` pauses (the robot holds still; the client's next step, primitive, reset or restage
+    waits, not charged to its rollout budget) and `p` again resumes; `s` asks the connected
+    client's run to stop cleanly at its next safe point, everything saved.
     """
     from parts_cli.human import OperatorKeys, TerminalHuman
     from parts_cli.safety import load_robot_config
@@ -89,7 +92,7 @@ def serve_command(
         raise InputError(f"--human: expected `backend` or `terminal`, got {human!r}")
     config = load_robot_config(robot_config) if robot_config else None  # before anything is built
 
-    keys = OperatorKeys(keys={"e": "estop", "r": "release"}, console=err_console)
+    keys = OperatorKeys(console=err_console)  # e, r, p and s; other lines answer the prompts
 
     def make_backend():  # runs on the server's robot thread
         made = resolve_backend(backend, task, guarded=False)  # the server guards it
@@ -100,6 +103,22 @@ def serve_command(
     server, service = host_robot(make_backend, token, host=host, port=port, config=config)
 
     def operator_key(command: str) -> None:
+        if command == "pause":
+            paused = service.toggle_pause()
+            err_console.print(
+                "[bold yellow]PAUSED[/]: the robot holds still (p + Enter resumes)"
+                if paused
+                else "resumed"
+            )
+            return
+        if command == "stop":
+            stopping = service.request_stop()
+            err_console.print(
+                "stop requested: the client's run stops at its next safe point, everything saved"
+                if stopping
+                else "no client controls the robot: nothing to stop"
+            )
+            return
         service.estop("operator", command == "estop")
         by = ", ".join(sorted(service.guard.stopped_by))
         err_console.print(f"e-stop [bold red]ENGAGED[/] by the {by}" if by else "e-stop released")
@@ -109,15 +128,18 @@ def serve_command(
     _warn_if_exposed(host)
     if not sys.stdin.isatty():  # systemd, nohup, docker without -i: no one types the keys
         err_console.print(
-            "[yellow]warning:[/] standard input is not a terminal: the e-stop key may never be "
-            "read; use the robot's own stop (or a client's e-stop)"
+            "[yellow]warning:[/] standard input is not a terminal: the e-stop, pause and stop keys "
+            "may never be read; use the robot's own stop (or a client's e-stop)"
         )
     console.print(
         f"robot server for [bold]{escape(task)}[/] ({escape(backend)}) on "
         f"remote://{escape(host)}:{server.port}; Ctrl-C stops",
         soft_wrap=True,
     )
-    console.print("e + Enter: e-stop (nothing moves until r + Enter)")
+    console.print(
+        "keys, each + Enter: e e-stop (nothing moves until r), p pause/resume, "
+        "s stop the client's run"
+    )
     server.start()
     try:
         threading.Event().wait()

@@ -11,7 +11,16 @@ from rich.live import Live
 from rich.markup import escape
 from rich.table import Table
 
-from parts_cli.cli.common import StopFlag, console, err_console, handle_errors, on_command_line
+from parts_cli.backends.protocol import operator_stop_requested
+from parts_cli.cli.common import (
+    RobotConfigOption,
+    StopFlag,
+    console,
+    err_console,
+    handle_errors,
+    on_command_line,
+    watch_operator_keys,
+)
 from parts_cli.cli.evaluate import unique_coordinates
 from parts_cli.errors import InputError
 from parts_cli.runs import parse_duration
@@ -238,6 +247,7 @@ def register(app: typer.Typer) -> None:
             str | None, typer.Option("--budget", help="Total rollout budget: 20m, 90s, 1h.")
         ] = None,
         backend: BackendOption = "sim",
+        robot_config: RobotConfigOption = None,
         base_policy: BasePolicyOption = None,
         seed: Annotated[
             int,
@@ -304,7 +314,7 @@ def register(app: typer.Typer) -> None:
                 )
             given = [
                 "--" + name.replace("_", "-")
-                for name in ("seed", "backend", "base_policy", "checkpoint_every")
+                for name in ("seed", "backend", "robot_config", "base_policy", "checkpoint_every")
                 if on_command_line(ctx, name)
             ]
             if given:
@@ -327,6 +337,7 @@ def register(app: typer.Typer) -> None:
             config = TrainConfig(
                 contracts=[str(path) for path in contract],
                 backend=backend,
+                robot_config=str(robot_config.resolve()) if robot_config else None,
                 base_policy=base_policy,
                 seed=seed,
                 budget_s=budget_s if budget_s is not None else 1200.0,
@@ -336,6 +347,7 @@ def register(app: typer.Typer) -> None:
                 trainer = _start_baseline(baseline, contract, config, runs_dir, run)
             else:
                 trainer = start_run(config, runs_dir, run)
+        watch_operator_keys([trainer.session.backend])  # an in-process robot's e, r, p, s
         with trainer.lock:  # the run's, held from its making (or resuming) to the end
             status = run_trainer(trainer, quiet)
             console.print(
@@ -358,7 +370,11 @@ def register(app: typer.Typer) -> None:
                     f"[dim]without the noise, every checkpoint on held-out seeds: "
                     f"parts eval --local --run {escape(str(trainer.run_dir))}[/]"
                 )
-            if eval_attempts:
+            if eval_attempts and operator_stop_requested(trainer.session.backend):
+                console.print(
+                    "[yellow]held-out attempts skipped: the robot's operator stopped the run[/]"
+                )
+            elif eval_attempts:
                 report = held_out_report(trainer, eval_attempts)
                 for name, row in report.items():
                     console.print(
@@ -375,6 +391,7 @@ def register(app: typer.Typer) -> None:
             int, typer.Option("--episodes", min=1, help="Base-policy episodes.")
         ] = 5,
         backend: BackendOption = "sim",
+        robot_config: RobotConfigOption = None,
         base_policy: BasePolicyOption = None,
         json_path: Annotated[
             Path | None, typer.Option("--json", help="Also write the report as JSON.")
@@ -412,7 +429,8 @@ def register(app: typer.Typer) -> None:
             raise InputError("--contract: give at least one contract file")
         if json_path is not None:
             check_output(json_path, "--json")
-        session = open_session(contract, backend, base_policy)
+        session = open_session(contract, backend, base_policy, robot_config=robot_config)
+        watch_operator_keys([session.backend])
         constants = constant_residuals(session, constant or [])
         report = dry_run(
             session,

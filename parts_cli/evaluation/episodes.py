@@ -21,11 +21,12 @@ from typing import cast
 
 import numpy as np
 
-from parts_cli.backends.protocol import Backend
+from parts_cli.backends.protocol import Backend, operator_stop_requested
 from parts_cli.errors import InputError, Problem
 from parts_cli.evaluation.parallel import TargetRecipe
 from parts_cli.evaluation.summary import EpisodeOutcome, PolicySummary
 from parts_cli.evaluation.video import FrameRecorder
+from parts_cli.human import OperatorStop
 from parts_cli.policy.residual import ResidualActor
 from parts_cli.rollout.loop import RolloutHooks, RolloutMode, Runtime
 from parts_cli.rollout.session import Session
@@ -135,7 +136,9 @@ def run_target(
     video: VideoPlan | None = None,
     max_episode_s: float | None = None,
 ) -> PolicySummary:
-    """Every seed's full-task episode of one policy, in evaluation mode."""
+    """Every seed's full-task episode of one policy, in evaluation mode. A stop asked by the
+    robot's operator (`operator_stop_requested`) ends it between episodes: `OperatorStop`,
+    each finished episode already handed to `on_episode` (the journal)."""
     session = target.session
     recorder = FrameRecorder(session.backend) if video is not None else None
     backend = cast(Backend, recorder) if recorder is not None else session.backend
@@ -151,6 +154,11 @@ def run_target(
     )
     outcomes = []
     for index, seed in enumerate(seeds):
+        if operator_stop_requested(session.backend):
+            raise OperatorStop(
+                f"stopped by the robot's operator before {target.name} seed {seed}: every "
+                "finished episode is saved"
+            )
         filming = (
             recorder is not None
             and video is not None

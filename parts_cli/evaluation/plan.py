@@ -41,13 +41,15 @@ def plan_evaluation(
     out: Path | None,
     constants: Sequence[str] = (),
     offsets: Sequence[str] = (),
+    robot_config: Path | None = None,
 ) -> EvalPlan:
     """Check every argument first (nothing runs or is written on bad input).
 
     `constants` (`COORD=VALUE`): also the base with that fixed residual, named `constant`,
     right after the base: the correction that needs no learning, on the same seeds.
     `offsets` (`COORD=VALUE`): also the base with its actions offset at every step, named
-    `offset` (`policy.offset`), after it.
+    `offset` (`policy.offset`), after it. `robot_config`: the limits a --base-only
+    `module:Class` robot runs with (a run's robot runs with the one it was trained with).
     """
     if base_only:
         if runs:
@@ -61,7 +63,7 @@ def plan_evaluation(
                 [Problem(what="no task", where="--task")],
             )
         paths = list(contracts) or task_contract_paths(str(task))
-        session = open_session(paths, backend, base_policy, 0)
+        session = open_session(paths, backend, base_policy, 0, robot_config=robot_config)
         if task is not None and session.spec.name != task:
             raise InputError(
                 f"--contract: the contracts are of task {session.spec.name!r}, not {task!r}"

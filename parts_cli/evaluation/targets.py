@@ -72,7 +72,7 @@ def run_target(
     Its recipe names that checkpoint folder, so that workers load exactly what this target
     reports and fingerprints, even when training moves `current` on meanwhile.
     """
-    from parts_cli.learner.online import TrainConfig
+    from parts_cli.learner.online import TrainConfig, robot_config_option
 
     for needed in ("config.json", "contracts/order.json"):
         if not (run_dir / needed).is_file():
@@ -102,6 +102,7 @@ def run_target(
         config.base_policy,
         config.seed,
         program_paths=[run_dir / "programs" / f"{name}.yaml" for name in names],
+        **robot_config_option(config),
     )
     _check_checkpoint(checkpoint, session.contracts)
     actors = {name: load_actor(run_dir, name, checkpoint) for name in names}
@@ -138,7 +139,8 @@ def baseline_base_session(run_dir: Path, task: str) -> Session:
     config = read_run_model(run_dir / "config.json", TrainConfig)
     source = run_dir / SOURCE_CONTRACT
     paths = [source] if source.is_file() else task_contract_paths(task)
-    return open_session(paths, config.backend, config.base_policy, 0)
+    robot_config = Path(config.robot_config) if config.robot_config else None
+    return open_session(paths, config.backend, config.base_policy, 0, robot_config=robot_config)
 
 
 def _run_recipe(run_dir: Path, checkpoint: Path) -> TargetRecipe:

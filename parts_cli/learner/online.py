@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
+from parts_cli.backends.protocol import operator_stop_requested
 from parts_cli.checkpoints import (
     check_owner,
     current_checkpoint,
@@ -56,6 +57,11 @@ class TrainConfig(BaseModel):
     )
     base_policy: str | None = Field(
         default=None, description="Base-policy checkpoint; None: the shipped one."
+    )
+    robot_config: str | None = Field(
+        default=None,
+        description="The robot configuration (safety limits) an in-process robot runs with; "
+        "read again on resume and evaluation.",
     )
     seed: int = Field(default=0, ge=0, description="Seeds episodes, exploration and the networks.")
     budget_s: float = Field(
@@ -193,16 +199,18 @@ class OnlineTrainer:
             self.metrics = MetricsLog(self.run_dir)
         start_wall, start_spent = time.perf_counter(), self.ledger.spent_s
         actors = {name: nets.actor for name, nets in self.networks.items()}
+        backend = self.session.backend
         hooks = RolloutHooks(
             on_attempt=self._on_attempt,
-            should_stop=self.stop_requested,
+            # Ctrl-C (the CLI's), or the robot's operator (`s` at the robot server's terminal)
+            should_stop=lambda: self.stop_requested() or operator_stop_requested(backend),
             budget=self.ledger,
             record=True,
             approach_timeout_s=self.config.approach_timeout_s,
         )
         rng = np.random.default_rng([self.config.seed, self.phase_id])
         runtime = Runtime(
-            self.session.backend,
+            backend,
             self.session.base_policy,
             self.session.selector,
             self.session.bottlenecks(actors, exploration=True),
@@ -329,3 +337,8 @@ class OnlineTrainer:
         from parts_cli.learner.curation import read_run_replay
 
         return read_run_replay(self.run_dir, list(self.contracts))
+
+
+def robot_config_option(config: TrainConfig) -> dict[str, Path]:
+    """`open_session`'s `robot_config` keyword for a run's config (none when it has none)."""
+    return {} if config.robot_config is None else {"robot_config": Path(config.robot_config)}

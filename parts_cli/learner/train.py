@@ -15,7 +15,7 @@ from pathlib import Path
 
 from parts_cli.errors import InputError, Problem
 from parts_cli.learner.curation import read_online_replay
-from parts_cli.learner.online import OnlineTrainer, TrainConfig
+from parts_cli.learner.online import OnlineTrainer, TrainConfig, robot_config_option
 from parts_cli.learner.retrain import complete_selections
 from parts_cli.rollout.session import Session, open_session
 from parts_cli.runs import (
@@ -45,7 +45,11 @@ def start_run(
     `extra_files` (name -> text, or JSON) are written with the rest, before config.json."""
     name = check_new_run(runs_root, name)
     session = session_factory(
-        [Path(p) for p in config.contracts], config.backend, config.base_policy, config.seed
+        [Path(p) for p in config.contracts],
+        config.backend,
+        config.base_policy,
+        config.seed,
+        **robot_config_option(config),
     )
     run_dir = create_run(runs_root, name)
     lock = RunLock(run_dir, "training", join=True)
@@ -131,6 +135,7 @@ def _resumed(
         config.base_policy,
         config.seed,
         program_paths=[run_dir / "programs" / f"{name}.yaml" for name in names],
+        **robot_config_option(config),
     )
     # Built first: it reads and checks every attempt, the history and the current checkpoint (a
     # damaged one is refused, never replaced by fresh networks), so bad input changes nothing.

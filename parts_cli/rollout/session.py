@@ -43,6 +43,7 @@ class SessionArgs:
     base_policy: str | None
     seed: int
     program_paths: tuple[str, ...] | None
+    robot_config: str | None = None
 
 
 @dataclass
@@ -98,11 +99,14 @@ class Session:
         )
 
 
-def open_backend(name: str, task: str) -> Backend:
-    """`sim` (MuJoCo, the default), `remote://HOST:PORT` (a robot server) or `module:Class`."""
+def open_backend(name: str, task: str, robot_config: Path | None = None) -> Backend:
+    """`sim` (MuJoCo, the default), `remote://HOST:PORT` (a robot server) or `module:Class`
+    (behind the guard, with `robot_config`'s limits where given)."""
+    from parts_cli.safety import load_robot_config
     from parts_cli.serve import resolve_backend
 
-    return resolve_backend(name, task)
+    config = load_robot_config(robot_config) if robot_config is not None else None
+    return resolve_backend(name, task, robot_config=config)
 
 
 def open_session(
@@ -111,11 +115,13 @@ def open_session(
     base_policy: str | None = None,
     seed: int = 0,
     program_paths: Sequence[Path] | None = None,
+    robot_config: Path | None = None,
 ) -> Session:
     """Load and check the contracts, open the backend and base policy, build the programs.
 
     Programs are looked up beside each contract (`contracts/<name>/`), or beside
     `program_paths[i]` instead (a resumed run uses the copies in its own folder).
+    `robot_config`: the robot configuration an in-process robot (`module:Class`) runs with.
     """
     from parts_cli.contract.load import load_contracts
     from parts_cli.programs.loader import load_programs
@@ -134,7 +140,7 @@ def open_session(
             f"--contract: the contracts belong to several tasks ({', '.join(tasks)}); give one task's"
         )
     spec = get_task_spec(tasks[0])
-    robot = open_backend(backend, spec.name)
+    robot = open_backend(backend, spec.name, robot_config)
     try:
         policy = resolve_base_policy(base_policy, robot.spec, seed=seed)
         programs = load_programs(
@@ -160,5 +166,6 @@ def open_session(
             base_policy,
             seed,
             tuple(str(Path(path).resolve()) for path in program_paths) if program_paths else None,
+            str(robot_config) if robot_config is not None else None,
         ),
     )

@@ -21,7 +21,7 @@ from parts_cli.backends.protocol import Backend
 from parts_cli.catalogue import TaskSpec
 from parts_cli.errors import InputError, PartsRuntimeError, Problem
 from parts_cli.policy.protocol import BasePolicy
-from parts_cli.safety import CommandGuard, GuardedBackend
+from parts_cli.safety import CommandGuard, GuardedBackend, RobotConfig
 
 TOKEN_ENV = "PARTS_ROBOT_TOKEN"
 POLICY_TOKEN_ENV = "PARTS_POLICY_TOKEN"
@@ -54,7 +54,13 @@ def _import_backend_class(spec_str: str) -> type:
 
 
 def resolve_backend(
-    spec_str: str, task: str, *, token: str | None = None, guarded: bool = True, **kw: Any
+    spec_str: str,
+    task: str,
+    *,
+    token: str | None = None,
+    guarded: bool = True,
+    robot_config: RobotConfig | None = None,
+    **kw: Any,
 ) -> Backend:
     """The backend named by `--backend`, running `task`.
 
@@ -62,9 +68,24 @@ def resolve_backend(
     authenticated with `token` (default: $PARTS_ROBOT_TOKEN); it must serve `task`, and
     guards every command itself. `module:Class`: a class implementing the backend protocol,
     built as `Class(task=task, **kw)`; a robot in this process, so it runs behind a
-    `GuardedBackend` with the catalogue's ranges (`guarded=False`: the caller guards it,
-    as `parts robot serve` does with the robot configuration's limits).
+    `GuardedBackend` with the catalogue's ranges and `robot_config`'s limits, checked
+    against the driver's own catalogue (a mismatch is an input error naming the file, and the
+    driver is closed); `guarded=False`: the caller guards it, as `parts robot serve` does.
+    A `robot_config` for another form is an input error: a served robot's server applies its
+    own, and the sim runs unguarded (serve it to try limits on it).
     """
+    if robot_config is not None and not (":" in spec_str and "://" not in spec_str):
+        raise InputError(
+            f"--robot-config {robot_config.source}: guards a robot driven in-process "
+            f"(--backend module:Class), not --backend {spec_str}",
+            [
+                Problem(
+                    what="a robot server applies its own configuration",
+                    where="--robot-config",
+                    hint="parts robot serve --robot-config FILE (the sim too)",
+                )
+            ],
+        )
     if spec_str == "sim":
         from parts_cli.backends.sim import make_sim_backend
 
@@ -85,7 +106,16 @@ def resolve_backend(
             raise InputError(
                 f"--backend {spec_str}: the object does not implement the backend protocol"
             )
-        return cast(Backend, GuardedBackend(backend)) if guarded else backend
+        if not guarded:
+            return backend
+        config = robot_config or RobotConfig()
+        try:
+            return cast(Backend, GuardedBackend(backend, config.safety, config.source))
+        except BaseException:  # limits that do not fit its catalogue: release the driver
+            close = getattr(backend, "close", None)
+            if callable(close):
+                close()
+            raise
     raise InputError(
         f"unknown backend {spec_str!r}",
         [Problem(what=f"expected {BACKEND_FORMS}", where="--backend")],

@@ -3,11 +3,15 @@
 Each method is one request and one reply (see `robot_protocol`). A lost link, a silent
 server (heartbeat or reply timeout) or a backend failure on the robot is a
 `RobotLinkError`, so the runtime marks the attempt in progress failed; the next call
-reconnects (the robot server frees the robot as soon as the old link is gone).
+reconnects (the robot server frees the robot as soon as the old link is gone). While the
+robot's operator pauses it, a request that moves the robot is answered with a `paused` frame
+first: the reply then comes after the resume, waited for without a timeout (the pings still
+watch the link). A reply marked `stop` (the operator's `s`) sets `stop_requested`.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 from typing import Any
 
@@ -22,10 +26,11 @@ from parts_cli.safety import Correction, SafetyConfig
 from parts_cli.serve import robot_protocol as rp
 from parts_cli.serve.codec import motion_from_wire, observation_from_wire, plain, report_from_wire
 from parts_cli.serve.errors import RobotLinkError
-from parts_cli.serve.link import exchange, open_link, parse_ws_url
+from parts_cli.serve.link import exchange, open_link, parse_ws_url, receive
 from parts_cli.serve.wire import WireError
 
 WHAT = "the robot server"
+log = logging.getLogger("parts.remote_backend")
 
 
 def _malformed(method: str, field: str, value: Any, expected: str) -> RobotLinkError:
@@ -180,6 +185,8 @@ class RemoteBackend:
         self.human: Human = human or RemoteHuman(self)
         self.last_corrections: list[Correction] = []  # what the robot's guard changed last step
         self.held = False
+        self.paused_s = 0.0  # seconds requests waited on the operator's pause at the robot
+        self.stop_requested = False  # the robot's operator asked this run to stop
         self._last_robot_time: float | None = None  # robot time is monotonic between resets
 
     def _connect(self, expected: TaskSpec | None = None) -> TaskSpec:
@@ -217,13 +224,28 @@ class RemoteBackend:
                 error=RobotLinkError,
                 what=WHAT,
             )
+            if "value" not in reply and reply.get("paused") is True:
+                reply = self._after_pause(method)
         except RobotLinkError as error:
             if "closed the link" in error.message or "did not answer" in error.message:
                 self.close()
             raise
         if "value" not in reply:
             raise RobotLinkError(f"{WHAT} sent a reply without a value to {method}")
+        if "paused_s" in reply:
+            self.paused_s += _seconds(method, "paused_s", reply["paused_s"])
+        if "stop" in reply and _flag(method, "stop", reply["stop"]) and not self.stop_requested:
+            self.stop_requested = True
+            log.warning(
+                "the robot's operator asked this run to stop: it stops at the next safe point"
+            )
         return reply
+
+    def _after_pause(self, method: str) -> dict[str, Any]:
+        """The reply to `method` that the operator's pause holds: waited for without a timeout."""
+        assert self._conn is not None
+        log.warning("the robot's operator paused it: %s waits for the resume", method)
+        return receive(self._conn, timeout_s=None, error=RobotLinkError, what=WHAT)
 
     def _value(self, method: str, timeout_s: float | None = None, **args: Any) -> Any:
         return self.call(method, self.timeout_s if timeout_s is None else timeout_s, **args)[

@@ -4,12 +4,20 @@
       | -- {"auth": TOKEN, "role": "control"} --> |   first frame, within AUTH_TIMEOUT_S
       | <-- hello: {"protocol", "task", "robot", "safety"} |   the TaskSpec catalogue + coordinates
       | -- {"call": "step", "args": {"action": (A,)}} --> |
+      | <-- {"paused": true, "call": "step"} ----------- |   only while the operator pauses:
+      | <-- {"value": {...}, "paused_s": 12.5} ----------- |   the reply follows the resume
       | <-- {"value": {...}} ---------------------------- |   one reply per request
       | <-- text frame "bad_request: ..." --------------- |   an error; the link stays open
       ...                                                |   (auth, busy: the server then closes)
 
 Frames are binary msgpack-numpy (`parts_cli.serve.wire`); a text frame is always an error,
-its first word the kind (`auth`, `busy`, `bad_request`, `backend`). Both sides send
+its first word the kind (`auth`, `busy`, `bad_request`, `backend`). A request that would
+move the robot (MOVES) while the operator's pause is on (`p` + Enter at the server) is held
+until the resume: the server first sends a `paused` frame, after which the client waits
+without a reply timeout (the pings still watch the link); the reply then carries `paused_s`,
+and the robot time that passed meanwhile is left out of `robot_time` (never charged to the
+rollout budget). After the operator's stop (`s` + Enter) every reply to that client carries
+`"stop": true`: its run stops at the next safe point, as after a first Ctrl-C. Both sides send
 websocket pings every PING_INTERVAL_S and drop a peer that misses PING_TIMEOUT_S, so a
 frozen peer is dropped within about 4 s (the ping interval, the pong timeout, then the
 closing handshake's 1 s), a killed one at once; the robot then holds still.
@@ -17,7 +25,7 @@ closing handshake's 1 s), a killed one at once; the robot then holds still.
 
 from __future__ import annotations
 
-PROTOCOL = 1
+PROTOCOL = 2  # 2: the operator's pause (`paused` frames, `paused_s`) and stop (`stop`)
 PING_INTERVAL_S = 1.0
 PING_TIMEOUT_S = 2.0
 AUTH_TIMEOUT_S = 5.0
@@ -39,3 +47,4 @@ METHODS: dict[str, dict[str, type | tuple[type, ...]]] = {
     "human_restore": {"subtask": str, "reason": str},
     "estop": {"engaged": bool},
 }
+MOVES = ("reset", "step", "primitive", "restage", "human_restore")  # held while paused

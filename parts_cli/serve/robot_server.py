@@ -8,7 +8,10 @@ at the robot, `OperatorKeys`, or by the client) nothing moves; the client releas
 an e-stop it engaged itself. When the controlling client goes
 away (closed, killed, or silent past the heartbeat timeout) no further command is sent
 and the backend's optional `hold()` is called: the robot holds its last pose. A bad frame
-is answered with an error frame and never ends the server.
+is answered with an error frame and never ends the server. The operator's pause (`p` +
+Enter) holds every request that would move the robot until `p` again, the client told so
+(a `paused` frame) and the wait kept out of robot time; the operator's stop (`s` + Enter)
+marks every later reply to the controlling client `stop`, and its run stops cleanly.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from typing import Any
 
 import numpy as np
 import websockets
+from websockets.protocol import State
 from websockets.sync.server import ServerConnection
 
 from parts_cli.backends.protocol import Backend
@@ -154,6 +158,7 @@ class RobotService:
         self._control_lock = threading.Lock()  # who controls the robot
         self._controller: ServerConnection | None = None
         self._client_stop_by: ServerConnection | None = None  # who engaged the client's e-stop
+        self._stop_for: ServerConnection | None = None  # whose run the operator asked to stop
         self._handlers: dict[str, Callable[[dict[str, Any]], Any]] = {
             "reset": lambda a: observation_to_wire(self.backend.reset(a["seed"])),
             "observe": lambda a: observation_to_wire(self.backend.observe()),
@@ -239,18 +244,64 @@ class RobotService:
         still = f"; still engaged by the {others}" if others else ": the robot may move again"
         self._note(f"e-stop released by the {source}{still}")
 
-    def call(self, request: dict[str, Any]) -> dict[str, Any]:
-        """Run one request; the reply map. Raises BadRequest, or what the backend raised."""
+    def toggle_pause(self) -> bool:
+        """The operator's `p`: pause (requests that move the robot wait), or resume; whether
+        the robot is paused now."""
+        paused = self.backend.pause.toggle()
+        self._note("paused by the operator" if paused else "resumed by the operator")
+        return paused
+
+    def request_stop(self) -> bool:
+        """The operator's `s`: ask the controlling client's run to stop at its next safe point
+        (every later reply to it says so); False when no client controls the robot."""
+        with self._control_lock:
+            self._stop_for = self._controller
+        if self._stop_for is None:
+            return False
+        self._note(f"stop requested by the operator for client {self._stop_for.remote_address}")
+        return True
+
+    def _pause_notice(self, conn: ServerConnection, method: str) -> Callable[[], bool]:
+        """What a request of `conn`'s asks while it waits on the pause: the first time, tell the
+        client (a `paused` frame: it then waits without a reply timeout); whether `conn` is
+        still there (a request of a client gone is given up, never sent to the robot)."""
+        told = False
+
+        def still_wanted() -> bool:
+            nonlocal told
+            if conn.state is not State.OPEN:
+                return False
+            if not told:
+                told = True
+                try:
+                    conn.send(pack({"paused": True, "call": method}))
+                except websockets.ConnectionClosed:
+                    return False
+            return True
+
+        return still_wanted
+
+    def call(self, request: dict[str, Any], conn: ServerConnection | None = None) -> dict[str, Any]:
+        """Run one request (of `conn`, told when the pause holds it); the reply map. Raises
+        BadRequest, or what the backend raised."""
         method = request.get("call")
         if not isinstance(method, str):
             raise BadRequest("a request is a map with 'call' (the method) and 'args'")
         args = _arguments(method, request.get("args", {}), self.backend.spec)
+        self.backend.on_pause = None if conn is None else self._pause_notice(conn, method)
         started = time.perf_counter()
-        value = self._on_robot_thread(self._handlers[method], args)
+        try:
+            value = self._on_robot_thread(self._handlers[method], args)
+        finally:
+            self.backend.on_pause = None
         elapsed = time.perf_counter() - started
         reply: dict[str, Any] = {"value": value}
         if method.startswith("human_"):
             reply["waited_s"] = elapsed  # time with the operator, not robot rollout time
+        if method in rp.MOVES and self.backend.last_paused_s > 0.0:
+            reply["paused_s"] = self.backend.last_paused_s  # held by the operator's pause
+        if self._stop_for is not None and self._stop_for is self._controller:
+            reply["stop"] = True  # the operator asked this client's run to stop
         return reply
 
     def authenticate(self, conn: ServerConnection) -> str | None:
@@ -315,7 +366,7 @@ class RobotService:
                 if request.get("call") == "primitive":  # long: the link is watched meanwhile
                     reply = self._watched(conn, pending, request)
                 else:
-                    reply = self.call(request)
+                    reply = self.call(request, conn)
                 conn.send(pack(reply))
             except (BadRequest, WireError, InputError) as error:  # the client's to fix
                 problems = [p.render() for p in getattr(error, "problems", [])]
@@ -351,7 +402,7 @@ class RobotService:
         watcher = threading.Thread(target=watch, name="parts-link-watch", daemon=True)
         watcher.start()
         try:
-            return self.call(request)
+            return self.call(request, conn)
         finally:
             done.set()
             watcher.join()
@@ -361,6 +412,8 @@ class RobotService:
             if self._controller is not conn:
                 return
             self._controller = None
+            if self._stop_for is conn:  # the operator's stop was for its run, not the next's
+                self._stop_for = None
         self.backend.interrupt()  # a primitive it had started stops (the robot thread is in it)
         hold = getattr(self.backend, "hold", None)
         if callable(hold):
