@@ -107,7 +107,6 @@ def test_residual_moves_only_the_masked_coordinate_by_its_bound_from_its_entry()
     base = session.base_policy = LoggingBase(session.backend)  # type: ignore[assignment,arg-type]
     _, collector = run(session, actors={"toy_grasp": constant_actor(-0.5)})
     planned = executed_base_rows(base)
-    query_steps = {step for step, _ in base.chunks}
     moved = 0
     for step, command in enumerate(session.backend.commands):  # type: ignore[attr-defined]
         expected = planned[step].astype(np.float64)
