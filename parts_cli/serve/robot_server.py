@@ -320,6 +320,10 @@ class RobotService:
         if role not in ("control", "catalogue"):
             _refuse(conn, f"bad_request: unknown role {role!r}", 1008)
             return None
+        previous = self._controller
+        if role == "control" and previous is not None and previous.state is not State.OPEN:
+            # Its link is closing, though its handler has not seen it yet: it is gone.
+            self._let_go(previous, previous.remote_address)
         with self._control_lock:
             if role == "control" and self._controller is not None:
                 _refuse(conn, "busy: another client controls this robot", 1013)
