@@ -1,12 +1,13 @@
 """The runtime loop: one generic implementation for training, dry runs and evaluation.
 
     every step:   no attempt active -> g_t = selector.select(obs); a name starts an attempt
-    every E steps (and when an attempt starts, unless its residual is passive): query the base
-                  -> A-bar (C, A), z
+    every E steps: query the base -> A-bar (C, A), z (an attempt starts on the chunk in
+                  flight; only noise steering queries afresh at an entry)
     active k:     a_t = clip(a-bar_t + B_k * M_k * u_t); otherwise a_t = a-bar_t
     attempt ends: verifier verdict (uncertain -> human label) or motion budget
       train: reset program (retry in place / restage / human), the base continues
-      eval:  hand back to the base policy (no reset)
+      eval:  hand back to the base policy (no reset; it re-plans at once if the attempt
+             changed a command, else its chunk runs on), so a zero residual is the base alone
 
 Only `backend.step` time is charged to the rollout budget: the robot is then commanded by
 a policy (the base's approach included); resets, human waits and learner updates are not.
