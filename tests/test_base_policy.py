@@ -60,6 +60,8 @@ def write_synthetic_demos(folder: Path, episodes: int = 3, steps: int = 120) -> 
         "action_names": SPEC.action_names(),
         "control_hz": 30.0,
         "seeds": [0, 1, 2],
+        "demonstrator": {"imperfect_rate": 0.25, "perturb_rate": 0.3},
+        "seed_ranges": {"demos": [0, 999]},
     }
     (folder / "meta.json").write_text(json.dumps(meta))
     return folder
@@ -164,6 +166,9 @@ def test_checkpoint_round_trip_without_pickle(
         and config["execute_steps"] == 2
         and config["control_hz"] == 30.0
     )
+    # how its demonstrations were made travels with the checkpoint (to reproduce it from there)
+    assert config["training"]["demonstrator"] == {"imperfect_rate": 0.25, "perturb_rate": 0.3}
+    assert config["training"]["demo_seed_ranges"] == {"demos": [0, 999]}
     loaded = load_base_policy(checkpoint, SPEC)
     obs, noise = observation(policy, 5), np.ones((4, 5), dtype=np.float32)
     np.testing.assert_allclose(

@@ -225,6 +225,10 @@ def train_base_policy(
             "demo_seeds": demos.meta.get("seeds"),
             "demo_brick_size": demos.meta.get("brick_size"),
             "demo_brick_widths": demos.meta.get("brick_widths"),
+            # How the demonstrations were made (their meta.json's settings), so that the base
+            # can be reproduced from the checkpoint alone.
+            "demonstrator": demos.meta.get("demonstrator"),
+            "demo_seed_ranges": demos.meta.get("seed_ranges"),
             "steps": fit.steps,
             "total_steps": fit.total_steps,
             "stopped_early": fit.stopped_early,
