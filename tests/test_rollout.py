@@ -85,13 +85,16 @@ def test_zero_residual_sends_the_base_actions_bit_for_bit() -> None:
     assert result.charged_s == len(session.backend.commands) / HZ  # type: ignore[attr-defined]
 
 
-def test_a_passive_contract_in_evaluation_leaves_the_base_alone() -> None:
-    """Base-only evaluation: attempts are counted, but the base is queried every E steps as if
-    no contract ran (no re-query at an entry or a verdict), so its actions are its own."""
+@pytest.mark.parametrize("actor", [None, 0.0], ids=["passive", "deployed-zero"])
+def test_in_evaluation_a_zero_residual_leaves_the_base_alone(actor: float | None) -> None:
+    """Base-only evaluation (a passive contract), or a deployed actor that outputs zero: the
+    attempts are counted, entered inside a chunk, yet the base is queried every E steps as if
+    no contract ran (no re-query at an entry or a verdict), and every command is its own."""
     session = fake_session()
     base = session.base_policy = LoggingBase(session.backend)  # type: ignore[assignment,arg-type]
     base.execute_steps = 3  # entries then fall inside a chunk
-    _, collector = run(session, mode=RolloutMode.eval)
+    actors = None if actor is None else {"toy_grasp": constant_actor(actor)}
+    _, collector = run(session, mode=RolloutMode.eval, actors=actors)
     assert collector.summaries  # the bottleneck's attempts were still judged
     assert any(round(s.start_s * HZ) % base.execute_steps for s in collector.summaries)
     assert [step for step, _ in base.chunks] == list(
@@ -127,23 +130,6 @@ def test_residual_moves_only_the_masked_coordinate_by_its_bound_from_its_entry()
     for record in collector.records:
         assert record.residual.shape[1:] == (4, 1)
         assert np.allclose(record.residual, -0.5, atol=1e-6)
-
-
-def test_a_zero_residual_keeps_the_base_s_query_schedule_in_evaluation() -> None:
-    """A deployed actor that outputs zero: attempts are entered inside a chunk, yet the base
-    is queried every E steps as if no contract ran, and every command is the base's own."""
-    session = fake_session()
-    base = session.base_policy = LoggingBase(session.backend)  # type: ignore[assignment,arg-type]
-    base.execute_steps = 3  # entries then fall inside a chunk
-    _, collector = run(session, mode=RolloutMode.eval, actors={"toy_grasp": constant_actor(0.0)})
-    assert collector.summaries
-    assert any(round(s.start_s * HZ) % base.execute_steps for s in collector.summaries)
-    assert [step for step, _ in base.chunks] == list(
-        range(0, len(session.backend.commands), base.execute_steps)  # type: ignore[attr-defined]
-    )
-    planned = executed_base_rows(base)
-    for step, command in enumerate(session.backend.commands):  # type: ignore[attr-defined]
-        assert command.astype(np.float32).tobytes() == planned[step].tobytes()
 
 
 def test_an_entry_inside_a_chunk_corrects_its_remaining_rows() -> None:
