@@ -656,6 +656,8 @@ class CableSimBackend(SimRobot):
         for _ in range(3):  # the grip settles before the first observation
             mujoco.mj_step(self.model, self.data, nstep=SUBSTEPS)
         self.refresh_state()
+        if self._wrist is not None:  # the hand was moved: no frame from before it stays current
+            self.capture_evidence()
 
     def ground_truth(self, subtask: str, arm: str) -> bool | None:
         """`insert`: seated and let go; `unplug`: out of the source socket and held."""

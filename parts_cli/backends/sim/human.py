@@ -71,6 +71,8 @@ class SimulatedHuman(_GroundTruthLabeller):
                 data.qvel[vel : vel + 6] = 0.0
             mujoco.mj_forward(backend.model, data)
             backend.refresh_state()
+            if backend.camera is not None:  # the wrist view shows the scene as it is now
+                backend.capture_evidence()
         self.restores += 1
         loose = (backend.state.bin < 0) & ~backend.state.off_table & ~backend.tracker.sorted_now
         return bool(loose.any())

@@ -60,7 +60,7 @@ class LegoTracker:
     engaged_at: float = 0.0  # last time the target was (re)chosen, at entry, closing or holding
     abandoned: set[int] = field(default_factory=set)  # targeted, then left before entry
     approached: set[int] = field(default_factory=set)
-    armed: bool = False
+    armed: int = -1  # the brick whose entry state was reached last, until a closing books it
     attempt: Attempt | None = None
     attempts: list[dict[str, float | int | bool]] = field(default_factory=list)
     grasps_ok: int = 0
@@ -151,15 +151,17 @@ class LegoTracker:
         near = dx * dx + dy * dy <= ENTRY_DISTANCE**2
         if opening >= ENTRY_OPENING and height_ok and near and state.bin[b] < 0:
             self.approached.add(b)
-            self.armed = True
+            self.armed = b
             return True
         return False
 
     def _grasp(self, t: float, state: BrickState, held: np.ndarray, command: float) -> None:
         if self.attempt is None:
-            if self.armed and command < CLOSE_BELOW and self.carrying < 0:
-                self.attempt = Attempt(brick=self.target, start=t)
-                self.armed = False
+            if self.armed >= 0 and command < CLOSE_BELOW and self.carrying < 0:
+                # booked against the brick whose entry was reached, even if the rule has since
+                # moved its target (the closing is over that brick, not the new target)
+                self.attempt = Attempt(brick=self.armed, start=t)
+                self.armed = -1
             return
         attempt = self.attempt
         lifted = held & (state.lift >= HELD_LIFT)
