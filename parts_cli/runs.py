@@ -2,6 +2,8 @@
 
     runs/NAME/
       config.json          the run's TrainConfig (resolved), contracts/ (YAML + resolved JSON)
+      robot_config.yaml    a copy of its --robot-config file (an in-process robot), made at
+                           its start: what --resume and `parts eval --run` apply
       programs/            the selector/verifier/reset programs used, with hashes
       replay/<contract>/   one file per attempt (see parts_cli.replay)
       checkpoints/         safetensors state dicts + JSON config; `current` names the latest
@@ -24,7 +26,9 @@ from __future__ import annotations
 
 import contextlib
 import datetime as dt
+import functools
 import json
+import logging
 import os
 import re
 import zipfile
@@ -39,6 +43,7 @@ from pydantic import BaseModel, ValidationError
 from parts_cli.errors import InputError, Problem, damaged_file
 from parts_cli.writes import write_atomic, write_json
 
+log = logging.getLogger("parts.runs")
 _DURATION = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*(h|m|min|s|sec)?\s*$")
 _FACTORS = {"h": 3600.0, "m": 60.0, "min": 60.0, "s": 1.0, "sec": 1.0, None: 1.0}
 
@@ -201,6 +206,38 @@ def run_contract_names(run_dir: Path) -> list[str]:
         found = ValueError(f"expected a non-empty list of contract names, found {names!r:.80}")
         raise damaged_file(path, found, "the run's list of contracts is damaged", RUN_FILE_HINT)
     return names
+
+
+RUN_ROBOT_CONFIG = "robot_config.yaml"  # the run's copy of the file --robot-config named
+
+
+def run_robot_config(run_dir: Path, recorded: str | None) -> Path | None:
+    """The robot configuration file a run applies (None: the run has none): its own copy,
+    made as it started, so that editing or moving the file it came from (`recorded`, the path
+    config.json names) changes nothing; in a run folder from before copies were made, that
+    file. Where the file it came from still exists and now differs from the copy, one warning
+    line says so (the copy wins)."""
+    if recorded is None:
+        return None
+    copy = run_dir / RUN_ROBOT_CONFIG
+    if not copy.is_file():
+        return Path(recorded)
+    try:
+        changed = Path(recorded).read_bytes() != copy.read_bytes()
+    except OSError:  # moved, deleted or unreadable: the copy is what there is (read as such)
+        changed = False
+    if changed:
+        _warn_robot_config_changed(str(copy), recorded)
+    return copy
+
+
+@functools.cache  # once per process: a run's sessions may be opened more than once
+def _warn_robot_config_changed(copy: str, recorded: str) -> None:
+    log.warning(
+        "warning: %s has changed since the run started; the run applies its copy, %s",
+        recorded,
+        copy,
+    )
 
 
 def read_history(run_dir: Path) -> list[dict[str, Any]]:

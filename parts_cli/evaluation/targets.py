@@ -102,7 +102,7 @@ def run_target(
         config.base_policy,
         config.seed,
         program_paths=[run_dir / "programs" / f"{name}.yaml" for name in names],
-        **robot_config_option(config),
+        **robot_config_option(config, run_dir),
     )
     _check_checkpoint(checkpoint, session.contracts)
     actors = {name: load_actor(run_dir, name, checkpoint) for name in names}
@@ -134,12 +134,12 @@ def run_base_policy(run_dir: Path) -> str | None:
 def baseline_base_session(run_dir: Path, task: str) -> Session:
     """The base a baseline run is compared with: the policy it started from, on its backend,
     running its source contract passively (a run without a copy of it: the task's contracts)."""
-    from parts_cli.learner.online import TrainConfig
+    from parts_cli.learner.online import TrainConfig, robot_config_option
 
     config = read_run_model(run_dir / "config.json", TrainConfig)
     source = run_dir / SOURCE_CONTRACT
     paths = [source] if source.is_file() else task_contract_paths(task)
-    robot_config = Path(config.robot_config) if config.robot_config else None
+    robot_config = robot_config_option(config, run_dir).get("robot_config")
     return open_session(paths, config.backend, config.base_policy, 0, robot_config=robot_config)
 
 

@@ -43,6 +43,7 @@ from parts_cli.runs import (
     RunLock,
     append_history,
     read_history,
+    run_robot_config,
 )
 
 
@@ -60,8 +61,9 @@ class TrainConfig(BaseModel):
     )
     robot_config: str | None = Field(
         default=None,
-        description="The robot configuration (safety limits) an in-process robot runs with; "
-        "read again on resume and evaluation.",
+        description="The robot configuration file (safety limits) an in-process robot ran with "
+        "as the run started; resume and evaluation apply the run's copy of it "
+        "(robot_config.yaml in the run folder).",
     )
     seed: int = Field(default=0, ge=0, description="Seeds episodes, exploration and the networks.")
     budget_s: float = Field(
@@ -339,6 +341,12 @@ class OnlineTrainer:
         return read_run_replay(self.run_dir, list(self.contracts))
 
 
-def robot_config_option(config: TrainConfig) -> dict[str, Path]:
-    """`open_session`'s `robot_config` keyword for a run's config (none when it has none)."""
-    return {} if config.robot_config is None else {"robot_config": Path(config.robot_config)}
+def robot_config_option(config: TrainConfig, run_dir: Path | None = None) -> dict[str, Path]:
+    """`open_session`'s `robot_config` keyword for a run's config (none when it has none): the
+    file it names, or, for the run in `run_dir`, the copy the run keeps (`run_robot_config`)."""
+    path = (
+        run_robot_config(run_dir, config.robot_config)
+        if run_dir is not None
+        else (None if config.robot_config is None else Path(config.robot_config))
+    )
+    return {} if path is None else {"robot_config": path}

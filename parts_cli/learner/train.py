@@ -1,10 +1,11 @@
 """Starting and resuming a training run folder (what `parts train` calls).
 
 new run:  runs/NAME/ with config.json, contracts/ (YAML + resolved JSON), programs/,
-          state.json (budget ledger), then an online phase
---resume: the same folder; its own copies of the contracts and programs; every recorded
-          attempt and the current checkpoint reloaded; the budget total kept, or set anew
-          (never below what is spent)
+          state.json (budget ledger), robot_config.yaml (a copy of --robot-config's file),
+          then an online phase
+--resume: the same folder; its own copies of the contracts, programs and robot configuration;
+          every recorded attempt and the current checkpoint reloaded; the budget total kept, or
+          set anew (never below what is spent)
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from parts_cli.learner.retrain import complete_selections
 from parts_cli.rollout.session import Session, open_session
 from parts_cli.runs import (
     BUDGET_TOLERANCE_S,
+    RUN_ROBOT_CONFIG,
     BudgetLedger,
     RunLock,
     check_new_run,
@@ -44,6 +46,7 @@ def start_run(
     trainer holds the run's lock from the folder's making (see `OnlineTrainer.run`).
     `extra_files` (name -> text, or JSON) are written with the rest, before config.json."""
     name = check_new_run(runs_root, name)
+    robot_config = _read_robot_config(config)  # the bytes the session's guard is built from
     session = session_factory(
         [Path(p) for p in config.contracts],
         config.backend,
@@ -51,14 +54,34 @@ def start_run(
         config.seed,
         **robot_config_option(config),
     )
+    if robot_config is not None and _read_robot_config(config) != robot_config:
+        session.backend.close()
+        raise InputError(
+            f"--robot-config {config.robot_config}: the file changed while the run was starting",
+            [Problem(what="edited meanwhile", where="--robot-config", hint="start the run again")],
+        )
+    files = dict(extra_files or {})
+    if robot_config is not None:  # the run's own copy: resume and evaluation apply it
+        files[RUN_ROBOT_CONFIG] = robot_config
     run_dir = create_run(runs_root, name)
     lock = RunLock(run_dir, "training", join=True)
     try:
-        ledger = _set_up(run_dir, config, session, extra_files or {})
+        ledger = _set_up(run_dir, config, session, files)
         return OnlineTrainer(run_dir, config, session, ledger, lock)
     except BaseException:
         lock.release()
         raise
+
+
+def _read_robot_config(config: TrainConfig) -> bytes | None:
+    """The --robot-config file's bytes (None without one, or where it cannot be read: the
+    session's loader then says why)."""
+    if config.robot_config is None:
+        return None
+    try:
+        return Path(config.robot_config).read_bytes()
+    except OSError:
+        return None
 
 
 def _set_up(
@@ -81,7 +104,7 @@ def _set_up(
     ledger = BudgetLedger(run_dir / "state.json", config.budget_s)
     ledger.save()
     for file_name, content in extra_files.items():
-        if isinstance(content, str):  # text as it is (a YAML file), anything else as JSON
+        if isinstance(content, str | bytes):  # as it is (a YAML file), anything else as JSON
             write_atomic(run_dir / file_name, content)
         else:
             write_json(run_dir / file_name, content)
@@ -135,7 +158,7 @@ def _resumed(
         config.base_policy,
         config.seed,
         program_paths=[run_dir / "programs" / f"{name}.yaml" for name in names],
-        **robot_config_option(config),
+        **robot_config_option(config, run_dir),
     )
     # Built first: it reads and checks every attempt, the history and the current checkpoint (a
     # damaged one is refused, never replaced by fresh networks), so bad input changes nothing.
