@@ -270,24 +270,40 @@ def eval_local(
     constants: list[str] | None = None,
 ) -> None:
     """`parts eval --local`: each run's checkpoints on the same held-out seeds, in a table;
-    with `constants`, a fixed residual on those seeds too (a row of its own)."""
-    from parts_cli.evaluation.local_curve import (
-        constant_point,
-        constant_specs,
-        local_curve,
-        select_checkpoints,
-    )
+    with `constants`, a fixed residual on those seeds too (a row of its own). The robot's
+    operator's stop (`s`) ends it at the next safe point, the points finished written, like
+    a Ctrl-C (exit 130)."""
+    try:
+        _eval_local(runs, attempts, checkpoints, json_path, workers, constants)
+    except OperatorStop as stop:  # `s` at the robot: ends like a Ctrl-C, at a safe point
+        err_console.print(f"[yellow]{escape(stop.message)}[/]", highlight=False)
+        raise KeyboardInterrupt from None  # exit 130
+
+
+def _eval_local(
+    runs: list[str],
+    attempts: int,
+    checkpoints: str,
+    json_path: Path | None,
+    workers: int,
+    constants: list[str] | None,
+) -> None:
+    from parts_cli.evaluation.local_curve import constant_point, local_curve, select_checkpoints
+    from parts_cli.evaluation.targets import run_target
+    from parts_cli.rollout.dry_run import constant_residuals
     from parts_cli.runs import resolve_run
     from parts_cli.writes import write_output
 
     run_dirs = [resolve_run(RUNS_ROOT, name) for name in runs] or [resolve_run(RUNS_ROOT, None)]
     chosen = {run_dir: select_checkpoints(run_dir, checkpoints) for run_dir in run_dirs}
-    # checked for every run before any episode: run -> (session, contract -> coord -> value)
-    fixed = (
-        {run_dir: constant_specs(run_dir, list(constants)) for run_dir in run_dirs}
+    # Every run opened and checked before any episode; an in-process robot's keys read.
+    targets = {run_dir: run_target(run_dir) for run_dir in run_dirs}
+    watch_operator_keys([target.session.backend for target in targets.values()])
+    fixed = {  # run -> contract -> coordinate -> value
+        run_dir: constant_residuals(targets[run_dir].session, list(constants))
+        for run_dir in run_dirs
         if constants
-        else {}
-    )
+    }
     payload: dict[str, Any] = {}
     constant_payload: dict[str, Any] = {}
     for run_dir, points in chosen.items():
@@ -301,11 +317,18 @@ def eval_local(
                 attempts,
                 workers,
                 on_point=lambda point: status.update(f"{point.checkpoint.name} done"),
+                target=targets[run_dir],
             )
         extra = []
         if run_dir in fixed:
             with console.status("a constant residual on the same seeds"):
-                fixed_point = constant_point(*fixed[run_dir], attempts)
+                try:
+                    fixed_point = constant_point(targets[run_dir].session, fixed[run_dir], attempts)
+                except OperatorStop as stop:
+                    raise OperatorStop(
+                        f"{stop.message} of the constant residual: {run_dir / 'local_curve.json'} "
+                        "is written, without the constant's row"
+                    ) from None
             extra.append((fixed_point.label, fixed_point.results))
             constant_payload[str(run_dir)] = fixed_point.to_json()
         console.print(local_curve_table(run_dir, curve, extra))

@@ -23,6 +23,7 @@ from parts_cli.cli.common import (
 )
 from parts_cli.cli.evaluate import unique_coordinates
 from parts_cli.errors import InputError
+from parts_cli.human import OperatorStop
 from parts_cli.runs import parse_duration
 from parts_cli.writes import check_output, write_json, write_output
 
@@ -375,7 +376,14 @@ def register(app: typer.Typer) -> None:
                     "[yellow]held-out attempts skipped: the robot's operator stopped the run[/]"
                 )
             elif eval_attempts:
-                report = held_out_report(trainer, eval_attempts)
+                try:
+                    report = held_out_report(trainer, eval_attempts)
+                except OperatorStop as stop:  # the run is saved: it ends as a stopped run does
+                    console.print(
+                        f"[yellow]held-out attempts: {escape(stop.message)}; local_eval.json not "
+                        "written[/]"
+                    )
+                    return
                 for name, row in report.items():
                     console.print(
                         f"held-out local success of {name}: base {row['base']['success_rate']:.0%} -> "
@@ -442,3 +450,6 @@ def register(app: typer.Typer) -> None:
         render_dry_run(report)
         if json_path is not None:
             write_output(json_path, report.to_json())
+        if report.stopped is not None:  # `s` at the robot: ends like a Ctrl-C, what ran shown
+            err_console.print(f"[yellow]{escape(report.stopped)}[/]", highlight=False)
+            raise KeyboardInterrupt  # exit 130, as `parts eval` after the operator's stop

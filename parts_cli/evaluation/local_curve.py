@@ -26,6 +26,7 @@ from typing import Any
 
 from parts_cli.checkpoints import current_checkpoint, load_actor, read_config
 from parts_cli.errors import InputError, Problem, damaged_file
+from parts_cli.evaluation.episodes import EvalTarget
 from parts_cli.evaluation.parallel import map_in_processes
 from parts_cli.evaluation.stats import wilson_interval
 from parts_cli.evaluation.targets import (
@@ -34,6 +35,8 @@ from parts_cli.evaluation.targets import (
     is_baseline_target,
     run_target,
 )
+from parts_cli.human import OperatorStop
+from parts_cli.replay import AttemptRecord
 from parts_cli.rollout.local_eval import HELD_OUT_SEED_BASE, LocalResult, evaluate_local
 from parts_cli.rollout.session import Session
 from parts_cli.runs import (
@@ -227,12 +230,18 @@ def local_curve(
     workers: int = 1,
     session_factory: SessionFactory | None = None,
     on_point: Callable[[CurvePoint], None] | None = None,
+    target: EvalTarget | None = None,
 ) -> list[CurvePoint]:
-    """Each checkpoint's held-out local success (in `checkpoints` order); written and plotted."""
-    from parts_cli.learner.curation import read_run_replay
-    from parts_cli.learner.metrics import plot_learning_curve
+    """Each checkpoint's held-out local success (in `checkpoints` order); written and plotted.
+    `target`: the run's, already opened (default: `run_target` opens it).
 
-    target = run_target(run_dir, session_factory)  # checks the run folder and its checkpoints
+    A stop asked by the robot's operator ends it at the next safe point (`evaluate_local`):
+    the points finished are written and plotted as the curve, the one in progress dropped,
+    and `OperatorStop` says so."""
+    from parts_cli.learner.curation import read_run_replay
+
+    if target is None:  # checks the run folder and its checkpoints
+        target = run_target(run_dir, session_factory)
     if is_baseline_target(target):
         raise InputError(f"{run_dir}: {_BASELINE_RUN}")
     # Everything read and checked before any episode, so that nothing is written on bad input.
@@ -247,10 +256,28 @@ def local_curve(
     else:
         results = []
         for point in checkpoints:
-            curve_point = CurvePoint(point, _evaluate(target.session, run_dir, point, attempts))
+            try:
+                evaluated = _evaluate(target.session, run_dir, point, attempts)
+            except OperatorStop as stop:
+                kept = f"{len(results)} of {len(checkpoints)} points finished"
+                if results:
+                    _save(run_dir, attempts, results, records)
+                    kept += f", written to {run_dir / 'local_curve.json'}"
+                raise OperatorStop(f"{stop.message} at {point.name}: {kept}") from None
+            curve_point = CurvePoint(point, evaluated)
             if on_point is not None:
                 on_point(curve_point)
             results.append(curve_point)
+    _save(run_dir, attempts, results, records)
+    return results
+
+
+def _save(
+    run_dir: Path, attempts: int, results: list[CurvePoint], records: list[AttemptRecord]
+) -> None:
+    """local_curve.json and the learning-curve chart with the held-out curve beside it."""
+    from parts_cli.learner.metrics import plot_learning_curve
+
     write_json(
         run_dir / "local_curve.json",
         {
@@ -260,7 +287,6 @@ def local_curve(
         },
     )
     plot_learning_curve(run_dir, records, curve=results)
-    return results
 
 
 def _evaluate(

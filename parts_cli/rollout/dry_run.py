@@ -25,6 +25,10 @@ residual on the named masked coordinates (action units, within the contract's bo
 correction that needs no learning. A constant that already reaches what training is after
 says the bottleneck needs a fixed offset, not RL; on a task built to need RL it should fall
 short of the trained residual.
+
+A stop asked by the robot's operator (`s` + Enter: `operator_stop_requested`) ends it at the
+next safe point, as in training: the attempt in progress runs to its verdict and is counted,
+no further episode or pass runs, and the report covers what ran (`stopped` says how much).
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from parts_cli.backends.protocol import operator_stop_requested
 from parts_cli.catalogue import coordinate_value
 from parts_cli.errors import InputError
 from parts_cli.policy.residual import ResidualActor
@@ -104,6 +109,7 @@ class DryRunReport:
     constant: dict[str, LocalRate] | None = None  # a fixed residual (`constants`)
     # contract -> coordinate -> value of that fixed residual (action units)
     constants: dict[str, dict[str, float]] = field(default_factory=dict)
+    stopped: str | None = None  # how far it got when the robot's operator stopped it
 
     def to_json(self) -> dict[str, object]:
         return {
@@ -131,6 +137,7 @@ class DryRunReport:
             ),
             "constant_residual": self.constants,
             "flags": self.flags,
+            "stopped": self.stopped,
         }
 
 
@@ -161,23 +168,30 @@ def dry_run(
                 attempt.success, attempt.ground_truth, at_budget=attempt.out_of_budget
             )
             report.clean[attempt.contract].add(attempt.success)
-    if exploration:
+    report.stopped = _stopped(session, "", len(report.episodes), episodes)
+    if exploration and report.stopped is None:
         report.explored = {name: LocalRate() for name in names}
+        ran = 0
         for episode in _episodes(session, episodes, seed_start, max_episode_s, exploration=True):
+            ran += 1
             for attempt in episode.attempts:
                 report.explored[attempt.contract].add(attempt.success)
-    if constants:
+        report.stopped = _stopped(session, " of the pass with exploration noise", ran, episodes)
+    if constants and report.stopped is None:
         report.constants = constants
         report.constant = {name: LocalRate() for name in names}
         actors = constant_actors(session, constants)
-        passes = _episodes(session, episodes, seed_start, max_episode_s, False, actors)
-        for episode in passes:
+        ran = 0
+        for episode in _episodes(session, episodes, seed_start, max_episode_s, False, actors):
+            ran += 1
             for attempt in episode.attempts:
                 report.constant[attempt.contract].add(attempt.success)
+        report.stopped = _stopped(session, " of the pass with the constant residual", ran, episodes)
     for name, matrix in report.confusion.items():
         fired = sum(1 for e in report.episodes for a in e.attempts if a.contract == name)
         if fired == 0:
-            report.flags.append(f"{name}: the entry never fired in {episodes} episodes")
+            ran = len(report.episodes)
+            report.flags.append(f"{name}: the entry never fired in {ran} episodes")
         if matrix.disagreements:
             report.flags.append(
                 f"{name}: the verifier disagreed with ground truth on {matrix.disagreements} attempts "
@@ -199,19 +213,34 @@ def _episodes(
     exploration: bool,
     actors: dict[str, ResidualActor] | None = None,
 ) -> Iterator[EpisodeResult]:
-    """One pass over the seeds; the noise draws from its own seeded generator."""
+    """One pass over the seeds; the noise draws from its own seeded generator. The robot's
+    operator's stop ends the episode in progress between attempts and the pass with it."""
+    backend = session.backend
     runtime = Runtime(
-        session.backend,
+        backend,
         session.base_policy,
         session.selector,
         session.bottlenecks(actors, exploration=exploration),
         RolloutMode.train,
-        RolloutHooks(),
+        RolloutHooks(should_stop=lambda: operator_stop_requested(backend)),
         np.random.default_rng(seed_start),
         max_episode_s=max_episode_s,
     )
     for index in range(episodes):
+        if operator_stop_requested(backend):
+            return
         yield runtime.run_episode(seed_start + index)
+
+
+def _stopped(session: Session, what: str, ran: int, episodes: int) -> str | None:
+    """What `DryRunReport.stopped` says once the robot's operator has stopped the pass."""
+    if not operator_stop_requested(session.backend):
+        return None
+    where = f"in episode {ran} of {episodes}" if ran else "before the first episode"
+    return (
+        f"stopped by the robot's operator {where}{what}: the report covers what ran, every "
+        "attempt up to the stop counted"
+    )
 
 
 def constant_residuals(session: Session, specs: list[str]) -> dict[str, dict[str, float]]:

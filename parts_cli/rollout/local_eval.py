@@ -2,7 +2,9 @@
 
 Episodes start from the task's initial state on the given seeds; after every attempt the
 reset program retries in place or restages, as in training. Nothing is learned, nothing
-explores, nothing is charged. The same seeds with `actors=None` give the base's rate.
+explores, nothing is charged. The same seeds with `actors=None` give the base's rate. A stop
+asked by the robot's operator (`operator_stop_requested`) ends it at the next safe point, the
+attempt in progress run to its verdict: `OperatorStop`, since the rate is then incomplete.
 """
 
 from __future__ import annotations
@@ -12,6 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from parts_cli.backends.protocol import operator_stop_requested
+from parts_cli.human import OperatorStop
 from parts_cli.policy.residual import ResidualActor
 from parts_cli.replay import AttemptRecord
 from parts_cli.rollout.loop import AttemptSummary, RolloutHooks, RolloutMode, Runtime
@@ -102,8 +106,13 @@ def evaluate_local(
     def enough() -> bool:
         return all(result.attempts >= attempts for result in results.values())
 
+    def stopped() -> bool:  # the robot's operator (`s` + Enter)
+        return operator_stop_requested(session.backend)
+
     hooks = RolloutHooks(
-        on_attempt=on_attempt, should_stop=enough, approach_timeout_s=approach_timeout_s
+        on_attempt=on_attempt,
+        should_stop=lambda: enough() or stopped(),
+        approach_timeout_s=approach_timeout_s,
     )
     runtime = Runtime(
         session.backend,
@@ -117,6 +126,9 @@ def evaluate_local(
     for episode in range(max_episodes):
         if enough():
             break
+        if stopped():
+            done = sum(result.attempts for result in results.values())
+            raise OperatorStop(f"stopped by the robot's operator after {done} held-out attempts")
         seed = seed_start + episode
         for result in results.values():
             result.seeds.append(seed)
