@@ -291,13 +291,15 @@ def _eval_local(
     from parts_cli.evaluation.local_curve import constant_point, local_curve, select_checkpoints
     from parts_cli.evaluation.targets import run_target
     from parts_cli.rollout.dry_run import constant_residuals
+    from parts_cli.rollout.session import RobotLinks
     from parts_cli.runs import resolve_run
     from parts_cli.writes import write_output
 
     run_dirs = [resolve_run(RUNS_ROOT, name) for name in runs] or [resolve_run(RUNS_ROOT, None)]
     chosen = {run_dir: select_checkpoints(run_dir, checkpoints) for run_dir in run_dirs}
     # Every run opened and checked before any episode; an in-process robot's keys read.
-    targets = {run_dir: run_target(run_dir) for run_dir in run_dirs}
+    links = RobotLinks()  # runs trained on one served robot share one link to it
+    targets = {run_dir: run_target(run_dir, links=links) for run_dir in run_dirs}
     watch_operator_keys([target.session.backend for target in targets.values()])
     fixed = {  # run -> contract -> coordinate -> value
         run_dir: constant_residuals(targets[run_dir].session, list(constants))

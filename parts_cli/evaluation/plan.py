@@ -17,7 +17,7 @@ from parts_cli.evaluation.targets import (
     task_contract_paths,
     unique_names,
 )
-from parts_cli.rollout.session import open_session
+from parts_cli.rollout.session import RobotLinks, open_session
 from parts_cli.runs import resolve_run
 
 
@@ -78,7 +78,8 @@ def plan_evaluation(
     )
     if len({d.resolve() for d in run_dirs}) != len(run_dirs):
         raise InputError("--run: a run is given twice")
-    targets = [run_target(run_dir) for run_dir in run_dirs]
+    links = RobotLinks()  # runs trained on one served robot share one link to it
+    targets = [run_target(run_dir, links=links) for run_dir in run_dirs]
     tasks = sorted({target.session.spec.name for target in targets})
     if len(tasks) != 1:
         raise InputError(
@@ -95,7 +96,7 @@ def plan_evaluation(
         )
     else:  # the base the runs started from (EXPO-FT's target runs the base it fine-tuned)
         assert targets[0].run_dir is not None
-        session = baseline_base_session(targets[0].run_dir, tasks[0])
+        session = baseline_base_session(targets[0].run_dir, tasks[0], links)
         base = base_target(session, base_policy=run_base_policy(targets[0].run_dir))
     fixed = [*_constant(base, constants), *_offset(base, offsets)]
     return EvalPlan([base, *fixed, *targets], seed_list, out or run_dirs[0] / "eval")

@@ -20,7 +20,7 @@ from parts_cli.errors import InputError, Problem, damaged_file
 from parts_cli.evaluation.episodes import CONSTANT_POLICY, EvalTarget
 from parts_cli.evaluation.parallel import TargetRecipe
 from parts_cli.learner.backbone import TUNED_BASE, tuned_base_policy
-from parts_cli.rollout.session import Session, open_session
+from parts_cli.rollout.session import RobotLinks, Session, open_session
 from parts_cli.runs import (
     RUN_FILE_HINT,
     read_history,
@@ -64,10 +64,14 @@ def run_kind(run_dir: Path) -> str:
 
 
 def run_target(
-    run_dir: Path, session_factory: SessionFactory | None = None, checkpoint: Path | None = None
+    run_dir: Path,
+    session_factory: SessionFactory | None = None,
+    checkpoint: Path | None = None,
+    links: RobotLinks | None = None,
 ) -> EvalTarget:
     """The run's own contracts, programs and base policy, with the residual actors of
-    `checkpoint` (default: the one `checkpoints/current` names now).
+    `checkpoint` (default: the one `checkpoints/current` names now); a served robot already
+    linked in `links` (another target's) is shared.
 
     Its recipe names that checkpoint folder, so that workers load exactly what this target
     reports and fingerprints, even when training moves `current` on meanwhile.
@@ -93,16 +97,19 @@ def run_target(
                 )
             ],
         )
-    factory = session_factory or open_session
+    factory: SessionFactory = session_factory or open_session
     if is_baseline_dir(run_dir):  # the whole-episode programs, not generated ones
-        factory = _with_baseline_programs(session_factory or open_session)
+        factory = _with_baseline_programs(factory)
+    options: dict[str, object] = {**robot_config_option(config, run_dir)}
+    if links is not None:
+        options["links"] = links
     session = factory(
         [run_dir / "contracts" / f"{name}.yaml" for name in names],
         config.backend,
         config.base_policy,
         config.seed,
         program_paths=[run_dir / "programs" / f"{name}.yaml" for name in names],
-        **robot_config_option(config, run_dir),
+        **options,
     )
     _check_checkpoint(checkpoint, session.contracts)
     actors = {name: load_actor(run_dir, name, checkpoint) for name in names}
@@ -131,16 +138,19 @@ def run_base_policy(run_dir: Path) -> str | None:
     return read_run_model(run_dir / "config.json", TrainConfig).base_policy
 
 
-def baseline_base_session(run_dir: Path, task: str) -> Session:
-    """The base a baseline run is compared with: the policy it started from, on its backend,
-    running its source contract passively (a run without a copy of it: the task's contracts)."""
+def baseline_base_session(run_dir: Path, task: str, links: RobotLinks | None = None) -> Session:
+    """The base a baseline run is compared with: the policy it started from, on its backend
+    (shared from `links` where linked already), running its source contract passively (a run
+    without a copy of it: the task's contracts)."""
     from parts_cli.learner.online import TrainConfig, robot_config_option
 
     config = read_run_model(run_dir / "config.json", TrainConfig)
     source = run_dir / SOURCE_CONTRACT
     paths = [source] if source.is_file() else task_contract_paths(task)
     robot_config = robot_config_option(config, run_dir).get("robot_config")
-    return open_session(paths, config.backend, config.base_policy, 0, robot_config=robot_config)
+    return open_session(
+        paths, config.backend, config.base_policy, 0, robot_config=robot_config, links=links
+    )
 
 
 def _run_recipe(run_dir: Path, checkpoint: Path) -> TargetRecipe:

@@ -109,6 +109,29 @@ def open_backend(name: str, task: str, robot_config: Path | None = None) -> Back
     return resolve_backend(name, task, robot_config=config)
 
 
+class RobotLinks:
+    """The served robots (`remote://HOST:PORT`) of the sessions one command opens, linked once
+    each: a robot server lets one client control its robot, so a second link from the same
+    command (`parts eval` comparing the base and runs trained on one robot) would be refused
+    as busy. Sessions naming the same address share its backend, used in turn."""
+
+    def __init__(self) -> None:
+        self._served: dict[str, Backend] = {}
+
+    def open(self, name: str, task: str, robot_config: Path | None = None) -> tuple[Backend, bool]:
+        """The backend `name` names, and whether it is new (its opener closes it on failure);
+        a served robot already linked is shared, once it is seen to serve `task`."""
+        if not name.startswith("remote://"):
+            return open_backend(name, task, robot_config), True
+        if name not in self._served:
+            self._served[name] = open_backend(name, task, robot_config)
+            return self._served[name], True
+        shared = self._served[name]
+        if shared.spec.name != task:
+            raise InputError(f"--backend {name} serves task {shared.spec.name!r}, not {task!r}")
+        return shared, False
+
+
 def open_session(
     contract_paths: Sequence[Path],
     backend: str = "sim",
@@ -116,12 +139,14 @@ def open_session(
     seed: int = 0,
     program_paths: Sequence[Path] | None = None,
     robot_config: Path | None = None,
+    links: RobotLinks | None = None,
 ) -> Session:
     """Load and check the contracts, open the backend and base policy, build the programs.
 
     Programs are looked up beside each contract (`contracts/<name>/`), or beside
     `program_paths[i]` instead (a resumed run uses the copies in its own folder).
     `robot_config`: the robot configuration an in-process robot (`module:Class`) runs with.
+    `links`: where a served robot the command has linked already is shared from.
     """
     from parts_cli.contract.load import load_contracts
     from parts_cli.programs.loader import load_programs
@@ -140,7 +165,10 @@ def open_session(
             f"--contract: the contracts belong to several tasks ({', '.join(tasks)}); give one task's"
         )
     spec = get_task_spec(tasks[0])
-    robot = open_backend(backend, spec.name, robot_config)
+    if links is None:
+        robot, new = open_backend(backend, spec.name, robot_config), True
+    else:
+        robot, new = links.open(backend, spec.name, robot_config)
     try:
         policy = resolve_base_policy(base_policy, robot.spec, seed=seed)
         programs = load_programs(
@@ -148,7 +176,7 @@ def open_session(
         )
     except BaseException:  # a bad base policy or program: free the robot (a sim's GL context) now
         close = getattr(robot, "close", None)
-        if callable(close):
+        if new and callable(close):  # a shared link is another session's too
             close()
         raise
     return Session(
