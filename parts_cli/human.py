@@ -164,15 +164,16 @@ class OperatorPause:
             self._resumed.set()
         return self.paused
 
-    def hold(self, still_wanted: Callable[[], bool] | None = None) -> float:
-        """Wait while paused; the seconds waited. `still_wanted()` is asked as the wait begins
-        and every POLL_S: False ends the wait early (the robot server's client has left)."""
+    def hold(self, still_wanted: Callable[[], bool] | None = None) -> tuple[float, bool]:
+        """Wait while paused: (the seconds waited, whether the wait was given up).
+        `still_wanted()` is asked as the wait begins and every POLL_S: False gives the wait up
+        (the robot server's client has left); a pause taken again at once is waited out too."""
         started = time.monotonic()
         while self.paused:
             if still_wanted is not None and not still_wanted():
-                break
+                return time.monotonic() - started, True
             self._resumed.wait(self.POLL_S)
-        return time.monotonic() - started
+        return time.monotonic() - started, False
 
 
 class OperatorKeys:

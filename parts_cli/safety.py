@@ -385,10 +385,10 @@ class GuardedBackend:
         if callable(hold):
             with _driver("hold"):
                 hold()
-        self.last_paused_s = self.pause.hold(self.on_pause)
+        self.last_paused_s, given_up = self.pause.hold(self.on_pause)
         with _driver("robot_time"):
             self._paused_robot_s += max(self.inner.robot_time() - before, 0.0)
-        if self.pause.paused:
+        if given_up:
             raise PartsRuntimeError(f"{what} given up: the robot is paused and its client left")
 
     def _refuse_if_stopped(self, what: str) -> None:

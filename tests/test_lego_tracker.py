@@ -63,3 +63,24 @@ def test_an_entry_that_is_never_closed_on_books_nothing() -> None:
     tracker.update(0.0, state, np.array([0.0, 0.0, 0.01]), opening=0.9, command=0.9)
     tracker.update(DT, state, np.array([0.0, 0.0, 0.1]), opening=0.9, command=0.9)
     assert tracker.attempts == [] and tracker.report().stages["grasp"] == (0, 0)
+
+
+def test_a_closing_after_an_attempt_needs_an_entry_of_its_own() -> None:
+    """The opening lags the command, so the entry still holds as the closing begins; it must
+    not arm a second attempt on the same brick once the first has ended."""
+    tracker = LegoTracker(colour=np.array([0, 1]), deadline_s=150.0)
+    state = bricks([(0.0, 0.0), (0.2, 0.0)])
+    over_brick_0 = np.array([0.0, 0.0, 0.01])
+    steps = [(0.9, 0.9), (0.85, 0.3), (0.82, 0.3), (0.9, 0.9)]  # enter, close (lagging), reopen
+    t = 0.0
+    for opening, command in steps:
+        tracker.update(t, state, over_brick_0, opening=opening, command=command)
+        t += DT
+    assert len(tracker.attempts) == 1
+    knocked = bricks([(0.0, 0.0), (0.2, 0.0)], off=(0,))
+    high_over_brick_1 = np.array([0.2, 0.0, 0.2])  # above brick 1's entry band
+    for command in (0.2, 0.2, 0.9):
+        tracker.update(t, knocked, high_over_brick_1, opening=0.5, command=command)
+        t += DT
+    assert len(tracker.attempts) == 1  # no entry since: no attempt, on either brick
+    assert tracker.failures.tolist() == [1, 0]

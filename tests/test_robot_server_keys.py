@@ -187,3 +187,25 @@ def test_parts_robot_serve_reads_p_and_s_from_its_standard_input() -> None:
         except subprocess.TimeoutExpired:
             child.kill()
             child.wait()
+
+
+def test_a_pause_taken_again_at_once_is_waited_out_not_given_up() -> None:
+    """p, p, p in quick succession: the waiting call goes on waiting; only a client that left
+    gives the wait up."""
+    from parts_cli.human import OperatorPause
+
+    pause = OperatorPause()
+    pause.toggle()
+
+    def operator() -> None:
+        time.sleep(0.05)
+        pause.toggle()  # resume ...
+        pause.toggle()  # ... and pause again at once
+        time.sleep(0.3)
+        pause.toggle()
+
+    threading.Thread(target=operator).start()
+    waited, given_up = pause.hold(lambda: True)
+    assert not given_up and not pause.paused and waited >= 0.3
+    pause.toggle()
+    assert pause.hold(lambda: False)[1] is True  # the client left: given up

@@ -177,7 +177,11 @@ class Attempt:
         command = compose_command(base_action, residual_row, self.bottleneck.layout)
         if not is_finite(command):
             return None
-        self.corrected = self.corrected or not np.array_equal(command, base_action)
+        if not self.corrected:  # against the zero residual's command (the clip applies to both)
+            plain = compose_command(
+                base_action, np.zeros_like(residual_row), self.bottleneck.layout
+            )
+            self.corrected = not np.array_equal(command, plain)
         return command
 
     def executed(self) -> None:

@@ -278,6 +278,7 @@ class Runtime:
         if command is None or not is_finite(command):
             if episode.attempt is not None:
                 episode.attempt.failed_by_guard = True
+                episode.attempt.corrected = True  # a hold is not the base's row: it re-plans
             if episode.last_command is None and episode.steps == 0:
                 raise PartsRuntimeError(
                     "the base policy's first action is not finite; nothing to hold"

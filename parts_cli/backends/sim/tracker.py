@@ -151,7 +151,8 @@ class LegoTracker:
         near = dx * dx + dy * dy <= ENTRY_DISTANCE**2
         if opening >= ENTRY_OPENING and height_ok and near and state.bin[b] < 0:
             self.approached.add(b)
-            self.armed = b
+            if self.attempt is None and self.carrying < 0:  # an entry arms the next closing only
+                self.armed = b
             return True
         return False
 
@@ -185,6 +186,7 @@ class LegoTracker:
             {"brick": self.attempt.brick, "start": self.attempt.start, "end": t, "success": success}
         )
         self.attempt = None
+        self.armed = -1  # the next attempt needs an entry of its own
 
     def _transport(self, state: BrickState, held: np.ndarray) -> None:
         b = self.carrying
