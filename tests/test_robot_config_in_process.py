@@ -239,3 +239,29 @@ def test_an_operator_stop_ends_an_evaluation_between_episodes() -> None:
     with pytest.raises(OperatorStop, match="robot's operator"):
         run_target(EvalTarget("base", session, None), [1000, 1001], finished, max_episode_s=2.0)
     assert done == [1000]
+
+
+def test_a_drivers_own_terminal_operator_reads_through_the_key_reader() -> None:
+    """An in-process driver whose operator answers at the terminal (`TerminalHuman()`, which
+    reads `input()`): the keys and the answers share one reader of standard input, so a key
+    is a command and any other line reaches the operator's prompt."""
+    import io
+
+    from rich.console import Console
+
+    from parts_cli.backends.sim.backend import SimBackend
+    from parts_cli.backends.sim.config import SimConfig
+    from parts_cli.cli.common import watch_operator_keys
+    from parts_cli.human import TerminalHuman
+    from parts_cli.safety import GuardedBackend
+
+    driver = SimBackend("lego_sort", SimConfig(evidence=False))
+    driver.human = TerminalHuman(console=Console(file=io.StringIO()))  # type: ignore[assignment]
+    robot = GuardedBackend(driver)
+    try:
+        keys = watch_operator_keys([robot], io.StringIO("p\ny\n"))
+        assert keys is not None
+        assert driver.human.restore_scene("grasp", "a brick fell") is True  # type: ignore[union-attr]
+        assert robot.pause.paused  # `p` was a command, `y` the answer
+    finally:
+        driver.close()

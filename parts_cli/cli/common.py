@@ -17,7 +17,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from parts_cli.errors import PartsError, PartsRuntimeError
-from parts_cli.human import OperatorKeys
+from parts_cli.human import OperatorKeys, TerminalHuman
 
 # No emoji codes: a message quoting `mod:x:` or a path with `:warning:` prints as written.
 console = Console(emoji=False)
@@ -141,7 +141,12 @@ def watch_operator_keys(
             }[command]
         )
 
-    return OperatorKeys(stream, on_command=on_key, console=err_console).start()
+    keys = OperatorKeys(stream, on_command=on_key, console=err_console)
+    for robot in robots:  # a driver's own terminal operator answers through the key reader
+        human = getattr(robot.inner, "human", None)
+        if isinstance(human, TerminalHuman) and human.ask is input:
+            human.ask = keys.ask  # one reader of standard input, not two
+    return keys.start()
 
 
 RobotConfigOption = Annotated[
