@@ -609,3 +609,16 @@ def test_robot_time_that_goes_back_between_resets_is_a_link_error(scripted) -> N
     replies.extend([{"value": _observation_frame()}, {"value": 0.1}])
     robot.reset(0)  # a reset starts robot time again
     assert robot.robot_time() == 0.1
+
+
+def test_a_closed_links_address_is_named_without_raising() -> None:
+    """A controller whose socket is already closed (the busy check lets it go): its
+    `remote_address` raises, which had failed the next client's handshake (1011)."""
+    from parts_cli.serve.robot_server import _peer
+
+    class Closed:
+        @property
+        def remote_address(self) -> object:
+            raise OSError(107, "Transport endpoint is not connected")
+
+    assert "closed" in str(_peer(Closed()))  # type: ignore[arg-type]

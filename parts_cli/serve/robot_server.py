@@ -258,7 +258,7 @@ class RobotService:
             self._stop_for = self._controller
         if self._stop_for is None:
             return False
-        self._note(f"stop requested by the operator for client {self._stop_for.remote_address}")
+        self._note(f"stop requested by the operator for client {_peer(self._stop_for)}")
         return True
 
     def _pause_notice(self, conn: ServerConnection, method: str) -> Callable[[], bool]:
@@ -323,7 +323,7 @@ class RobotService:
         previous = self._controller
         if role == "control" and previous is not None and previous.state is not State.OPEN:
             # Its link is closing, though its handler has not seen it yet: it is gone.
-            self._let_go(previous, previous.remote_address)
+            self._let_go(previous, _peer(previous))
         with self._control_lock:
             if role == "control" and self._controller is not None:
                 _refuse(conn, "busy: another client controls this robot", 1013)
@@ -333,7 +333,7 @@ class RobotService:
         try:
             conn.send(pack(self.hello()))
         except websockets.ConnectionClosed:
-            self._let_go(conn, conn.remote_address)  # gone before its hello: free the robot
+            self._let_go(conn, _peer(conn))  # gone before its hello: free the robot
             raise
         return str(role)
 
@@ -457,6 +457,14 @@ def _floats(params: dict[str, Any]) -> dict[str, float]:
         if not math.isfinite(value):
             raise BadRequest(f"primitive: parameter {name!r} is {value}, not a finite number")
     return values
+
+
+def _peer(conn: ServerConnection) -> Any:
+    """The client's address, also once its socket is closed (`remote_address` then raises)."""
+    try:
+        return conn.remote_address
+    except OSError:
+        return "(a client whose link has closed)"
 
 
 def _refuse(conn: ServerConnection, message: str, code: int) -> None:
