@@ -17,7 +17,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from parts_cli.errors import PartsError, PartsRuntimeError
-from parts_cli.human import OperatorKeys, TerminalHuman
+from parts_cli.human import OperatorKeys, OperatorStop, TerminalHuman
 
 # No emoji codes: a message quoting `mod:x:` or a path with `:warning:` prints as written.
 console = Console(emoji=False)
@@ -106,6 +106,9 @@ class StopFlag:
         )
 
 
+PAUSED_NOTE = "[bold yellow]PAUSED[/]: the robot holds still (p + Enter resumes)"
+
+
 def watch_operator_keys(
     backends: Sequence[object], stream: TextIO | None = None
 ) -> OperatorKeys | None:
@@ -132,9 +135,7 @@ def watch_operator_keys(
                 robot.release("operator")
         err_console.print(
             {
-                "pause": "[bold yellow]PAUSED[/]: the robot holds still (p + Enter resumes)"
-                if robots[0].pause.paused
-                else "resumed",
+                "pause": PAUSED_NOTE if robots[0].pause.paused else "resumed",
                 "stop": "stop requested: the run stops at its next safe point, everything saved",
                 "estop": "e-stop [bold red]ENGAGED[/]: nothing moves until r + Enter",
                 "release": "e-stop released",
@@ -147,6 +148,17 @@ def watch_operator_keys(
         if isinstance(human, TerminalHuman) and human.ask is input:
             human.ask = keys.ask  # one reader of standard input, not two
     return keys.start()
+
+
+@contextlib.contextmanager
+def operator_stop_ends_like_ctrl_c() -> Iterator[None]:
+    """The robot operator's stop (`s`), raised at a safe point, ends the command as a Ctrl-C
+    does (the resume hint where there is one, exit 130), its message printed first."""
+    try:
+        yield
+    except OperatorStop as stop:
+        err_console.print(f"[yellow]{escape(stop.message)}[/]", highlight=False)
+        raise KeyboardInterrupt from None
 
 
 RobotConfigOption = Annotated[

@@ -16,6 +16,7 @@ from parts_cli.cli.common import (
     err_console,
     fitted_table,
     handle_errors,
+    operator_stop_ends_like_ctrl_c,
     resume_hint,
     watch_operator_keys,
 )
@@ -226,7 +227,7 @@ def eval_command(
             def on_episode(name: str, seed: int, outcome: object) -> None:
                 status.update(f"{name}: seed {seed} progress {getattr(outcome, 'progress', 0):.2f}")
 
-            try:
+            with operator_stop_ends_like_ctrl_c():  # `s` at the robot, between episodes
                 evaluation, paths = evaluate_targets(
                     plan.targets,
                     plan.seeds,
@@ -237,9 +238,6 @@ def eval_command(
                     workers=workers or default_workers(),
                     resume=resume,
                 )
-            except OperatorStop as stop:  # `s` at the robot: ends like a Ctrl-C, at a safe point
-                err_console.print(f"[yellow]{escape(stop.message)}[/]", highlight=False)
-                raise KeyboardInterrupt from None  # the resume hint, then exit 130
     if evaluation.reused_episodes:
         console.print(
             f"{evaluation.reused_episodes} of {total} episodes taken from {plan.folder / 'journal'}",
@@ -273,11 +271,8 @@ def eval_local(
     with `constants`, a fixed residual on those seeds too (a row of its own). The robot's
     operator's stop (`s`) ends it at the next safe point, the points finished written, like
     a Ctrl-C (exit 130)."""
-    try:
+    with operator_stop_ends_like_ctrl_c():
         _eval_local(runs, attempts, checkpoints, json_path, workers, constants)
-    except OperatorStop as stop:  # `s` at the robot: ends like a Ctrl-C, at a safe point
-        err_console.print(f"[yellow]{escape(stop.message)}[/]", highlight=False)
-        raise KeyboardInterrupt from None  # exit 130
 
 
 def _eval_local(

@@ -15,7 +15,7 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from parts_cli.cli.common import console, err_console, handle_errors
+from parts_cli.cli.common import PAUSED_NOTE, console, err_console, handle_errors
 from parts_cli.errors import InputError
 
 robot_app = typer.Typer(
@@ -105,11 +105,7 @@ def serve_command(
     def operator_key(command: str) -> None:
         if command == "pause":
             paused = service.toggle_pause()
-            err_console.print(
-                "[bold yellow]PAUSED[/]: the robot holds still (p + Enter resumes)"
-                if paused
-                else "resumed"
-            )
+            err_console.print(PAUSED_NOTE if paused else "resumed")
             return
         if command == "stop":
             stopping = service.request_stop()

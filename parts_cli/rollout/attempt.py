@@ -177,11 +177,11 @@ class Attempt:
         command = compose_command(base_action, residual_row, self.bottleneck.layout)
         if not is_finite(command):
             return None
-        if not self.corrected:  # against the zero residual's command (the clip applies to both)
+        if not self.corrected and residual_row.any():  # a zero row composes the plain command
             plain = compose_command(
                 base_action, np.zeros_like(residual_row), self.bottleneck.layout
             )
-            self.corrected = not np.array_equal(command, plain)
+            self.corrected = not np.array_equal(command, plain)  # the clip applies to both
         return command
 
     def executed(self) -> None:
