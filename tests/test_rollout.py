@@ -147,6 +147,38 @@ def test_an_entry_inside_a_chunk_corrects_its_remaining_rows() -> None:
         assert commands[entry][GRIPPER] < planned[entry][GRIPPER] or commands[entry][GRIPPER] == 0.0
 
 
+def test_an_entry_inside_a_chunk_starts_the_residual_chunk_at_its_first_row() -> None:
+    """Entered at row k of the chunk in flight, U's row j corrects that chunk's row k + j and
+    the transition records A-bar from row k on: the actor and the critic see U aligned with
+    what runs, as after every base query."""
+    session = fake_session()
+    base = session.base_policy = LoggingBase(session.backend)  # type: ignore[assignment,arg-type]
+    base.execute_steps = 3
+    profile = np.array([-0.2, -0.4, -0.6, -0.8])
+    actor = constant_actor(-0.5)
+    with torch.no_grad():
+        actor.head.bias.copy_(torch.as_tensor(np.arctanh(profile), dtype=torch.float32))
+    _, collector = run(session, actors={"toy_grasp": actor})
+    planned = executed_base_rows(base)
+    commands = session.backend.commands  # type: ignore[attr-defined]
+    starts = {step for step, _ in base.chunks}
+    checked = 0
+    for summary, record in zip(collector.summaries, collector.records, strict=True):
+        entry = round(summary.start_s * HZ)
+        query = max(step for step in starts if step <= entry)
+        row = entry - query
+        if row == 0:
+            continue
+        chunk = next(actions for step, actions in base.chunks if step == query)
+        expected_nominal = chunk[np.minimum(np.arange(row, row + 4), 3)]
+        assert np.array_equal(record.nominal[0], expected_nominal)
+        for j in range(record.steps[0]):
+            wanted = max(planned[entry + j][GRIPPER] + 0.5 * profile[j], 0.0)
+            assert abs(commands[entry + j][GRIPPER] - wanted) < 1e-6
+            checked += 1
+    assert checked > 0
+
+
 def test_the_base_replans_after_a_corrected_attempt_in_evaluation() -> None:
     """Handed back after a correction, the base is queried at once (its chunk in flight was
     planned for the uncorrected motion); after an attempt that sent only the base's actions

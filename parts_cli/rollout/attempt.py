@@ -5,8 +5,10 @@
 
 The base keeps its own query schedule: at the entry the residual is computed for the chunk
 already running (state s = (z of that chunk's query, p at the entry)) and corrects it from
-its current row on, so the attempt's first transition may hold fewer than E steps; every
-later one starts at a base query with s = (z, p) of that query. A zero residual therefore
+its current row k on, so the attempt's first transition may hold fewer than E steps; every
+later one starts at a base query with s = (z, p) of that query. The first transition sees
+that chunk from row k on (A-bar[k:], its last row repeated to C rows), and U's row 0 corrects
+row k: in every transition the actor and the critic see U row-aligned with what runs next. A zero residual therefore
 sends the base's own actions, step for step (noise steering is the exception: it needs a
 fresh query to choose that query's x_0).
 """
@@ -127,6 +129,7 @@ class _Transition:
     nominal: np.ndarray  # (C, A)
     residual: np.ndarray  # (C, d)
     rewards: np.ndarray  # (C,)
+    first_row: int = 0  # the base chunk's row that U's row 0 corrects
     steps: int = 0
 
 
@@ -153,13 +156,19 @@ class Attempt:
             self.bottleneck.exploration_std, rho, layout.residual_dim, self.rng
         )
 
-    def new_chunk(self, chunk: BaseChunk, obs: Observation) -> None:
-        """A base query inside the attempt: compute its residual chunk, open a transition."""
+    def new_chunk(self, chunk: BaseChunk, obs: Observation, first_row: int = 0) -> None:
+        """Open a transition for `chunk` from its row `first_row` on (0 at a base query; the
+        chunk in flight's current row at the entry) and compute its residual chunk."""
+        if first_row:
+            rows = np.minimum(
+                np.arange(first_row, first_row + len(chunk.actions)), len(chunk.actions) - 1
+            )
+            chunk = BaseChunk(actions=chunk.actions[rows], features=chunk.features)
         state = np.concatenate([chunk.features, obs.proprio]).astype(np.float32)
         residual = residual_chunk(self.bottleneck, chunk, obs.proprio, self.noise())
         rewards = np.zeros(chunk.actions.shape[0], dtype=np.float32)
         self.transitions.append(
-            _Transition(state, chunk.actions.astype(np.float32), residual, rewards)
+            _Transition(state, chunk.actions.astype(np.float32), residual, rewards, first_row)
         )
 
     def steering_noise(self) -> np.ndarray | None:
@@ -173,7 +182,8 @@ class Attempt:
         """The command for row `row` of the current chunk; None when it is not finite."""
         if self.bottleneck.noise_bound is not None:  # the base's own action, from steered noise
             return base_action if is_finite(base_action) else None
-        residual_row = self.smoother(self.transitions[-1].residual[row])
+        transition = self.transitions[-1]
+        residual_row = self.smoother(transition.residual[row - transition.first_row])
         command = compose_command(base_action, residual_row, self.bottleneck.layout)
         if not is_finite(command):
             return None

@@ -256,7 +256,7 @@ class Runtime:
             # The residual corrects the chunk in flight from its current row on (paper eq. 1:
             # the nominal action plus the active bottleneck's residual); the base keeps its own
             # query schedule, so a zero residual is the base alone, action for action.
-            episode.attempt.new_chunk(episode.chunk, episode.obs)  # type: ignore[arg-type]
+            episode.attempt.new_chunk(episode.chunk, episode.obs, episode.cursor)  # type: ignore[arg-type]
         else:  # the schedule's query is due now, or noise steering picks a fresh query's x_0
             episode.chunk = None
         episode.event("entry", name)
