@@ -64,6 +64,36 @@ def test_a_dry_run_stops_after_the_attempt_in_progress_with_the_report_of_what_r
     assert dry_run(fake_session(), episodes=1, max_episode_s=6.0).stopped is None
 
 
+@needs_checkpoint
+@pytest.mark.parametrize("when", ["before the first episode", "at t=0 of the first episode"])
+def test_a_dry_run_stopped_before_anything_ran_flags_nothing(when: str) -> None:
+    """On the real sim: a stop before any episode, or at the reset of the first (no step run),
+    is no evidence that the entry never fires: no flag, and the report says it stopped."""
+    from parts_cli.rollout.session import open_session
+
+    session = open_session([CONTRACT], "sim")
+    backend = session.backend
+    if when == "before the first episode":
+        backend.stop_requested = True  # type: ignore[attr-defined]
+    else:
+        reset = backend.reset
+
+        def stop_at_reset(seed: int):  # type: ignore[no-untyped-def]
+            backend.stop_requested = True  # type: ignore[attr-defined]
+            return reset(seed)
+
+        backend.reset = stop_at_reset  # type: ignore[method-assign]
+    try:
+        report = dry_run(session, episodes=3, exploration=True)
+    finally:
+        backend.close()
+    assert report.stopped is not None and "stopped by the robot's operator" in report.stopped
+    assert len(report.episodes) == (0 if when.startswith("before") else 1)
+    assert all(not episode.attempts for episode in report.episodes)
+    assert report.flags == []
+    assert report.explored is None  # no further pass either
+
+
 def test_a_local_evaluation_stops_after_the_attempt_in_progress() -> None:
     session = fake_session()
     verdicts = stop_at_first_verdict(session)
@@ -98,6 +128,7 @@ def test_dry_run_and_eval_local_stop_on_the_keys_of_an_in_process_robot(
     assert result.exit_code == 130, result.output
     assert "stopped by the robot's operator" in result.output and "Traceback" not in result.output
     assert "stopped by the robot's operator" in json.loads(report.read_text())["stopped"]
+    assert "never fired" not in result.output and "every entry fired" not in result.output
 
     runs = tmp_path / "runs"
     train = ["train", "--contract", str(CONTRACT), "--backend", "lab_driver:Robot"]

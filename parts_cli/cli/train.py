@@ -168,7 +168,9 @@ def render_dry_run(report: DryRunReport) -> None:
         console.print(local_success_table(report))
     for flag in report.flags:
         console.print(f"[bold yellow]flag:[/] {escape(flag)}")
-    if not report.flags:
+    if not report.flags and report.stopped is not None:  # not every entry had its episodes
+        console.print("[yellow]no flags in what ran before the stop[/]")
+    elif not report.flags:
         console.print(
             "[green]no flags: every entry fired and the verifier agreed with ground truth[/]"
         )

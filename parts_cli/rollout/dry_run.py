@@ -8,7 +8,8 @@ backend's ground truth at the verdict (the simulator's; a human's on a real robo
     label success        TP               FP
     label failure        FN               TN
 
-Flags: a contract whose entry never fired, and a verifier that disagreed with the truth.
+Flags: a contract whose entry never fired (in the episodes that ran to their end), and a
+verifier that disagreed with the truth.
 A missed success (FN) that the motion budget ended is counted apart: the ground truth held
 but the postcondition had not yet persisted for `success.hold_s` (the budget, not the
 verifier's evidence, is then the thing to look at).
@@ -187,11 +188,13 @@ def dry_run(
             for attempt in episode.attempts:
                 report.constant[attempt.contract].add(attempt.success)
         report.stopped = _stopped(session, " of the pass with the constant residual", ran, episodes)
+    # Only an episode that ran to its end tells that an entry never fires: one the operator's
+    # stop cut short (at t=0, say) is no evidence, and one that never began is none at all.
+    finished = sum(1 for episode in report.episodes if episode.end_reason != "stopped")
     for name, matrix in report.confusion.items():
         fired = sum(1 for e in report.episodes for a in e.attempts if a.contract == name)
-        if fired == 0:
-            ran = len(report.episodes)
-            report.flags.append(f"{name}: the entry never fired in {ran} episodes")
+        if fired == 0 and finished:
+            report.flags.append(f"{name}: the entry never fired in {finished} episodes")
         if matrix.disagreements:
             report.flags.append(
                 f"{name}: the verifier disagreed with ground truth on {matrix.disagreements} attempts "
