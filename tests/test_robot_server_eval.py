@@ -19,6 +19,7 @@ from parts_cli.evaluation.evaluate import evaluate_targets
 from parts_cli.evaluation.plan import plan_evaluation
 from parts_cli.learner.online import TrainConfig
 from parts_cli.learner.train import start_run
+from parts_cli.rollout.session import served_address
 from parts_cli.serve.robot_server import RobotService, host_robot
 
 TOKEN = "eval-token"
@@ -60,3 +61,28 @@ def test_the_base_and_two_runs_are_evaluated_against_one_served_robot(
     for summary in evaluation.policies.values():
         assert [episode.seed for episode in summary.episodes] == plan.seeds
     assert service.controlled
+
+
+def test_runs_naming_one_served_robot_by_two_host_spellings_share_one_link(
+    served, tmp_path: Path
+) -> None:
+    """`remote://localhost:PORT` and `remote://127.0.0.1:PORT` are one robot server: the runs
+    trained through each share one link (a second would be refused as busy)."""
+    url, service = served
+    port = url.rsplit(":", 1)[1]
+    spellings = [f"remote://127.0.0.1:{port}", f"remote://localhost:{port}"]
+    runs = [
+        trained_on(spelling, tmp_path, name) for spelling, name in zip(spellings, "ab", strict=True)
+    ]
+    plan = plan_evaluation(
+        tmp_path, [str(run) for run in runs], 1, None, False, None, [], "sim", None,
+        tmp_path / "eval",
+    )  # fmt: skip
+    assert len({id(target.session.backend) for target in plan.targets}) == 1  # one link
+    evaluation, _ = evaluate_targets(plan.targets, plan.seeds, plan.folder, max_episode_s=2.0)
+    assert sorted(evaluation.policies) == ["base", "parts_no_retrain_a", "parts_no_retrain_b"]
+    assert service.controlled
+    other_port = f"remote://localhost:{int(port) % 65535 + 1}"
+    assert (
+        served_address(spellings[0]) == served_address(spellings[1]) != served_address(other_port)
+    )

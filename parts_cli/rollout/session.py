@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import socket
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -113,23 +114,44 @@ class RobotLinks:
     """The served robots (`remote://HOST:PORT`) of the sessions one command opens, linked once
     each: a robot server lets one client control its robot, so a second link from the same
     command (`parts eval` comparing the base and runs trained on one robot) would be refused
-    as busy. Sessions naming the same address share its backend, used in turn."""
+    as busy. Sessions naming the same robot server share its backend, used in turn; the same
+    server is the same address and port however the host is written (`localhost` and
+    `127.0.0.1`: `served_address`)."""
 
     def __init__(self) -> None:
-        self._served: dict[str, Backend] = {}
+        self._served: dict[tuple[str, int], Backend] = {}  # (IP address, port) -> its link
 
     def open(self, name: str, task: str, robot_config: Path | None = None) -> tuple[Backend, bool]:
         """The backend `name` names, and whether it is new (its opener closes it on failure);
         a served robot already linked is shared, once it is seen to serve `task`."""
         if not name.startswith("remote://"):
             return open_backend(name, task, robot_config), True
-        if name not in self._served:
-            self._served[name] = open_backend(name, task, robot_config)
-            return self._served[name], True
-        shared = self._served[name]
+        addresses = served_address(name)
+        shared = next((self._served[key] for key in addresses if key in self._served), None)
+        if shared is None:
+            backend = open_backend(name, task, robot_config)
+            self._served.update(dict.fromkeys(addresses, backend))
+            return backend, True
         if shared.spec.name != task:
             raise InputError(f"--backend {name} serves task {shared.spec.name!r}, not {task!r}")
         return shared, False
+
+
+def served_address(name: str) -> list[tuple[str, int]]:
+    """The (IP address, port) pairs that `remote://HOST:PORT` reaches: its host resolved, its
+    port kept. A host that does not resolve is kept as written (lower case): linking to it
+    then says why it cannot be reached."""
+    from urllib.parse import urlsplit
+
+    from parts_cli.serve.link import parse_ws_url
+
+    parts = urlsplit(parse_ws_url(name, "remote"))  # bad text is an input error here
+    host, port = (parts.hostname or ""), parts.port or 0
+    try:
+        found = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except (OSError, UnicodeError):  # socket.gaierror is an OSError
+        return [(host.lower(), port)]
+    return list(dict.fromkeys((str(info[4][0]), port) for info in found))
 
 
 def open_session(
