@@ -64,6 +64,26 @@ class NarrowGripper(Robot):
             for a in self.spec.actions
         ]
         self.spec = self.spec.model_copy(update={"actions": actions})
+
+
+BUILT = []
+OPEN = []
+
+
+class OnlyOne(Robot):
+    """A robot whose driver allows one instance at a time, as a real arm's may."""
+
+    def __init__(self, task):
+        if OPEN:
+            raise RuntimeError("the arm is driven by another instance already")
+        super().__init__(task)
+        BUILT.append(self)
+        OPEN.append(self)
+
+    def close(self):
+        if self in OPEN:
+            OPEN.remove(self)
+        super().close()
 '''
 
 
@@ -73,8 +93,8 @@ def driver(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):  # type: ignore[no-
     monkeypatch.syspath_prepend(str(tmp_path))
     import lab_driver
 
-    lab_driver.CLOSED.clear()
-    lab_driver.SENT.clear()
+    for recorded in (lab_driver.CLOSED, lab_driver.SENT, lab_driver.BUILT, lab_driver.OPEN):
+        recorded.clear()
     return lab_driver
 
 
@@ -265,3 +285,56 @@ def test_a_drivers_own_terminal_operator_reads_through_the_key_reader() -> None:
         assert robot.pause.paused  # `p` was a command, `y` the answer
     finally:
         driver.close()
+
+
+@needs_checkpoint
+def test_eval_of_several_runs_shares_one_in_process_driver(
+    driver, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`parts eval --run a --run b`, and `--local` over both, on a driver that refuses a second
+    instance (as a real arm's may): one driver serves the base and both runs in turn, and is
+    closed once at the end."""
+    from parts_cli.learner.online import TrainConfig
+    from parts_cli.learner.train import start_run
+
+    runs = tmp_path / "runs"
+    for name in ("a", "b"):
+        config = TrainConfig(contracts=[str(CONTRACT)], backend="lab_driver:OnlyOne", budget_s=2.0)
+        trainer = start_run(config, runs, name)
+        trainer.run()
+        trainer.session.backend.close()  # as the end of its process would
+    assert driver.OPEN == [] and len(driver.BUILT) == 2
+    monkeypatch.chdir(tmp_path)  # `parts eval` finds runs/ here
+    commands = {
+        "full-task": ["eval", "--run", "a", "--run", "b", "--episodes", "1"],
+        "local": ["eval", "--local", "--run", "a", "--run", "b", "--attempts", "1"],
+    }
+    for kind, args in commands.items():
+        driver.BUILT.clear()
+        driver.CLOSED.clear()
+        result = runner.invoke(
+            app, [*args, "--checkpoints", "current"] if kind == "local" else args
+        )
+        assert result.exit_code == 0, (kind, result.output)
+        assert "Traceback" not in result.output
+        assert len(driver.BUILT) == 1, kind  # one driver for every target
+        assert driver.CLOSED == [True] and driver.OPEN == [], kind  # closed once, at the end
+    assert (runs / "a" / "local_curve.json").is_file() and (
+        runs / "b" / "local_curve.json"
+    ).is_file()
+
+
+def test_a_robot_shared_by_several_targets_reads_each_key_once(driver) -> None:
+    """The base and a run share one robot: `p` pauses it once (twice would be no pause)."""
+    import io
+
+    from parts_cli.serve import resolve_backend
+
+    robot = resolve_backend("lab_driver:Robot", "lego_sort")
+    try:
+        keys = watch_operator_keys([robot, robot], io.StringIO("p\n"))
+        assert keys is not None
+        keys._thread.join(timeout=60)  # it ends at the input's end: the bound only guards a hang
+        assert robot.pause.paused
+    finally:
+        robot.close()

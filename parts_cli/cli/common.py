@@ -119,7 +119,9 @@ def watch_operator_keys(
     robot (its server reads them)."""
     from parts_cli.safety import GuardedBackend
 
-    robots = [backend for backend in backends if isinstance(backend, GuardedBackend)]
+    # Each robot once: targets sharing one (a run's and the base's session) would toggle its
+    # pause twice per `p`, which is no pause at all.
+    robots = list({id(b): b for b in backends if isinstance(b, GuardedBackend)}.values())
     if not robots:
         return None
 

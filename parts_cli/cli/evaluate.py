@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -212,32 +213,35 @@ def eval_command(
     from parts_cli.runs import RunLock
 
     total = len(plan.targets) * len(plan.seeds)
-    # The folder's lock first: a second evaluation into it is refused before it says anything.
-    watch_operator_keys([target.session.backend for target in plan.targets])
-    with RunLock(plan.folder, "evaluating"):
-        names = ", ".join(t.name for t in plan.targets)
-        on = f"{counted(len(plan.seeds), 'seed')} ({counted(total, 'episode')})"
-        console.print(f"evaluating {names} on {on}", markup=False)
-        hint = resume_hint(
-            f"finished episodes are in {plan.folder / 'journal'}; "
-            "the same command with --resume runs only the rest"
-        )
-        with console.status("") as status, hint:
+    with contextlib.closing(plan):  # the targets' robots, closed once at the end
+        # The folder's lock first: a second evaluation into it is refused before it says anything.
+        watch_operator_keys([target.session.backend for target in plan.targets])
+        with RunLock(plan.folder, "evaluating"):
+            names = ", ".join(t.name for t in plan.targets)
+            on = f"{counted(len(plan.seeds), 'seed')} ({counted(total, 'episode')})"
+            console.print(f"evaluating {names} on {on}", markup=False)
+            hint = resume_hint(
+                f"finished episodes are in {plan.folder / 'journal'}; "
+                "the same command with --resume runs only the rest"
+            )
+            with console.status("") as status, hint:
 
-            def on_episode(name: str, seed: int, outcome: object) -> None:
-                status.update(f"{name}: seed {seed} progress {getattr(outcome, 'progress', 0):.2f}")
+                def on_episode(name: str, seed: int, outcome: object) -> None:
+                    status.update(
+                        f"{name}: seed {seed} progress {getattr(outcome, 'progress', 0):.2f}"
+                    )
 
-            with operator_stop_ends_like_ctrl_c():  # `s` at the robot, between episodes
-                evaluation, paths = evaluate_targets(
-                    plan.targets,
-                    plan.seeds,
-                    plan.folder,
-                    json_path,
-                    video_episodes if video else 0,
-                    on_episode,
-                    workers=workers or default_workers(),
-                    resume=resume,
-                )
+                with operator_stop_ends_like_ctrl_c():  # `s` at the robot, between episodes
+                    evaluation, paths = evaluate_targets(
+                        plan.targets,
+                        plan.seeds,
+                        plan.folder,
+                        json_path,
+                        video_episodes if video else 0,
+                        on_episode,
+                        workers=workers or default_workers(),
+                        resume=resume,
+                    )
     if evaluation.reused_episodes:
         console.print(
             f"{evaluation.reused_episodes} of {total} episodes taken from {plan.folder / 'journal'}",
@@ -283,19 +287,35 @@ def _eval_local(
     workers: int,
     constants: list[str] | None,
 ) -> None:
-    from parts_cli.evaluation.local_curve import constant_point, local_curve, select_checkpoints
+    from parts_cli.evaluation.local_curve import select_checkpoints
     from parts_cli.evaluation.targets import run_target
-    from parts_cli.rollout.dry_run import constant_residuals
     from parts_cli.rollout.session import RobotLinks
     from parts_cli.runs import resolve_run
-    from parts_cli.writes import write_output
 
     run_dirs = [resolve_run(RUNS_ROOT, name) for name in runs] or [resolve_run(RUNS_ROOT, None)]
     chosen = {run_dir: select_checkpoints(run_dir, checkpoints) for run_dir in run_dirs}
     # Every run opened and checked before any episode; an in-process robot's keys read.
-    links = RobotLinks()  # runs trained on one served robot share one link to it
-    targets = {run_dir: run_target(run_dir, links=links) for run_dir in run_dirs}
-    watch_operator_keys([target.session.backend for target in targets.values()])
+    links = RobotLinks()  # runs trained on one robot (served, or in-process) share it
+    with contextlib.closing(links):  # closed once, at the end
+        targets = {run_dir: run_target(run_dir, links=links) for run_dir in run_dirs}
+        watch_operator_keys([target.session.backend for target in targets.values()])
+        _local_points(targets, chosen, attempts, workers, json_path, constants)
+
+
+def _local_points(
+    targets: dict[Path, Any],
+    chosen: dict[Path, list[Any]],
+    attempts: int,
+    workers: int,
+    json_path: Path | None,
+    constants: list[str] | None,
+) -> None:
+    """Each run's points (and the constant's row) on its opened target, then the JSON."""
+    from parts_cli.evaluation.local_curve import constant_point, local_curve
+    from parts_cli.rollout.dry_run import constant_residuals
+    from parts_cli.writes import write_output
+
+    run_dirs = list(targets)
     fixed = {  # run -> contract -> coordinate -> value
         run_dir: constant_residuals(targets[run_dir].session, list(constants))
         for run_dir in run_dirs

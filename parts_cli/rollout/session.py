@@ -111,30 +111,65 @@ def open_backend(name: str, task: str, robot_config: Path | None = None) -> Back
 
 
 class RobotLinks:
-    """The served robots (`remote://HOST:PORT`) of the sessions one command opens, linked once
-    each: a robot server lets one client control its robot, so a second link from the same
-    command (`parts eval` comparing the base and runs trained on one robot) would be refused
-    as busy. Sessions naming the same robot server share its backend, used in turn; the same
-    server is the same address and port however the host is written (`localhost` and
-    `127.0.0.1`: `served_address`)."""
+    """The robots of the sessions one command opens, each opened once and shared in turn.
+
+    A robot server lets one client control its robot, so a second link from the same command
+    (`parts eval` comparing the base and runs trained on one robot) would be refused as busy:
+    sessions naming the same server share its link, however the host is written (`localhost`
+    and `127.0.0.1`: `served_address`). A real robot's driver may refuse a second instance, so
+    sessions naming the same in-process `module:Class` (and robot configuration) share one
+    driver too. The sim is opened per session. `close()` closes every robot opened here once.
+    """
 
     def __init__(self) -> None:
         self._served: dict[tuple[str, int], Backend] = {}  # (IP address, port) -> its link
+        self._drivers: dict[tuple[str, str, str], Backend] = {}  # (module:Class, task, config)
+        self._opened: list[Backend] = []  # everything opened here, in order
 
     def open(self, name: str, task: str, robot_config: Path | None = None) -> tuple[Backend, bool]:
-        """The backend `name` names, and whether it is new (its opener closes it on failure);
-        a served robot already linked is shared, once it is seen to serve `task`."""
-        if not name.startswith("remote://"):
-            return open_backend(name, task, robot_config), True
-        addresses = served_address(name)
-        shared = next((self._served[key] for key in addresses if key in self._served), None)
-        if shared is None:
-            backend = open_backend(name, task, robot_config)
-            self._served.update(dict.fromkeys(addresses, backend))
-            return backend, True
+        """The backend `name` names, and whether it is new (its opener closes it on failure,
+        after `forget`); a robot already opened is shared, once it is seen to run `task`."""
+        if name.startswith("remote://"):
+            addresses = served_address(name)
+            shared = next((self._served[key] for key in addresses if key in self._served), None)
+            if shared is None:
+                backend = self._opening(open_backend(name, task, robot_config))
+                self._served.update(dict.fromkeys(addresses, backend))
+                return backend, True
+        elif ":" in name and "://" not in name:  # module:Class, as `resolve_backend` tells it
+            from parts_cli.safety import load_robot_config
+            from parts_cli.serve import resolve_backend
+
+            config = load_robot_config(robot_config) if robot_config is not None else None
+            key = (name, task, "" if config is None else config.model_dump_json())
+            shared = self._drivers.get(key)
+            if shared is None:
+                backend = self._opening(resolve_backend(name, task, robot_config=config))
+                self._drivers[key] = backend
+                return backend, True
+        else:
+            return self._opening(open_backend(name, task, robot_config)), True
         if shared.spec.name != task:
             raise InputError(f"--backend {name} serves task {shared.spec.name!r}, not {task!r}")
         return shared, False
+
+    def _opening(self, backend: Backend) -> Backend:
+        self._opened.append(backend)
+        return backend
+
+    def forget(self, backend: Backend) -> None:
+        """No longer share `backend` (its opener closes it: a session that failed to open)."""
+        self._opened = [opened for opened in self._opened if opened is not backend]
+        self._served = {key: link for key, link in self._served.items() if link is not backend}
+        self._drivers = {key: bot for key, bot in self._drivers.items() if bot is not backend}
+
+    def close(self) -> None:
+        """Close every robot opened here, each once, the last opened first."""
+        opened, self._opened = self._opened, []
+        self._served.clear()
+        self._drivers.clear()
+        for backend in reversed(opened):
+            backend.close()
 
 
 def served_address(name: str) -> list[tuple[str, int]]:
@@ -168,7 +203,8 @@ def open_session(
     Programs are looked up beside each contract (`contracts/<name>/`), or beside
     `program_paths[i]` instead (a resumed run uses the copies in its own folder).
     `robot_config`: the robot configuration an in-process robot (`module:Class`) runs with.
-    `links`: where a served robot the command has linked already is shared from.
+    `links`: where a robot the command has opened already (served, or an in-process driver)
+    is shared from, and closed at the end.
     """
     from parts_cli.contract.load import load_contracts
     from parts_cli.programs.loader import load_programs
@@ -198,7 +234,9 @@ def open_session(
         )
     except BaseException:  # a bad base policy or program: free the robot (a sim's GL context) now
         close = getattr(robot, "close", None)
-        if new and callable(close):  # a shared link is another session's too
+        if new and callable(close):  # a shared robot is another session's too
+            if links is not None:
+                links.forget(robot)
             close()
         raise
     return Session(
