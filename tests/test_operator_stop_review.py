@@ -196,3 +196,75 @@ def test_a_stop_during_trains_held_out_attempts_ends_it_as_a_stopped_run(
     assert "held-out attempts: stopped by the robot's operator" in result.output
     assert (tmp_path / "r" / "history.json").is_file()
     assert not (tmp_path / "r" / "local_eval.json").exists()
+
+
+def trained_on_the_driver(root: Path) -> Path:
+    """A run of the in-process driver with a success and budget left (retrain needs both)."""
+    from parts_cli.learner.online import TrainConfig
+    from parts_cli.learner.train import start_run
+
+    config = TrainConfig(contracts=[str(CONTRACT)], backend="lab_driver:Robot", budget_s=600.0)
+    trainer = start_run(config, root, "r")
+    trainer.stop_requested = lambda: trainer.status.successes > 0 or trainer.status.attempts >= 40
+    status = trainer.run()
+    trainer.session.backend.close()  # as the end of its process would
+    assert status.successes > 0 and status.end_reason == "stopped", status
+    return root / "r"
+
+
+@needs_checkpoint
+def test_retrains_local_evaluation_stops_on_the_keys_of_an_in_process_robot(
+    driver, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`parts retrain --local-eval` with `s` + Enter on standard input: exit 130 as after
+    Ctrl-C, the retraining kept without local scores, nothing selected, the run unchanged."""
+    from parts_cli.checkpoints import current_checkpoint
+    from parts_cli.runs import read_history
+
+    run = trained_on_the_driver(tmp_path / "runs")
+    history, current = read_history(run), current_checkpoint(run)
+    monkeypatch.chdir(tmp_path)  # `parts retrain` finds runs/ here
+    args = ["retrain", "--rho", "0.5", "--run", "r", "--local-eval", "2", "--select", "best"]
+    result = runner.invoke(app, [*args, "--candidates", "2", "--updates", "10"], input="s\n")
+    output = " ".join(result.output.split())
+    assert result.exit_code == 130, result.output
+    assert "stopped by the robot's operator after 0 local attempts of candidate 1 of 2" in output
+    assert "nothing selected, checkpoints/current unchanged" in output
+    assert "Traceback" not in output and "selected candidate" not in output
+    assert read_history(run) == history and current_checkpoint(run) == current
+    record = json.loads((run / "retrain" / "r1" / "retrain.json").read_text())
+    assert "candidate 1 of 2" in record["stopped"] and record["best"] is None
+    assert [candidate["local"] for candidate in record["candidates"]] == [{}, {}]
+
+
+@needs_checkpoint
+def test_a_stop_during_a_candidates_local_evaluation_keeps_the_scores_finished(
+    driver, tmp_path: Path
+) -> None:
+    """The stop comes during candidate 2's first attempt: that attempt runs to its verdict,
+    candidate 1 keeps its local score, candidate 2 has none, and every robot second of both
+    is charged to the run's state.json."""
+    from parts_cli.evaluation.local import run_local_scorer
+    from parts_cli.learner.retrain import RetrainConfig, retrain
+    from parts_cli.runs import BudgetLedger
+
+    run = trained_on_the_driver(tmp_path)
+    spent = BudgetLedger.load(run / "state.json").spent_s
+    scorer = run_local_scorer(run)
+    verdicts: list[list[int]] = []  # candidate 2's, once its evaluation begins
+
+    def on_stage(text: str) -> None:
+        if text == "local evaluation of candidate 2":
+            verdicts.append(stop_at_first_verdict(scorer.session))
+
+    config = RetrainConfig(rho=0.5, candidates=2, updates=10, local_eval=2)
+    result = retrain(run, config, scorer, on_stage=on_stage)
+    scorer.session.backend.close()
+    first, second = result.candidates
+    assert result.stopped is not None and "after 1 local attempts of candidate 2" in result.stopped
+    assert sum(attempts for _, attempts in first.local.values()) >= 2 and second.local == {}
+    assert verdicts == [[1]] and result.selected is None  # one verdict, then out
+    record = json.loads((result.folder / "retrain.json").read_text())
+    assert record["stopped"] == result.stopped and record["candidates"][0]["local"]
+    charged = BudgetLedger.load(run / "state.json").spent_s - spent
+    assert result.local_charged_s > 0 and charged == pytest.approx(result.local_charged_s)

@@ -494,8 +494,11 @@ def retrain_command(
     config = RetrainConfig(
         rho=rho, candidates=candidates, updates=updates, local_eval=local_eval, seed=seed
     )
-    with exclusive(run_dir, "retraining"):  # not beside a `parts train` of the same run
+    # not beside a `parts train` of the same run; `s` at the robot ends it like a Ctrl-C
+    with exclusive(run_dir, "retraining"), operator_stop_ends_like_ctrl_c():
         scorer = run_local_scorer(run_dir) if local_eval > 0 else None
+        if scorer is not None:
+            watch_operator_keys([scorer.session.backend])  # an in-process robot's e, r, p, s
         with console.status("curating the replay") as status:
             result = retrain(run_dir, config, scorer, on_stage=lambda text: status.update(text))
         for name, curated in result.curated.items():
@@ -504,6 +507,12 @@ def retrain_command(
                 f"{name}: D~ = {c['successes']} successes + {c['failures_kept']}/{c['failures_total']} failures (rho {rho}, seed {c['seed']})"
             )
         console.print(candidate_table(result))
+        if result.stopped is not None:  # the local scores are incomplete: nothing is chosen
+            raise OperatorStop(
+                f"{result.stopped}: {result.folder} keeps the candidates and the local scores "
+                "finished, the robot time used is charged to the run; nothing selected, "
+                "checkpoints/current unchanged"
+            )
         console.print(f"rule: {SELECTION_RULE}")
         best = result.best()
         choice = best if select == "best" else _ask_candidate(result, best)
@@ -545,9 +554,8 @@ def candidate_table(result: object) -> Table:
                 str(candidate.index), str(candidate.updates), name, f"{score['heldout_critic_loss']:.4f}",
                 f"{score['bc_success']:.4f}", f"{score['q_mean']:.3f}", local,
             ])  # fmt: skip
-    return fitted_table(
-        f"retrain r{result.retrain_id}: candidates (best = {result.best()})", header, rows
-    )
+    best = "none: stopped" if result.stopped else result.best()
+    return fitted_table(f"retrain r{result.retrain_id}: candidates (best = {best})", header, rows)
 
 
 def register(app: typer.Typer) -> None:

@@ -4,17 +4,22 @@ Unlike the training loop's local evaluation (which restages after every attempt)
 are full-task episodes in evaluation mode: the base policy reaches each entry the way it
 does at evaluation, the residual is switched in, a verified success hands back to the
 base. An episode stops once every bottleneck has `attempts` attempts. The robot time is
-charged to the run's budget like any rollout, and the episodes stop when it is spent.
+charged to the run's budget like any rollout, and the episodes stop when it is spent. A stop
+asked by the robot's operator (`operator_stop_requested`) ends them at the next safe point,
+the attempt in progress run to its verdict: `ScoringStopped`, since the rate is then
+incomplete.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from parts_cli.learner.retrain import LocalScorer
+from parts_cli.backends.protocol import operator_stop_requested
+from parts_cli.learner.retrain import ScoringStopped
 from parts_cli.learner.td3bc import Networks
 from parts_cli.policy.residual import ResidualActor
 from parts_cli.replay import AttemptRecord
@@ -43,7 +48,12 @@ def natural_entry_success(
     def enough() -> bool:
         return all(count[1] >= attempts for count in counts.values())
 
-    hooks = RolloutHooks(on_attempt=on_attempt, should_stop=enough, budget=budget)
+    def stopped() -> bool:  # the robot's operator (`s` + Enter)
+        return operator_stop_requested(session.backend) and not enough()
+
+    hooks = RolloutHooks(
+        on_attempt=on_attempt, should_stop=lambda: enough() or stopped(), budget=budget
+    )
     runtime = Runtime(
         session.backend,
         session.base_policy,
@@ -55,27 +65,40 @@ def natural_entry_success(
     )
     charged = 0.0
     for episode in range(max_episodes):
-        if enough() or (budget is not None and budget.exhausted):
+        if enough() or stopped() or (budget is not None and budget.exhausted):
             break
         charged += runtime.run_episode(seed_start + episode).charged_s
+    if stopped():
+        done = sum(count[1] for count in counts.values())
+        raise ScoringStopped(
+            f"stopped by the robot's operator after {done} local attempts", charged
+        )
     return {name: (count[0], count[1]) for name, count in counts.items()}, charged
+
+
+@dataclass
+class RunScorer:
+    """A `LocalScorer` for `retrain`: the run's own session (opened once; the CLI reads an
+    in-process robot's operator keys for it), robot time charged to the run's state.json."""
+
+    session: Session
+    ledger: BudgetLedger
+
+    def __call__(
+        self, networks: dict[str, Networks], attempts: int
+    ) -> tuple[dict[str, tuple[int, int]], float]:
+        actors = {name: nets.actor.eval() for name, nets in networks.items()}
+        try:
+            return natural_entry_success(self.session, actors, attempts, self.ledger)
+        finally:  # a stop's robot time too
+            self.ledger.save()
 
 
 def run_local_scorer(
     run_dir: Path, session_factory: Callable[..., Session] | None = None
-) -> LocalScorer:
+) -> RunScorer:
     """A scorer for `retrain`: the run's own session; robot time charged to its state.json."""
     from parts_cli.evaluation.targets import run_target
 
     target = run_target(run_dir, session_factory) if session_factory else run_target(run_dir)
-    ledger = BudgetLedger.load(run_dir / "state.json")
-
-    def score(
-        networks: dict[str, Networks], attempts: int
-    ) -> tuple[dict[str, tuple[int, int]], float]:
-        actors = {name: nets.actor.eval() for name, nets in networks.items()}
-        counts, charged = natural_entry_success(target.session, actors, attempts, ledger)
-        ledger.save()
-        return counts, charged
-
-    return score
+    return RunScorer(target.session, BudgetLedger.load(run_dir / "state.json"))

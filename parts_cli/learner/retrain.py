@@ -4,7 +4,9 @@ online replay D_k (read only) -> curate: D~_k = D_k^+ U Sample_rho(D_k^-)   (see
   -> fresh actor and twin critics (a seed unlike the online networks')
   -> offline TD3+BC on D~_k; a candidate checkpoint every updates / N steps
   -> scores: offline losses on held-out curated attempts; optionally local success
-     from the task's natural entry states (robot time charged to the run's budget)
+     from the task's natural entry states (robot time charged to the run's budget; the
+     robot operator's stop ends it after the attempt in progress: the retraining is kept
+     with the scores finished, and nothing is selected)
   -> selection (operator prompt, or `best`: the highest Wilson lower bound of local
      success where scored, then the lowest held-out critic loss)
   -> the choice is recorded in retrain.json (one atomic write: the decision), then applied:
@@ -46,6 +48,7 @@ from parts_cli.checkpoints import (
 from parts_cli.contract.models import Contract
 from parts_cli.errors import InputError, PartsRuntimeError, Problem, damaged_file
 from parts_cli.evaluation.stats import wilson_interval
+from parts_cli.human import OperatorStop
 from parts_cli.learner.curation import (
     CuratedSet,
     check_rho,
@@ -77,6 +80,14 @@ SELECTION_RULE = (
 
 class NoSuccessError(InputError):
     """The run has no successful attempt: there is nothing to retrain on."""
+
+
+class ScoringStopped(OperatorStop):
+    """The robot's operator stopped a candidate's local evaluation (`LocalScorer`)."""
+
+    def __init__(self, message: str, charged_s: float) -> None:
+        super().__init__(message)
+        self.charged_s = charged_s  # robot seconds it used before the stop (charged to the run)
 
 
 class RetrainConfig(BaseModel):
@@ -144,6 +155,7 @@ class RetrainResult:
     local_charged_s: float = 0.0
     wall_s: float = 0.0
     selected: int | None = None
+    stopped: str | None = None  # the robot's operator stopped the local evaluation: where
 
     def best(self) -> int:
         """The candidate the stated rule picks (SELECTION_RULE)."""
@@ -155,11 +167,13 @@ class RetrainResult:
         return max(self.candidates, key=key).index
 
     def to_json(self) -> dict[str, Any]:
+        stopped = {} if self.stopped is None else {"stopped": self.stopped}
         return {
             "retrain": self.retrain_id,
             "config": self.config.model_dump(),
             "rule": SELECTION_RULE,
-            "best": self.best(),
+            "best": None if self.stopped else self.best(),  # a rule over partial scores is none
+            **stopped,
             "selected": self.selected,
             "composition": {name: curated.composition() for name, curated in self.curated.items()},
             "candidates": [candidate.to_json() for candidate in self.candidates],
@@ -169,7 +183,8 @@ class RetrainResult:
         }
 
 
-# (networks per bottleneck, attempts) -> ((successes, attempts) per bottleneck, robot seconds charged)
+# (networks per bottleneck, attempts) -> ((successes, attempts) per bottleneck, robot seconds charged);
+# a stop asked by the robot's operator raises `ScoringStopped` after the attempt in progress
 LocalScorer = Callable[[dict[str, Networks], int], tuple[dict[str, tuple[int, int]], float]]
 
 
@@ -373,14 +388,7 @@ def _retrain(
             online_last_ids={n: max((r.attempt_id for r in rows), default=-1) for n, rows in records.items()},
         )  # fmt: skip
         if local_scorer is not None and config.local_eval > 0:
-            for candidate in candidates:
-                on_stage(f"local evaluation of candidate {candidate.index}")
-                nets = {
-                    n: load_networks(temp, n, c.learner, candidate.folder)[0]
-                    for n, c in _by_name(usable).items()
-                }
-                candidate.local, charged = local_scorer(nets, config.local_eval)
-                result.local_charged_s += charged
+            _score_locally(result, _by_name(usable), temp, local_scorer, on_stage)
         result.wall_s = time.perf_counter() - started
         _check_staged(temp, curated, candidates)
         write_json(temp / "retrain.json", result.to_json())
@@ -393,6 +401,31 @@ def _retrain(
     for candidate in candidates:
         candidate.folder = final / "checkpoints" / candidate.folder.name
     return result
+
+
+def _score_locally(
+    result: RetrainResult,
+    contracts: dict[str, Contract],
+    temp: Path,
+    local_scorer: LocalScorer,
+    on_stage: Callable[[str], None],
+) -> None:
+    """Each candidate's local success in turn. The robot operator's stop ends it after the
+    attempt in progress: the candidates scored keep their scores, the one under way and the
+    rest have none, and `result.stopped` says where (every robot second is still charged)."""
+    for candidate in result.candidates:
+        on_stage(f"local evaluation of candidate {candidate.index}")
+        nets = {
+            n: load_networks(temp, n, c.learner, candidate.folder)[0] for n, c in contracts.items()
+        }
+        try:
+            candidate.local, charged = local_scorer(nets, result.config.local_eval)
+        except ScoringStopped as stop:
+            result.local_charged_s += stop.charged_s
+            total = len(result.candidates)
+            result.stopped = f"{stop.message} of candidate {candidate.index} of {total}"
+            return
+        result.local_charged_s += charged
 
 
 def _check_staged(temp: Path, curated: dict[str, CuratedSet], candidates: list[Candidate]) -> None:
