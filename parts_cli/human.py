@@ -5,8 +5,9 @@ for a label it prints the verifier's evidence and asks; where the evidence carri
 verifier's own `verdict` (review mode) Enter keeps it and `o` overrides it. Where a reset
 needs a person it asks the operator to restore the scene and confirm. At any prompt `p`
 pauses (until Enter) and `s` stops the run (`OperatorStop`, a clean exit; everything
-recorded so far is saved by the caller). Every answer is recorded with its source, and
-the seconds spent waiting (`waited_s`) are not robot rollout time.
+recorded so far is saved by the caller); an input that has ended (standard input closed)
+is `InputClosed`: no human is there to answer. Every answer is recorded with its source,
+and the seconds spent waiting (`waited_s`) are not robot rollout time.
 
 `OperatorKeys` reads keys typed while the robot runs (`p` pause/resume, `s` stop,
 `e` e-stop, `r` release the e-stop), one per line, from a background thread; `parts robot
@@ -35,6 +36,14 @@ from parts_cli.errors import PartsRuntimeError
 
 class OperatorStop(PartsRuntimeError):
     """The operator stopped the run from the terminal."""
+
+
+class InputClosed(OperatorStop):
+    """The operator's input ended (standard input closed) while an answer was awaited: no
+    human is at the terminal to give a label or confirm a scene restore."""
+
+    def __init__(self) -> None:
+        super().__init__("no human at the terminal: standard input closed")
 
 
 @dataclass
@@ -81,7 +90,7 @@ class TerminalHuman:
             try:
                 answer = self.ask(prompt).strip().lower()
             except EOFError:
-                raise OperatorStop("the operator's input ended; stopping the run") from None
+                raise InputClosed from None
             if answer == "s":
                 raise OperatorStop("stopped by the operator")
             if answer == "p":
@@ -100,7 +109,7 @@ class TerminalHuman:
             if self.ask("paused> ").strip().lower() == "s":
                 raise OperatorStop("stopped by the operator")
         except EOFError:
-            raise OperatorStop("the operator's input ended; stopping the run") from None
+            raise InputClosed from None
         self.records.append(
             HumanRecord("pause", "", None, "human", self.clock() - started, time.time())
         )
@@ -182,7 +191,8 @@ class OperatorKeys:
     A line whose first letter is one of `keys` is a command: it is queued for `poll()` and
     handed to `on_command` at once (the robot server's e-stop must not wait for a poll).
     Any other line answers the prompt `ask()` is waiting on, so a `TerminalHuman` built with
-    `ask=keys.ask` shares the terminal with the keys.
+    `ask=keys.ask` shares the terminal with the keys. When the input ends, `on_end` is called
+    once, and every prompt then raises EOFError.
     """
 
     KEYS = {"p": "pause", "s": "stop", "e": "estop", "r": "release"}
@@ -194,10 +204,12 @@ class OperatorKeys:
         keys: dict[str, str] | None = None,
         on_command: Callable[[str], None] | None = None,
         console: Console | None = None,
+        on_end: Callable[[], None] | None = None,
     ) -> None:
         self.stream = stream or sys.stdin
         self.keys = dict(self.KEYS if keys is None else keys)
         self.on_command = on_command
+        self.on_end = on_end  # the input ended: no more keys, no more answers
         self.console = console or Console(stderr=True, emoji=False)
         self.paused = False
         self.stop_requested = False
@@ -225,6 +237,8 @@ class OperatorKeys:
                         f"{command} failed: {type(error).__name__}: {error}", markup=False
                     )
         self._answers.put(None)
+        if self.on_end is not None:
+            self.on_end()
 
     def ask(self, prompt: str) -> str:
         """The next line that is not a key (`input()` for a `TerminalHuman`); EOFError at the end."""

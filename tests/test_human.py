@@ -12,7 +12,7 @@ from collections.abc import Iterator
 import pytest
 from rich.console import Console
 
-from parts_cli.human import OperatorKeys, OperatorStop, TerminalHuman
+from parts_cli.human import InputClosed, OperatorKeys, OperatorStop, TerminalHuman
 
 
 def scripted(*answers: str, tick: float = 2.0) -> TerminalHuman:
@@ -82,7 +82,7 @@ def test_the_robot_s_words_are_shown_as_they_are_never_as_markup() -> None:
 def test_stop_key_and_closed_input_stop_the_run() -> None:
     with pytest.raises(OperatorStop, match="stopped by the operator"):
         scripted("s").label("grasp", {})
-    with pytest.raises(OperatorStop, match="input ended"):
+    with pytest.raises(InputClosed, match="no human at the terminal: standard input closed"):
         scripted().restore_scene("grasp", "why")
 
 

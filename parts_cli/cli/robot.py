@@ -119,7 +119,18 @@ def serve_command(
         by = ", ".join(sorted(service.guard.stopped_by))
         err_console.print(f"e-stop [bold red]ENGAGED[/] by the {by}" if by else "e-stop released")
 
+    def input_closed() -> None:  # EOF: say so once, as it happens (the server goes on)
+        answers = (
+            "; no human here answers labels or scene restores (each is refused to the client)"
+            if human == "terminal"
+            else ""
+        )
+        err_console.print(
+            f"[yellow]standard input closed[/]: the e, r, p and s keys are no longer read{answers}"
+        )
+
     keys.on_command = operator_key
+    keys.on_end = input_closed
     keys.start()
     _warn_if_exposed(host)
     if not sys.stdin.isatty():  # systemd, nohup, docker without -i: no one types the keys

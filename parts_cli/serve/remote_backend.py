@@ -25,7 +25,7 @@ from parts_cli.errors import InputError, Problem
 from parts_cli.safety import Correction, SafetyConfig
 from parts_cli.serve import robot_protocol as rp
 from parts_cli.serve.codec import motion_from_wire, observation_from_wire, plain, report_from_wire
-from parts_cli.serve.errors import RobotLinkError
+from parts_cli.serve.errors import RobotHumanError, RobotLinkError
 from parts_cli.serve.link import exchange, open_link, parse_ws_url, receive
 from parts_cli.serve.wire import WireError
 
@@ -148,20 +148,48 @@ def fetch_catalogue(url: str, token: str) -> TaskSpec:
 
 
 class RemoteHuman:
-    """The human at the robot (the server's backend's human: simulated in sim, else the operator)."""
+    """The human at the robot (the server's backend's human: simulated in sim, else the operator).
+
+    An answer the server says no human could give (a `human: ...` error frame: nobody at its
+    terminal) is `RobotHumanError`, not a link failure."""
 
     def __init__(self, backend: RemoteBackend) -> None:
         self._backend = backend
         self.waited_s = 0.0  # time spent waiting for the human: not charged to the rollout budget
 
     def label(self, subtask: str, evidence: dict[str, Any]) -> bool:
-        reply = self._backend.call("human_label", None, subtask=subtask, evidence=plain(evidence))
+        what = f"the label of a {subtask} attempt"
+        left = "the attempt waiting on it is not recorded (its label is unknown); "
+        reply = self._ask("human_label", what, left, subtask=subtask, evidence=plain(evidence))
         return self._answer("human_label", reply)
 
     def restore_scene(self, subtask: str, reason: str) -> bool:
-        reply = self._backend.call("human_restore", None, subtask=subtask, reason=reason)
+        what = f"a scene restore for {subtask}"
+        reply = self._ask("human_restore", what, "", subtask=subtask, reason=reason)
         self._backend.clock_restarts()  # the operator may have reset the robot
         return self._answer("human_restore", reply)
+
+    def _ask(self, method: str, what: str, left: str, **args: Any) -> dict[str, Any]:
+        """The server's reply to `method`; `what` names the answer asked for, `left` what is
+        not recorded without it."""
+        try:
+            return self._backend.call(method, None, **args)
+        except RobotLinkError as error:
+            frames = [p.what for p in error.problems if p.what.startswith("human:")]
+            if not frames:
+                raise
+            why = frames[0].removeprefix("human:").strip()
+            raise RobotHumanError(
+                f"{WHAT} at {self._backend.url} could not ask for {what}: {why}",
+                [
+                    Problem(
+                        what=f"{left}every attempt recorded before it is kept",
+                        where=WHAT,
+                        hint="someone answers at the robot server's terminal, its standard "
+                        "input; or serve with `--human backend`",
+                    )
+                ],
+            ) from None
 
     def _answer(self, method: str, reply: dict[str, Any]) -> bool:
         waited = _seconds(method, "waited_s", reply.get("waited_s", 0.0))

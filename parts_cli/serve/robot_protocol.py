@@ -11,7 +11,9 @@
       ...                                                |   (auth, busy: the server then closes)
 
 Frames are binary msgpack-numpy (`parts_cli.serve.wire`); a text frame is always an error,
-its first word the kind (`auth`, `busy`, `bad_request`, `backend`). A request that would
+its first word the kind (`auth`, `busy`, `bad_request`, `backend`, or `human`: a label or
+scene restore no human at the robot could give, e.g. `human: no human at the terminal:
+standard input closed`; the link stays up). A request that would
 move the robot (MOVES) while the operator's pause is on (`p` + Enter at the server) is held
 until the resume: the server first sends a `paused` frame, after which the client waits
 without a reply timeout (the pings still watch the link); the reply then carries `paused_s`,

@@ -11,7 +11,10 @@ and the backend's optional `hold()` is called: the robot holds its last pose. A 
 is answered with an error frame and never ends the server. The operator's pause (`p` +
 Enter) holds every request that would move the robot until `p` again, the client told so
 (a `paused` frame) and the wait kept out of robot time; the operator's stop (`s` + Enter)
-marks every later reply to the controlling client `stop`, and its run stops cleanly.
+marks every later reply to the controlling client `stop`, and its run stops cleanly. A
+label or scene restore the operator cannot give (`OperatorStop`: with `--human terminal`,
+standard input closed, so no human is at the terminal) is answered with a `human: ...` error
+frame naming why; the server goes on serving.
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ from websockets.sync.server import ServerConnection
 from parts_cli.backends.protocol import Backend
 from parts_cli.catalogue import TaskSpec
 from parts_cli.errors import InputError
+from parts_cli.human import OperatorStop
 from parts_cli.safety import GuardedBackend, RobotConfig
 from parts_cli.serve import robot_protocol as rp
 from parts_cli.serve.codec import motion_to_wire, observation_to_wire, plain, report_to_wire
@@ -375,6 +379,11 @@ class RobotService:
             except (BadRequest, WireError, InputError) as error:  # the client's to fix
                 problems = [p.render() for p in getattr(error, "problems", [])]
                 conn.send(f"bad_request: {'; '.join([str(error), *problems])}")
+            except OperatorStop as error:  # no answer from the operator: said, not a failure
+                method = request.get("call")
+                self.events.append(f"{method} not answered: {error.message}")
+                log.warning("%s not answered: %s (the client is told)", method, error.message)
+                conn.send(f"human: {error.message}")
             except websockets.ConnectionClosed:
                 raise
             except Exception as error:  # a backend failure is the client's to handle
