@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -212,32 +213,35 @@ def eval_command(
     from parts_cli.runs import RunLock
 
     total = len(plan.targets) * len(plan.seeds)
-    # The folder's lock first: a second evaluation into it is refused before it says anything.
-    watch_operator_keys([target.session.backend for target in plan.targets])
-    with RunLock(plan.folder, "evaluating"):
-        names = ", ".join(t.name for t in plan.targets)
-        on = f"{counted(len(plan.seeds), 'seed')} ({counted(total, 'episode')})"
-        console.print(f"evaluating {names} on {on}", markup=False)
-        hint = resume_hint(
-            f"finished episodes are in {plan.folder / 'journal'}; "
-            "the same command with --resume runs only the rest"
-        )
-        with console.status("") as status, hint:
+    with contextlib.closing(plan):  # the targets' robots, closed once at the end
+        # The folder's lock first: a second evaluation into it is refused before it says anything.
+        watch_operator_keys([target.session.backend for target in plan.targets])
+        with RunLock(plan.folder, "evaluating"):
+            names = ", ".join(t.name for t in plan.targets)
+            on = f"{counted(len(plan.seeds), 'seed')} ({counted(total, 'episode')})"
+            console.print(f"evaluating {names} on {on}", markup=False)
+            hint = resume_hint(
+                f"finished episodes are in {plan.folder / 'journal'}; "
+                "the same command with --resume runs only the rest"
+            )
+            with console.status("") as status, hint:
 
-            def on_episode(name: str, seed: int, outcome: object) -> None:
-                status.update(f"{name}: seed {seed} progress {getattr(outcome, 'progress', 0):.2f}")
+                def on_episode(name: str, seed: int, outcome: object) -> None:
+                    status.update(
+                        f"{name}: seed {seed} progress {getattr(outcome, 'progress', 0):.2f}"
+                    )
 
-            with operator_stop_ends_like_ctrl_c():  # `s` at the robot, between episodes
-                evaluation, paths = evaluate_targets(
-                    plan.targets,
-                    plan.seeds,
-                    plan.folder,
-                    json_path,
-                    video_episodes if video else 0,
-                    on_episode,
-                    workers=workers or default_workers(),
-                    resume=resume,
-                )
+                with operator_stop_ends_like_ctrl_c():  # `s` at the robot, between episodes
+                    evaluation, paths = evaluate_targets(
+                        plan.targets,
+                        plan.seeds,
+                        plan.folder,
+                        json_path,
+                        video_episodes if video else 0,
+                        on_episode,
+                        workers=workers or default_workers(),
+                        resume=resume,
+                    )
     if evaluation.reused_episodes:
         console.print(
             f"{evaluation.reused_episodes} of {total} episodes taken from {plan.folder / 'journal'}",
@@ -283,19 +287,35 @@ def _eval_local(
     workers: int,
     constants: list[str] | None,
 ) -> None:
-    from parts_cli.evaluation.local_curve import constant_point, local_curve, select_checkpoints
+    from parts_cli.evaluation.local_curve import select_checkpoints
     from parts_cli.evaluation.targets import run_target
-    from parts_cli.rollout.dry_run import constant_residuals
     from parts_cli.rollout.session import RobotLinks
     from parts_cli.runs import resolve_run
-    from parts_cli.writes import write_output
 
     run_dirs = [resolve_run(RUNS_ROOT, name) for name in runs] or [resolve_run(RUNS_ROOT, None)]
     chosen = {run_dir: select_checkpoints(run_dir, checkpoints) for run_dir in run_dirs}
     # Every run opened and checked before any episode; an in-process robot's keys read.
-    links = RobotLinks()  # runs trained on one served robot share one link to it
-    targets = {run_dir: run_target(run_dir, links=links) for run_dir in run_dirs}
-    watch_operator_keys([target.session.backend for target in targets.values()])
+    links = RobotLinks()  # runs trained on one robot (served, or in-process) share it
+    with contextlib.closing(links):  # closed once, at the end
+        targets = {run_dir: run_target(run_dir, links=links) for run_dir in run_dirs}
+        watch_operator_keys([target.session.backend for target in targets.values()])
+        _local_points(targets, chosen, attempts, workers, json_path, constants)
+
+
+def _local_points(
+    targets: dict[Path, Any],
+    chosen: dict[Path, list[Any]],
+    attempts: int,
+    workers: int,
+    json_path: Path | None,
+    constants: list[str] | None,
+) -> None:
+    """Each run's points (and the constant's row) on its opened target, then the JSON."""
+    from parts_cli.evaluation.local_curve import constant_point, local_curve
+    from parts_cli.rollout.dry_run import constant_residuals
+    from parts_cli.writes import write_output
+
+    run_dirs = list(targets)
     fixed = {  # run -> contract -> coordinate -> value
         run_dir: constant_residuals(targets[run_dir].session, list(constants))
         for run_dir in run_dirs
@@ -474,8 +494,11 @@ def retrain_command(
     config = RetrainConfig(
         rho=rho, candidates=candidates, updates=updates, local_eval=local_eval, seed=seed
     )
-    with exclusive(run_dir, "retraining"):  # not beside a `parts train` of the same run
+    # not beside a `parts train` of the same run; `s` at the robot ends it like a Ctrl-C
+    with exclusive(run_dir, "retraining"), operator_stop_ends_like_ctrl_c():
         scorer = run_local_scorer(run_dir) if local_eval > 0 else None
+        if scorer is not None:
+            watch_operator_keys([scorer.session.backend])  # an in-process robot's e, r, p, s
         with console.status("curating the replay") as status:
             result = retrain(run_dir, config, scorer, on_stage=lambda text: status.update(text))
         for name, curated in result.curated.items():
@@ -484,6 +507,12 @@ def retrain_command(
                 f"{name}: D~ = {c['successes']} successes + {c['failures_kept']}/{c['failures_total']} failures (rho {rho}, seed {c['seed']})"
             )
         console.print(candidate_table(result))
+        if result.stopped is not None:  # the local scores are incomplete: nothing is chosen
+            raise OperatorStop(
+                f"{result.stopped}: {result.folder} keeps the candidates and the local scores "
+                "finished, the robot time used is charged to the run; nothing selected, "
+                "checkpoints/current unchanged"
+            )
         console.print(f"rule: {SELECTION_RULE}")
         best = result.best()
         choice = best if select == "best" else _ask_candidate(result, best)
@@ -525,9 +554,8 @@ def candidate_table(result: object) -> Table:
                 str(candidate.index), str(candidate.updates), name, f"{score['heldout_critic_loss']:.4f}",
                 f"{score['bc_success']:.4f}", f"{score['q_mean']:.3f}", local,
             ])  # fmt: skip
-    return fitted_table(
-        f"retrain r{result.retrain_id}: candidates (best = {result.best()})", header, rows
-    )
+    best = "none: stopped" if result.stopped else result.best()
+    return fitted_table(f"retrain r{result.retrain_id}: candidates (best = {best})", header, rows)
 
 
 def register(app: typer.Typer) -> None:
