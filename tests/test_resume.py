@@ -16,9 +16,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from rollout_fakes import write_contract
+from rollout_fakes import fake_session_factory, write_contract
 
 from parts_cli.checkpoints import current_checkpoint, load_actor
+from parts_cli.learner.online import TrainConfig
+from parts_cli.learner.train import resume_run, start_run
 from parts_cli.replay import ReplayStore
 
 TESTS = Path(__file__).resolve().parent
@@ -166,3 +168,52 @@ def test_sigkill_inside_writes_loses_nothing_and_resumes(tmp_path: Path) -> None
         for i in range(len(files))
     ]
     assert np.all(np.diff(spent) > 0)  # budget carried over across the kills: never restarted
+
+
+RESUME_WITH_BUDGET = """
+import sys
+sys.path.insert(0, {tests!r})
+from pathlib import Path
+from rollout_fakes import fake_session_factory
+from parts_cli.learner.train import resume_run
+
+trainer = resume_run(Path({root!r}), "run", {budget}, fake_session_factory)
+trainer.run()
+"""
+
+
+def test_a_new_budget_killed_while_recorded_is_kept_by_the_next_resume(tmp_path: Path) -> None:
+    """`--resume --budget` writes the new total into config.json and state.json; a kill -9
+    between the two writes must not leave the next plain `--resume` on the old total (it would
+    end at once, the extension lost) nor the two files disagreeing."""
+    root = tmp_path / "runs"
+    contract = write_contract(tmp_path)
+    config = TrainConfig(contracts=[str(contract)], budget_s=4.0)
+    start_run(config, root, "run", fake_session_factory).run()
+    run = root / "run"
+    script = tmp_path / "child.py"
+    script.write_text(RESUME_WITH_BUDGET.format(tests=str(TESTS), root=str(root), budget=8.0))
+    # every write of the child pauses 3 s before its rename: the child is killed within
+    # milliseconds of the first file that shows the new budget, held in the write after it
+    env = {**os.environ, "PARTS_FAULT_PAUSE": "3"}
+    child = subprocess.Popen([sys.executable, str(script)], env=env, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 120
+        while not any(
+            json.loads((run / name).read_text()).get(key) == 8.0
+            for name, key in (("config.json", "budget_s"), ("state.json", "total_s"))
+        ):
+            assert child.poll() is None, child.communicate()[1]
+            assert time.monotonic() < deadline, "the child recorded no new budget within 120 s"
+            time.sleep(0.005)
+    finally:
+        child.kill()
+        child.communicate()
+
+    trainer = resume_run(root, "run", None, fake_session_factory)
+    try:
+        assert trainer.ledger.total_s == 8.0
+        assert json.loads((run / "config.json").read_text())["budget_s"] == 8.0
+        assert json.loads((run / "state.json").read_text())["total_s"] == 8.0
+    finally:
+        trainer.lock.release()

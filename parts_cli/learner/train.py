@@ -151,7 +151,10 @@ def _resumed(
             )
             raise InputError("the new budget is below what the run has spent", [problem])
         ledger.total_s = budget_s
-        config = config.model_copy(update={"budget_s": budget_s})
+    recorded_total_s = config.budget_s
+    # state.json's total is the one a resume charges against; config.json follows it, also where
+    # a kill -9 came between the two writes below (the new total in one file only)
+    config = config.model_copy(update={"budget_s": ledger.total_s})
     session = session_factory(
         contract_files,
         config.backend,
@@ -163,9 +166,9 @@ def _resumed(
     # Built first: it reads and checks every attempt, the history and the current checkpoint (a
     # damaged one is refused, never replaced by fresh networks), so bad input changes nothing.
     trainer = OnlineTrainer(run_dir, config, session, ledger, lock)
-    if budget_s is not None:
+    ledger.save()  # first: from here on a new total counts, whatever comes of config.json
+    if config.budget_s != recorded_total_s:
         write_json(run_dir / "config.json", config.model_dump(mode="json"))
-    ledger.save()
     _remove_partial_writes(run_dir)
     return trainer
 
