@@ -90,6 +90,22 @@ def test_retrain_candidates_are_fresh_and_the_online_replay_is_untouched(
     assert result.best() in {1, 2, 3}
 
 
+def test_a_retraining_clears_what_killed_writers_left_staged(run_dir: Path, tmp_path: Path) -> None:
+    """A kill -9 inside a retraining or a checkpoint write leaves a `.tmp-*` folder; the next
+    retraining (holding the run's lock) removes them, and leaves `eval --local`'s own alone."""
+    run = _copy(run_dir, tmp_path)
+    stale = [run / "retrain" / ".tmp-r7-999999", run / "checkpoints" / ".tmp-ckpt_000009-x"]
+    for folder in stale:
+        folder.mkdir(parents=True)
+        (folder / "half_written.npz").write_bytes(b"PK")
+    local_curve = run / ".tmp-local_curve.json-abc"  # a live `parts eval --local` may own it
+    local_curve.write_text("{")
+    result = retrain(run, RetrainConfig(rho=0.25, updates=10, candidates=1))
+    assert not any(folder.exists() for folder in stale)
+    assert local_curve.exists()
+    assert result.folder.is_dir() and not list(run.rglob(".tmp-r*"))
+
+
 def test_candidates_are_scored_on_the_same_held_out_transitions(run_dir: Path) -> None:
     """The held-out score is over every held-out transition, not a fresh resample per call:
     the same networks score the same, so `best` compares candidates, not draws."""

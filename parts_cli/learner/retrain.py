@@ -325,6 +325,11 @@ def retrain(
     check_rho(config.rho)
     check_retrainable(run_dir)
     with RunLock(run_dir, "retraining", join=True):
+        from parts_cli.learner.train import remove_partial_writes
+
+        # what a killed retraining or training left staged (the lock keeps out every live
+        # writer but `eval --local`, whose files it leaves alone)
+        remove_partial_writes(run_dir)
         complete_selections(run_dir)
         return _retrain(run_dir, config, local_scorer, on_stage)
 

@@ -169,7 +169,7 @@ def _resumed(
     ledger.save()  # first: from here on a new total counts, whatever comes of config.json
     if config.budget_s != recorded_total_s:
         write_json(run_dir / "config.json", config.model_dump(mode="json"))
-    _remove_partial_writes(run_dir)
+    remove_partial_writes(run_dir)
     return trainer
 
 
@@ -197,7 +197,7 @@ def recorded_ledger(run_dir: Path, seed: int) -> tuple[float, int]:
     return spent, episodes
 
 
-def _remove_partial_writes(run_dir: Path) -> None:
+def remove_partial_writes(run_dir: Path) -> None:
     """Drop what a kill -9 left half-written in the run folder (checkpoints, state.json,
     history, a retraining): every atomic writer stages into a `.tmp-*` sibling first."""
     for temp in sorted(run_dir.rglob(".tmp-*"), reverse=True):
