@@ -338,3 +338,18 @@ def test_a_robot_shared_by_several_targets_reads_each_key_once(driver) -> None:
         assert robot.pause.paused
     finally:
         robot.close()
+
+
+def test_train_and_dry_run_close_their_in_process_robot(driver, tmp_path: Path) -> None:
+    """A command that opened a driver closes it at its end (a real arm's driver releases the
+    hardware there), not only when the process exits: the next command in the same process
+    can open it again."""
+    train = ["train", "--contract", str(CONTRACT), "--backend", "lab_driver:OnlyOne"]
+    train += ["--budget", "2s", "--runs-dir", str(tmp_path / "runs"), "--run", "r", "--quiet"]
+    dry = ["dry-run", "--contract", str(CONTRACT), "--backend", "lab_driver:OnlyOne"]
+    dry += ["--episodes", "1", "--episode-seconds", "2"]
+    for args in (train, dry):
+        driver.CLOSED.clear()
+        result = runner.invoke(app, args)
+        assert result.exit_code == 0, result.output
+        assert driver.OPEN == [] and driver.CLOSED == [True], args[0]

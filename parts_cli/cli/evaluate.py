@@ -495,9 +495,14 @@ def retrain_command(
         rho=rho, candidates=candidates, updates=updates, local_eval=local_eval, seed=seed
     )
     # not beside a `parts train` of the same run; `s` at the robot ends it like a Ctrl-C
-    with exclusive(run_dir, "retraining"), operator_stop_ends_like_ctrl_c():
+    with (
+        exclusive(run_dir, "retraining"),
+        operator_stop_ends_like_ctrl_c(),
+        contextlib.ExitStack() as stack,
+    ):
         scorer = run_local_scorer(run_dir) if local_eval > 0 else None
         if scorer is not None:
+            stack.callback(scorer.session.backend.close)  # the robot closed at the end
             watch_operator_keys([scorer.session.backend])  # an in-process robot's e, r, p, s
         with console.status("curating the replay") as status:
             result = retrain(run_dir, config, scorer, on_stage=lambda text: status.update(text))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import signal
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
@@ -351,7 +352,8 @@ def register(app: typer.Typer) -> None:
             else:
                 trainer = start_run(config, runs_dir, run)
         watch_operator_keys([trainer.session.backend])  # an in-process robot's e, r, p, s
-        with trainer.lock:  # the run's, held from its making (or resuming) to the end
+        # the run's lock, held from its making (or resuming) to the end; the robot closed at it
+        with trainer.lock, contextlib.closing(trainer.session.backend):
             status = run_trainer(trainer, quiet)
             console.print(
                 f"[bold]{status.end_reason}[/]: {status.attempts} attempts, local success with exploration "
@@ -440,15 +442,16 @@ def register(app: typer.Typer) -> None:
         if json_path is not None:
             check_output(json_path, "--json")
         session = open_session(contract, backend, base_policy, robot_config=robot_config)
-        watch_operator_keys([session.backend])
-        constants = constant_residuals(session, constant or [])
-        report = dry_run(
-            session,
-            episodes,
-            max_episode_s=episode_seconds,
-            exploration=exploration,
-            constants=constants,
-        )
+        with contextlib.closing(session.backend):  # the robot closed once the episodes ran
+            watch_operator_keys([session.backend])
+            constants = constant_residuals(session, constant or [])
+            report = dry_run(
+                session,
+                episodes,
+                max_episode_s=episode_seconds,
+                exploration=exploration,
+                constants=constants,
+            )
         render_dry_run(report)
         if json_path is not None:
             write_output(json_path, report.to_json())
