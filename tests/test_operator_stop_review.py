@@ -268,3 +268,33 @@ def test_a_stop_during_a_candidates_local_evaluation_keeps_the_scores_finished(
     assert record["stopped"] == result.stopped and record["candidates"][0]["local"]
     charged = BudgetLedger.load(run / "state.json").spent_s - spent
     assert result.local_charged_s > 0 and charged == pytest.approx(result.local_charged_s)
+
+
+def test_a_stopped_exploration_pass_is_compared_with_the_same_seeds_of_the_clean_pass() -> None:
+    """Cut short by the operator after two of four episodes, the pass with exploration noise is
+    compared with the clean pass's first two episodes, not with all four: here both failed
+    every attempt on those seeds, so the noise is not what cost them, and nothing is flagged."""
+    from types import SimpleNamespace
+
+    from parts_cli.rollout.dry_run import DryRunReport, LocalRate, _exploration_flag
+
+    def episode(*outcomes: bool) -> SimpleNamespace:
+        attempts = [SimpleNamespace(contract="g", success=ok) for ok in outcomes]
+        return SimpleNamespace(attempts=attempts)
+
+    clean = LocalRate(successes=4, attempts=8)
+    report = DryRunReport(
+        episodes=[
+            episode(False, False),
+            episode(False, False),
+            episode(True, True),
+            episode(True, True),
+        ],  # type: ignore[list-item]
+        clean={"g": clean},
+        explored={"g": LocalRate(successes=0, attempts=4)},
+        explored_episodes=2,
+        noise={"g": 0.3},
+    )
+    assert _exploration_flag("g", report) is None
+    report.explored_episodes = 4  # the whole pass: 0 of 4 against 4 of 8 is the noise's doing
+    assert "cuts local success from 50%" in str(_exploration_flag("g", report))

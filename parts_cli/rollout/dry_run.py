@@ -106,6 +106,7 @@ class DryRunReport:
     flags: list[str] = field(default_factory=list)
     clean: dict[str, LocalRate] = field(default_factory=dict)  # zero residual
     explored: dict[str, LocalRate] | None = None  # zero residual + exploration noise
+    explored_episodes: int = 0  # episodes of the exploration pass that ran (a stop cuts it)
     noise: dict[str, float] = field(default_factory=dict)  # contract -> sigma
     constant: dict[str, LocalRate] | None = None  # a fixed residual (`constants`)
     # contract -> coordinate -> value of that fixed residual (action units)
@@ -177,6 +178,7 @@ def dry_run(
             ran += 1
             for attempt in episode.attempts:
                 report.explored[attempt.contract].add(attempt.success)
+        report.explored_episodes = ran
         report.stopped = _stopped(session, " of the pass with exploration noise", ran, episodes)
     if constants and report.stopped is None:
         report.constants = constants
@@ -301,7 +303,14 @@ def _exploration_flag(name: str, report: DryRunReport) -> str | None:
     """The flag for a noise that alone cuts local success below EXPLORATION_FLAG_RATIO of it."""
     if report.explored is None:
         return None
-    clean, explored = report.clean[name], report.explored[name]
+    explored = report.explored[name]
+    clean = report.clean[name]
+    if report.explored_episodes < len(report.episodes):  # a stop cut that pass short
+        clean = LocalRate()  # compare the same seeds: the clean pass's first episodes
+        for episode in report.episodes[: report.explored_episodes]:
+            for attempt in episode.attempts:
+                if attempt.contract == name:
+                    clean.add(attempt.success)
     if not clean.successes or explored.rate is None or clean.rate is None:
         return None
     if explored.rate >= EXPLORATION_FLAG_RATIO * clean.rate:
