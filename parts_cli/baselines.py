@@ -97,6 +97,9 @@ BASELINE_LEARNER = {"updates_per_attempt": 600, "warmup_attempts": 1, "lambda_mi
 NOISE_BOUND = 1.5
 DSRL_LEARNER = {"lambda_q": 0.1}  # measured best of 1 (without BC), 1, 0.3 and 0.1 (above)
 BACKBONE = BackboneSettings()  # EXPO-FT's fine-tuning of the base policy
+# EXPO-FT: samples of the base per query, each edited, the best by Q run (EXPO's on-the-fly
+# policy; recorded in baseline.json as `candidates`)
+EXPO_CANDIDATES = 8
 
 
 def check_kind(kind: str) -> str:
@@ -292,8 +295,10 @@ def with_baseline_programs(session: Session) -> Session:
     if contract.name == BASELINES["dsrl"]:
         steering[contract.name] = NOISE_BOUND
         check_steerable(session, contract)
+    nominal_critics: set[str] = set()
     if contract.name == BASELINES["expo-ft"]:
         tunable_policy(session.base_policy)
+        nominal_critics.add(contract.name)  # Q(s, A-bar, U) ranks the base's samples
     selector: Any = EpisodeStartSelector(contract.name)
     clock = None
     if contract.name == BASELINES["rlt"]:
@@ -308,6 +313,7 @@ def with_baseline_programs(session: Session) -> Session:
         resets={contract.name: NoReset()},
         programs=None,
         noise_steering=steering,
+        critic_sees_nominal=nominal_critics,
     )
 
 
@@ -404,6 +410,7 @@ def start_baseline_run(
         record["noise_bound"] = NOISE_BOUND
     if kind == "expo-ft":
         record["backbone"] = BACKBONE.to_json()
+        record["candidates"] = EXPO_CANDIDATES
     # baseline.json is written before config.json: a folder killed while being set up is no
     # run at all, never one that resumes as PARTS.
     factory = session_factory or baseline_session
@@ -412,7 +419,7 @@ def start_baseline_run(
     files = {BASELINE_FILE: record, SOURCE_CONTRACT: Path(contract_path).read_text()}
     trainer = start_run(config, runs_root, name, session_factory=factory, extra_files=files)
     if kind == "expo-ft":
-        attach_backbone(trainer, BACKBONE)
+        attach_backbone(trainer, BACKBONE, EXPO_CANDIDATES)
     return attach_progress_reward(trainer)
 
 
@@ -420,7 +427,7 @@ def resume_baseline_run(
     runs_root: Path, run: str | None, budget_s: float | None, session_factory: Any = None
 ) -> OnlineTrainer:
     """Continue a baseline run (what `parts train --resume` calls when baseline.json is there)."""
-    from parts_cli.evaluation.targets import baseline_field
+    from parts_cli.evaluation.targets import baseline_field, expo_candidates
     from parts_cli.learner.train import resume_run
     from parts_cli.runs import resolve_run
 
@@ -429,9 +436,20 @@ def resume_baseline_run(
         raise InputError(f"{run_dir} is not a baseline run (no {BASELINE_FILE})")
     kind = str(baseline_field(run_dir, "kind"))
     check_kind(kind)
+    candidates = expo_candidates(run_dir) if kind == "expo-ft" else None
+    if kind == "expo-ft" and candidates is None:  # before anything is opened or locked
+        raise InputError(_EXPO_BEFORE_CHOICE.format(run_dir=run_dir))
     trainer = resume_run(
         runs_root, str(run_dir), budget_s, session_factory=session_factory or baseline_session
     )
-    if kind == "expo-ft":
-        attach_backbone(trainer, BACKBONE)
+    if candidates is not None:
+        attach_backbone(trainer, BACKBONE, candidates)
     return attach_progress_reward(trainer)
+
+
+_EXPO_BEFORE_CHOICE = (
+    "{run_dir}: an EXPO-FT run made before EXPO's choice among the base's samples by Q (no "
+    "'candidates' in its baseline.json; its critic does not see the nominal chunk), which this "
+    "version does not train on; `parts eval --run` still deploys it as it was trained: start a "
+    "new run to train"
+)

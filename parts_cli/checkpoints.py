@@ -30,7 +30,7 @@ from parts_cli.contract.models import Learner as LearnerConfig
 from parts_cli.errors import InputError, Problem, damaged_file
 from parts_cli.learner.networks import make_networks
 from parts_cli.learner.td3bc import Networks
-from parts_cli.policy.residual import ResidualActor, ResidualDims
+from parts_cli.policy.residual import ResidualActor, ResidualDims, TwinCritic
 from parts_cli.writes import fault_pause, fsync_tree, write_atomic, write_json
 
 T = TypeVar("T")
@@ -195,6 +195,19 @@ def load_actor(run_dir: Path, contract: str, checkpoint: Path | None = None) -> 
     actor = _built(folder, lambda: ResidualActor(dims))
     load_weights(actor, folder / "actor.safetensors")
     return actor.eval()
+
+
+def load_critic(run_dir: Path, contract: str, checkpoint: Path | None = None) -> TwinCritic:
+    """The twin critics of `contract` from a run's current (or given) checkpoint, in eval mode
+    (EXPO-FT's choice among the base's samples deploys them beside the actor)."""
+    folder = _contract_folder(run_dir, contract, checkpoint)
+    _, dims = _dims(folder)
+    critic = _built(folder, lambda: TwinCritic(dims))
+    load_weights(critic, folder / "critic.safetensors")
+    if not dims.critic_sees_nominal:
+        problem = ValueError("dims.critic_sees_nominal is not set: Q(s, U) cannot rank A-bar")
+        raise _damaged(folder / "config.json", problem)
+    return critic.eval()
 
 
 def load_networks(

@@ -40,25 +40,31 @@ class ConstantActor(nn.Module):
 
 
 class SumCritic(nn.Module):
-    """Q(s, U) = sum(U) + offset."""
+    """Q(s, U) = sum(U) + offset; Q(s, A-bar, U) = that + sum(A-bar) where it sees A-bar."""
 
-    def __init__(self, offset: float) -> None:
+    def __init__(self, offset: float, sees_nominal: bool = False) -> None:
         super().__init__()
-        self.offset = offset
+        self.offset, self.sees_nominal = offset, sees_nominal
 
-    def forward(self, state: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:
-        return residual.sum(dim=(1, 2)) + self.offset
+    def forward(
+        self, state: torch.Tensor, residual: torch.Tensor, nominal: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        value = residual.sum(dim=(1, 2)) + self.offset
+        if self.sees_nominal:
+            assert nominal is not None
+            value = value + nominal.sum(dim=(1, 2))
+        return value
 
 
 class Twin(nn.Module):
-    def __init__(self) -> None:
+    def __init__(self, sees_nominal: bool = False) -> None:
         super().__init__()
-        self.q1, self.q2 = SumCritic(1.0), SumCritic(0.5)
+        self.q1, self.q2 = SumCritic(1.0, sees_nominal), SumCritic(0.5, sees_nominal)
 
     def forward(
-        self, state: torch.Tensor, residual: torch.Tensor
+        self, state: torch.Tensor, residual: torch.Tensor, nominal: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.q1(state, residual), self.q2(state, residual)
+        return self.q1(state, residual, nominal), self.q2(state, residual, nominal)
 
 
 def tiny_batch() -> ChunkBatch:
@@ -84,6 +90,24 @@ def test_td_target_matches_hand_computation() -> None:
     # row 0: r_0 + 0.9 r_1 = 0.9; terminal, no bootstrap.
     # row 1: no reward; min(sum U' + 1, sum U' + 0.5) = 1.5, discounted by 0.9^(n=1).
     assert target.tolist() == pytest.approx([0.9, 0.9 * 1.5])
+
+
+def test_a_critic_of_the_nominal_chunk_sees_a_bar_prime_in_the_target_and_a_bar_elsewhere() -> None:
+    """EXPO-FT's Q(s, A-bar, U): the next query's chosen chunk in y, the recorded one in L_Q, and
+    the undropped one in L_pi (reference dropout is the actor's input only)."""
+    batch = tiny_batch()
+    batch.nominal = torch.full((2, 2, 1), 0.25)  # sum 0.5
+    batch.next_nominal = torch.full((2, 2, 1), 1.0)  # sum 2.0
+    actor = ConstantActor(torch.full((1, 2, 1), 0.8))
+    noise = torch.tensor([[[0.5], [0.5]], [[-0.3], [-0.3]]])
+    target = td_target(batch, actor, Twin(True), gamma=0.9, target_noise=noise)  # type: ignore[arg-type]
+    assert target.tolist() == pytest.approx([0.9, 0.9 * (1.5 + 2.0)])  # row 1 bootstraps
+    _, info = critic_loss(Twin(True), batch, target)  # type: ignore[arg-type]
+    assert info["q1"] == pytest.approx((1.3 + 0.5) / 2 + 0.5)  # Q1 = sum U + 1 + sum A-bar
+    config = Learner(lambda_q=1.0, lambda_plus=0.0, lambda_minus=0.0)
+    dropped = torch.zeros_like(batch.nominal)
+    _, info = actor_loss(actor, Twin(True), batch, dropped, config)  # type: ignore[arg-type]
+    assert info["actor_q"] == pytest.approx(1.6 + 1.0 + 0.5)
 
 
 def test_critic_loss_matches_hand_computation() -> None:

@@ -22,8 +22,11 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import torch
+
 from parts_cli.errors import InputError, Problem
 from parts_cli.evaluation.summary import EpisodeOutcome
+from parts_cli.policy.edit_choice import EditChoice
 
 if TYPE_CHECKING:
     from parts_cli.evaluation.episodes import EvalTarget
@@ -78,9 +81,13 @@ def fingerprint(target: EvalTarget, max_episode_s: float | None) -> str | None:
         "max_episode_s": max_episode_s,
     }
     digest.update(json.dumps(described, sort_keys=True, default=str).encode())
-    for name, actor in sorted((target.actors or {}).items()):
+    modules: list[tuple[str, torch.nn.Module]] = sorted((target.actors or {}).items())
+    choice = target.session.base_policy
+    if isinstance(choice, EditChoice):  # EXPO-FT's critic picks what runs too
+        modules.append(("edit_choice_critic", choice.critic))
+    for name, module in modules:
         digest.update(name.encode())
-        for key, tensor in sorted(actor.state_dict().items()):
+        for key, tensor in sorted(module.state_dict().items()):
             digest.update(key.encode())
             digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
     return digest.hexdigest()

@@ -2,7 +2,7 @@
 
 A run's name in the results follows what it is: a baseline run (its `baseline.json`)
 is `full_task_rl`, `full_task_rl_masked`, `dsrl`, `rlt` or `expo_ft` (which deploys the base
-policy it fine-tuned, from its checkpoint); a PARTS run whose history has a retraining is
+policy it fine-tuned, from its checkpoint, and EXPO's choice among its samples by the critic); a PARTS run whose history has a retraining is
 `parts`, one without is `parts_no_retrain` (the ablation). Two runs of the same kind get
 the run folder's name as a suffix. The base runs with the contracts of the first PARTS
 run (or the task's own contracts), passively: a zero residual, attempts counted.
@@ -14,12 +14,13 @@ import dataclasses
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from parts_cli.checkpoints import check_owner, current_checkpoint, load_actor
+from parts_cli.checkpoints import check_owner, current_checkpoint, load_actor, load_critic
 from parts_cli.contract.models import Contract
 from parts_cli.errors import InputError, Problem, damaged_file
 from parts_cli.evaluation.episodes import CONSTANT_POLICY, EvalTarget
 from parts_cli.evaluation.parallel import TargetRecipe
 from parts_cli.learner.backbone import TUNED_BASE, tuned_base_policy
+from parts_cli.policy.edit_choice import EditChoice
 from parts_cli.rollout.session import RobotLinks, Session, open_session
 from parts_cli.runs import (
     RUN_FILE_HINT,
@@ -41,6 +42,20 @@ def baseline_field(run_dir: Path, key: str) -> object:
     if key not in recorded:
         raise damaged_file(path, KeyError(key), f"the baseline file has no {key!r}", RUN_FILE_HINT)
     return recorded[key]
+
+
+def expo_candidates(run_dir: Path) -> int | None:
+    """K, the base samples an EXPO-FT run chooses among by Q per query (its baseline.json's
+    `candidates`); None for a run made before the choice (its critic does not see A-bar)."""
+    path = run_dir / BASELINE_FILE
+    recorded = read_run_json(path, "the run's baseline description", shape=dict)
+    value = recorded.get("candidates")
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        found = ValueError(f"'candidates' is {value!r}, not a positive integer")
+        raise damaged_file(path, found, "the baseline file is damaged", RUN_FILE_HINT)
+    return value
 
 
 def is_baseline_dir(run_dir: Path) -> bool:
@@ -116,9 +131,17 @@ def run_target(
     base_policy = config.base_policy or "shipped"
     kind = run_kind(run_dir)
     tuned = tuned_base_policy(checkpoint, session.spec, config.seed, required=kind == "expo_ft")
+    notes = []
     if tuned is not None:  # EXPO-FT deploys the base it fine-tuned with its residual
         session = dataclasses.replace(session, base_policy=tuned)
         base_policy = str(checkpoint / TUNED_BASE)
+    candidates = expo_candidates(run_dir) if kind == "expo_ft" else None
+    if candidates is not None:  # and chooses among its samples by the critic, as it trained
+        (name,) = names
+        critic = load_critic(run_dir, name, checkpoint)
+        choice = EditChoice(session.base_policy, actors[name], critic, candidates, config.seed)
+        session = dataclasses.replace(session, base_policy=choice)
+        notes.append(f"EXPO's choice by Q among {candidates} edited samples of the base")
     rebuildable = session_factory in (None, open_session) and config.backend == "sim"
     return EvalTarget(
         kind,
@@ -127,6 +150,7 @@ def run_target(
         run_dir,
         checkpoint.name,
         base_policy,
+        notes=notes,
         recipe=_run_recipe(run_dir, checkpoint) if rebuildable else None,
     )
 

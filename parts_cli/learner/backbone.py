@@ -49,7 +49,8 @@ from parts_cli.checkpoints import current_checkpoint, flatten_optimisers, unflat
 from parts_cli.errors import InputError, damaged_file
 from parts_cli.policy.base import FlowBasePolicy, load_base_policy, write_checkpoint_files
 from parts_cli.policy.base_data import action_offset
-from parts_cli.policy.protocol import BaseChunk
+from parts_cli.policy.edit_choice import EditChoice
+from parts_cli.policy.protocol import BaseChunk, BasePolicy
 from parts_cli.policy.residual import ResidualActor
 from parts_cli.replay import AttemptRecord, ReplayStore, attempt_files, attempt_id_of
 from parts_cli.rollout.composition import ActionLayout, action_layout, compose_command
@@ -89,21 +90,23 @@ class _Query:
 
 
 class QueryLog:
-    """A `BasePolicy` that passes every query to `policy` and keeps what it needs to train on."""
+    """A `BasePolicy` that passes every query to `source` (default `policy`; EXPO's choice among
+    `policy`'s samples) and keeps what `policy` needs to train on: the chunk that was answered."""
 
-    def __init__(self, policy: FlowBasePolicy) -> None:
+    def __init__(self, policy: FlowBasePolicy, source: BasePolicy | None = None) -> None:
         self.policy = policy
+        self.source: BasePolicy = source if source is not None else policy
         self.queries: list[_Query] = []
 
     def __getattr__(self, name: str) -> Any:  # chunk_size, execute_steps, reseed, ...
-        return getattr(self.policy, name)
+        return getattr(self.__dict__["source"], name)
 
     def reset(self) -> None:
         self.queries.clear()
-        self.policy.reset()
+        self.source.reset()
 
     def infer(self, obs: Observation, noise: np.ndarray | None = None) -> BaseChunk:
-        chunk = self.policy.infer(obs, noise=noise)
+        chunk = self.source.infer(obs, noise=noise)
         axes, dim = self.policy.config.relative_axes, self.policy.action_dim
         offset = action_offset(np.asarray(obs.proprio, dtype=np.float32), axes, dim)
         self.queries.append(_Query(self.policy.network_input(obs), offset, chunk.actions))
@@ -318,10 +321,13 @@ class BackboneStore:
         return len(self.store)
 
 
-def attach_backbone(trainer: OnlineTrainer, settings: BackboneSettings) -> BackboneTuner:
+def attach_backbone(
+    trainer: OnlineTrainer, settings: BackboneSettings, candidates: int
+) -> BackboneTuner:
     """Make `trainer` fine-tune its session's base policy toward its one residual's edits
     (EXPO-FT): the base as of the run's current checkpoint, every recorded attempt's queries,
-    and the hooks that learn after each attempt and save with each checkpoint."""
+    and the hooks that learn after each attempt and save with each checkpoint. Each query runs
+    the best of `candidates` samples of the base by the critic (`EditChoice`)."""
     session = trainer.session
     (name,) = trainer.contracts  # a baseline run has its one whole-episode contract
     store = trainer.stores[name]
@@ -329,7 +335,12 @@ def attach_backbone(trainer: OnlineTrainer, settings: BackboneSettings) -> Backb
         raise TypeError(f"{name}: attach the backbone before wrapping the replay store")
     policy = tunable_policy(session.base_policy)
     layout = action_layout(trainer.contracts[name], session.spec)
-    actor = trainer.networks[name].actor
+    actor, critic = trainer.networks[name].actor, trainer.networks[name].critic
+    if not trainer.dims[name].critic_sees_nominal:
+        raise InputError(
+            f"{trainer.run_dir}: an EXPO-FT run whose critic does not see the nominal chunk "
+            "(made before EXPO's choice among the base's samples by Q); start a new run"
+        )
     tuner = BackboneTuner(policy, actor, layout, settings, trainer.config.seed, trainer.phase_id)
     current = current_checkpoint(trainer.run_dir)
     if current is not None:  # every checkpoint of the run holds the base as it was then
@@ -337,7 +348,8 @@ def attach_backbone(trainer: OnlineTrainer, settings: BackboneSettings) -> Backb
     ids = {attempt_id_of(path) for path in attempt_files(store.directory)}
     for path, arrays in load_backbone_data(trainer.run_dir, name, ids):
         tuner.add(arrays, path)
-    log = QueryLog(policy)
+    choice = EditChoice(policy, actor, critic, candidates, trainer.config.seed)
+    log = QueryLog(policy, choice)  # the chosen chunk is what the run records and tunes toward
     trainer.session = dataclasses.replace(session, base_policy=log)
     recording = BackboneStore(store, log, tuner)
     trainer.stores[name] = recording  # type: ignore[assignment]

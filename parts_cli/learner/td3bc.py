@@ -8,6 +8,10 @@ transitions (s, A-bar, U, r_0..r_{C-1}, d, s', A-bar'):
     L_Q = sum_j mean_B (Q_j(s, U) - y)^2
     L_pi = -lambda_Q mean_B Q_1(s, U_hat) + lambda_+ <||U_hat - U||^2>_B+ + lambda_- <||U_hat||^2>_B-
 
+EXPO-FT's critic also sees the nominal chunk (`ResidualDims.critic_sees_nominal`): Q_j(s, A-bar, U)
+above, with A-bar' (the chunk chosen at the next query) in the target and A-bar (not its
+reference dropout) in L_pi; every other critic is handed A-bar and does not read it.
+
 U is stored in the mask's own coordinates (C, d_k), so M is the identity there. n is the
 number of control steps the chunk actually ran before the next query (n = C when the
 runtime executes whole chunks, E <= C otherwise, fewer at an attempt's end); with n = C
@@ -67,7 +71,7 @@ def td_target(
         next_residual = (actor_target(batch.next_state, batch.next_nominal) + target_noise).clamp(
             -1, 1
         )
-        q1, q2 = critic_target(batch.next_state, next_residual)  # (B,), (B,)
+        q1, q2 = critic_target(batch.next_state, next_residual, batch.next_nominal)  # (B,), (B,)
         chunk_len = batch.rewards.shape[1]  # C
         discounts = gamma ** torch.arange(chunk_len, dtype=batch.rewards.dtype)  # (C,)
         chunk_return = (batch.rewards * discounts).sum(dim=1)  # (B,)
@@ -79,7 +83,7 @@ def critic_loss(
     critic: TwinCritic, batch: ChunkBatch, target: torch.Tensor
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """L_Q = sum_j mean (Q_j(s, U) - y)^2."""
-    q1, q2 = critic(batch.state, batch.residual)  # (B,), (B,)
+    q1, q2 = critic(batch.state, batch.residual, batch.nominal)  # (B,), (B,)
     loss = ((q1 - target) ** 2).mean() + ((q2 - target) ** 2).mean()
     return loss, {
         "critic_loss": loss.item(),
@@ -100,7 +104,7 @@ def actor_loss(
     `actor_nominal` (B, C, A) is the batch's A-bar after reference dropout.
     """
     predicted = actor(batch.state, actor_nominal)  # (B, C, d) U_hat
-    q = critic.q1(batch.state, predicted)  # (B,)
+    q = critic.q1(batch.state, predicted, batch.nominal)  # (B,) on the undropped A-bar
     # TD3+BC's normalisation, floored at 1: local rewards are 0/1, so |Q| <= 1 is common, and
     # dividing a near-zero critic (no success yet) by its own size would amplify its noise.
     q_scale = q.abs().mean().detach().clamp_min(1.0)

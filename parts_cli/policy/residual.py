@@ -1,7 +1,8 @@
 """The residual actor f_theta(z, p, A-bar) -> U in [-1, 1]^(C x d_k) and twin critics Q_j(s, U).
 
 The RL state is s = (z, p): the base policy's features z and proprioception p. The actor
-also sees the nominal chunk A-bar (C, A), flattened. Its last layer starts at zero and its
+also sees the nominal chunk A-bar (C, A), flattened; the critics see it only where the dims
+say so (`critic_sees_nominal`, EXPO-FT's Q(s, A-bar, U), which ranks the base's samples). Its last layer starts at zero and its
 output goes through tanh, so an untrained actor outputs exactly zero (tanh(0) = 0): the
 base policy is what runs until the learner has moved it. A LayerNorm after the first layer
 makes the networks indifferent to the scale of z, which differs between base policies.
@@ -26,13 +27,19 @@ class ResidualDims:
     action_dim: int  # A: the robot's action coordinates (nominal chunk rows)
     residual_dim: int  # d_k: masked coordinates
     hidden: int = 256
+    critic_sees_nominal: bool = False  # Q(s, A-bar, U) (EXPO-FT) rather than Q(s, U)
 
     @property
     def state_dim(self) -> int:
         return self.feature_dim + self.proprio_dim
 
-    def to_json(self) -> dict[str, int]:
-        return asdict(self)
+    def to_json(self) -> dict[str, int | bool]:
+        """The sizes; `critic_sees_nominal` only where set, so that the checkpoints of every
+        other run read exactly as before it existed."""
+        sizes: dict[str, int | bool] = asdict(self)
+        if not self.critic_sees_nominal:
+            del sizes["critic_sees_nominal"]
+        return sizes
 
     @classmethod
     def from_json(cls, raw: object) -> ResidualDims:
@@ -45,6 +52,10 @@ class ResidualDims:
         if unknown:
             raise ValueError(f"dims: unknown field {unknown[0]!r}")
         for name in names:
+            if name == "critic_sees_nominal":
+                if not isinstance(raw.get(name, False), bool):
+                    raise ValueError(f"dims.{name} is {raw[name]!r}, not true or false")
+                continue
             if name not in raw and name != "hidden":
                 raise ValueError(f"dims.{name} is missing")
             value = raw.get(name, 1)
@@ -98,16 +109,28 @@ class ResidualActor(nn.Module):
 
 
 class Critic(nn.Module):
-    """Q_psi(s, U): the value of executing residual chunk U in state s."""
+    """Q_psi(s, U): the value of executing residual chunk U in state s; Q_psi(s, A-bar, U) of
+    editing nominal chunk A-bar by U where `dims.critic_sees_nominal` (otherwise A-bar, when
+    given, is not read)."""
 
     def __init__(self, dims: ResidualDims) -> None:
         super().__init__()
+        self.sees_nominal = dims.critic_sees_nominal
         in_dim = dims.state_dim + dims.chunk_size * dims.residual_dim
+        if self.sees_nominal:
+            in_dim += dims.chunk_size * dims.action_dim
         self.net = nn.Sequential(_trunk(in_dim, dims.hidden), nn.Linear(dims.hidden, 1))
 
-    def forward(self, state: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:
-        """state (B, S), residual (B, C, d_k) -> Q (B,)."""
-        return self.net(torch.cat([state, residual.flatten(1)], dim=-1)).squeeze(-1)
+    def forward(
+        self, state: torch.Tensor, residual: torch.Tensor, nominal: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """state (B, S), residual (B, C, d_k), nominal (B, C, A) -> Q (B,)."""
+        inputs = [state, residual.flatten(1)]  # (B, S + C*d_k)
+        if self.sees_nominal:
+            if nominal is None:
+                raise ValueError("this critic is Q(s, A-bar, U): it needs the nominal chunk")
+            inputs.append(nominal.flatten(1))  # (B, S + C*d_k + C*A)
+        return self.net(torch.cat(inputs, dim=-1)).squeeze(-1)
 
 
 class TwinCritic(nn.Module):
@@ -119,9 +142,9 @@ class TwinCritic(nn.Module):
         self.q2 = Critic(dims)
 
     def forward(
-        self, state: torch.Tensor, residual: torch.Tensor
+        self, state: torch.Tensor, residual: torch.Tensor, nominal: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.q1(state, residual), self.q2(state, residual)
+        return self.q1(state, residual, nominal), self.q2(state, residual, nominal)
 
 
 def rl_state(features: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:

@@ -60,6 +60,8 @@ class Session:
     opened_with: SessionArgs | None = None  # set by open_session; None for hand-built sessions
     # Contracts whose actor steers the base's initial noise (the DSRL baseline), with the bound.
     noise_steering: dict[str, float] = field(default_factory=dict)
+    # Contracts whose critic is Q(s, A-bar, U), the nominal chunk an input (EXPO-FT's).
+    critic_sees_nominal: set[str] = field(default_factory=set)
 
     def bottlenecks(
         self, actors: dict[str, ResidualActor] | None = None, exploration: bool = False
@@ -97,6 +99,7 @@ class Session:
             action_dim=self.base_policy.action_dim,
             residual_dim=len(contract.action.mask),
             hidden=contract.learner.hidden,
+            critic_sees_nominal=contract.name in self.critic_sees_nominal,
         )
 
 
