@@ -40,8 +40,10 @@ cannot be expressed with one handoff, and is refused: there the paper runs RLT a
 
 `expo-ft` is EXPO-FT (Dong et al., 2026): the `full-task` residual as its edit policy, and the
 base policy's own network fine-tuned after every episode on the edited chunks the run recorded
-(flow matching, `parts_cli.learner.backbone`); its checkpoints carry the fine-tuned base, which
-`parts eval` deploys with the residual.
+(flow matching, `parts_cli.learner.backbone`); at each query the best of EXPO_CANDIDATES edited
+samples of the base by its critic Q(s, A-bar, U) runs (`parts_cli.policy.edit_choice`). Its
+checkpoints carry the fine-tuned base, which `parts eval` deploys with the residual and the
+choice.
 
 The budget is charged exactly as for PARTS (every policy step). A baseline run folder
 has `baseline.json`; `parts eval` names it `full_task_rl`, `full_task_rl_masked`, `dsrl`, `rlt`

@@ -20,13 +20,21 @@ edits, as EXPO's base policy is trained by behaviour cloning on the actions its 
 The targets leave the exploration noise out: a base trained on the noisy executed chunks fell
 from progress 0.75 to 0.15 in two episodes on lego_sort (it learns the noise), where EXPO's own
 choice among edited samples by Q keeps noise out of what its base imitates.
+
+EXPO's on-the-fly choice is modelled too (`parts_cli.policy.edit_choice.EditChoice`): at each
+base query K samples of the base (K distinct initial noises; `candidates` in baseline.json, 8),
+each edited by the edit policy, and the one of the highest min_j Q_j(s, A-bar, U) runs, with the
+runtime's exploration noise added to its edit in training. The critic sees the nominal chunk
+(`ResidualDims.critic_sees_nominal`, EXPO-FT's only): the TD target takes the next query's
+chosen chunk (next_nominal), the actor loss Q(s, A-bar, f(s, A-bar)). The chosen chunk is what
+the query log, the replay and so the base's targets hold; `parts eval` deploys the choice with
+the checkpoint's critic. A run made before it (no `candidates`, a critic of U alone) is refused
+by `parts train --resume` (exit 2) and evaluated as it was trained, without the choice.
 The backbone file of an attempt is written, atomically, before the attempt's replay file under
 the id that file will get, so every recorded attempt has its backbone data (a kill between the
 two leaves a file the next attempt overwrites). The residual's state (z, p) keeps the z of the
 encoder that produced it: an updated encoder moves the states under the critic, which is part
-of what this baseline measures. Not modelled: EXPO's on-the-fly choice among several sampled
-and edited chunks by their Q-value. This learner's critic is Q(s, U) over the residual alone (the
-nominal chunk is not its input), so it cannot rank the base's samples against one another.
+of what this baseline measures.
 """
 
 from __future__ import annotations
