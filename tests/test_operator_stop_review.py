@@ -217,7 +217,8 @@ def test_retrains_local_evaluation_stops_on_the_keys_of_an_in_process_robot(
     driver, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """`parts retrain --local-eval` with `s` + Enter on standard input: exit 130 as after
-    Ctrl-C, the retraining kept without local scores, nothing selected, the run unchanged."""
+    Ctrl-C, the retraining kept without local scores, nothing selected, the run unchanged;
+    `--from r1` then selects a candidate by number (`best` over no local score refused)."""
     from parts_cli.checkpoints import current_checkpoint
     from parts_cli.runs import read_history
 
@@ -235,6 +236,14 @@ def test_retrains_local_evaluation_stops_on_the_keys_of_an_in_process_robot(
     record = json.loads((run / "retrain" / "r1" / "retrain.json").read_text())
     assert "candidate 1 of 2" in record["stopped"] and record["best"] is None
     assert [candidate["local"] for candidate in record["candidates"]] == [{}, {}]
+    assert "`parts retrain --run r --from r1 --select N` selects candidate N later" in output
+    best = runner.invoke(app, ["retrain", "--run", "r", "--from", "r1", "--select", "best"])
+    assert best.exit_code == 2 and "none of its 2 candidates was scored locally" in best.output
+    later = runner.invoke(app, ["retrain", "--run", "r", "--from", "r1", "--select", "1"])
+    assert later.exit_code == 0, later.output  # the operator's choice, made later
+    assert current_checkpoint(run) == run / "checkpoints" / "retrain1_c1"
+    kinds = [phase["kind"] for phase in history]
+    assert [phase["kind"] for phase in read_history(run)] == [*kinds, "retrain"]
 
 
 @needs_checkpoint

@@ -232,3 +232,189 @@ def test_cli_retrain_best_and_bad_rho(
     assert history[-1]["kind"] == "retrain" and history[-1]["selected"] == 1
     again = runner.invoke(app, [*args, "--select", "best"])
     assert again.exit_code == 0 and (run / "retrain" / "r2" / "retrain.json").is_file()
+
+
+def _stopping_scorer(stop_at: int):  # type: ignore[no-untyped-def]
+    """A local scorer whose robot operator stops it during candidate `stop_at`'s evaluation
+    (as `RunScorer` raises it): the candidates before keep a score, it and the rest have none."""
+    from parts_cli.learner.retrain import ScoringStopped
+
+    calls: list[int] = []
+
+    def scorer(networks, attempts):  # type: ignore[no-untyped-def]
+        calls.append(1)
+        if len(calls) == stop_at:
+            raise ScoringStopped("stopped by the robot's operator after 1 local attempts", 0.5)
+        return {name: (1, attempts) for name in networks}, 1.0
+
+    return scorer
+
+
+def _cli(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):  # type: ignore[no-untyped-def]
+    from typer.testing import CliRunner
+
+    from parts_cli.cli.app import app
+
+    monkeypatch.chdir(tmp_path)  # `parts retrain` finds runs/ here
+    runner = CliRunner()
+
+    def invoke(*args: str, input: str | None = None):  # type: ignore[no-untyped-def]
+        result = runner.invoke(app, ["retrain", *args], input=input)
+        return result, " ".join(result.output.split())  # rich's wrapping undone
+
+    return invoke
+
+
+def test_a_stopped_retraining_is_selected_later_by_number_not_by_best(
+    run_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The operator's stop during --local-eval leaves r1 unselected: `--from r1 --select best`
+    is refused (the local scores are partial), `--select 2` makes candidate 2 current with its
+    retrain phase, and a resumed run redeploys it from the curated replay; a second selection
+    of r1 is refused."""
+    from parts_cli.runs import read_history
+
+    run = _copy(run_dir, tmp_path)
+    config = RetrainConfig(rho=0.5, candidates=3, updates=15, local_eval=2)
+    result = retrain(run, config, _stopping_scorer(stop_at=2))
+    assert result.stopped is not None and result.selected is None
+    history, current, record = read_history(run), current_checkpoint(run), _tree(result.folder)
+    with pytest.raises(InputError, match="partial local scores"):
+        select_candidate(result, result.best())  # the rule is refused in the library too
+    invoke = _cli(tmp_path, monkeypatch)
+
+    best, output = invoke("--run", run.name, "--from", "r1", "--select", "best")
+    assert best.exit_code == 2, best.output
+    assert "partial local scores" in output and "Traceback" not in output
+    assert "scored locally: candidate 1; not: 2, 3" in output
+    assert f"parts retrain --run {run.name} --from r1 --select N" in output
+    assert read_history(run) == history and current_checkpoint(run) == current
+    assert _tree(result.folder) == record  # nothing written
+
+    chosen, output = invoke("--run", run.name, "--from", "r1", "--select", "2")
+    assert chosen.exit_code == 0, chosen.output
+    assert "selected candidate 2" in output and "stopped: stopped by the robot" in output
+    assert current_checkpoint(run) == run / "checkpoints" / "retrain1_c2"
+    phases = read_history(run)
+    assert [phase["kind"] for phase in phases] == ["online", "retrain"]
+    assert phases[-1]["selected"] == 2 and phases[-1]["best"] is None
+    assert "candidate 2 of 3" in phases[-1]["stopped"]
+    saved = json.loads((result.folder / "retrain.json").read_text())
+    assert saved["selected"] == 2 and saved["stopped"] == result.stopped
+    assert saved["candidates"] == json.loads(record["retrain.json"])["candidates"]  # kept as is
+    selected = load_actor(run, "toy_grasp").state_dict()
+    candidate = load_actor(run, "toy_grasp", result.folder / "checkpoints" / "c2").state_dict()
+    assert all(torch.equal(selected[k], candidate[k]) for k in candidate)
+    curated = len(list((result.folder / "curated" / "toy_grasp").glob("attempt_*.npz")))
+    trainer = resume_run(run.parent, run.name, budget_s=30.0, session_factory=progress_session)
+    assert len(trainer.buffers["toy_grasp"].attempts) == curated  # redeployed from D~_1
+    trainer.run()
+    assert [phase["kind"] for phase in read_history(run)] == ["online", "retrain", "online"]
+
+    again, output = invoke("--run", run.name, "--from", "r1", "--select", "1")
+    assert again.exit_code == 2, again.output
+    assert "candidate 2 of this retraining is already selected" in output
+    assert "checkpoints/retrain1_c2" in output and "--rho RHO`) to choose anew" in output
+    assert len(read_history(run)) == 3 and (run / "retrain" / "r1" / "retrain.json").is_file()
+
+
+def test_an_interrupted_prompt_is_answered_later_with_from(
+    run_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Standard input closed at the prompt (as a Ctrl-C there): exit 130, the retraining kept
+    unselected, the command that selects later printed; it then selects at a prompt, and a
+    number works in the retraining's own command too."""
+    run = _copy(run_dir, tmp_path)
+    invoke = _cli(tmp_path, monkeypatch)
+    args = ["--rho", "0.2", "--run", run.name, "--candidates", "2", "--updates", "10"]
+    cut, output = invoke(*args, input="")
+    assert cut.exit_code == 130, cut.output
+    later = f"`parts retrain --run {run.name} --from r1 --select N` selects candidate N later"
+    assert later in output
+    assert "Traceback" not in output and "selected candidate" not in output
+    record = json.loads((run / "retrain" / "r1" / "retrain.json").read_text())
+    assert record["selected"] is None and "selection" not in record
+    assert [phase["kind"] for phase in json.loads((run / "history.json").read_text())] == ["online"]
+
+    asked, output = invoke("--run", run.name, "--from", "r1", input="2\n")  # --select prompt
+    assert asked.exit_code == 0, asked.output
+    assert "held-out critic loss" in output and "selected candidate 2" in output
+    assert current_checkpoint(run) == run / "checkpoints" / "retrain1_c2"
+
+    numbered, output = invoke(*args, "--select", "1")
+    assert numbered.exit_code == 0, numbered.output
+    assert current_checkpoint(run) == run / "checkpoints" / "retrain2_c1"
+    history = json.loads((run / "history.json").read_text())
+    assert [(p["kind"], p.get("retrain"), p.get("selected")) for p in history] == [
+        ("online", None, None), ("retrain", 1, 2), ("retrain", 2, 1)
+    ]  # fmt: skip
+
+
+def test_a_retraining_the_run_has_moved_on_from_is_not_selected(
+    run_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """An unselected r1 after which the run retrained again (r2), or after which online
+    attempts were recorded (`parts train --resume`): refused, saying what came after."""
+    from parts_cli.runs import read_history
+
+    run = _copy(run_dir, tmp_path)
+    invoke = _cli(tmp_path, monkeypatch)
+    retrain(run, RetrainConfig(rho=0.2, candidates=1, updates=5))
+    retrain(run, RetrainConfig(rho=0.2, candidates=1, updates=5))
+    current = current_checkpoint(run)
+    older, output = invoke("--run", run.name, "--from", "r1", "--select", "1")
+    assert older.exit_code == 2, older.output
+    assert "the run has moved on since this retraining (retraining r2 came after it)" in output
+    assert current_checkpoint(run) == current and len(read_history(run)) == 1
+
+    trainer = resume_run(run.parent, run.name, budget_s=30.0, session_factory=progress_session)
+    trainer.run()  # online attempts after r2's curation
+    latest, output = invoke("--run", run.name, "--from", "r2", "--select", "1")
+    assert latest.exit_code == 2, latest.output
+    assert "online attempt" in output and "of toy_grasp recorded after it" in output
+    assert [phase["kind"] for phase in read_history(run)] == ["online", "online"]
+
+
+def test_retrain_select_flags_and_records_are_checked(
+    run_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Bad combinations and a damaged or missing record: exit 2, no traceback, nothing made."""
+    run = _copy(run_dir, tmp_path)
+    invoke = _cli(tmp_path, monkeypatch)
+    base = ["--run", run.name]
+    cases = {
+        ("--from", "r1", "--rho", "0.2"): "--rho sets up a new retraining (drop it)",
+        ("--from", "r1", "--candidates", "3", "--seed", "1"): "--candidates, --seed set up",
+        ("--from", "r1", "--updates", "9", "--local-eval", "1"): "--updates, --local-eval set",
+        ("--select", "best",): "--rho is required to retrain (or --from r<k>",
+        ("--from", "x1"): "--from: 'x1' names no retraining",
+        ("--from", "r1", "--select", "first"): "neither `prompt`, `best` nor a candidate's number",
+        ("--rho", "0.2", "--candidates", "2", "--select", "3"): "there will be no candidate 3",
+        ("--rho", "0.2", "--updates", "1", "--select", "2"): "a number from 1 to 1",
+        ("--from", "r1", "--select", "1"): "no such retraining",
+    }  # fmt: skip
+    for args, message in cases.items():
+        refused, output = invoke(*base, *args)
+        assert refused.exit_code == 2, (args, refused.output)
+        assert message in output and "Traceback" not in output, (args, output)
+    assert not (run / "retrain").exists()
+
+    current = current_checkpoint(run)
+    result = retrain(run, RetrainConfig(rho=0.2, candidates=2, updates=10))
+    path, named = result.folder / "retrain.json", f"runs/{run.name}/retrain/r1/retrain.json"
+    unknown, output = invoke(*base, "--from", "r1", "--select", "3")
+    assert unknown.exit_code == 2 and "candidate 3 does not exist" in output
+    original = path.read_bytes()
+    path.write_text(json.dumps({**json.loads(original), "candidates": "lost"}))
+    damaged, output = invoke(*base, "--from", "r1", "--select", "1")
+    assert damaged.exit_code == 2, damaged.output
+    assert f"{named}: a retraining's record is damaged" in output and "Traceback" not in output
+    path.unlink()
+    missing, output = invoke(*base, "--from", "r1", "--select", "1")
+    assert missing.exit_code == 2 and f"{named}: a retraining's record is missing" in output
+    path.write_bytes(original)
+    shutil.rmtree(result.folder / "curated" / "toy_grasp")
+    torn, output = invoke(*base, "--from", "r1", "--select", "1")
+    assert torn.exit_code == 2 and "curated/toy_grasp holds 0 attempts" in output, output
+    assert current_checkpoint(run) == current
+    assert len(json.loads((run / "history.json").read_text())) == 1  # nothing selected

@@ -17,11 +17,12 @@ from parts_cli.cli.common import (
     err_console,
     fitted_table,
     handle_errors,
+    on_command_line,
     operator_stop_ends_like_ctrl_c,
     resume_hint,
     watch_operator_keys,
 )
-from parts_cli.errors import InputError
+from parts_cli.errors import InputError, Problem
 from parts_cli.human import OperatorStop
 
 RUNS_ROOT = Path("runs")
@@ -438,19 +439,32 @@ def group_table(evaluation: object) -> Table | None:
 
 @handle_errors
 def retrain_command(
+    ctx: typer.Context,
     rho: Annotated[
-        float,
+        float | None,
         typer.Option(
-            "--rho", help="Fraction of failed attempts kept in the curated set, in [0, 1]."
+            "--rho",
+            help="Fraction of failed attempts kept in the curated set, in [0, 1] (to retrain).",
         ),
-    ],
+    ] = None,
     run: Annotated[
         str | None, typer.Option("--run", help="Run folder (default: runs/latest).")
     ] = None,
     select: Annotated[
         str,
-        typer.Option("--select", help="`prompt` (ask the operator) or `best` (the stated rule)."),
+        typer.Option(
+            "--select",
+            help="`prompt` (ask the operator), `best` (the stated rule) or a candidate's number.",
+        ),
     ] = "prompt",
+    from_retraining: Annotated[
+        str | None,
+        typer.Option(
+            "--from",
+            help="Select among the candidates of an unselected retraining (r1, r2 ...) "
+            "instead of retraining (one stopped at the robot, or whose prompt was interrupted).",
+        ),
+    ] = None,
     candidates: Annotated[
         int, typer.Option("--candidates", min=1, help="Candidate checkpoints to save and score.")
     ] = 4,
@@ -475,12 +489,40 @@ def retrain_command(
     """Success-reweighted retraining: curate D~ = successes + rho of failures, retrain fresh networks, pick."""
     from parts_cli.evaluation.local import run_local_scorer
     from parts_cli.learner.curation import check_rho
-    from parts_cli.learner.retrain import SELECTION_RULE, RetrainConfig, retrain, select_candidate
+    from parts_cli.learner.retrain import RetrainConfig, candidate_marks, retrain
     from parts_cli.runs import BudgetLedger, exclusive, resolve_run
 
+    choice = _parse_select(select)
+    if from_retraining is not None:
+        training = ["--rho", "--candidates", "--updates", "--local-eval", "--seed"]
+        given = [flag for flag in training if on_command_line(ctx, flag[2:].replace("-", "_"))]
+        if given:
+            verb = "sets" if len(given) == 1 else "set"
+            raise InputError(
+                f"--from selects among a retraining's candidates without retraining: "
+                f"{', '.join(given)} {verb} up a new retraining (drop {'it' if len(given) == 1 else 'them'})"
+            )
+        retrain_id = _retrain_id(from_retraining)
+        run_dir = resolve_run(RUNS_ROOT, run)
+        with exclusive(run_dir, "retraining"):  # not beside a `parts train` of the same run
+            _select_from(run_dir, retrain_id, choice)
+        return
+    if rho is None:
+        raise InputError(
+            "--rho is required to retrain (or --from r<k> to select among the candidates of "
+            "a retraining already made)"
+        )
     check_rho(rho)
-    if select not in ("prompt", "best"):
-        raise InputError(f"--select: {select!r} is neither `prompt` nor `best`")
+    config = RetrainConfig(
+        rho=rho, candidates=candidates, updates=updates, local_eval=local_eval, seed=seed
+    )
+    made = len(candidate_marks(config))
+    if isinstance(choice, int) and not 1 <= choice <= made:
+        raise InputError(
+            f"--select: there will be no candidate {choice}",
+            [Problem(what=f"{counted(made, 'candidate')} (--candidates {candidates}, --updates "
+                          f"{updates})", where="--select", hint=f"a number from 1 to {made}")],
+        )  # fmt: skip
     run_dir = resolve_run(RUNS_ROOT, run)
     if local_eval > 0:
         ledger = BudgetLedger.load(run_dir / "state.json")
@@ -491,9 +533,6 @@ def retrain_command(
                 "has no robot time to be charged to; drop --local-eval (candidates are then ranked "
                 "by held-out critic loss), or stop the online phase (Ctrl-C) before its budget is spent"
             )
-    config = RetrainConfig(
-        rho=rho, candidates=candidates, updates=updates, local_eval=local_eval, seed=seed
-    )
     # not beside a `parts train` of the same run; `s` at the robot ends it like a Ctrl-C
     with (
         exclusive(run_dir, "retraining"),
@@ -513,25 +552,96 @@ def retrain_command(
             )
         console.print(candidate_table(result))
         if result.stopped is not None:  # the local scores are incomplete: nothing is chosen
+            from parts_cli.learner.retrain import select_later_command
+
+            pick = str(choice) if isinstance(choice, int) else "N"  # the number asked for
+            later = select_later_command(run_dir, result.retrain_id, pick)
             raise OperatorStop(
                 f"{result.stopped}: {result.folder} keeps the candidates and the local scores "
                 "finished, the robot time used is charged to the run; nothing selected, "
-                "checkpoints/current unchanged"
+                "checkpoints/current unchanged; "
+                f"`{later}` selects candidate {pick} later"
             )
-        console.print(f"rule: {SELECTION_RULE}")
-        best = result.best()
-        choice = best if select == "best" else _ask_candidate(result, best)
-        path = select_candidate(result, choice)
+        _select(result, choice)
+
+
+def _parse_select(select: str) -> str | int:
+    """`--select`: `prompt`, `best`, or a candidate's number."""
+    if select in ("prompt", "best"):
+        return select
+    if select.isdigit() and int(select) >= 1:
+        return int(select)
+    raise InputError(f"--select: {select!r} is neither `prompt`, `best` nor a candidate's number")
+
+
+def _retrain_id(text: str) -> int:
+    """`--from`: a retraining, r<k> (or k)."""
+    digits = text[1:] if text.startswith("r") else text
+    if not digits.isdigit() or int(digits) < 1:
+        raise InputError(
+            f"--from: {text!r} names no retraining",
+            [Problem(what="expected r<k>, as under runs/RUN/retrain/", where="--from", hint="e.g. r1")],
+        )  # fmt: skip
+    return int(digits)
+
+
+def _select_from(run_dir: Path, retrain_id: int, choice: str | int) -> None:
+    """`parts retrain --from r<k>`: a retraining's candidates, and the choice among them."""
+    from parts_cli.learner.retrain import check_selectable, load_retrain_result
+
+    result = load_retrain_result(run_dir, retrain_id)
+    check_selectable(result, by_operator=choice != "best")  # refused before its table
+    console.print(candidate_table(result))
+    if result.stopped is not None:
+        console.print(f"stopped: {result.stopped}", markup=False)
+    _select(result, choice)
+
+
+def _select(result: Any, choice: str | int) -> None:
+    """Select `choice` (`best`, `prompt`, a number) among `result`'s candidates, and say so."""
+    from parts_cli.learner.retrain import (
+        SELECTION_RULE,
+        check_selectable,
+        scored_locally,
+        select_candidate,
+        select_later_command,
+    )
+
+    by_operator = choice != "best"
+    check_selectable(result, by_operator=by_operator)  # before the operator is asked anything
+    console.print(f"rule: {SELECTION_RULE}")
+    if result.stopped is not None:
         console.print(
-            f"[green]selected candidate {choice}[/] -> {escape(str(path))} (current); `parts train --resume` redeploys it"
+            f"no best: the local evaluation was stopped ({scored_locally(result)})", markup=False
         )
+    if choice == "prompt":
+        default = None if result.stopped is not None else result.best()
+        try:
+            index = _ask_candidate(result, default)
+        except typer.Abort:  # Ctrl-C at the prompt, or standard input closed
+            err_console.print(
+                f"\n[yellow]nothing selected: {escape(str(result.folder))} keeps the candidates; "
+                f"`{escape(select_later_command(result.run_dir, result.retrain_id))}` selects "
+                "candidate N later[/]",
+                highlight=False,
+            )
+            raise KeyboardInterrupt from None
+    else:
+        index = result.best() if choice == "best" else int(choice)
+    path = select_candidate(result, index, by_operator=by_operator)
+    console.print(
+        f"[green]selected candidate {index}[/] -> {escape(str(path))} (current); `parts train --resume` redeploys it"
+    )
 
 
-def _ask_candidate(result: Any, best: int) -> int:
+def _ask_candidate(result: Any, best: int | None) -> int:
     """The operator's pick; a mistyped answer is asked again, the retraining's work kept."""
     indices = [candidate.index for candidate in result.candidates]
     while True:
-        choice = typer.prompt("candidate to redeploy", default=best, type=int)
+        if best is None:  # no default to take by Enter: the scores are partial
+            choice = typer.prompt("candidate to redeploy", type=int)
+        else:
+            choice = typer.prompt("candidate to redeploy", default=best, type=int)
         if choice in indices:
             return int(choice)
         err_console.print(f"no candidate {choice}: one of {', '.join(map(str, indices))}")

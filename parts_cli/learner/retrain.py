@@ -7,8 +7,10 @@ online replay D_k (read only) -> curate: D~_k = D_k^+ U Sample_rho(D_k^-)   (see
      from the task's natural entry states (robot time charged to the run's budget; the
      robot operator's stop ends it after the attempt in progress: the retraining is kept
      with the scores finished, and nothing is selected)
-  -> selection (operator prompt, or `best`: the highest Wilson lower bound of local
-     success where scored, then the lowest held-out critic loss)
+  -> selection (operator prompt, a candidate's number, or `best`: the highest Wilson lower
+     bound of local success where scored, then the lowest held-out critic loss); a retraining
+     left unselected (the operator's stop, an interrupted prompt) is selected later from its
+     record (`load_retrain_result`), while it is still the run's latest step
   -> the choice is recorded in retrain.json (one atomic write: the decision), then applied:
      the chosen candidate becomes `checkpoints/current`, history.json gets a `retrain`
      phase (`apply_selection`; a choice killed before it is applied is finished first by the
@@ -27,6 +29,7 @@ from __future__ import annotations
 
 import copy
 import os
+import shlex
 import shutil
 import time
 from collections.abc import Callable
@@ -43,6 +46,7 @@ from parts_cli.checkpoints import (
     current_checkpoint,
     free_label,
     load_networks,
+    read_config,
     save_checkpoint,
 )
 from parts_cli.contract.models import Contract
@@ -59,7 +63,7 @@ from parts_cli.learner.curation import (
 from parts_cli.learner.networks import make_networks
 from parts_cli.learner.td3bc import Networks, critic_loss, td3bc_update, td_target
 from parts_cli.policy.residual import ResidualDims
-from parts_cli.replay import AttemptRecord, ReplayBuffer, attempt_files
+from parts_cli.replay import AttemptRecord, ReplayBuffer, attempt_files, attempt_id_of
 from parts_cli.runs import (
     RUN_FILE_HINT,
     BudgetLedger,
@@ -264,6 +268,17 @@ def offline_scores(nets: Networks, test: ReplayBuffer, contract: Contract) -> di
     return {"heldout_critic_loss": float(loss), "bc_success": bc, "q_mean": info["q1"]}
 
 
+def candidate_marks(config: RetrainConfig) -> list[int]:
+    """The offline updates at which candidates are taken, evenly spaced (fewer candidates than
+    asked where there are fewer updates than candidates): candidate j is the j-th mark."""
+    return sorted(
+        {
+            max(1, round(config.updates * (j + 1) / config.candidates))
+            for j in range(config.candidates)
+        }
+    )
+
+
 def train_candidates(
     curated: dict[str, CuratedSet],
     contracts: dict[str, Contract],
@@ -279,14 +294,8 @@ def train_candidates(
     nets = {
         name: make_networks(dims[name], contracts[name].learner, seed=seed + 7) for name in curated
     }
-    marks = sorted(
-        {
-            max(1, round(config.updates * (j + 1) / config.candidates))
-            for j in range(config.candidates)
-        }
-    )
     candidates, done = [], 0
-    for index, mark in enumerate(marks, start=1):
+    for index, mark in enumerate(candidate_marks(config), start=1):
         for name, (train, _) in splits.items():
             learner = contracts[name].learner
             for _ in range(mark - done):
@@ -309,9 +318,13 @@ def train_candidates(
     return candidates
 
 
+def retrain_ids(run_dir: Path) -> list[int]:
+    """The run's committed retrainings (`retrain/r<k>`), in order."""
+    return sorted(int(p.name[1:]) for p in (run_dir / "retrain").glob("r*") if p.name[1:].isdigit())
+
+
 def _next_retrain_id(run_dir: Path) -> int:
-    existing = [int(p.name[1:]) for p in (run_dir / "retrain").glob("r*") if p.name[1:].isdigit()]
-    return max(existing, default=0) + 1
+    return max(retrain_ids(run_dir), default=0) + 1
 
 
 def retrain(
@@ -457,13 +470,17 @@ def _by_name(contracts: list[Contract]) -> dict[str, Contract]:
     return {contract.name: contract for contract in contracts}
 
 
-def select_candidate(result: RetrainResult, index: int) -> Path:
+def select_candidate(result: RetrainResult, index: int, *, by_operator: bool = False) -> Path:
     """Make candidate `index` the run's current checkpoint and record the retrain phase.
 
     One decision, rolled forward: the choice, with the checkpoint it becomes and the phase it
     adds, is written into retrain.json first (atomically); `apply_selection` then does the rest,
     each step where not yet done. Killed before the choice is written, the run is as it was;
     after, the next `parts train --resume` or `parts retrain` finishes it before anything else.
+
+    Refused: a retraining already selected; one the run has moved on from (`_moved_on`); and,
+    unless the operator chose the candidate (`by_operator`: by number or at the prompt), one
+    whose local evaluation the robot's operator stopped (`best` over partial scores).
     """
     if index not in [candidate.index for candidate in result.candidates]:
         known = ", ".join(str(c.index) for c in result.candidates)
@@ -474,31 +491,107 @@ def select_candidate(result: RetrainResult, index: int) -> Path:
     run_dir = result.run_dir
     with RunLock(run_dir, "retraining", join=True):
         complete_selections(run_dir)
-        recorded = _retrain_record(result.folder)
-        if recorded.get("selection") is not None:
-            raise InputError(
-                f"{result.folder}: candidate {recorded.get('selected')} of this retraining is "
-                "already selected (retrain again to choose anew)"
-            )
+        recorded = check_selectable(result, by_operator=by_operator)
+        stopped = recorded.get("stopped") or result.stopped
         _, spent_s = run_phases(run_dir)  # read and checked before anything is written
         current = current_checkpoint(run_dir)
         label = free_label(run_dir, f"retrain{result.retrain_id}_c{index}")
+        best = None if stopped else result.best()  # a rule over partial scores is none
         phase = {
             "kind": "retrain", "retrain": result.retrain_id, "rho": result.config.rho,
-            "selected": index, "best": result.best(), "rule": SELECTION_RULE, "checkpoint": label,
+            "selected": index, "best": best, "rule": SELECTION_RULE, "checkpoint": label,
             "curated_replay": f"retrain/r{result.retrain_id}/curated",
             "online_last_attempt_ids": result.online_last_ids,
             "composition": {n: {k: v for k, v in c.composition().items() if not k.endswith("_ids")} for n, c in result.curated.items()},
             "budget_spent_s": spent_s, "local_eval_charged_s": result.local_charged_s,
             "wall_s": round(result.wall_s, 1), "ended": time.time(),
         }  # fmt: skip
+        if stopped:
+            phase["stopped"] = stopped
         carried_from = None if current is None else current.name
         selection = {"checkpoint": label, "candidate": index, "carried_from": carried_from,
                      "phase": phase}  # fmt: skip
         _selected_networks(run_dir, result.folder, {**recorded, "selection": selection})  # checked
         result.selected = index
-        write_json(result.folder / "retrain.json", {**result.to_json(), "selection": selection})
+        # the record as written (scores, composition), with the choice: one atomic write
+        chosen = {**recorded, "selected": index, "selection": selection}
+        write_json(result.folder / "retrain.json", chosen)
         return apply_selection(run_dir, result.folder)
+
+
+def check_selectable(result: RetrainResult, *, by_operator: bool) -> dict[str, Any]:
+    """Refuse what `select_candidate` refuses (before an operator is asked anything); the
+    retraining's record as it is on disk."""
+    run_dir = result.run_dir
+    recorded = _retrain_record(result.folder)
+    if recorded.get("selection") is not None:
+        selection = recorded["selection"]
+        label = selection.get("checkpoint") if isinstance(selection, dict) else None
+        raise InputError(
+            f"{result.folder}: candidate {recorded.get('selected')} of this retraining is "
+            f"already selected (checkpoints/{label}); a retraining is selected once: retrain "
+            f"again (`parts retrain --run {run_option(run_dir)} --rho RHO`) to choose anew"
+        )  # fmt: skip
+    stopped = recorded.get("stopped") or result.stopped
+    if stopped and not by_operator:
+        raise InputError(
+            f"{result.folder}: its local evaluation was stopped ({stopped}), so `best` over "
+            f"its partial local scores means nothing ({scored_locally(result)})",
+            [Problem(what="choose a candidate yourself", where="--select",
+                     hint=f"`{select_later_command(run_dir, result.retrain_id)}` with N one of "
+                          f"{', '.join(str(c.index) for c in result.candidates)}, or "
+                          "`--select prompt`")],
+        )  # fmt: skip
+    moved_on = _moved_on(run_dir, result)
+    if moved_on is not None:
+        raise InputError(
+            f"{result.folder}: the run has moved on since this retraining ({moved_on}): its "
+            "candidates never learned from what came after, and history.json would place "
+            "it after the phases it preceded; retrain again to choose from the run as it is "
+            f"(`parts retrain --run {run_option(run_dir)} --rho RHO`)"
+        )
+    return recorded
+
+
+def scored_locally(result: RetrainResult) -> str:
+    """Which candidates have a local score, which have none (a stopped local evaluation)."""
+    scored = [c.index for c in result.candidates if any(n for _, n in c.local.values())]
+    unscored = [c.index for c in result.candidates if c.index not in scored]
+    if not scored:
+        return f"none of its {len(result.candidates)} candidates was scored locally"
+    listed = ", ".join(map(str, scored))
+    rest = ", ".join(map(str, unscored)) or "none"
+    return f"scored locally: candidate {listed}; not: {rest}"
+
+
+def run_option(run_dir: Path) -> str:
+    """How `--run` names `run_dir` from here: its name under runs/, else its path."""
+    try:
+        under_runs = run_dir.parent.resolve() == Path("runs").resolve()
+    except OSError:
+        under_runs = False
+    return shlex.quote(run_dir.name if under_runs else str(run_dir))
+
+
+def select_later_command(run_dir: Path, retrain_id: int, select: str = "N") -> str:
+    """The command that selects among retraining `retrain_id`'s candidates without retraining."""
+    return f"parts retrain --run {run_option(run_dir)} --from r{retrain_id} --select {select}"
+
+
+def _moved_on(run_dir: Path, result: RetrainResult) -> str | None:
+    """What the run did after this retraining, None if nothing: a later retraining, or online
+    attempts recorded after its curation (`parts train --resume`). Selecting it then would roll
+    the run's policy back past them, and put its `retrain` phase after phases it preceded (the
+    budget and attempts history.json gives it, `redeploy_records`' latest phase) in history."""
+    later = [k for k in retrain_ids(run_dir) if k > result.retrain_id]
+    if later:
+        return f"retraining r{later[-1]} came after it"
+    for name, last in result.online_last_ids.items():
+        ids = [attempt_id_of(path) for path in attempt_files(run_dir / "replay" / name)]
+        newer = sum(1 for attempt_id in ids if attempt_id > last)
+        if newer:
+            return f"{newer} online attempt{'s' if newer > 1 else ''} of {name} recorded after it"
+    return None
 
 
 def apply_selection(run_dir: Path, folder: Path) -> Path:
@@ -573,6 +666,88 @@ def _retrain_record(folder: Path) -> dict[str, Any]:
         folder / "retrain.json", "a retraining's record", shape=dict
     )
     return record
+
+
+def load_retrain_result(run_dir: Path, retrain_id: int) -> RetrainResult:
+    """Retraining `retrain_id` of the run as `retrain` returned it, from its record
+    (retrain/r<k>/retrain.json) and its curated replay: to select among its candidates later.
+    A retraining that is not there is bad input; a damaged record or curated set is refused
+    by name."""
+    folder = run_dir / "retrain" / f"r{retrain_id}"
+    if not folder.is_dir():
+        known = ", ".join(f"r{k}" for k in retrain_ids(run_dir))
+        hint = (
+            f"one of {known}" if known else "the run has none: `parts retrain --rho RHO` makes one"
+        )
+        raise InputError(
+            f"{folder}: no such retraining", [Problem(what=f"no r{retrain_id}", where="--from", hint=hint)]
+        )  # fmt: skip
+    record = _retrain_record(folder)
+    path = folder / "retrain.json"
+    try:
+        if int(record["retrain"]) != retrain_id:
+            raise ValueError(f"it records retraining {record['retrain']!r}, not {retrain_id}")
+        config = RetrainConfig.model_validate(record["config"])
+        candidates = [_recorded_candidate(folder, entry) for entry in record["candidates"]]
+        if not candidates:
+            raise ValueError("it lists no candidate")
+        composition = dict(record["composition"])
+        online = {str(n): int(last) for n, last in dict(record["online_last_attempt_ids"]).items()}
+        stopped = record.get("stopped")
+        selected = record.get("selected")
+        result = RetrainResult(
+            run_dir, retrain_id, folder, config, {}, candidates, {}, online,
+            local_charged_s=float(record["local_eval_charged_s"]), wall_s=float(record["wall_s"]),
+            selected=None if selected is None else int(selected),
+            stopped=None if stopped is None else str(stopped),
+        )  # fmt: skip
+        recorded_curation = {str(name): dict(entry) for name, entry in composition.items()}
+    except (KeyError, TypeError, ValueError, AttributeError) as error:
+        raise damaged_file(path, error, "a retraining's record is damaged", RUN_FILE_HINT) from None
+    for name, entry in recorded_curation.items():
+        result.curated[name] = _recorded_curation(folder, name, entry, path)
+        saved = read_config(result.candidates[0].folder / name)  # a missing one is refused
+        try:
+            result.dims[name] = ResidualDims.from_json(saved.get("dims"))
+        except ValueError as error:
+            where = result.candidates[0].folder / name / "config.json"
+            hint = "retrain again (`parts retrain --rho RHO`)"
+            raise damaged_file(where, error, "a damaged checkpoint file", hint) from None
+    return result
+
+
+def _recorded_candidate(folder: Path, entry: Any) -> Candidate:
+    local = {
+        str(n): (int(v["successes"]), int(v["attempts"])) for n, v in dict(entry["local"]).items()
+    }
+    scores = {
+        str(n): {str(k): float(v) for k, v in dict(s).items()}
+        for n, s in dict(entry["scores"]).items()
+    }
+    name = str(entry["folder"])
+    if name != f"c{int(entry['index'])}":
+        raise ValueError(f"candidate {entry['index']!r} is in folder {name!r}")
+    return Candidate(int(entry["index"]), int(entry["updates"]), folder / "checkpoints" / name, scores, local)  # fmt: skip
+
+
+def _recorded_curation(folder: Path, name: str, entry: dict[str, Any], path: Path) -> CuratedSet:
+    """D~_k of `name` as curation drew it: its records from curated/<name>, how they were drawn
+    from the record (the two must agree)."""
+    records = read_online_replay(folder / "curated" / name)
+    try:
+        curated = CuratedSet(
+            contract=name, rho=float(entry["rho"]), seed=int(entry["seed"]), records=records,
+            success_ids=[int(i) for i in entry["success_ids"]],
+            failure_ids_kept=[int(i) for i in entry["failure_ids_kept"]],
+            failures_total=int(entry["failures_total"]),
+        )  # fmt: skip
+        if len(records) != int(entry["attempts"]):
+            raise ValueError(
+                f"curated/{name} holds {len(records)} attempts, the record {entry['attempts']}"
+            )
+    except (KeyError, TypeError, ValueError) as error:
+        raise damaged_file(path, error, "a retraining's record is damaged", RUN_FILE_HINT) from None
+    return curated
 
 
 def _selected_networks(
