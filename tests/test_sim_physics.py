@@ -93,14 +93,29 @@ def _pull_a_caught_pad(backend: SimBackend) -> tuple[float, float]:
     return max(stroke) - half_gap, max(opening)
 
 
-def test_a_hard_finger_stop_keeps_a_caught_pad_within_its_stroke(backend: SimBackend) -> None:
-    """`hard_finger_stops`: the wall cannot pull the slide past its stroke; with MuJoCo's soft
-    limit (the default, which the shipped base was trained on) it is pulled centimetres past."""
-    soft_travel, soft_opening = _pull_a_caught_pad(backend)
-    assert soft_travel > 0.02 and soft_opening > 1.5
+def test_a_caught_pad_breaks_free_and_the_gripper_still_closes(backend: SimBackend) -> None:
+    """MuJoCo's soft limit yields to the hand's weld, so the wall pulls the slide past its stroke;
+    at `FINGER_BREAKAWAY` the pad breaks free, back at the stroke's end, and the gripper closes."""
+    from parts_cli.backends.sim.arm import FINGER_BREAKAWAY
+
+    freed = backend.breakaways
+    travel, opening = _pull_a_caught_pad(backend)
+    assert backend.breakaways == freed + 1
+    assert 0.005 < travel <= FINGER_BREAKAWAY + 0.001  # caught, then freed near the threshold
+    assert opening < 1.25
+    close = backend.hold_command()
+    close[4] = 0.0
+    for _ in range(30):
+        backend.step(close)
+    assert backend.reading.opening[0] < 0.01
+
+
+def test_a_hard_finger_stop_keeps_a_caught_pad_within_its_stroke() -> None:
+    """`hard_finger_stops`: the wall cannot pull the slide past its stroke at all."""
     config = SimConfig(evidence=False, gripper=GripperConfig(hard_finger_stops=True))
     hard = SimBackend("lego_sort", config)
     travel, opening = _pull_a_caught_pad(hard)
+    assert hard.breakaways == 0
     hard.close()
     assert travel < 0.001  # within 1 mm of the stroke
     assert opening < 1.05  # and the measured openness stays what the fingers can do

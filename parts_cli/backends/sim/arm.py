@@ -22,6 +22,11 @@ from parts_cli.backends.sim.scene import ARM_HOME, Scene
 
 ACTION_PER_ARM = 5
 PROPRIO_PER_ARM = 6
+# A finger slide pulled this far past its stroke (m) has been caught behind an obstacle (a pad
+# hooked on a bin wall while the weld drags the hand away): the pad breaks free, back to the
+# stroke's end. Free motion and squeezes stay within about 4 mm of the stroke's end, so this never
+# fires there.
+FINGER_BREAKAWAY = 0.01
 ACTION_LOW = np.array([-0.6, -0.6, 0.0, -np.pi, 0.0])
 ACTION_HIGH = np.array([0.6, 0.6, 0.6, np.pi, 1.0])
 
@@ -54,6 +59,7 @@ class ArmController:
         self.mocap = np.array([h.mocap for h in handles])
         self.actuators = np.stack([h.actuators for h in handles])  # (n_arms, 2)
         self.finger_qpos = np.stack([h.finger_qpos for h in handles])  # (n_arms, 2)
+        self.finger_qvel = np.stack([h.finger_qvel for h in handles])  # (n_arms, 2)
         self.ee_sites = np.array([h.ee_site for h in handles])
         self.hand_bodies = np.array([h.hand_body for h in handles])
         self.command = np.zeros((len(handles), ACTION_PER_ARM))  # last clipped command
@@ -114,6 +120,20 @@ class ArmController:
             finger = command[4] * self.max_gap / 2
             data.ctrl[self._actuators[k][0]] = finger
             data.ctrl[self._actuators[k][1]] = finger
+
+    def free_caught_fingers(self, data: mujoco.MjData) -> bool:
+        """Put a finger slide pulled past its stroke by more than `FINGER_BREAKAWAY` back at the
+        stroke's end, at rest. MuJoCo's soft joint limit yields to the hand's weld, which pulls
+        with no force bound, so a pad hooked behind a wall would otherwise stretch its slide
+        centimetres open and leave the gripper unable to close for the rest of the episode.
+        True when a finger broke free."""
+        stroke = self.max_gap / 2
+        caught = data.qpos[self.finger_qpos] > stroke + FINGER_BREAKAWAY
+        if not caught.any():
+            return False
+        data.qpos[self.finger_qpos[caught]] = stroke
+        data.qvel[self.finger_qvel[caught]] = 0.0
+        return True
 
     def ee_pos(self, data: mujoco.MjData) -> np.ndarray:
         """(n_arms, 3) fingertip-centre positions."""

@@ -36,6 +36,7 @@ class SimRobot:
     _steps: int
     action_dim: int
     instabilities: int
+    breakaways = 0  # finger slides freed after being pulled past their stroke
 
     def refresh_state(self) -> None:
         raise NotImplementedError  # each backend reads its own ground truth
@@ -82,6 +83,9 @@ class SimRobot:
         mujoco.mj_step(self.model, self.data, nstep=SUBSTEPS)
         if self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number:
             self._recover_instability()
+        if self.arms.free_caught_fingers(self.data):
+            mujoco.mj_forward(self.model, self.data)
+            self.breakaways += 1
         self._steps += 1
         self.refresh_state()
         return self.observe()
