@@ -50,7 +50,8 @@ class GripperConfig(BaseModel):
     hard_finger_stops: bool = Field(
         default=False,
         description="End each finger slide in a hard stop instead of MuJoCo's soft joint limit, "
-        "which a pad caught behind a bin wall is pulled centimetres past; off by default, "
+        "which a pad caught behind a bin wall is pulled past (up to `arm.FINGER_BREAKAWAY`, "
+        "where it breaks free); off by default, "
         "because the shipped base policy was trained without it.",
     )
     pad_friction: float = Field(

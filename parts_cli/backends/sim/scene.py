@@ -39,7 +39,8 @@ CAMERA_HEIGHT = 0.058  # wrist camera above the fingertips (m)
 WRIST_FOVY = 62.0
 # `GripperConfig.hard_finger_stops`: the slides' limits as stiff as the timestep allows and nearly
 # rigid. MuJoCo's default soft limit gives about 0.5 mm per newton on a finger this light, so a pad
-# caught behind a bin wall lets the hand's weld pull its slide centimetres past the stroke.
+# caught behind a bin wall lets the hand's weld pull its slide past the stroke (it breaks free at
+# `arm.FINGER_BREAKAWAY`).
 HARD_FINGER_STOP = f'solreflimit="{2 * TIMESTEP} 1" solimplimit="0.99 0.999 0.001"'
 
 
