@@ -24,8 +24,8 @@ ACTION_PER_ARM = 5
 PROPRIO_PER_ARM = 6
 # A finger slide pulled this far past its stroke (m) has been caught behind an obstacle (a pad
 # hooked on a bin wall while the weld drags the hand away): the pad breaks free, back to the
-# stroke's end. Free motion and squeezes stay within about 4 mm of the stroke's end, so this never
-# fires there.
+# stroke's end. Free motion and squeezes stay within 4 mm of the stroke's end (7 mm once in 40
+# measured episodes), so this fires only on such hooks.
 FINGER_BREAKAWAY = 0.01
 ACTION_LOW = np.array([-0.6, -0.6, 0.0, -np.pi, 0.0])
 ACTION_HIGH = np.array([0.6, 0.6, 0.6, np.pi, 1.0])
