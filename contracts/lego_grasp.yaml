@@ -8,7 +8,9 @@
 #     and exploration noise drawn before the fingers straddle the brick closes them early);
 #   - motion budget 8 s (6 s ended attempts with the brick held before the 1 s hold was over);
 #   - learner: exploration drawn once per attempt, lambda_Q 10 (a closure that is the same
-#     over the attempt is what succeeds here, and it is what the critic can then tell apart).
+#     over the attempt is what succeeds here, and it is what the critic can then tell apart),
+#     and BC only toward the successes the critic values above the actor's own residual (a
+#     weak closure that happened to hold a large brick no longer holds the actor back).
 # Mask, bounds, clip, success, reset and evaluation are the paper's.
 name: lego_grasp
 task: lego_sort
@@ -92,3 +94,4 @@ compose:
 learner:
   lambda_q: 10.0                   # the critic's value against BC to successful residuals
   exploration_correlation_s: 10.0  # one exploration draw per attempt (attempts last <= 8 s)
+  bc_q_filter: true                # clone a success's residual only where the critic prefers it

@@ -141,6 +141,22 @@ def test_actor_loss_matches_hand_computation() -> None:
     assert torch.allclose(actor.value.grad, expected, atol=1e-6)
 
 
+def test_the_q_filter_clones_only_the_successes_the_critic_prefers() -> None:
+    """`bc_q_filter`: a successful residual is cloned only where Q_1(s, U) > Q_1(s, U_hat)."""
+    predicted = torch.tensor([[[0.2], [0.4]], [[-0.1], [0.3]]])  # Q_1(U_hat) = 1.6, 1.2
+    batch = tiny_batch()
+    batch.residual = torch.tensor([[[0.1], [0.2]], [[0.5], [0.5]]])  # Q_1(U) = 1.3, 2.0
+    batch.success = torch.tensor([1.0, 1.0])
+    plain = Learner(lambda_q=1.0, lambda_plus=2.5, lambda_minus=0.1)
+    _, info = actor_loss(ConstantActor(predicted), Twin(), batch, batch.nominal, plain)  # type: ignore[arg-type]
+    assert info["bc_plus"] == pytest.approx((0.05 + 0.40) / 2)  # both successes
+    filtered = Learner(lambda_q=1.0, lambda_plus=2.5, lambda_minus=0.1, bc_q_filter=True)
+    _, info = actor_loss(ConstantActor(predicted), Twin(), batch, batch.nominal, filtered)  # type: ignore[arg-type]
+    # row 1 only: on row 0 the actor's own chunk is the better one
+    assert info["bc_plus"] == pytest.approx(0.6**2 + 0.2**2)
+    assert info["anchor_minus"] == 0.0  # a filtered success is not a failure
+
+
 def test_reference_dropout_zeroes_exactly_the_chosen_rows() -> None:
     nominal = torch.rand(500, 4, 3) + 0.5
     dropped_nominal, dropped = reference_dropout(nominal, 0.3, torch.Generator().manual_seed(0))

@@ -144,6 +144,8 @@ class Learner(_Strict):
     """lambda_+: BC weight towards executed residuals of successful attempts."""
     lambda_minus: float = Field(default=0.1, ge=0.0, strict=True)
     """lambda_-: penalty weight on residuals of failed attempts."""
+    bc_q_filter: bool = Field(default=False, strict=True)
+    """Clone a successful attempt's residual only where the critic values it above the actor's own (Nair et al.'s Q-filter); off: every success, as in the paper."""
     reference_dropout: float = Field(default=0.3, ge=0.0, le=1.0, strict=True)
     """Fraction of each batch whose nominal chunk is zeroed."""
     exploration_noise: float = Field(default=0.3, ge=0.0, strict=True)

@@ -111,6 +111,10 @@ def actor_loss(
     value_term = -config.lambda_q * q.mean() / q_scale
     positive = batch.success > 0.5  # (B,) rows of B+
     negative = ~positive
+    if config.bc_q_filter:  # only the successes the critic prefers to the actor's own chunk
+        with torch.no_grad():
+            executed = critic.q1(batch.state, batch.residual, batch.nominal)  # (B,)
+        positive = positive & (executed > q.detach())
     bc_term = _masked_mean(((predicted - batch.residual) ** 2).sum(dim=(1, 2)), positive)
     anchor_term = _masked_mean((predicted**2).sum(dim=(1, 2)), negative)
     loss = value_term + config.lambda_plus * bc_term + config.lambda_minus * anchor_term
