@@ -350,6 +350,44 @@ def test_an_interrupted_prompt_is_answered_later_with_from(
     ]  # fmt: skip
 
 
+def test_from_applies_a_choice_a_kill_left_recorded_before_refusing_it_as_made(
+    run_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`--from r1 --select N` killed after its choice is recorded, before it is applied (a
+    half-written checkpoint left staged): the next `--from r1` applies that choice first, as
+    `parts retrain` and `parts train --resume` do, then refuses a second one; not the refusal
+    alone, which left the run on its old checkpoint with the choice unapplied."""
+    import parts_cli.learner.retrain as retrain_module
+    from parts_cli.runs import read_history
+
+    run = _copy(run_dir, tmp_path)
+    result = retrain(run, RetrainConfig(rho=0.2, candidates=2, updates=10))
+    staged = run / "checkpoints" / ".tmp-retrain1_c2-999999"
+
+    def killed(run_dir: Path, folder: Path) -> Path:  # kill -9 inside the checkpoint's write
+        staged.mkdir()
+        (staged / "half_written.safetensors").write_bytes(b"\0")
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as patched:
+        patched.setattr(retrain_module, "apply_selection", killed)
+        with pytest.raises(KeyboardInterrupt):
+            select_candidate(result, 2, by_operator=True)
+    assert json.loads((result.folder / "retrain.json").read_text())["selection"] is not None
+    before = current_checkpoint(run)
+    assert before is not None and before.name != "retrain1_c2"
+    assert [phase["kind"] for phase in read_history(run)] == ["online"]
+
+    again, output = _cli(tmp_path, monkeypatch)("--run", run.name, "--from", "r1", "--select", "1")
+    assert again.exit_code == 2, again.output
+    assert "candidate 2 of this retraining is already selected" in output
+    assert current_checkpoint(run) == run / "checkpoints" / "retrain1_c2"  # applied, once
+    assert [(p["kind"], p.get("selected")) for p in read_history(run)] == [
+        ("online", None), ("retrain", 2)
+    ]  # fmt: skip
+    assert not staged.exists()
+
+
 def test_a_retraining_the_run_has_moved_on_from_is_not_selected(
     run_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

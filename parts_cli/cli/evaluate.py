@@ -587,8 +587,17 @@ def _retrain_id(text: str) -> int:
 
 def _select_from(run_dir: Path, retrain_id: int, choice: str | int) -> None:
     """`parts retrain --from r<k>`: a retraining's candidates, and the choice among them."""
-    from parts_cli.learner.retrain import check_selectable, load_retrain_result
+    from parts_cli.learner.retrain import (
+        check_selectable,
+        complete_selections,
+        load_retrain_result,
+    )
+    from parts_cli.learner.train import remove_partial_writes
 
+    # as `retrain` does, under the run's lock: what a killed selection left staged goes, and a
+    # choice it recorded is applied first (else it would be refused as made, and left unapplied)
+    remove_partial_writes(run_dir)
+    complete_selections(run_dir)
     result = load_retrain_result(run_dir, retrain_id)
     check_selectable(result, by_operator=choice != "best")  # refused before its table
     console.print(candidate_table(result))
