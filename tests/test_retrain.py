@@ -426,6 +426,9 @@ def test_retrain_select_flags_and_records_are_checked(
         ("--from", "r1", "--updates", "9", "--local-eval", "1"): "--updates, --local-eval set",
         ("--select", "best",): "--rho is required to retrain (or --from r<k>",
         ("--from", "x1"): "--from: 'x1' names no retraining",
+        ("--from", "r\u00b2"): "--from: 'r\u00b2' names no retraining",  # a digit int() refuses
+        ("--from", "r1", "--select", "\u00b2"): "neither `prompt`, `best` nor a candidate's number",
+        ("--rho", "0.2", "--select", "\u00b9"): "neither `prompt`, `best` nor a candidate's number",
         ("--from", "r1", "--select", "first"): "neither `prompt`, `best` nor a candidate's number",
         ("--rho", "0.2", "--candidates", "2", "--select", "3"): "there will be no candidate 3",
         ("--rho", "0.2", "--updates", "1", "--select", "2"): "a number from 1 to 1",

@@ -569,7 +569,7 @@ def _parse_select(select: str) -> str | int:
     """`--select`: `prompt`, `best`, or a candidate's number."""
     if select in ("prompt", "best"):
         return select
-    if select.isdigit() and int(select) >= 1:
+    if select.isascii() and select.isdigit() and int(select) >= 1:
         return int(select)
     raise InputError(f"--select: {select!r} is neither `prompt`, `best` nor a candidate's number")
 
@@ -577,7 +577,7 @@ def _parse_select(select: str) -> str | int:
 def _retrain_id(text: str) -> int:
     """`--from`: a retraining, r<k> (or k)."""
     digits = text[1:] if text.startswith("r") else text
-    if not digits.isdigit() or int(digits) < 1:
+    if not (digits.isascii() and digits.isdigit()) or int(digits) < 1:
         raise InputError(
             f"--from: {text!r} names no retraining",
             [Problem(what="expected r<k>, as under runs/RUN/retrain/", where="--from", hint="e.g. r1")],
