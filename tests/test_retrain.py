@@ -459,3 +459,43 @@ def test_retrain_select_flags_and_records_are_checked(
     assert torn.exit_code == 2 and "curated/toy_grasp holds 0 attempts" in output, output
     assert current_checkpoint(run) == current
     assert len(json.loads((run / "history.json").read_text())) == 1  # nothing selected
+
+
+def test_a_record_lacking_what_the_selection_rests_on_is_refused(
+    run_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A hand-edited retrain.json that still parses but lacks what a late selection rests on:
+    no curation (the run's current networks would have been deployed as candidate 1's), no
+    last online attempt seen (a redeploy would replay every attempt after D~_1 again), a
+    candidate's held-out loss (`best` ranked it first), numbers that repeat. Exit 2 naming the
+    file and why, nothing written."""
+    run = _copy(run_dir, tmp_path)
+    invoke = _cli(tmp_path, monkeypatch)
+    result = retrain(run, RetrainConfig(rho=0.2, candidates=2, updates=10))
+    path = result.folder / "retrain.json"
+    written = path.read_bytes()
+    original = json.loads(written)
+    first, second = original["candidates"]
+    cases = {
+        "it records no retrained bottleneck": [{"composition": {}}, {"composition": []}],
+        "online_last_attempt_ids lacks toy_grasp": [{"online_last_attempt_ids": {}}],
+        "candidate 1 has no held-out loss of toy_grasp": [{"candidates": [{**first, "scores": {}}, second]}],
+        "its candidates' numbers repeat (1, 1)": [{"candidates": [first, first]}],
+    }  # fmt: skip
+    before = _tree(run)
+    for reason, edits in cases.items():
+        for edit in edits:
+            path.write_text(json.dumps({**original, **edit}, indent=2))
+            edited = _tree(run)
+            refused, output = invoke("--run", run.name, "--from", "r1", "--select", "best")
+            assert refused.exit_code == 2, (edit, refused.output)
+            assert (
+                f"runs/{run.name}/retrain/r1/retrain.json: a retraining's record is damaged"
+                in output
+            )
+            assert reason in output and "Traceback" not in output, (edit, output)
+            assert _tree(run) == edited  # nothing written
+    path.write_bytes(written)
+    assert _tree(run) == before
+    chosen, output = invoke("--run", run.name, "--from", "r1", "--select", "best")
+    assert chosen.exit_code == 0, chosen.output  # the record as written selects

@@ -693,6 +693,7 @@ def load_retrain_result(run_dir: Path, retrain_id: int) -> RetrainResult:
             raise ValueError("it lists no candidate")
         composition = dict(record["composition"])
         online = {str(n): int(last) for n, last in dict(record["online_last_attempt_ids"]).items()}
+        _check_recorded(composition, online, candidates)
         stopped = record.get("stopped")
         selected = record.get("selected")
         result = RetrainResult(
@@ -714,6 +715,31 @@ def load_retrain_result(run_dir: Path, retrain_id: int) -> RetrainResult:
             hint = "retrain again (`parts retrain --rho RHO`)"
             raise damaged_file(where, error, "a damaged checkpoint file", hint) from None
     return result
+
+
+def _check_recorded(
+    composition: dict[str, Any], online: dict[str, int], candidates: list[Candidate]
+) -> None:
+    """What the selection rests on, present for every retrained bottleneck: its curation (else
+    the run's current networks would be deployed as the candidate's), the last online attempt
+    it saw (else a redeploy replays every attempt after D~_k again), each candidate's held-out
+    loss (else `best` ranks a missing one first)."""
+    if not composition:
+        raise ValueError("it records no retrained bottleneck")
+    unseen = [name for name in composition if name not in online]
+    if unseen:
+        raise ValueError(f"online_last_attempt_ids lacks {', '.join(unseen)}")
+    indices = [candidate.index for candidate in candidates]
+    if len(set(indices)) != len(indices):
+        raise ValueError(f"its candidates' numbers repeat ({', '.join(map(str, indices))})")
+    for candidate in candidates:
+        unscored = [
+            n for n in composition if "heldout_critic_loss" not in candidate.scores.get(n, {})
+        ]
+        if unscored:
+            raise ValueError(
+                f"candidate {candidate.index} has no held-out loss of {', '.join(unscored)}"
+            )
 
 
 def _recorded_candidate(folder: Path, entry: Any) -> Candidate:
