@@ -499,3 +499,16 @@ def test_a_record_lacking_what_the_selection_rests_on_is_refused(
     assert _tree(run) == before
     chosen, output = invoke("--run", run.name, "--from", "r1", "--select", "best")
     assert chosen.exit_code == 0, chosen.output  # the record as written selects
+
+
+def test_offline_retraining_clones_every_success_even_where_online_learning_filters() -> None:
+    """`bc_q_filter` is an online setting: offline, the BC term is what keeps the fresh actor on
+    the data, so retraining runs the contract's learner with it off and everything else kept."""
+    from parts_cli.contract.load import load_contract
+    from parts_cli.learner.retrain import offline_learner
+
+    contract = load_contract(Path(__file__).parent.parent / "contracts" / "lego_grasp.yaml")
+    assert contract.learner.bc_q_filter is True
+    offline = offline_learner(contract)
+    assert offline.bc_q_filter is False
+    assert offline.model_dump() == {**contract.learner.model_dump(), "bc_q_filter": False}

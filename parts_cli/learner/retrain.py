@@ -49,7 +49,7 @@ from parts_cli.checkpoints import (
     read_config,
     save_checkpoint,
 )
-from parts_cli.contract.models import Contract
+from parts_cli.contract.models import Contract, Learner
 from parts_cli.errors import InputError, PartsRuntimeError, Problem, damaged_file
 from parts_cli.evaluation.stats import wilson_interval
 from parts_cli.human import OperatorStop
@@ -279,6 +279,15 @@ def candidate_marks(config: RetrainConfig) -> list[int]:
     )
 
 
+def offline_learner(contract: Contract) -> Learner:
+    """The contract's learner as offline retraining runs it: BC toward every success, never
+    Q-filtered. Offline, the filter drops the BC term wherever the fresh critic rates the actor's
+    own chunk above the data's, and off the data that critic is most wrong: with the filter on,
+    the Quick start's retrained candidate scored 0/80 held-out attempts (the online phase
+    rescued it)."""
+    return contract.learner.model_copy(update={"bc_q_filter": False})
+
+
 def train_candidates(
     curated: dict[str, CuratedSet],
     contracts: dict[str, Contract],
@@ -297,7 +306,7 @@ def train_candidates(
     candidates, done = [], 0
     for index, mark in enumerate(candidate_marks(config), start=1):
         for name, (train, _) in splits.items():
-            learner = contracts[name].learner
+            learner = offline_learner(contracts[name])
             for _ in range(mark - done):
                 td3bc_update(
                     nets[name], train.sample(learner.batch_size, generator), learner, generator
