@@ -587,17 +587,12 @@ def _retrain_id(text: str) -> int:
 
 def _select_from(run_dir: Path, retrain_id: int, choice: str | int) -> None:
     """`parts retrain --from r<k>`: a retraining's candidates, and the choice among them."""
-    from parts_cli.learner.retrain import (
-        check_selectable,
-        complete_selections,
-        load_retrain_result,
-    )
-    from parts_cli.learner.train import remove_partial_writes
+    from parts_cli.learner.retrain import check_selectable, settle
+    from parts_cli.learner.retrain_record import load_retrain_result
 
-    # as `retrain` does, under the run's lock: what a killed selection left staged goes, and a
-    # choice it recorded is applied first (else it would be refused as made, and left unapplied)
-    remove_partial_writes(run_dir)
-    complete_selections(run_dir)
+    # as `retrain` does: a choice a killed selection recorded is applied first (else it would
+    # be refused as made, and left unapplied)
+    settle(run_dir)
     result = load_retrain_result(run_dir, retrain_id)
     check_selectable(result, by_operator=choice != "best")  # refused before its table
     console.print(candidate_table(result))
@@ -610,14 +605,14 @@ def _select(result: Any, choice: str | int) -> None:
     """Select `choice` (`best`, `prompt`, a number) among `result`'s candidates, and say so."""
     from parts_cli.learner.retrain import (
         SELECTION_RULE,
-        check_selectable,
         scored_locally,
         select_candidate,
         select_later_command,
     )
 
+    # what `select_candidate` refuses was checked before the table (`--from`); a retraining just
+    # made has nothing to refuse (a stopped one never gets here)
     by_operator = choice != "best"
-    check_selectable(result, by_operator=by_operator)  # before the operator is asked anything
     console.print(f"rule: {SELECTION_RULE}")
     if result.stopped is not None:
         console.print(

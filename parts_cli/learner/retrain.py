@@ -10,7 +10,7 @@ online replay D_k (read only) -> curate: D~_k = D_k^+ U Sample_rho(D_k^-)   (see
   -> selection (operator prompt, a candidate's number, or `best`: the highest Wilson lower
      bound of local success where scored, then the lowest held-out critic loss); a retraining
      left unselected (the operator's stop, an interrupted prompt) is selected later from its
-     record (`load_retrain_result`), while it is still the run's latest step
+     record (`retrain_record.load_retrain_result`), while it is still the run's latest step
   -> the choice is recorded in retrain.json (one atomic write: the decision), then applied:
      the chosen candidate becomes `checkpoints/current`, history.json gets a `retrain`
      phase (`apply_selection`; a choice killed before it is applied is finished first by the
@@ -46,7 +46,6 @@ from parts_cli.checkpoints import (
     current_checkpoint,
     free_label,
     load_networks,
-    read_config,
     save_checkpoint,
 )
 from parts_cli.contract.models import Contract, Learner
@@ -347,13 +346,18 @@ def retrain(
     check_rho(config.rho)
     check_retrainable(run_dir)
     with RunLock(run_dir, "retraining", join=True):
-        from parts_cli.learner.train import remove_partial_writes
-
-        # what a killed retraining or training left staged (the lock keeps out every live
-        # writer but `eval --local`, whose files it leaves alone)
-        remove_partial_writes(run_dir)
-        complete_selections(run_dir)
+        settle(run_dir)
         return _retrain(run_dir, config, local_scorer, on_stage)
+
+
+def settle(run_dir: Path) -> None:
+    """What killed writers left, cleared under the run's lock before a retraining or a late
+    selection: staged `.tmp-*` files go (the lock keeps out every live writer but `eval
+    --local`, whose files this leaves alone), and a choice recorded but not applied is applied."""
+    from parts_cli.learner.train import remove_partial_writes
+
+    remove_partial_writes(run_dir)
+    complete_selections(run_dir)
 
 
 def check_retrainable(run_dir: Path) -> None:
@@ -532,7 +536,7 @@ def check_selectable(result: RetrainResult, *, by_operator: bool) -> dict[str, A
     """Refuse what `select_candidate` refuses (before an operator is asked anything); the
     retraining's record as it is on disk."""
     run_dir = result.run_dir
-    recorded = _retrain_record(result.folder)
+    recorded = read_retrain_record(result.folder)
     if recorded.get("selection") is not None:
         selection = recorded["selection"]
         label = selection.get("checkpoint") if isinstance(selection, dict) else None
@@ -608,7 +612,7 @@ def apply_selection(run_dir: Path, folder: Path) -> Path:
     of bottlenecks not retrained) saved as a checkpoint of the run, `current` pointed at it, the
     `retrain` phase added to history.json last. Each step only where not yet done, so it can
     run again after a kill -9 at any point of it; a choice already applied changes nothing."""
-    record = _retrain_record(folder)
+    record = read_retrain_record(folder)
     history = read_history(run_dir)
     try:
         selection = record["selection"]
@@ -648,7 +652,7 @@ def pending_selections(run_dir: Path) -> list[Path]:
         for folder in sorted(folders, key=lambda p: int(p.name[1:]))
         if int(folder.name[1:]) not in applied
         and (folder / "retrain.json").is_file()
-        and _retrain_record(folder).get("selection") is not None
+        and read_retrain_record(folder).get("selection") is not None
     ]
 
 
@@ -670,119 +674,12 @@ def complete_selections_if_free(run_dir: Path, what: str) -> list[Path]:
     return pending
 
 
-def _retrain_record(folder: Path) -> dict[str, Any]:
+def read_retrain_record(folder: Path) -> dict[str, Any]:
+    """A retraining's retrain.json as a mapping (a missing or malformed one is refused by name)."""
     record: dict[str, Any] = read_run_json(
         folder / "retrain.json", "a retraining's record", shape=dict
     )
     return record
-
-
-def load_retrain_result(run_dir: Path, retrain_id: int) -> RetrainResult:
-    """Retraining `retrain_id` of the run as `retrain` returned it, from its record
-    (retrain/r<k>/retrain.json) and its curated replay: to select among its candidates later.
-    A retraining that is not there is bad input; a damaged record or curated set is refused
-    by name."""
-    folder = run_dir / "retrain" / f"r{retrain_id}"
-    if not folder.is_dir():
-        known = ", ".join(f"r{k}" for k in retrain_ids(run_dir))
-        hint = (
-            f"one of {known}" if known else "the run has none: `parts retrain --rho RHO` makes one"
-        )
-        raise InputError(
-            f"{folder}: no such retraining", [Problem(what=f"no r{retrain_id}", where="--from", hint=hint)]
-        )  # fmt: skip
-    record = _retrain_record(folder)
-    path = folder / "retrain.json"
-    try:
-        if int(record["retrain"]) != retrain_id:
-            raise ValueError(f"it records retraining {record['retrain']!r}, not {retrain_id}")
-        config = RetrainConfig.model_validate(record["config"])
-        candidates = [_recorded_candidate(folder, entry) for entry in record["candidates"]]
-        if not candidates:
-            raise ValueError("it lists no candidate")
-        composition = dict(record["composition"])
-        online = {str(n): int(last) for n, last in dict(record["online_last_attempt_ids"]).items()}
-        _check_recorded(composition, online, candidates)
-        stopped = record.get("stopped")
-        selected = record.get("selected")
-        result = RetrainResult(
-            run_dir, retrain_id, folder, config, {}, candidates, {}, online,
-            local_charged_s=float(record["local_eval_charged_s"]), wall_s=float(record["wall_s"]),
-            selected=None if selected is None else int(selected),
-            stopped=None if stopped is None else str(stopped),
-        )  # fmt: skip
-        recorded_curation = {str(name): dict(entry) for name, entry in composition.items()}
-    except (KeyError, TypeError, ValueError, AttributeError) as error:
-        raise damaged_file(path, error, "a retraining's record is damaged", RUN_FILE_HINT) from None
-    for name, entry in recorded_curation.items():
-        result.curated[name] = _recorded_curation(folder, name, entry, path)
-        saved = read_config(result.candidates[0].folder / name)  # a missing one is refused
-        try:
-            result.dims[name] = ResidualDims.from_json(saved.get("dims"))
-        except ValueError as error:
-            where = result.candidates[0].folder / name / "config.json"
-            hint = "retrain again (`parts retrain --rho RHO`)"
-            raise damaged_file(where, error, "a damaged checkpoint file", hint) from None
-    return result
-
-
-def _check_recorded(
-    composition: dict[str, Any], online: dict[str, int], candidates: list[Candidate]
-) -> None:
-    """What the selection rests on, present for every retrained bottleneck: its curation (else
-    the run's current networks would be deployed as the candidate's), the last online attempt
-    it saw (else a redeploy replays every attempt after D~_k again), each candidate's held-out
-    loss (else `best` ranks a missing one first)."""
-    if not composition:
-        raise ValueError("it records no retrained bottleneck")
-    unseen = [name for name in composition if name not in online]
-    if unseen:
-        raise ValueError(f"online_last_attempt_ids lacks {', '.join(unseen)}")
-    indices = [candidate.index for candidate in candidates]
-    if len(set(indices)) != len(indices):
-        raise ValueError(f"its candidates' numbers repeat ({', '.join(map(str, indices))})")
-    for candidate in candidates:
-        unscored = [
-            n for n in composition if "heldout_critic_loss" not in candidate.scores.get(n, {})
-        ]
-        if unscored:
-            raise ValueError(
-                f"candidate {candidate.index} has no held-out loss of {', '.join(unscored)}"
-            )
-
-
-def _recorded_candidate(folder: Path, entry: Any) -> Candidate:
-    local = {
-        str(n): (int(v["successes"]), int(v["attempts"])) for n, v in dict(entry["local"]).items()
-    }
-    scores = {
-        str(n): {str(k): float(v) for k, v in dict(s).items()}
-        for n, s in dict(entry["scores"]).items()
-    }
-    name = str(entry["folder"])
-    if name != f"c{int(entry['index'])}":
-        raise ValueError(f"candidate {entry['index']!r} is in folder {name!r}")
-    return Candidate(int(entry["index"]), int(entry["updates"]), folder / "checkpoints" / name, scores, local)  # fmt: skip
-
-
-def _recorded_curation(folder: Path, name: str, entry: dict[str, Any], path: Path) -> CuratedSet:
-    """D~_k of `name` as curation drew it: its records from curated/<name>, how they were drawn
-    from the record (the two must agree)."""
-    records = read_online_replay(folder / "curated" / name)
-    try:
-        curated = CuratedSet(
-            contract=name, rho=float(entry["rho"]), seed=int(entry["seed"]), records=records,
-            success_ids=[int(i) for i in entry["success_ids"]],
-            failure_ids_kept=[int(i) for i in entry["failure_ids_kept"]],
-            failures_total=int(entry["failures_total"]),
-        )  # fmt: skip
-        if len(records) != int(entry["attempts"]):
-            raise ValueError(
-                f"curated/{name} holds {len(records)} attempts, the record {entry['attempts']}"
-            )
-    except (KeyError, TypeError, ValueError) as error:
-        raise damaged_file(path, error, "a retraining's record is damaged", RUN_FILE_HINT) from None
-    return curated
 
 
 def _selected_networks(
