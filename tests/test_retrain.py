@@ -87,7 +87,23 @@ def test_retrain_candidates_are_fresh_and_the_online_replay_is_untouched(
         set(c.scores["toy_grasp"]) == {"heldout_critic_loss", "bc_success", "q_mean"}
         for c in result.candidates
     )
-    assert result.best() in {1, 2, 3}
+    assert result.best() == 3  # nothing scored locally: the candidate with the most updates
+
+
+def test_best_ranks_local_success_then_the_later_candidate(run_dir: Path, tmp_path: Path) -> None:
+    """The stated rule: the highest Wilson lower bound of local success where scored, whatever the
+    held-out critic loss says; among equals (or with no local evaluation) the later candidate."""
+    from parts_cli.learner.retrain import SELECTION_RULE
+
+    result = retrain(_copy(run_dir, tmp_path), RetrainConfig(rho=0.2, candidates=3, updates=15))
+    first, second, third = result.candidates
+    first.scores["toy_grasp"]["heldout_critic_loss"] = 0.0  # the lowest loss ranks nothing
+    assert result.best() == 3
+    first.local, second.local, third.local = {"toy_grasp": (9, 10)}, {"toy_grasp": (18, 20)}, {}
+    assert result.best() == 2  # 18/20 has the higher lower bound than 9/10; unscored ranks last
+    first.local = {"toy_grasp": (18, 20)}
+    assert result.best() == 2  # a tie goes to the later candidate
+    assert "later candidate" in SELECTION_RULE and "critic loss" not in SELECTION_RULE
 
 
 def test_a_retraining_clears_what_killed_writers_left_staged(run_dir: Path, tmp_path: Path) -> None:
@@ -467,7 +483,7 @@ def test_a_record_lacking_what_the_selection_rests_on_is_refused(
     """A hand-edited retrain.json that still parses but lacks what a late selection rests on:
     no curation (the run's current networks would have been deployed as candidate 1's), no
     last online attempt seen (a redeploy would replay every attempt after D~_1 again), a
-    candidate's held-out loss (`best` ranked it first), numbers that repeat. Exit 2 naming the
+    candidate's held-out loss (the table shows it), numbers that repeat. Exit 2 naming the
     file and why, nothing written."""
     run = _copy(run_dir, tmp_path)
     invoke = _cli(tmp_path, monkeypatch)
@@ -481,6 +497,7 @@ def test_a_record_lacking_what_the_selection_rests_on_is_refused(
         "online_last_attempt_ids lacks toy_grasp": [{"online_last_attempt_ids": {}}],
         "candidate 1 has no held-out loss of toy_grasp": [{"candidates": [{**first, "scores": {}}, second]}],
         "its candidates' numbers repeat (1, 1)": [{"candidates": [first, first]}],
+        "not where the evaluation stopped": [{"stopped": ""}, {"stopped": 0}, {"stopped": []}],
     }  # fmt: skip
     before = _tree(run)
     for reason, edits in cases.items():

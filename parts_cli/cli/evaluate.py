@@ -530,8 +530,8 @@ def retrain_command(
             raise InputError(
                 f"--local-eval: run {run_dir.name} has spent its whole rollout budget "
                 f"({ledger.spent_s / 60:.1f} of {ledger.total_s / 60:.1f} min), so a local evaluation "
-                "has no robot time to be charged to; drop --local-eval (candidates are then ranked "
-                "by held-out critic loss), or stop the online phase (Ctrl-C) before its budget is spent"
+                "has no robot time to be charged to; drop --local-eval (`best` then takes the last "
+                "candidate), or stop the online phase (Ctrl-C) before its budget is spent"
             )
     # not beside a `parts train` of the same run; `s` at the robot ends it like a Ctrl-C
     with (

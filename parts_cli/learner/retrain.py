@@ -8,7 +8,7 @@ online replay D_k (read only) -> curate: D~_k = D_k^+ U Sample_rho(D_k^-)   (see
      robot operator's stop ends it after the attempt in progress: the retraining is kept
      with the scores finished, and nothing is selected)
   -> selection (operator prompt, a candidate's number, or `best`: the highest Wilson lower
-     bound of local success where scored, then the lowest held-out critic loss); a retraining
+     bound of local success where scored, then the later candidate); a retraining
      left unselected (the operator's stop, an interrupted prompt) is selected later from its
      record (`retrain_record.load_retrain_result`), while it is still the run's latest step
   -> the choice is recorded in retrain.json (one atomic write: the decision), then applied:
@@ -77,7 +77,7 @@ from parts_cli.writes import fsync_folder, fsync_tree, write_atomic, write_json
 
 SELECTION_RULE = (
     "best = highest 95% Wilson lower bound of local success (where a local evaluation ran), "
-    "then lowest held-out critic loss, then the later candidate"
+    "then the later candidate (more offline updates)"
 )
 
 
@@ -133,9 +133,6 @@ class Candidate:
         bounds = [wilson_interval(s, n)[0] for s, n in self.local.values() if n > 0]
         return min(bounds) if bounds else None
 
-    def critic_loss(self) -> float:
-        return float(sum(score["heldout_critic_loss"] for score in self.scores.values()))
-
     def to_json(self) -> dict[str, Any]:
         local = {name: {"successes": s, "attempts": n, "wilson_low": wilson_interval(s, n)[0] if n else None}
                  for name, (s, n) in self.local.items()}  # fmt: skip
@@ -163,9 +160,12 @@ class RetrainResult:
     def best(self) -> int:
         """The candidate the stated rule picks (SELECTION_RULE)."""
 
-        def key(candidate: Candidate) -> tuple[float, float, int]:
+        # The held-out critic loss is shown, not ranked: on five Quick-start runs the candidate
+        # it ranked first scored 72.5-88.8% held out, the last one 86.2-91.2%
+        # (docs/learner-experiments.md, "Which retrained candidate").
+        def key(candidate: Candidate) -> tuple[float, int]:
             low = candidate.local_lower_bound()
-            return (low if low is not None else -1.0, -candidate.critic_loss(), candidate.index)
+            return (low if low is not None else -1.0, candidate.index)
 
         return max(self.candidates, key=key).index
 

@@ -47,12 +47,14 @@ def load_retrain_result(run_dir: Path, retrain_id: int) -> RetrainResult:
         online = {str(n): int(last) for n, last in dict(record["online_last_attempt_ids"]).items()}
         _check_recorded(composition, online, candidates)
         stopped = record.get("stopped")
+        if stopped is not None and not (isinstance(stopped, str) and stopped.strip()):
+            raise ValueError(f"its `stopped` is {stopped!r}, not where the evaluation stopped")
         selected = record.get("selected")
         result = RetrainResult(
             run_dir, retrain_id, folder, config, {}, candidates, {}, online,
             local_charged_s=float(record["local_eval_charged_s"]), wall_s=float(record["wall_s"]),
             selected=None if selected is None else int(selected),
-            stopped=None if stopped is None else str(stopped),
+            stopped=stopped,
         )  # fmt: skip
         recorded_curation = {str(name): dict(entry) for name, entry in composition.items()}
     except (KeyError, TypeError, ValueError, AttributeError) as error:
@@ -75,7 +77,7 @@ def _check_recorded(
     """What the selection rests on, present for every retrained bottleneck: its curation (else
     the run's current networks would be deployed as the candidate's), the last online attempt
     it saw (else a redeploy replays every attempt after D~_k again), each candidate's held-out
-    loss (else `best` ranks a missing one first)."""
+    loss (the scores the operator's table shows)."""
     if not composition:
         raise ValueError("it records no retrained bottleneck")
     unseen = [name for name in composition if name not in online]
