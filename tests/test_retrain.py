@@ -461,6 +461,7 @@ def test_retrain_select_flags_and_records_are_checked(
     path, named = result.folder / "retrain.json", f"runs/{run.name}/retrain/r1/retrain.json"
     unknown, output = invoke(*base, "--from", "r1", "--select", "3")
     assert unknown.exit_code == 2 and "candidate 3 does not exist" in output
+    assert "held-out critic loss" not in output  # refused before the candidates' table
     original = path.read_bytes()
     path.write_text(json.dumps({**json.loads(original), "candidates": "lost"}))
     damaged, output = invoke(*base, "--from", "r1", "--select", "1")

@@ -587,7 +587,7 @@ def _retrain_id(text: str) -> int:
 
 def _select_from(run_dir: Path, retrain_id: int, choice: str | int) -> None:
     """`parts retrain --from r<k>`: a retraining's candidates, and the choice among them."""
-    from parts_cli.learner.retrain import check_selectable, settle
+    from parts_cli.learner.retrain import check_candidate, check_selectable, settle
     from parts_cli.learner.retrain_record import load_retrain_result
 
     # as `retrain` does: a choice a killed selection recorded is applied first (else it would
@@ -595,6 +595,8 @@ def _select_from(run_dir: Path, retrain_id: int, choice: str | int) -> None:
     settle(run_dir)
     result = load_retrain_result(run_dir, retrain_id)
     check_selectable(result, by_operator=choice != "best")  # refused before its table
+    if isinstance(choice, int):
+        check_candidate(result, choice)
     console.print(candidate_table(result))
     if result.stopped is not None:
         console.print(f"stopped: {result.stopped}", markup=False)

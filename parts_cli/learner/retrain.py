@@ -495,12 +495,7 @@ def select_candidate(result: RetrainResult, index: int, *, by_operator: bool = F
     unless the operator chose the candidate (`by_operator`: by number or at the prompt), one
     whose local evaluation the robot's operator stopped (`best` over partial scores).
     """
-    if index not in [candidate.index for candidate in result.candidates]:
-        known = ", ".join(str(c.index) for c in result.candidates)
-        raise InputError(
-            f"candidate {index} does not exist",
-            [Problem(what=f"choose one of {known}", where="selection")],
-        )
+    check_candidate(result, index)
     run_dir = result.run_dir
     with RunLock(run_dir, "retraining", join=True):
         complete_selections(run_dir)
@@ -530,6 +525,16 @@ def select_candidate(result: RetrainResult, index: int, *, by_operator: bool = F
         chosen = {**recorded, "selected": index, "selection": selection}
         write_json(result.folder / "retrain.json", chosen)
         return apply_selection(run_dir, result.folder)
+
+
+def check_candidate(result: RetrainResult, index: int) -> None:
+    """Candidate `index` is one of `result`'s (bad input otherwise)."""
+    if index not in [candidate.index for candidate in result.candidates]:
+        known = ", ".join(str(c.index) for c in result.candidates)
+        raise InputError(
+            f"candidate {index} does not exist",
+            [Problem(what=f"choose one of {known}", where="selection")],
+        )
 
 
 def check_selectable(result: RetrainResult, *, by_operator: bool) -> dict[str, Any]:
