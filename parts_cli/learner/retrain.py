@@ -160,9 +160,9 @@ class RetrainResult:
     def best(self) -> int:
         """The candidate the stated rule picks (SELECTION_RULE)."""
 
-        # The held-out critic loss is shown, not ranked: on five Quick-start runs the candidate
-        # it ranked first scored 72.5-88.8% held out, the last one 86.2-91.2%
-        # (docs/learner-experiments.md, "Which retrained candidate").
+        # The held-out critic loss is shown, not ranked: on five 10-minute LEGO runs the candidate
+        # it ranked first scored 72.5-88.8% held out, the last one 86.2-91.2%; on three cable
+        # runs both averaged 53% (docs/learner-experiments.md, "Which retrained candidate").
         def key(candidate: Candidate) -> tuple[float, int]:
             low = candidate.local_lower_bound()
             return (low if low is not None else -1.0, candidate.index)
