@@ -58,9 +58,12 @@ labels: review                       # a person reviews the verifier's labels
 
 # Learner: as for the LEGO grasp, one exploration draw held over the attempt (the correction that
 # seats the connector is one offset for the whole descent, and it is what the critic can then
-# tell apart), and the critic's value weighted 10 against BC.
+# tell apart), the critic's value weighted 10 against BC, and BC only toward the successes the
+# critic values above the actor's own residual (held-out local success over seeds 0-5: 71.3%
+# against 62.0% without, and no seed under 65%; docs/learner-experiments.md).
 learner:
   exploration_noise: 0.2
   reference_dropout: 0.3
   exploration_correlation_s: 10.0
   lambda_q: 10.0
+  bc_q_filter: true

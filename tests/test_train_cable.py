@@ -33,7 +33,8 @@ torch.set_num_threads(1)
 
 # Half the issue-4 budget: 10 min of simulated rollouts (about 2 min of wall-clock here).
 # `parts train --contract contracts/cable_insert.yaml --budget 20m --eval-attempts 80 --seed N`
-# measured 11% -> 76% (N = 0), 69% (N = 1) and 61% (N = 2) on 80 held-out attempts.
+# measured 11% -> 65%, 71%, 79%, 70%, 69%, 74% (N = 0-5, the contract's Q-filter; without it 62%
+# on average, 39% at N = 5) on 80 held-out attempts.
 LEARNING_BUDGET_S = 600.0
 HELD_OUT_ATTEMPTS = 40
 MARGIN = 0.30  # trained local success must beat the zero residual's by this much
