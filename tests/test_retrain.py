@@ -497,6 +497,8 @@ def test_a_record_lacking_what_the_selection_rests_on_is_refused(
         "it records no retrained bottleneck": [{"composition": {}}, {"composition": []}],
         "online_last_attempt_ids lacks toy_grasp": [{"online_last_attempt_ids": {}}],
         "candidate 1 has no held-out loss of toy_grasp": [{"candidates": [{**first, "scores": {}}, second]}],
+        "candidate 2 has no mean Q of toy_grasp": [{"candidates": [first, {**second, "scores": {"toy_grasp": {
+            k: v for k, v in second["scores"]["toy_grasp"].items() if k != "q_mean"}}}]}],
         "its candidates' numbers repeat (1, 1)": [{"candidates": [first, first]}],
         "not where the evaluation stopped": [{"stopped": ""}, {"stopped": 0}, {"stopped": []}],
     }  # fmt: skip

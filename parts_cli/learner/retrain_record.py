@@ -19,6 +19,13 @@ from parts_cli.learner.retrain import (
 from parts_cli.policy.residual import ResidualDims
 from parts_cli.runs import RUN_FILE_HINT
 
+# The offline scores `retrain` records per candidate and bottleneck, as the errors name them.
+OFFLINE_SCORES = {
+    "heldout_critic_loss": "held-out loss",
+    "bc_success": "BC error",
+    "q_mean": "mean Q",
+}
+
 
 def load_retrain_result(run_dir: Path, retrain_id: int) -> RetrainResult:
     """Retraining `retrain_id` of the run as `retrain` returned it, from its record
@@ -76,8 +83,8 @@ def _check_recorded(
 ) -> None:
     """What the selection rests on, present for every retrained bottleneck: its curation (else
     the run's current networks would be deployed as the candidate's), the last online attempt
-    it saw (else a redeploy replays every attempt after D~_k again), each candidate's held-out
-    loss (the scores the operator's table shows)."""
+    it saw (else a redeploy replays every attempt after D~_k again), each candidate's offline
+    scores (the operator's table shows them)."""
     if not composition:
         raise ValueError("it records no retrained bottleneck")
     unseen = [name for name in composition if name not in online]
@@ -87,13 +94,12 @@ def _check_recorded(
     if len(set(indices)) != len(indices):
         raise ValueError(f"its candidates' numbers repeat ({', '.join(map(str, indices))})")
     for candidate in candidates:
-        unscored = [
-            n for n in composition if "heldout_critic_loss" not in candidate.scores.get(n, {})
-        ]
-        if unscored:
-            raise ValueError(
-                f"candidate {candidate.index} has no held-out loss of {', '.join(unscored)}"
-            )
+        for key, what in OFFLINE_SCORES.items():
+            unscored = [n for n in composition if key not in candidate.scores.get(n, {})]
+            if unscored:
+                raise ValueError(
+                    f"candidate {candidate.index} has no {what} of {', '.join(unscored)}"
+                )
 
 
 def _recorded_candidate(folder: Path, entry: Any) -> Candidate:
