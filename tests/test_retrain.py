@@ -443,6 +443,8 @@ def test_retrain_select_flags_and_records_are_checked(
         ("--select", "best",): "--rho is required to retrain (or --from r<k>",
         ("--from", "x1"): "--from: 'x1' names no retraining",
         ("--from", "r\u00b2"): "--from: 'r\u00b2' names no retraining",  # a digit int() refuses
+        ("--from", "r01"): "--from: 'r01' names no retraining",  # retrain/ holds r1, not r01
+        ("--from", "r0"): "--from: 'r0' names no retraining",
         ("--from", "r1", "--select", "\u00b2"): "neither `prompt`, `best` nor a candidate's number",
         ("--rho", "0.2", "--select", "\u00b9"): "neither `prompt`, `best` nor a candidate's number",
         ("--from", "r1", "--select", "first"): "neither `prompt`, `best` nor a candidate's number",

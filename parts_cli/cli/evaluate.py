@@ -577,7 +577,8 @@ def _parse_select(select: str) -> str | int:
 def _retrain_id(text: str) -> int:
     """`--from`: a retraining, r<k> (or k)."""
     digits = text[1:] if text.startswith("r") else text
-    if not (digits.isascii() and digits.isdigit()) or int(digits) < 1:
+    # the folder's own spelling: r01 names no folder (retrain/ holds r1), so it is refused
+    if not (digits.isascii() and digits.isdigit()) or digits.startswith("0"):
         raise InputError(
             f"--from: {text!r} names no retraining",
             [Problem(what="expected r<k>, as under runs/RUN/retrain/", where="--from", hint="e.g. r1")],
