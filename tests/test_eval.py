@@ -14,6 +14,7 @@ from parts_cli.errors import InputError
 from parts_cli.evaluation.episodes import EvalTarget, parse_seeds, run_target
 from parts_cli.evaluation.evaluate import evaluate_targets
 from parts_cli.evaluation.journal import fingerprint
+from parts_cli.evaluation.report import Evaluation, failure_rows
 from parts_cli.evaluation.summary import EpisodeOutcome, PolicySummary
 from parts_cli.evaluation.targets import run_target as target_of_run
 from parts_cli.evaluation.targets import task_contract_paths
@@ -190,6 +191,36 @@ def test_stage_groups_pool_over_episodes_and_survive_the_episode_json() -> None:
     assert [EpisodeOutcome.from_json(e.to_json()) for e in episodes] == episodes
     legacy = {k: v for k, v in episodes[0].to_json().items() if k != "stage_groups"}
     assert EpisodeOutcome.from_json(legacy).stage_groups == {}  # episodes.json of older runs
+
+
+def test_failure_causes_pool_over_episodes_and_survive_the_episode_json() -> None:
+    def episode(seed: int, causes: dict[str, int]) -> EpisodeOutcome:
+        failed = sum(causes.values())
+        return EpisodeOutcome(
+            seed, 0.5, False, None, {"grasp": (2, 2 + failed)}, [], failures={"grasp": causes}
+        )
+
+    episodes = [
+        episode(1, {"missed": 1, "slipped": 0, "released": 3}),
+        episode(2, {"missed": 0, "slipped": 2, "released": 1}),
+    ]
+    summary = PolicySummary(episodes, [])
+    assert summary.failures() == {"grasp": {"missed": 1, "slipped": 2, "released": 4}}
+    assert "failures" not in summary.to_json()  # the evaluation JSON's fields are the issue's
+    assert [EpisodeOutcome.from_json(e.to_json()) for e in episodes] == episodes
+    legacy = {k: v for k, v in episodes[0].to_json().items() if k != "failures"}
+    assert EpisodeOutcome.from_json(legacy).failures == {}  # episodes.json of older runs
+    for bad in ({"grasp": {"released": -1}}, {"grasp": {"released": True}}, {"grasp": [1]}):
+        with pytest.raises(ValueError, match="failures"):
+            EpisodeOutcome.from_json({**episodes[0].to_json(), "failures": bad})
+    evaluation = Evaluation("lego_sort", [1, 2], {"base": summary})
+    header, rows = failure_rows(evaluation)
+    assert header == ["policy", "grasp missed", "grasp slipped", "grasp released"]
+    assert rows == [["base", "1 (14%)", "2 (29%)", "4 (57%)"]]
+    assert failure_rows(Evaluation("x", [1], {"base": PolicySummary([episode(1, {})], [])})) == (
+        [],
+        [],
+    )
 
 
 def test_a_constant_target_is_the_base_with_a_fixed_residual() -> None:
@@ -446,6 +477,12 @@ def test_cli_base_only_on_the_sim(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
     assert [sum(c[i] for c in by_size.values()) for i in (0, 1)] == episode["stages"]["grasp"]
     assert "grasp 2.3 cm" in (tmp_path / "eval" / "report.md").read_text()
     assert "grasp 2.6 cm" in result.output
+    # every failed grasp has one cause (episodes.json; the evaluation JSON keeps the fields)
+    ok, trials = episode["stages"]["grasp"]
+    assert set(episode["failures"]["grasp"]) == {"missed", "slipped", "released"}
+    assert sum(episode["failures"]["grasp"].values()) == trials - ok
+    assert "failures" not in base
+    assert "grasp released" in result.output and "grasp slipped" in result.output
     film = tmp_path / "eval" / "videos" / "base_seed1000.mp4"
     # rich folds a long path wherever the line ends: compare without any whitespace
     assert f"videos:{film.parent}(1MP4,H.264)" in "".join(result.output.split())

@@ -61,6 +61,9 @@ class TaskReport:
     # stage -> group -> (successes, trials): a stage's trials split by a property of the
     # object (the sim: grasp per brick size); a stage's groups sum to its counts
     stage_groups: dict[str, dict[str, tuple[int, int]]] = field(default_factory=dict)
+    # stage -> cause -> failed trials: why a stage's trials failed, where the backend can tell
+    # (the sim: a grasp missed, slipped or released); a stage's causes sum to its failures
+    failures: dict[str, dict[str, int]] = field(default_factory=dict)
 
 
 @runtime_checkable

@@ -249,9 +249,9 @@ def eval_command(
             markup=False,
         )
     console.print(evaluation_table(evaluation))
-    groups = group_table(evaluation)
-    if groups is not None:
-        console.print(groups)
+    for table in (group_table(evaluation), failure_table(evaluation)):
+        if table is not None:
+            console.print(table)
     for key in ("report", "chart", "json"):
         console.print(f"{key}: {paths[key]}", markup=False)
     films = sorted((plan.folder / "videos").glob("*.mp4")) if video else []
@@ -435,6 +435,16 @@ def group_table(evaluation: object) -> Table | None:
     if not header:
         return None
     return fitted_table("stages by group (ground truth, 95% CI)", header, rows)
+
+
+def failure_table(evaluation: object) -> Table | None:
+    from parts_cli.evaluation.report import Evaluation, failure_rows
+
+    assert isinstance(evaluation, Evaluation)
+    header, rows = failure_rows(evaluation)
+    if not header:
+        return None
+    return fitted_table("failed trials by cause (ground truth)", header, rows)
 
 
 @handle_errors

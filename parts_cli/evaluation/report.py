@@ -135,6 +135,28 @@ def group_rows(evaluation: Evaluation) -> tuple[list[str], list[list[str]]]:
     return header, rows
 
 
+def failure_rows(evaluation: Evaluation) -> tuple[list[str], list[list[str]]]:
+    """Header and rows of the stages' failures by cause (the sim: a grasp missed, slipped or
+    released), each as a count and a share of that stage's failures; none if no backend tells."""
+    columns: list[tuple[str, str]] = []
+    for summary in evaluation.policies.values():
+        for stage, causes in summary.failures().items():
+            columns += [(stage, cause) for cause in causes if (stage, cause) not in columns]
+    if not columns:
+        return [], []
+    header = ["policy"] + [f"{stage} {cause}" for stage, cause in columns]
+    rows = []
+    for name, summary in evaluation.policies.items():
+        failures = summary.failures()
+        row = [name]
+        for stage, cause in columns:
+            n = failures.get(stage, {}).get(cause, 0)
+            total = sum(failures.get(stage, {}).values())
+            row.append(f"{n} ({100 * n / total:.0f}%)" if total else "0")
+        rows.append(row)
+    return header, rows
+
+
 def render_report(evaluation: Evaluation, chart_name: str, videos: list[Path]) -> str:
     """report.md: what was evaluated, on which seeds, and the table with intervals."""
     header, rows = summary_rows(evaluation)
@@ -166,6 +188,18 @@ def render_report(evaluation: Evaluation, chart_name: str, videos: list[Path]) -
         ]
         lines += ["| " + " | ".join(group_header) + " |", "|" + "---|" * len(group_header)]
         lines += ["| " + " | ".join(row) + " |" for row in group_table]
+    failure_header, failure_table = failure_rows(evaluation)
+    if failure_header:
+        lines += [
+            "",
+            "Failed trials by cause (ground truth, with each cause's share of the stage's failures; "
+            "the sim's grasps: *missed* never lifted in a hold, *slipped* lost while the fingers "
+            "were still commanded onto the brick, *released* lost after the policy opened them to "
+            "the brick's width):",
+            "",
+        ]
+        lines += ["| " + " | ".join(failure_header) + " |", "|" + "---|" * len(failure_header)]
+        lines += ["| " + " | ".join(row) + " |" for row in failure_table]
     lines += ["", f"![results]({chart_name})", "", "## What was evaluated", ""]
     for name, source in evaluation.sources.items():
         details = ", ".join(f"{key}: {value}" for key, value in source.items() if key != "notes")

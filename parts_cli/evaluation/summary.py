@@ -6,6 +6,7 @@
                                mean completion s  successful episodes only (None if none)
                                per bottleneck     attempts, success rate  Wilson
                                per stage group    sum s/t    Wilson (the sim: grasp per brick size)
+                               failures by cause  counts     (the sim: grasps missed, slipped, released)
 
 Stage counts come from the backend's ground truth (`TaskReport.stages`), never from a
 verifier. A bottleneck attempt counts as a success by ground truth where the backend
@@ -37,6 +38,7 @@ class EpisodeOutcome:
     end_reason: str = ""
     wall_s: float = 0.0
     stage_groups: dict[str, dict[str, tuple[int, int]]] = field(default_factory=dict)
+    failures: dict[str, dict[str, int]] = field(default_factory=dict)  # stage -> cause -> count
 
     @classmethod
     def from_result(cls, result: EpisodeResult, wall_s: float = 0.0) -> EpisodeOutcome:
@@ -61,6 +63,10 @@ class EpisodeOutcome:
                 stage: {group: (int(s), int(t)) for group, (s, t) in groups.items()}
                 for stage, groups in report.stage_groups.items()
             },
+            failures={
+                stage: {cause: int(n) for cause, n in causes.items()}
+                for stage, causes in report.failures.items()
+            },
         )
 
     def to_json(self) -> dict[str, Any]:
@@ -77,6 +83,7 @@ class EpisodeOutcome:
                 stage: {group: list(counts) for group, counts in groups.items()}
                 for stage, groups in self.stage_groups.items()
             },
+            "failures": {stage: dict(causes) for stage, causes in self.failures.items()},
         }
 
     @classmethod
@@ -103,6 +110,13 @@ class EpisodeOutcome:
                 for stage, groups in _typed(
                     data.get("stage_groups", {}), dict, "stage_groups"
                 ).items()
+            },
+            failures={
+                str(stage): {
+                    str(cause): _count(n, f"failures.{stage}.{cause}")
+                    for cause, n in _typed(causes, dict, f"failures.{stage}").items()
+                }
+                for stage, causes in _typed(data.get("failures", {}), dict, "failures").items()
             },
         )
 
@@ -210,6 +224,16 @@ class PolicySummary:
             stage: {group: Rate(ok, n) for group, (ok, n) in groups.items()}
             for stage, groups in pooled.items()
         }
+
+    def failures(self) -> dict[str, dict[str, int]]:
+        """stage -> cause -> failed trials, pooled, causes in the order the episodes report them."""
+        pooled: dict[str, dict[str, int]] = {}
+        for episode in self.episodes:
+            for stage, causes in episode.failures.items():
+                counts = pooled.setdefault(stage, {})
+                for cause, n in causes.items():
+                    counts[cause] = counts.get(cause, 0) + n
+        return pooled
 
     def bottlenecks(self) -> dict[str, Rate]:
         result = {}

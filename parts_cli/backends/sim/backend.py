@@ -244,7 +244,13 @@ class SimBackend(SimRobot):
         )
 
     def _new_tracker(self) -> LegoTracker:
-        return LegoTracker(self.layout.colour, self.config.deadline_s, group=self._size_labels)
+        return LegoTracker(
+            self.layout.colour,
+            self.config.deadline_s,
+            group=self._size_labels,
+            widths=self.scene.brick_widths,
+            max_gap=self.arms.max_gap,
+        )
 
     def close(self) -> None:
         if self.camera is not None:

@@ -17,11 +17,21 @@ Per-brick stages, each conditional on the one before (from simulator truth only)
 Only resolved trials count: a stage still in progress when the episode ends (the brick
 being approached, the attempt, transport or placement under way at the deadline) is
 neither a success nor a trial.
+
+Each failed grasp attempt also gets a cause (`TaskReport.failures["grasp"]`), from the
+commanded finger gap at the moment the lifted brick left the fingers:
+
+    missed     never held between both pads (closed on nothing, or pushed the brick away)
+    slipped    held, then lost while the fingers were still commanded onto it (a closure
+               too weak for the lift)
+    released   held, then lost after the command had opened the fingers to within
+               RELEASE_CLEARANCE of the brick's width or wider (the policy let go of it)
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TypedDict
 
 import numpy as np
 
@@ -37,7 +47,21 @@ GRASP_HOLD_S = 1.0  # held and lifted for this long = grasp success
 ATTEMPT_TIMEOUT_S = 10.0
 DROP_STEPS = 4  # contact lost this many control steps in a row = dropped
 MAX_FAILURES = 3  # failed grasps in a row after which the rule moves on to another brick
+# A commanded gap this close to the brick's width squeezes it with under 0.06 N per finger
+# (the sim's fingers: 75 N/m each), so a brick lost there was let go, not squeezed out.
+RELEASE_CLEARANCE = 0.0015
+GRASP_FAILURES = ("missed", "slipped", "released")
 TARGET_TIMEOUT_S = 15.0  # a target not engaged this long is deferred (an approach takes ~5 s)
+
+
+class AttemptRecord(TypedDict):
+    """One ended grasp attempt, as the report's details list it."""
+
+    brick: int
+    start: float
+    end: float
+    success: bool
+    cause: str | None  # GRASP_FAILURES' name for a failure, None for a success
 
 
 @dataclass
@@ -45,6 +69,9 @@ class Attempt:
     brick: int
     start: float
     held_since: float | None = None
+    touched: bool = False  # held between both pads at some point
+    was_held: bool = False  # both pads on the brick at the last step
+    lost_clearance: float | None = None  # commanded gap - brick width when it last left the pads
 
 
 @dataclass
@@ -54,6 +81,8 @@ class LegoTracker:
     colour: np.ndarray  # (N,) bin index per brick
     deadline_s: float
     group: tuple[str, ...] = ()  # (N,) label per brick for the report's grasp split ("2.6 cm")
+    widths: np.ndarray | None = None  # (N,) true brick widths (m), for the failures' causes
+    max_gap: float = 0.0  # pad gap at openness 1 (m)
     failures: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     target: int = -1
     targeted: set[int] = field(default_factory=set)
@@ -62,7 +91,7 @@ class LegoTracker:
     approached: set[int] = field(default_factory=set)
     armed: int = -1  # the brick whose entry state was reached last, until a closing books it
     attempt: Attempt | None = None
-    attempts: list[dict[str, float | int | bool]] = field(default_factory=list)
+    attempts: list[AttemptRecord] = field(default_factory=list)
     grasps_ok: int = 0
     carrying: int = -1
     lost_steps: int = 0
@@ -165,9 +194,15 @@ class LegoTracker:
                 self.armed = -1
             return
         attempt = self.attempt
+        now_held = bool(held[attempt.brick])
+        if attempt.was_held and not now_held:  # the brick left the pads
+            attempt.lost_clearance = self._clearance(attempt.brick, command)
+        attempt.was_held = now_held
+        attempt.touched |= now_held
         lifted = held & (state.lift >= HELD_LIFT)
         if lifted.any():
             attempt.brick = int(lifted.argmax())
+            attempt.touched = attempt.was_held = True
             attempt.held_since = t if attempt.held_since is None else attempt.held_since
             if t - attempt.held_since >= GRASP_HOLD_S - 1e-9:
                 self._end_attempt(t, True)
@@ -179,11 +214,31 @@ class LegoTracker:
         if command > REOPEN_ABOVE or t - attempt.start > ATTEMPT_TIMEOUT_S:
             self._end_attempt(t, False)
 
+    def _clearance(self, brick: int, command: float) -> float | None:
+        """Commanded pad gap minus the brick's width (m); None where widths are not known."""
+        if self.widths is None or not self.max_gap:
+            return None
+        return command * self.max_gap - float(self.widths[brick])
+
+    def _cause(self, attempt: Attempt) -> str:
+        if not attempt.touched:
+            return "missed"
+        clearance = attempt.lost_clearance
+        return (
+            "released" if clearance is not None and clearance >= -RELEASE_CLEARANCE else "slipped"
+        )
+
     def _end_attempt(self, t: float, success: bool) -> None:
         assert self.attempt is not None
         self.failures[self.attempt.brick] = 0 if success else self.failures[self.attempt.brick] + 1
         self.attempts.append(
-            {"brick": self.attempt.brick, "start": self.attempt.start, "end": t, "success": success}
+            {
+                "brick": self.attempt.brick,
+                "start": self.attempt.start,
+                "end": t,
+                "success": success,
+                "cause": None if success else self._cause(self.attempt),
+            }
         )
         self.attempt = None
         self.armed = -1  # the next attempt needs an entry of its own
@@ -236,12 +291,20 @@ class LegoTracker:
                 "deadline_reached": self.progress_at_deadline is not None,
             },
             stage_groups={"grasp": self._grasps_by_group()} if self.group else {},
+            failures={"grasp": self._grasp_failures()},
         )
+
+    def _grasp_failures(self) -> dict[str, int]:
+        counts = dict.fromkeys(GRASP_FAILURES, 0)
+        for attempt in self.attempts:
+            if not attempt["success"]:
+                counts[str(attempt["cause"])] += 1  # a failure always has one
+        return counts
 
     def _grasps_by_group(self) -> dict[str, tuple[int, int]]:
         counts = {label: [0, 0] for label in dict.fromkeys(self.group)}  # first-seen order
         for attempt in self.attempts:
-            pair = counts[self.group[int(attempt["brick"])]]
+            pair = counts[self.group[attempt["brick"]]]
             pair[0] += bool(attempt["success"])
             pair[1] += 1
         return {label: (ok, n) for label, (ok, n) in counts.items()}
