@@ -466,28 +466,3 @@ def test_a_config_whose_sizes_disagree_is_refused_as_it_loads(
     with pytest.raises(InputError, match="configuration is damaged") as caught:
         load_base_policy(damaged)
     assert message in " ".join(problem.render() for problem in caught.value.problems)
-
-
-def test_input_noise_keeps_the_policy_off_a_reading_it_cannot_trust(
-    tmp_path: Path, trained: tuple[FlowBasePolicy, Path, list[float]]
-) -> None:
-    """The synthetic gripper command is the sign of input 3. Trained with that input drowned in
-    noise (augmentation), the policy's gripper no longer follows it; without noise it does. A
-    noise on an input the policy does not see is refused before a step is trained."""
-    demos = load_demos(write_synthetic_demos(tmp_path / "demos"))
-    noisy, config = train_base_policy(
-        demos, SPEC, TINY.model_copy(update={"input_noise": {"policy_input.3": 30.0}})
-    )
-    assert config.training["recipe"]["input_noise"] == {"policy_input.3": 30.0}
-
-    def follows_input_3(policy: FlowBasePolicy) -> float:
-        rows = [observation(policy, seed) for seed in range(64)]
-        grips = [policy.infer(o, noise=np.zeros((4, 5), np.float32)).actions[0, 4] for o in rows]
-        signs = [float(o.policy_input[3] > 0) for o in rows]  # type: ignore[index]
-        return float(np.corrcoef(grips, signs)[0, 1])
-
-    clean, _, _ = trained
-    assert follows_input_3(clean) > 0.8
-    assert abs(follows_input_3(FlowBasePolicy(config, noisy))) < 0.5
-    with pytest.raises(InputError, match="input_noise names inputs the policy does not see: ee.q"):
-        train_base_policy(demos, SPEC, TINY.model_copy(update={"input_noise": {"ee.q": 0.1}}))

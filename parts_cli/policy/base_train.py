@@ -17,14 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from parts_cli.catalogue import TaskSpec
 from parts_cli.errors import InputError, Problem
 from parts_cli.policy.base import BasePolicyConfig
-from parts_cli.policy.base_data import (
-    ChunkCodec,
-    DemoSet,
-    chunk_pairs,
-    fit_codec,
-    input_names,
-    kept_inputs,
-)
+from parts_cli.policy.base_data import DemoSet, chunk_pairs, fit_codec, input_names, kept_inputs
 from parts_cli.policy.base_model import FlowPolicyConfig, FlowPolicyNet
 
 
@@ -64,12 +57,6 @@ class BaseTrainConfig(BaseModel):
     ignore_inputs: list[str] = Field(
         default=["gripper.command"],
         description="Input entries (by name suffix) the policy does not see (its own last command).",
-    )
-    input_noise: dict[str, float] = Field(
-        default_factory=dict,
-        description="Gaussian noise (std, in the input's own units) added to these inputs (by "
-        "name suffix) in every minibatch, so that the policy cannot lean on one reading alone "
-        "(augmentation; none by default).",
     )
     use_proprio: bool = Field(
         default=False, description="Append proprio to policy_input as network input."
@@ -208,22 +195,7 @@ def train_base_policy(
         flow_steps=config.flow_steps,
     )
     net = FlowPolicyNet(network)
-    kept_names = [names[i] for i in keep]
-    noise = np.array(
-        [
-            next((std for suffix, std in config.input_noise.items() if name.endswith(suffix)), 0.0)
-            for name in kept_names
-        ],
-        dtype=np.float32,
-    )
-    unmatched = [s for s in config.input_noise if not any(n.endswith(s) for n in kept_names)]
-    if unmatched:
-        raise InputError(
-            f"input_noise names inputs the policy does not see: {', '.join(unmatched)}",
-            [Problem(what="no such input", where="input_noise", hint=", ".join(kept_names))],
-        )
-    batches = _NoisyInputs(observations, codec, noise, config.seed) if noise.any() else obs_tensor
-    fit = _fit(net, batches, chunk_tensor, config, on_progress, should_stop)
+    fit = _fit(net, obs_tensor, chunk_tensor, config, on_progress, should_stop)
     policy_config = BasePolicyConfig(
         task=spec.name,
         action_names=spec.action_names(),
@@ -267,29 +239,6 @@ def train_base_policy(
     return net, policy_config
 
 
-class _NoisyInputs:
-    """Network inputs of minibatches with Gaussian noise on some raw inputs (augmentation),
-    encoded as the codec encodes them; its own generator, so the batching draws are unchanged."""
-
-    def __init__(self, raw: np.ndarray, codec: ChunkCodec, std: np.ndarray, seed: int) -> None:
-        self.raw = torch.from_numpy(raw.astype(np.float32))
-        self.std = torch.from_numpy(std)
-        self.mean = torch.from_numpy(codec.observation_mean.astype(np.float32))
-        self.scale = torch.from_numpy(codec.observation_std.astype(np.float32))
-        self.fine_gain = float(codec.fine_gain)
-        self.generator = torch.Generator().manual_seed(seed + 1)
-        self.shape = (raw.shape[0],)
-
-    def __getitem__(self, batch: torch.Tensor) -> torch.Tensor:
-        raw = self.raw[batch]
-        raw = raw + self.std * torch.randn(raw.shape, generator=self.generator)
-        coarse = (raw - self.mean) / self.scale
-        if self.fine_gain <= 0:
-            return coarse
-        fine = self.fine_gain * raw / self.scale
-        return torch.cat([coarse, torch.sign(fine) * torch.log1p(fine.abs())], dim=-1)
-
-
 @dataclass
 class FitResult:
     loss: float  # mean flow loss of the last logged window
@@ -301,7 +250,7 @@ class FitResult:
 
 def _fit(
     net: FlowPolicyNet,
-    observations: torch.Tensor | _NoisyInputs,
+    observations: torch.Tensor,
     chunks: torch.Tensor,
     config: BaseTrainConfig,
     on_progress: Callable[[TrainProgress], None] | None,
