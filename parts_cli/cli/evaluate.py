@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -428,23 +429,26 @@ def evaluation_table(evaluation: object) -> Table:
 
 
 def group_table(evaluation: object) -> Table | None:
-    from parts_cli.evaluation.report import Evaluation, group_rows
+    from parts_cli.evaluation.report import group_rows
 
-    assert isinstance(evaluation, Evaluation)
-    header, rows = group_rows(evaluation)
-    if not header:
-        return None
-    return fitted_table("stages by group (ground truth, 95% CI)", header, rows)
+    return _split_table(evaluation, group_rows, "stages by group (ground truth, 95% CI)")
 
 
 def failure_table(evaluation: object) -> Table | None:
-    from parts_cli.evaluation.report import Evaluation, failure_rows
+    from parts_cli.evaluation.report import failure_rows
+
+    return _split_table(evaluation, failure_rows, "failed trials by cause (ground truth)")
+
+
+def _split_table(
+    evaluation: object, rows_of: Callable[[Any], tuple[list[str], list[list[str]]]], title: str
+) -> Table | None:
+    """A per-stage split's table, or None where no backend reported that split."""
+    from parts_cli.evaluation.report import Evaluation
 
     assert isinstance(evaluation, Evaluation)
-    header, rows = failure_rows(evaluation)
-    if not header:
-        return None
-    return fitted_table("failed trials by cause (ground truth)", header, rows)
+    header, rows = rows_of(evaluation)
+    return fitted_table(title, header, rows) if header else None
 
 
 @handle_errors

@@ -12,6 +12,7 @@ Every file is written atomically (temporary name, then `os.replace`).
 from __future__ import annotations
 
 import datetime as dt
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -117,13 +118,21 @@ def summary_rows(evaluation: Evaluation) -> tuple[list[str], list[list[str]]]:
     return header, rows
 
 
+def _split_columns(
+    evaluation: Evaluation, split: Callable[[PolicySummary], Mapping[str, Mapping[str, object]]]
+) -> list[tuple[str, str]]:
+    """(stage, key) columns of a per-stage split, in the order the policies first report them."""
+    columns: list[tuple[str, str]] = []
+    for summary in evaluation.policies.values():
+        for stage, keys in split(summary).items():
+            columns += [(stage, key) for key in keys if (stage, key) not in columns]
+    return columns
+
+
 def group_rows(evaluation: Evaluation) -> tuple[list[str], list[list[str]]]:
     """Header and rows of the stages split by group (the sim: grasp per brick size); no
     columns when the backend reports no groups."""
-    columns: list[tuple[str, str]] = []
-    for summary in evaluation.policies.values():
-        for stage, groups in summary.stage_groups().items():
-            columns += [(stage, group) for group in groups if (stage, group) not in columns]
+    columns = _split_columns(evaluation, PolicySummary.stage_groups)
     if not columns:
         return [], []
     header = ["policy"] + [f"{stage} {group}" for stage, group in columns]
@@ -138,10 +147,7 @@ def group_rows(evaluation: Evaluation) -> tuple[list[str], list[list[str]]]:
 def failure_rows(evaluation: Evaluation) -> tuple[list[str], list[list[str]]]:
     """Header and rows of the stages' failures by cause (the sim: a grasp missed, slipped or
     released), each as a count and a share of that stage's failures; none if no backend tells."""
-    columns: list[tuple[str, str]] = []
-    for summary in evaluation.policies.values():
-        for stage, causes in summary.failures().items():
-            columns += [(stage, cause) for cause in causes if (stage, cause) not in columns]
+    columns = _split_columns(evaluation, PolicySummary.failures)
     if not columns:
         return [], []
     header = ["policy"] + [f"{stage} {cause}" for stage, cause in columns]
