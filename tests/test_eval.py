@@ -483,6 +483,10 @@ def test_cli_base_only_on_the_sim(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
     assert sum(episode["failures"]["grasp"].values()) == trials - ok
     assert "failures" not in base
     assert "grasp released" in result.output and "grasp slipped" in result.output
+    assert (
+        "| grasp missed | grasp slipped | grasp released |"
+        in (tmp_path / "eval" / "report.md").read_text()
+    )
     film = tmp_path / "eval" / "videos" / "base_seed1000.mp4"
     # rich folds a long path wherever the line ends: compare without any whitespace
     assert f"videos:{film.parent}(1MP4,H.264)" in "".join(result.output.split())

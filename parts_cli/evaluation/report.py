@@ -199,9 +199,9 @@ def render_report(evaluation: Evaluation, chart_name: str, videos: list[Path]) -
         lines += [
             "",
             "Failed trials by cause (ground truth, with each cause's share of the stage's failures; "
-            "the sim's grasps: *missed* never lifted in a hold, *slipped* lost while the fingers "
-            "were still commanded onto the brick, *released* lost after the policy opened them to "
-            "the brick's width):",
+            "the sim's grasps: *missed* never held between both pads, *slipped* lost while the "
+            "fingers were still commanded onto the brick, *released* lost after the policy had "
+            "opened them to within 1.5 mm of the brick's width):",
             "",
         ]
         lines += ["| " + " | ".join(failure_header) + " |", "|" + "---|" * len(failure_header)]
