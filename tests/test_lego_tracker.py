@@ -131,6 +131,11 @@ def test_a_failed_grasp_is_told_a_slip_from_a_release_by_the_commanded_gap() -> 
     for t, command in enumerate((0.9, 0.3, 0.3, 0.9)):  # enter, close on nothing, reopen
         missed.update(t * DT, state, hand, opening=0.9 if command > 0.5 else 0.3, command=command)
     assert missed.report().failures["grasp"] == {"missed": 1, "slipped": 0, "released": 0}
+    # without the bricks' widths no cause is given (a release cannot be told from a slip)
+    unknown = LegoTracker(colour=np.array([0, 1]), deadline_s=150.0)
+    for t, command in enumerate((0.9, 0.3, 0.3, 0.9)):
+        unknown.update(t * DT, state, hand, opening=0.9 if command > 0.5 else 0.3, command=command)
+    assert unknown.attempts[0]["cause"] is None and unknown.report().failures == {}
     # the causes add up to the stage's failures
     for tracker in (slipped, released, on_the_table, missed):
         ok, trials = tracker.report().stages["grasp"]

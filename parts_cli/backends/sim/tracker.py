@@ -18,8 +18,8 @@ Only resolved trials count: a stage still in progress when the episode ends (the
 being approached, the attempt, transport or placement under way at the deadline) is
 neither a success nor a trial.
 
-Each failed grasp attempt also gets a cause (`TaskReport.failures["grasp"]`), from the
-commanded finger gap at the moment the lifted brick left the fingers:
+Each failed grasp attempt also gets a cause (`TaskReport.failures["grasp"]`, where the tracker
+knows the bricks' widths), from the commanded finger gap at the moment the brick left the pads:
 
     missed     never held between both pads (closed on nothing, or pushed the brick away)
     slipped    held, then lost while the fingers were still commanded onto it (a closure
@@ -220,7 +220,9 @@ class LegoTracker:
             return None
         return command * self.max_gap - float(self.widths[brick])
 
-    def _cause(self, attempt: Attempt) -> str:
+    def _cause(self, attempt: Attempt) -> str | None:
+        if self.widths is None:
+            return None  # a release cannot be told from a slip
         if not attempt.touched:
             return "missed"
         clearance = attempt.lost_clearance
@@ -291,7 +293,7 @@ class LegoTracker:
                 "deadline_reached": self.progress_at_deadline is not None,
             },
             stage_groups={"grasp": self._grasps_by_group()} if self.group else {},
-            failures={"grasp": self._grasp_failures()},
+            failures={"grasp": self._grasp_failures()} if self.widths is not None else {},
         )
 
     def _grasp_failures(self) -> dict[str, int]:
