@@ -118,49 +118,53 @@ def summary_rows(evaluation: Evaluation) -> tuple[list[str], list[list[str]]]:
     return header, rows
 
 
-def _split_columns(
-    evaluation: Evaluation, split: Callable[[PolicySummary], Mapping[str, Mapping[str, object]]]
-) -> list[tuple[str, str]]:
-    """(stage, key) columns of a per-stage split, in the order the policies first report them."""
+def _split_rows(
+    evaluation: Evaluation,
+    split: Callable[[PolicySummary], Mapping[str, Mapping[str, Any]]],
+    cell: Callable[[Mapping[str, Any], str], str],
+) -> tuple[list[str], list[list[str]]]:
+    """Header and rows of a per-stage split (stage -> key -> value), one (stage, key) column per
+    key in the order the policies first report them; no columns when no policy reports one."""
+    splits = {name: split(summary) for name, summary in evaluation.policies.items()}
     columns: list[tuple[str, str]] = []
-    for summary in evaluation.policies.values():
-        for stage, keys in split(summary).items():
+    for stages in splits.values():
+        for stage, keys in stages.items():
             columns += [(stage, key) for key in keys if (stage, key) not in columns]
-    return columns
+    if not columns:
+        return [], []
+    header = ["policy"] + [f"{stage} {key}" for stage, key in columns]
+    rows = [
+        [name] + [cell(stages.get(stage, {}), key) for stage, key in columns]
+        for name, stages in splits.items()
+    ]
+    return header, rows
 
 
 def group_rows(evaluation: Evaluation) -> tuple[list[str], list[list[str]]]:
     """Header and rows of the stages split by group (the sim: grasp per brick size); no
     columns when the backend reports no groups."""
-    columns = _split_columns(evaluation, PolicySummary.stage_groups)
-    if not columns:
-        return [], []
-    header = ["policy"] + [f"{stage} {group}" for stage, group in columns]
-    rows = []
-    for name, summary in evaluation.policies.items():
-        split = summary.stage_groups()
-        rates = [split.get(stage, {}).get(group, Rate(0, 0)) for stage, group in columns]
-        rows.append([name] + [fmt_counted(rate) for rate in rates])
-    return header, rows
+    return _split_rows(
+        evaluation,
+        PolicySummary.stage_groups,
+        lambda rates, group: fmt_counted(rates.get(group, Rate(0, 0))),
+    )
 
 
 def failure_rows(evaluation: Evaluation) -> tuple[list[str], list[list[str]]]:
     """Header and rows of the stages' failures by cause (the sim: a grasp missed, slipped or
     released), each as a count and a share of that stage's failures; none if no backend tells."""
-    columns = _split_columns(evaluation, PolicySummary.failures)
-    if not columns:
-        return [], []
-    header = ["policy"] + [f"{stage} {cause}" for stage, cause in columns]
-    rows = []
-    for name, summary in evaluation.policies.items():
-        failures = summary.failures()
-        row = [name]
-        for stage, cause in columns:
-            n = failures.get(stage, {}).get(cause, 0)
-            total = sum(failures.get(stage, {}).values())
-            row.append(f"{n} ({100 * n / total:.0f}%)" if total else "0")
-        rows.append(row)
-    return header, rows
+
+    def share(causes: Mapping[str, Any], cause: str) -> str:
+        n, total = causes.get(cause, 0), sum(causes.values())
+        return f"{n} ({100 * n / total:.0f}%)" if total else "0"
+
+    return _split_rows(evaluation, PolicySummary.failures, share)
+
+
+def _markdown_table(header: list[str], rows: list[list[str]]) -> list[str]:
+    """A header and its rows as markdown table lines."""
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    return lines + ["| " + " | ".join(row) + " |" for row in rows]
 
 
 def render_report(evaluation: Evaluation, chart_name: str, videos: list[Path]) -> str:
@@ -181,10 +185,8 @@ def render_report(evaluation: Evaluation, chart_name: str, videos: list[Path]) -
         "on the one before (trials are pooled over episodes). Bottleneck success is ground truth at the "
         "verdict where known. Mean completion time is over successful episodes only.",
         "",
-        "| " + " | ".join(header) + " |",
-        "|" + "---|" * len(header),
+        *_markdown_table(header, rows),
     ]
-    lines += ["| " + " | ".join(row) + " |" for row in rows]
     group_header, group_table = group_rows(evaluation)
     if group_header:
         lines += [
@@ -192,8 +194,7 @@ def render_report(evaluation: Evaluation, chart_name: str, videos: list[Path]) -
             "A stage's trials split by group (ground truth; the sim: grasp per brick size):",
             "",
         ]
-        lines += ["| " + " | ".join(group_header) + " |", "|" + "---|" * len(group_header)]
-        lines += ["| " + " | ".join(row) + " |" for row in group_table]
+        lines += _markdown_table(group_header, group_table)
     failure_header, failure_table = failure_rows(evaluation)
     if failure_header:
         lines += [
@@ -204,8 +205,7 @@ def render_report(evaluation: Evaluation, chart_name: str, videos: list[Path]) -
             "opened them to within 1.5 mm of the brick's width):",
             "",
         ]
-        lines += ["| " + " | ".join(failure_header) + " |", "|" + "---|" * len(failure_header)]
-        lines += ["| " + " | ".join(row) + " |" for row in failure_table]
+        lines += _markdown_table(failure_header, failure_table)
     lines += ["", f"![results]({chart_name})", "", "## What was evaluated", ""]
     for name, source in evaluation.sources.items():
         details = ", ".join(f"{key}: {value}" for key, value in source.items() if key != "notes")
