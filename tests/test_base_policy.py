@@ -16,7 +16,13 @@ from parts_cli.backends.protocol import Observation
 from parts_cli.catalogue import arm_actions
 from parts_cli.cli.app import app
 from parts_cli.errors import InputError
-from parts_cli.policy.base import FlowBasePolicy, load_base_policy, save_checkpoint
+from parts_cli.policy.base import (
+    FlowBasePolicy,
+    bundled_demos,
+    load_base_policy,
+    save_checkpoint,
+    weights_digest,
+)
 from parts_cli.policy.base_data import DemoEpisode, deliberate_misses, load_demos
 from parts_cli.policy.base_model import FlowPolicyConfig, FlowPolicyNet
 from parts_cli.policy.base_train import BaseTrainConfig, train_base_policy
@@ -193,6 +199,43 @@ def test_mismatched_action_space_is_rejected(
     result = CliRunner().invoke(app, ["base", "info", str(renamed), "--task", "lego_sort"])
     assert result.exit_code == 2
     assert "action space" in result.output and "Traceback" not in result.output
+
+
+def test_the_shipped_base_is_fitted_to_the_bundled_demonstrations() -> None:
+    """`parts base train --demos bundled` trains the shipped base's recipe on its data: the
+    normalisation fitted to the bundled demonstrations equals the shipped one to the last bit,
+    and the checkpoint's record names them and the trainer's defaults (one step is trained)."""
+    shipped = load_base_policy().config
+    demos = load_demos(bundled_demos("lego_sort"))
+    _, fitted = train_base_policy(demos, SPEC, BaseTrainConfig(), should_stop=lambda: True)
+    for field in ("observation_mean", "observation_std", "action_scale", "action_mean"):
+        assert getattr(fitted, field) == getattr(shipped, field), field
+    assert fitted.action_std == shipped.action_std and fitted.network == shipped.network
+    record = shipped.training
+    assert record["demos"] == "bundled" and record["recipe"] == BaseTrainConfig().model_dump()
+    assert (record["demo_episodes"], record["demo_steps"]) == (len(demos.episodes), demos.steps)
+    assert record["demo_seeds"] == demos.meta["seeds"] == list(range(60))
+    assert record["demonstrator"] == demos.meta["demonstrator"]
+    assert record["total_steps"] == record["steps"] == fitted.training["total_steps"]
+
+
+def test_bundled_demonstrations_exist_only_for_lego_sort(tmp_path: Path) -> None:
+    out = tmp_path / "ckpt"
+    result = CliRunner().invoke(
+        app, ["base", "train", "--demos", "bundled", "--task", "cable_insert", "--out", str(out)]
+    )
+    assert (
+        result.exit_code == 2 and "no demonstrations ship for task 'cable_insert'" in result.output
+    )
+    assert "parts base demos --task cable_insert" in result.output and not out.exists()
+
+
+def test_base_info_prints_the_weights_digest(tmp_path: Path) -> None:
+    from parts_cli.policy.base import SHIPPED_CHECKPOINT
+
+    result = CliRunner().invoke(app, ["base", "info"])
+    assert result.exit_code == 0 and weights_digest(SHIPPED_CHECKPOINT)[:16] in result.output
+    assert weights_digest(SHIPPED_CHECKPOINT).startswith("e46f52214d6c21c1")
 
 
 def test_train_rejects_missing_or_malformed_demos(tmp_path: Path) -> None:

@@ -102,7 +102,12 @@ def demos_command(
 @handle_errors
 def train_command(
     demos: Annotated[
-        Path, typer.Option("--demos", help="Demonstration folder (from `parts base demos`).")
+        Path,
+        typer.Option(
+            "--demos",
+            help="Demonstration folder (from `parts base demos`), or `bundled`: those the shipped "
+            "base was trained on.",
+        ),
     ],
     out: Annotated[Path, typer.Option("--out", help="Checkpoint folder to write.")] = DEFAULT_OUT,
     overwrite: Annotated[
@@ -126,7 +131,7 @@ def train_command(
     task: TaskOption = "lego_sort",
 ) -> None:
     """Fine-tune the flow-matching base policy on demonstrations (reproduces the shipped one)."""
-    from parts_cli.policy.base import check_checkpoint_out, save_checkpoint
+    from parts_cli.policy.base import bundled_demos, check_checkpoint_out, save_checkpoint
     from parts_cli.policy.base_data import load_demos
     from parts_cli.policy.base_train import (
         BaseTrainConfig,
@@ -161,10 +166,12 @@ def train_command(
         raise InputError("invalid training options", problems) from None
     check_output(out, "--out", folder=True, replaced=True)
     check_checkpoint_out(out, overwrite=overwrite)  # before the demos are read or a step trained
-    demo_set = load_demos(demos)
+    bundled = str(demos) == "bundled"
+    demo_set = load_demos(bundled_demos(task) if bundled else demos)
     check_demos(demo_set, spec)  # their task, rate and actions: before the first step
+    source = f"the bundled demonstrations, {demo_set.folder}" if bundled else str(demos)
     console.print(
-        f"{len(demo_set.episodes)} episodes, {demo_set.steps} steps from {demos}", markup=False
+        f"{len(demo_set.episodes)} episodes, {demo_set.steps} steps from {source}", markup=False
     )
     columns = (
         TextColumn("[bold]training"),
@@ -186,6 +193,8 @@ def train_command(
             net, policy_config = train_base_policy(
                 demo_set, spec, config, on_progress=update, should_stop=stop
             )
+        if bundled:  # recorded by name, not by this installation's path to them
+            policy_config.training["demos"] = "bundled"
         path = save_checkpoint(policy_config, net, out)  # a stopped training is saved too
     finally:
         signal.signal(signal.SIGINT, previous)
@@ -213,13 +222,15 @@ def info_command(
     ] = None,
 ) -> None:
     """Show a base-policy checkpoint: task, action space, C, E, rate, sizes, training, inference time."""
-    from parts_cli.policy.base import load_base_policy
+    from parts_cli.policy.base import load_base_policy, shipped_checkpoint, weights_digest
     from parts_cli.policy.base_eval import time_inference
     from parts_cli.tasks import get_task_spec
 
     if task is None and checkpoint is None:
         task = "lego_sort"  # the shipped default's
-    policy = load_base_policy(checkpoint, get_task_spec(task) if task else None)
+    spec = get_task_spec(task) if task else None
+    policy = load_base_policy(checkpoint, spec)
+    folder = checkpoint if checkpoint is not None else shipped_checkpoint(spec)
     config = policy.config
     training = config.training
     table = Table(title="base policy", show_header=False)
@@ -234,6 +245,7 @@ def info_command(
         "flow steps K": str(config.network.flow_steps),
         "parameters": f"{sum(p.numel() for p in policy.net.parameters()):,}",
         "demonstrations": _demonstrations(training),
+        "weights sha256": weights_digest(folder)[:16],
         "trained": f"{training.get('steps')} steps, {training.get('train_seconds')} s"
         + (
             f" (stopped early: {training['stopped_early']})"
@@ -257,6 +269,8 @@ def _demonstrations(training: dict[str, Any]) -> str:
         shown += f", {training.get('demo_brick_size')} bricks of {sizes}"
     elif widths:
         shown += f", brick widths recorded as {widths!r}"
+    if training.get("demos") == "bundled":
+        shown += " (bundled: `--demos bundled`)"
     return shown
 
 

@@ -7,11 +7,14 @@ A checkpoint is a folder with `config.json` (task, action names, C, E, control r
 observation layout, normalisation statistics, network sizes, how it was trained) and
 `weights.safetensors`; loading never unpickles anything. `load_base_policy()` with no
 path loads the checkpoint shipped for the task (`parts_cli/assets/base_policy/` for lego_sort,
-`parts_cli/assets/base_policy_cable_insert/` for cable_insert).
+`parts_cli/assets/base_policy_cable_insert/` for cable_insert). lego_sort's base also ships the
+demonstrations it was trained on (`parts_cli/assets/base_policy_demos/`), so that
+`parts base train --demos bundled` rebuilds it.
 """
 
 from __future__ import annotations
 
+import hashlib
 import shutil
 import time
 from pathlib import Path
@@ -38,6 +41,8 @@ SHIPPED_CHECKPOINTS = {
     "lego_sort": SHIPPED_CHECKPOINT,
     "cable_insert": ASSETS / "base_policy_cable_insert",
 }
+# The demonstrations a shipped checkpoint was trained on, where they ship beside it.
+BUNDLED_DEMOS = {"lego_sort": ASSETS / "base_policy_demos"}
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "weights.safetensors"
 FORMAT = "parts.base_policy.v1"
@@ -320,6 +325,27 @@ def shipped_checkpoint(spec: TaskSpec | None) -> Path:
     if task not in SHIPPED_CHECKPOINTS:
         raise InputError(f"no base policy is shipped for task {task!r}: pass a checkpoint")
     return SHIPPED_CHECKPOINTS[task]
+
+
+def bundled_demos(task: str) -> Path:
+    """The demonstrations `task`'s shipped base policy was trained on."""
+    if task not in BUNDLED_DEMOS:
+        raise InputError(
+            f"--demos bundled: no demonstrations ship for task {task!r}",
+            [
+                Problem(
+                    what=f"bundled demonstrations exist for {', '.join(BUNDLED_DEMOS)}",
+                    where="--demos",
+                    hint=f"record them with `parts base demos --task {task} --out DIR`",
+                )
+            ],
+        )
+    return BUNDLED_DEMOS[task]
+
+
+def weights_digest(path: Path) -> str:
+    """sha256 of a checkpoint's weights file (hex): the same digest, the same network."""
+    return hashlib.sha256((path / WEIGHTS_FILE).read_bytes()).hexdigest()
 
 
 def load_base_policy(

@@ -43,7 +43,7 @@ class BaseTrainConfig(BaseModel):
     head_hidden: int = Field(default=256, ge=8, description="Velocity network width.")
     flow_steps: int = Field(default=8, ge=1, description="K: Euler steps at inference.")
     epochs: float = Field(
-        default=20.0,
+        default=25.0,  # the shipped lego_sort base's recipe
         gt=0,
         le=1e7,  # hours of steps at most (a test runs until Ctrl-C with 1e6)
         allow_inf_nan=False,
