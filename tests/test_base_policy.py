@@ -17,6 +17,7 @@ from parts_cli.catalogue import arm_actions
 from parts_cli.cli.app import app
 from parts_cli.errors import InputError
 from parts_cli.policy.base import (
+    SHIPPED_CHECKPOINT,
     FlowBasePolicy,
     bundled_demos,
     load_base_policy,
@@ -230,9 +231,7 @@ def test_bundled_demonstrations_exist_only_for_lego_sort(tmp_path: Path) -> None
     assert "parts base demos --task cable_insert" in result.output and not out.exists()
 
 
-def test_base_info_prints_the_weights_digest(tmp_path: Path) -> None:
-    from parts_cli.policy.base import SHIPPED_CHECKPOINT
-
+def test_base_info_prints_the_weights_digest() -> None:
     result = CliRunner().invoke(app, ["base", "info"])
     assert result.exit_code == 0 and weights_digest(SHIPPED_CHECKPOINT)[:16] in result.output
     assert weights_digest(SHIPPED_CHECKPOINT).startswith("e46f52214d6c21c1")
@@ -408,8 +407,6 @@ def test_train_never_replaces_a_folder_that_is_not_a_checkpoint(
 def test_train_replaces_a_checkpoint_only_with_overwrite(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from parts_cli.policy.base import SHIPPED_CHECKPOINT
-
     out = tmp_path / "ckpt"
     shutil.copytree(SHIPPED_CHECKPOINT, out)
     before = _snapshot(out)
@@ -499,8 +496,6 @@ def test_a_config_whose_sizes_disagree_is_refused_as_it_loads(
 ) -> None:
     """Never broadcast (a one-value action_low floors every coordinate) nor an IndexError at
     the first query: exit 2 naming the file."""
-    from parts_cli.policy.base import SHIPPED_CHECKPOINT
-
     damaged = tmp_path / "damaged"
     shutil.copytree(SHIPPED_CHECKPOINT, damaged)
     config = json.loads((damaged / "config.json").read_text())

@@ -229,8 +229,8 @@ def info_command(
     if task is None and checkpoint is None:
         task = "lego_sort"  # the shipped default's
     spec = get_task_spec(task) if task else None
-    policy = load_base_policy(checkpoint, spec)
     folder = checkpoint if checkpoint is not None else shipped_checkpoint(spec)
+    policy = load_base_policy(folder, spec)
     config = policy.config
     training = config.training
     table = Table(title="base policy", show_header=False)
