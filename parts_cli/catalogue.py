@@ -23,9 +23,11 @@ def coordinate_value(text: str, flag: str, example: str) -> tuple[str, float]:
     try:
         value = float(number)
     except ValueError:
-        value = math.nan
-    if not sep or not name or not math.isfinite(value):
+        value = None
+    if not sep or not name or value is None:
         raise InputError(f"{flag} {text!r}: expected COORDINATE=VALUE, e.g. {example}")
+    if not math.isfinite(value):
+        raise InputError(f"{flag} {text!r}: {number.strip()} is not a finite number")
     return name, value
 
 

@@ -185,9 +185,11 @@ def read_run_json(
 Model = TypeVar("Model", bound=BaseModel)
 
 
-def read_run_model(path: Path, model: type[Model], what: str = "the run's configuration") -> Model:
+def read_run_model(
+    path: Path, model: type[Model], what: str = "the run's configuration", hint: str = RUN_FILE_HINT
+) -> Model:
     """`path`'s JSON object as a `model`; each field that does not validate is a Problem."""
-    data = read_run_json(path, what, shape=dict)
+    data = read_run_json(path, what, shape=dict, hint=hint)
     try:
         return model.model_validate(data)
     except ValidationError as error:
@@ -258,8 +260,8 @@ def new_run_name() -> str:
 
 def check_new_run(root: Path, name: str | None) -> str:
     """The name a new run will get; a bad or taken name is an input error."""
-    name = name or new_run_name()
-    if "/" in name or name.startswith(".") or name in ("", "latest", "latest.txt"):
+    name = new_run_name() if name is None else name
+    if "/" in name or name.startswith(".") or name.strip() in ("", "latest", "latest.txt"):
         raise InputError(f"--run: {name!r} is not a usable run name")
     if (root / name).exists():
         problem = Problem(

@@ -52,7 +52,7 @@ def test_a_huge_seed_range_is_refused_before_it_is_listed() -> None:
     assert (
         "[99999999999999] outside the evaluation range 1000..1999" in caught.value.problems[0].what
     )
-    with pytest.raises(InputError, match="a seed is given twice"):
+    with pytest.raises(InputError, match="seed 1000 is given twice"):
         parse_seeds(",".join(["1000-1999"] * 1000), 20, "lego_sort")  # 10^6 seeds, never listed
     with pytest.raises(InputError, match="--episodes: more than"):
         parse_seeds(None, 10**15, "lego_sort")
@@ -254,3 +254,81 @@ def test_names_in_messages_print_as_written(tmp_path: Path) -> None:
     out = tmp_path / "schema[bold]:warning:.json"
     result = runner.invoke(app, ["contract", "schema", "--out", str(out)])
     assert result.exit_code == 0 and out.name in flat(result.output)
+
+
+# addresses, counts and names that used to slip past the checks (stop 42's audit) -------------
+
+
+@pytest.mark.parametrize("address", ["ws://127.0.0.1:abc", "ws://bad:99999", "ws://[::1"])
+def test_a_malformed_policy_server_address_is_an_input_error(address: str) -> None:
+    refused(
+        ["eval", "--base-only", "--task", "lego_sort", "--episodes", "1", "--base-policy", address],
+        f"not a server address: '{address}'",
+    )
+
+
+def test_a_malformed_robot_server_address_is_refused_before_the_token_is_asked_for(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.delenv("PARTS_ROBOT_TOKEN", raising=False)
+    refused(["robot", "catalogue", "remote://[::1", "--token", "x"], "not a server address")
+    refused(
+        ["eval", "--base-only", "--task", "lego_sort", "--backend", "remote://h:99999"],
+        "not a server address: 'remote://h:99999'",
+    )
+
+
+def test_a_schema_check_against_a_folder_or_a_binary_file_says_so(tmp_path: Path) -> None:
+    refused(["contract", "schema", "--check", "--out", str(tmp_path)], "is a folder")
+    binary = tmp_path / "schema.json"
+    binary.write_bytes(b"{}\xff\xfe")
+    refused(["contract", "docs", "--check", "--out", str(binary)], "is not UTF-8 text (byte 2)")
+    assert binary.read_bytes() == b"{}\xff\xfe"
+
+
+def test_counts_without_an_end_are_refused(tmp_path: Path) -> None:
+    refused(["bench", "sim", "--steps", HUGE], "--steps")
+    refused(["bench", "sim", "--episodes", "100000"], "less than or equal to 1000")
+    refused(["dry-run", "--contract", CONTRACT, "--episodes", "100000000"], "--episodes")
+    refused(
+        ["dry-run", "--contract", CONTRACT, "--episode-seconds", "1e9"],
+        "--episode-seconds: 1e+09 s is longer than lego_sort's deadline of 150 s",
+    )
+    refused(["dry-run", "--contract", CONTRACT, "--episode-seconds", "inf"], "not a finite number")
+
+
+def test_a_method_named_twice_and_an_empty_run_name_are_refused(tmp_path: Path) -> None:
+    out = tmp_path / "bench"
+    refused(
+        ["bench", "lego", "--methods", "parts,parts", "--out", str(out)],
+        "--methods: parts named more than once",
+    )
+    assert not out.exists()
+    runs = tmp_path / "runs"
+    refused(
+        ["train", "--contract", CONTRACT, "--run", "", "--budget", "1s", "--runs-dir", str(runs)],
+        "--run: '' is not a usable run name",
+    )
+    assert nothing_in(runs)
+
+
+def test_a_base_policy_config_of_another_format_or_chunking_names_its_file(
+    tmp_path: Path,
+) -> None:
+    from parts_cli.policy.base import SHIPPED_CHECKPOINT
+
+    for field, value, needle in (
+        ("format", "v999", "'v999' is not 'parts.base_policy.v1'"),
+        ("execute_steps", 100, "execute_steps E=100 exceeds the chunk size C=16"),
+    ):
+        folder = tmp_path / field
+        shutil.copytree(SHIPPED_CHECKPOINT, folder)
+        config = json.loads((folder / "config.json").read_text())
+        config[field] = value
+        (folder / "config.json").write_text(json.dumps(config))
+        refused(["base", "info", str(folder)], f"{folder / 'config.json'}", needle)
+
+
+def test_seed_lists_name_the_bad_part_and_the_repeated_seed() -> None:
+    refused(["base", "eval", "--seeds", "1,a"], "'a' is not a seed")
+    refused(["base", "eval", "--seeds", "1000,1001,1000"], "seed 1000 is given twice")

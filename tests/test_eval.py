@@ -335,7 +335,8 @@ def test_offset_policy_shifts_every_row_within_the_action_space_on_the_sim() -> 
     for bad, needle in [
         ("right.wrist=0.1", "lego_sort has no action coordinate right.wrist"),
         ("right.gripper=1.5", "as wide as right.gripper's whole range"),
-        ("right.gripper=nan", "expected COORDINATE=VALUE"),
+        ("right.gripper=nan", "nan is not a finite number"),
+        ("right.gripper", "expected COORDINATE=VALUE"),
     ]:
         with pytest.raises(InputError, match=needle):
             plan(bad)

@@ -251,7 +251,7 @@ def test_dry_run_measures_a_constant_residual_against_the_zero_one() -> None:
     for spec, message in (
         ("right.gripper", "expected COORDINATE=VALUE"),
         ("right.gripper=closed", "expected COORDINATE=VALUE"),
-        ("right.gripper=nan", "expected COORDINATE=VALUE"),
+        ("right.gripper=nan", "nan is not a finite number"),
         ("right.yaw=0.1", "right.yaw is in no contract's action mask .toy_grasp: right.gripper."),
         ("right.gripper=-0.6", "-0.6 is beyond toy_grasp's bound of \\+-0.5 on right.gripper"),
     ):

@@ -20,13 +20,21 @@ bench_app = typer.Typer(
 @bench_app.command("sim")
 @handle_errors
 def bench_sim(
-    steps: int = typer.Option(1500, "--steps", help="Control steps of the benchmark trajectory."),
-    repeats: int = typer.Option(3, "--repeats", help="Timed repeats; the best one is reported."),
+    steps: int = typer.Option(
+        1500, "--steps", min=30, max=1_000_000, help="Control steps of the benchmark trajectory."
+    ),
+    repeats: int = typer.Option(
+        3, "--repeats", min=1, max=100, help="Timed repeats; the best one is reported."
+    ),
     json_path: Path | None = typer.Option(
         None, "--json", help="Also write the figures to this JSON file."
     ),
     episodes: int = typer.Option(
-        1, "--episodes", min=0, help="Full-task episodes timing the PARTS runtime (0: none)."
+        1,
+        "--episodes",
+        min=0,
+        max=1000,
+        help="Full-task episodes timing the PARTS runtime (0: none).",
     ),
     task: str = typer.Option("lego_sort", "--task", help="The sim task whose scene is timed."),
 ) -> None:
@@ -41,10 +49,6 @@ def bench_sim(
     if task not in SIM_TASKS:
         raise InputError(f"--task: {task} has no sim scene (sim tasks: {', '.join(SIM_TASKS)})")
 
-    if steps < 30:
-        raise InputError(f"--steps: {steps} is too few (at least 30)")
-    if repeats < 1:
-        raise InputError(f"--repeats: {repeats} must be >= 1")
     if json_path is not None:
         check_output(json_path, "--json")
     result = measure_sim(steps=steps, repeats=repeats, task=task)

@@ -162,6 +162,9 @@ def _methods(methods: str, contract: Path, rho: float, task: str) -> list[str]:
         raise InputError(
             f"--methods: unknown {', '.join(unknown)} (known: {', '.join(POLICIES[1:])})"
         )
+    twice = sorted({name for name in chosen if chosen.count(name) > 1})
+    if twice:
+        raise InputError(f"--methods: {', '.join(twice)} named more than once")
     if contract.is_dir():
         raise InputError(f"--contract: {contract} is a folder; give one contract file")
     if not contract.is_file():

@@ -141,9 +141,19 @@ def _unit(unit: str) -> str:
 def _write_or_check(path: Path, text: str, check: bool, what: str, default: Path) -> None:
     if check:
         again = f"parts contract {what}" + ("" if path == default else f" --out {path}")
+        if path.is_dir():
+            raise InputError(f"--out: {path} is a folder, not the {what} file")
         if not path.is_file():
             raise InputError(f"--out: {path} does not exist (write it with `{again}`)")
-        if path.read_text(encoding="utf-8") != text:
+        try:
+            current = path.read_text(encoding="utf-8")
+        except UnicodeDecodeError as failure:
+            raise InputError(
+                f"--out: {path} is not UTF-8 text (byte {failure.start}); rewrite it with `{again}`"
+            ) from None
+        except OSError as failure:
+            raise InputError(f"--out: cannot read {path}: {failure.strerror}") from None
+        if current != text:
             raise PartsRuntimeError(f"{path} is out of date; run `{again}`")
         console.print(f"[green]{escape(str(path))} is up to date[/]")
         return

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import math
 import signal
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
@@ -400,7 +401,7 @@ def register(app: typer.Typer) -> None:
     def dry_run_command(
         contract: ContractOption = None,
         episodes: Annotated[
-            int, typer.Option("--episodes", min=1, help="Base-policy episodes.")
+            int, typer.Option("--episodes", min=1, max=1000, help="Base-policy episodes.")
         ] = 5,
         backend: BackendOption = "sim",
         robot_config: RobotConfigOption = None,
@@ -443,6 +444,14 @@ def register(app: typer.Typer) -> None:
             check_output(json_path, "--json")
         session = open_session(contract, backend, base_policy, robot_config=robot_config)
         with contextlib.closing(session.backend):  # the robot closed once the episodes ran
+            deadline = session.backend.spec.deadline_s
+            if episode_seconds is not None and not math.isfinite(episode_seconds):
+                raise InputError(f"--episode-seconds: {episode_seconds} is not a finite number")
+            if episode_seconds is not None and deadline and episode_seconds > deadline:
+                raise InputError(
+                    f"--episode-seconds: {episode_seconds:g} s is longer than "
+                    f"{session.backend.spec.name}'s deadline of {deadline:g} s"
+                )
             watch_operator_keys([session.backend])
             constants = constant_residuals(session, constant or [])
             report = dry_run(

@@ -67,8 +67,8 @@ def parse_seeds(text: str | None, episodes: int, task: str) -> list[int]:
             )
         return list(range(allowed.start, allowed.start + episodes))
     seeds: list[int] = []
-    for part in text.split(","):
-        first, last = _seed_span(part.strip())
+    spans = [_seed_span(part.strip()) for part in text.split(",")]  # malformed text first
+    for first, last in spans:
         outside = [seed for seed in dict.fromkeys((first, last)) if seed not in allowed]
         if outside:
             problem = Problem(
@@ -81,10 +81,14 @@ def parse_seeds(text: str | None, episodes: int, task: str) -> list[int]:
         seeds.extend(range(first, last + 1))
         if len(seeds) > len(allowed):  # more seeds than the range holds: some repeat
             break
-    if len(set(seeds)) != len(seeds):
-        raise InputError(
-            "--seeds: a seed is given twice", [Problem(what="duplicate seeds", where="--seeds")]
-        )
+    seen: set[int] = set()
+    for seed in seeds:
+        if seed in seen:
+            raise InputError(
+                f"--seeds: seed {seed} is given twice",
+                [Problem(what=f"seed {seed} more than once", where="--seeds")],
+            )
+        seen.add(seed)
     return seeds
 
 

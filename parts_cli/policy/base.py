@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
@@ -46,6 +46,7 @@ BUNDLED_DEMOS = {"lego_sort": ASSETS / "base_policy_demos"}
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "weights.safetensors"
 FORMAT = "parts.base_policy.v1"
+CHECKPOINT_HINT = "copy the checkpoint folder again, or retrain it with `parts base train`"
 
 
 class BasePolicyConfig(BaseModel):
@@ -101,6 +102,13 @@ class BasePolicyConfig(BaseModel):
         default_factory=dict, description="How the checkpoint was made."
     )
 
+    @field_validator("format")
+    @classmethod
+    def _known_format(cls, value: str) -> str:
+        if value != FORMAT:
+            raise ValueError(f"{value!r} is not {FORMAT!r}, the only checkpoint format parts reads")
+        return value
+
     @model_validator(mode="after")
     def _sizes_agree(self) -> BasePolicyConfig:
         """A damaged config is refused as it loads, not at the first query (or silently
@@ -129,6 +137,11 @@ class BasePolicyConfig(BaseModel):
             raise ValueError("relative_axes pair an action and a proprio entry that do not exist")
         if any(low > high for low, high in zip(self.action_low, self.action_high, strict=True)):
             raise ValueError("an action_low is above its action_high")
+        if self.execute_steps > self.network.chunk_size:
+            raise ValueError(
+                f"execute_steps E={self.execute_steps} exceeds the chunk size C="
+                f"{self.network.chunk_size}"
+            )
         return self
 
 
@@ -148,10 +161,6 @@ class FlowBasePolicy:
     """A `BasePolicy`: chunks from a flow-matching head, features from its encoder."""
 
     def __init__(self, config: BasePolicyConfig, net: FlowPolicyNet, seed: int = 0) -> None:
-        if config.execute_steps > config.network.chunk_size:
-            raise InputError(
-                f"execute_steps E={config.execute_steps} exceeds chunk_size C={config.network.chunk_size}"
-            )
         self.config = config
         self.net = net.eval()
         self.chunk_size = config.network.chunk_size  # C
@@ -280,7 +289,9 @@ def read_config(path: Path) -> BasePolicyConfig:
                 )
             ],
         )
-    return read_run_model(config_path, BasePolicyConfig, "the base policy's configuration")
+    return read_run_model(
+        config_path, BasePolicyConfig, "the base policy's configuration", CHECKPOINT_HINT
+    )
 
 
 def check_action_space(config: BasePolicyConfig, spec: TaskSpec, where: str) -> None:
@@ -358,8 +369,14 @@ def load_base_policy(
     if spec is not None:
         check_action_space(config, spec, str(path))
     net = FlowPolicyNet(config.network)
+    weights = path / WEIGHTS_FILE
     try:
-        state = load_file(str(path / WEIGHTS_FILE))
+        with weights.open("rb"):  # safetensors reports an unreadable file as a missing one
+            pass
+    except OSError as error:
+        raise InputError(f"{weights}: cannot read the weights ({error.strerror})") from None
+    try:
+        state = load_file(str(weights))
         net.load_state_dict(state)
     except (RuntimeError, OSError, SafetensorError) as error:
         raise InputError(

@@ -164,10 +164,12 @@ def resolve_base_policy(
 
         return load_base_policy(spec=task_spec, seed=seed)
     if spec_str.startswith(("ws://", "wss://")):
+        from parts_cli.serve.link import parse_ws_url
         from parts_cli.serve.openpi_client import connect_openpi_policy
         from parts_cli.serve.openpi_mapping import is_preset, load_mapping, load_preset
 
         url, _, fragment = spec_str.partition("#")
+        parse_ws_url(url, url.split("://", 1)[0])  # a malformed address is an input error
         if not fragment:
             mapping = load_mapping(config)
         elif is_preset(fragment):

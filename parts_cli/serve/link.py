@@ -12,6 +12,7 @@ import logging
 import socket
 import sys
 from typing import Any
+from urllib.parse import urlsplit
 
 import websockets
 from websockets.sync.client import ClientConnection, connect
@@ -47,8 +48,14 @@ def low_latency_threads() -> None:
 def parse_ws_url(url: str, scheme_alias: str = "ws") -> str:
     """`ws://host:port[/path]` (or `<alias>://host:port`) -> a ws:// URL; bad text is an input error."""
     rest = url.split("://", 1)[1] if "://" in url else url
-    host, _, port = rest.partition("/")[0].rpartition(":")
-    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+    netloc = rest.partition("/")[0]
+    _, _, port = netloc.rpartition(":")
+    try:  # urlsplit checks the brackets of an IPv6 host and the port's range
+        parts = urlsplit(f"ws://{rest}")
+        valid = bool(parts.hostname) and parts.port is not None and port.isdigit()
+    except ValueError:
+        valid = False
+    if not valid or not 0 < int(port) < 65536:
         raise InputError(
             f"not a server address: {url!r}",
             [Problem(what="expected HOST:PORT", hint=f"e.g. {scheme_alias}://127.0.0.1:8000")],
@@ -91,7 +98,7 @@ def open_link(
         ) from None
     except (OSError, socket.gaierror) as failure:
         raise error(f"cannot reach {what} at {url}: {failure}") from None
-    except websockets.InvalidURI as failure:
+    except (websockets.InvalidURI, ValueError) as failure:  # ValueError: a bad port or host
         raise InputError(f"not a websocket address: {url!r} ({failure})") from None
     except websockets.InvalidStatus as failure:
         status = failure.response.status_code

@@ -358,6 +358,7 @@ class RemoteBackend:
 
 
 def connect_remote(url: str, token: str | None, **kw: Any) -> RemoteBackend:
+    parse_ws_url(url, "remote")  # a malformed address first, whatever the token
     if not token:
         raise InputError(
             f"connecting to {url} needs the robot server's token: set $PARTS_ROBOT_TOKEN"
