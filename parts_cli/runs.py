@@ -31,6 +31,7 @@ import json
 import logging
 import os
 import re
+import shutil
 import zipfile
 import zlib
 from collections.abc import Iterator
@@ -263,7 +264,7 @@ def check_new_run(root: Path, name: str | None) -> str:
     name = new_run_name() if name is None else name
     if "/" in name or name.startswith(".") or name.strip() in ("", "latest", "latest.txt"):
         raise InputError(f"--run: {name!r} is not a usable run name")
-    if (root / name).exists():
+    if (root / name).exists() and not interrupted_set_up(root / name):
         problem = Problem(
             what="the run folder is already there",
             where="--run",
@@ -273,13 +274,43 @@ def check_new_run(root: Path, name: str | None) -> str:
     return name
 
 
+SETTING_UP = ".setting-up"  # in a run folder from its making until its config.json is written
+
+
+def interrupted_set_up(path: Path) -> bool:
+    """A folder whose `parts train` was stopped (kill -9 too) while setting the run up: no
+    config.json, and the set-up's marker or nothing but the lock and staging files. Nothing
+    was recorded there yet, so a new run of that name starts it over."""
+    if not path.is_dir() or (path / "config.json").exists():
+        return False
+    names = [entry.name for entry in path.iterdir()]
+    return SETTING_UP in names or all(n == ".lock" or n.startswith(".tmp-") for n in names)
+
+
 def create_run(root: Path, name: str | None) -> Path:
-    """A fresh run folder; `runs/latest` points at it. An existing name is an input error."""
+    """A fresh run folder, marked as being set up; `runs/latest` points at it. An existing
+    name is an input error, but for a set-up that was interrupted: that folder is emptied
+    (under its lock, so a set-up still under way elsewhere is refused) and used again."""
     name = check_new_run(root, name)
     path = root / name
-    path.mkdir(parents=True)
+    if path.exists():
+        with RunLock(path, "setting up a run"):
+            for entry in path.iterdir():
+                if entry.name == ".lock":
+                    continue
+                if entry.is_dir() and not entry.is_symlink():
+                    shutil.rmtree(entry)
+                else:
+                    entry.unlink()
+    path.mkdir(parents=True, exist_ok=True)
+    (path / SETTING_UP).touch()
     point_latest(root, name)
     return path
+
+
+def finish_set_up(path: Path) -> None:
+    """The run's config.json is written: the folder is a run, no longer a set-up."""
+    (path / SETTING_UP).unlink(missing_ok=True)
 
 
 def point_latest(root: Path, name: str) -> None:
@@ -314,6 +345,17 @@ def resolve_run(root: Path, name: str | None) -> Path:
         )
     if not path.is_dir():
         raise InputError(f"{path}: no such run folder")
+    if interrupted_set_up(path):
+        raise InputError(
+            f"{path} is not a run folder: its `parts train` stopped while setting it up",
+            [
+                Problem(
+                    what="no config.json, nothing recorded",
+                    where=str(path),
+                    hint=f"start it again: `parts train --contract ... --run {path.name}`",
+                )
+            ],
+        )
     if not (path / "config.json").exists():
         raise InputError(f"{path} is not a run folder (no config.json)")
     return path

@@ -243,7 +243,7 @@ def test_a_baseline_run_killed_while_being_set_up_is_no_run(
         )
     assert "baseline.json" in written
     monkeypatch.undo()
-    with pytest.raises(InputError, match="config.json"):
+    with pytest.raises(InputError, match="stopped while setting it up"):
         resume_baseline_run(tmp_path, "k1", None, session_factory=baseline_factory)
     # a cadence stated for a baseline is kept
     trainer = start_baseline_run(

@@ -217,3 +217,75 @@ def test_a_new_budget_killed_while_recorded_is_kept_by_the_next_resume(tmp_path:
         assert json.loads((run / "state.json").read_text())["total_s"] == 8.0
     finally:
         trainer.lock.release()
+
+
+def test_a_run_killed_while_being_set_up_is_started_over_by_a_new_run_of_its_name(
+    tmp_path: Path,
+) -> None:
+    from parts_cli.errors import InputError
+    from parts_cli.runs import SETTING_UP, create_run
+
+    contract = write_contract(tmp_path)
+    root = tmp_path / "runs"
+    run = create_run(root, "run")  # what a kill during the set-up leaves: the marker, ...
+    (run / "contracts").mkdir()
+    (run / "contracts" / "toy_grasp.yaml").write_text("partial")
+    (run / ".tmp-state.json-0000").write_text("{")  # ... and a write cut short
+    with pytest.raises(InputError, match="stopped while setting it up"):
+        resume_run(root, "run", None, fake_session_factory)
+    with pytest.raises(InputError, match="stopped while setting it up"):
+        resume_run(root, None, None, fake_session_factory)  # runs/latest names it
+
+    config = TrainConfig(contracts=[str(contract)], budget_s=2.0, checkpoint_every=2)
+    trainer = start_run(config, root, "run", fake_session_factory)
+    trainer.run()
+    assert (run / "config.json").is_file() and not (run / SETTING_UP).exists()
+    assert not list(run.glob(".tmp-*"))
+    assert (run / "contracts" / "toy_grasp.yaml").read_text() == contract.read_text()
+    assert resume_run(root, "run", 4.0, fake_session_factory).run().attempts > 0
+
+    with pytest.raises(InputError, match="exists"):  # a real run is never started over
+        start_run(config, root, "run", fake_session_factory)
+
+
+def test_a_resume_redoes_the_learning_of_attempts_recorded_after_the_last_checkpoint(
+    tmp_path: Path,
+) -> None:
+    """A kill -9 between checkpoints keeps every attempt in the replay; the networks of the
+    checkpoint before it had not learned from the later ones. The resumed run runs their
+    updates first, so it holds as many updates as a run that was never killed."""
+    from parts_cli.checkpoints import read_config
+
+    root = tmp_path / "runs"
+    contract = write_contract(tmp_path, learner={"warmup_attempts": 2, "updates_per_attempt": 3})
+    config = TrainConfig(contracts=[str(contract)], budget_s=6.0, checkpoint_every=2)
+    whole = start_run(config, root, "run", fake_session_factory).run()
+    run = root / "run"
+    final = current_checkpoint(run)
+    assert final is not None
+    ids = sorted(int(p.stem.split("_")[1]) for p in (run / "replay" / "toy_grasp").glob("*.npz"))
+    assert read_config(final / "toy_grasp")["learned_through"] == {"toy_grasp": ids[-1]}
+    earlier = sorted(p for p in (run / "checkpoints").glob("ckpt_*") if p != final)[0]
+    behind = read_config(earlier / "toy_grasp")
+    assert behind["updates"] < whole.updates  # what a kill after `earlier` would have kept
+    (run / "checkpoints" / "current").write_text(earlier.name + "\n")
+    history = json.loads((run / "history.json").read_text())
+    (run / "history.json").write_text(json.dumps(history[:-1]))  # the phase never ended
+
+    trainer = resume_run(root, "run", None, fake_session_factory)
+    try:
+        trainer._redo_missed_updates()
+        assert trainer.status.updates == whole.updates
+        assert trainer.status.attempts == whole.attempts == len(ids)
+        caught_up = current_checkpoint(run)
+        assert caught_up is not None and caught_up.name != earlier.name
+        saved = read_config(caught_up / "toy_grasp")
+        assert saved["updates"] == whole.updates
+        assert saved["learned_through"] == {"toy_grasp": ids[-1]}
+    finally:
+        trainer.lock.release()
+    again = resume_run(root, "run", None, fake_session_factory)  # nothing left to redo
+    try:
+        assert again._catch_up == [] and again.status.updates == whole.updates
+    finally:
+        again.lock.release()

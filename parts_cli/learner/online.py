@@ -149,11 +149,20 @@ class OnlineTrainer:
         self.contracts = {contract.name: contract for contract in session.contracts}
         self.stores = {name: ReplayStore(run_dir / "replay" / name) for name in self.contracts}
         recorded = {name: store.load() for name, store in self.stores.items()}
-        self.buffers = {name: ReplayBuffer() for name in self.contracts}
-        for name in self.contracts:
-            for record in learner_records(run_dir, name, recorded[name]):
-                self.buffers[name].add(record)
         self.networks, self.dims = self._networks()
+        # Attempts recorded after the current checkpoint's networks had learned from them (a
+        # kill -9 between checkpoints): the phase starts by running their updates again.
+        through = self._learned_through(recorded)
+        self.buffers = {name: ReplayBuffer() for name in self.contracts}
+        self._catch_up: list[tuple[str, AttemptRecord]] = []
+        for name in self.contracts:
+            records = learner_records(run_dir, name, recorded[name])
+            missed = sum(1 for record in recorded[name] if record.attempt_id > through[name])
+            for record in records[: len(records) - missed]:
+                self.buffers[name].add(record)
+            self._catch_up += [(name, record) for record in records[len(records) - missed :]]
+        self._catch_up.sort(key=lambda item: float(item[1].meta.get("budget_spent_s", 0.0)))
+        self.learned_through = through
         self.phase_id = len(read_history(run_dir)) + 1
         self.generator = torch.Generator().manual_seed(config.seed * 7919 + self.phase_id)
         self.metrics = MetricsLog(run_dir)
@@ -183,6 +192,39 @@ class OnlineTrainer:
                 networks[name] = make_networks(dims[name], contract.learner, seed=self.config.seed)
         return networks, dims
 
+    def _learned_through(self, recorded: dict[str, list[AttemptRecord]]) -> dict[str, int]:
+        """Per bottleneck, the last recorded attempt whose updates the current networks hold:
+        the checkpoint says (`learned_through`); without a checkpoint, none; a checkpoint from
+        before the field was saved is taken to hold every recorded attempt."""
+        checkpoint = current_checkpoint(self.run_dir)
+        through = {}
+        for name in self.contracts:
+            last = max((record.attempt_id for record in recorded[name]), default=-1)
+            if checkpoint is None:
+                through[name] = -1
+                continue
+            saved = read_config(checkpoint / name).get("learned_through")
+            value = saved.get(name) if isinstance(saved, dict) else None
+            through[name] = int(value) if isinstance(value, int) else last
+        return through
+
+    def _redo_missed_updates(self) -> None:
+        """The learning of the attempts recorded after the current checkpoint, done again in
+        their recorded order (each attempt's updates on the replay as it then stood), then a
+        checkpoint: a run killed between checkpoints resumes with every attempt learned from."""
+        pending, self._catch_up = self._catch_up, []
+        for name, record in pending:
+            if not self.buffers[name].add(record):
+                self.status.left_out += 1
+            losses = self._learn(name)
+            for hook in self.learn_hooks:
+                losses.update(hook(name))
+            self.status.losses = losses or self.status.losses
+            self.learned_through[name] = record.attempt_id
+        if pending:
+            self.status.updates = sum(nets.updates for nets in self.networks.values())
+            self.checkpoint()
+
     def run(self, release: bool = True) -> TrainStatus:
         """Roll out and learn until the budget is spent or a stop is requested. One process at a
         time in a run folder: the trainer holds the run's lock from its making (a second `parts
@@ -200,6 +242,7 @@ class OnlineTrainer:
         if self.metrics.handle.closed:  # run again after an earlier run closed it
             self.metrics = MetricsLog(self.run_dir)
         start_wall, start_spent = time.perf_counter(), self.ledger.spent_s
+        self._redo_missed_updates()
         actors = {name: nets.actor for name, nets in self.networks.items()}
         backend = self.session.backend
         hooks = RolloutHooks(
@@ -263,6 +306,7 @@ class OnlineTrainer:
         losses = self._learn(name)
         for hook in self.learn_hooks:
             losses.update(hook(name))
+        self.learned_through[name] = record.attempt_id
         status = self.status
         status.attempts += 1
         status.successes += int(summary.success)
@@ -304,6 +348,7 @@ class OnlineTrainer:
             "attempts": self.status.attempts,
             "budget_spent_s": self.ledger.spent_s,
             "phase": self.phase_id,
+            "learned_through": dict(self.learned_through),
         }
         label = f"ckpt_{self.status.attempts:06d}"
         hooks = self.checkpoint_hooks

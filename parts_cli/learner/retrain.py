@@ -632,7 +632,9 @@ def apply_selection(run_dir: Path, folder: Path) -> Path:
     if not target.is_dir():  # a kill inside it leaves a `.tmp-*` folder only
         networks, dims = _selected_networks(run_dir, folder, record)
         info = {"retrain": retrain_id, "candidate": selection["candidate"],
-                "task": run_contracts(run_dir)[0].task}  # fmt: skip
+                "task": run_contracts(run_dir)[0].task,
+                # what the candidate learned from: the curated replay, drawn up to these ids
+                "learned_through": dict(phase.get("online_last_attempt_ids", {}))}  # fmt: skip
         save_checkpoint(run_dir, label, networks, dims, info)
     current = current_checkpoint(run_dir)
     if current is None or current.name != label:  # killed between the folder and `current`

@@ -26,6 +26,7 @@ from parts_cli.runs import (
     RunLock,
     check_new_run,
     create_run,
+    finish_set_up,
     read_run_model,
     resolve_run,
     run_contract_names,
@@ -109,6 +110,7 @@ def _set_up(
         else:
             write_json(run_dir / file_name, content)
     write_json(run_dir / "config.json", config.model_dump(mode="json"))
+    finish_set_up(run_dir)
     return ledger
 
 
