@@ -160,6 +160,7 @@ NPZ_READ_ERRORS = (
     EOFError,
     zipfile.BadZipFile,
     zlib.error,
+    MemoryError,  # a member whose header declares a shape no memory holds
 )
 RUN_FILE_HINT = "restore it from a backup, or start a new run"
 _SHAPES: dict[type, str] = {dict: "a JSON object", list: "a JSON list"}

@@ -48,6 +48,7 @@ from parts_cli.errors import InputError, PartsError, PartsRuntimeError, ProblemL
 from parts_cli.human import OperatorPause
 
 _REPORT_TOLERANCE = 1e-6  # changes smaller than float32 rounding are applied, not reported
+_FLOAT32_RELATIVE = 2.0**-22  # twice float32's relative rounding: a limit rounded to float32
 
 
 class SafetyConfig(BaseModel):
@@ -182,6 +183,9 @@ class CommandGuard:
         self.names = spec.action_names()
         self.low = np.array([c.low for c in spec.actions], dtype=np.float64)
         self.high = np.array([c.high for c in spec.actions], dtype=np.float64)
+        # float32 rounding of a value at each limit (float32 keeps 24 bits: 2**-23 relative)
+        self._slack_low = _FLOAT32_RELATIVE * np.maximum(1.0, np.abs(self.low))
+        self._slack_high = _FLOAT32_RELATIVE * np.maximum(1.0, np.abs(self.high))
         inf = np.full(len(self.names), np.inf)
         self.box_low, self.box_high = -inf.copy(), inf.copy()
         for name, (low, high) in safety.workspace.items():
@@ -228,6 +232,18 @@ class CommandGuard:
         if self.stopped:
             return self._hold_all(requested, "estop")
         invalid = ~np.isfinite(requested)
+        # A command clipped to a limit in float32 (the runtime's chunks, the wire) may lie past
+        # the float64 limit by its rounding: that is the limit, sent as such, not out of range.
+        requested = np.where(
+            ~invalid & (requested < self.low) & (requested >= self.low - self._slack_low),
+            self.low,
+            requested,
+        )
+        requested = np.where(
+            ~invalid & (requested > self.high) & (requested <= self.high + self._slack_high),
+            self.high,
+            requested,
+        )
         out_of_range = ~invalid & ((requested < self.low) | (requested > self.high))
         if (invalid | out_of_range).any() and self.previous is None:
             return self._hold_all(requested, "not_finite" if invalid.any() else "out_of_range")

@@ -219,3 +219,30 @@ def test_deep_nesting_is_an_input_error() -> None:
         compile_lego("(" * 500 + "ee.z" + ")" * 500 + " > 0")
     with pytest.raises(InputError):
         compile_lego("-" * 5000 + "ee.z > 0")
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        "wrist.brick_held",
+        "not wrist.brick_centered",
+        "wrist.brick_held or gripper.opening >= 0.5",
+        "ee.z - at_entry(ee.z) >= 0 cm",
+    ],
+)
+def test_a_predicate_that_reads_a_nan_is_false(text: str) -> None:
+    """A NaN (a dropped classifier frame) tells nothing: `bool(nan)` is true, so without the
+    check `wrist.brick_held` would hold on it and count a false success."""
+    predicate = compile_lego(text)
+    snapshot = predicate.snapshot(SIGNALS)
+    assert predicate.truth(SIGNALS, snapshot)
+    for name in predicate.signals:
+        assert not predicate.truth({**SIGNALS, name: math.nan}, snapshot), name
+    if predicate.snapshots:
+        stale = {key: math.nan for key in snapshot}
+        assert not predicate.truth(SIGNALS, stale)
+
+
+def test_a_chain_of_nots_deeper_than_the_parser_is_nested_too_deeply() -> None:
+    problem = problem_of("not " * 10_000 + "wrist.brick_held")
+    assert "nested too deeply" in problem.what

@@ -98,3 +98,22 @@ def test_files_not_named_like_attempts_are_ignored_and_kept(tmp_path: Path) -> N
     assert [r.attempt_id for r in reopened.load()] == [0] and len(reopened) == 1
     assert reopened.write(record()) == 1
     assert all((tmp_path / name).read_bytes() == b"someone else's" for name in stray)
+
+
+def test_an_attempt_file_that_declares_a_giant_array_is_damaged_not_a_memory_error(
+    tmp_path: Path,
+) -> None:
+    import zipfile
+
+    import pytest
+
+    from parts_cli.errors import InputError
+
+    header = "{'descr': '<f4', 'fortran_order': False, 'shape': (10000000, 10000000), }"
+    header = header.ljust(118) + "\n"
+    member = b"\x93NUMPY\x01\x00" + len(header).to_bytes(2, "little") + header.encode()
+    path = tmp_path / "attempt_000001.npz"
+    with zipfile.ZipFile(path, "w") as archive:
+        archive.writestr("states.npy", member)  # the first array read
+    with pytest.raises(InputError, match="damaged"):
+        ReplayStore(tmp_path).load()

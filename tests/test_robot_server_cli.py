@@ -37,6 +37,9 @@ def test_serve_refuses_without_a_token_or_with_a_remote_backend(monkeypatch) -> 
     monkeypatch.delenv("PARTS_POLICY_TOKEN", raising=False)
     result = runner.invoke(app, ["base", "serve"])
     assert result.exit_code == 2 and "the policy server needs a token" in result.output
+    for command in (["robot", "serve"], ["base", "serve"]):  # blank is no token either
+        result = runner.invoke(app, [*command, "--token", "  "])
+        assert result.exit_code == 2 and "needs a token" in result.output, result.output
 
 
 def test_catalogue_of_a_running_server_and_of_a_dead_one() -> None:

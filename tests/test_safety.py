@@ -200,3 +200,20 @@ def test_step_limits_count_from_where_a_human_restore_or_an_estop_leaves_the_rob
     guarded.release("operator")
     guarded.step(stay + 0.2)  # the first command after the release is limited
     assert robot.sent[-1][0] == pytest.approx(stay[0] + 0.01)
+
+
+def test_a_command_clipped_to_a_limit_in_float32_is_sent_at_that_limit() -> None:
+    """0.6 in float32 is 0.6000000238: a command saturated at right.z's high, as the runtime
+    composes it and the wire carries it, is the limit, not out of range."""
+    guard = CommandGuard(SPEC)
+    at_limit = np.array([0.6, -0.6, 0.6, 0.0, 1.0], dtype=np.float32)
+    assert float(at_limit[2]) > 0.6
+    first = guard.check(at_limit)  # nothing to hold yet: a refusal would send nothing at all
+    assert first.action is not None and not first.corrections
+    assert np.array_equal(first.action, at_limit)
+    guard.reset(np.array([0.0, 0.0, 0.58, 0.0, 1.0]))
+    again = guard.check(at_limit)
+    assert again.action is not None and not again.corrections
+    assert again.action[2] == np.float32(0.6)
+    beyond = guard.check(np.array([0.0, 0.0, 0.6001, 0.0, 1.0], dtype=np.float32))
+    assert [c.reason for c in beyond.corrections] == ["out_of_range"]  # past rounding: refused

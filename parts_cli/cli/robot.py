@@ -42,7 +42,9 @@ def _warn_if_exposed(host: str) -> None:
         loopback = host == "localhost"
     if not loopback:
         err_console.print(
-            f"[yellow]warning:[/] listening on {escape(host)}: reachable from other machines"
+            f"[yellow]warning:[/] listening on {escape(host)}: reachable from other machines, "
+            "and the link has no TLS: the token and every frame cross the network in clear "
+            "(use a trusted network, or an SSH tunnel to a loopback server)"
         )
 
 
@@ -82,7 +84,7 @@ def serve_command(
     from parts_cli.serve import resolve_backend
     from parts_cli.serve.robot_server import host_robot
 
-    if not token:
+    if not token or not token.strip():
         raise InputError(f"--token: the robot server needs a token (or set ${TOKEN_ENV})")
     if backend.startswith("remote://"):
         raise InputError(
@@ -279,7 +281,7 @@ def base_serve_command(
     from parts_cli.serve.policy_server import host_policy
     from parts_cli.tasks import get_task_spec
 
-    if not token:
+    if not token or not token.strip():
         raise InputError(f"--token: the policy server needs a token (or set ${POLICY_TOKEN_ENV})")
     spec = get_task_spec(task)
     policy = resolve_base_policy(str(checkpoint) if checkpoint else None, spec)

@@ -28,6 +28,7 @@ import ast
 import difflib
 import io
 import keyword
+import math
 import tokenize
 from collections.abc import Callable, Iterable, Mapping
 
@@ -79,6 +80,18 @@ class CompiledExpression:
     def truth(
         self, signals: Mapping[str, float], snapshot: Mapping[str, float] | None = None
     ) -> bool:
+        """Whether the predicate holds. One that reads a value that is not finite (a signal, or
+        an `at_entry(...)` taken from one) is false: a NaN tells nothing, so it never satisfies
+        an entry, a gate, a postcondition or a failure test (`bool(nan)` would be true)."""
+        for name in self.signals:
+            value = signals.get(name)
+            if value is not None and not math.isfinite(value):
+                return False
+        if snapshot is not None:
+            for key in self.snapshots:
+                value = snapshot.get(key)
+                if value is not None and not math.isfinite(value):
+                    return False
         return bool(self._evaluate(signals, snapshot))
 
     def __repr__(self) -> str:
@@ -104,7 +117,7 @@ def compile_expression(
         tree = parse(source)
         compiler = Compiler(spec, arm, contract or "?")
         node = compiler.visit(tree.body)
-    except RecursionError:
+    except (RecursionError, MemoryError):  # MemoryError: Python's parser on a deep chain
         error = ExpressionError("is nested too deeply", "split it into simpler parts")
         problem = Problem(what=f"expression {error.what}", field=field, hint=error.hint)
         raise InputError(f"invalid expression in contract {contract or '?'}", [problem]) from None

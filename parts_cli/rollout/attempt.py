@@ -180,9 +180,11 @@ class Attempt:
 
     def command(self, base_action: np.ndarray, row: int) -> np.ndarray | None:
         """The command for row `row` of the current chunk; None when it is not finite."""
-        if self.bottleneck.noise_bound is not None:  # the base's own action, from steered noise
-            return base_action if is_finite(base_action) else None
         transition = self.transitions[-1]
+        if self.bottleneck.noise_bound is not None:  # the base's own action, from steered noise,
+            layout = self.bottleneck.layout  # within the contract's clip as any other command
+            steered = compose_command(base_action, np.zeros(len(layout.mask_index)), layout)
+            return steered if is_finite(steered) else None
         residual_row = self.smoother(transition.residual[row - transition.first_row])
         command = compose_command(base_action, residual_row, self.bottleneck.layout)
         if not is_finite(command):

@@ -139,7 +139,7 @@ class RobotService:
     def __init__(
         self, make_backend: Callable[[], Backend], token: str, config: RobotConfig | None = None
     ) -> None:
-        if not token:
+        if not token or not token.strip():
             raise InputError("the robot server needs a token (--token or PARTS_ROBOT_TOKEN)")
         # Every backend call runs on one thread, the one that built it: drivers and GL
         # contexts (the sim's cameras) belong to the thread that made them.
