@@ -176,6 +176,7 @@ def test_loader_uses_an_edited_file_after_checking_it(contract_file: Path) -> No
     ("edit", "says"),
     [
         ("raise RuntimeError('boom')", "verify() raised RuntimeError: boom"),
+        ("while True: pass", "verify() ran for more than 2 s (a loop that does not end?)"),
         ("return 'success'", "verify() returned 'success', not a Judgement"),
         (
             "return Judgement(Verdict.PENDING, reason=object())",

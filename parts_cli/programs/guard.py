@@ -9,8 +9,11 @@ classes and run unguarded.
 
 from __future__ import annotations
 
+import contextlib
 import json
-from collections.abc import Callable
+import signal
+import threading
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -18,10 +21,43 @@ from parts_cli.errors import PartsRuntimeError
 from parts_cli.programs.interfaces import Judgement, ResetResult, Verdict
 
 RESET_ACTIONS = ("retry", "restage", "human", "none")
+# select() and verify() read one observation on the control loop's path (30 Hz): a call this
+# long is a program stuck in a loop its smoke test never entered. reset() drives the robot
+# through primitives and has their step budgets instead.
+CALL_LIMIT_S = {"select": 2.0, "verify": 2.0}
 
 
 class ProgramError(PartsRuntimeError):
     """An edited program failed while the runtime called it."""
+
+
+class _TooLong(BaseException):  # not an Exception: the program's own `except Exception` misses it
+    pass
+
+
+@contextlib.contextmanager
+def _time_limit(seconds: float | None) -> Iterator[None]:
+    """Interrupt the block after `seconds` of wall-clock (SIGALRM: the main thread only;
+    elsewhere, or without a limit, the block runs unbounded)."""
+    usable = (
+        hasattr(signal, "setitimer")
+        and threading.current_thread() is threading.main_thread()
+        and signal.getitimer(signal.ITIMER_REAL)[0] == 0.0  # no other timer of ours to clobber
+    )
+    if seconds is None or not usable:
+        yield
+        return
+
+    def expired(signum: int, frame: Any) -> None:
+        raise _TooLong
+
+    previous = signal.signal(signal.SIGALRM, expired)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0.0)
+        signal.signal(signal.SIGALRM, previous)
 
 
 def _quoted(value: Any) -> str:
@@ -97,10 +133,17 @@ class GuardedProgram:
         if not callable(attribute) or name.startswith("__"):
             return attribute
         check = self._returns.get(name, _no_value)
+        limit = CALL_LIMIT_S.get(name)
 
         def call(*args: Any, **kwargs: Any) -> Any:
             try:
-                result = attribute(*args, **kwargs)
+                with _time_limit(limit):
+                    result = attribute(*args, **kwargs)
+            except _TooLong:
+                raise ProgramError(
+                    f"{self._file}: {name}() ran for more than {limit:g} s (a loop that does "
+                    "not end?); the robot was sent nothing meanwhile"
+                ) from None
             except Exception as error:  # noqa: BLE001 - any failure of the program is its own
                 raise ProgramError(
                     f"{self._file}: {name}() raised {type(error).__name__}: {error}"
