@@ -61,6 +61,15 @@ class AttemptRecord:
         """Every state, chunk and reward is finite (a NaN from the base or a sensor is not)."""
         return all(bool(np.isfinite(getattr(self, name)).all()) for name in _ARRAYS)
 
+    @property
+    def cut_short(self) -> bool:
+        """Ended by a robot fault or a lost link (label source `link`): its failure says nothing
+        of the residual, and its last chunk never saw its outcome. Kept, never learned from."""
+        return self.source == LINK_SOURCE
+
+
+LINK_SOURCE = "link"  # parts_cli.rollout.labels.link_label's source
+
 
 _ARRAYS = (
     "states",
@@ -181,7 +190,10 @@ class ReplayBuffer:
 
     def add(self, record: AttemptRecord) -> bool:
         """Add an attempt to learn from; False (and left out) when any of its data is not
-        finite, since one NaN in a batch would make every network weight NaN."""
+        finite, since one NaN in a batch would make every network weight NaN, or when a robot
+        fault cut it short (`AttemptRecord.cut_short`)."""
+        if record.cut_short:
+            return False
         if not record.finite():
             self.left_out += 1
             return False

@@ -117,3 +117,26 @@ def test_an_attempt_file_that_declares_a_giant_array_is_damaged_not_a_memory_err
         archive.writestr("states.npy", member)  # the first array read
     with pytest.raises(InputError, match="damaged"):
         ReplayStore(tmp_path).load()
+
+
+def test_an_attempt_cut_short_by_a_lost_link_is_kept_but_never_learned_from(
+    tmp_path: Path,
+) -> None:
+    """A robot fault ends the attempt as a failure (never a success) with source `link`: it
+    says nothing of the residual, so neither the online learner nor retraining's curation
+    takes it, and it is not counted among the attempts with non-finite data."""
+    from parts_cli.learner.curation import curate
+
+    store = ReplayStore(tmp_path / "grasp")
+    cut = record(4, False, 2)
+    cut.source = "link"
+    for attempt in (record(3, True, 0), record(5, False, 1), cut):
+        store.write(attempt)
+    loaded = ReplayStore(tmp_path / "grasp").load()
+    assert [r.source for r in loaded] == ["verifier", "verifier", "link"]  # nothing lost
+    buffer = ReplayBuffer()
+    added = [buffer.add(r) for r in loaded]
+    assert added == [True, True, False] and buffer.left_out == 0
+    curated = curate(loaded, rho=1.0, seed=0)
+    assert [r.attempt_id for r in curated.records] == [loaded[0].attempt_id, loaded[1].attempt_id]
+    assert curated.failures_total == 1

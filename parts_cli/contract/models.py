@@ -157,7 +157,7 @@ class Learner(_Strict):
     target_noise_clip: float = Field(default=0.5, ge=0.0, strict=True)
     """Clip of the target policy noise."""
     gamma: float = Field(default=0.99, gt=0.0, le=1.0, strict=True)
-    """Per-step discount; chunks bootstrap with gamma^C."""
+    """Per-step discount; a chunk bootstraps with gamma^n, n the control steps it ran (C when whole chunks run)."""
     tau: float = Field(default=0.005, gt=0.0, le=1.0, strict=True)
     """Polyak rate of the target networks."""
     policy_delay: int = Field(default=2, ge=1, le=100, strict=True)

@@ -77,7 +77,8 @@ def curate(records: Sequence[AttemptRecord], rho: float, seed: int) -> CuratedSe
     if len(contracts) > 1:
         raise ValueError(f"curate: attempts of several contracts {sorted(contracts)}")
     successes = [record for record in records if record.success]
-    failures = [record for record in records if not record.success]
+    # an attempt a robot fault cut short is no failure of the residual's (never learned from)
+    failures = [record for record in records if not record.success and not record.cut_short]
     keep = failures_to_keep(len(failures), rho)
     rng = np.random.default_rng(seed)
     chosen = set(rng.choice(len(failures), size=keep, replace=False).tolist()) if keep else set()

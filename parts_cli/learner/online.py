@@ -214,7 +214,7 @@ class OnlineTrainer:
         checkpoint: a run killed between checkpoints resumes with every attempt learned from."""
         pending, self._catch_up = self._catch_up, []
         for name, record in pending:
-            if not self.buffers[name].add(record):
+            if not self.buffers[name].add(record) and not record.cut_short:
                 self.status.left_out += 1
             losses = self._learn(name)
             for hook in self.learn_hooks:
@@ -300,7 +300,7 @@ class OnlineTrainer:
         name = summary.contract
         record.meta.update(budget_spent_s=self.ledger.spent_s, phase=self.phase_id)
         self.stores[name].write(record)  # durable before anything else happens
-        if not self.buffers[name].add(record):
+        if not self.buffers[name].add(record) and not record.cut_short:
             self.status.left_out += 1
         self.ledger.save()
         losses = self._learn(name)
