@@ -10,7 +10,8 @@ sim base policy's state) and `proprio`. Without a seed, reset draws one from the
 range. `rgb_array` renders the head camera through MuJoCo's EGL backend.
 
 `parts/LegoSort-v0`: policy input laid out in `parts_cli.backends.sim.policy_input`; `brick_size`
-picks the bricks. Reward: bricks newly sorted this step. Terminated when all are sorted;
+picks the bricks. Reward: the change this step in the number of bricks resting in their right
+bin (+1 for a brick sorted, -1 for a sorted one lifted out again). Terminated when all are sorted;
 truncated at the deadline (150 s = 4500 steps).
 
 `parts/CableInsert-v0`: policy input in `parts_cli.backends.sim.cable.POLICY_FIELDS` order;
