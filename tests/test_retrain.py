@@ -242,7 +242,10 @@ def test_cli_retrain_best_and_bad_rho(
     args = ["retrain", "--rho", "0.2", "--run", run.name, "--candidates", "2", "--updates", "10"]
     prompted = runner.invoke(app, args, input="9\n1\n")  # a mistyped choice is asked again
     assert prompted.exit_code == 0, prompted.output
-    assert "selected candidate 1" in prompted.output and "held-out critic loss" in prompted.output
+    assert (
+        "selected candidate 1" in prompted.output
+        and "critic loss (curated attempts)" in prompted.output
+    )
     assert "no candidate 9: one of 1, 2" in prompted.output
     history = json.loads((run / "history.json").read_text())
     assert history[-1]["kind"] == "retrain" and history[-1]["selected"] == 1
@@ -354,7 +357,7 @@ def test_an_interrupted_prompt_is_answered_later_with_from(
 
     asked, output = invoke("--run", run.name, "--from", "r1", input="2\n")  # --select prompt
     assert asked.exit_code == 0, asked.output
-    assert "held-out critic loss" in output and "selected candidate 2" in output
+    assert "critic loss (curated attempts)" in output and "selected candidate 2" in output
     assert current_checkpoint(run) == run / "checkpoints" / "retrain1_c2"
 
     numbered, output = invoke(*args, "--select", "1")
@@ -463,7 +466,7 @@ def test_retrain_select_flags_and_records_are_checked(
     path, named = result.folder / "retrain.json", f"runs/{run.name}/retrain/r1/retrain.json"
     unknown, output = invoke(*base, "--from", "r1", "--select", "3")
     assert unknown.exit_code == 2 and "candidate 3 does not exist" in output
-    assert "held-out critic loss" not in output  # refused before the candidates' table
+    assert "critic loss" not in output  # refused before the candidates' table
     original = path.read_bytes()
     path.write_text(json.dumps({**json.loads(original), "candidates": "lost"}))
     damaged, output = invoke(*base, "--from", "r1", "--select", "1")
@@ -534,3 +537,20 @@ def test_offline_retraining_clones_every_success_even_where_online_learning_filt
     offline = offline_learner(contract)
     assert offline.bc_q_filter is False
     assert offline.model_dump() == {**contract.learner.model_dump(), "bc_q_filter": False}
+
+
+def test_every_curated_attempt_trains_the_candidates_unless_a_holdout_is_asked_for() -> None:
+    """The paper trains the fresh networks on the whole D~_k: with the default holdout 0 no
+    success is kept out of training (they are the scarce ones); `--holdout F` keeps a
+    stratified fraction out to score the candidates' losses on."""
+    from parts_cli.learner.retrain import _split
+
+    records = [_record(i, i % 4 == 0) for i in range(43)]
+    curated = curate(records, 1.0, seed=5)
+    assert RetrainConfig(rho=1.0).holdout == 0.0
+    train, scored = _split(curated, 0.0, np.random.default_rng(0))
+    assert {r.attempt_id for r in train.attempts} == {r.attempt_id for r in records}
+    assert {r.attempt_id for r in scored.attempts} == {r.attempt_id for r in records}
+    train, held = _split(curated, 0.15, np.random.default_rng(0))
+    assert train.successes() == 11 - 2 and held.successes() == 2  # round(0.15 * 11)
+    assert not {r.attempt_id for r in train.attempts} & {r.attempt_id for r in held.attempts}

@@ -499,6 +499,16 @@ def retrain_command(
             "--seed", min=0, max=MAX_SEED, help="Seed of curation and the fresh networks."
         ),
     ] = None,
+    holdout: Annotated[
+        float,
+        typer.Option(
+            "--holdout",
+            min=0.0,
+            max=0.49,
+            help="Fraction of the curated attempts kept out of training to score the "
+            "candidates' losses on (0: all train, as in the paper).",
+        ),
+    ] = 0.0,
 ) -> None:
     """Success-reweighted retraining: curate D~ = successes + rho of failures, retrain fresh networks, pick."""
     from parts_cli.evaluation.local import run_local_scorer
@@ -508,7 +518,7 @@ def retrain_command(
 
     choice = _parse_select(select)
     if from_retraining is not None:
-        training = ["--rho", "--candidates", "--updates", "--local-eval", "--seed"]
+        training = ["--rho", "--candidates", "--updates", "--local-eval", "--seed", "--holdout"]
         given = [flag for flag in training if on_command_line(ctx, flag[2:].replace("-", "_"))]
         if given:
             verb = "sets" if len(given) == 1 else "set"
@@ -528,7 +538,12 @@ def retrain_command(
         )
     check_rho(rho)
     config = RetrainConfig(
-        rho=rho, candidates=candidates, updates=updates, local_eval=local_eval, seed=seed
+        rho=rho,
+        candidates=candidates,
+        updates=updates,
+        local_eval=local_eval,
+        seed=seed,
+        holdout=holdout,
     )
     made = len(candidate_marks(config))
     if isinstance(choice, int) and not 1 <= choice <= made:
@@ -672,11 +687,12 @@ def candidate_table(result: object) -> Table:
     from parts_cli.learner.retrain import RetrainResult
 
     assert isinstance(result, RetrainResult)
+    held_out = result.config.holdout > 0
     header = [
         "candidate",
         "updates",
         "bottleneck",
-        "held-out critic loss",
+        "held-out critic loss" if held_out else "critic loss (curated attempts)",
         "BC error (successes)",
         "mean Q",
         "local success",

@@ -3,7 +3,7 @@
 online replay D_k (read only) -> curate: D~_k = D_k^+ U Sample_rho(D_k^-)   (seeded)
   -> fresh actor and twin critics (a seed unlike the online networks')
   -> offline TD3+BC on D~_k; a candidate checkpoint every updates / N steps
-  -> scores: offline losses on held-out curated attempts; optionally local success
+  -> scores: offline losses on the curated attempts (or a held-out part); optionally local success
      from the task's natural entry states (robot time charged to the run's budget; the
      robot operator's stop ends it after the attempt in progress: the retraining is kept
      with the scores finished, and nothing is selected)
@@ -112,7 +112,12 @@ class RetrainConfig(BaseModel):
         default=None, description="Seeds curation and the fresh networks (default: from the run)."
     )
     holdout: float = Field(
-        default=0.15, ge=0.0, lt=1.0, description="Curated attempts held out to score losses."
+        default=0.0,
+        ge=0.0,
+        lt=0.5,
+        description="Fraction of the curated attempts held out of training to score the "
+        "candidates' losses on; 0 (the paper's): every curated attempt trains, and the losses "
+        "are on them.",
     )
 
 
