@@ -50,8 +50,15 @@ def test_catalogue_of_a_running_server_and_of_a_dead_one() -> None:
             ["robot", "catalogue", f"remote://127.0.0.1:{server.port}", "--token", "tok", "--json"],
         )
         assert result.exit_code == 0, result.output
-        spec = json.loads(result.output)
+        spec = json.loads(result.stdout)  # the JSON alone on stdout; the token warning on stderr
         assert spec["name"] == "lego_sort" and spec["actions"][4]["name"] == "right.gripper"
+        assert "--token is visible to other users" in result.stderr
+        result = runner.invoke(
+            app,
+            ["robot", "catalogue", f"remote://127.0.0.1:{server.port}", "--json"],
+            env={"PARTS_ROBOT_TOKEN": "tok"},
+        )
+        assert result.exit_code == 0 and "warning" not in result.stderr, result.output
         result = runner.invoke(
             app, ["robot", "catalogue", f"remote://127.0.0.1:{server.port}", "--token", "bad"]
         )
@@ -85,7 +92,7 @@ def test_a_contract_checked_against_a_robot_servers_catalogue(tmp_path) -> None:
         result = runner.invoke(app, ["robot", "catalogue", url, "--token", "tok", "--json"])
     service.close()
     catalogue = tmp_path / "robot.json"
-    catalogue.write_text(result.output)
+    catalogue.write_text(result.stdout)
     contract = str(root / "contracts" / "lego_grasp.yaml")
     result = runner.invoke(app, ["contract", "validate", contract, "--catalogue", str(catalogue)])
     assert result.exit_code == 0, result.output

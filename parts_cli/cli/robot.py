@@ -15,7 +15,13 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from parts_cli.cli.common import PAUSED_NOTE, console, err_console, handle_errors
+from parts_cli.cli.common import (
+    PAUSED_NOTE,
+    console,
+    err_console,
+    handle_errors,
+    on_command_line,
+)
 from parts_cli.errors import InputError
 
 robot_app = typer.Typer(
@@ -48,9 +54,19 @@ def _warn_if_exposed(host: str) -> None:
         )
 
 
+def _warn_if_token_on_command_line(ctx: typer.Context, variable: str) -> None:
+    """A `--token` given on the command line is in the process list of every local user."""
+    if on_command_line(ctx, "token"):
+        err_console.print(
+            f"[yellow]warning:[/] --token is visible to other users in the process list; "
+            f"prefer ${variable}"
+        )
+
+
 @robot_app.command("serve")
 @handle_errors
 def serve_command(
+    ctx: typer.Context,
     token: TokenOption = None,
     backend: Annotated[
         str, typer.Option("--backend", help="`sim` or `module:Class` (the robot's driver).")
@@ -86,6 +102,7 @@ def serve_command(
 
     if not token or not token.strip():
         raise InputError(f"--token: the robot server needs a token (or set ${TOKEN_ENV})")
+    _warn_if_token_on_command_line(ctx, TOKEN_ENV)
     if backend.startswith("remote://"):
         raise InputError(
             "--backend: a robot server serves a local backend (sim or module:Class), not remote://"
@@ -166,6 +183,7 @@ def serve_command(
 @robot_app.command("catalogue")
 @handle_errors
 def catalogue_command(
+    ctx: typer.Context,
     url: Annotated[str, typer.Argument(help="remote://HOST:PORT of a robot server.")],
     token: TokenOption = None,
     json_output: Annotated[
@@ -173,6 +191,7 @@ def catalogue_command(
     ] = False,
 ) -> None:
     """Print the signals, action coordinates and primitives a robot server publishes."""
+    _warn_if_token_on_command_line(ctx, TOKEN_ENV)
     from parts_cli.serve import fetch_catalogue
 
     spec = fetch_catalogue(url, token)
@@ -258,6 +277,7 @@ def bench_command(
 
 
 def base_serve_command(
+    ctx: typer.Context,
     checkpoint: Annotated[
         Path | None,
         typer.Option("--checkpoint", help="Base-policy checkpoint (default: the bundled one)."),
@@ -283,6 +303,7 @@ def base_serve_command(
 
     if not token or not token.strip():
         raise InputError(f"--token: the policy server needs a token (or set ${POLICY_TOKEN_ENV})")
+    _warn_if_token_on_command_line(ctx, POLICY_TOKEN_ENV)
     spec = get_task_spec(task)
     policy = resolve_base_policy(str(checkpoint) if checkpoint else None, spec)
     server = host_policy(policy, host=host, port=port, task=task, token=token)
