@@ -234,16 +234,10 @@ class CommandGuard:
         invalid = ~np.isfinite(requested)
         # A command clipped to a limit in float32 (the runtime's chunks, the wire) may lie past
         # the float64 limit by its rounding: that is the limit, sent as such, not out of range.
-        requested = np.where(
-            ~invalid & (requested < self.low) & (requested >= self.low - self._slack_low),
-            self.low,
-            requested,
-        )
-        requested = np.where(
-            ~invalid & (requested > self.high) & (requested <= self.high + self._slack_high),
-            self.high,
-            requested,
-        )
+        rounded = (requested >= self.low - self._slack_low) & (
+            requested <= self.high + self._slack_high
+        )  # false for NaN
+        requested = np.where(rounded, np.clip(requested, self.low, self.high), requested)
         out_of_range = ~invalid & ((requested < self.low) | (requested > self.high))
         if (invalid | out_of_range).any() and self.previous is None:
             return self._hold_all(requested, "not_finite" if invalid.any() else "out_of_range")

@@ -91,9 +91,10 @@ def serve_command(
 
     Keys at the server's terminal, each + Enter: `e` engages the e-stop (no command,
     primitive, reset or restage reaches the robot) and `r` releases it (a client releases
-    only an e-stop it engaged itself); `p` pauses (the robot holds still; the client's next step, primitive, reset or restage
-    waits, not charged to its rollout budget) and `p` again resumes; `s` asks the connected
-    client's run to stop cleanly at its next safe point, everything saved.
+    only an e-stop it engaged itself); `p` pauses (the robot holds still; the client's next
+    step, primitive, reset or restage waits, not charged to its rollout budget) and `p` again
+    resumes; `s` asks the connected client's run to stop cleanly at its next safe point,
+    everything saved.
     """
     from parts_cli.human import OperatorKeys, TerminalHuman
     from parts_cli.safety import load_robot_config

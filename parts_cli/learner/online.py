@@ -214,8 +214,7 @@ class OnlineTrainer:
         checkpoint: a run killed between checkpoints resumes with every attempt learned from."""
         pending, self._catch_up = self._catch_up, []
         for name, record in pending:
-            if not self.buffers[name].add(record) and not record.cut_short:
-                self.status.left_out += 1
+            self._add(name, record)
             losses = self._learn(name)
             for hook in self.learn_hooks:
                 losses.update(hook(name))
@@ -300,8 +299,7 @@ class OnlineTrainer:
         name = summary.contract
         record.meta.update(budget_spent_s=self.ledger.spent_s, phase=self.phase_id)
         self.stores[name].write(record)  # durable before anything else happens
-        if not self.buffers[name].add(record) and not record.cut_short:
-            self.status.left_out += 1
+        self._add(name, record)
         self.ledger.save()
         losses = self._learn(name)
         for hook in self.learn_hooks:
@@ -320,6 +318,13 @@ class OnlineTrainer:
         if status.attempts % self.config.checkpoint_every == 0:
             self.checkpoint()
         self.on_progress(status)
+
+    def _add(self, name: str, record: AttemptRecord) -> None:
+        """Into the bottleneck's buffer; one the buffer leaves out as non-finite is counted."""
+        buffer = self.buffers[name]
+        before = buffer.left_out
+        buffer.add(record)
+        self.status.left_out += buffer.left_out - before
 
     def _learn(self, name: str) -> dict[str, float]:
         """`updates_per_attempt` TD3+BC updates once `warmup_attempts` attempts are recorded."""

@@ -48,14 +48,12 @@ def low_latency_threads() -> None:
 def parse_ws_url(url: str, scheme_alias: str = "ws") -> str:
     """`ws://host:port[/path]` (or `<alias>://host:port`) -> a ws:// URL; bad text is an input error."""
     rest = url.split("://", 1)[1] if "://" in url else url
-    netloc = rest.partition("/")[0]
-    _, _, port = netloc.rpartition(":")
-    try:  # urlsplit checks the brackets of an IPv6 host and the port's range
+    try:  # urlsplit checks an IPv6 host's brackets, and that the port is a number in range
         parts = urlsplit(f"ws://{rest}")
-        valid = bool(parts.hostname) and parts.port is not None and port.isdigit()
+        valid = bool(parts.hostname) and bool(parts.port)
     except ValueError:
         valid = False
-    if not valid or not 0 < int(port) < 65536:
+    if not valid:
         raise InputError(
             f"not a server address: {url!r}",
             [Problem(what="expected HOST:PORT", hint=f"e.g. {scheme_alias}://127.0.0.1:8000")],
