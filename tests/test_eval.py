@@ -387,8 +387,67 @@ def test_base_only_names_an_unknown_task_before_looking_for_its_contracts(tmp_pa
     with pytest.raises(InputError, match="unknown task 'lego_srt' \\(did you mean lego_sort"):
         task_contract_paths("lego_srt")
     with pytest.raises(InputError, match="no contract of task 'lego_sort'"):
-        task_contract_paths("lego_sort", tmp_path)
+        task_contract_paths("lego_sort", [tmp_path])
     assert [path.name for path in task_contract_paths("lego_sort")] == ["lego_grasp.yaml"]
+
+
+def test_base_only_contracts_are_the_current_folders_else_the_repos(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A folder without contracts of the task gets the repo's; a project's own come first."""
+    from parts_cli.evaluation import targets
+
+    monkeypatch.chdir(tmp_path)
+    shipped = targets.SHIPPED_CONTRACTS / "lego_grasp.yaml"
+    assert task_contract_paths("lego_sort") == [shipped]
+    (tmp_path / "contracts").mkdir()
+    (tmp_path / "contracts" / "cable.yaml").write_text(
+        (shipped.parent / "cable_insert.yaml").read_text()
+    )
+    assert task_contract_paths("lego_sort") == [shipped]  # none of lego_sort's here
+    (tmp_path / "contracts" / "mine.yaml").write_text(shipped.read_text())
+    assert task_contract_paths("lego_sort") == [Path("contracts/mine.yaml")]
+
+
+def test_cli_base_only_without_any_contract_of_the_task_names_the_folders(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from typer.testing import CliRunner
+
+    from parts_cli.cli.app import app
+    from parts_cli.evaluation import targets
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(targets, "SHIPPED_CONTRACTS", tmp_path / "shipped")
+    result = CliRunner().invoke(app, ["eval", "--base-only", "--task", "lego_sort"])
+    assert result.exit_code == 2
+    # rich folds a long path wherever the line ends: compare without any whitespace
+    assert "".join(result.output.split()) == "".join(
+        f"error: no contract of task 'lego_sort' in contracts/ or {tmp_path}/shipped/: "
+        "--base-only counts the bottleneck attempts of the task's contracts "
+        "(pass --contract FILE)".split()
+    )
+
+
+@pytest.mark.slow
+def test_cli_base_only_from_another_folder_runs_the_repos_contracts(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`parts eval --base-only` outside the repo: its contracts, the grasp attempts counted."""
+    from typer.testing import CliRunner
+
+    from parts_cli.cli.app import app
+    from parts_cli.policy.base import SHIPPED_CHECKPOINT
+
+    if not (SHIPPED_CHECKPOINT / "config.json").is_file():
+        pytest.skip("no shipped base policy yet")
+    monkeypatch.chdir(tmp_path)
+    args = ["eval", "--base-only", "--task", "lego_sort", "--seeds", "1000", "--workers", "1"]
+    result = CliRunner().invoke(app, [*args, "--json", "base.json"])
+    assert result.exit_code == 0, result.output
+    base = json.loads((tmp_path / "base.json").read_text())["policies"]["base"]
+    bottlenecks = base["bottlenecks"]
+    assert list(bottlenecks) == ["lego_grasp"] and bottlenecks["lego_grasp"]["attempts"] > 0
 
 
 def _frames_and_codec(path: Path) -> tuple[int, str]:

@@ -94,7 +94,8 @@ def eval_command(
         list[Path] | None,
         typer.Option(
             "--contract",
-            help="--base-only: the task's contracts (default: contracts/*.yaml of the task).",
+            help="--base-only: the task's contracts (default: the task's contracts/*.yaml here, "
+            "else those of the repo).",
         ),
     ] = None,
     backend: Annotated[

@@ -223,33 +223,39 @@ def unique_names(targets: list[EvalTarget]) -> None:
         raise InputError(f"--run: two results would be named {clash[0]!r}; give each run once")
 
 
-def task_contract_paths(task: str, folder: Path = Path("contracts")) -> list[Path]:
-    """The task's contracts: every `contracts/*.yaml` whose `task` is `task`."""
-    import yaml
+# The contracts that ship with the repo (a source checkout or an editable install), for a
+# `parts eval --base-only` run from a folder whose own `contracts/` has none of the task's
+SHIPPED_CONTRACTS = Path(__file__).resolve().parents[2] / "contracts"
 
+
+def task_contract_paths(task: str, folders: Sequence[Path] | None = None) -> list[Path]:
+    """The task's contracts: every `*.yaml` whose `task` is `task` in the first of `folders`
+    that has any; by default `contracts/` of the current folder (a user's project), else the
+    repo's own (`SHIPPED_CONTRACTS`)."""
     from parts_cli.tasks import get_task_spec
 
     get_task_spec(task)  # an unknown task is named as such, not as a task without contracts
-    paths = []
-    for path in sorted(folder.glob("*.yaml")):
-        try:
-            data = yaml.safe_load(path.read_text())
-        except (OSError, yaml.YAMLError):
-            continue
-        if isinstance(data, dict) and data.get("task") == task:
-            paths.append(path)
-    if not paths:
-        raise InputError(
-            f"no contract of task {task!r} in {folder}/",
-            [
-                Problem(
-                    what="--base-only needs the task's contracts to count bottleneck attempts",
-                    where=str(folder),
-                    hint="pass --contract FILE",
-                )
-            ],
-        )
-    return paths
+    folders = folders or [Path("contracts"), SHIPPED_CONTRACTS]
+    for folder in folders:
+        paths = [path for path in sorted(folder.glob("*.yaml")) if _contract_task(path) == task]
+        if paths:
+            return paths
+    searched = " or ".join(f"{folder}/" for folder in folders)
+    raise InputError(
+        f"no contract of task {task!r} in {searched}: --base-only counts the bottleneck "
+        "attempts of the task's contracts (pass --contract FILE)"
+    )
+
+
+def _contract_task(path: Path) -> object:
+    """The `task` of a contract file (None where it is unreadable or not a contract)."""
+    import yaml
+
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError):
+        return None
+    return data.get("task") if isinstance(data, dict) else None
 
 
 def constant_target(
