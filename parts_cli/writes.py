@@ -5,7 +5,8 @@ the folder (`write_atomic`, `write_json`, `save_figure`); a folder that replaces
 built in a `staging_folder` (which also removes those a killed writer left) and goes through
 `replace_folder`, and its readers through `settle_folder`. A path the user names for
 output is checked before any work starts (`check_output`) and written through where it is a
-symlink, a device or a pipe (`write_output`).
+symlink, a device or a pipe (`write_output`). JSON is strict (`strict_json`): a NaN or an
+infinity is an error naming where it is, never a bare `NaN` in a file.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from __future__ import annotations
 import glob
 import io
 import json
+import math
 import os
 import re
 import secrets
@@ -22,7 +24,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from parts_cli.errors import InputError
+from parts_cli.errors import InputError, PartsRuntimeError
 
 
 def fault_pause(point: str) -> None:
@@ -232,18 +234,55 @@ def save_figure(figure: Any, path: Path, dpi: int = 110) -> Path:
     return path
 
 
-def _json_text(payload: Any) -> str:
-    return json.dumps(payload, indent=2, default=str) + "\n"
+def strict_json(payload: Any, where: str = "", **options: Any) -> str:
+    """`json.dumps(payload, **options)` as strict JSON. Python's `json` writes a NaN or an
+    infinity as a bare `NaN` or `Infinity`, which strict readers (jq, browsers, other languages)
+    refuse: here it is a `PartsRuntimeError` naming its place in `payload` (and `where`, the
+    file it was for), raised before anything is written."""
+    try:
+        return json.dumps(payload, allow_nan=False, **options)
+    except ValueError:
+        found = _non_finite(payload)
+        if found is None:  # another ValueError (a circular reference): not this check's
+            raise
+        place, value = found
+        head = f"{where}: " if where else ""
+        raise PartsRuntimeError(
+            f"{head}{place} is {value}, which strict JSON cannot hold; nothing was written"
+        ) from None
+
+
+def _non_finite(value: Any, place: str = "") -> tuple[str, float] | None:
+    """The first NaN or infinity in `value` (nested dicts, lists and tuples) and its place
+    (`candidates[0].scores.bc_success`), or None."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return place or "the value", value
+    if isinstance(value, dict):
+        items = [(f"{place}.{key}" if place else str(key), item) for key, item in value.items()]
+    elif isinstance(value, list | tuple):
+        items = [(f"{place}[{index}]", item) for index, item in enumerate(value)]
+    else:
+        return None
+    for item_place, item in items:
+        found = _non_finite(item, item_place)
+        if found is not None:
+            return found
+    return None
+
+
+def _json_text(payload: Any, path: Path) -> str:
+    return strict_json(payload, str(path), indent=2, default=str) + "\n"
 
 
 def write_json(path: Path, payload: Any) -> None:
-    write_atomic(path, _json_text(payload))
+    """`payload` as strict JSON (`strict_json`), atomically: a NaN leaves no file behind."""
+    write_atomic(path, _json_text(payload, path))
 
 
 def write_output(path: Path, payload: Any) -> None:
     """A JSON file the user named (`--json`): atomically, except through a symlink, a device or
     a pipe (`/dev/stdout`), which are written through rather than replaced."""
     if path.is_symlink() or (path.exists() and not path.is_file()):
-        path.write_text(_json_text(payload), encoding="utf-8")
+        path.write_text(_json_text(payload, path), encoding="utf-8")
     else:
         write_json(path, payload)

@@ -17,6 +17,7 @@ import pytest
 from parts_cli import writes
 from parts_cli.demos import FORMAT as DEMOS_FORMAT
 from parts_cli.demos import read_meta
+from parts_cli.errors import PartsRuntimeError
 from parts_cli.policy.base import load_base_policy, save_checkpoint
 from parts_cli.writes import aside_path, replace_folder, settle_folder, write_atomic
 
@@ -143,3 +144,31 @@ def test_a_persons_old_folder_beside_the_output_is_left_alone(tmp_path: Path) ->
     replace_folder(folder_with(tmp_path / "staging2", "newer"), out)
     assert (out / "data.txt").read_text() == "newer"
     assert (mine / "data.txt").read_text() == "notes"
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), -float("inf")])
+def test_a_record_with_a_non_finite_number_is_refused_and_nothing_is_written(
+    tmp_path: Path, value: float
+) -> None:
+    """Strict JSON has no NaN or Infinity: the write is refused by name before any byte goes
+    to disk, a new file is not made, an old one is kept, and no `.tmp-*` is left beside it."""
+    record = {"policies": {"base": {"episodes": [{"progress": 0.5}, {"progress": value}]}}}
+    new, old = tmp_path / "new.json", tmp_path / "old.json"
+    writes.write_json(old, {"progress": 0.5})
+    for path in (new, old):
+        for write in (writes.write_json, writes.write_output):
+            with pytest.raises(PartsRuntimeError) as refused:
+                write(path, record)
+            assert refused.value.message == (
+                f"{path}: policies.base.episodes[1].progress is {value}, which strict JSON "
+                "cannot hold; nothing was written"
+            )
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["old.json"]
+    assert json.loads(old.read_text()) == {"progress": 0.5}
+
+
+def test_strict_json_keeps_null_and_writes_finite_numbers() -> None:
+    """A rate of no trials is null, as before; the text is what `json.dumps` writes."""
+    record = {"success_rate": None, "attempts": 0, "ci95": [0.1, 0.9]}
+    assert writes.strict_json(record, indent=2) == json.dumps(record, indent=2)
+    assert "NaN" not in writes.strict_json({"rate": None})

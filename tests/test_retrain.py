@@ -554,3 +554,28 @@ def test_every_curated_attempt_trains_the_candidates_unless_a_holdout_is_asked_f
     train, held = _split(curated, 0.15, np.random.default_rng(0))
     assert train.successes() == 11 - 2 and held.successes() == 2  # round(0.15 * 11)
     assert not {r.attempt_id for r in train.attempts} & {r.attempt_id for r in held.attempts}
+
+
+def test_a_held_out_set_without_a_success_has_no_bc_error_rather_than_nan() -> None:
+    """The BC error is toward successful residuals: with none held out it is None (null in
+    retrain.json, which strict JSON allows), never a NaN that would refuse the record."""
+    from rollout_fakes import make_contract
+
+    from parts_cli.learner.networks import make_networks
+    from parts_cli.learner.retrain import offline_scores
+    from parts_cli.policy.residual import ResidualDims
+    from parts_cli.replay import ReplayBuffer
+    from parts_cli.writes import strict_json
+
+    contract = make_contract()
+    dims = ResidualDims(
+        feature_dim=3, proprio_dim=1, chunk_size=2, action_dim=5, residual_dim=1, hidden=8
+    )
+    test = ReplayBuffer()
+    assert test.add(_record(0, success=False)) and test.add(_record(1, success=False))
+    scores = offline_scores(make_networks(dims, contract.learner, seed=0), test, contract)
+    assert scores["bc_success"] is None
+    assert json.loads(strict_json(scores))["bc_success"] is None
+    test.add(_record(2, success=True))
+    scores = offline_scores(make_networks(dims, contract.learner, seed=0), test, contract)
+    assert isinstance(scores["bc_success"], float) and scores["bc_success"] >= 0.0

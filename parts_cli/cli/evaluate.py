@@ -703,9 +703,10 @@ def candidate_table(result: object) -> Table:
         for name, score in candidate.scores.items():
             successes, attempts = candidate.local.get(name, (0, 0))
             local = f"{successes}/{attempts}" if attempts else "-"
+            bc = "-" if score["bc_success"] is None else f"{score['bc_success']:.4f}"
             rows.append([
                 str(candidate.index), str(candidate.updates), name, f"{score['heldout_critic_loss']:.4f}",
-                f"{score['bc_success']:.4f}", f"{score['q_mean']:.3f}", local,
+                bc, f"{score['q_mean']:.3f}", local,
             ])  # fmt: skip
     best = "none: stopped" if result.stopped else result.best()
     return fitted_table(f"retrain r{result.retrain_id}: candidates (best = {best})", header, rows)

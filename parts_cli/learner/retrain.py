@@ -134,7 +134,8 @@ class Candidate:
     index: int  # j, from 1
     updates: int  # offline updates when it was taken
     folder: Path  # its checkpoint folder (under the retrain folder once committed)
-    scores: dict[str, dict[str, float]] = field(default_factory=dict)  # contract -> offline scores
+    # contract -> offline scores (`bc_success` None: no successful held-out transition)
+    scores: dict[str, dict[str, float | None]] = field(default_factory=dict)
     local: dict[str, tuple[int, int]] = field(
         default_factory=dict
     )  # contract -> (successes, attempts)
@@ -260,10 +261,13 @@ def _split(
     return train, test
 
 
-def offline_scores(nets: Networks, test: ReplayBuffer, contract: Contract) -> dict[str, float]:
+def offline_scores(
+    nets: Networks, test: ReplayBuffer, contract: Contract
+) -> dict[str, float | None]:
     """Held-out critic loss, BC error to successful residuals, mean Q (no gradients), over
     every held-out transition: each candidate is scored on the same data, so the rule that
-    ranks them by it compares networks, not resamples."""
+    ranks them by it compares networks, not resamples. The BC error is None where no held-out
+    transition succeeded (null in retrain.json, as a rate of no trials is)."""
     batch = test.everything()
     with torch.no_grad():
         zero_noise = torch.zeros_like(batch.residual)
@@ -274,7 +278,7 @@ def offline_scores(nets: Networks, test: ReplayBuffer, contract: Contract) -> di
         predicted = nets.actor(batch.state, batch.nominal)
         positive = batch.success > 0.5
         errors = squared_error(predicted, nets.critic.q1.rows, batch.residual)
-        bc = float(errors[positive].mean()) if bool(positive.any()) else float("nan")
+        bc = float(errors[positive].mean()) if bool(positive.any()) else None
     return {"heldout_critic_loss": float(loss), "bc_success": bc, "q_mean": info["q1"]}
 
 

@@ -3,6 +3,7 @@ that `parts retrain --from r<k>` can select among its candidates later."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -107,13 +108,19 @@ def _recorded_candidate(folder: Path, entry: Any) -> Candidate:
         str(n): (int(v["successes"]), int(v["attempts"])) for n, v in dict(entry["local"]).items()
     }
     scores = {
-        str(n): {str(k): float(v) for k, v in dict(s).items()}
+        str(n): {str(k): _score(v) for k, v in dict(s).items()}
         for n, s in dict(entry["scores"]).items()
     }
     name = str(entry["folder"])
     if name != f"c{int(entry['index'])}":
         raise ValueError(f"candidate {entry['index']!r} is in folder {name!r}")
     return Candidate(int(entry["index"]), int(entry["updates"]), folder / "checkpoints" / name, scores, local)  # fmt: skip
+
+
+def _score(value: Any) -> float | None:
+    """An offline score as recorded: null, or a NaN an older version wrote, is None."""
+    score = None if value is None else float(value)
+    return score if score is not None and math.isfinite(score) else None
 
 
 def _recorded_curation(folder: Path, name: str, entry: dict[str, Any], path: Path) -> CuratedSet:
