@@ -30,7 +30,7 @@ import numpy as np
 
 from parts_cli.errors import InputError, damaged_file
 from parts_cli.runs import NPZ_READ_ERRORS
-from parts_cli.writes import replace_folder, settle_folder, staging_folder
+from parts_cli.writes import replace_folder, settle_folder, staging_folder, strict_json
 
 if TYPE_CHECKING:
     from parts_cli.backends.sim.cable import CableConfig
@@ -288,7 +288,7 @@ def _record_folder(
             "seed_ranges": {k: [r.start, r.stop - 1] for k, r in SEED_RANGES.items()},
             "episodes": records,
         }
-        (staging / "meta.json").write_text(json.dumps(meta, indent=2))
+        (staging / "meta.json").write_text(strict_json(meta, str(out / "meta.json"), indent=2))
         replace_folder(staging, out)
     except BaseException as error:
         shutil.rmtree(staging, ignore_errors=True)

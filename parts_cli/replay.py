@@ -24,7 +24,7 @@ import torch
 from parts_cli.errors import damaged_file
 from parts_cli.learner.td3bc import ChunkBatch
 from parts_cli.runs import NPZ_READ_ERRORS
-from parts_cli.writes import fault_pause
+from parts_cli.writes import fault_pause, strict_json
 
 LABEL_SOURCES = (
     "verifier", "human", "reviewed", "override", "budget", "guard", "deadline", "link",
@@ -105,8 +105,8 @@ class ReplayStore:
         payload = {name: getattr(record, name) for name in _ARRAYS}
         meta = {"contract": record.contract, "success": record.success, "source": record.source}
         meta.update(record.meta)
-        payload["meta"] = np.array(json.dumps(meta))
         final = self.directory / f"attempt_{attempt_id:06d}.npz"
+        payload["meta"] = np.array(strict_json(meta, str(final)))
         temp = self.directory / f".tmp-{attempt_id:06d}-{os.getpid()}.npz"
         with open(temp, "wb") as handle:
             np.savez(handle, **payload)  # type: ignore[arg-type]

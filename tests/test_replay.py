@@ -5,8 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
+from parts_cli.errors import PartsRuntimeError
 from parts_cli.replay import AttemptRecord, ReplayBuffer, ReplayStore
 
 
@@ -140,3 +142,21 @@ def test_an_attempt_cut_short_by_a_lost_link_is_kept_but_never_learned_from(
     curated = curate(loaded, rho=1.0, seed=0)
     assert [r.attempt_id for r in curated.records] == [loaded[0].attempt_id, loaded[1].attempt_id]
     assert curated.failures_total == 1
+
+
+def test_an_attempt_whose_meta_is_not_finite_is_refused_and_nothing_is_written(
+    tmp_path: Path,
+) -> None:
+    """The meta is strict JSON inside the attempt file: a NaN there is an error naming the file
+    and the field, before any file is made; the next attempt takes the same id."""
+    store = ReplayStore(tmp_path / "grasp")
+    bad = record()
+    bad.meta["budget_spent_s"] = float("nan")
+    with pytest.raises(PartsRuntimeError) as refused:
+        store.write(bad)
+    assert refused.value.message == (
+        f"{tmp_path / 'grasp' / 'attempt_000000.npz'}: budget_spent_s is nan, which strict JSON "
+        "cannot hold; nothing was written"
+    )
+    assert list((tmp_path / "grasp").iterdir()) == []
+    assert store.write(record()) == 0

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import contextlib
 import functools
-import json
 import sys
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
@@ -18,6 +17,7 @@ from rich.table import Table
 
 from parts_cli.errors import PartsError, PartsRuntimeError
 from parts_cli.human import OperatorKeys, OperatorStop, TerminalHuman
+from parts_cli.writes import strict_json
 
 # No emoji codes: a message quoting `mod:x:` or a path with `:warning:` prints as written.
 console = Console(emoji=False)
@@ -39,7 +39,7 @@ def render_error(error: PartsError, *, as_json: bool = False) -> None:
             "error": error.message,
             "problems": [problem.to_json() for problem in error.problems],
         }
-        sys.stdout.write(json.dumps(payload, indent=2) + "\n")
+        sys.stdout.write(strict_json(payload, indent=2) + "\n")
         return
     err_console.print(f"[bold red]error:[/] {escape(error.message)}", highlight=False)
     for problem in error.problems:

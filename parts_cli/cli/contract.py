@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 from typing import Annotated, Any
@@ -22,7 +21,7 @@ from parts_cli.contract.reference import (
     write_atomically,
 )
 from parts_cli.errors import InputError, PartsRuntimeError
-from parts_cli.writes import check_output
+from parts_cli.writes import check_output, strict_json
 
 contract_app = typer.Typer(
     help="Check contracts; generate their schema and reference.", no_args_is_help=True
@@ -77,7 +76,7 @@ def validate_command(
         spec = fetch_catalogue(backend, token)
     report = check_contract_files(list(paths), spec)
     if json_output:
-        sys.stdout.write(json.dumps(report.to_json(), indent=2) + "\n")
+        sys.stdout.write(strict_json(report.to_json(), indent=2) + "\n")
     else:
         render_report(report)
     if not report.ok:

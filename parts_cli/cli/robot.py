@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import ipaddress
-import json
 import os
 import sys
 import threading
@@ -23,6 +22,7 @@ from parts_cli.cli.common import (
     on_command_line,
 )
 from parts_cli.errors import InputError
+from parts_cli.writes import strict_json
 
 robot_app = typer.Typer(
     help="A robot behind a network boundary: serve it, read its catalogue, time the link.",
@@ -255,7 +255,7 @@ def bench_command(
         policy = None
     rows += openpi_rows(policy, spec, obs, queries)
     if json_output:
-        typer.echo(json.dumps([{**asdict(row), "met": row.met} for row in rows], indent=2))
+        typer.echo(strict_json([{**asdict(row), "met": row.met} for row in rows], indent=2))
         return
     table = Table(title="loopback latency (ms)")
     for column in ("what", "n", "p50", "p99", "mean", "goal p99", "met"):

@@ -22,7 +22,7 @@ from pydantic.fields import FieldInfo
 
 from parts_cli.contract import predicate
 from parts_cli.contract.models import Contract
-from parts_cli.writes import write_atomic
+from parts_cli.writes import strict_json, write_atomic
 
 SCHEMA_PATH = Path("schema/contract.schema.json")
 REFERENCE_PATH = Path("docs/contract-reference.md")
@@ -37,7 +37,7 @@ def contract_schema() -> str:
         **Contract.model_json_schema(),
     }
     schema["properties"]["task"]["enum"] = sorted(TASKS)  # an editor offers the registered ones
-    return json.dumps(schema, indent=2) + "\n"
+    return strict_json(schema, indent=2) + "\n"
 
 
 def write_atomically(path: Path, text: str) -> None:

@@ -27,6 +27,7 @@ import torch
 from parts_cli.errors import InputError, Problem
 from parts_cli.evaluation.summary import EpisodeOutcome
 from parts_cli.policy.edit_choice import EditChoice
+from parts_cli.writes import strict_json
 
 if TYPE_CHECKING:
     from parts_cli.evaluation.episodes import EvalTarget
@@ -162,7 +163,7 @@ class EpisodeJournal:
         """Append one finished episode, durably, before anything else happens."""
         line = {"fingerprint": self.fingerprints[name], "seed": seed, "outcome": outcome.to_json()}
         with open(self.paths[name], "a", encoding="utf-8") as stream:
-            stream.write(json.dumps(line) + "\n")
+            stream.write(strict_json(line, str(self.paths[name])) + "\n")
             stream.flush()
             os.fsync(stream.fileno())
         self.done[(name, seed)] = outcome

@@ -63,7 +63,7 @@ from parts_cli.policy.residual import ResidualActor
 from parts_cli.replay import AttemptRecord, ReplayStore, attempt_files, attempt_id_of
 from parts_cli.rollout.composition import ActionLayout, action_layout, compose_command
 from parts_cli.runs import NPZ_READ_ERRORS
-from parts_cli.writes import write_atomic
+from parts_cli.writes import strict_json, write_atomic
 
 if TYPE_CHECKING:
     from parts_cli.learner.online import OnlineTrainer
@@ -257,7 +257,8 @@ class BackboneTuner:
         tensors, groups = flatten_optimisers({"backbone": self.optimiser})
         save_file(tensors, str(checkpoint / BACKBONE_OPTIM))
         state = {"updates": self.updates, "param_groups": groups}
-        (checkpoint / BACKBONE_STATE).write_text(json.dumps(state) + "\n")
+        path = checkpoint / BACKBONE_STATE
+        path.write_text(strict_json(state, str(path)) + "\n")
 
     def load_from(self, checkpoint: Path, spec: TaskSpec | None = None) -> None:
         """The weights and optimiser a checkpoint's `save_into` wrote."""

@@ -11,7 +11,7 @@ import numpy as np
 
 from parts_cli.replay import AttemptRecord
 from parts_cli.rollout.loop import AttemptSummary
-from parts_cli.writes import save_figure
+from parts_cli.writes import save_figure, strict_json
 
 if TYPE_CHECKING:
     from parts_cli.evaluation.local_curve import CurvePoint
@@ -48,7 +48,7 @@ class MetricsLog:
             "updates": updates,
             **losses,
         }
-        self.handle.write(json.dumps(row) + "\n")
+        self.handle.write(strict_json(row, str(self.path)) + "\n")
         self.handle.flush()
         step = int(record.meta.get("budget_spent_s", 0.0))  # x axis: budget seconds
         self.writer.add_scalar(f"{record.contract}/success", float(record.success), step)

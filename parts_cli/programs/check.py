@@ -35,6 +35,7 @@ from typing import Any, BinaryIO
 from parts_cli.catalogue import TaskSpec
 from parts_cli.contract.models import Contract
 from parts_cli.programs.child_process import run_with_timeout
+from parts_cli.writes import strict_json
 
 SECRET_SUFFIXES = ("_TOKEN", "_SECRET", "_KEY", "_PASSWORD")
 MAX_PROBLEMS = 20  # a verdict stays well below a pipe's buffer (64 KiB): the child never blocks
@@ -115,7 +116,7 @@ def check_programs(
             "nonce": nonce,
             "verdict_fd": write_end,
         }
-        job.write_text(json.dumps(payload), encoding="utf-8")
+        job.write_text(strict_json(payload, str(job)), encoding="utf-8")
         argv = [sys.executable, "-m", "parts_cli.programs.check", str(job)]
         with os.fdopen(read_end, "rb") as verdict_pipe:
             try:
@@ -190,7 +191,7 @@ def main(argv: list[str]) -> int:
         problems = problems[: MAX_PROBLEMS - 1] + [f"... and {more} more"]
     problems = [problem[:MAX_PROBLEM_CHARS] for problem in problems]
     verdict = {"nonce": job["nonce"], "files": digests, "ok": not problems, "problems": problems}
-    verdict_stream.write(json.dumps(verdict))
+    verdict_stream.write(strict_json(verdict))
     verdict_stream.close()
     return 0
 

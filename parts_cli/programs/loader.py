@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import hashlib
 import inspect
-import json
 import linecache
 import types
 from collections.abc import Sequence
@@ -44,6 +43,7 @@ from parts_cli.programs.manifest import read_manifest, write_atomic
 from parts_cli.programs.reset import ContractReset
 from parts_cli.programs.selector import ContractSelector
 from parts_cli.programs.verifier import ContractVerifier
+from parts_cli.writes import strict_json
 
 LIBRARY_CLASSES: dict[str, type] = {
     "selector.py": ContractSelector,
@@ -89,7 +89,10 @@ class ProgramSet:
             for key, s in self.sources.items()
         }
         payload = {"programs": index, "notes": self.notes}
-        write_atomic(folder / "programs.json", json.dumps(payload, indent=2, sort_keys=True) + "\n")
+        index_path = folder / "programs.json"
+        write_atomic(
+            index_path, strict_json(payload, str(index_path), indent=2, sort_keys=True) + "\n"
+        )
         return folder
 
 

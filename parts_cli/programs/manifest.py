@@ -40,7 +40,7 @@ class Manifest:
             "parts_version": self.parts_version,
             "files": self.files,
         }
-        return json.dumps(payload, indent=2, sort_keys=True) + "\n"
+        return writes.strict_json(payload, indent=2, sort_keys=True) + "\n"
 
 
 def read_manifest(folder: Path) -> Manifest | None:
