@@ -149,9 +149,7 @@ def test_dsrl_runs_the_chunk_the_base_generates_from_the_chosen_noise() -> None:
     from parts_cli.evaluation.episodes import EvalTarget
     from parts_cli.policy.residual import ResidualActor
 
-    dims = session.residual_dims(session.contracts[0])
-    assert dims.critic_rows is None  # the noise of every row shapes the rows that run
-    actor = constant_actor(ResidualActor(dims), 0.5)
+    actor = constant_actor(ResidualActor(session.residual_dims(session.contracts[0])), 0.5)
     run_target(EvalTarget("dsrl", session, {"dsrl": actor}), [1000])
     commands = np.array(session.backend.commands)  # type: ignore[attr-defined]
     # Each chunk: one query with the base's own noise (for z), one from x_0 = 1.5 * U.

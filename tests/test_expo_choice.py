@@ -174,10 +174,8 @@ def test_expo_ft_trains_with_the_choice_and_its_eval_deploys_the_critic(
     assert isinstance(log.source, EditChoice)  # type: ignore[attr-defined]
     nets, dims = trainer.networks["expo_ft"], trainer.dims["expo_ft"]
     assert dims.critic_sees_nominal
-    sizes = (
-        dims.state_dim + dims.valued_rows * dims.residual_dim + dims.chunk_size * dims.action_dim
-    )
-    assert nets.critic.q1.net[0][0].in_features == sizes  # Q(s, A-bar, U), U's rows that run
+    sizes = dims.state_dim + dims.chunk_size * (dims.residual_dim + dims.action_dim)
+    assert nets.critic.q1.net[0][0].in_features == sizes  # Q(s, A-bar, U)
     trainer.run()
     run = tmp_path / "e1"
     assert json.loads((run / "baseline.json").read_text())["candidates"] == K
@@ -238,8 +236,8 @@ def test_an_expo_ft_run_from_before_the_choice_is_not_resumed_but_still_evaluate
 
 
 def test_every_other_method_keeps_its_critic_of_the_residual_alone(tmp_path: Path) -> None:
-    """PARTS (and the other baselines) keep Q(s, U): U's rows that run (E of C), a checkpoint's
-    dims without `critic_sees_nominal`, and the runtime's base the session's own (no choice)."""
+    """PARTS (and the other baselines) keep Q(s, U): the same input size, a checkpoint's dims
+    without the new field, and the runtime's base the session's own (no choice)."""
     run = trained_run(tmp_path, budget_s=6.0)
     checkpoint = current_checkpoint(run)
     assert checkpoint is not None
@@ -251,12 +249,11 @@ def test_every_other_method_keeps_its_critic_of_the_residual_alone(tmp_path: Pat
         "action_dim",
         "residual_dim",
         "hidden",
-        "critic_rows",
     }
     dims = ResidualDims.from_json(saved)
-    assert not dims.critic_sees_nominal and dims.critic_rows == 2 < dims.chunk_size
+    assert not dims.critic_sees_nominal
     critic = load_critic_plain(run, checkpoint)
-    assert critic.q1.net[0][0].in_features == dims.state_dim + dims.critic_rows * dims.residual_dim
+    assert critic.q1.net[0][0].in_features == dims.state_dim + dims.chunk_size * dims.residual_dim
     for kind in ("full-task", "full-task-masked", "dsrl"):
         session = with_baseline_programs(
             dataclasses.replace(

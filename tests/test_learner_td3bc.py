@@ -45,7 +45,6 @@ class SumCritic(nn.Module):
     def __init__(self, offset: float, sees_nominal: bool = False) -> None:
         super().__init__()
         self.offset, self.sees_nominal = offset, sees_nominal
-        self.rows = 2  # every row of tiny_batch's chunks
 
     def forward(
         self, state: torch.Tensor, residual: torch.Tensor, nominal: torch.Tensor | None = None
@@ -216,62 +215,6 @@ def test_update_delays_the_actor_and_learns_a_reward() -> None:
     for _ in range(300):
         td3bc_update(nets, batch, config, generator)
     assert nets.actor(state, batch.nominal).mean().item() > 0.3
-
-
-def test_the_critic_and_both_bc_terms_read_only_the_rows_that_run() -> None:
-    """E = 2 of C = 4 rows run: Q ignores rows 2-3 of U, BC and the anchor ignore them, and the
-    actor's head for them gets no gradient, so it keeps outputting exactly zero there."""
-    dims = ResidualDims(
-        feature_dim=2,
-        proprio_dim=1,
-        chunk_size=4,
-        action_dim=1,
-        residual_dim=1,
-        hidden=32,
-        critic_rows=2,
-    )
-    config = Learner(policy_delay=1, batch_size=32, learning_rate=3e-3)
-    nets = make_networks(dims, config, seed=0)
-    state, residual = torch.randn(32, 3), torch.rand(32, 4, 1) * 2 - 1
-    other = residual.clone()
-    other[:, 2:] = torch.rand(32, 2, 1) * 2 - 1
-    assert torch.equal(nets.critic.q1(state, residual), nets.critic.q1(state, other))
-    rewards = torch.zeros(32, 4)
-    rewards[:, 1] = (residual[:, :2].mean(dim=(1, 2)) > 0).float()
-    batch = ChunkBatch(
-        state=state,
-        nominal=torch.zeros(32, 4, 1),
-        residual=residual,
-        rewards=rewards,
-        steps=torch.full((32,), 2),
-        done=torch.ones(32),
-        next_state=state,
-        next_nominal=torch.zeros(32, 4, 1),
-        success=rewards[:, 1],
-    )
-    moved = copy.deepcopy(batch)
-    moved.residual = other
-    loss, _ = actor_loss(nets.actor, nets.critic, batch, batch.nominal, config)
-    loss_moved, _ = actor_loss(nets.actor, nets.critic, moved, moved.nominal, config)
-    assert loss.item() == pytest.approx(loss_moved.item())  # rows 2-3 of the data count for nothing
-    generator = torch.Generator().manual_seed(0)
-    for _ in range(200):
-        td3bc_update(nets, batch, config, generator)
-    out = nets.actor(state, batch.nominal)
-    assert out[:, :2].mean().item() > 0.3  # the rows that run learned the reward
-    assert torch.count_nonzero(out[:, 2:]) == 0
-
-
-def test_dims_record_the_critics_rows_only_where_set_and_refuse_more_than_the_chunk() -> None:
-    old = ResidualDims(feature_dim=2, proprio_dim=1, chunk_size=4, action_dim=1, residual_dim=1)
-    assert "critic_rows" not in old.to_json() and old.valued_rows == 4
-    assert ResidualDims.from_json(old.to_json()) == old  # a checkpoint from before the field
-    new = ResidualDims(**{**old.to_json(), "critic_rows": 2})  # type: ignore[arg-type]
-    assert ResidualDims.from_json(new.to_json()) == new and new.valued_rows == 2
-    with pytest.raises(ValueError, match="critic_rows is 5, more than the chunk's 4 rows"):
-        ResidualDims.from_json({**old.to_json(), "critic_rows": 5})
-    with pytest.raises(ValueError, match="critic_rows is 0"):
-        ResidualDims.from_json({**old.to_json(), "critic_rows": 0})
 
 
 def test_value_term_is_not_amplified_when_the_critic_is_near_zero() -> None:

@@ -60,13 +60,7 @@ from parts_cli.learner.curation import (
     write_curated,
 )
 from parts_cli.learner.networks import make_networks
-from parts_cli.learner.td3bc import (
-    Networks,
-    critic_loss,
-    squared_error,
-    td3bc_update,
-    td_target,
-)
+from parts_cli.learner.td3bc import Networks, critic_loss, td3bc_update, td_target
 from parts_cli.policy.residual import ResidualDims
 from parts_cli.replay import AttemptRecord, ReplayBuffer, attempt_files, attempt_id_of
 from parts_cli.runs import (
@@ -277,7 +271,7 @@ def offline_scores(
         loss, info = critic_loss(nets.critic, batch, target)
         predicted = nets.actor(batch.state, batch.nominal)
         positive = batch.success > 0.5
-        errors = squared_error(predicted, nets.critic.q1.rows, batch.residual)
+        errors = ((predicted - batch.residual) ** 2).sum(dim=(1, 2))
         bc = float(errors[positive].mean()) if bool(positive.any()) else None
     return {"heldout_critic_loss": float(loss), "bc_success": bc, "q_mean": info["q1"]}
 

@@ -19,10 +19,6 @@ this is the paper's gamma^C. lambda_Q multiplies Q / max(mean|Q|, 1) (detached):
 normalisation, so the BC weights mean the same whatever the reward scale, but never an
 amplification of a critic that is still near zero (sparse 0/1 rewards, no success yet).
 Reference dropout zeroes A-bar in a random subset of the batch's rows of the actor's input.
-
-Where the runtime executes E < C rows of a chunk, Q reads U's first E rows and both BC terms
-cover those rows (`ResidualDims.critic_rows`): the other rows never run, so no return, success
-or failure says anything of them, and the actor's head for them stays at its zero start.
 """
 
 from __future__ import annotations
@@ -119,9 +115,8 @@ def actor_loss(
         with torch.no_grad():
             executed = critic.q1(batch.state, batch.residual, batch.nominal)  # (B,)
         positive = positive & (executed > q.detach())
-    rows = critic.q1.rows  # E: the rows that run and that Q reads
-    bc_term = _masked_mean(squared_error(predicted, rows, batch.residual), positive)
-    anchor_term = _masked_mean(squared_error(predicted, rows), negative)
+    bc_term = _masked_mean(((predicted - batch.residual) ** 2).sum(dim=(1, 2)), positive)
+    anchor_term = _masked_mean((predicted**2).sum(dim=(1, 2)), negative)
     loss = value_term + config.lambda_plus * bc_term + config.lambda_minus * anchor_term
     info = {
         "actor_loss": loss.item(),
@@ -130,16 +125,6 @@ def actor_loss(
         "anchor_minus": anchor_term.item(),
     }
     return loss, info
-
-
-def squared_error(
-    predicted: torch.Tensor, rows: int, residual: torch.Tensor | None = None
-) -> torch.Tensor:
-    """||U_hat - U||^2 (B,) over the first `rows` rows, the ones that run
-    (`ResidualDims.valued_rows`) and the only ones the data says anything of; ||U_hat||^2
-    without `residual`."""
-    error = predicted[:, :rows] if residual is None else predicted[:, :rows] - residual[:, :rows]
-    return (error**2).sum(dim=(1, 2))
 
 
 def _masked_mean(values: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:

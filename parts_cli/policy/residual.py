@@ -1,9 +1,5 @@
 """The residual actor f_theta(z, p, A-bar) -> U in [-1, 1]^(C x d_k) and twin critics Q_j(s, U).
 
-The runtime executes only the first E rows of a chunk before it queries again, so the critics read
-U's first `critic_rows` = E rows (`ResidualDims.critic_rows`; all C where it is not set, as in
-checkpoints from before it existed): the rows that never run cannot change the return.
-
 The RL state is s = (z, p): the base policy's features z and proprioception p. The actor
 also sees the nominal chunk A-bar (C, A), flattened; the critics see it only where the dims
 say so (`critic_sees_nominal`, EXPO-FT's Q(s, A-bar, U), which ranks the base's samples). Its last layer starts at zero and its
@@ -32,21 +28,15 @@ class ResidualDims:
     residual_dim: int  # d_k: masked coordinates
     hidden: int = 256
     critic_sees_nominal: bool = False  # Q(s, A-bar, U) (EXPO-FT) rather than Q(s, U)
-    critic_rows: int | None = None  # E: the rows of U that run and that the critics read; None: C
-
-    @property
-    def valued_rows(self) -> int:
-        """How many leading rows of U the critics read (and the actor's losses cover)."""
-        return self.chunk_size if self.critic_rows is None else self.critic_rows
 
     @property
     def state_dim(self) -> int:
         return self.feature_dim + self.proprio_dim
 
     def to_json(self) -> dict[str, int | bool]:
-        """The sizes; `critic_sees_nominal` and `critic_rows` only where set, so that every
-        other checkpoint reads exactly as before they existed."""
-        sizes: dict[str, int | bool] = {k: v for k, v in asdict(self).items() if v is not None}
+        """The sizes; `critic_sees_nominal` only where set, so that the checkpoints of every
+        other run read exactly as before it existed."""
+        sizes: dict[str, int | bool] = asdict(self)
         if not self.critic_sees_nominal:
             del sizes["critic_sees_nominal"]
         return sizes
@@ -66,18 +56,11 @@ class ResidualDims:
                 if not isinstance(raw.get(name, False), bool):
                     raise ValueError(f"dims.{name} is {raw[name]!r}, not true or false")
                 continue
-            if name == "critic_rows" and name not in raw:
-                continue
             if name not in raw and name != "hidden":
                 raise ValueError(f"dims.{name} is missing")
             value = raw.get(name, 1)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"dims.{name} is {value!r}, not a positive integer")
-        if raw.get("critic_rows", 1) > raw["chunk_size"]:
-            raise ValueError(
-                f"dims.critic_rows is {raw['critic_rows']}, more than the chunk's "
-                f"{raw['chunk_size']} rows"
-            )
         return cls(**raw)
 
 
@@ -133,8 +116,7 @@ class Critic(nn.Module):
     def __init__(self, dims: ResidualDims) -> None:
         super().__init__()
         self.sees_nominal = dims.critic_sees_nominal
-        self.rows = dims.valued_rows
-        in_dim = dims.state_dim + self.rows * dims.residual_dim
+        in_dim = dims.state_dim + dims.chunk_size * dims.residual_dim
         if self.sees_nominal:
             in_dim += dims.chunk_size * dims.action_dim
         self.net = nn.Sequential(_trunk(in_dim, dims.hidden), nn.Linear(dims.hidden, 1))
@@ -142,13 +124,12 @@ class Critic(nn.Module):
     def forward(
         self, state: torch.Tensor, residual: torch.Tensor, nominal: torch.Tensor | None = None
     ) -> torch.Tensor:
-        """state (B, S), residual (B, C, d_k), nominal (B, C, A) -> Q (B,), from U's first
-        `rows` rows (the ones that run)."""
-        inputs = [state, residual[:, : self.rows].flatten(1)]  # (B, S + E*d_k)
+        """state (B, S), residual (B, C, d_k), nominal (B, C, A) -> Q (B,)."""
+        inputs = [state, residual.flatten(1)]  # (B, S + C*d_k)
         if self.sees_nominal:
             if nominal is None:
                 raise ValueError("this critic is Q(s, A-bar, U): it needs the nominal chunk")
-            inputs.append(nominal.flatten(1))  # (B, S + E*d_k + C*A)
+            inputs.append(nominal.flatten(1))  # (B, S + C*d_k + C*A)
         return self.net(torch.cat(inputs, dim=-1)).squeeze(-1)
 
 

@@ -92,18 +92,14 @@ class Session:
     def residual_dims(self, contract: Contract) -> ResidualDims:
         """The network sizes of `contract`'s residual for this base policy and backend."""
         proprio = np.asarray(self.backend.observe().proprio)
-        chunk, execute = self.base_policy.chunk_size, self.base_policy.execute_steps
-        # A residual runs on the first E rows only; steered noise (DSRL) shapes every row
-        runs_rows = execute < chunk and contract.name not in self.noise_steering
         return ResidualDims(
             feature_dim=self.base_policy.feature_dim,
             proprio_dim=int(proprio.shape[0]),
-            chunk_size=chunk,
+            chunk_size=self.base_policy.chunk_size,
             action_dim=self.base_policy.action_dim,
             residual_dim=len(contract.action.mask),
             hidden=contract.learner.hidden,
             critic_sees_nominal=contract.name in self.critic_sees_nominal,
-            critic_rows=execute if runs_rows else None,
         )
 
 
