@@ -77,6 +77,19 @@ def test_json_and_report_contain_every_field(tmp_path: Path) -> None:
         for key in ("full_task_success", "progress"):
             low, high = policy[f"{key}_ci95"]
             assert 0.0 <= low <= policy[key] <= high <= 1.0
+    # the figures are the episodes' own, aggregated
+    episodes = json.loads(paths["episodes"].read_text())["policies"]
+    assert set(episodes) == {"base", "parts"}
+    for name, policy in data["policies"].items():
+        runs = episodes[name]
+        assert [e["seed"] for e in runs] == SEEDS[:3]
+        assert policy["full_task_success"] == pytest.approx(np.mean([e["success"] for e in runs]))
+        assert policy["progress"] == pytest.approx(np.mean([e["progress"] for e in runs]))
+        successes = sum(e["stages"]["grasp"][0] for e in runs)
+        trials = sum(e["stages"]["grasp"][1] for e in runs)
+        assert trials > 0 and policy["per_stage"]["grasp"] == pytest.approx(successes / trials)
+        attempts = [a for e in runs for a in e["attempts"] if a[0] == "toy_grasp"]
+        assert attempts and policy["bottlenecks"]["toy_grasp"]["attempts"] == len(attempts)
     report = paths["report"].read_text()
     for text in (
         "progress",
@@ -160,6 +173,28 @@ def test_a_stopped_evaluation_resumes_from_its_journal(tmp_path: Path) -> None:
     evaluate_targets(targets(), SEEDS[:2], folder, on_episode=lambda n, s, o: ran.append((n, s)))
     assert len(ran) == 4
     assert len(journal.read_text().splitlines()) == 2
+
+
+def test_the_summary_aggregates_hand_made_outcomes() -> None:
+    episodes = [
+        EpisodeOutcome(1, 1.0, True, 12.0, {"grasp": (1, 1)}, [("toy_grasp", True, True)]),
+        EpisodeOutcome(
+            2, 0.25, False, None, {"grasp": (1, 3)},
+            [("toy_grasp", False, False), ("toy_grasp", True, None), ("toy_grasp", True, False)],
+        ),
+        EpisodeOutcome(3, 0.0, False, None, {"grasp": (0, 1)}, [("other", True, True)]),
+    ]  # fmt: skip
+    summary = PolicySummary(episodes, ["toy_grasp"])
+    data = summary.to_json()
+    assert data["full_task_success"] == pytest.approx(1 / 3)
+    assert data["progress"] == pytest.approx(1.25 / 3)  # 0.4167
+    assert data["per_stage"]["grasp"] == pytest.approx(2 / 5)  # pooled, not a mean of rates
+    assert data["mean_completion_s"] == 12.0
+    # ground truth where known, else the label; another contract's attempts are not counted
+    toy = data["bottlenecks"]["toy_grasp"]
+    assert toy["attempts"] == 4 and toy["success_rate"] == pytest.approx(2 / 4)
+    assert summary.verifier_agreement()["toy_grasp"].trials == 3
+    assert summary.verifier_agreement()["toy_grasp"].successes == 2
 
 
 def test_mean_completion_only_over_successes_and_null_without() -> None:

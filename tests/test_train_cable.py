@@ -50,6 +50,8 @@ def test_dry_run_on_the_cable_sim_reaches_the_insertion_and_judges_it() -> None:
     )
     assert judged > 0
     assert matrix.false_positive == 0  # the verifier never calls a connector seated that is not
+    assert matrix.false_negative == 0  # nor misses one that is
+    assert matrix.true_positive > 0
     assert not any("never fired" in flag for flag in report.flags)
 
 

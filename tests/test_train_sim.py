@@ -42,10 +42,9 @@ MARGIN = 0.10  # trained local success must beat the zero residual's by this muc
 def test_dry_run_on_the_sim_reaches_the_grasp_and_judges_it() -> None:
     report = dry_run(open_session([CONTRACT]), episodes=1, max_episode_s=40.0)
     matrix = report.confusion["lego_grasp"]
-    assert (
-        matrix.true_positive + matrix.false_negative + matrix.true_negative + matrix.false_positive
-        > 0
-    )
+    # the verifier agrees with the ground truth on every attempt, and one of them is a grasp
+    assert matrix.false_positive == 0 and matrix.false_negative == 0
+    assert matrix.true_positive > 0
     assert not any("never fired" in flag for flag in report.flags)
 
 
