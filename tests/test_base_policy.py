@@ -247,10 +247,8 @@ def test_train_rejects_missing_or_malformed_demos(tmp_path: Path) -> None:
     empty = tmp_path / "empty"
     empty.mkdir()
     (empty / "meta.json").write_text(json.dumps({"action_names": SPEC.action_names()}))
-    assert (
-        runner.invoke(app, ["base", "train", "--demos", str(empty), "--out", str(out)]).exit_code
-        == 2
-    )
+    none = runner.invoke(app, ["base", "train", "--demos", str(empty), "--out", str(out)])
+    assert none.exit_code == 2 and "no .npz episode files" in " ".join(none.output.split())
     bad = write_synthetic_demos(tmp_path / "bad", episodes=1)
     np.savez(bad / "episode_000.npz", actions=np.zeros((5, 5)))  # no policy_input / proprio
     result = runner.invoke(app, ["base", "train", "--demos", str(bad), "--out", str(out)])

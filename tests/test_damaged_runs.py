@@ -254,11 +254,17 @@ def test_a_bench_with_bad_input_leaves_no_folder_behind(tmp_path: Path, how: str
         Path(contract).write_text("name: [\n")
     if how == "damaged-base":
         args += ["--base-policy", str(_damaged_base(tmp_path))]
+    expected = {
+        "bad-contract": "not valid YAML",
+        "other-task": "runs cable_insert, and this bench runs lego_sort",
+        "damaged-base": "weights are damaged or do not fit the config",
+    }[how]
     out = tmp_path / "bench"
     for _ in range(2):  # the same command again: not refused as "exists and is not empty"
         result = runner.invoke(app, [*args, "--contract", contract, "--out", str(out)])
         assert result.exit_code == 2, result.output
         assert "Traceback" not in result.output and "not empty" not in result.output
+        assert expected in " ".join(result.output.split()), result.output
         assert not out.exists()
 
 

@@ -94,7 +94,7 @@ def test_a_bench_with_a_constant_reports_it_beside_the_base_and_refuses_a_bad_on
 
     config = _toy_bench(tmp_path, monkeypatch, train_seeds=2)
     refused = config.model_copy(update={"constant": ["right.gripper=0.9"]})  # over the bound
-    with pytest.raises(InputError):
+    with pytest.raises(InputError, match="beyond toy_grasp's bound"):
         run_bench(tmp_path / "refused", refused, factory=progress_session)
     assert not (tmp_path / "refused").exists()  # nothing written for bad input
 
@@ -120,18 +120,21 @@ def test_bench_lego_cli_refuses_bad_input(tmp_path: Path) -> None:
     taken = tmp_path / "taken"
     taken.mkdir()
     (taken / "bench.json").write_text("{}")
-    for args in (
-        ["--rho", "2"],
-        ["--methods", "rlt"],  # not a method of a recurring bottleneck (the LEGO grasp)
-        ["--methods", "ppo"],
-        ["--seeds", "5"],
-        ["--out", str(taken)],
-        ["--budget", "0m"],
-        ["--constant", "right.gripper=9", "--out", str(tmp_path / "new")],  # over the bound
-        ["--constant", "right.x=0.01", "--out", str(tmp_path / "new")],  # off the mask
+    new = str(tmp_path / "new")
+    for args, fragment in (
+        (["--rho", "2"], "--rho: 2.0 is outside [0, 1]"),
+        # not a method of a recurring bottleneck (the LEGO grasp)
+        (["--methods", "rlt"], "lego_grasp recurs"),
+        (["--methods", "ppo"], "--methods: unknown ppo"),
+        (["--seeds", "5"], "outside the evaluation range 1000..1999"),
+        (["--out", str(taken)], "exists and is not empty"),
+        (["--budget", "0m"], "is not a positive duration"),
+        (["--constant", "right.gripper=9", "--out", new], "beyond lego_grasp's bound"),
+        (["--constant", "right.x=0.01", "--out", new], "in no contract's action mask"),
     ):
         result = runner.invoke(app, ["bench", "lego", *args])
         assert result.exit_code == 2, (args, result.output)
+        assert fragment in " ".join(result.output.split()), (args, result.output)
     assert (taken / "bench.json").read_text() == "{}"
     assert not (tmp_path / "new").exists()
 

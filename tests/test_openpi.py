@@ -212,7 +212,8 @@ def test_dead_server_mid_run_is_a_clear_error() -> None:
     server = host_policy(EchoPolicy()).start()
     remote = connect_openpi_policy(server.url, SPEC, load_mapping(None))
     server.stop()
-    with pytest.raises(PolicyServerError):
+    dead = "the openpi policy server closed the link|cannot reach the openpi policy server at "
+    with pytest.raises(PolicyServerError, match=dead):
         for _ in range(3):  # the listening socket closes at once; the open link on the next query
             remote.infer(observation())
             remote.client.close()
@@ -490,10 +491,10 @@ def test_an_oversize_reply_or_a_bad_metadata_frame_closes_the_link(
             conn.send(pack({"actions": np.zeros((64, 64), np.float32)}))  # 16 kB
 
     with HostedServer(handler, "127.0.0.1", 0, max_frame_bytes=None) as server:
-        with pytest.raises(PolicyServerError):
+        with pytest.raises(PolicyServerError, match="reported an error: not a metadata frame"):
             OpenPIClient(server.url)
         client = OpenPIClient(server.url)
-        with pytest.raises(PolicyServerError):
+        with pytest.raises(PolicyServerError, match=r"closed the link: .*message too big"):
             client.infer({"prompt": "x"}, timeout_s=5.0)
         client.close()
         deadline = time.monotonic() + 5.0  # the refused first link was closed by the client

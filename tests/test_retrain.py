@@ -81,8 +81,10 @@ def test_retrain_candidates_are_fresh_and_the_online_replay_is_untouched(
         == composition["attempts"]
     )
     first = load_actor(run, "toy_grasp", result.candidates[0].folder)
-    # fresh: the trunk is neither the online actor's nor an untouched copy of it
+    # fresh: the trunk is neither the online actor's nor an untouched copy of it, nor the
+    # online actor fine-tuned (10 updates move its weights by ~0.001; a fresh draw by ~0.1)
     assert not torch.equal(first.trunk[0].weight, online.trunk[0].weight)
+    assert (first.trunk[0].weight - online.trunk[0].weight).abs().mean().item() > 0.05
     assert all(
         set(c.scores["toy_grasp"]) == {"heldout_critic_loss", "bc_success", "q_mean"}
         for c in result.candidates
@@ -236,6 +238,7 @@ def test_cli_retrain_best_and_bad_rho(
     assert bad.exit_code == 2 and "rho" in bad.output and not (run / "retrain").exists()
     missing = runner.invoke(app, ["retrain", "--rho", "0.2", "--run", "nope", "--select", "best"])
     assert missing.exit_code == 2
+    assert "runs/nope: no such run folder" in " ".join(missing.output.split()), missing.output
     spent = runner.invoke(app, ["retrain", "--rho", "0.2", "--run", run.name, "--local-eval", "2"])
     assert spent.exit_code == 2 and "whole rollout budget" in spent.output, spent.output
     assert not (run / "retrain").exists()

@@ -56,14 +56,21 @@ def test_bench_sim_times_the_cable_scene_and_its_runtime(tmp_path: Path) -> None
 
 
 def test_bench_bad_input_exits_2_without_traceback() -> None:
-    for args in (["bench", "sim", "--steps", "5"], ["bench", "scripted", "--offset", "-0.7"],
-                 ["bench", "sim", "--task", "lego"], ["bench", "sim", "--task", "earbud_case"],
-                 ["bench", "scripted", "--first-seed", "5"],
-                 ["bench", "scripted", "--pad-compliance", "0"],
-                 ["bench", "scripted", "--offset", "-0.2", "--offset", "0.6"]):  # fmt: skip
+    for args, fragment in (
+        (["bench", "sim", "--steps", "5"], "greater than or equal to 30"),
+        (["bench", "scripted", "--offset", "-0.7"], "-0.7 is outside the residual's bound"),
+        (["bench", "sim", "--task", "lego"], "unknown task 'lego'"),
+        (["bench", "sim", "--task", "earbud_case"], "unknown task 'earbud_case'"),
+        (["bench", "scripted", "--first-seed", "5"], "seed 5 is not a evaluation seed"),
+        (["bench", "scripted", "--pad-compliance", "0"], "is not in (0, 100]"),
+        (["bench", "scripted", "--offset", "-0.2", "--offset", "0.6"],
+         "0.6 is outside the residual's bound"),
+    ):  # fmt: skip
         result = runner.invoke(app, args)
         assert result.exit_code == 2, result.output
         assert "Traceback" not in result.output
+        flat = " ".join(result.output.replace("│", " ").split())  # typer's box unwrapped too
+        assert fragment in flat, (args, result.output)
 
 
 def test_bench_scripted_sweeps_constant_corrections_with_a_row_each() -> None:

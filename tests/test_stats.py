@@ -30,10 +30,9 @@ def test_wilson_edges_are_exact_and_inside_unit_interval() -> None:
 def test_wilson_one_trial_and_bad_input() -> None:
     low, high = wilson_interval(1, 1)
     assert high == 1.0 and low == pytest.approx(1 / (1 + 1.959963984540054**2))
-    with pytest.raises(ValueError):
-        wilson_interval(3, 2)
-    with pytest.raises(ValueError):
-        wilson_interval(-1, 2)
+    for successes, trials in ((3, 2), (-1, 2), (0, -1), (-2, -1)):
+        with pytest.raises(ValueError, match="need 0 <= successes <= trials"):
+            wilson_interval(successes, trials)
 
 
 def test_bootstrap_is_seeded_and_brackets_the_mean() -> None:
@@ -43,6 +42,8 @@ def test_bootstrap_is_seeded_and_brackets_the_mean() -> None:
     mean = sum(values) / len(values)
     assert first[0] < mean < first[1]
     assert first[0] >= 0.0 and first[1] <= 1.0
+    other = bootstrap_mean_interval(values, seed=4)  # the seed really draws the resamples
+    assert other != first and other[0] < mean < other[1]
 
 
 def test_bootstrap_constant_values_give_a_point() -> None:

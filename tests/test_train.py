@@ -151,15 +151,19 @@ def test_cli_rejects_bad_input_with_exit_2(tmp_path: Path) -> None:
     below = runner.invoke(app, ["train", "--resume", "r1", "--runs-dir", runs, "--budget", "2s"])
     assert below.exit_code == 2 and "--budget" in below.output and "already spent" in below.output
     assert json.loads((tmp_path / "runs" / "r1" / "state.json").read_text())["total_s"] == 4.0
-    assert runner.invoke(app, ["train"]).exit_code == 2
+    bare = runner.invoke(app, ["train"])
+    assert bare.exit_code == 2
+    assert "give at least one contract file" in " ".join(bare.output.split()), bare.output
     bad = runner.invoke(app, ["train", "--contract", "c.yaml", "--budget", "soon"])
     assert bad.exit_code == 2 and "--budget" in bad.output
     taken = runner.invoke(app, ["train", "--contract", "c.yaml", "--run", "r1", "--runs-dir", runs])
     assert taken.exit_code == 2 and "exists" in taken.output
     both = runner.invoke(app, ["train", "--resume", "--contract", "c.yaml", "--runs-dir", runs])
     assert both.exit_code == 2
+    assert "drop --contract/--baseline" in " ".join(both.output.split()), both.output
     missing = runner.invoke(app, ["train", "--resume", "--runs-dir", str(tmp_path / "none")])
     assert missing.exit_code == 2 and "Traceback" not in missing.output
+    assert "no run yet" in " ".join(missing.output.split()), missing.output
     # a resumed run keeps its own settings: flags that would change them are refused, not ignored
     for flag, value in (("--seed", "3"), ("--backend", "remote://1.2.3.4:5"), ("--seed", "0")):
         ignored = runner.invoke(app, ["train", "--resume", "r1", "--runs-dir", runs, flag, value])
@@ -182,6 +186,7 @@ def test_dry_run_compares_the_verifier_with_ground_truth() -> None:
     report = dry_run(fake_session(), episodes=2, max_episode_s=6.0)
     matrix = report.confusion["toy_grasp"]
     assert matrix.true_positive > 0 and matrix.true_negative > 0
+    assert matrix.false_positive == 0 and matrix.false_negative == 0
     assert len(report.episodes) == 2 and report.episodes[0].events[0].kind == "entry"
     never = dry_run(
         fake_session(make_contract(entry={"when": "ee.z >= 50 cm"})), episodes=1, max_episode_s=2.0
@@ -289,6 +294,7 @@ def test_baseline_flag_rejects_an_unknown_kind_and_several_contracts(tmp_path: P
          "contracts/lego_grasp.yaml", "--runs-dir", str(tmp_path)],
     )  # fmt: skip
     assert two.exit_code == 2
+    assert "give exactly one --contract" in " ".join(two.output.split()), two.output
     recurring = runner.invoke(
         app,
         ["train", "--baseline", "rlt", "-c", "contracts/lego_grasp.yaml", "--runs-dir",
