@@ -147,6 +147,32 @@ def test_an_entry_inside_a_chunk_corrects_its_remaining_rows() -> None:
         assert commands[entry][GRIPPER] < planned[entry][GRIPPER] or commands[entry][GRIPPER] == 0.0
 
 
+def test_smoothing_runs_from_zero_at_every_entry() -> None:
+    """u_t = s * u_{t-1} + (1 - s) * u_raw, from u = 0 at each attempt's entry: with s = 0.5
+    and a constant -0.5 under the 0.5 bound, the offsets are -0.125, -0.1875, -0.21875, ..."""
+    contract = make_contract(action={**CONTRACT["action"], "smoothing": 0.5})
+    session = fake_session(contract)
+    base = session.base_policy = LoggingBase(session.backend)  # type: ignore[assignment,arg-type]
+    _, collector = run(session, actors={"toy_grasp": constant_actor(-0.5)})
+    planned = executed_base_rows(base)
+    commands = session.backend.commands  # type: ignore[attr-defined]
+    assert len(collector.summaries) >= 3
+    inside: set[int] = set()
+    for summary in collector.summaries:
+        entry, end = round(summary.start_s * HZ), round(summary.end_s * HZ)
+        assert end - entry >= 5
+        offsets = [
+            float(commands[step][GRIPPER] - planned[step][GRIPPER]) for step in range(entry, end)
+        ]
+        expected = [-0.25 * (1.0 - 0.5 ** (k + 1)) for k in range(end - entry)]
+        assert offsets[:3] == pytest.approx([-0.125, -0.1875, -0.21875], abs=1e-6)
+        assert offsets == pytest.approx(expected, abs=1e-6)
+        inside |= set(range(entry, end))
+    for step, command in enumerate(commands):  # between attempts: the base's own command
+        if step not in inside:
+            assert command[GRIPPER] == planned[step][GRIPPER]
+
+
 def test_an_entry_inside_a_chunk_starts_the_residual_chunk_at_its_first_row() -> None:
     """Entered at row k of the chunk in flight, U's row j corrects that chunk's row k + j and
     the transition records A-bar from row k on: the actor and the critic see U aligned with
@@ -249,13 +275,25 @@ def test_review_mode_records_a_confirmed_label_as_reviewed_not_as_the_verifiers(
 
 
 def test_training_resets_retry_then_restage_and_are_not_charged() -> None:
-    session = fake_session()
+    # A narrow brick every time: the base's 0.45 never holds it, so every attempt fails, and
+    # the entry fires again right after the reset opens the gripper.
+    contract = make_contract(entry={"when": "gripper.opening >= 0.8", "frames": 1})
+    session = fake_session(contract, FakeBackend(kind=1))
     result, collector = run(session, seconds=6.0)
     backend = session.backend
     assert "open" in backend.primitives and backend.restages > 0  # type: ignore[attr-defined]
     kinds = [e.kind for e in result.events]
     assert kinds.count("entry") == len(collector.summaries) == kinds.count("verdict")
-    assert "reset" in kinds
+    assert not any(summary.success for summary in collector.summaries)
+    resets = [e.detail for e in result.events if e.kind == "reset"]
+    assert len(resets) >= 4 and len(resets) == len(collector.summaries)
+    for number, detail in enumerate(resets):  # max_retries 1: one retry, then a restage
+        if number % 2 == 0:
+            assert detail.startswith("retry ok=True") and "retry in place" in detail
+        else:
+            assert detail.startswith("restage ok=True")
+            assert "1 in-place retries done (max_retries 1)" in detail
+    assert backend.restages == len(resets) // 2  # type: ignore[attr-defined]
     assert result.charged_s == backend.steps / HZ  # type: ignore[attr-defined]
 
 
