@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -145,9 +146,17 @@ def test_a_checkpoint_holds_the_tuned_base_and_its_optimiser(tmp_path: Path) -> 
     for key, value in policy.net.state_dict().items():
         assert torch.equal(fresh.net.state_dict()[key], value)
     assert again.updates == 5
-    assert (
-        again.optimiser.state_dict()["state"].keys() == tuner.optimiser.state_dict()["state"].keys()
+    saved, restored = tuner.optimiser.state_dict(), again.optimiser.state_dict()
+    assert saved["state"], "the tuned base's optimiser has moments"
+    # the groups go through JSON, which writes Adam's betas tuple as a list
+    assert json.loads(json.dumps(restored["param_groups"])) == json.loads(
+        json.dumps(saved["param_groups"])
     )
+    assert restored["state"].keys() == saved["state"].keys()
+    for index, slots in saved["state"].items():
+        assert float(slots["step"]) > 0
+        for key, value in slots.items():
+            assert torch.equal(restored["state"][index][key], value), (index, key)
     deployed = tuned_base_policy(tmp_path, None, seed=0)  # what `parts eval` deploys
     assert deployed is not None and deployed.config.training["fine_tuned"]["updates"] == 5
     for key, value in policy.net.state_dict().items():

@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 from typer.testing import CliRunner
 
 from parts_cli.cli.app import app
+from parts_cli.contract.models import Contract
 from parts_cli.contract.source import Loc, format_path
 
 CONTRACTS = Path(__file__).resolve().parents[1] / "contracts"
@@ -27,6 +28,7 @@ EXAMPLES_TO_TRY = int(
     os.environ.get("PARTS_HYPOTHESIS_EXAMPLES", "100")
 )  # raise it to explore more
 RETYPED: list[Any] = [None, [], {}, "text", 3, -1.5, True, {"x": 1}, ["a", 2]]
+REQUIRED = {name for name, field in Contract.model_fields.items() if field.is_required()}
 runner = CliRunner()
 
 
@@ -123,6 +125,13 @@ def test_mutated_contracts_are_valid_or_clean_errors_naming_the_field(data: st.D
     assert "Traceback" not in result.output
     report = json.loads(result.stdout)
     assert report["ok"] == (result.exit_code == 0)
+    if len(loc) == 1 and how in ("delete", "rename"):
+        # a required field gone is an error; so is any top-level key renamed (an unknown field)
+        assert result.exit_code == 2 or (how == "delete" and loc[0] not in REQUIRED), (
+            loc,
+            how,
+            result.output,
+        )
     if result.exit_code == 2:
         problems = report["files"][0]["problems"]
         fields = [problem["field"] for problem in problems]
@@ -139,3 +148,22 @@ def test_unmutated_examples_validate() -> None:
         app, ["contract", "validate", *[str(CONTRACTS / name) for name in EXAMPLES]]
     )
     assert result.exit_code == 0, result.output
+
+
+def test_a_required_top_level_key_deleted_or_renamed_is_exit_2_naming_it() -> None:
+    """The property test above draws these only now and then; every one, once."""
+    assert {"name", "task", "entry", "action", "success", "budget"} <= REQUIRED
+    for name, example in EXAMPLES.items():
+        for key in sorted(REQUIRED):
+            for how in ("delete", "rename"):
+                contract = copy.deepcopy(example)
+                value = contract.pop(key)
+                if how == "rename":
+                    contract[f"{key}x"] = value
+                with tempfile.TemporaryDirectory() as folder:
+                    path = Path(folder) / name
+                    path.write_text(yaml.safe_dump(contract, sort_keys=False))
+                    result = runner.invoke(app, ["contract", "validate", "--json", str(path)])
+                assert result.exit_code == 2, (name, key, how, result.output)
+                fields = [p["field"] for p in json.loads(result.stdout)["files"][0]["problems"]]
+                assert key in fields, (name, key, how, fields)

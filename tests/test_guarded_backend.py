@@ -223,4 +223,5 @@ def test_an_in_process_robot_runs_behind_the_guard() -> None:
     robot.reset(0)
     robot.step(np.array([np.nan, 0.0, 0.2, 0.0, 7.0]))  # NaN and out of range: held
     assert robot.inner.sent[-1].tolist() == pytest.approx([0.1, 0.0, 0.2, 0.0, 1.0])
-    assert resolve_backend(f"{__name__}:Driver", "lego_sort", guarded=False)
+    bare = resolve_backend(f"{__name__}:Driver", "lego_sort", guarded=False)
+    assert isinstance(bare, Driver) and not isinstance(bare, GuardedBackend)  # the caller guards

@@ -58,12 +58,18 @@ def test_a_missing_contract_exits_2(example, capsys, tmp_path) -> None:
 
 
 def test_it_runs_real_attempts_on_the_sim(example, capsys) -> None:
-    code = example.main(
-        ["--contract", str(OPEN_ENTRY), "--coordinate", "right.gripper"]
-        + ["--below", "0.75", "--value", "-0.5", "--attempts", "2"]
-    )
-    assert code == 0
-    line = capsys.readouterr().out.strip()
-    successes, attempts = line.split(": ")[-1].split(" = ")[0].split("/")
-    assert int(attempts) >= 2 and 0 <= int(successes) <= int(attempts)
-    assert "seeds from 900000" in line
+    """The correction really acts: on the same held-out seeds, -0.5 grasps more bricks than
+    a zero residual (4/4 against 2/4 when measured; 2 attempts told them apart by one only)."""
+    successes = {}
+    for value in ("-0.5", "0"):
+        code = example.main(
+            ["--contract", str(OPEN_ENTRY), "--coordinate", "right.gripper"]
+            + ["--below", "0.75", "--value", value, "--attempts", "4"]
+        )
+        assert code == 0
+        line = capsys.readouterr().out.strip()
+        ok, attempts = line.split(": ")[-1].split(" = ")[0].split("/")
+        assert int(attempts) >= 4 and 0 <= int(ok) <= int(attempts)
+        assert "seeds from 900000" in line
+        successes[value] = int(ok)
+    assert successes["-0.5"] > successes["0"], successes

@@ -44,9 +44,14 @@ def test_attempts_round_trip_in_order(tmp_path: Path) -> None:
     loaded = ReplayStore(tmp_path / "grasp").load()
     assert [r.attempt_id for r in loaded] == [0, 1]
     for original, copy in zip(originals, loaded, strict=True):
-        for name in ("states", "nominal", "residual", "rewards", "steps", "done", "next_states"):
-            assert np.array_equal(getattr(original, name), getattr(copy, name))
-        assert (copy.success, copy.source, copy.meta) == (
+        for name in (
+            "states", "nominal", "residual", "rewards", "steps", "done", "next_states",
+            "next_nominal",
+        ):  # fmt: skip
+            assert np.array_equal(getattr(original, name), getattr(copy, name)), name
+            assert getattr(copy, name).dtype == getattr(original, name).dtype, name
+        assert (copy.contract, copy.success, copy.source, copy.meta) == (
+            original.contract,
             original.success,
             original.source,
             original.meta,

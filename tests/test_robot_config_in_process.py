@@ -128,7 +128,7 @@ def test_train_runs_an_in_process_robot_inside_the_robot_configs_limits(
     z, x = sent[:, 2], sent[:, 0]
     assert len(sent) > 50 and z.min() >= 0.12 - 1e-6 and z.max() <= 0.5 + 1e-6
     steps = np.abs(np.diff(x))
-    assert np.median(steps) <= 0.004 + 1e-6  # limited (a reset or restage may jump between)
+    assert steps.max() <= 0.004 + 1e-6  # every command, not only most of them
     recorded = json.loads((tmp_path / "runs" / "r" / "config.json").read_text())
     assert recorded["robot_config"] == str(config.resolve())
 

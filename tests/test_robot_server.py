@@ -73,7 +73,15 @@ def test_remote_backend_round_trip_matches_the_sim(served) -> None:
     reasons = {c.coordinate: c.reason for c in robot.last_corrections}
     assert reasons == {"right.z": "workspace", "right.x": "step_limit"}
     assert sim.hold_command()[2] == pytest.approx(0.02) and after.time == pytest.approx(1 / 30)
-    assert robot.primitive("open", "right", 30).ok in (True, False)
+    closing = sim.hold_command()
+    closing[4] = 0.2
+    for _ in range(15):
+        robot.step(closing)
+    assert robot.observe().signals["right.gripper.opening"] < 0.3
+    assert robot.primitive("open", "right", 30).ok
+    opened = robot.observe().signals
+    assert opened["right.gripper.command"] == 1.0 and opened["right.gripper.opening"] > 0.95
+    assert sim.observe().signals["right.gripper.opening"] == opened["right.gripper.opening"]
     assert robot.robot_time() == pytest.approx(sim.robot_time())
     assert robot.task_report().stages == sim.task_report().stages
     assert robot.ground_truth("grasp", "right") == sim.ground_truth("grasp", "right")

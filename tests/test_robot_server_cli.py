@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -82,6 +83,12 @@ def test_bench_reports_every_row() -> None:
     assert rows["robot step: 14-D action, no images"]["goal_p99_ms"] == 2.0
     assert rows["robot step: 14-D action, 3 x 224x224 RGB"]["samples"] == 20
     assert any(name.startswith("openpi query: client overhead") for name in rows)
+    for name, row in rows.items():
+        assert math.isfinite(row["p99_ms"]) and row["p99_ms"] > 0, (name, row)
+        assert 0 < row["p50_ms"] <= row["p99_ms"], (name, row)
+        goal = row["goal_p99_ms"]
+        assert row["met"] == (None if goal is None else row["p99_ms"] <= goal), (name, row)
+    assert sum(row["goal_p99_ms"] is not None for row in rows.values()) >= 2
 
 
 def test_a_contract_checked_against_a_robot_servers_catalogue(tmp_path) -> None:

@@ -148,6 +148,13 @@ def test_parts_train_cli_over_the_network(
     assert result.exit_code == 0, result.output
     assert policy.queries > 0 and robot.backend.robot_time() > 0.0
     assert (tmp_path / "cli" / "config.json").is_file()
+    from parts_cli.runs import read_history
+
+    last = read_history(tmp_path / "cli")[-1]
+    assert last["end_reason"] == "budget", last  # ran to its budget, not cut short by the link
+    assert last["budget_end_s"] - last["budget_start_s"] == pytest.approx(40.0, abs=0.1)
+    attempts = sorted((tmp_path / "cli" / "replay" / "lego_grasp").glob("attempt_*.npz"))
+    assert attempts and len(attempts) == last["attempts"]
 
 
 def test_the_operators_stop_ends_the_run_cleanly_with_everything_saved(

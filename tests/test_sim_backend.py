@@ -149,3 +149,25 @@ def test_the_deadline_freezes_progress_on_its_own_step() -> None:
     assert sim.data.time < 1.0
     assert sim.task_report().details["deadline_reached"]
     sim.close()
+
+
+def test_a_brick_sorted_after_the_deadline_earns_no_progress() -> None:
+    """The script grasps brick 0 by 5 s and sorts it at 9.4 s (see test_sim_physics); with an
+    8 s deadline the episode's progress stays what the deadline found while the arm runs on."""
+    from parts_cli.backends.sim.demonstrator import DemoConfig, Demonstrator
+
+    sim = SimBackend("lego_sort", SimConfig(evidence=False, deadline_s=8.0))
+    sim.reset(1006)
+    demonstrator = Demonstrator(sim, DemoConfig(closure="perceived", closure_noise=0.0), seed=0)
+    for _ in range(240):  # to the deadline's own step
+        sim.step(demonstrator.act())
+    at_deadline = sim.task_report()
+    assert at_deadline.details["deadline_reached"] and at_deadline.details["sorted"] == 0
+    assert at_deadline.stages["grasp"] == (1, 1) and at_deadline.progress == 0.0
+    for _ in range(120):  # a training attempt may run on past it
+        sim.step(demonstrator.act())
+    later = sim.task_report()
+    assert later.details["sorted"] == 1  # the brick really is in its bin now
+    assert later.progress == at_deadline.progress == 0.0
+    assert not later.success and later.completion_s is None
+    sim.close()
