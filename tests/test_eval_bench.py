@@ -261,3 +261,19 @@ def test_each_bench_runs_its_own_task_only(tmp_path: Path) -> None:
     assert result.exit_code == 2, result.output
     assert "runs lego_sort, and this bench runs cable_insert" in " ".join(result.output.split())
     assert list(folder.iterdir()) == [folder / "bench_config.json"]
+
+
+def test_bench_lego_from_another_folder_runs_the_repos_contract(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Without --contract, a folder with no `contracts/` of its own gets the repo's contract:
+    the RLT refusal below needs it loaded (it reads that the LEGO grasp recurs)."""
+    from typer.testing import CliRunner
+
+    from parts_cli.cli.app import app
+
+    monkeypatch.chdir(tmp_path)
+    result = CliRunner().invoke(app, ["bench", "lego", "--methods", "rlt"])
+    assert result.exit_code == 2
+    assert "lego_grasp recurs" in " ".join(result.output.split())
+    assert not (tmp_path / "runs").exists()

@@ -69,7 +69,11 @@ def make_bench_command(name: str) -> Any:
             float, typer.Option("--rho", help="Retraining's fraction of failures kept.")
         ] = 0.2,
         contract: Annotated[
-            Path, typer.Option("--contract", help=f"The PARTS contract (of {task}).")
+            Path,
+            typer.Option(
+                "--contract",
+                help=f"The PARTS contract (of {task}; default: contracts/ here, else the repo's).",
+            ),
         ] = Path(default_contract),
         methods: Annotated[
             str,
@@ -117,6 +121,7 @@ def make_bench_command(name: str) -> Any:
         from parts_cli.evaluation.bench import BenchConfig, recorded_config, run_bench
         from parts_cli.evaluation.episodes import parse_seeds
         from parts_cli.evaluation.parallel import default_workers
+        from parts_cli.evaluation.targets import default_contract
         from parts_cli.runs import parse_duration
 
         if resume:
@@ -124,6 +129,8 @@ def make_bench_command(name: str) -> Any:
             config = recorded_config(folder, workers or default_workers())
             _check_task(Path(config.contract), task, f"--out: the bench in {folder}")
         else:
+            if not on_command_line(ctx, "contract"):  # the default: here, else the repo's own
+                contract = default_contract(contract)
             config = BenchConfig(
                 contract=str(contract), train_seeds=train_seeds, budget_s=parse_duration(budget),
                 eval_seeds=parse_seeds(seeds, episodes, task), rho=rho,

@@ -224,7 +224,7 @@ def unique_names(targets: list[EvalTarget]) -> None:
 
 
 # The contracts that ship with the repo (a source checkout or an editable install), for a
-# `parts eval --base-only` run from a folder whose own `contracts/` has none of the task's
+# `parts eval --base-only` or `parts bench` run from a folder whose own `contracts/` has none
 SHIPPED_CONTRACTS = Path(__file__).resolve().parents[2] / "contracts"
 
 
@@ -245,6 +245,14 @@ def task_contract_paths(task: str, folders: Sequence[Path] | None = None) -> lis
         f"no contract of task {task!r} in {searched}: --base-only counts the bottleneck "
         "attempts of the task's contracts (pass --contract FILE)"
     )
+
+
+def default_contract(path: Path) -> Path:
+    """A command's default contract `contracts/NAME.yaml`: the current folder's where it has
+    one (a user's project), else the repo's own (`SHIPPED_CONTRACTS`), else `path` as given (so
+    that the missing file is named as the user would look for it)."""
+    shipped = SHIPPED_CONTRACTS / path.name
+    return path if path.exists() or not shipped.exists() else shipped
 
 
 def _contract_task(path: Path) -> object:
