@@ -229,3 +229,23 @@ def test_value_term_is_not_amplified_when_the_critic_is_near_zero() -> None:
     loss, info = actor_loss(actor, SmallTwin(), batch, batch.nominal, config)  # type: ignore[arg-type]
     # Q1 = 0.05 everywhere: divided by max(mean|Q|, 1) = 1, not by 0.05.
     assert loss.item() == pytest.approx(-0.05)
+
+
+def test_a_diverged_update_is_a_runtime_error_naming_the_bottleneck_and_the_loss() -> None:
+    """A non-finite reward (a stand-in for any divergence) makes the losses NaN: the check stops
+    the run with a message, instead of a checkpoint or a log line of NaN networks."""
+    from parts_cli.errors import PartsRuntimeError
+    from parts_cli.learner.td3bc import check_finite
+
+    dims = ResidualDims(
+        feature_dim=2, proprio_dim=1, chunk_size=2, action_dim=1, residual_dim=1, hidden=8
+    )
+    config = Learner(policy_delay=1)
+    nets = make_networks(dims, config, seed=0)
+    batch = tiny_batch()
+    batch.state, batch.next_state = torch.zeros(2, 3), torch.zeros(2, 3)
+    check_finite(td3bc_update(nets, batch, config), nets, "lego_grasp")  # finite: passes
+    batch.rewards = torch.tensor([[0.0, float("nan")], [0.0, 0.0]])
+    info = td3bc_update(nets, batch, config)
+    with pytest.raises(PartsRuntimeError, match="lego_grasp: TD3[+]BC diverged at update 2: "):
+        check_finite(info, nets, "lego_grasp")

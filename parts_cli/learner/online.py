@@ -32,7 +32,7 @@ from parts_cli.errors import InputError
 from parts_cli.evaluation.local_curve import CurvePoint, read_local_curve
 from parts_cli.learner.metrics import MetricsLog, plot_learning_curve
 from parts_cli.learner.networks import make_networks
-from parts_cli.learner.td3bc import Networks, td3bc_update
+from parts_cli.learner.td3bc import Networks, check_finite, td3bc_update
 from parts_cli.policy.residual import ResidualDims
 from parts_cli.replay import AttemptRecord, ReplayBuffer, ReplayStore
 from parts_cli.rollout.loop import AttemptSummary, RolloutHooks, RolloutMode, Runtime
@@ -341,6 +341,7 @@ class OnlineTrainer:
                     self.generator,
                 )
             )
+        check_finite(info, self.networks[name], name)
         return info
 
     def checkpoint(self) -> None:

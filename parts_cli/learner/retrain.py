@@ -60,7 +60,13 @@ from parts_cli.learner.curation import (
     write_curated,
 )
 from parts_cli.learner.networks import make_networks
-from parts_cli.learner.td3bc import Networks, critic_loss, td3bc_update, td_target
+from parts_cli.learner.td3bc import (
+    Networks,
+    check_finite,
+    critic_loss,
+    td3bc_update,
+    td_target,
+)
 from parts_cli.policy.residual import ResidualDims
 from parts_cli.replay import AttemptRecord, ReplayBuffer, attempt_files, attempt_id_of
 from parts_cli.runs import (
@@ -316,9 +322,10 @@ def train_candidates(
         for name, (train, _) in splits.items():
             learner = offline_learner(contracts[name])
             for _ in range(mark - done):
-                td3bc_update(
+                losses = td3bc_update(
                     nets[name], train.sample(learner.batch_size, generator), learner, generator
                 )
+                check_finite(losses, nets[name], name)
         done = mark
         candidate = Candidate(
             index=index, updates=mark, folder=folder / "checkpoints" / f"c{index}"

@@ -23,11 +23,13 @@ Reference dropout zeroes A-bar in a random subset of the batch's rows of the act
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
 
 from parts_cli.contract.models import Learner as LearnerConfig
+from parts_cli.errors import PartsRuntimeError, Problem
 from parts_cli.policy.residual import ResidualActor, TwinCritic
 
 
@@ -179,3 +181,22 @@ def td3bc_update(
         polyak(nets.actor_target, nets.actor, config.tau)
         info.update(actor_info)
     return info
+
+
+def check_finite(info: dict[str, float], nets: Networks, contract: str) -> None:
+    """A NaN or infinite loss or value means the networks have diverged: a runtime error naming
+    the bottleneck, the figure and the update, before a checkpoint or a log line holds it."""
+    for key, value in info.items():
+        if not math.isfinite(value):
+            raise PartsRuntimeError(
+                f"{contract}: TD3+BC diverged at update {nets.updates}: {key} is {value}",
+                [
+                    Problem(
+                        what="the networks are no longer finite; no checkpoint was written from "
+                        "them, and every attempt is kept in the replay",
+                        where=contract,
+                        hint="lower the contract's learner.learning_rate (or raise "
+                        "lambda_plus) and train a new run",
+                    )
+                ],
+            )
