@@ -36,7 +36,7 @@ def test_records_episodes_in_the_documented_format(tmp_path: Path) -> None:
 
 def test_bad_input_writes_nothing(tmp_path: Path) -> None:
     out = tmp_path / "demos"
-    with pytest.raises(InputError, match="not a demonstrations seed"):
+    with pytest.raises(InputError, match="not one of the demonstrations seeds"):
         demos(out, seeds=[1500])  # an evaluation seed
     with pytest.raises(InputError, match="brick-size"):
         demos(out, episodes=1, brick_size="huge")

@@ -40,7 +40,7 @@ def check_seeds(seeds: list[int], purpose: str, where: str = "--seeds") -> list[
     for seed in seeds:
         if isinstance(seed, bool) or not isinstance(seed, int) or seed not in allowed:
             raise InputError(
-                f"{where}: seed {seed!r} is not a {purpose} seed "
+                f"{where}: seed {seed!r} is not one of the {purpose} seeds "
                 f"({allowed.start}..{allowed.stop - 1}; see parts_cli.backends.sim.seeds)"
             )
     return seeds

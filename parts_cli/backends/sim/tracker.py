@@ -104,6 +104,7 @@ class LegoTracker:
     completion_s: float | None = None
     deferrals: int = 0  # targets deferred by TARGET_TIMEOUT_S
     progress_at_deadline: float | None = None
+    at_deadline: TaskReport | None = None  # the report as the deadline's step left it
     time: float = 0.0
 
     def __post_init__(self) -> None:
@@ -154,6 +155,8 @@ class LegoTracker:
         self._grasp(t, state, held, command)
         self._transport(state, held)
         self._place(state, held)
+        if self.at_deadline is None and self.progress_at_deadline is not None:
+            self.at_deadline = self._report_now()  # the deadline's step: the stages freeze
 
     def _progress(self, t: float) -> None:
         count = len(self.colour)
@@ -274,6 +277,12 @@ class LegoTracker:
         return float(self.sorted_now.sum()) / max(len(self.colour), 1)
 
     def report(self) -> TaskReport:
+        """The stages now or, once the deadline has passed (a training attempt may run on past
+        it), as they stood at the deadline: what is under way then is neither a success nor a
+        trial, and nothing after it counts."""
+        return self.at_deadline or self._report_now()
+
+    def _report_now(self) -> TaskReport:
         success = self.completion_s is not None
         return TaskReport(
             progress=self.progress(),
