@@ -153,7 +153,7 @@ def test_the_deadline_freezes_progress_on_its_own_step() -> None:
 
 def test_a_brick_sorted_after_the_deadline_earns_no_progress() -> None:
     """The script grasps brick 0 by 5 s and sorts it at 9.4 s (see test_sim_physics); with an
-    8 s deadline the episode's progress stays what the deadline found while the arm runs on."""
+    8 s deadline the episode's report stays what the deadline found while the arm runs on."""
     from parts_cli.backends.sim.demonstrator import DemoConfig, Demonstrator
 
     sim = SimBackend("lego_sort", SimConfig(evidence=False, deadline_s=8.0))
@@ -167,7 +167,9 @@ def test_a_brick_sorted_after_the_deadline_earns_no_progress() -> None:
     for _ in range(120):  # a training attempt may run on past it
         sim.step(demonstrator.act())
     later = sim.task_report()
-    assert later.details["sorted"] == 1  # the brick really is in its bin now
+    assert int(sim.tracker.sorted_now.sum()) == 1  # the brick really is in its bin now
     assert later.progress == at_deadline.progress == 0.0
     assert not later.success and later.completion_s is None
+    assert later.stages == at_deadline.stages  # transport and place after it are not counted
+    assert later.details["sorted"] == 0
     sim.close()

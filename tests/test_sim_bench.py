@@ -61,7 +61,7 @@ def test_bench_bad_input_exits_2_without_traceback() -> None:
         (["bench", "scripted", "--offset", "-0.7"], "-0.7 is outside the residual's bound"),
         (["bench", "sim", "--task", "lego"], "unknown task 'lego'"),
         (["bench", "sim", "--task", "earbud_case"], "unknown task 'earbud_case'"),
-        (["bench", "scripted", "--first-seed", "5"], "seed 5 is not a evaluation seed"),
+        (["bench", "scripted", "--first-seed", "5"], "seed 5 is not one of the evaluation seeds"),
         (["bench", "scripted", "--pad-compliance", "0"], "is not in (0, 100]"),
         (["bench", "scripted", "--offset", "-0.2", "--offset", "0.6"],
          "0.6 is outside the residual's bound"),
