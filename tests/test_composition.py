@@ -87,6 +87,23 @@ def test_full_scale_residual_reaches_exactly_the_bound_where_the_clip_allows(
     assert np.array_equal(command[MASKED], clipped)
 
 
+@settings(max_examples=200, deadline=None)
+@given(
+    base=base_actions,
+    row=arrays(np.float64, (3,), elements=st.floats(-1e6, 1e6, allow_subnormal=False)),
+)
+def test_a_residual_past_its_range_is_cut_to_the_bound(base: np.ndarray, row: np.ndarray) -> None:
+    """compose_command does not trust its caller to keep u in [-1, 1]: u = 5 moves B, not 5 B."""
+    command = compose_command(base, row, LAYOUT)
+    assert np.array_equal(command, compose_command(base, np.clip(row, -1.0, 1.0), LAYOUT))
+
+
+def test_an_infinite_residual_is_held_not_sent_at_the_bound() -> None:
+    base = np.zeros(10, dtype=np.float32)
+    command = compose_command(base, np.array([np.inf, 0.0, -np.inf]), LAYOUT)
+    assert np.isnan(command[SPEC.action_index("right.x")]) and np.isnan(command[MASKED][2])
+
+
 def test_default_clip_is_the_coordinate_range() -> None:
     index = MASK.index("right.x")
     assert LAYOUT.clip_low[index] == LOW[SPEC.action_index("right.x")]

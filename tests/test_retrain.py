@@ -44,6 +44,32 @@ def test_curation_keeps_every_success_and_round_rho_failures(rho: float) -> None
         assert curate(records, rho, seed=6).failure_ids_kept != curated.failure_ids_kept
 
 
+def test_rho_of_the_failures_rounds_exact_halves_up() -> None:
+    """0.29 of 50 is 14.5 (15 kept) though 0.29 * 50 is 14.499... in floats; likewise 0.35 of 90
+    and 0.58 of 25; never more than there are, none of none."""
+    assert [failures_to_keep(n, rho) for n, rho in ((50, 0.29), (90, 0.35), (25, 0.58))] == [
+        15,
+        32,
+        15,
+    ]
+    assert failures_to_keep(5, 0.1) == 1 and failures_to_keep(3, 1.0) == 3
+    assert failures_to_keep(0, 0.5) == 0 and failures_to_keep(7, 0.0) == 0
+
+
+def test_curation_counts_only_the_attempts_the_learner_can_use() -> None:
+    """An attempt with a NaN in its data (which the replay drops) and one a lost link cut short
+    are neither curated nor counted among the failures that rho samples."""
+    records = [_record(0, True), _record(1, False), _record(2, False), _record(3, False)]
+    records[1].rewards[0, 0] = np.nan
+    records[2].source = "link"
+    curated = curate(records, 1.0, seed=0)
+    assert curated.success_ids == [0] and curated.failure_ids_kept == [3]
+    assert curated.failures_total == 1
+    nan_success = _record(4, True)
+    nan_success.states[0, 0] = np.inf
+    assert curate([*records, nan_success], 1.0, seed=0).success_ids == [0]
+
+
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     torch.set_num_threads(1)
@@ -582,3 +608,35 @@ def test_a_held_out_set_without_a_success_has_no_bc_error_rather_than_nan() -> N
     test.add(_record(2, success=True))
     scores = offline_scores(make_networks(dims, contract.learner, seed=0), test, contract)
     assert isinstance(scores["bc_success"], float) and scores["bc_success"] >= 0.0
+
+
+class Countdown:
+    """A rollout budget with `left_s` robot seconds left (a `ChargedBudget`)."""
+
+    def __init__(self, left_s: float) -> None:
+        self.left_s, self.charged_s = left_s, 0.0
+
+    @property
+    def exhausted(self) -> bool:
+        return self.charged_s >= self.left_s
+
+    def charge(self, seconds: float) -> None:
+        self.charged_s += seconds
+
+
+def test_a_budget_that_runs_out_during_local_scoring_stops_it_rather_than_scoring_in_part() -> None:
+    """Short of its attempts when the run's budget is spent, a candidate's local evaluation is a
+    stop (so `best` is refused over partial scores), charging what ran; with budget to spare it
+    returns its counts."""
+    from rollout_fakes import fake_session
+
+    from parts_cli.evaluation.local import natural_entry_success
+    from parts_cli.learner.retrain import ScoringStopped
+
+    session = fake_session()
+    counts, charged = natural_entry_success(session, {}, attempts=2, budget=Countdown(1e6))
+    assert sum(attempts for _, attempts in counts.values()) >= 2 and charged > 0
+    budget = Countdown(1.0)
+    with pytest.raises(ScoringStopped, match="the run's rollout budget ran out after ") as stop:
+        natural_entry_success(session, {}, attempts=1000, budget=budget)
+    assert stop.value.charged_s == pytest.approx(budget.charged_s) and budget.exhausted

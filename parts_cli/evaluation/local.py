@@ -38,7 +38,8 @@ def natural_entry_success(
     seed_start: int = LOCAL_SELECTION_SEED_BASE,
     max_episodes: int = 20,
 ) -> tuple[dict[str, tuple[int, int]], float]:
-    """(successes, attempts) per bottleneck by the run's labels, and the robot seconds used."""
+    """(successes, attempts) per bottleneck by the run's labels, and the robot seconds used;
+    `ScoringStopped` where the robot's operator or the run's budget ends it short of `attempts`."""
     counts = {contract.name: [0, 0] for contract in session.contracts}
 
     def on_attempt(summary: AttemptSummary, record: AttemptRecord | None) -> None:
@@ -68,10 +69,14 @@ def natural_entry_success(
         if enough() or stopped() or (budget is not None and budget.exhausted):
             break
         charged += runtime.run_episode(seed_start + episode).charged_s
+    done = sum(count[1] for count in counts.values())
     if stopped():
-        done = sum(count[1] for count in counts.values())
         raise ScoringStopped(
             f"stopped by the robot's operator after {done} local attempts", charged
+        )
+    if budget is not None and budget.exhausted and not enough():  # partial counts rank nothing
+        raise ScoringStopped(
+            f"the run's rollout budget ran out after {done} local attempts", charged
         )
     return {name: (count[0], count[1]) for name, count in counts.items()}, charged
 

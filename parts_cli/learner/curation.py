@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
+from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
@@ -66,8 +67,9 @@ def check_rho(rho: float) -> float:
 
 
 def failures_to_keep(failures: int, rho: float) -> int:
-    """round(rho * failures), rounding halves up, never more than there are."""
-    return min(failures, int(np.floor(rho * failures + 0.5)))
+    """round(rho * failures), rounding halves up, never more than there are: on the decimal
+    `rho` as written (0.29 of 50 is 14.5, kept as 15, where 0.29 * 50 in floats is 14.499...)."""
+    return min(failures, int(Fraction(repr(float(rho))) * failures + Fraction(1, 2)))
 
 
 def curate(records: Sequence[AttemptRecord], rho: float, seed: int) -> CuratedSet:
@@ -76,9 +78,11 @@ def curate(records: Sequence[AttemptRecord], rho: float, seed: int) -> CuratedSe
     contracts = {record.contract for record in records}
     if len(contracts) > 1:
         raise ValueError(f"curate: attempts of several contracts {sorted(contracts)}")
-    successes = [record for record in records if record.success]
-    # an attempt a robot fault cut short is no failure of the residual's (never learned from)
-    failures = [record for record in records if not record.success and not record.cut_short]
+    # what the learner can use: an attempt a robot fault cut short is no failure of the
+    # residual's, and one with a NaN in its data is dropped by the replay (neither learned from)
+    usable = [record for record in records if not record.cut_short and record.finite()]
+    successes = [record for record in usable if record.success]
+    failures = [record for record in usable if not record.success]
     keep = failures_to_keep(len(failures), rho)
     rng = np.random.default_rng(seed)
     chosen = set(rng.choice(len(failures), size=keep, replace=False).tolist()) if keep else set()

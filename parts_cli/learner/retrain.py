@@ -92,7 +92,8 @@ class NoSuccessError(InputError):
 
 
 class ScoringStopped(OperatorStop):
-    """The robot's operator stopped a candidate's local evaluation (`LocalScorer`)."""
+    """The robot's operator, or the run's rollout budget, stopped a candidate's local evaluation
+    short of its attempts (`LocalScorer`)."""
 
     def __init__(self, message: str, charged_s: float) -> None:
         super().__init__(message)
@@ -457,8 +458,8 @@ def _score_locally(
     local_scorer: LocalScorer,
     on_stage: Callable[[str], None],
 ) -> None:
-    """Each candidate's local success in turn. The robot operator's stop ends it after the
-    attempt in progress: the candidates scored keep their scores, the one under way and the
+    """Each candidate's local success in turn. The robot operator's stop, or the run's budget
+    running out, ends it after the attempt in progress: the candidates scored keep their scores, the one under way and the
     rest have none, and `result.stopped` says where (every robot second is still charged)."""
     for candidate in result.candidates:
         on_stage(f"local evaluation of candidate {candidate.index}")

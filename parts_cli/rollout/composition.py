@@ -65,17 +65,19 @@ def compose_command(
 ) -> np.ndarray:
     """a_t = clip(a-bar_t + B_k * M_k * u_t) on the masked coordinates; the rest is a-bar_t.
 
-    `base_action` (A,), `residual_row` (d_k,) in [-1, 1] (or stacks of them, (..., A) and
-    (..., d_k): whole chunks). Returns a new array of the base's shape and dtype; unmasked
+    `base_action` (A,), `residual_row` (d_k,) in [-1, 1], values past it cut to it (or stacks of
+    them, (..., A) and (..., d_k): whole chunks). Returns a new array of the base's shape and dtype; unmasked
     entries are exact copies of the base's. A masked entry that is not finite (NaN or an
     infinite base value) stays NaN rather than clipped to a bound, so the command is held,
     never sent.
     """
     command = np.array(base_action, copy=True)
     idx = layout.mask_index
-    corrected = base_action[..., idx].astype(np.float64) + layout.bounds * residual_row.astype(
-        np.float64
-    )
+    # u past [-1, 1] is cut to it here too, so no caller sends more than B_k; a NaN or an
+    # infinite u is NaN, held like any other non-finite command
+    raw = residual_row.astype(np.float64)
+    residual = np.where(np.isfinite(raw), np.clip(raw, -1.0, 1.0), np.nan)
+    corrected = base_action[..., idx].astype(np.float64) + layout.bounds * residual
     clipped = np.clip(corrected, layout.clip_low, layout.clip_high)
     command[..., idx] = np.where(np.isfinite(corrected), clipped, np.nan)
     return command
