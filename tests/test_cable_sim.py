@@ -183,9 +183,9 @@ def _run(sim: CableSimBackend, seeds: range) -> Episodes:
             report = sim.task_report()
             stages = report.stages
             assert set(stages) == {"unplug", "transport", "insert"}
-            assert stages["unplug"][1] == 1
-            assert stages["transport"][1] == stages["unplug"][0]
-            assert stages["insert"][1] == stages["transport"][0]
+            assert all(trials == 1 for _, trials in stages.values())  # per episode
+            # each stage holds only where the one before it did (a seated connector was carried)
+            assert stages["unplug"][0] >= stages["transport"][0] >= stages["insert"][0]
             assert report.progress == (stages["unplug"][0] + stages["insert"][0]) / 2
             assert report.success == (stages["insert"][0] == 1)
             out.stages.add(tuple(stages.values()))
@@ -230,18 +230,18 @@ def test_the_same_demonstrator_misses_the_test_routers_shifted_port(
         assert to_perceived < 0.002 and to_port > test.shifts[seed] - 0.002
 
 
-def test_stages_are_conditional_and_progress_is_their_fraction(
+def test_stages_are_per_episode_and_progress_is_their_fraction(
     sim: CableSimBackend, episodes: dict[str, Episodes]
 ) -> None:
     sim.reset(7)
     report = sim.task_report()
-    assert report.stages == {"unplug": (0, 1), "transport": (0, 0), "insert": (0, 0)}
+    assert report.stages == {"unplug": (0, 1), "transport": (0, 1), "insert": (0, 1)}
     assert report.progress == 0.0 and not report.success and report.completion_s is None
     # every step of every episode passed the checks in `_run`; all four levels were reached
     seen = episodes["demo"].stages | episodes["test"].stages
     assert {
-        ((0, 1), (0, 0), (0, 0)),
-        ((1, 1), (0, 1), (0, 0)),
+        ((0, 1), (0, 1), (0, 1)),
+        ((1, 1), (0, 1), (0, 1)),
         ((1, 1), (1, 1), (0, 1)),
         ((1, 1), (1, 1), (1, 1)),
     } <= seen
@@ -312,7 +312,7 @@ def test_restage_hands_over_a_carry_short_of_the_port_and_the_wrist_sees_it() ->
         assert obs.policy_input[POLICY_FIELDS.index("plug.held")] == 1.0
         assert obs.policy_input[POLICY_FIELDS.index("plug.unplugged")] == 1.0
         stages = sim.task_report().stages
-        assert stages["unplug"] == (1, 1) and stages["transport"][1] == 1  # unplugged, carrying
+        assert stages["unplug"] == (1, 1)  # unplugged and carrying
         for _ in range(4):
             obs = sim.step(sim.hold_command())
             clock.append(sim.robot_time())

@@ -55,7 +55,8 @@ class TaskReport:
     progress: float  # task progress score in [0, 1]
     success: bool  # full-task success
     completion_s: float | None  # when the task was completed (s from the reset), None if not
-    # stage -> (successes, trials), each stage conditional on the one before
+    # stage -> (successes, trials) as the task counts them (lego_sort: per brick, each stage
+    # conditional on the one before; cable_insert: per episode, as in the paper)
     stages: dict[str, tuple[int, int]]
     details: dict[str, Any] = field(default_factory=dict)
     # stage -> group -> (successes, trials): a stage's trials split by a property of the

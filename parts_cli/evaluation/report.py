@@ -181,8 +181,8 @@ def render_report(evaluation: Evaluation, chart_name: str, videos: list[Path]) -
         f"{len(evaluation.seeds)} full-task episodes per policy on seeds {_seed_text(evaluation.seeds)}, "
         f"written {dt.datetime.now().isoformat(timespec='seconds')} ({evaluation.wall_s / 60:.1f} min wall-clock{reused}).",
         "Every policy ran on the same seeds. Progress: mean per-episode score with a 95% bootstrap interval; "
-        "rates: 95% Wilson intervals. Stages are measured from the backend's ground truth, each conditional "
-        "on the one before (trials are pooled over episodes). Bottleneck success is ground truth at the "
+        "rates: 95% Wilson intervals. Stages are measured from the backend's ground truth as the task "
+        "defines them (trials pooled over episodes). Bottleneck success is ground truth at the "
         "verdict where known. Mean completion time is over successful episodes only.",
         "",
         *_markdown_table(header, rows),

@@ -16,11 +16,12 @@ per-episode amount in `TEST_PORT_SHIFT`, so the base aims beside the socket, the
 lands on the collar and is let go there. The world-frame correction turns with the
 router's yaw (drawn from +-ROUTER_YAW), which the hand's own yaw shows once it is aligned.
 
-Per-episode stages (ground truth), each conditional on the one before:
+Per-episode stages (ground truth), each the fraction of episodes in which it held, whatever the
+other stages did (the paper's Sec. IV-A; a seated connector was transported and unplugged first):
 
     unplug     connector out of the source socket and held            / episodes
-    transport  held within PORT_NEAR of the destination port          / unplugs
-    insert     seated in the destination socket and let go            / transports
+    transport  held within PORT_NEAR of the destination port          / episodes
+    insert     seated in the destination socket and let go            / episodes
 
 Progress is the paper's (Sec. IV-A): one half for the unplug, one half for the insert, as reached
 by the deadline (insert: seated then); full-task success is the connector seated and released.
@@ -395,8 +396,8 @@ class CableTracker:
             completion_s=self.completion_s if inserted else None,
             stages={
                 "unplug": (int(unplugged), 1),
-                "transport": (int(transported), int(unplugged)),
-                "insert": (int(inserted), int(transported)),
+                "transport": (int(transported), 1),
+                "insert": (int(inserted), 1),
             },
             details={"drops": self.drops},
         )
