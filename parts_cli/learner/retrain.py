@@ -416,8 +416,11 @@ def _retrain(
     dims = {c.name: checked_dims(run_dir, c, records[c.name]) for c in usable}
     retrain_id = _next_retrain_id(run_dir)
     seed = config.seed if config.seed is not None else 1000 * train_config.seed + retrain_id
+    # each bottleneck's draw seeded by its place among the run's contracts, so one's sample does
+    # not change when another gets its first success
+    place = {c.name: index for index, c in enumerate(contracts)}
     curated = {
-        c.name: curate(records[c.name], config.rho, seed + index) for index, c in enumerate(usable)
+        c.name: curate(records[c.name], config.rho, seed + place[c.name]) for c in usable
     }
     final = run_dir / "retrain" / f"r{retrain_id}"
     temp = run_dir / "retrain" / f".tmp-r{retrain_id}-{os.getpid()}"
