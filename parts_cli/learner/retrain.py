@@ -419,9 +419,7 @@ def _retrain(
     # each bottleneck's draw seeded by its place among the run's contracts, so one's sample does
     # not change when another gets its first success
     place = {c.name: index for index, c in enumerate(contracts)}
-    curated = {
-        c.name: curate(records[c.name], config.rho, seed + place[c.name]) for c in usable
-    }
+    curated = {c.name: curate(records[c.name], config.rho, seed + place[c.name]) for c in usable}
     final = run_dir / "retrain" / f"r{retrain_id}"
     temp = run_dir / "retrain" / f".tmp-r{retrain_id}-{os.getpid()}"
     shutil.rmtree(temp, ignore_errors=True)
