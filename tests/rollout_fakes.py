@@ -245,3 +245,17 @@ def fake_session_factory(
     """Stands in for `open_session` in train/resume tests: the contract file, the fake task."""
     data = yaml.safe_load(Path(paths[0]).read_text())
     return fake_session(Contract.model_validate(data))
+
+
+class Budget:
+    """A rollout budget of `total` robot seconds (a `ChargedBudget`)."""
+
+    def __init__(self, total: float) -> None:
+        self.total, self.spent = total, 0.0
+
+    @property
+    def exhausted(self) -> bool:
+        return self.spent >= self.total
+
+    def charge(self, seconds: float) -> None:
+        self.spent += seconds

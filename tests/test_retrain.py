@@ -610,33 +610,19 @@ def test_a_held_out_set_without_a_success_has_no_bc_error_rather_than_nan() -> N
     assert isinstance(scores["bc_success"], float) and scores["bc_success"] >= 0.0
 
 
-class Countdown:
-    """A rollout budget with `left_s` robot seconds left (a `ChargedBudget`)."""
-
-    def __init__(self, left_s: float) -> None:
-        self.left_s, self.charged_s = left_s, 0.0
-
-    @property
-    def exhausted(self) -> bool:
-        return self.charged_s >= self.left_s
-
-    def charge(self, seconds: float) -> None:
-        self.charged_s += seconds
-
-
 def test_a_budget_that_runs_out_during_local_scoring_stops_it_rather_than_scoring_in_part() -> None:
     """Short of its attempts when the run's budget is spent, a candidate's local evaluation is a
     stop (so `best` is refused over partial scores), charging what ran; with budget to spare it
     returns its counts."""
-    from rollout_fakes import fake_session
+    from rollout_fakes import Budget, fake_session
 
     from parts_cli.evaluation.local import natural_entry_success
     from parts_cli.learner.retrain import ScoringStopped
 
     session = fake_session()
-    counts, charged = natural_entry_success(session, {}, attempts=2, budget=Countdown(1e6))
+    counts, charged = natural_entry_success(session, {}, attempts=2, budget=Budget(1e6))
     assert sum(attempts for _, attempts in counts.values()) >= 2 and charged > 0
-    budget = Countdown(1.0)
+    budget = Budget(1.0)
     with pytest.raises(ScoringStopped, match="the run's rollout budget ran out after ") as stop:
         natural_entry_success(session, {}, attempts=1000, budget=budget)
-    assert stop.value.charged_s == pytest.approx(budget.charged_s) and budget.exhausted
+    assert stop.value.charged_s == pytest.approx(budget.spent) and budget.exhausted

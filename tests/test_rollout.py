@@ -5,7 +5,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from rollout_fakes import CONTRACT, GRIPPER, HZ, FakeBackend, FakeBase, fake_session, make_contract
+from rollout_fakes import (
+    CONTRACT,
+    GRIPPER,
+    HZ,
+    Budget,
+    FakeBackend,
+    FakeBase,
+    fake_session,
+    make_contract,
+)
 
 from parts_cli.policy.residual import ResidualActor, ResidualDims
 from parts_cli.replay import AttemptRecord
@@ -353,18 +362,6 @@ def test_records_hold_chunk_transitions_with_rewards_summing_to_the_label() -> N
         assert 1 <= record.steps[0] <= 2 and record.steps[1:-1].tolist() == [2] * max(n - 2, 0)
         assert record.steps[-1] >= 1
         assert np.all(np.abs(record.residual) <= 1.0)
-
-
-class Budget:
-    def __init__(self, total: float) -> None:
-        self.total, self.spent = total, 0.0
-
-    @property
-    def exhausted(self) -> bool:
-        return self.spent >= self.total
-
-    def charge(self, seconds: float) -> None:
-        self.spent += seconds
 
 
 def test_budget_ends_the_episode_and_abandons_the_attempt_in_progress() -> None:
