@@ -67,6 +67,11 @@ class AttemptRecord:
         of the residual, and its last chunk never saw its outcome. Kept, never learned from."""
         return self.source == LINK_SOURCE
 
+    @property
+    def learnable(self) -> bool:
+        """What the learner trains on and curation draws from: not cut short, all finite."""
+        return not self.cut_short and self.finite()
+
 
 LINK_SOURCE = "link"  # parts_cli.rollout.labels.link_label's source
 
@@ -192,10 +197,9 @@ class ReplayBuffer:
         """Add an attempt to learn from; False (and left out) when any of its data is not
         finite, since one NaN in a batch would make every network weight NaN, or when a robot
         fault cut it short (`AttemptRecord.cut_short`)."""
-        if record.cut_short:
-            return False
-        if not record.finite():
-            self.left_out += 1
+        if not record.learnable:
+            if not record.cut_short:  # non-finite data: counted as left out
+                self.left_out += 1
             return False
         self.attempts.append(record)
         self._cache = None

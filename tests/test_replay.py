@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from parts_cli.errors import PartsRuntimeError
+from parts_cli.errors import InputError, PartsRuntimeError
 from parts_cli.replay import AttemptRecord, ReplayBuffer, ReplayStore
 
 
@@ -111,10 +111,6 @@ def test_an_attempt_file_that_declares_a_giant_array_is_damaged_not_a_memory_err
     tmp_path: Path,
 ) -> None:
     import zipfile
-
-    import pytest
-
-    from parts_cli.errors import InputError
 
     header = "{'descr': '<f4', 'fortran_order': False, 'shape': (10000000, 10000000), }"
     header = header.ljust(118) + "\n"

@@ -47,11 +47,8 @@ def test_curation_keeps_every_success_and_round_rho_failures(rho: float) -> None
 def test_rho_of_the_failures_rounds_exact_halves_up() -> None:
     """0.29 of 50 is 14.5 (15 kept) though 0.29 * 50 is 14.499... in floats; likewise 0.35 of 90
     and 0.58 of 25; never more than there are, none of none."""
-    assert [failures_to_keep(n, rho) for n, rho in ((50, 0.29), (90, 0.35), (25, 0.58))] == [
-        15,
-        32,
-        15,
-    ]
+    halves = {(50, 0.29): 15, (90, 0.35): 32, (25, 0.58): 15}
+    assert {case: failures_to_keep(*case) for case in halves} == halves
     assert failures_to_keep(5, 0.1) == 1 and failures_to_keep(3, 1.0) == 3
     assert failures_to_keep(0, 0.5) == 0 and failures_to_keep(7, 0.0) == 0
 

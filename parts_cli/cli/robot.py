@@ -101,7 +101,7 @@ def serve_command(
     from parts_cli.serve import resolve_backend
     from parts_cli.serve.robot_server import host_robot
 
-    if not token or not token.strip():
+    if token is None or not token.strip():
         raise InputError(f"--token: the robot server needs a token (or set ${TOKEN_ENV})")
     _warn_if_token_on_command_line(ctx, TOKEN_ENV)
     if backend.startswith("remote://"):
@@ -302,7 +302,7 @@ def base_serve_command(
     from parts_cli.serve.policy_server import host_policy
     from parts_cli.tasks import get_task_spec
 
-    if not token or not token.strip():
+    if token is None or not token.strip():
         raise InputError(f"--token: the policy server needs a token (or set ${POLICY_TOKEN_ENV})")
     _warn_if_token_on_command_line(ctx, POLICY_TOKEN_ENV)
     spec = get_task_spec(task)

@@ -445,13 +445,14 @@ def register(app: typer.Typer) -> None:
         session = open_session(contract, backend, base_policy, robot_config=robot_config)
         with contextlib.closing(session.backend):  # the robot closed once the episodes ran
             deadline = session.backend.spec.deadline_s
-            if episode_seconds is not None and not math.isfinite(episode_seconds):
-                raise InputError(f"--episode-seconds: {episode_seconds} is not a finite number")
-            if episode_seconds is not None and deadline and episode_seconds > deadline:
-                raise InputError(
-                    f"--episode-seconds: {episode_seconds:g} s is longer than "
-                    f"{session.backend.spec.name}'s deadline of {deadline:g} s"
-                )
+            if episode_seconds is not None:
+                if not math.isfinite(episode_seconds):
+                    raise InputError(f"--episode-seconds: {episode_seconds} is not a finite number")
+                if deadline and episode_seconds > deadline:
+                    raise InputError(
+                        f"--episode-seconds: {episode_seconds:g} s is longer than "
+                        f"{session.backend.spec.name}'s deadline of {deadline:g} s"
+                    )
             watch_operator_keys([session.backend])
             constants = constant_residuals(session, constant or [])
             report = dry_run(

@@ -83,15 +83,11 @@ class CompiledExpression:
         """Whether the predicate holds. One that reads a value that is not finite (a signal, or
         an `at_entry(...)` taken from one) is false: a NaN tells nothing, so it never satisfies
         an entry, a gate, a postcondition or a failure test (`bool(nan)` would be true)."""
-        for name in self.signals:
-            value = signals.get(name)
-            if value is not None and not math.isfinite(value):
-                return False
+        read = [signals.get(name) for name in self.signals]
         if snapshot is not None:
-            for key in self.snapshots:
-                value = snapshot.get(key)
-                if value is not None and not math.isfinite(value):
-                    return False
+            read += [snapshot.get(key) for key in self.snapshots]
+        if any(value is not None and not math.isfinite(value) for value in read):
+            return False
         return bool(self._evaluate(signals, snapshot))
 
     def __repr__(self) -> str:

@@ -80,7 +80,7 @@ def curate(records: Sequence[AttemptRecord], rho: float, seed: int) -> CuratedSe
         raise ValueError(f"curate: attempts of several contracts {sorted(contracts)}")
     # what the learner can use: an attempt a robot fault cut short is no failure of the
     # residual's, and one with a NaN in its data is dropped by the replay (neither learned from)
-    usable = [record for record in records if not record.cut_short and record.finite()]
+    usable = [record for record in records if record.learnable]
     successes = [record for record in usable if record.success]
     failures = [record for record in usable if not record.success]
     keep = failures_to_keep(len(failures), rho)

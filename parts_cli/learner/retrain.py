@@ -460,8 +460,9 @@ def _score_locally(
     on_stage: Callable[[str], None],
 ) -> None:
     """Each candidate's local success in turn. The robot operator's stop, or the run's budget
-    running out, ends it after the attempt in progress: the candidates scored keep their scores, the one under way and the
-    rest have none, and `result.stopped` says where (every robot second is still charged)."""
+    running out, ends it after the attempt in progress: the candidates scored keep their
+    scores, the one under way and the rest have none, and `result.stopped` says where (every
+    robot second is still charged)."""
     for candidate in result.candidates:
         on_stage(f"local evaluation of candidate {candidate.index}")
         nets = {

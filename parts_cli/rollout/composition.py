@@ -65,9 +65,9 @@ def compose_command(
 ) -> np.ndarray:
     """a_t = clip(a-bar_t + B_k * M_k * u_t) on the masked coordinates; the rest is a-bar_t.
 
-    `base_action` (A,), `residual_row` (d_k,) in [-1, 1], values past it cut to it (or stacks of
-    them, (..., A) and (..., d_k): whole chunks). Returns a new array of the base's shape and dtype; unmasked
-    entries are exact copies of the base's. A masked entry that is not finite (NaN or an
+    `base_action` (A,), `residual_row` (d_k,) in [-1, 1], values past it cut to it (or stacks
+    of them, (..., A) and (..., d_k): whole chunks). Returns a new array of the base's shape and
+    dtype; unmasked entries are exact copies of the base's. A masked entry that is not finite (NaN or an
     infinite base value) stays NaN rather than clipped to a bound, so the command is held,
     never sent.
     """

@@ -103,7 +103,6 @@ class LegoTracker:
     sorted_now: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     completion_s: float | None = None
     deferrals: int = 0  # targets deferred by TARGET_TIMEOUT_S
-    progress_at_deadline: float | None = None
     at_deadline: TaskReport | None = None  # the report as the deadline's step left it
     time: float = 0.0
 
@@ -139,7 +138,7 @@ class LegoTracker:
         self.time = t
         held = held_by(state, 0)
         self.sorted_now = (state.bin == self.colour) & ~held
-        self._progress(t)
+        self._completion(t)
         self._retarget(t, state, ee, held)
         if self.target >= 0:
             closing = command < CLOSE_BELOW  # trying to grasp, entry reached or not
@@ -155,16 +154,16 @@ class LegoTracker:
         self._grasp(t, state, held, command)
         self._transport(state, held)
         self._place(state, held)
-        if self.at_deadline is None and self.progress_at_deadline is not None:
-            self.at_deadline = self._report_now()  # the deadline's step: the stages freeze
+        if self.at_deadline is None and self._past_deadline(t):
+            self.at_deadline = self._report_now()  # the deadline's step: the report freezes
 
-    def _progress(self, t: float) -> None:
-        count = len(self.colour)
+    def _completion(self, t: float) -> None:
         # MuJoCo's clock sums the timestep: the deadline's own step reads 149.9999999999
         if self.completion_s is None and self.sorted_now.all() and t <= self.deadline_s + 1e-9:
             self.completion_s = t
-        if self.progress_at_deadline is None and t >= self.deadline_s - 1e-9:
-            self.progress_at_deadline = float(self.sorted_now.sum()) / count
+
+    def _past_deadline(self, t: float) -> bool:
+        return t >= self.deadline_s - 1e-9  # the deadline's own step included (see above)
 
     def _retarget(self, t: float, state: BrickState, ee: np.ndarray, held: np.ndarray) -> None:
         previous = self.target
@@ -272,8 +271,8 @@ class LegoTracker:
                 self.pending_place.discard(b)
 
     def progress(self) -> float:
-        if self.progress_at_deadline is not None:
-            return self.progress_at_deadline
+        if self.at_deadline is not None:
+            return self.at_deadline.progress
         return float(self.sorted_now.sum()) / max(len(self.colour), 1)
 
     def report(self) -> TaskReport:
@@ -299,7 +298,7 @@ class LegoTracker:
                 "sorted": int(self.sorted_now.sum()),
                 "attempts": list(self.attempts),
                 "deferred_targets": self.deferrals,
-                "deadline_reached": self.progress_at_deadline is not None,
+                "deadline_reached": self._past_deadline(self.time),
             },
             stage_groups={"grasp": self._grasps_by_group()} if self.group else {},
             failures={"grasp": self._grasp_failures()} if self.widths is not None else {},
